@@ -1,0 +1,36 @@
+# Two commands do everything: `make demo` and `make test`. Each creates .venv when
+# it is missing and (re)installs the pinned dependencies and the package only when
+# requirements.txt or the packaging files changed (stamp file .venv/.installed).
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+PYTEST_ARGS ?=
+
+.PHONY: test demo bench lint venv clean
+
+venv: $(STAMP)
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): requirements.txt setup.py setup.cfg package.xml | $(PY)
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
+	$(PY) -m pip install --disable-pip-version-check -q --no-deps -e .
+	@touch $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+test: lint
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+demo: $(STAMP)
+	$(VENV)/bin/rgbd-pose demo
+
+bench: $(STAMP)
+	$(VENV)/bin/rgbd-pose bench --out bench_out
+
+clean:
+	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache bench_out

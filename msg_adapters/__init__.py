@@ -1,0 +1,67 @@
+"""ROS messages <-> numpy: the only package that knows message layouts.
+
+Conventions: metres and radians; RGB uint8 H x W x 3 colour; depth float32 metres
+with 0.0 for invalid; quaternions (w, x, y, z) inside, ROS (x, y, z, w) only in
+:mod:`msg_adapters.poses`. See docs/msg_adapters.md.
+"""
+
+from .camera import CameraIntrinsics, camera_info_to_intrinsics
+from .diagnostics import LEVELS, diagnostic_array, diagnostic_status, format_value, status_level, status_values
+from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, ENCODINGS, EncodingInfo, encoding_info
+from .errors import (
+    ArrayFormatError,
+    DataLengthError,
+    ImageSizeMismatchError,
+    InvalidCameraInfoError,
+    InvalidDiagnosticError,
+    InvalidPoseError,
+    MessageAdapterError,
+    StepError,
+    UnsupportedEncodingError,
+)
+from .image import INVALID_DEPTH, RGBD, depth_to_metres, image_to_numpy, numpy_to_image, rgbd_to_numpy
+from .markers import marker_array, mesh_marker
+from .overlay import OverlayPose, debug_image, draw_overlay
+from .poses import pose_array, pose_msg, pose_stamped, pose_to_matrix, quaternion_to_ros, ros_to_quaternion
+
+__all__ = [
+    "ArrayFormatError",
+    "CameraIntrinsics",
+    "COLOR_ENCODINGS",
+    "DEPTH_ENCODINGS",
+    "DataLengthError",
+    "ENCODINGS",
+    "EncodingInfo",
+    "INVALID_DEPTH",
+    "ImageSizeMismatchError",
+    "InvalidCameraInfoError",
+    "InvalidDiagnosticError",
+    "InvalidPoseError",
+    "LEVELS",
+    "MessageAdapterError",
+    "OverlayPose",
+    "RGBD",
+    "StepError",
+    "UnsupportedEncodingError",
+    "camera_info_to_intrinsics",
+    "debug_image",
+    "depth_to_metres",
+    "diagnostic_array",
+    "diagnostic_status",
+    "draw_overlay",
+    "encoding_info",
+    "format_value",
+    "image_to_numpy",
+    "marker_array",
+    "mesh_marker",
+    "numpy_to_image",
+    "pose_array",
+    "pose_msg",
+    "pose_stamped",
+    "pose_to_matrix",
+    "quaternion_to_ros",
+    "rgbd_to_numpy",
+    "ros_to_quaternion",
+    "status_level",
+    "status_values",
+]

@@ -1,0 +1,215 @@
+"""sensor_msgs/Image <-> numpy.
+
+Conventions (the one way images come out of this module):
+
+* Colour encodings (rgb8, bgr8, rgba8, bgra8) come out as **RGB uint8, H x W x 3**.
+  Channel order is normalised and alpha is dropped. bgr8/bgra8 come out as
+  negative-stride views, so no copy is taken for them either.
+* mono8 -> H x W uint8; mono16 and 16UC1 -> H x W uint16; 32FC1 -> H x W float32.
+* Arrays returned by :func:`image_to_numpy` share memory with ``msg.data`` when the
+  layout allows (native byte order, aligned rows) and are always **read-only**, so a
+  consumer cannot corrupt a message another callback still holds. ``.copy()`` them
+  to write. A copy is taken only for a foreign byte order or misaligned rows.
+* Depth leaves this module in metres (:func:`depth_to_metres`), the only place the
+  16UC1 millimetre scale is applied. Invalid depth is :data:`INVALID_DEPTH` (0.0).
+"""
+
+from __future__ import annotations
+
+import array
+import sys
+from typing import NamedTuple
+
+import numpy as np
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+
+from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, encoding_info
+from .errors import ArrayFormatError, DataLengthError, ImageSizeMismatchError, StepError, UnsupportedEncodingError
+
+#: Value that marks invalid depth (0, NaN, +-Inf, negative) in depth_to_metres output.
+#: Zero, not NaN, so that ``depth > 0`` is the one validity test and NaN never leaks
+#: into sums downstream.
+INVALID_DEPTH = 0.0
+MM_TO_M = 0.001  # REP 118: 16UC1 depth is millimetres
+
+_HOST_BIG_ENDIAN = sys.byteorder == "big"
+
+# Channel selection that turns each colour layout into RGB, as a basic-slicing view.
+_TO_RGB = {
+    "rgb8": np.s_[..., :],
+    "bgr8": np.s_[..., ::-1],
+    "rgba8": np.s_[..., :3],
+    "bgra8": np.s_[..., 2::-1],
+}
+
+
+def _pixel_view(msg: Image) -> np.ndarray:
+    """Return the pixels of ``msg`` as H x W x C of the encoding's dtype, checked."""
+    info = encoding_info(msg.encoding)
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    row_bytes = width * info.pixel_size
+    if step < row_bytes:
+        raise StepError(
+            f"Image.step={step} is smaller than width*pixel_size={width}*{info.pixel_size}={row_bytes} "
+            f"for encoding {msg.encoding!r}"
+        )
+    buf = np.frombuffer(msg.data, dtype=np.uint8) if len(msg.data) else np.empty(0, np.uint8)
+    if buf.size != height * step:
+        raise DataLengthError(
+            f"len(Image.data)={buf.size} does not match height*step={height}*{step}={height * step} "
+            f"(encoding {msg.encoding!r}, width {width})"
+        )
+    rows = buf.reshape(height, step)[:, :row_bytes]
+    dtype = info.dtype
+    if dtype.itemsize > 1:
+        dtype = dtype.newbyteorder(">" if msg.is_bigendian else "<")
+    pixels = rows.view(dtype).reshape(height, width, info.channels)
+    if not dtype.isnative:
+        pixels = pixels.astype(info.dtype)  # byte-swapping copy
+    elif not pixels.flags.aligned:
+        pixels = pixels.copy()  # odd step: torch and BLAS want aligned data
+    return pixels
+
+
+def image_to_numpy(msg: Image) -> np.ndarray:
+    """Convert a sensor_msgs/Image to a read-only numpy array (see module conventions).
+
+    Raises:
+        UnsupportedEncodingError: encoding not in :data:`msg_adapters.ENCODINGS`.
+        StepError: ``step < width * pixel_size``.
+        DataLengthError: ``len(data) != height * step``.
+    """
+    pixels = _pixel_view(msg)
+    if msg.encoding in COLOR_ENCODINGS:
+        out = pixels[_TO_RGB[msg.encoding]]
+    else:
+        out = pixels[..., 0]
+    out.flags.writeable = False
+    return out
+
+
+def depth_to_metres(msg: Image) -> np.ndarray:
+    """Depth image -> float32 H x W metres along the optical axis (REP 118).
+
+    16UC1 is millimetres with 0 invalid; 32FC1 is metres with NaN/+-Inf invalid.
+    Every invalid value (and any negative one) becomes :data:`INVALID_DEPTH`.
+
+    Raises:
+        UnsupportedEncodingError: not a depth encoding (16UC1 or 32FC1).
+        StepError, DataLengthError: as :func:`image_to_numpy`.
+    """
+    if msg.encoding not in DEPTH_ENCODINGS:
+        raise UnsupportedEncodingError(
+            f"depth Image.encoding {msg.encoding!r} is not a depth encoding; expected 16UC1 (mm) or 32FC1 (m)"
+        )
+    raw = _pixel_view(msg)[..., 0]
+    if msg.encoding == "16UC1":
+        depth = raw.astype(np.float32)
+        depth *= np.float32(MM_TO_M)  # 0 mm stays 0.0 == INVALID_DEPTH
+        return depth
+    depth = np.array(raw, dtype=np.float32, copy=True)
+    with np.errstate(invalid="ignore"):
+        depth[~(depth > 0) | ~np.isfinite(depth)] = INVALID_DEPTH
+    return depth
+
+
+class RGBD(NamedTuple):
+    """One decoded RGB-D pair: RGB uint8 H x W x 3 and depth float32 H x W [m]."""
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+
+
+def rgbd_to_numpy(rgb_msg: Image, depth_msg: Image) -> RGBD:
+    """Decode an RGB image and its registered depth image together.
+
+    Raises:
+        ImageSizeMismatchError: the two images differ in width or height.
+        UnsupportedEncodingError: rgb_msg is not a colour encoding, or depth not a depth one.
+        StepError, DataLengthError: as :func:`image_to_numpy`.
+    """
+    if (rgb_msg.height, rgb_msg.width) != (depth_msg.height, depth_msg.width):
+        raise ImageSizeMismatchError(
+            f"rgb Image is {rgb_msg.width}x{rgb_msg.height} but depth Image is "
+            f"{depth_msg.width}x{depth_msg.height} (width x height); depth must be registered to colour"
+        )
+    if rgb_msg.encoding not in COLOR_ENCODINGS:
+        raise UnsupportedEncodingError(
+            f"rgb Image.encoding {rgb_msg.encoding!r} is not a colour encoding; "
+            f"expected one of {', '.join(sorted(COLOR_ENCODINGS))}"
+        )
+    return RGBD(image_to_numpy(rgb_msg), depth_to_metres(depth_msg))
+
+
+def numpy_to_image(
+    array_in: np.ndarray,
+    encoding: str,
+    header: Header | None = None,
+    *,
+    step: int | None = None,
+    is_bigendian: bool = False,
+) -> Image:
+    """Build a sensor_msgs/Image from a numpy array.
+
+    Args:
+        array_in: for colour encodings an RGB uint8 H x W x 3 array (H x W x 4 RGBA
+            keeps alpha for rgba8/bgra8; otherwise alpha is 255). For mono8 H x W
+            uint8, mono16/16UC1 H x W uint16, 32FC1 H x W float32. The dtype must
+            match exactly: a silent cast would hide unit mistakes (metres in 16UC1).
+        encoding: target encoding; the bytes are laid out in that channel order.
+        header: copied into the message (stamp and frame_id); empty if None.
+        step: row length in bytes, >= width * pixel_size; extra bytes are zero padding.
+        is_bigendian: byte order of multi-byte elements in ``data``.
+
+    Raises:
+        UnsupportedEncodingError, ArrayFormatError, StepError.
+    """
+    info = encoding_info(encoding)
+    arr = np.asarray(array_in)
+    if encoding in COLOR_ENCODINGS:
+        if arr.ndim != 3 or arr.shape[2] not in (3, 4) or (arr.shape[2] == 4 and info.channels == 3):
+            raise ArrayFormatError(
+                f"encoding {encoding!r} takes an RGB array H x W x 3"
+                f"{' (or RGBA H x W x 4)' if info.channels == 4 else ''}, got shape {arr.shape}"
+            )
+    elif arr.ndim != 2:
+        raise ArrayFormatError(f"encoding {encoding!r} takes a 2-D H x W array, got shape {arr.shape}")
+    if arr.dtype != info.dtype:
+        raise ArrayFormatError(f"encoding {encoding!r} takes dtype {info.dtype}, got {arr.dtype}")
+
+    height, width = arr.shape[:2]
+    if encoding in COLOR_ENCODINGS:
+        rgb = arr[..., :3]
+        order = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "rgba8": rgb, "bgra8": rgb[..., ::-1]}[encoding]
+        if info.channels == 4:
+            alpha = arr[..., 3:] if arr.shape[2] == 4 else np.full((height, width, 1), 255, np.uint8)
+            order = np.concatenate([order, alpha], axis=2)
+        pixels = order
+    else:
+        pixels = arr
+    if info.dtype.itemsize > 1 and bool(is_bigendian) != _HOST_BIG_ENDIAN:
+        pixels = pixels.byteswap()
+
+    row_bytes = width * info.pixel_size
+    if step is None:
+        step = row_bytes
+    if step < row_bytes:
+        raise StepError(f"step={step} is smaller than width*pixel_size={width}*{info.pixel_size}={row_bytes}")
+
+    if step == row_bytes:
+        payload = np.ascontiguousarray(pixels).tobytes()
+    else:
+        padded = np.zeros((height, step), np.uint8)
+        padded[:, :row_bytes] = np.ascontiguousarray(pixels).view(np.uint8).reshape(height, row_bytes)
+        payload = padded.tobytes()
+
+    msg = Image()
+    if header is not None:
+        msg.header = Header(stamp=header.stamp, frame_id=header.frame_id)
+    msg.height, msg.width = int(height), int(width)
+    msg.encoding = encoding
+    msg.is_bigendian = int(bool(is_bigendian))
+    msg.step = int(step)
+    msg.data = array.array("B", payload)
+    return msg

@@ -1,0 +1,79 @@
+"""(R, t) <-> geometry_msgs Pose, PoseStamped and PoseArray.
+
+This module is the one place where the internal (w, x, y, z) quaternion order
+meets ROS's (x, y, z, w): :func:`quaternion_to_ros` and :func:`ros_to_quaternion`.
+Poses are model-to-camera (``R_m2c``, ``t_m2c`` [m]) in the optical frame of the
+image they were computed from; the header (stamp and frame_id) is that image's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Quaternion
+from std_msgs.msg import Header
+
+from .errors import InvalidPoseError
+from .rotation import is_rotation_matrix, matrix_to_quaternion, quaternion_to_matrix
+
+
+def quaternion_to_ros(q_wxyz: np.ndarray) -> Quaternion:
+    """Internal (w, x, y, z) -> geometry_msgs/Quaternion (x, y, z, w)."""
+    w, x, y, z = (float(c) for c in q_wxyz)
+    return Quaternion(x=x, y=y, z=z, w=w)
+
+
+def ros_to_quaternion(q: Quaternion) -> np.ndarray:
+    """geometry_msgs/Quaternion (x, y, z, w) -> internal (w, x, y, z) float64."""
+    return np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
+
+
+def _checked(R_m2c: np.ndarray, t_m2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    R = np.asarray(R_m2c, dtype=np.float64)
+    t = np.asarray(t_m2c, dtype=np.float64).reshape(-1)
+    if not is_rotation_matrix(R):
+        raise InvalidPoseError(f"R_m2c is not a finite 3x3 rotation matrix: {R.tolist()}")
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise InvalidPoseError(f"t_m2c must be 3 finite values [m], got {t.tolist()}")
+    return R, t
+
+
+def pose_msg(R_m2c: np.ndarray, t_m2c: np.ndarray) -> Pose:
+    """Rotation matrix and translation [m] -> geometry_msgs/Pose.
+
+    Raises:
+        InvalidPoseError: R is not a proper rotation or t is not 3 finite numbers.
+    """
+    R, t = _checked(R_m2c, t_m2c)
+    return Pose(
+        position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+        orientation=quaternion_to_ros(matrix_to_quaternion(R)),
+    )
+
+
+def _header(header: Header) -> Header:
+    return Header(stamp=header.stamp, frame_id=header.frame_id)
+
+
+def pose_stamped(R_m2c: np.ndarray, t_m2c: np.ndarray, header: Header) -> PoseStamped:
+    """PoseStamped carrying the input image's header (stamp and optical frame)."""
+    return PoseStamped(header=_header(header), pose=pose_msg(R_m2c, t_m2c))
+
+
+def pose_array(R_m2c: Sequence[np.ndarray], t_m2c: Sequence[np.ndarray], header: Header) -> PoseArray:
+    """PoseArray of several instances of one class, in the input image's frame."""
+    if len(R_m2c) != len(t_m2c):
+        raise InvalidPoseError(f"got {len(R_m2c)} rotations but {len(t_m2c)} translations")
+    return PoseArray(header=_header(header), poses=[pose_msg(R, t) for R, t in zip(R_m2c, t_m2c, strict=True)])
+
+
+def pose_to_matrix(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """geometry_msgs/Pose -> (R_m2c 3x3, t_m2c (3,) [m]), float64."""
+    if not np.isfinite([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]).all():
+        raise InvalidPoseError(f"Pose.orientation is not finite: {pose.orientation}")
+    q = ros_to_quaternion(pose.orientation)
+    if np.linalg.norm(q) < 1e-9:
+        raise InvalidPoseError("Pose.orientation is the zero quaternion")
+    t = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=np.float64)
+    return quaternion_to_matrix(q), t

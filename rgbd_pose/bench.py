@@ -1,0 +1,126 @@
+"""Benchmark suite behind ``rgbd-pose bench`` / ``make bench``.
+
+Each benchmark is a plain function returning a dict of measured figures; the
+suite writes them to OUT/bench.json and OUT/bench.md. Only stages that exist
+are measured; nothing here is estimated or filled in.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+
+def _timeit(fn: Callable[[], object], repeats: int, warmup: int = 5) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - t0) * 1e3)
+    samples.sort()
+    return {
+        "p50_ms": statistics.median(samples),
+        "p95_ms": samples[min(len(samples) - 1, round(0.95 * (len(samples) - 1)))],
+        "min_ms": samples[0],
+        "n": len(samples),
+    }
+
+
+def synthetic_rgbd_messages(width: int = 640, height: int = 480, seed: int = 0):
+    """A random 640x480 rgb8 + 16UC1 + CameraInfo triple, as a camera driver sends them."""
+    from sensor_msgs.msg import CameraInfo
+    from std_msgs.msg import Header
+
+    from msg_adapters import numpy_to_image
+
+    rng = np.random.default_rng(seed)
+    header = Header(frame_id="camera_color_optical_frame")
+    rgb = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    depth_mm = rng.integers(0, 3000, (height, width), dtype=np.uint16)
+    info = CameraInfo(header=header, width=width, height=height, distortion_model="plumb_bob")
+    info.k = [615.0, 0.0, width / 2, 0.0, 615.0, height / 2, 0.0, 0.0, 1.0]
+    info.p = [615.0, 0.0, width / 2, 0.0, 0.0, 615.0, height / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
+    info.d = [0.0] * 5
+    return numpy_to_image(rgb, "rgb8", header), numpy_to_image(depth_mm, "16UC1", header), info
+
+
+def bench_adapters(repeats: int = 200) -> dict[str, dict[str, float]]:
+    """msg_adapters on a 640x480 rgb8 + 16UC1 pair (target: pair decode <= 1 ms)."""
+    from msg_adapters import camera_info_to_intrinsics, depth_to_metres, image_to_numpy, numpy_to_image, rgbd_to_numpy
+
+    rgb_msg, depth_msg, info = synthetic_rgbd_messages()
+    rgb = image_to_numpy(rgb_msg)
+    return {
+        "decode_rgb8_depth16_pair": _timeit(lambda: rgbd_to_numpy(rgb_msg, depth_msg), repeats),
+        "decode_rgb8": _timeit(lambda: image_to_numpy(rgb_msg), repeats),
+        "depth16_to_metres": _timeit(lambda: depth_to_metres(depth_msg), repeats),
+        "camera_info_to_intrinsics": _timeit(lambda: camera_info_to_intrinsics(info, image_shape=(480, 640)), repeats),
+        "encode_rgb8": _timeit(lambda: numpy_to_image(rgb, "rgb8", rgb_msg.header), repeats),
+    }
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"adapters": bench_adapters}
+MISSING = [
+    "segmentation, pose network and voting latency (Geometry/Networks issues)",
+    "node end-to-end rate against a 30 Hz publisher (Node issue)",
+    "training throughput (Training issue)",
+]
+
+
+def machine_info() -> dict[str, object]:
+    import torch
+
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
+def run(out: Path, quick: bool = False, only: list[str] | None = None) -> dict:
+    """Run the selected benchmarks, write OUT/bench.json and OUT/bench.md, return the results."""
+    out.mkdir(parents=True, exist_ok=True)
+    names = only or list(BENCHMARKS)
+    unknown = sorted(set(names) - set(BENCHMARKS))
+    if unknown:
+        raise ValueError(f"unknown benchmark(s) {unknown}; available: {sorted(BENCHMARKS)}")
+    repeats = 50 if quick else 200
+    results = {
+        "machine": machine_info(),
+        "quick": quick,
+        "results": {name: BENCHMARKS[name](repeats=repeats) for name in names},
+        "not_measured_yet": MISSING,
+    }
+    (out / "bench.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "bench.md").write_text(to_markdown(results))
+    return results
+
+
+def to_markdown(results: dict) -> str:
+    m = results["machine"]
+    lines = [
+        f"Machine: {m['processor']}, {m['cpus']} CPUs, torch {m['torch']} ({m['torch_threads']} threads), "
+        f"GPU: {m['cuda'] or 'none'}",
+        "",
+        "| Benchmark | Case | p50 [ms] | p95 [ms] | n |",
+        "|---|---|---|---|---|",
+    ]
+    for bench, cases in results["results"].items():
+        for case, r in cases.items():
+            lines.append(f"| {bench} | {case} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['n']} |")
+    if results.get("not_measured_yet"):
+        lines += ["", "Not measured yet (the code does not exist):"] + [f"- {s}" for s in results["not_measured_yet"]]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,65 @@
+"""``rgbd-pose``: one command line with subcommands.
+
+Subcommands are added by the issues that build them; each is imported lazily so
+that ``rgbd-pose --help`` stays fast and needs neither torch nor rclpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import __version__
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from . import bench
+
+    results = bench.run(Path(args.out), quick=args.quick, only=args.only)
+    print(bench.to_markdown(results), end="")
+    print(f"wrote {Path(args.out) / 'bench.json'}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from . import demo
+
+    return demo.run(frames=args.frames)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rgbd-pose",
+        description="rgbd_pose: 6D object pose estimation from RGB-D (Tian et al., ICRA 2020) for ROS 2.",
+    )
+    parser.add_argument("--version", action="version", version=f"rgbd-pose {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("bench", help="run the benchmark suite; writes OUT/bench.json and OUT/bench.md")
+    p.add_argument("--out", default="bench_out", help="output folder (default: %(default)s)")
+    p.add_argument("--quick", action="store_true", help="fewer repeats")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks")
+    p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("demo", help="run what exists of the pipeline on synthetic data, over loopback DDS")
+    p.add_argument("--frames", type=int, default=60, help="frames to publish at 30 Hz (default: %(default)s)")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"rgbd-pose {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
