@@ -5,7 +5,7 @@ with 0.0 for invalid; quaternions (w, x, y, z) inside, ROS (x, y, z, w) only in
 :mod:`msg_adapters.poses`. See docs/msg_adapters.md.
 """
 
-from .camera import CameraIntrinsics, camera_info_to_intrinsics
+from .camera import CameraIntrinsics, camera_info_to_intrinsics, intrinsics_to_camera_info
 from .diagnostics import LEVELS, diagnostic_array, diagnostic_status, format_value, status_level, status_values
 from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, ENCODINGS, EncodingInfo, encoding_info
 from .errors import (
@@ -52,6 +52,7 @@ __all__ = [
     "encoding_info",
     "format_value",
     "image_to_numpy",
+    "intrinsics_to_camera_info",
     "marker_array",
     "mesh_marker",
     "numpy_to_image",

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from sensor_msgs.msg import CameraInfo
+from std_msgs.msg import Header
 
 from .errors import InvalidCameraInfoError
 
@@ -139,3 +140,27 @@ def camera_info_to_intrinsics(
     return CameraIntrinsics(
         K=K, width=width, height=height, frame_id=str(msg.header.frame_id), distortion_model=model, D=D
     )
+
+
+def intrinsics_to_camera_info(
+    K: np.ndarray,
+    width: int,
+    height: int,
+    header: Header | None = None,
+    distortion_model: str = "plumb_bob",
+    D: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0),
+) -> CameraInfo:
+    """CameraInfo for a pinhole camera (synthetic data, bag export): P = [K | 0], R = I."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidCameraInfoError(f"K must be a finite 3x3 matrix with positive focal lengths, got {K.tolist()}")
+    if int(width) <= 0 or int(height) <= 0:
+        raise InvalidCameraInfoError(f"width x height must be positive, got {width}x{height}")
+    info = CameraInfo(width=int(width), height=int(height), distortion_model=distortion_model)
+    if header is not None:
+        info.header = Header(stamp=header.stamp, frame_id=header.frame_id)
+    info.k = K.reshape(-1).tolist()
+    info.r = np.eye(3).reshape(-1).tolist()
+    info.p = np.hstack([K, np.zeros((3, 1))]).reshape(-1).tolist()
+    info.d = [float(c) for c in D]
+    return info

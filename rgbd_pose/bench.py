@@ -37,19 +37,16 @@ def _timeit(fn: Callable[[], object], repeats: int, warmup: int = 5) -> dict[str
 
 def synthetic_rgbd_messages(width: int = 640, height: int = 480, seed: int = 0):
     """A random 640x480 rgb8 + 16UC1 + CameraInfo triple, as a camera driver sends them."""
-    from sensor_msgs.msg import CameraInfo
     from std_msgs.msg import Header
 
-    from msg_adapters import numpy_to_image
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
 
     rng = np.random.default_rng(seed)
     header = Header(frame_id="camera_color_optical_frame")
     rgb = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
     depth_mm = rng.integers(0, 3000, (height, width), dtype=np.uint16)
-    info = CameraInfo(header=header, width=width, height=height, distortion_model="plumb_bob")
-    info.k = [615.0, 0.0, width / 2, 0.0, 615.0, height / 2, 0.0, 0.0, 1.0]
-    info.p = [615.0, 0.0, width / 2, 0.0, 0.0, 615.0, height / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
-    info.d = [0.0] * 5
+    K = np.array([[615.0, 0.0, width / 2], [0.0, 615.0, height / 2], [0.0, 0.0, 1.0]])
+    info = intrinsics_to_camera_info(K, width, height, header)
     return numpy_to_image(rgb, "rgb8", header), numpy_to_image(depth_mm, "16UC1", header), info
 
 
