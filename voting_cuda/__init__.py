@@ -1,4 +1,9 @@
-"""3D RANSAC translation voting: a CUDA kernel and a torch fallback.
+"""3D RANSAC translation voting: a CUDA kernel and a vectorised torch fallback.
 
-Never imports rclpy. Empty until the Geometry issue lands (see README, "Status").
+``from voting_cuda import ransac_vote``. Never imports rclpy. See
+voting_cuda/ransac.py for the exact semantics, shared by both backends.
 """
+
+from .ransac import VoteResult, ransac_vote
+
+__all__ = ["VoteResult", "ransac_vote"]
