@@ -12,7 +12,7 @@ rotation angle, then by the quaternion's (x, y, z), so the identity is row 0.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
@@ -80,7 +80,7 @@ def _matrix_to_quat_np(R: np.ndarray) -> np.ndarray:
     return matrix_to_quaternion(torch.from_numpy(R)).numpy().copy()
 
 
-@lru_cache(maxsize=None)
+@cache
 def _anchors_np(n: int) -> np.ndarray:
     if n == 60:
         mats = _close(_ICO_GENERATORS)

@@ -66,7 +66,7 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
         ],
         dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))  # fmt: skip
+    ).reshape((*q.shape[:-1], 3, 3))  # fmt: skip
 
 
 def _sqrt_positive_part(x: torch.Tensor) -> torch.Tensor:
@@ -84,7 +84,7 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     per element (Shepperd), so results stay exact near 180 degrees.
     """
     _check_matrix(R)
-    m = R.reshape(R.shape[:-2] + (9,))
+    m = R.reshape((*R.shape[:-2], 9))
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = m.unbind(-1)
     q_abs = _sqrt_positive_part(
         torch.stack(
@@ -103,7 +103,7 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     )
     cands = cands / (2.0 * q_abs[..., None].clamp_min(0.1))
     best = q_abs.argmax(dim=-1)
-    q = torch.gather(cands, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
+    q = torch.gather(cands, -2, best[..., None, None].expand((*best.shape, 1, 4))).squeeze(-2)
     return standardize_quaternion(torch.nn.functional.normalize(q, dim=-1))
 
 

@@ -65,9 +65,46 @@ def bench_adapters(repeats: int = 200) -> dict[str, dict[str, float]]:
     }
 
 
-BENCHMARKS: dict[str, Callable[..., dict]] = {"adapters": bench_adapters}
+def _voting_inputs(B: int, N: int, outliers: float, device, seed: int = 0):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.rand(B, 1, 3, generator=g) * torch.tensor([0.4, 0.3, 0.6]) + torch.tensor([-0.2, -0.15, 0.5])
+    offsets = torch.nn.functional.normalize(torch.randn(B, N, 3, generator=g), dim=-1) * 0.05
+    dirs = -offsets / offsets.norm(dim=-1, keepdim=True)
+    bad = torch.rand(B, N, generator=g) < outliers
+    dirs[bad] = torch.nn.functional.normalize(torch.randn(int(bad.sum()), 3, generator=g), dim=-1)
+    return (centres + offsets).to(device), dirs.to(device)
+
+
+def bench_voting(repeats: int = 200) -> dict[str, dict[str, float]]:
+    """ransac_vote: the full 20 x 128 budget (confidence=1) and a typical early-stopping frame."""
+    import torch
+
+    from voting_cuda import cuda_backend, ransac_vote
+
+    repeats = max(10, repeats // 10)
+    out = {}
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        backends = ["torch"] + (["cuda"] if device == "cuda" and cuda_backend.available() else [])
+        for backend in backends:
+            for B, conf, outl, label in [(1, 1.0, 0.5, "B1_N1000_2560hyps"), (10, 1.0, 0.5, "B10_N1000_2560hyps"),
+                                         (10, 0.99, 0.5, "B10_N1000_early_stop")]:  # fmt: skip
+                pts, dirs = _voting_inputs(B, 1000, outl, device)
+
+                def call(pts=pts, dirs=dirs, conf=conf, backend=backend):
+                    ransac_vote(pts, dirs, confidence=conf, backend=backend)
+                    if device == "cuda":
+                        torch.cuda.synchronize()
+
+                out[f"{device}_{backend}_{label}"] = _timeit(call, repeats, warmup=3)
+    return out
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"adapters": bench_adapters, "voting": bench_voting}
 MISSING = [
-    "segmentation, pose network and voting latency (Geometry/Networks issues)",
+    "segmentation and pose network latency (Networks issue)",
     "node end-to-end rate against a 30 Hz publisher (Node issue)",
     "training throughput (Training issue)",
 ]

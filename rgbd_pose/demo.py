@@ -12,7 +12,6 @@ import numpy as np
 from .resources import apply_loopback_dds
 
 NOT_YET = [
-    "rotation anchors and RANSAC voting (Geometry issue)",
     "segmentation and pose networks (Networks issue)",
     "synthetic training data and the demo checkpoint (Data and Training issues)",
     "pose_node publishing poses and diagnostics (Node issue)",

@@ -116,8 +116,8 @@ def prepare(points, directions, mask, n_pairs: int, generator: torch.Generator |
 def hypotheses(prep: Prepared, pairs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """B x K x 2 pairs -> (B x K x 3 hypotheses, B x K bool usable)."""
     idx = pairs.reshape(pairs.shape[0], -1)
-    pa = prep.points.gather(1, idx[..., None].expand(-1, -1, 3)).reshape(pairs.shape[:-1] + (2, 3))
-    va = prep.dirs.gather(1, idx[..., None].expand(-1, -1, 3)).reshape(pairs.shape[:-1] + (2, 3))
+    pa = prep.points.gather(1, idx[..., None].expand(-1, -1, 3)).reshape((*pairs.shape[:-1], 2, 3))
+    va = prep.dirs.gather(1, idx[..., None].expand(-1, -1, 3)).reshape((*pairs.shape[:-1], 2, 3))
     p1, p2, v1, v2 = pa[..., 0, :], pa[..., 1, :], va[..., 0, :], va[..., 1, :]
     w0 = p1 - p2
     b = (v1 * v2).sum(-1)
@@ -151,6 +151,19 @@ def vote_operands(prep: Prepared, cos_threshold: float) -> torch.Tensor:
     return torch.cat([dot_rhs, nn_rhs], 1).transpose(1, 2).contiguous()
 
 
+def _vote_lhs(hyps: torch.Tensor) -> torch.Tensor:
+    """B x K x 3 hypotheses -> B x K x 5 rows [h, 1, |h|^2] for :func:`vote_operands`."""
+    return torch.cat([hyps, torch.ones_like(hyps[..., :1]), (hyps * hyps).sum(-1, keepdim=True)], -1)
+
+
+def _count_chunk(lhs: torch.Tensor, operands: torch.Tensor) -> torch.Tensor:
+    N = operands.shape[-1] // 2
+    both = torch.bmm(lhs, operands)
+    dot, q = both[..., :N], both[..., N:]
+    q.addcmul_(dot, dot.abs())  # (d.v)|d.v| - theta^2 |d|^2
+    return (q >= 0).sum(-1)
+
+
 def count_inliers(
     prep: Prepared, hyps: torch.Tensor, ok: torch.Tensor, cos_threshold: float, operands: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -160,15 +173,12 @@ def count_inliers(
     """
     B, K, _ = hyps.shape
     N = prep.points.shape[1]
-    rhs = vote_operands(prep, cos_threshold) if operands is None else operands
-    lhs = torch.cat([hyps, torch.ones_like(hyps[..., :1]), (hyps * hyps).sum(-1, keepdim=True)], -1)  # B x K x 5
+    operands = vote_operands(prep, cos_threshold) if operands is None else operands
+    lhs = _vote_lhs(hyps)
     out = torch.empty((B, K), dtype=torch.int64, device=hyps.device)
     chunk = max(1, _MAX_CHUNK_ELEMENTS // max(1, 2 * N * B))
     for k0 in range(0, K, chunk):
-        both = torch.bmm(lhs[:, k0 : k0 + chunk], rhs)
-        dot, q = both[..., :N], both[..., N:]
-        q.addcmul_(dot, dot.abs())  # (d.v)|d.v| - theta^2 |d|^2
-        out[:, k0 : k0 + chunk] = (q >= 0).sum(-1)
+        out[:, k0 : k0 + chunk] = _count_chunk(lhs[:, k0 : k0 + chunk], operands)
     return torch.where(ok, out, torch.full_like(out, -1))
 
 
@@ -204,14 +214,18 @@ def _torch_counts_sequential(prep: Prepared, H: int, R: int, theta: float, confi
     """Round by round, skipping instances that have stopped; same result as evaluating every round."""
     B = prep.points.shape[0]
     counts = torch.full((B, R * H), -1, dtype=torch.int64, device=prep.points.device)
-    active = torch.ones(B, dtype=torch.bool, device=counts.device)
     operands = vote_operands(prep, theta)
+    hyps, ok = hypotheses(prep, prep.pairs)  # cheap next to voting: all rounds at once
+    lhs = _vote_lhs(hyps)
+    active = torch.ones(B, dtype=torch.bool, device=counts.device)
     best = torch.full((B,), -1, dtype=torch.int64, device=counts.device)
     for r in range(R):
         sl = slice(r * H, (r + 1) * H)
-        hyps, ok = hypotheses(prep, prep.pairs[:, sl])
-        ok &= active[:, None]
-        counts[:, sl] = count_inliers(prep, hyps, ok, theta, operands)
+        idx = active.nonzero()[:, 0] if r else None
+        if idx is None or len(idx) == B:
+            counts[:, sl] = torch.where(ok[:, sl], _count_chunk(lhs[:, sl], operands), -1)
+        else:
+            counts[idx, sl] = torch.where(ok[idx, sl], _count_chunk(lhs[idx, sl], operands[idx]), -1)
         if confidence < 1.0 and r + 1 < R:
             best = torch.maximum(best, counts[:, sl].max(1).values)
             active &= ~_reached(best, prep.n_valid, float((r + 1) * H), confidence)
@@ -310,6 +324,12 @@ def ransac_vote(
     elif backend == "cuda":
         raise ValueError(f"ransac_vote: backend='cuda' needs CUDA tensors, got {points.device}")
 
+    if points.shape[1] == 0:  # nothing to vote with
+        B, dev = points.shape[0], points.device
+        zeros = torch.zeros(B, dtype=torch.int64, device=dev)
+        return VoteResult(torch.zeros((B, 3), dtype=points.dtype, device=dev), zeros,
+                          torch.zeros(B, dtype=points.dtype, device=dev), zeros.clone(),
+                          torch.ones(B, dtype=torch.bool, device=dev), "torch")  # fmt: skip
     with torch.no_grad():
         prep = prepare(points, directions, mask, R * H, generator)
         if use_cuda:
