@@ -93,7 +93,7 @@ def bench_voting(repeats: int = 200) -> dict[str, dict[str, float]]:
                                          (10, 0.99, 0.5, "B10_N1000_early_stop")]:  # fmt: skip
                 pts, dirs = _voting_inputs(B, 1000, outl, device)
 
-                def call(pts=pts, dirs=dirs, conf=conf, backend=backend):
+                def call(pts=pts, dirs=dirs, conf=conf, backend=backend, device=device):
                     ransac_vote(pts, dirs, confidence=conf, backend=backend)
                     if device == "cuda":
                         torch.cuda.synchronize()
