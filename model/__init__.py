@@ -1,11 +1,13 @@
 """Networks, rotation anchors, losses, data, training and metrics.
 
 Never imports rclpy: everything here runs without ROS. So far: rotation math,
-rotation anchors and pose metrics (Geometry issue); the networks, losses, data
-and training are not built yet (see README, "Status").
+rotation anchors, pose metrics (Geometry issue), the pose and segmentation
+networks and the losses (Networks issue). Data and training are not built yet
+(see README, "Status").
 """
 
 from .anchors import rotation_anchors
+from .posenet import PoseNetConfig, build_pose_net
 from .rotations import (
     geodesic_angle,
     matrix_to_quaternion,
@@ -15,8 +17,14 @@ from .rotations import (
     quaternion_to_matrix,
     standardize_quaternion,
 )
+from .segnet import SegNetConfig, build_seg_net, extract_instances
 
 __all__ = [
+    "PoseNetConfig",
+    "SegNetConfig",
+    "build_pose_net",
+    "build_seg_net",
+    "extract_instances",
     "geodesic_angle",
     "matrix_to_quaternion",
     "quaternion_angle",
