@@ -33,6 +33,10 @@ class PoseNetConfig:
     n_points: int = 500
     crop_size: int = 160  # resized square crop side, divisible by 8
     k: int = 16  # EdgeConv neighbours, self included
+    # Centred xyz are multiplied by this before EdgeConv: objects span centimetres, and in
+    # raw metres the geometry features start out nearly constant (measured: 0.15% spread
+    # between differently rotated instances), so rotation is learned far more slowly.
+    geometry_scale: float = 10.0
     color: ColorConfig = field(default_factory=ColorConfig)
     edge: tuple[int, int, int] = (64, 64, 128)  # e1, e2 (geo64), e3
     color_fuse: tuple[int, int] = (64, 128)  # colour 32 -> 64 -> 128
@@ -124,8 +128,15 @@ class PoseNet(nn.Module):
         self.col2 = nn.Conv1d(c1, c2, 1)
         point_ch, fused_ch = e2 + c1, e3 + c2
         t1, t2 = cfg.trunk
-        self.t_trunk = _mlp([fused_ch, t1, t2])
-        self.r_trunk = None if cfg.shared_global else _mlp([fused_ch, t1, t2])
+        # ReLU before the average pool, as DenseFusion does.
+        self.t_trunk = nn.Sequential(_mlp([fused_ch, t1, t2]), nn.ReLU(inplace=True))
+        self.r_trunk = None if cfg.shared_global else nn.Sequential(_mlp([fused_ch, t1, t2]), nn.ReLU(inplace=True))
+        # The average-pooled global feature differs by <1% between instances at initialisation,
+        # and the sigma head then learns one anchor ranking for every instance (measured on the
+        # overfit test: 1.3-3x in 1000 steps). BatchNorm over the batch makes the differences
+        # visible (10-40x in 200 steps). In eval mode it uses running statistics, so inference
+        # stays independent of the batch; training needs batches of 2 or more.
+        self.r_norm = nn.BatchNorm1d(t2)
         h1, h2, h3 = cfg.head
         n = cfg.n_objects
         self.t_head = _mlp([point_ch + t2, h1, h2, h3, 3 * n])
@@ -147,7 +158,8 @@ class PoseNet(nn.Module):
         C = feat.shape[1]
         col = feat.flatten(2).gather(2, choose[:, None, :].expand(-1, C, -1))  # B x C x N
 
-        xyz = points - points.mean(dim=1, keepdim=True)  # voting needs directions only: centring is free
+        # voting needs directions only, so centring (and scaling) the cloud loses nothing
+        xyz = (points - points.mean(dim=1, keepdim=True)) * self.cfg.geometry_scale
         idx = knn(xyz, self.cfg.k)
         g1 = self.edge1(xyz.transpose(1, 2), idx)
         geo64 = self.edge2(g1, idx)
@@ -159,6 +171,7 @@ class PoseNet(nn.Module):
 
         t_global = self.t_trunk(fused).mean(-1)  # B x 1024
         r_global = t_global if self.r_trunk is None else self.r_trunk(fused).mean(-1)
+        r_global = self.r_norm(r_global)
 
         n = self.cfg.n_objects
         rows = torch.arange(B, device=points.device)
@@ -167,10 +180,10 @@ class PoseNet(nn.Module):
         directions = F.normalize(vec, dim=-1)
 
         A = self.n_rot
-        raw = self.q_head(F.relu(r_global)).reshape(B, n, A, 4)[rows, obj_idx]
+        raw = self.q_head(r_global).reshape(B, n, A, 4)[rows, obj_idx]
         dq = F.normalize(raw + raw.new_tensor([1.0, 0.0, 0.0, 0.0]), dim=-1)  # starts near the identity
         quats = quaternion_multiply(dq, self.anchors.to(dq.dtype).expand(B, A, 4))
-        logits = self.s_head(F.relu(r_global)).reshape(B, n, A)[rows, obj_idx]
+        logits = self.s_head(r_global).reshape(B, n, A)[rows, obj_idx]
         return PoseOutput(quats, torch.sigmoid(logits), logits, directions)
 
     @torch.no_grad()

@@ -1,0 +1,206 @@
+"""Pose network, segmentation network and instance extraction."""
+
+import numpy as np
+import pytest
+import torch
+from synthetic_pose import samples
+
+from model import build_pose_net, build_seg_net, extract_instances, quaternion_to_matrix, rotation_anchors
+from model.crops import collate, crop_square, make_pose_input, mask_box
+
+torch.manual_seed(0)
+
+
+def lite(**kw):
+    return build_pose_net("lite", **kw)
+
+
+def batch_for(net, n=3, n_objects=1, seed=0):
+    s = samples(n, net.cfg.n_points, net.cfg.crop_size, n_objects=n_objects, seed=seed)
+    return s["rgb"], s["points"], s["choose"], s["obj_idx"]
+
+
+def test_forward_shapes_and_ranges_mixed_classes():
+    net = lite(n_objects=3).eval()
+    rgb, pts, choose, _ = batch_for(net, 4)
+    obj = torch.tensor([2, 0, 1, 2])
+    out = net(rgb, pts, choose, obj)
+    assert out.quats.shape == (4, 60, 4) and out.sigma.shape == (4, 60)
+    assert out.directions.shape == (4, net.cfg.n_points, 3)
+    torch.testing.assert_close(out.quats.norm(dim=-1), torch.ones(4, 60))
+    torch.testing.assert_close(out.directions.norm(dim=-1), torch.ones(4, net.cfg.n_points))
+    assert ((out.sigma > 0) & (out.sigma < 1)).all()
+    torch.testing.assert_close(out.sigma, torch.sigmoid(out.sigma_logits))
+
+
+def test_zero_deviation_gives_exactly_the_anchors():
+    """R_i = dR_i @ anchor_i: with the deviation head silenced, the predictions are the anchors."""
+    for n in (12, 24, 60):
+        net = lite(n_anchors=n).eval()
+        torch.nn.init.zeros_(net.q_head[-1].weight)
+        torch.nn.init.zeros_(net.q_head[-1].bias)
+        out = net(*batch_for(net, 2))
+        torch.testing.assert_close(out.quats, rotation_anchors(n).expand(2, n, 4))
+
+
+def test_deviation_composes_on_the_left():
+    """A fixed deviation dq applied to every anchor yields dq * anchor (not anchor * dq)."""
+    from model import quaternion_multiply
+
+    net = lite().eval()
+    dq = torch.nn.functional.normalize(torch.tensor([0.9, 0.3, -0.2, 0.1]), dim=0)
+    torch.nn.init.zeros_(net.q_head[-1].weight)
+    with torch.no_grad():
+        net.q_head[-1].bias.copy_((dq - torch.tensor([1.0, 0, 0, 0])).repeat(60))
+    out = net(*batch_for(net, 1))
+    torch.testing.assert_close(out.quats[0], quaternion_multiply(dq.expand(60, 4), rotation_anchors(60)))
+    assert not torch.allclose(out.quats[0], quaternion_multiply(rotation_anchors(60), dq.expand(60, 4)))
+
+
+def test_results_do_not_depend_on_the_rest_of_the_batch():
+    net = lite(n_objects=2).eval()
+    rgb, pts, choose, _ = batch_for(net, 3)
+    obj = torch.tensor([1, 0, 1])
+    together = net(rgb, pts, choose, obj)
+    for i in range(3):
+        alone = net(rgb[i : i + 1], pts[i : i + 1], choose[i : i + 1], obj[i : i + 1])
+        torch.testing.assert_close(alone.quats[0], together.quats[i], atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(alone.directions[0], together.directions[i], atol=1e-5, rtol=1e-4)
+
+
+def test_class_rows_are_selected_by_obj_idx():
+    net = lite(n_objects=2).eval()
+    rgb, pts, choose, _ = batch_for(net, 1)
+    a = net(rgb, pts, choose, torch.tensor([0]))
+    b = net(rgb, pts, choose, torch.tensor([1]))
+    assert not torch.allclose(a.directions, b.directions) and not torch.allclose(a.sigma, b.sigma)
+
+
+def test_predict_picks_the_lowest_sigma_anchor():
+    net = lite()
+    net.train()
+    args = batch_for(net, 3)
+    p = net.predict(*args)
+    assert net.training, "predict must restore the training flag"
+    out = net.eval()(*args)
+    assert torch.equal(p.anchor, out.sigma.argmin(1))
+    torch.testing.assert_close(p.R, quaternion_to_matrix(out.quats[torch.arange(3), p.anchor]))
+    torch.testing.assert_close(p.R @ p.R.transpose(1, 2), torch.eye(3).expand(3, 3, 3), atol=1e-5, rtol=0)
+    assert p.sigma.shape == (3, 60) and p.directions.shape == out.directions.shape
+
+
+def test_ablation_switches():
+    reg = lite(rotation="regression").eval()
+    out = reg(*batch_for(reg, 2))
+    assert out.quats.shape == (2, 1, 4)
+    shared = lite(shared_global=True)
+    assert shared.r_trunk is None
+    assert sum(p.numel() for p in shared.parameters()) < sum(p.numel() for p in lite().parameters())
+    assert lite(n_anchors=24).anchors.shape == (24, 4)
+
+
+def test_paper_config_is_the_published_size():
+    net = build_pose_net("paper", n_objects=13)
+    c = net.cfg
+    assert (c.n_points, c.k, c.edge, c.color_fuse) == (500, 16, (64, 64, 128), (64, 128))
+    assert (c.trunk, c.head) == ((256, 1024), (512, 256, 128))
+    assert c.color.widths == (64, 128, 256, 512) and c.color.bins == (1, 2, 3, 6)
+    assert (c.color.psp_channels, c.color.psp_out) == (512, 1024)
+    assert (c.color.decoder, c.color.out_channels) == ((256, 64, 64), 32)
+    assert net.q_head[-1].out_features == 60 * 4 * 13 and net.s_head[-1].out_features == 60 * 13
+    assert net.t_head[0].in_channels == 128 + 1024  # [point_feat, global] = 1152
+    feats = net.color.eval()(torch.randn(1, 3, 64, 64))
+    assert feats.shape == (1, 32, 64, 64), "32-d features at crop resolution"
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="n_anchors must be 12, 24 or 60"):
+        build_pose_net("lite", n_anchors=30)
+    with pytest.raises(ValueError, match="config 'huge'"):
+        build_pose_net("huge")
+    net = lite(n_objects=2).eval()
+    rgb, pts, choose, _ = batch_for(net, 1)
+    with pytest.raises(ValueError, match=r"obj_idx \[2\] outside 0..1"):
+        net(rgb, pts, choose, torch.tensor([2]))
+    with pytest.raises(ValueError, match="must be divisible by 8"):
+        net.color(torch.randn(1, 3, 60, 60))
+
+
+# ---- crops ----
+
+
+def test_crop_square_rounds_up_and_stays_inside():
+    # longer side 50 -> 80, centred on the box centre (115, 125)
+    assert crop_square((100, 100, 130, 150), 640, 480) == (75, 85, 155, 165)
+    assert crop_square((0, 0, 10, 10), 640, 480) == (0, 0, 40, 40)  # shifted back inside
+    assert crop_square((600, 440, 640, 480), 640, 480) == (600, 440, 640, 480)
+    assert crop_square((0, 0, 640, 480), 640, 480) == (80, 0, 560, 480)  # never larger than the image
+
+
+def test_make_pose_input_backprojects_and_chooses_the_right_pixels():
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    depth = np.zeros((480, 640), np.float32)
+    mask = np.zeros((480, 640), bool)
+    mask[200:260, 300:340] = True
+    depth[200:260, 300:340] = 0.8
+    depth[210, 310] = 0.0  # a hole inside the mask is skipped
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    rgb[200:260, 300:340] = (255, 0, 0)
+    inp = make_pose_input(rgb, depth, K, mask, n_points=100, crop_size=64)
+    assert inp.points.shape == (100, 3) and inp.n_valid == 60 * 40 - 1
+    np.testing.assert_allclose(inp.points[:, 2], 0.8)
+    u = inp.points[:, 0] * 500 / 0.8 + 320
+    v = inp.points[:, 1] * 500 / 0.8 + 240
+    assert (u >= 300).all() and (u < 340).all() and (v >= 200).all() and (v < 260).all()
+    # the chosen crop pixels are red: the object, not the background
+    red = inp.rgb[0].reshape(-1)[inp.choose]
+    assert (red > 2.0).all()  # (1 - 0.485) / 0.229 = 2.25 for a red pixel
+    few = make_pose_input(rgb, depth, K, mask & (np.arange(640) < 302)[None], n_points=500, crop_size=64)
+    assert few.points.shape == (500, 3) and few.n_valid < 500  # wrap-padded
+    with pytest.raises(ValueError, match="pixels with mask and valid depth"):
+        make_pose_input(rgb, np.zeros_like(depth), K, mask, n_points=10, crop_size=64)
+    batch = collate([inp, inp], [0, 1])
+    assert batch.rgb.shape == (2, 3, 64, 64) and batch.obj_idx.tolist() == [0, 1]
+    assert mask_box(mask) == (300, 200, 340, 260)
+
+
+# ---- segmentation ----
+
+
+@pytest.mark.parametrize("config", ["lite", "paper"])
+def test_segnet_logits_any_size(config):
+    net = build_seg_net(config, n_classes=4).eval()
+    with torch.no_grad():
+        out = net(torch.randn(2, 3, 97, 131))
+    assert out.shape == (2, 4, 97, 131)
+
+
+def test_segnet_uses_pooling_indices():
+    net = build_seg_net("lite", n_classes=3)
+    calls = []
+    handle = torch.nn.functional.max_unpool2d
+    try:
+        torch.nn.functional.max_unpool2d = lambda *a, **k: calls.append(1) or handle(*a, **k)
+        net.eval()(torch.randn(1, 3, 64, 64))
+    finally:
+        torch.nn.functional.max_unpool2d = handle
+    assert len(calls) == len(net.cfg.stages)
+
+
+def test_extract_instances_splits_components_and_filters_small_ones():
+    logits = torch.full((3, 60, 80), -5.0)
+    logits[0] = 5.0  # background everywhere
+    logits[1, 5:25, 5:25], logits[0, 5:25, 5:25] = 5.0, -5.0  # class 1, instance A (400 px)
+    logits[1, 30:50, 40:70], logits[0, 30:50, 40:70] = 2.0, -5.0  # class 1, instance B (600 px)
+    logits[2, 5:15, 50:60], logits[0, 5:15, 50:60] = 5.0, -5.0  # class 2 (100 px)
+    logits[2, 55:58, 0:3], logits[0, 55:58, 0:3] = 5.0, -5.0  # class 2 speck (9 px) -> filtered
+    inst = extract_instances(logits, min_area=50)
+    assert sorted((i.class_id, i.box, i.area) for i in inst) == [
+        (1, (5, 5, 25, 25), 400), (1, (40, 30, 70, 50), 600), (2, (50, 5, 60, 15), 100)]  # fmt: skip
+    p_a = torch.softmax(logits[:, 10, 10], 0)[1].item()
+    by_box = {i.box: i for i in inst}
+    assert by_box[(5, 5, 25, 25)].score == pytest.approx(p_a, rel=1e-5)
+    assert by_box[(40, 30, 70, 50)].score < by_box[(5, 5, 25, 25)].score
+    assert [i.score for i in inst] == sorted((i.score for i in inst), reverse=True)
+    assert inst[0].mask.dtype == bool and inst[0].mask.sum() == inst[0].area
+    assert extract_instances(logits, min_area=50, classes=[2])[0].class_id == 2
