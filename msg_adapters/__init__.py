@@ -19,6 +19,8 @@ from .errors import (
     StepError,
     UnsupportedEncodingError,
 )
+from .frame import RGBDFrame, decode_rgbd_frame
+from .header import copy_header, copy_stamp
 from .image import INVALID_DEPTH, RGBD, depth_to_metres, image_to_numpy, numpy_to_image, rgbd_to_numpy
 from .markers import marker_array, mesh_marker
 from .overlay import OverlayPose, debug_image, draw_overlay
@@ -41,10 +43,14 @@ __all__ = [
     "MessageAdapterError",
     "OverlayPose",
     "RGBD",
+    "RGBDFrame",
     "StepError",
     "UnsupportedEncodingError",
     "camera_info_to_intrinsics",
+    "copy_header",
+    "copy_stamp",
     "debug_image",
+    "decode_rgbd_frame",
     "depth_to_metres",
     "diagnostic_array",
     "diagnostic_status",

@@ -13,6 +13,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Header
 
 from .errors import InvalidCameraInfoError
+from .header import copy_header
 
 # Coefficient counts of the distortion models in sensor_msgs/distortion_models.
 _DISTORTION_SIZES = {"plumb_bob": (5,), "rational_polynomial": (8,), "equidistant": (4,)}
@@ -158,7 +159,7 @@ def intrinsics_to_camera_info(
         raise InvalidCameraInfoError(f"width x height must be positive, got {width}x{height}")
     info = CameraInfo(width=int(width), height=int(height), distortion_model=distortion_model)
     if header is not None:
-        info.header = Header(stamp=header.stamp, frame_id=header.frame_id)
+        info.header = copy_header(header)
     info.k = K.reshape(-1).tolist()
     info.r = np.eye(3).reshape(-1).tolist()
     info.p = np.hstack([K, np.zeros((3, 1))]).reshape(-1).tolist()

@@ -16,6 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
 
 from .errors import InvalidDiagnosticError
+from .header import copy_stamp
 
 LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
 
@@ -27,6 +28,8 @@ def _level_byte(level: int | str) -> bytes:
         level = LEVELS[level.upper()]
     if isinstance(level, bytes) and len(level) == 1:
         level = level[0]
+    if isinstance(level, bool):
+        raise InvalidDiagnosticError(f"diagnostic level {level!r} is a bool; use OK, WARN, ERROR or STALE")
     if not isinstance(level, Integral) or not 0 <= int(level) <= 3:
         raise InvalidDiagnosticError(f"diagnostic level {level!r} is not 0..3 (OK, WARN, ERROR, STALE)")
     return bytes([int(level)])
@@ -70,7 +73,7 @@ def diagnostic_status(
 
 def diagnostic_array(statuses: Iterable[DiagnosticStatus], stamp: Time) -> DiagnosticArray:
     """Wrap statuses in a DiagnosticArray stamped ``stamp``."""
-    return DiagnosticArray(header=Header(stamp=stamp), status=list(statuses))
+    return DiagnosticArray(header=Header(stamp=copy_stamp(stamp)), status=list(statuses))
 
 
 def status_level(status: DiagnosticStatus) -> int:

@@ -26,6 +26,7 @@ from std_msgs.msg import Header
 
 from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, encoding_info
 from .errors import ArrayFormatError, DataLengthError, ImageSizeMismatchError, StepError, UnsupportedEncodingError
+from .header import copy_header
 
 #: Value that marks invalid depth (0, NaN, +-Inf, negative) in depth_to_metres output.
 #: Zero, not NaN, so that ``depth > 0`` is the one validity test and NaN never leaks
@@ -206,7 +207,7 @@ def numpy_to_image(
 
     msg = Image()
     if header is not None:
-        msg.header = Header(stamp=header.stamp, frame_id=header.frame_id)
+        msg.header = copy_header(header)
     msg.height, msg.width = int(height), int(width)
     msg.encoding = encoding
     msg.is_bigendian = int(bool(is_bigendian))

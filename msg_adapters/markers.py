@@ -11,6 +11,7 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .errors import ArrayFormatError
+from .header import copy_header
 from .poses import pose_msg
 
 
@@ -53,7 +54,7 @@ def mesh_marker(
     tri = v[f.reshape(-1)]
     secs = int(lifetime_s)
     return Marker(
-        header=Header(stamp=header.stamp, frame_id=header.frame_id),
+        header=copy_header(header),
         ns=ns,
         id=int(marker_id),
         type=Marker.TRIANGLE_LIST,

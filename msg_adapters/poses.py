@@ -15,6 +15,7 @@ from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Quaternion
 from std_msgs.msg import Header
 
 from .errors import InvalidPoseError
+from .header import copy_header
 from .rotation import is_rotation_matrix, matrix_to_quaternion, quaternion_to_matrix
 
 
@@ -52,20 +53,16 @@ def pose_msg(R_m2c: np.ndarray, t_m2c: np.ndarray) -> Pose:
     )
 
 
-def _header(header: Header) -> Header:
-    return Header(stamp=header.stamp, frame_id=header.frame_id)
-
-
 def pose_stamped(R_m2c: np.ndarray, t_m2c: np.ndarray, header: Header) -> PoseStamped:
     """PoseStamped carrying the input image's header (stamp and optical frame)."""
-    return PoseStamped(header=_header(header), pose=pose_msg(R_m2c, t_m2c))
+    return PoseStamped(header=copy_header(header), pose=pose_msg(R_m2c, t_m2c))
 
 
 def pose_array(R_m2c: Sequence[np.ndarray], t_m2c: Sequence[np.ndarray], header: Header) -> PoseArray:
     """PoseArray of several instances of one class, in the input image's frame."""
     if len(R_m2c) != len(t_m2c):
         raise InvalidPoseError(f"got {len(R_m2c)} rotations but {len(t_m2c)} translations")
-    return PoseArray(header=_header(header), poses=[pose_msg(R, t) for R, t in zip(R_m2c, t_m2c, strict=True)])
+    return PoseArray(header=copy_header(header), poses=[pose_msg(R, t) for R, t in zip(R_m2c, t_m2c, strict=True)])
 
 
 def pose_to_matrix(pose: Pose) -> tuple[np.ndarray, np.ndarray]:

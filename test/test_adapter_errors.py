@@ -162,7 +162,7 @@ def test_invalid_pose(R, t, fragment):
     check(e, InvalidPoseError, fragment)
 
 
-@pytest.mark.parametrize("level", ["BAD", 7, -1, 1.5])
+@pytest.mark.parametrize("level", ["BAD", 7, -1, 1.5, True])
 def test_invalid_diagnostic_level(level):
     with pytest.raises(InvalidDiagnosticError) as e:
         diagnostic_status("x", level)

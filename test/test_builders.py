@@ -98,7 +98,9 @@ def test_batched_rotation_helpers():
 
 def test_pose_carries_the_image_header_not_now():
     h = header()
-    msg = roundtrip(pose_stamped(np.eye(3), [0, 0, 1], h))
+    built = pose_stamped(np.eye(3), [0, 0, 1], h)
+    h.stamp.sec = 5  # later changes to the caller's header must not reach the built message
+    msg = roundtrip(built)
     assert msg.header.frame_id == "camera_color_optical_frame"
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1700000000, 123456789)
 

@@ -17,9 +17,13 @@ def test_harness_put_this_run_on_loopback():
 
 
 def test_inherited_domain_id_is_not_reused():
-    env = {"ROS_DOMAIN_ID": "0"}
+    ours = pick_domain_id()
+    inherited = str(ours % 100 + 1)  # another valid id, e.g. a robot's
+    env = {"ROS_DOMAIN_ID": inherited}
     apply_loopback_dds(env=env)
-    assert env["ROS_DOMAIN_ID"] != "0"
+    assert env["ROS_DOMAIN_ID"] == str(ours) != inherited
+    apply_loopback_dds(domain_id=7, env=env)
+    assert env["ROS_DOMAIN_ID"] == "7"
     assert {pick_domain_id(s) for s in range(1000)} == set(range(1, 101))
 
 

@@ -168,8 +168,24 @@ def test_rgbd_pair_and_header_copy():
     header = Header(frame_id="cam_optical")
     header.stamp.sec, header.stamp.nanosec = 12, 345
     rgb = numpy_to_image(random_array("bgr8", 6, 8, 2), "bgr8", header)
-    header.frame_id = "changed later"  # the message must not alias the caller's header
-    assert rgb.header.frame_id == "cam_optical" and rgb.header.stamp.nanosec == 345
+    header.frame_id = "changed later"  # the message must not alias the caller's header ...
+    header.stamp.sec, header.stamp.nanosec = 99, 1  # ... nor its stamp
+    assert rgb.header.frame_id == "cam_optical" and (rgb.header.stamp.sec, rgb.header.stamp.nanosec) == (12, 345)
     depth = numpy_to_image(random_array("16UC1", 6, 8, 3), "16UC1", rgb.header)
     frame = rgbd_to_numpy(rgb, depth)
     assert frame.rgb.shape == (6, 8, 3) and frame.depth_m.shape == (6, 8)
+
+
+def test_decode_rgbd_frame_checks_camera_info_against_the_image():
+    from msg_adapters import InvalidCameraInfoError, decode_rgbd_frame, intrinsics_to_camera_info
+
+    header = Header(frame_id="cam_optical")
+    header.stamp.sec = 5
+    rgb = numpy_to_image(random_array("rgb8", 48, 64, 4), "rgb8", header)
+    depth = numpy_to_image(random_array("16UC1", 48, 64, 5), "16UC1", header)
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    frame = decode_rgbd_frame(rgb, depth, intrinsics_to_camera_info(K, 64, 48, header))
+    assert frame.rgb.shape == (48, 64, 3) and frame.depth_m.shape == (48, 64)
+    assert frame.camera.fx == 50.0 and frame.header.frame_id == "cam_optical" and frame.header.stamp.sec == 5
+    with pytest.raises(InvalidCameraInfoError, match="describes a 640x480 image"):
+        decode_rgbd_frame(rgb, depth, intrinsics_to_camera_info(K, 640, 480, header))

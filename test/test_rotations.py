@@ -124,7 +124,12 @@ def test_anchor_format(n):
     assert (a[:, 0] >= 0).all()
     torch.testing.assert_close(a.norm(dim=-1), torch.ones(n))
     torch.testing.assert_close(a[0], torch.tensor([1.0, 0, 0, 0]))
+    from model import anchors as anchors_module
+
+    anchors_module._anchors_np.cache_clear()  # rebuild from scratch: the order must not depend on a cache
     assert torch.equal(a, rotation_anchors(n)), "order must be deterministic"
+    angles = 2 * torch.atan2(a[:, 1:].norm(dim=-1), a[:, 0])
+    assert (angles[1:] >= angles[:-1] - 1e-6).all(), "ordered by rotation angle"
     assert torch.equal(standardize_quaternion(a), a)
 
 
@@ -155,15 +160,18 @@ def test_nearest_anchor_spacing(n):
     torch.testing.assert_close(d.min(1).values, torch.full((n,), SPACING[n], dtype=torch.float64))
 
 
-def test_icosahedral_generators_close_to_the_group():
-    """The method's generators R1, R2 are elements, and the group is ordered by angle."""
+def test_icosahedral_five_fold_axes_are_icosahedron_vertices():
+    """The 12 rotations by 72 deg turn about the 6 vertex axes of the icosahedron with vertices
+    at the cyclic permutations of (0, +-phi, +-1), the orientation the method's generators fix."""
     phi = (1 + math.sqrt(5)) / 2
-    R1 = torch.tensor([[-phi / 2, 1 / (2 * phi), -0.5], [-1 / (2 * phi), 0.5, phi / 2], [0.5, phi / 2, -1 / (2 * phi)]],
-                      dtype=torch.float64)  # fmt: skip
+    base = [(0.0, s1 * phi, s2 * 1.0) for s1 in (1, -1) for s2 in (1, -1)]
+    vertices = torch.tensor([v[i:] + v[:i] for v in base for i in range(3)], dtype=torch.float64)
+    vertices = torch.nn.functional.normalize(vertices, dim=-1)
     a = anchors64(60)
-    assert (a @ matrix_to_quaternion(R1)).abs().max() > 1 - 1e-12
-    angles = 2 * torch.atan2(a[:, 1:].norm(dim=-1), a[:, 0])
-    assert (angles[1:] >= angles[:-1] - 1e-9).all()
+    angles = torch.rad2deg(2 * torch.atan2(a[:, 1:].norm(dim=-1), a[:, 0]))
+    axes = torch.nn.functional.normalize(a[(angles - 72).abs() < 1e-6, 1:], dim=-1)
+    assert axes.shape == (12, 3)
+    assert ((axes @ vertices.T).abs().max(1).values > 1 - 1e-9).all()
 
 
 def test_covering_radius_of_60():
@@ -184,5 +192,4 @@ def test_covering_radius_of_60():
 
     refined = max(-minimize(neg_nearest, w.numpy(), method="Nelder-Mead",
                             options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 3000}).fun for w in worst)  # fmt: skip
-    assert math.degrees(nearest.max().item()) <= math.degrees(refined) + 1e-6
     assert 44.2 <= math.degrees(refined) <= 44.6

@@ -111,6 +111,8 @@ def test_degenerate_inputs_are_flagged_without_nan():
     assert single.degenerate.item() and torch.isfinite(single.center).all()
     empty = ransac_vote(torch.zeros(2, 0, 3), torch.zeros(2, 0, 3))
     assert empty.degenerate.all() and torch.equal(empty.center, torch.zeros(2, 3))
+    none = ransac_vote(torch.zeros(0, 50, 3), torch.zeros(0, 50, 3))  # a frame with no detections
+    assert none.center.shape == (0, 3) and none.inlier_count.shape == (0,)
 
 
 def test_near_parallel_pairs_are_rejected():

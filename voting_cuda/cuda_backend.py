@@ -10,7 +10,7 @@ The library is built on first use with nvcc into
 ``~/.cache/rgbd_pose``)``/voting_cuda/<hash>/``, where the hash covers the source,
 the nvcc version and the flags; the cudart runtime is linked statically.
 Environment: ``RGBD_POSE_NVCC`` (nvcc path), ``RGBD_POSE_CUDA_ARCH`` (e.g. "90" or
-"80;90"; default: the current GPU, else a list of common architectures).
+"80;90"; default: the architectures of all visible GPUs, else a list of common ones).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ SOURCE = Path(__file__).with_name("ransac_kernel.cu")
 ABI_VERSION = 1
 # CUDA 13 dropped sm_50..sm_72; PTX for the newest listed lets newer GPUs JIT it.
 DEFAULT_ARCHS = ("75", "80", "86", "89", "90")
+MAX_GRID_Y = 65535
 
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
@@ -54,12 +55,13 @@ def find_nvcc() -> str | None:
 
 
 def _archs() -> list[str]:
+    """RGBD_POSE_CUDA_ARCH, else every visible GPU's architecture, else DEFAULT_ARCHS."""
     env = os.environ.get("RGBD_POSE_CUDA_ARCH")
     if env:
         return [a.strip() for a in env.replace(",", ";").split(";") if a.strip()]
     if torch.cuda.is_available():
-        major, minor = torch.cuda.get_device_capability()
-        return [f"{major}{minor}"]
+        caps = {torch.cuda.get_device_capability(i) for i in range(torch.cuda.device_count())}
+        return [f"{major}{minor}" for major, minor in sorted(caps)]
     return list(DEFAULT_ARCHS)
 
 
@@ -169,9 +171,12 @@ def count_hypotheses(prep, theta: float) -> torch.Tensor:
     tensors, (B, N, K), counts = _args(prep)
     with torch.cuda.device(counts.device):
         stream = torch.cuda.current_stream(counts.device).cuda_stream
-        err = lib.rgbd_vote_count(*(t.data_ptr() for t in tensors), B, N, K, float(theta), counts.data_ptr(), stream)
-    if err != 0:
-        raise RuntimeError(f"rgbd_vote_count failed: {lib.rgbd_vote_error_string(err).decode()}")
+        for b0 in range(0, B, MAX_GRID_Y):  # instances map to gridDim.y, at most 65535
+            nb = min(MAX_GRID_Y, B - b0)
+            ptrs = [t[b0 : b0 + nb].data_ptr() for t in tensors]
+            err = lib.rgbd_vote_count(*ptrs, nb, N, K, float(theta), counts[b0 : b0 + nb].data_ptr(), stream)
+            if err != 0:
+                raise RuntimeError(f"rgbd_vote_count failed: {lib.rgbd_vote_error_string(err).decode()}")
     return counts
 
 

@@ -171,15 +171,19 @@ def count_inliers(
 
     Inlier: (d.v)|d.v| >= theta^2 |d|^2 with d = h - p, i.e. d.v / |d| >= theta.
     """
-    B, K, _ = hyps.shape
-    N = prep.points.shape[1]
     operands = vote_operands(prep, cos_threshold) if operands is None else operands
-    lhs = _vote_lhs(hyps)
-    out = torch.empty((B, K), dtype=torch.int64, device=hyps.device)
-    chunk = max(1, _MAX_CHUNK_ELEMENTS // max(1, 2 * N * B))
+    out = _count_chunked(_vote_lhs(hyps), operands)
+    return torch.where(ok, out, torch.full_like(out, -1))
+
+
+def _count_chunked(lhs: torch.Tensor, operands: torch.Tensor) -> torch.Tensor:
+    """Counts for B x K hypothesis rows, at most _MAX_CHUNK_ELEMENTS products at a time."""
+    B, K, _ = lhs.shape
+    out = torch.empty((B, K), dtype=torch.int64, device=lhs.device)
+    chunk = max(1, _MAX_CHUNK_ELEMENTS // max(1, operands.shape[-1] * B))
     for k0 in range(0, K, chunk):
         out[:, k0 : k0 + chunk] = _count_chunk(lhs[:, k0 : k0 + chunk], operands)
-    return torch.where(ok, out, torch.full_like(out, -1))
+    return out
 
 
 def _reached(best_count: torch.Tensor, n_valid: torch.Tensor, drawn, confidence: float) -> torch.Tensor:
@@ -223,9 +227,9 @@ def _torch_counts_sequential(prep: Prepared, H: int, R: int, theta: float, confi
         sl = slice(r * H, (r + 1) * H)
         idx = active.nonzero()[:, 0] if r else None
         if idx is None or len(idx) == B:
-            counts[:, sl] = torch.where(ok[:, sl], _count_chunk(lhs[:, sl], operands), -1)
+            counts[:, sl] = torch.where(ok[:, sl], _count_chunked(lhs[:, sl], operands), -1)
         else:
-            counts[idx, sl] = torch.where(ok[idx, sl], _count_chunk(lhs[idx, sl], operands[idx]), -1)
+            counts[idx, sl] = torch.where(ok[idx, sl], _count_chunked(lhs[idx, sl], operands[idx]), -1)
         if confidence < 1.0 and r + 1 < R:
             best = torch.maximum(best, counts[:, sl].max(1).values)
             active &= ~_reached(best, prep.n_valid, float((r + 1) * H), confidence)
@@ -324,7 +328,7 @@ def ransac_vote(
     elif backend == "cuda":
         raise ValueError(f"ransac_vote: backend='cuda' needs CUDA tensors, got {points.device}")
 
-    if points.shape[1] == 0:  # nothing to vote with
+    if points.shape[0] == 0 or points.shape[1] == 0:  # no instances, or nothing to vote with
         B, dev = points.shape[0], points.device
         zeros = torch.zeros(B, dtype=torch.int64, device=dev)
         return VoteResult(torch.zeros((B, 3), dtype=points.dtype, device=dev), zeros,
