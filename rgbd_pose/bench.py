@@ -107,12 +107,97 @@ def bench_voting(repeats: int = 200) -> dict[str, dict[str, float]]:
                         torch.cuda.synchronize()
 
                 out[f"{device}_{backend}_{label}"] = _timeit(call, repeats, warmup=3)
+    if torch.cuda.is_available():
+        out.update(_bench_vote_counting_gpu(repeats))
     return out
 
 
-BENCHMARKS: dict[str, Callable[..., dict]] = {"adapters": bench_adapters, "voting": bench_voting}
+def _bench_vote_counting_gpu(repeats: int) -> dict[str, dict[str, float]]:
+    """The counting stage alone (hypotheses + votes for 10 x 2560 hypotheses), CUDA events."""
+    import torch
+
+    from voting_cuda import cuda_backend
+    from voting_cuda.ransac import count_inliers, hypotheses, prepare
+
+    pts, dirs = _voting_inputs(10, 1000, 0.5, "cuda")
+    prep = prepare(pts, dirs, None, 2560, None)
+    fns = {"torch": lambda: count_inliers(prep, *hypotheses(prep, prep.pairs), 0.99)}
+    if cuda_backend.available():
+        fns["cuda"] = lambda: cuda_backend.count_hypotheses(prep, 0.99)
+    out = {}
+    for name, fn in fns.items():
+        for _ in range(5):
+            fn()
+        samples = []
+        for _ in range(repeats):
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            torch.cuda.synchronize()
+            samples.append(start.elapsed_time(end))
+        samples.sort()
+        out[f"cuda_{name}_counting_only_B10_N1000_2560hyps"] = {
+            "p50_ms": statistics.median(samples),
+            "p95_ms": samples[min(len(samples) - 1, round(0.95 * (len(samples) - 1)))],
+            "min_ms": samples[0],
+            "n": len(samples),
+        }
+    return out
+
+
+def bench_networks(repeats: int = 200) -> dict[str, dict[str, float]]:
+    """Forward latency of the (untrained) networks: pose net per instance count, SegNet per frame."""
+    import torch
+
+    from model import build_pose_net, build_seg_net
+
+    repeats = max(5, repeats // 20)
+    out = {}
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        for config in ("lite", "paper"):
+            if config == "paper" and device == "cpu" and repeats < 10:
+                continue  # --quick: the paper net takes ~1 s per 5 instances on 2 cores
+            net = build_pose_net(config, n_objects=8).to(device).eval()
+            c = net.cfg
+            for n in (1, 5, 10):
+                rgb = torch.randn(n, 3, c.crop_size, c.crop_size, device=device)
+                pts = torch.randn(n, c.n_points, 3, device=device) * 0.05 + torch.tensor([0, 0, 0.6], device=device)
+                choose = torch.randint(0, c.crop_size**2, (n, c.n_points), device=device)
+                obj = torch.zeros(n, dtype=torch.int64, device=device)
+
+                def call(net=net, args=(rgb, pts, choose, obj), device=device):
+                    with torch.no_grad():
+                        net(*args)
+                    if device == "cuda":
+                        torch.cuda.synchronize()
+
+                r = _timeit(call, repeats, warmup=2)
+                r["params_M"] = sum(p.numel() for p in net.parameters()) / 1e6
+                out[f"{device}_posenet_{config}_{n}_instances"] = r
+        seg = build_seg_net("lite", n_classes=9).to(device).eval()
+        frame = torch.randn(1, 3, 480, 640, device=device)
+
+        def seg_call(seg=seg, frame=frame, device=device):
+            with torch.no_grad():
+                seg(frame)
+            if device == "cuda":
+                torch.cuda.synchronize()
+
+        r = _timeit(seg_call, repeats, warmup=2)
+        r["params_M"] = sum(p.numel() for p in seg.parameters()) / 1e6
+        out[f"{device}_segnet_lite_640x480"] = r
+    return out
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {
+    "adapters": bench_adapters,
+    "voting": bench_voting,
+    "networks": bench_networks,
+}
 MISSING = [
-    "segmentation and pose network latency (Networks issue)",
+    "full per-frame pipeline latency (crop, sampling, publish) (Node issue)",
     "node end-to-end rate against a 30 Hz publisher (Node issue)",
     "training throughput (Training issue)",
 ]

@@ -4,7 +4,8 @@
 // PyTorch releases (docs/geometry.md). Called through ctypes with device pointers
 // and the caller's CUDA stream.
 //
-// Semantics match voting_cuda/ransac.py exactly: centred float64 coordinates,
+// Semantics match voting_cuda/ransac.py (up to float64 rounding at the inlier cone's
+// boundary: torch evaluates the test as a matrix product): centred float64 coordinates,
 // unit directions, pairs drawn by the caller, exact common-perpendicular midpoint,
 // inlier iff ((h - p).v) |(h - p).v| >= theta^2 |h - p|^2.
 
