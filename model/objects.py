@@ -48,7 +48,7 @@ class ObjectModel:
         if self.continuous_axis is not None:
             from scipy.spatial.transform import Rotation
 
-            for k in range(1, int(round(360.0 / step_deg))):
+            for k in range(1, round(360.0 / step_deg)):
                 T = np.eye(4)
                 T[:3, :3] = Rotation.from_rotvec(self.continuous_axis * math.radians(k * step_deg)).as_matrix()
                 out.append(T)

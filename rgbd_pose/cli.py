@@ -28,6 +28,28 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return demo.run(frames=args.frames)
 
 
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from model.synth import SynthConfig, generate
+
+    cfg = replace(
+        SynthConfig(),
+        distance=tuple(args.distance),
+        objects_per_scene=tuple(args.objects_per_scene),
+        distractors=tuple(args.distractors),
+        depth_noise=args.depth_noise,
+        depth_holes=args.depth_holes,
+        split=args.split,
+    )
+    stats = generate(args.objects, args.out, args.scenes, args.images_per_scene, args.seed, args.workers, cfg)
+    print(
+        f"wrote {stats['images']} images in {stats['scenes']} scenes to {args.out}/{args.split} in "
+        f"{stats['seconds']:.1f} s: {stats['fps']:.2f} frames/s with {stats['workers']} worker(s)"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rgbd-pose",
@@ -41,6 +63,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer repeats")
     p.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("synth", help="render a synthetic BOP dataset of an object set with pybullet")
+    p.add_argument("--objects", default="config/objects/demo.yaml", help="object-set YAML (default: %(default)s)")
+    p.add_argument("--out", required=True, help="output dataset folder")
+    p.add_argument("--scenes", type=int, default=10)
+    p.add_argument("--images-per-scene", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
+    p.add_argument("--split", default="train", help="BOP split folder name (default: %(default)s)")
+    p.add_argument("--distance", type=float, nargs=2, default=(0.45, 0.85), metavar=("MIN", "MAX"),
+                   help="camera distance range [m] (default: %(default)s)")  # fmt: skip
+    p.add_argument("--objects-per-scene", type=int, nargs=2, default=(3, 8), metavar=("MIN", "MAX"))
+    p.add_argument("--distractors", type=int, nargs=2, default=(1, 4), metavar=("MIN", "MAX"))
+    p.add_argument("--depth-noise", action="store_true", help="add z-dependent Gaussian depth noise")
+    p.add_argument("--depth-holes", type=float, default=0.0, help="fraction of depth pixels dropped (and edges)")
+    p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("demo", help="run what exists of the pipeline on synthetic data, over loopback DDS")
     p.add_argument("--frames", type=int, default=60, help="frames to publish at 30 Hz (default: %(default)s)")
