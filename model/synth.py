@@ -104,7 +104,8 @@ def rasterise_mask(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, w
     front = (z[faces] > 1e-3).all(1)
     tris = np.round(uv[faces[front]] * 16).astype(np.int32)  # 4 bits of sub-pixel precision
     mask = np.zeros((height, width), np.uint8)
-    cv2.fillPoly(mask, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+    for tri in tris:  # one call per triangle: fillPoly on many overlapping ones would apply even-odd
+        cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=4)
     return mask.astype(bool)
 
 

@@ -42,7 +42,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         depth_holes=args.depth_holes,
         split=args.split,
     )
-    stats = generate(args.objects, args.out, args.scenes, args.images_per_scene, args.seed, args.workers, cfg)
+    from .resources import config_file
+
+    objects = args.objects or str(config_file("objects/demo.yaml"))
+    stats = generate(objects, args.out, args.scenes, args.images_per_scene, args.seed, args.workers, cfg)
     print(
         f"wrote {stats['images']} images in {stats['scenes']} scenes to {args.out}/{args.split} in "
         f"{stats['seconds']:.1f} s: {stats['fps']:.2f} frames/s with {stats['workers']} worker(s)"
@@ -65,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("synth", help="render a synthetic BOP dataset of an object set with pybullet")
-    p.add_argument("--objects", default="config/objects/demo.yaml", help="object-set YAML (default: %(default)s)")
+    p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped config/objects/demo.yaml)")
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--images-per-scene", type=int, default=20)

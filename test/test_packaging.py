@@ -70,7 +70,9 @@ def test_ros2_run_resolution(colcon_install):
     assert found["exes"] == ["pose_node", "rgbd-pose"]
     assert found["share"] == f"{prefix}/share/rgbd_pose"
     assert Path(found["share"], "package.xml").is_file()
-    assert {"pose_node.yaml", "fastdds_loopback.xml"} <= set(found["config"])
+    assert {"pose_node.yaml", "fastdds_loopback.xml", "objects"} <= set(found["config"])
+    assert Path(found["share"], "config/objects/demo.yaml").is_file()
+    assert Path(found["share"], "config/objects/meshes/cylinder.obj").is_file()
 
     pose_node = Path(found["lib"], "pose_node")
     shebang = pose_node.read_text().splitlines()[0]
