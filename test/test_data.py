@@ -129,7 +129,7 @@ def test_bop_reader_errors_name_the_file(tmp_path):
     with pytest.raises(BopFormatError, match="does not exist"):
         BopDataset(tmp_path, "test")
     (tmp_path / "test").mkdir()
-    with pytest.raises(BopFormatError, match="models_info.json"):
+    with pytest.raises(BopFormatError, match=r"models_info\.json"):
         BopDataset(tmp_path, "test")
     (tmp_path / "models").mkdir()
     (tmp_path / "models" / "models_info.json").write_text("{not json")
