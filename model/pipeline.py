@@ -1,0 +1,116 @@
+"""Inference: segmentation -> per-instance crops -> one pose-network batch -> voting.
+
+The inputs are sensor data only (RGB, depth in metres, K) and, optionally, instance
+masks from an external segmenter. Ground truth has no way in: this module never
+imports the dataset code, and a test runs it with every ground-truth accessor
+rigged to fail.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .crops import collate, make_pose_input, normalise_rgb
+from .segnet import Instance, extract_instances
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    min_area: int = 100  # segmentation components below this are dropped [px]
+    min_points: int = 30  # instances with fewer mask & depth pixels are skipped
+    hyps_per_round: int = 128
+    max_rounds: int = 20
+    inlier_threshold: float = 0.99
+    seed: int = 0  # voting generator seed: the same frame gives the same poses
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    obj_id: int
+    class_idx: int
+    R_m2c: np.ndarray  # 3 x 3
+    t_m2c: np.ndarray  # (3,) [m]
+    sigma: float  # the chosen anchor's predicted normalised error
+    sigma_all: np.ndarray  # A
+    anchor: int
+    inlier_ratio: float
+    inlier_count: int
+    valid_points: int  # mask & valid depth pixels of the instance
+    degenerate: bool  # voting could not fix a centre: never publish
+    box: tuple[int, int, int, int]
+    seg_score: float
+
+
+@dataclass(frozen=True, eq=False)
+class Skipped:
+    """An instance that could not be estimated, and why (for diagnostics)."""
+
+    obj_id: int
+    box: tuple[int, int, int, int]
+    reason: str
+
+
+class PosePipeline:
+    def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu"):
+        """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1."""
+        if pose_net.cfg.n_objects != len(obj_ids):
+            raise ValueError(f"pose net has {pose_net.cfg.n_objects} object rows but {len(obj_ids)} obj_ids given")
+        self.seg_net = seg_net.to(device).eval() if seg_net is not None else None
+        self.pose_net = pose_net.to(device).eval()
+        self.obj_ids = list(obj_ids)
+        self.cfg = cfg
+        self.device = torch.device(device)
+
+    @torch.no_grad()
+    def segment(self, rgb: np.ndarray) -> list[Instance]:
+        if self.seg_net is None:
+            raise ValueError("PosePipeline has no segmentation network: pass instances explicitly")
+        x = torch.from_numpy(normalise_rgb(np.ascontiguousarray(rgb)))[None].to(self.device)
+        return extract_instances(self.seg_net(x)[0], min_area=self.cfg.min_area)
+
+    @torch.no_grad()
+    def estimate(
+        self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, instances: list[Instance] | None = None
+    ) -> tuple[list[Detection], list[Skipped]]:
+        """Poses of every instance in one frame; ``instances`` overrides the segmentation network."""
+        from voting_cuda import ransac_vote
+
+        if instances is None:
+            instances = self.segment(rgb)
+        inputs, kept, skipped = [], [], []
+        c = self.pose_net.cfg
+        for inst in instances:
+            obj_id = self.obj_ids[inst.class_id - 1] if 0 < inst.class_id <= len(self.obj_ids) else -1
+            if obj_id < 0:
+                skipped.append(Skipped(obj_id, inst.box, f"class {inst.class_id} is not a known object"))
+                continue
+            try:
+                inp = make_pose_input(rgb, depth_m, K, inst.mask, n_points=c.n_points, crop_size=c.crop_size,
+                                      min_points=self.cfg.min_points)  # fmt: skip
+            except ValueError as exc:
+                skipped.append(Skipped(obj_id, inst.box, str(exc)))
+                continue
+            inputs.append(inp)
+            kept.append(inst)
+        if not inputs:
+            return [], skipped
+        batch = collate(inputs, [i.class_id - 1 for i in kept], device=self.device)
+        pred = self.pose_net.predict(*batch)
+        gen = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
+        vote = ransac_vote(batch.points, pred.directions, hyps_per_round=self.cfg.hyps_per_round,
+                           max_rounds=self.cfg.max_rounds, inlier_threshold=self.cfg.inlier_threshold,
+                           generator=gen)  # fmt: skip
+        out = []
+        for i, (inst, inp) in enumerate(zip(kept, inputs, strict=True)):
+            a = int(pred.anchor[i])
+            out.append(Detection(
+                obj_id=self.obj_ids[inst.class_id - 1], class_idx=inst.class_id - 1,
+                R_m2c=pred.R[i].double().cpu().numpy(), t_m2c=vote.center[i].double().cpu().numpy(),
+                sigma=float(pred.sigma[i, a]), sigma_all=pred.sigma[i].cpu().numpy(), anchor=a,
+                inlier_ratio=float(vote.inlier_ratio[i]), inlier_count=int(vote.inlier_count[i]),
+                valid_points=inp.n_valid, degenerate=bool(vote.degenerate[i]), box=inst.box, seg_score=inst.score,
+            ))  # fmt: skip
+        return out, skipped

@@ -1,0 +1,133 @@
+"""Training samples from a synthetic BOP dataset, and the ground-truth-free inference path."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from model import build_pose_net
+from model.bop import BopDataset
+from model.crops import crop_square, mask_box
+from model.dataset import Augment, PoseSamples, make_loader
+from model.objects import load_object_set
+from model.pipeline import PosePipeline
+from model.segnet import Instance
+from model.synth import SynthConfig, generate
+from rgbd_pose.resources import config_file
+
+DEMO = config_file("objects/demo.yaml")
+OBJ_IDS = [o.obj_id for o in load_object_set(DEMO)]
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth_samples")
+    cfg = replace(SynthConfig(), objects_per_scene=(4, 5), distractors=(1, 2))
+    generate(DEMO, root, scenes=2, images_per_scene=2, seed=11, workers=2, cfg=cfg, progress=False)
+    return root
+
+
+@pytest.mark.slow
+def test_samples_are_consistent_with_the_ground_truth(synth_root):
+    ds = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64, n_model_points=2000)
+    assert len(ds) >= 8
+    for i in range(len(ds)):
+        s = ds[i]
+        assert s["rgb"].shape == (3, 64, 64) and s["points"].shape == (128, 3) and s["choose"].max() < 64 * 64
+        # the back-projected cloud lies on the GT-posed model surface
+        posed = s["model_points"] @ s["R_gt"].T + s["t_gt"]
+        dist, _ = cKDTree(posed.numpy()).query(s["points"].numpy())
+        assert np.median(dist) < 0.004, f"item {i}: median distance {np.median(dist) * 1000:.1f} mm"
+        # unit vectors point from each point to the centre
+        torch.testing.assert_close(s["target_dirs"].norm(dim=-1), torch.ones(128))
+        cos = (torch.nn.functional.normalize(s["t_gt"] - s["points"], dim=-1) * s["target_dirs"]).sum(-1)
+        assert (cos > 0.9999).all()
+        assert s["diameter"] > 0.02 and s["obj_id"].item() == OBJ_IDS[s["obj_idx"].item()]
+
+
+@pytest.mark.slow
+def test_augmentation_keeps_geometry_consistent_and_is_reproducible(synth_root):
+    aug = Augment(occlusion=0.5, background_swap=0.5)
+    ds = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64, augment=aug, seed=3)
+    plain = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64)
+    a, b = ds[0], ds[0]
+    assert all(torch.equal(a[k], b[k]) for k in a), "same seed, epoch and index: same sample"
+    ds.set_epoch(1)
+    c = ds[0]
+    assert not torch.equal(a["rgb"], c["rgb"])
+    assert not torch.equal(a["rgb"], plain[0]["rgb"])
+    shift = a["t_gt"] - plain[0]["t_gt"]
+    assert shift.abs().max() <= 0.01 + 1e-6
+    cos = (torch.nn.functional.normalize(a["t_gt"] - a["points"], dim=-1) * a["target_dirs"]).sum(-1)
+    assert (cos > 0.9999).all(), "targets follow the shifted cloud and centre"
+
+
+@pytest.mark.slow
+def test_loader_batches_instances_of_different_sizes(synth_root):
+    ds = PoseSamples(synth_root, "train", OBJ_IDS, n_points=64, crop_size=64)
+    boxes = {ds.ds.gt_info(s, i)[k]["bbox_visib"][2] for s, i, k in ds.items}
+    assert len(boxes) > 1, "the fixture should hold instances of several sizes"
+    batch = next(iter(make_loader(ds, batch_size=4, shuffle=True)))
+    assert batch["rgb"].shape == (4, 3, 64, 64) and batch["points"].shape == (4, 64, 3)
+    assert batch["model_points"].shape == (4, 500, 3)
+
+
+class FixedSegmenter(torch.nn.Module):
+    """A stand-in segmentation network that returns logits for given label images."""
+
+    def __init__(self, labels: np.ndarray, n_classes: int):
+        super().__init__()
+        self.labels = torch.from_numpy(labels)
+        self.n_classes = n_classes
+
+    def forward(self, x):
+        logits = torch.nn.functional.one_hot(self.labels.long(), self.n_classes).permute(2, 0, 1).float() * 10
+        return logits[None].expand(x.shape[0], -1, -1, -1)
+
+
+@pytest.mark.slow
+def test_inference_never_touches_ground_truth(synth_root):
+    """Evaluation-style loop with every GT accessor rigged to fail; crops follow the predicted masks."""
+    ds = BopDataset(synth_root, "train")
+    scene_id, im_id = ds.frames()[0]
+    gts = ds.gt(scene_id, im_id)
+    labels = np.zeros((480, 640), np.int64)
+    for k, g in enumerate(gts):  # the stand-in segmenter's answer, shifted 6 px right of the truth
+        m = np.roll(ds.mask(scene_id, im_id, k), 6, axis=1)
+        labels[m] = OBJ_IDS.index(g.obj_id) + 1
+
+    def forbidden(*a, **k):
+        raise AssertionError("ground truth reached the inference path")
+
+    ds.gt = ds.gt_info = ds.mask = forbidden
+    net = build_pose_net("lite", n_objects=len(OBJ_IDS))
+    pipe = PosePipeline(FixedSegmenter(labels, len(OBJ_IDS) + 1), net, OBJ_IDS)
+    frame = ds.frame(scene_id, im_id)
+    detections, skipped = pipe.estimate(frame.rgb, frame.depth_m, frame.K)
+    assert len(detections) + len(skipped) >= 3
+    for d in detections:
+        pred_mask = labels == d.class_idx + 1
+        assert d.box == mask_box(pred_mask)
+        assert np.isfinite(d.R_m2c).all() and np.isfinite(d.t_m2c).all()
+    # the crop square is built from the predicted box, not the ground-truth one
+    inp_box = crop_square(detections[0].box, 640, 480)
+    assert inp_box == crop_square(mask_box(labels == detections[0].class_idx + 1), 640, 480)
+
+
+def test_pipeline_skips_instances_without_depth_and_names_why():
+    net = build_pose_net("lite", n_objects=1)
+    pipe = PosePipeline(None, net, [5])
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 10:20] = True
+    inst = Instance(1, mask, (10, 10, 20, 20), 0.9, 100)
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    det, skipped = pipe.estimate(np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64), np.float32), K, [inst])
+    assert det == [] and len(skipped) == 1 and skipped[0].obj_id == 5
+    assert "pixels with mask and valid depth" in skipped[0].reason
+    unknown = Instance(3, mask, (10, 10, 20, 20), 0.9, 100)
+    _, skipped = pipe.estimate(np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), K, [unknown])
+    assert "not a known object" in skipped[0].reason
+    with pytest.raises(ValueError, match="no segmentation network"):
+        pipe.segment(np.zeros((48, 64, 3), np.uint8))
