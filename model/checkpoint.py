@@ -1,0 +1,147 @@
+"""Checkpoints that hold everything needed to run them, loaded without running code.
+
+A checkpoint directory holds ``pose.pt`` and ``seg.pt``. Each file is a plain
+dict of tensors, numbers, strings, lists and dicts, so ``torch.load(...,
+weights_only=True)`` reads it: a checkpoint from a stranger cannot execute code.
+Contents: format tag, code version, network config, object metadata (ids, names,
+diameters, symmetries, model points), the anchors, the weights, and training
+state for resuming.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .backbone import ColorConfig
+from .posenet import PoseNet, PoseNetConfig
+from .segnet import SegNet, SegNetConfig
+
+POSE_FORMAT = "rgbd_pose/pose-net@1"
+SEG_FORMAT = "rgbd_pose/seg-net@1"
+
+
+class CheckpointError(ValueError):
+    """Not an rgbd_pose checkpoint, or one this code cannot read; the message names the file."""
+
+
+def _version() -> str:
+    try:
+        from rgbd_pose import __version__
+
+        return __version__
+    except ImportError:  # model/ works without the CLI package
+        return "unknown"
+
+
+def _tuples(x):
+    """JSON-like lists back to the tuples the frozen configs use."""
+    if isinstance(x, list):
+        return tuple(_tuples(v) for v in x)
+    return x
+
+
+def pose_config_from_dict(d: dict) -> PoseNetConfig:
+    d = dict(d)
+    color = ColorConfig(**{k: _tuples(v) for k, v in d.pop("color").items()})
+    return PoseNetConfig(color=color, **{k: _tuples(v) for k, v in d.items()})
+
+
+def object_meta(objects) -> list[dict]:
+    """Checkpoint metadata from model.objects.ObjectModel entries (model points sampled once)."""
+    return [
+        {
+            "obj_id": int(o.obj_id),
+            "name": o.name,
+            "diameter": float(o.diameter),
+            "symmetric": bool(o.symmetric),
+            "symmetries_discrete": [np.asarray(T, dtype=np.float64).reshape(-1).tolist()
+                                    for T in o.symmetries_discrete],  # fmt: skip
+            "continuous_axis": None if o.continuous_axis is None else np.asarray(o.continuous_axis).tolist(),
+            "model_points": torch.from_numpy(o.sample_points(1000, seed=o.obj_id)),
+            "mesh_vertices": torch.as_tensor(o.vertices, dtype=torch.float32),
+            "mesh_faces": torch.as_tensor(o.faces, dtype=torch.int64),
+        }
+        for o in objects
+    ]
+
+
+def save_pose_checkpoint(path, net: PoseNet, objects: list[dict], train_state: dict | None = None) -> None:
+    if len(objects) != net.cfg.n_objects:
+        raise ValueError(f"{len(objects)} objects for a pose net with {net.cfg.n_objects} rows")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": POSE_FORMAT,
+        "code_version": _version(),
+        "config": dataclasses.asdict(net.cfg),
+        "objects": objects,
+        "anchors": net.anchors.detach().cpu(),
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "train": train_state or {},
+    }
+    tmp = Path(str(path) + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)  # never leave a half-written checkpoint behind
+
+
+def save_seg_checkpoint(path, net: SegNet, obj_ids: list[int], train_state: dict | None = None) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": SEG_FORMAT,
+        "code_version": _version(),
+        "config": dataclasses.asdict(net.cfg),
+        "obj_ids": [int(o) for o in obj_ids],  # class k + 1 is obj_ids[k]
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "train": train_state or {},
+    }
+    tmp = Path(str(path) + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def _load(path, fmt: str) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle with code in it, truncated file, ...
+        raise CheckpointError(f"{path}: not loadable as a safe (weights-only) checkpoint: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: expected format {fmt!r}, found {got!r}")
+    return payload
+
+
+def load_pose_checkpoint(path, device="cpu") -> tuple[PoseNet, dict]:
+    """(network in eval mode, the checkpoint dict without weights)."""
+    payload = _load(path, POSE_FORMAT)
+    net = PoseNet(pose_config_from_dict(payload["config"]))
+    net.load_state_dict(payload.pop("state_dict"))
+    if not torch.allclose(net.anchors, payload["anchors"].to(net.anchors.dtype)):
+        raise CheckpointError(f"{path}: its anchors differ from this code's; it was trained with another order")
+    return net.to(device).eval(), payload
+
+
+def load_seg_checkpoint(path, device="cpu") -> tuple[SegNet, dict]:
+    payload = _load(path, SEG_FORMAT)
+    cfg = payload["config"]
+    net = SegNet(SegNetConfig(**{k: _tuples(v) for k, v in cfg.items()}))
+    net.load_state_dict(payload.pop("state_dict"))
+    return net.to(device).eval(), payload
+
+
+def load_checkpoint_dir(directory, device="cpu"):
+    """``pose.pt`` and (when present) ``seg.pt`` of a checkpoint directory, checked for consistency."""
+    directory = Path(directory)
+    pose, pose_meta = load_pose_checkpoint(directory / "pose.pt", device)
+    seg, seg_meta = (None, None)
+    if (directory / "seg.pt").exists():
+        seg, seg_meta = load_seg_checkpoint(directory / "seg.pt", device)
+        pose_ids = [o["obj_id"] for o in pose_meta["objects"]]
+        if seg_meta["obj_ids"] != pose_ids:
+            raise CheckpointError(f"{directory}: seg.pt objects {seg_meta['obj_ids']} != pose.pt objects {pose_ids}")
+    return pose, pose_meta, seg, seg_meta

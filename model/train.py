@@ -1,0 +1,334 @@
+"""Training loops for the pose and segmentation networks (``rgbd-pose train-pose`` / ``train-seg``).
+
+Both write a checkpoint after every epoch (model/checkpoint.py, safe to load),
+a CSV log of every step and a JSON summary, resume from their own checkpoint,
+use bf16 autocast on CUDA, and run multi-GPU under ``torchrun`` (DDP; rank 0
+logs and saves). The paper's learning-rate schedule is an option: x0.6 once the
+validation mean ADD(-S) is below 0.016 m, x0.5 once it is below 0.013 m.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from torch.nn import functional as F
+
+from .checkpoint import (
+    load_pose_checkpoint,
+    load_seg_checkpoint,
+    object_meta,
+    save_pose_checkpoint,
+    save_seg_checkpoint,
+)
+from .dataset import Augment, PoseSamples, color_jitter
+from .losses import LossWeights, pose_loss
+from .objects import load_object_set
+from .posenet import build_pose_net
+from .segnet import build_seg_net
+
+
+@dataclass(frozen=True)
+class TrainPoseConfig:
+    net: str = "lite"
+    n_anchors: int = 60
+    rotation: str = "anchors"  # "regression": the ablation baseline
+    shared_global: bool = False
+    regulariser_weight: float = 2.0  # 0: the "without L_reg" ablation
+    epochs: int = 20
+    batch_size: int = 8
+    lr: float = 1e-4
+    lr_schedule: str = "none"  # "paper": decay on validation ADD(-S), method.md
+    n_model_points: int = 500
+    augment: bool = True
+    min_visib_fract: float = 0.2
+    val_fraction: float = 0.1  # held-out instances for validation (by scene) when no val split is given
+    workers: int = 0
+    seed: int = 0
+    amp: bool = True  # bf16 autocast, CUDA only
+    max_steps_per_epoch: int = 0  # 0 = the whole dataset
+
+
+@dataclass(frozen=True)
+class TrainSegConfig:
+    net: str = "lite"
+    epochs: int = 20
+    batch_size: int = 4
+    lr: float = 1e-3
+    background_weight: float = 0.3  # background outnumbers objects ~50:1
+    augment: bool = True
+    workers: int = 0
+    seed: int = 0
+    amp: bool = True
+    max_steps_per_epoch: int = 0
+
+
+def load_config(cls, path: str | Path | None, overrides: dict):
+    """A config dataclass from a YAML file (keys = field names) plus non-None overrides."""
+    values = {}
+    if path is not None:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown {cls.__name__} key(s) {unknown}; known: {sorted(known)}")
+        values.update(data)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return replace(cls(), **values)
+
+
+def _device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _dist():
+    """(rank, world size), initialising torch.distributed under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+        if torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    rank = torch.distributed.get_rank() if world > 1 else 0
+    return rank, world
+
+
+def _autocast(device: torch.device, amp: bool):
+    if device.type == "cuda" and amp:
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return torch.autocast("cpu", enabled=False)
+
+
+def _split_by_scene(items, fraction: float, seed: int):
+    scenes = sorted({s for s, _, _ in items})
+    if fraction <= 0 or len(scenes) < 2:
+        return list(range(len(items))), []
+    rng = np.random.default_rng(seed)
+    n_val = max(1, round(len(scenes) * fraction))
+    val_scenes = set(rng.choice(scenes, n_val, replace=False).tolist())
+    train = [i for i, it in enumerate(items) if it[0] not in val_scenes]
+    val = [i for i, it in enumerate(items) if it[0] in val_scenes]
+    return train, val
+
+
+@torch.no_grad()
+def validate_pose(net, dataset, indices, device, batch_size: int = 16) -> dict:
+    """Mean ADD(-S) [m] and accuracy at 0.1 d with ground-truth masks (the pose stage alone)."""
+    from voting_cuda import ransac_vote
+
+    from .metrics import add_s_batch
+
+    errors, diam = [], []
+    for k in range(0, len(indices), batch_size):
+        items = [dataset[i] for i in indices[k : k + batch_size]]
+        b = {key: torch.stack([it[key] for it in items]).to(device) for key in items[0]}
+        pred = net.predict(b["rgb"], b["points"], b["choose"], b["obj_idx"])
+        vote = ransac_vote(b["points"], pred.directions, generator=torch.Generator(device=device).manual_seed(0))
+        errors.append(add_s_batch(pred.R, vote.center, b["R_gt"], b["t_gt"], b["model_points"], b["symmetric"]).cpu())
+        diam.append(b["diameter"].cpu())
+    if not errors:
+        return {"mean_add_s_m": float("nan"), "accuracy_0.1d": float("nan"), "n": 0}
+    e, d = torch.cat(errors), torch.cat(diam)
+    return {"mean_add_s_m": float(e.mean()), "accuracy_0.1d": float((e < 0.1 * d).float().mean()), "n": len(e)}
+
+
+def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg: TrainPoseConfig,
+               split: str = "train", val_split: str | None = None, resume: bool = False, device: str = "auto",
+               progress: bool = True) -> dict:  # fmt: skip
+    """Train the pose network on a BOP dataset of ``objects_yaml``'s objects; returns the summary."""
+    from tqdm import tqdm
+
+    rank, world = _dist()
+    dev = _device(device)
+    out = Path(out)
+    torch.manual_seed(cfg.seed + rank)
+    objects = load_object_set(objects_yaml)
+    obj_ids = [o.obj_id for o in objects]
+    net = build_pose_net(cfg.net, n_objects=len(objects), n_anchors=cfg.n_anchors, rotation=cfg.rotation,
+                         shared_global=cfg.shared_global).to(dev)  # fmt: skip
+    c = net.cfg
+    aug = Augment() if cfg.augment else None
+    train_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
+                           n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract, augment=aug,
+                           seed=cfg.seed)  # fmt: skip
+    if val_split:
+        val_ds = PoseSamples(data, val_split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
+                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract)  # fmt: skip
+        train_idx, val_idx = list(range(len(train_ds))), list(range(len(val_ds)))
+    else:
+        val_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
+                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract)  # fmt: skip
+        train_idx, val_idx = _split_by_scene(train_ds.items, cfg.val_fraction, cfg.seed)
+    if len(train_idx) < 2:
+        raise ValueError(f"{data}/{split}: only {len(train_idx)} training instances of objects {obj_ids}")
+    subset = torch.utils.data.Subset(train_ds, train_idx)
+    sampler = torch.utils.data.distributed.DistributedSampler(subset, seed=cfg.seed) if world > 1 else None
+    loader = torch.utils.data.DataLoader(
+        subset, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler, num_workers=cfg.workers,
+        drop_last=len(subset) > cfg.batch_size, generator=torch.Generator().manual_seed(cfg.seed),
+    )  # fmt: skip
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    state = {"epoch": 0, "step": 0, "lr": cfg.lr, "decays": 0, "history": []}
+    ckpt = out / "pose.pt"
+    if resume and ckpt.exists():
+        loaded, meta = load_pose_checkpoint(ckpt, dev)
+        net.load_state_dict(loaded.state_dict())
+        state = dict(meta["train"])
+        opt.load_state_dict(state.pop("optimizer"))
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    weights = LossWeights(regulariser=cfg.regulariser_weight)
+    meta_objects = object_meta(objects)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "train_pose_log.csv"
+    log = open(log_path, "a", newline="") if rank == 0 else None
+    writer = csv.writer(log) if log else None
+    if writer and log.tell() == 0:
+        writer.writerow(["epoch", "step", "total", "rotation", "regulariser", "translation", "lr", "seconds"])
+    t0 = time.perf_counter()
+    try:
+        for epoch in range(state["epoch"], cfg.epochs):
+            train_ds.set_epoch(epoch)
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            for g in opt.param_groups:
+                g["lr"] = state["lr"]
+            net.train()
+            bar = tqdm(loader, desc=f"pose epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)
+            for i, b in enumerate(bar):
+                if cfg.max_steps_per_epoch and i >= cfg.max_steps_per_epoch:
+                    break
+                b = {k: v.to(dev, non_blocking=True) for k, v in b.items()}
+                with _autocast(dev, cfg.amp):
+                    o = model(b["rgb"], b["points"], b["choose"], b["obj_idx"])
+                o = type(o)(*(x.float() for x in o))
+                terms = pose_loss(o, net.anchors, b["R_gt"], b["t_gt"], b["points"], b["model_points"],
+                                  b["diameter"], b["symmetric"], weights, regression=cfg.rotation == "regression")
+                opt.zero_grad(set_to_none=True)
+                terms.total.backward()
+                opt.step()
+                state["step"] += 1
+                if writer:
+                    writer.writerow([epoch, state["step"], *(f"{float(x.detach()):.6f}" for x in terms[:4]),
+                                     state["lr"], f"{time.perf_counter() - t0:.1f}"])  # fmt: skip
+                bar.set_postfix(loss=f"{float(terms.total):.3f}")
+            val = validate_pose(net, val_ds, val_idx, dev) if val_idx else {}
+            if cfg.lr_schedule == "paper" and val:
+                thresholds = (0.016, 0.013)
+                while state["decays"] < 2 and val["mean_add_s_m"] < thresholds[state["decays"]]:
+                    state["lr"] *= (0.6, 0.5)[state["decays"]]
+                    state["decays"] += 1
+            state["epoch"] = epoch + 1
+            state["history"].append({"epoch": epoch + 1, "seconds": time.perf_counter() - t0, **val})
+            if rank == 0:
+                save_pose_checkpoint(ckpt, net, meta_objects, {**state, "optimizer": opt.state_dict(),
+                                                               "config": asdict(cfg)})  # fmt: skip
+                log.flush()
+    finally:
+        if log:
+            log.close()
+    summary = {"config": asdict(cfg), "objects": obj_ids, "train_instances": len(train_idx),
+               "val_instances": len(val_idx), "device": str(dev), "world_size": world,
+               "seconds": time.perf_counter() - t0, "history": state["history"]}  # fmt: skip
+    if rank == 0:
+        (out / "train_pose_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+class SegFrames(torch.utils.data.Dataset):
+    """Whole frames with label images: 0 background, k + 1 for obj_ids[k] (visible masks)."""
+
+    def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0):
+        from .bop import BopDataset
+
+        self.ds = BopDataset(data, split)
+        self.frames = self.ds.frames()
+        self.class_of = {o: i + 1 for i, o in enumerate(obj_ids)}
+        self.augment, self.seed, self.epoch = augment, seed, 0
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, idx):
+        from .crops import normalise_rgb
+
+        scene_id, im_id = self.frames[idx]
+        f = self.ds.frame(scene_id, im_id)
+        labels = np.zeros(f.depth_m.shape, np.int64)
+        for k, g in enumerate(self.ds.gt(scene_id, im_id)):
+            if g.obj_id in self.class_of:
+                labels[self.ds.mask(scene_id, im_id, k, visible=True)] = self.class_of[g.obj_id]
+        rgb = f.rgb
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, idx])
+            rgb = color_jitter(rgb, (0.2, 0.2, 0.2, 0.05), rng)
+            if rng.random() < 0.5:
+                rgb, labels = rgb[:, ::-1], labels[:, ::-1]
+        return torch.from_numpy(normalise_rgb(np.ascontiguousarray(rgb))), torch.from_numpy(labels.copy())
+
+
+def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train", resume: bool = False,
+              device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
+    from tqdm import tqdm
+
+    rank, world = _dist()
+    dev = _device(device)
+    out = Path(out)
+    torch.manual_seed(cfg.seed + rank)
+    obj_ids = [o.obj_id for o in load_object_set(objects_yaml)]
+    net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1).to(dev)
+    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed)
+    sampler = torch.utils.data.distributed.DistributedSampler(ds, seed=cfg.seed) if world > 1 else None
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
+                                         num_workers=cfg.workers, drop_last=len(ds) > cfg.batch_size,
+                                         generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    state = {"epoch": 0, "step": 0, "history": []}
+    ckpt = out / "seg.pt"
+    if resume and ckpt.exists():
+        loaded, meta = load_seg_checkpoint(ckpt, dev)
+        net.load_state_dict(loaded.state_dict())
+        state = dict(meta["train"])
+        opt.load_state_dict(state.pop("optimizer"))
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    weight = torch.ones(len(obj_ids) + 1, device=dev)
+    weight[0] = cfg.background_weight
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    for epoch in range(state["epoch"], cfg.epochs):
+        ds.epoch = epoch
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        net.train()
+        losses = []
+        for i, (x, y) in enumerate(tqdm(loader, desc=f"seg epoch {epoch + 1}/{cfg.epochs}",
+                                        disable=not progress or rank != 0)):  # fmt: skip
+            if cfg.max_steps_per_epoch and i >= cfg.max_steps_per_epoch:
+                break
+            x, y = x.to(dev), y.to(dev)
+            with _autocast(dev, cfg.amp):
+                logits = model(x)
+            loss = F.cross_entropy(logits.float(), y, weight=weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state["step"] += 1
+            losses.append(float(loss.detach()))
+        state["epoch"] = epoch + 1
+        state["history"].append({"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None,
+                                 "seconds": time.perf_counter() - t0})  # fmt: skip
+        if rank == 0:
+            save_seg_checkpoint(ckpt, net, obj_ids, {**state, "optimizer": opt.state_dict(), "config": asdict(cfg)})
+    summary = {"config": asdict(cfg), "objects": obj_ids, "frames": len(ds), "device": str(dev),
+               "seconds": time.perf_counter() - t0, "history": state["history"]}  # fmt: skip
+    if rank == 0:
+        (out / "train_seg_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
