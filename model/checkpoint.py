@@ -59,7 +59,7 @@ def object_meta(objects) -> list[dict]:
             "diameter": float(o.diameter),
             "symmetric": bool(o.symmetric),
             "symmetries_discrete": [np.asarray(T, dtype=np.float64).reshape(-1).tolist()
-                                    for T in o.symmetries_discrete],  # fmt: skip
+                                    for T in o.symmetries_discrete],
             "continuous_axis": None if o.continuous_axis is None else np.asarray(o.continuous_axis).tolist(),
             "model_points": torch.from_numpy(o.sample_points(1000, seed=o.obj_id)),
             "mesh_vertices": torch.as_tensor(o.vertices, dtype=torch.float32),
