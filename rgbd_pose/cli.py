@@ -7,6 +7,7 @@ that ``rgbd-pose --help`` stays fast and needs neither torch nor rclpy.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -53,6 +54,49 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _objects_arg(value: str | None) -> str:
+    from .resources import config_file
+
+    return value or str(config_file("objects/demo.yaml"))
+
+
+def _cmd_train_pose(args: argparse.Namespace) -> int:
+    from model.train import TrainPoseConfig, load_config, train_pose
+
+    cfg = load_config(TrainPoseConfig, args.config, {
+        "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "net": args.net,
+        "n_anchors": args.n_anchors, "seed": args.seed, "workers": args.workers, "lr_schedule": args.lr_schedule,
+    })  # fmt: skip
+    summary = train_pose(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split,
+                         val_split=args.val_split, resume=args.resume, device=args.device)  # fmt: skip
+    last = summary["history"][-1] if summary["history"] else {}
+    print(f"pose net: {summary['train_instances']} training instances, {summary['seconds']:.0f} s on "
+          f"{summary['device']}; last validation {json.dumps(last)}; wrote {args.out}/pose.pt")  # fmt: skip
+    return 0
+
+
+def _cmd_train_seg(args: argparse.Namespace) -> int:
+    from model.train import TrainSegConfig, load_config, train_seg
+
+    cfg = load_config(TrainSegConfig, args.config, {"epochs": args.epochs, "batch_size": args.batch_size,
+                                                    "lr": args.lr, "net": args.net, "seed": args.seed})  # fmt: skip
+    summary = train_seg(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split, resume=args.resume,
+                        device=args.device)  # fmt: skip
+    print(f"seg net: {summary['frames']} frames, {summary['seconds']:.0f} s on {summary['device']}; "
+          f"wrote {args.out}/seg.pt")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from model.evaluate import evaluate
+
+    m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
+                 max_frames=args.max_frames)  # fmt: skip
+    print((Path(args.out) / "metrics.md").read_text(), end="")
+    print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
+    return 0 if m["instances"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rgbd-pose",
@@ -82,6 +126,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-noise", action="store_true", help="add z-dependent Gaussian depth noise")
     p.add_argument("--depth-holes", type=float, default=0.0, help="fraction of depth pixels dropped (and edges)")
     p.set_defaults(func=_cmd_synth)
+
+    for name, helptext in (("train-pose", "train the pose network on a BOP dataset"),
+                           ("train-seg", "train the segmentation network on a BOP dataset")):  # fmt: skip
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--data", required=True, help="BOP dataset folder")
+        p.add_argument("--split", default="train")
+        p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+        p.add_argument("--out", required=True, help="checkpoint directory (pose.pt / seg.pt go here)")
+        p.add_argument("--config", default=None, help="training config YAML (config/train_*.yaml)")
+        p.add_argument("--epochs", type=int)
+        p.add_argument("--batch-size", type=int)
+        p.add_argument("--lr", type=float)
+        p.add_argument("--net", choices=["lite", "paper"])
+        p.add_argument("--seed", type=int)
+        p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+        p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+        if name == "train-pose":
+            p.add_argument("--val-split", default=None, help="validation split (default: hold out scenes)")
+            p.add_argument("--n-anchors", type=int, choices=[12, 24, 60])
+            p.add_argument("--workers", type=int)
+            p.add_argument("--lr-schedule", choices=["none", "paper"])
+            p.set_defaults(func=_cmd_train_pose)
+        else:
+            p.set_defaults(func=_cmd_train_seg)
+
+    p = sub.add_parser("evaluate", help="run the full pipeline on a BOP split and score it")
+    p.add_argument("--checkpoint", required=True, help="checkpoint directory with pose.pt and seg.pt")
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", required=True)
+    p.add_argument("--gt-masks", action="store_true", help="use ground-truth masks: scores the pose stage alone")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("demo", help="run what exists of the pipeline on synthetic data, over loopback DDS")
     p.add_argument("--frames", type=int, default=60, help="frames to publish at 30 Hz (default: %(default)s)")

@@ -1,0 +1,11 @@
+# rgbd-pose train-pose --config config/train_pose_lite.yaml (keys: model/train.py TrainPoseConfig)
+net: lite
+n_anchors: 60
+epochs: 20
+batch_size: 8
+lr: 0.0003
+lr_schedule: paper
+augment: true
+min_visib_fract: 0.2
+val_fraction: 0.1
+seed: 0

@@ -1,0 +1,156 @@
+"""``rgbd-pose evaluate``: the full pipeline over a BOP split, scored against its ground truth.
+
+Inference sees sensor data only (model/pipeline.py). Ground truth is read after a
+frame's poses are estimated, to match and score them; ``gt_masks=True`` hands the
+pipeline the ground-truth visible masks instead of the segmentation, to isolate the
+pose stage, and is reported as such.
+
+Matching: per frame and object id, each ground-truth instance takes the unused
+detection nearest in translation; a ground-truth instance without a detection
+scores an infinite error (a failure at every threshold).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .bop import BopDataset
+from .checkpoint import load_checkpoint_dir
+from .metrics import BopResult, add, adds, auc, re, save_bop_results, te
+from .pipeline import PipelineConfig, PosePipeline
+from .segnet import Instance
+
+
+def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: str = "cpu",
+             max_frames: int | None = None, progress: bool = True) -> dict:  # fmt: skip
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pose_net, pose_meta, seg_net, _ = load_checkpoint_dir(ckpt_dir, device)
+    objects = {o["obj_id"]: o for o in pose_meta["objects"]}
+    obj_ids = [o["obj_id"] for o in pose_meta["objects"]]
+    if seg_net is None and not gt_masks:
+        raise ValueError(f"{ckpt_dir} has no seg.pt: pass --gt-masks to evaluate the pose stage alone")
+    pipe = PosePipeline(seg_net, pose_net, obj_ids, PipelineConfig(), device)
+    ds = BopDataset(data, split)
+    frames = ds.frames()[: max_frames or None]
+    records, results = [], []
+    t_total = 0.0
+    for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
+        frame = ds.frame(scene_id, im_id)
+        instances = None
+        if gt_masks:  # explicitly requested: isolates the pose stage
+            instances = []
+            for k, g in enumerate(ds.gt(scene_id, im_id)):
+                if g.obj_id in objects:
+                    m = ds.mask(scene_id, im_id, k, visible=True)
+                    if m.sum() > 0:
+                        ys, xs = np.nonzero(m)
+                        box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+                        instances.append(Instance(obj_ids.index(g.obj_id) + 1, m, box, 1.0, int(m.sum())))
+        t0 = time.perf_counter()
+        detections, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
+        dt = time.perf_counter() - t0
+        t_total += dt
+        for d in detections:
+            results.append(BopResult(scene_id, im_id, d.obj_id, float(np.clip(1.0 - d.sigma, 0, 1)),
+                                     d.R_m2c, d.t_m2c, dt))  # fmt: skip
+        used = set()
+        for g in ds.gt(scene_id, im_id):  # scoring only, after inference
+            if g.obj_id not in objects:
+                continue
+            cands = [i for i, d in enumerate(detections) if d.obj_id == g.obj_id and i not in used and not d.degenerate]
+            rec = {"scene_id": scene_id, "im_id": im_id, "obj_id": g.obj_id}
+            if cands:
+                best = min(cands, key=lambda i: np.linalg.norm(detections[i].t_m2c - g.t_m2c))
+                used.add(best)
+                d = detections[best]
+                pts = objects[g.obj_id]["model_points"].numpy()
+                rec.update(add=add(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
+                           adds=adds(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
+                           re=re(d.R_m2c, g.R_m2c), te=te(d.t_m2c, g.t_m2c), sigma=d.sigma)  # fmt: skip
+            else:
+                rec.update(add=float("inf"), adds=float("inf"), re=float("inf"), te=float("inf"), sigma=None)
+            records.append(rec)
+    save_bop_results(out / "results.csv", results)
+    metrics = summarise(records, objects, gt_masks, len(frames), t_total)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
+    (out / "metrics.md").write_text(markdown_table(metrics))
+    plot_curves(records, objects, out / "accuracy_curves.png")
+    return metrics
+
+
+def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int, seconds: float) -> dict:
+    per = {}
+    for obj_id, o in objects.items():
+        rs = [r for r in records if r["obj_id"] == obj_id]
+        if not rs:
+            continue
+        sym = o["symmetric"]
+        e_adds = np.array([r["adds"] for r in rs])
+        e_mix = e_adds if sym else np.array([r["add"] for r in rs])
+        finite = np.isfinite(e_mix)
+        per[str(obj_id)] = {
+            "name": o["name"], "symmetric": sym, "instances": len(rs), "detected": int(finite.sum()),
+            "add_s_accuracy_0.1d": float(np.mean(e_mix < 0.1 * o["diameter"])),
+            "adds_auc": auc(e_adds), "add_s_auc": auc(e_mix),
+            "rotation_error_deg_median": float(np.median([r["re"] for r in rs])),
+            "translation_error_mm_median": float(np.median([r["te"] for r in rs])),
+        }  # fmt: skip
+    all_adds = np.array([r["adds"] for r in records]) if records else np.array([np.inf])
+    all_mix = np.array([r["adds"] if objects[r["obj_id"]]["symmetric"] else r["add"] for r in records]) \
+        if records else np.array([np.inf])  # fmt: skip
+    mean = lambda key: float(np.mean([v[key] for v in per.values()])) if per else float("nan")  # noqa: E731
+    return {
+        "masks": "ground truth (pose stage only)" if gt_masks else "predicted (full pipeline)",
+        "frames": n_frames, "instances": len(records), "seconds_per_frame": seconds / max(n_frames, 1),
+        "per_object": per,
+        "mean": {"add_s_accuracy_0.1d": mean("add_s_accuracy_0.1d"), "adds_auc": mean("adds_auc"),
+                 "add_s_auc": mean("add_s_auc"), "rotation_error_deg_median": mean("rotation_error_deg_median"),
+                 "translation_error_mm_median": mean("translation_error_mm_median")},
+        "pooled": {"adds_auc": auc(all_adds), "add_s_auc": auc(all_mix)},
+        "auc_note": "VOCap AUC up to 0.1 m (YCB-V toolbox); 'mean' averages per-object values, 'pooled' all instances",
+    }  # fmt: skip
+
+
+def markdown_table(m: dict) -> str:
+    lines = [f"Masks: {m['masks']}. Frames: {m['frames']}, instances: {m['instances']}, "
+             f"{m['seconds_per_frame'] * 1000:.0f} ms per frame.", "",
+             "| Object | sym | n | detected | ADD(-S) 0.1d | ADD-S AUC | ADD(-S) AUC | rot err med [deg] | "
+             "trans err med [mm] |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for v in m["per_object"].values():
+        lines.append(f"| {v['name']} | {'yes' if v['symmetric'] else 'no'} | {v['instances']} | {v['detected']} | "
+                     f"{100 * v['add_s_accuracy_0.1d']:.1f} | {100 * v['adds_auc']:.1f} | {100 * v['add_s_auc']:.1f} | "
+                     f"{v['rotation_error_deg_median']:.1f} | {v['translation_error_mm_median']:.1f} |")  # fmt: skip
+    mm = m["mean"]
+    lines.append(f"| **mean** | | {m['instances']} | | {100 * mm['add_s_accuracy_0.1d']:.1f} | "
+                 f"{100 * mm['adds_auc']:.1f} | {100 * mm['add_s_auc']:.1f} | {mm['rotation_error_deg_median']:.1f} | "
+                 f"{mm['translation_error_mm_median']:.1f} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(records: list[dict], objects: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    thresholds = np.linspace(0, 0.1, 101)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for obj_id, o in objects.items():
+        e = np.array([r["adds"] if o["symmetric"] else r["add"] for r in records if r["obj_id"] == obj_id])
+        if e.size:
+            ax.plot(thresholds * 100, [(e < t).mean() for t in thresholds], label=o["name"])
+    ax.set_xlabel("ADD(-S) threshold [cm]")
+    ax.set_ylabel("accuracy")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
