@@ -113,6 +113,16 @@ class PoseSamples(Dataset):
                     continue
                 self.items.append((scene_id, im_id, k))
         self._epoch = 0
+        self._frame_cache: dict = {}
+
+    def _frame(self, scene_id: int, im_id: int):
+        """Decoded frames, a few kept: consecutive items mostly share their image."""
+        key = (scene_id, im_id)
+        if key not in self._frame_cache:
+            if len(self._frame_cache) >= 4:
+                self._frame_cache.pop(next(iter(self._frame_cache)))
+            self._frame_cache[key] = self.ds.frame(scene_id, im_id)
+        return self._frame_cache[key]
 
     def __len__(self) -> int:
         return len(self.items)
@@ -124,7 +134,7 @@ class PoseSamples(Dataset):
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
         scene_id, im_id, k = self.items[idx]
         rng = np.random.default_rng([self.seed, self._epoch, idx])
-        frame = self.ds.frame(scene_id, im_id)
+        frame = self._frame(scene_id, im_id)
         g = self.ds.gt(scene_id, im_id)[k]
         mask = self.ds.mask(scene_id, im_id, k, visible=True) & (frame.depth_m > 0)
         rgb, depth = frame.rgb, frame.depth_m

@@ -121,6 +121,15 @@ def _split_by_scene(items, fraction: float, seed: int):
 
 
 @torch.no_grad()
+def paper_lr_decay(lr: float, decays: int, val_add_s_m: float) -> tuple[float, int]:
+    """The paper's schedule: x0.6 once validation mean ADD(-S) < 0.016 m, then x0.5 once < 0.013 m."""
+    for threshold, factor in ((0.016, 0.6), (0.013, 0.5))[decays:]:
+        if not val_add_s_m < threshold:
+            break
+        lr, decays = lr * factor, decays + 1
+    return lr, decays
+
+
 def validate_pose(net, dataset, indices, device, batch_size: int = 16) -> dict:
     """Mean ADD(-S) [m] and accuracy at 0.1 d with ground-truth masks (the pose stage alone)."""
     from voting_cuda import ransac_vote
@@ -219,13 +228,10 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
                 if writer:
                     writer.writerow([epoch, state["step"], *(f"{float(x.detach()):.6f}" for x in terms[:4]),
                                      state["lr"], f"{time.perf_counter() - t0:.1f}"])  # fmt: skip
-                bar.set_postfix(loss=f"{float(terms.total):.3f}")
+                bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}")
             val = validate_pose(net, val_ds, val_idx, dev) if val_idx else {}
             if cfg.lr_schedule == "paper" and val:
-                thresholds = (0.016, 0.013)
-                while state["decays"] < 2 and val["mean_add_s_m"] < thresholds[state["decays"]]:
-                    state["lr"] *= (0.6, 0.5)[state["decays"]]
-                    state["decays"] += 1
+                state["lr"], state["decays"] = paper_lr_decay(state["lr"], state["decays"], val["mean_add_s_m"])
             state["epoch"] = epoch + 1
             state["history"].append({"epoch": epoch + 1, "seconds": time.perf_counter() - t0, **val})
             if rank == 0:

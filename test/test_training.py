@@ -1,0 +1,116 @@
+"""Checkpoints (safe loading), training loops with resume, and the evaluate command."""
+
+import csv
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+
+from model import build_pose_net, build_seg_net
+from model.checkpoint import (
+    CheckpointError,
+    load_checkpoint_dir,
+    load_pose_checkpoint,
+    object_meta,
+    save_pose_checkpoint,
+    save_seg_checkpoint,
+)
+from model.metrics import load_bop_results
+from model.objects import load_object_set
+from model.synth import SynthConfig, generate
+from model.train import TrainPoseConfig, TrainSegConfig, paper_lr_decay, train_pose, train_seg
+from rgbd_pose.resources import config_file
+
+DEMO = config_file("objects/demo.yaml")
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_data")
+    cfg = replace(SynthConfig(), objects_per_scene=(3, 4), distractors=(0, 1))
+    generate(DEMO, root, scenes=2, images_per_scene=2, seed=21, workers=2, cfg=cfg, progress=False)
+    return root
+
+
+def test_checkpoint_round_trip_keeps_everything_needed(tmp_path):
+    objects = load_object_set(DEMO)
+    pose = build_pose_net("lite", n_objects=len(objects), n_anchors=24).eval()
+    seg = build_seg_net("lite", n_classes=len(objects) + 1).eval()
+    save_pose_checkpoint(tmp_path / "pose.pt", pose, object_meta(objects), {"epoch": 3})
+    save_seg_checkpoint(tmp_path / "seg.pt", seg, [o.obj_id for o in objects])
+    pose2, meta, seg2, seg_meta = load_checkpoint_dir(tmp_path)
+    assert pose2.cfg == pose.cfg and meta["train"]["epoch"] == 3 and meta["code_version"]
+    assert torch.equal(meta["anchors"], pose.anchors)
+    by_name = {o["name"]: o for o in meta["objects"]}
+    assert by_name["jenga"]["symmetric"] and len(by_name["jenga"]["symmetries_discrete"]) == 3
+    assert by_name["torus"]["continuous_axis"] == [0.0, 1.0, 0.0]
+    assert by_name["duck"]["diameter"] == pytest.approx(objects[0].diameter)
+    assert by_name["duck"]["model_points"].shape == (1000, 3)
+    c = pose.cfg
+    args = (torch.randn(2, 3, c.crop_size, c.crop_size), torch.randn(2, c.n_points, 3),
+            torch.randint(0, 64, (2, c.n_points)), torch.tensor([0, 5]))  # fmt: skip
+    torch.testing.assert_close(pose2(*args).quats, pose(*args).quats)
+    x = torch.randn(1, 3, 64, 64)
+    torch.testing.assert_close(seg2(x), seg(x))
+    assert seg_meta["obj_ids"] == [o.obj_id for o in objects]
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))  # would create the marker file when unpickled
+
+
+def test_a_checkpoint_with_code_in_it_is_refused_without_running_it(tmp_path):
+    marker = tmp_path / "pwned"
+    torch.save({"format": "rgbd_pose/pose-net@1", "payload": _Exploit(str(marker))}, tmp_path / "pose.pt")
+    with pytest.raises(CheckpointError, match="safe"):
+        load_pose_checkpoint(tmp_path / "pose.pt")
+    assert not marker.exists()
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="expected format"):
+        load_pose_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_pose_checkpoint(tmp_path / "missing.pt")
+
+
+def test_paper_lr_schedule():
+    assert paper_lr_decay(1e-4, 0, 0.02) == (1e-4, 0)
+    assert paper_lr_decay(1e-4, 0, 0.015) == pytest.approx((0.6e-4, 1))
+    assert paper_lr_decay(1e-4, 0, 0.012) == pytest.approx((0.3e-4, 2))
+    assert paper_lr_decay(0.6e-4, 1, 0.014) == pytest.approx((0.6e-4, 1))
+    assert paper_lr_decay(0.3e-4, 2, 0.001) == pytest.approx((0.3e-4, 2))
+
+
+@pytest.mark.slow
+def test_train_resume_and_evaluate(tiny_data, tmp_path):
+    out = tmp_path / "ckpt"
+    cfg = TrainPoseConfig(epochs=1, batch_size=2, max_steps_per_epoch=2, val_fraction=0.5, lr=1e-3)
+    first = train_pose(tiny_data, DEMO, out, cfg, progress=False)
+    assert first["history"][-1]["epoch"] == 1 and (out / "pose.pt").is_file()
+    _, meta = load_pose_checkpoint(out / "pose.pt")
+    assert meta["train"]["step"] == 2 and "optimizer" in meta["train"]
+    again = train_pose(tiny_data, DEMO, out, replace(cfg, epochs=2), resume=True, progress=False)
+    assert [h["epoch"] for h in again["history"]] == [1, 2]
+    _, meta = load_pose_checkpoint(out / "pose.pt")
+    assert meta["train"]["step"] == 4, "resume continues the step count"
+    rows = list(csv.DictReader(open(out / "train_pose_log.csv")))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4] and all(float(r["total"]) == float(r["total"]) for r in rows)
+    seg = train_seg(tiny_data, DEMO, out, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1), progress=False)
+    assert seg["history"][0]["loss"] > 0 and (out / "seg.pt").is_file()
+
+    from model.evaluate import evaluate
+
+    for gt_masks in (True, False):
+        ev = tmp_path / f"eval_{gt_masks}"
+        m = evaluate(out, tiny_data, "train", ev, gt_masks=gt_masks, progress=False)
+        assert m["instances"] > 0 and set(m["mean"]) >= {"add_s_accuracy_0.1d", "adds_auc", "add_s_auc"}
+        assert json.loads((ev / "metrics.json").read_text())["masks"].startswith("ground" if gt_masks else "pred")
+        assert (ev / "accuracy_curves.png").stat().st_size > 1000 and "| **mean** |" in (ev / "metrics.md").read_text()
+        results = load_bop_results(ev / "results.csv")
+        assert all(r.obj_id in {o.obj_id for o in load_object_set(DEMO)} for r in results)
+        if gt_masks:
+            assert len(results) == m["instances"], "with GT masks every instance gets an estimate"
