@@ -7,5 +7,8 @@ lr: 0.0003
 lr_schedule: paper
 augment: true
 min_visib_fract: 0.2
+# Symmetric objects match points by nearest neighbour: A x M x M distances per
+# instance. 200 model points keep that to 2.4 M per instance for 60 anchors.
+n_model_points: 200
 val_fraction: 0.1
 seed: 0
