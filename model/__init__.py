@@ -1,9 +1,9 @@
 """Networks, rotation anchors, losses, data, training and metrics.
 
-Never imports rclpy: everything here runs without ROS. So far: rotation math,
-rotation anchors, pose metrics (Geometry issue), the pose and segmentation
-networks and the losses (Networks issue). Data and training are not built yet
-(see README, "Status").
+Never imports rclpy: everything here runs without ROS. Rotation math, anchors and
+metrics; the pose and segmentation networks and losses; object sets, BOP I/O,
+synthetic data and training samples; checkpoints, training, evaluation and the
+inference pipeline (see README, "Status").
 """
 
 from .anchors import rotation_anchors

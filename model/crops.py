@@ -117,8 +117,9 @@ def make_pose_input(
     points = backproject(us + x0, vs + y0, z, K)
     side = x1 - x0
     scale = crop_size / side
-    cu = np.minimum((us * scale).astype(np.int64), crop_size - 1)
-    cv = np.minimum((vs * scale).astype(np.int64), crop_size - 1)
+    # pixel centres: crop pixel u covers [u, u + 1), so it maps to floor((u + 0.5) * scale)
+    cu = np.minimum(((us + 0.5) * scale).astype(np.int64), crop_size - 1)
+    cv = np.minimum(((vs + 0.5) * scale).astype(np.int64), crop_size - 1)
     crop = rgb[y0:y1, x0:x1]
     if side != crop_size:
         interp = cv2.INTER_AREA if side > crop_size else cv2.INTER_LINEAR

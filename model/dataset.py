@@ -106,11 +106,12 @@ class PoseSamples(Dataset):
             for k, g in enumerate(self.ds.gt(scene_id, im_id)):
                 if g.obj_id not in self.class_of:
                     continue
-                if infos is not None and (
-                    infos[k].get("visib_fract", 1.0) < min_visib_fract or infos[k].get("px_count_visib", 1 << 30)
-                    < min_pixels
-                ):
-                    continue
+                if infos is not None:
+                    info = infos[k]
+                    # px_count_valid: pixels with depth; an instance without them cannot give a cloud
+                    valid = min(info.get("px_count_visib", 1 << 30), info.get("px_count_valid", 1 << 30))
+                    if info.get("visib_fract", 1.0) < min_visib_fract or valid < min_pixels:
+                        continue
                 self.items.append((scene_id, im_id, k))
         self._epoch = 0
         self._frame_cache: dict = {}
@@ -178,5 +179,6 @@ class PoseSamples(Dataset):
 def make_loader(dataset: PoseSamples, batch_size: int, shuffle: bool = True, workers: int = 0, seed: int = 0):
     """Batches of instances; drop_last keeps every training batch >= 2 for the BatchNorm layer."""
     g = torch.Generator().manual_seed(seed)
+    # Not persistent: workers get a fresh copy of the dataset each epoch, so set_epoch reaches them.
     return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=workers, generator=g,
-                      drop_last=shuffle and len(dataset) > batch_size, persistent_workers=workers > 0)  # fmt: skip
+                      drop_last=shuffle and len(dataset) > batch_size, persistent_workers=False)  # fmt: skip

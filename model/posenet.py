@@ -74,9 +74,16 @@ class Prediction(NamedTuple):
 
 
 def knn(points: torch.Tensor, k: int) -> torch.Tensor:
-    """B x N x 3 -> B x N x k neighbour indices by xyz distance; each point is its own first neighbour."""
+    """B x N x 3 -> B x N x k neighbour indices by xyz distance; each point is its own first neighbour.
+
+    Wrap-padded clouds repeat points; exact duplicates of a point are pushed to the back
+    of its neighbour list, or a small cloud would see only copies (every edge zero).
+    """
     k = min(k, points.shape[1])
-    return torch.cdist(points, points).topk(k, dim=-1, largest=False).indices
+    d = torch.cdist(points, points)
+    N = points.shape[1]
+    dup = (d == 0) & ~torch.eye(N, dtype=torch.bool, device=points.device)
+    return (d + dup.to(d.dtype) * 1e6).topk(k, dim=-1, largest=False).indices
 
 
 def edge_features(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -253,8 +253,11 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
                 t_m2c = R_w2c @ t_m2w + t_w2c
                 gts[im_id].append(GtPose(obj.obj_id, R_m2c, t_m2c))
                 visib = seg == body
-                # rasterised silhouette, plus rendered pixels it may round off at the border
-                full = rasterise_mask(obj.vertices @ R_m2c.T + t_m2c, obj.faces, K, cfg.width, cfg.height) | visib
+                # Rasterised silhouette: fillConvexPoly also sets pixels its edges merely touch, a
+                # ~1 px band the renderer (pixel-centre sampling) leaves out. Eroding by that band
+                # and adding the rendered pixels keeps a fully visible object at visib_fract ~1.
+                raster = rasterise_mask(obj.vertices @ R_m2c.T + t_m2c, obj.faces, K, cfg.width, cfg.height)
+                full = cv2.erode(raster.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) | visib
                 cv2.imwrite(str(scene_dir / "mask" / f"{im_id:06d}_{gt_idx:06d}.png"), full.astype(np.uint8) * 255)
                 cv2.imwrite(str(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png"),
                             visib.astype(np.uint8) * 255)  # fmt: skip

@@ -219,7 +219,7 @@ def test_synthetic_depth_matches_the_gt_mesh(single_object_scenes):
     ds = BopDataset(root, "train")
     objs = {o.obj_id: o for o in load_object_set(DEMO)}
     rng = np.random.default_rng(0)
-    errors = []
+    errors, object_errors = [], []
     for scene_id, im_id in ds.frames():
         f = ds.frame(scene_id, im_id)
         (g,) = ds.gt(scene_id, im_id)
@@ -231,7 +231,7 @@ def test_synthetic_depth_matches_the_gt_mesh(single_object_scenes):
                          np.ones(len(pick))], 1)  # fmt: skip
         truth = _ray_mesh_depth(rays, tris)
         found = np.isfinite(truth)
-        errors.append(np.abs(f.depth_m[ys[pick], xs[pick]][found] - truth[found]))
+        object_errors.append(np.abs(f.depth_m[ys[pick], xs[pick]][found] - truth[found]))
         # the ground plane too, by ray-plane intersection in the world frame
         cam = ds.cameras(scene_id)[im_id]
         R_c2w, eye = cam.R_w2c.T, -cam.R_w2c.T @ cam.t_w2c
@@ -243,9 +243,10 @@ def test_synthetic_depth_matches_the_gt_mesh(single_object_scenes):
         z_plane = -eye[2] / rays_w[:, 2]
         far_from_object = np.abs(f.depth_m[ys[pick], xs[pick]] - z_plane) < 0.05  # object shadows excluded
         errors.append(np.abs(f.depth_m[ys[pick], xs[pick]] - z_plane)[far_from_object])
-    err = np.concatenate(errors)
-    assert len(err) > 1000
-    assert np.median(err) < 0.001, f"median depth error {np.median(err) * 1000:.3f} mm"
+    err, obj_err = np.concatenate(errors), np.concatenate(object_errors)
+    assert len(err) > 1000 and len(obj_err) > 500
+    assert np.median(obj_err) < 0.001, f"median object depth error {np.median(obj_err) * 1000:.3f} mm"
+    assert np.median(err) < 0.001, f"median plane depth error {np.median(err) * 1000:.3f} mm"
 
 
 @pytest.mark.slow
@@ -272,6 +273,6 @@ def test_reader_reads_the_generator_output(single_object_scenes):
         assert info.symmetric == objs[obj_id].symmetric
     for scene_id, im_id in ds.frames():
         (info,) = ds.gt_info(scene_id, im_id)
-        assert 0.9 <= info["visib_fract"] <= 1.0  # alone on the plane: almost fully visible
+        assert 0.97 <= info["visib_fract"] <= 1.0  # alone on the plane: fully visible
         assert info["px_count_visib"] == ds.mask(scene_id, im_id, 0).sum()
     assert (root / "models" / "obj_000001.ply").is_file()

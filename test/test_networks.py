@@ -204,3 +204,15 @@ def test_extract_instances_splits_components_and_filters_small_ones():
     assert [i.score for i in inst] == sorted((i.score for i in inst), reverse=True)
     assert inst[0].mask.dtype == bool and inst[0].mask.sum() == inst[0].area
     assert extract_instances(logits, min_area=50, classes=[2])[0].class_id == 2
+
+
+def test_knn_skips_copies_of_wrap_padded_points():
+    """A 5-point cloud wrap-padded to 40: each point's neighbours are the distinct points first."""
+    from model.posenet import knn
+
+    base = torch.randn(1, 5, 3)
+    cloud = base.repeat(1, 8, 1)
+    idx = knn(cloud, 16)[0]
+    for i in range(40):
+        assert idx[i, 0] == i
+        assert len({int(j) % 5 for j in idx[i, :5]}) == 5, "all distinct points before any copy"

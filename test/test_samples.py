@@ -59,7 +59,14 @@ def test_augmentation_keeps_geometry_consistent_and_is_reproducible(synth_root):
     assert not torch.equal(a["rgb"], c["rgb"])
     assert not torch.equal(a["rgb"], plain[0]["rgb"])
     shift = a["t_gt"] - plain[0]["t_gt"]
-    assert shift.abs().max() <= 0.01 + 1e-6
+    assert 0 < shift.abs().max() <= 0.01 + 1e-6
+    for aug_item in (a, c):  # the shifted cloud lies on the model posed at the shifted centre
+        posed = aug_item["model_points"] @ aug_item["R_gt"].T + aug_item["t_gt"]
+        dist, _ = cKDTree(posed.numpy()).query(aug_item["points"].numpy())
+        assert np.median(dist) < 0.006, f"median {np.median(dist) * 1000:.1f} mm"
+        unshifted = aug_item["model_points"] @ aug_item["R_gt"].T + plain[0]["t_gt"]
+        if (aug_item["t_gt"] - plain[0]["t_gt"]).norm() > 0.005:
+            assert np.median(cKDTree(unshifted.numpy()).query(aug_item["points"].numpy())[0]) > np.median(dist)
     cos = (torch.nn.functional.normalize(a["t_gt"] - a["points"], dim=-1) * a["target_dirs"]).sum(-1)
     assert (cos > 0.9999).all(), "targets follow the shifted cloud and centre"
 
@@ -88,24 +95,42 @@ class FixedSegmenter(torch.nn.Module):
 
 
 @pytest.mark.slow
-def test_inference_never_touches_ground_truth(synth_root):
+def test_inference_never_touches_ground_truth(synth_root, monkeypatch):
     """Evaluation-style loop with every GT accessor rigged to fail; crops follow the predicted masks."""
     ds = BopDataset(synth_root, "train")
     scene_id, im_id = ds.frames()[0]
     gts = ds.gt(scene_id, im_id)
     labels = np.zeros((480, 640), np.int64)
+    true_masks = []
     for k, g in enumerate(gts):  # the stand-in segmenter's answer, shifted 6 px right of the truth
-        m = np.roll(ds.mask(scene_id, im_id, k), 6, axis=1)
+        true_masks.append(ds.mask(scene_id, im_id, k))
+        m = np.roll(true_masks[-1], 6, axis=1)
         labels[m] = OBJ_IDS.index(g.obj_id) + 1
 
     def forbidden(*a, **k):
         raise AssertionError("ground truth reached the inference path")
 
     ds.gt = ds.gt_info = ds.mask = forbidden
+    gt_masks = dict(enumerate(true_masks))
     net = build_pose_net("lite", n_objects=len(OBJ_IDS))
     pipe = PosePipeline(FixedSegmenter(labels, len(OBJ_IDS) + 1), net, OBJ_IDS)
     frame = ds.frame(scene_id, im_id)
+    import model.pipeline as pipeline_module
+
+    used_masks = []
+    real = pipeline_module.make_pose_input
+
+    def recording(rgb, depth, K, mask, **kw):
+        used_masks.append(mask.copy())
+        return real(rgb, depth, K, mask, **kw)
+
+    monkeypatch.setattr(pipeline_module, "make_pose_input", recording)
     detections, skipped = pipe.estimate(frame.rgb, frame.depth_m, frame.K)
+    assert used_masks, "no crop was built"
+    predicted = [labels == c for c in np.unique(labels) if c > 0]
+    for m in used_masks:  # every crop came from a predicted (shifted) mask, never a GT one
+        assert any(np.array_equal(m, p) for p in predicted)
+        assert not any(np.array_equal(m, g) for g in gt_masks.values())
     assert len(detections) + len(skipped) >= 3
     for d in detections:
         pred_mask = labels == d.class_idx + 1
@@ -131,3 +156,15 @@ def test_pipeline_skips_instances_without_depth_and_names_why():
     assert "not a known object" in skipped[0].reason
     with pytest.raises(ValueError, match="no segmentation network"):
         pipe.segment(np.zeros((48, 64, 3), np.uint8))
+
+
+def test_pipeline_does_not_import_dataset_or_ground_truth_code():
+    import ast
+    from pathlib import Path
+
+    import model.pipeline as pipeline_module
+
+    tree = ast.parse(Path(pipeline_module.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not {m for m in imported if m and m.split(".")[-1] in {"dataset", "bop", "evaluate", "synth"}}
