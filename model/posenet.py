@@ -80,7 +80,7 @@ def knn(points: torch.Tensor, k: int) -> torch.Tensor:
     of its neighbour list, or a small cloud would see only copies (every edge zero).
     """
     k = min(k, points.shape[1])
-    d = torch.cdist(points, points)
+    d = torch.cdist(points, points, compute_mode="donot_use_mm_for_euclid_dist")  # copies at exactly 0
     N = points.shape[1]
     dup = (d == 0) & ~torch.eye(N, dtype=torch.bool, device=points.device)
     return (d + dup.to(d.dtype) * 1e6).topk(k, dim=-1, largest=False).indices
