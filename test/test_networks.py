@@ -207,7 +207,7 @@ def test_extract_instances_splits_components_and_filters_small_ones():
 
 
 def test_knn_skips_copies_of_wrap_padded_points():
-    """A 5-point cloud wrap-padded to 40: each point's neighbours are the distinct points first."""
+    """A 5-point cloud wrap-padded to 40: no point's neighbours are its own copies (zero edges)."""
     from model.posenet import knn
 
     base = torch.randn(1, 5, 3)
@@ -215,4 +215,4 @@ def test_knn_skips_copies_of_wrap_padded_points():
     idx = knn(cloud, 16)[0]
     for i in range(40):
         assert idx[i, 0] == i
-        assert len({int(j) % 5 for j in idx[i, :5]}) == 5, "all distinct points before any copy"
+        assert all(int(j) % 5 != i % 5 for j in idx[i, 1:16]), "a copy of the point itself is a neighbour"
