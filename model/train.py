@@ -121,6 +121,15 @@ def _split_by_scene(items, fraction: float, seed: int):
 
 
 @torch.no_grad()
+def _resume(load_fn, ckpt: Path, dev, net, opt) -> dict:
+    """Weights and optimizer from our own checkpoint; returns the saved training state."""
+    loaded, meta = load_fn(ckpt, dev)
+    net.load_state_dict(loaded.state_dict())
+    state = dict(meta["train"])
+    opt.load_state_dict(state.pop("optimizer"))
+    return state
+
+
 def paper_lr_decay(lr: float, decays: int, val_add_s_m: float) -> tuple[float, int]:
     """The paper's schedule: x0.6 once validation mean ADD(-S) < 0.016 m, then x0.5 once < 0.013 m."""
     for threshold, factor in ((0.016, 0.6), (0.013, 0.5))[decays:]:
@@ -189,10 +198,7 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
     state = {"epoch": 0, "step": 0, "lr": cfg.lr, "decays": 0, "history": []}
     ckpt = out / "pose.pt"
     if resume and ckpt.exists():
-        loaded, meta = load_pose_checkpoint(ckpt, dev)
-        net.load_state_dict(loaded.state_dict())
-        state = dict(meta["train"])
-        opt.load_state_dict(state.pop("optimizer"))
+        state = _resume(load_pose_checkpoint, ckpt, dev, net, opt)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     weights = LossWeights(regulariser=cfg.regulariser_weight)
     meta_objects = object_meta(objects)
@@ -300,10 +306,7 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
     state = {"epoch": 0, "step": 0, "history": []}
     ckpt = out / "seg.pt"
     if resume and ckpt.exists():
-        loaded, meta = load_seg_checkpoint(ckpt, dev)
-        net.load_state_dict(loaded.state_dict())
-        state = dict(meta["train"])
-        opt.load_state_dict(state.pop("optimizer"))
+        state = _resume(load_seg_checkpoint, ckpt, dev, net, opt)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     weight = torch.ones(len(obj_ids) + 1, device=dev)
     weight[0] = cfg.background_weight
