@@ -41,9 +41,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pose_node (rgbd_pose) {__version__}")
         return 0
     print(
-        "pose_node: not implemented yet; this release has the message adapters, voting and the "
-        "(untrained) networks, but no node (see README, 'Status'). Refusing to start a node that "
-        "would publish nothing.",
+        "pose_node: not implemented yet; this release has the message adapters, voting, the networks "
+        "and their training, but no node and no trained checkpoint (see README, 'Status'). Refusing "
+        "to start a node that would publish nothing.",
         file=sys.stderr,
     )
     return 1
