@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
+import trimesh
 from torch.utils.data import DataLoader, Dataset
 
 from .bop import BopDataset, load_model_ply
@@ -94,8 +95,6 @@ class PoseSamples(Dataset):
         self.model_points = {}
         rng = np.random.default_rng(seed)
         for o in self.obj_ids:
-            import trimesh
-
             v, f = load_model_ply(self.ds.models_dir / f"obj_{o:06d}.ply")
             pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), n_model_points,
                                                    seed=int(rng.integers(1 << 31)))  # fmt: skip

@@ -20,6 +20,7 @@ import numpy as np
 
 from .bop import BopDataset
 from .checkpoint import load_checkpoint_dir
+from .crops import mask_box
 from .metrics import BopResult, add, adds, auc, re, save_bop_results, te
 from .pipeline import PipelineConfig, PosePipeline
 from .segnet import Instance
@@ -49,10 +50,8 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
             for k, g in enumerate(ds.gt(scene_id, im_id)):
                 if g.obj_id in objects:
                     m = ds.mask(scene_id, im_id, k, visible=True)
-                    if m.sum() > 0:
-                        ys, xs = np.nonzero(m)
-                        box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-                        instances.append(Instance(obj_ids.index(g.obj_id) + 1, m, box, 1.0, int(m.sum())))
+                    if m.any():
+                        instances.append(Instance(obj_ids.index(g.obj_id) + 1, m, mask_box(m), 1.0, int(m.sum())))
         t0 = time.perf_counter()
         detections, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
         dt = time.perf_counter() - t0

@@ -138,15 +138,6 @@ def _has_texture(mesh_path: Path) -> bool:
     return False
 
 
-def _quat_xyzw_to_matrix(q) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-
-
 def _random_quat_xyzw(rng: np.random.Generator) -> list[float]:
     q = rng.normal(size=4)
     return (q / np.linalg.norm(q)).tolist()
@@ -217,7 +208,8 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
         poses = []
         for body, obj in bodies:
             pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-            poses.append((body, obj, _quat_xyzw_to_matrix(quat), np.asarray(pos)))
+            R_m2w = np.reshape(p.getMatrixFromQuaternion(quat), (3, 3))  # quat is xyzw; rows of R
+            poses.append((body, obj, R_m2w, np.asarray(pos)))
         centre = np.mean([pos for *_, pos in poses], axis=0) if poses else np.zeros(3)
 
         cameras, gts, infos = {}, {}, {}

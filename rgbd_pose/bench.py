@@ -26,7 +26,11 @@ def _timeit(fn: Callable[[], object], repeats: int, warmup: int = 5) -> dict[str
         t0 = time.perf_counter()
         fn()
         samples.append((time.perf_counter() - t0) * 1e3)
-    samples.sort()
+    return _summary(samples)
+
+
+def _summary(samples_ms: list[float]) -> dict[str, float]:
+    samples = sorted(samples_ms)
     return {
         "p50_ms": statistics.median(samples),
         "p95_ms": samples[min(len(samples) - 1, round(0.95 * (len(samples) - 1)))],
@@ -136,13 +140,7 @@ def _bench_vote_counting_gpu(repeats: int) -> dict[str, dict[str, float]]:
             end.record()
             torch.cuda.synchronize()
             samples.append(start.elapsed_time(end))
-        samples.sort()
-        out[f"cuda_{name}_counting_only_B10_N1000_2560hyps"] = {
-            "p50_ms": statistics.median(samples),
-            "p95_ms": samples[min(len(samples) - 1, round(0.95 * (len(samples) - 1)))],
-            "min_ms": samples[0],
-            "n": len(samples),
-        }
+        out[f"cuda_{name}_counting_only_B10_N1000_2560hyps"] = _summary(samples)
     return out
 
 
