@@ -1,6 +1,7 @@
 """Module boundaries: model/ and voting_cuda/ never touch ROS."""
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -41,5 +42,5 @@ def test_importing_model_and_voting_loads_no_rclpy():
 def test_ros_quaternion_order_appears_only_in_poses():
     """xyzw <-> wxyz happens in one module: msg_adapters/poses.py builds every Quaternion."""
     sources = [p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))]
-    users = [p.relative_to(ROOT).as_posix() for p in sources if "Quaternion(" in p.read_text()]
+    users = [p.relative_to(ROOT).as_posix() for p in sources if re.search(r"\bQuaternion\(", p.read_text())]
     assert users == ["msg_adapters/poses.py"]
