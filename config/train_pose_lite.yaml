@@ -5,6 +5,8 @@ epochs: 20
 batch_size: 8
 lr: 0.0003
 lr_schedule: paper
+# L_rank (model/losses.py): trains the lowest-sigma choice directly; beyond the paper.
+ranking_weight: 1.0
 augment: true
 min_visib_fract: 0.2
 # Symmetric objects match points by nearest neighbour: A x M x M distances per

@@ -9,6 +9,12 @@
   prediction in its anchor's cell. Absolute dot products handle the double cover.
 * L_t = smooth-L1 between predicted unit vectors and (t~ - p) / |t~ - p|.
 * The regression baseline (ablation): one quaternion, L = mean d + 5 L_t.
+* Beyond the paper, optional (``LossWeights.ranking``, 0 = the paper's loss):
+  L_rank = cross-entropy between softmax(-ln sigma) and softmax(-d / tau), which
+  trains the *selection* (lowest sigma = lowest ShapeMatch error) directly. L_R
+  only regresses each sigma_i to d_i; its gradient for the winning anchor is
+  small, and the first training run (docs/training.md) found the deviation heads
+  right but the sigma ranking wrong. Soft targets keep ties (symmetries) tied.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ class LossWeights:
     rotation: float = 1.0
     regulariser: float = 2.0  # 0 for the "without L_reg" ablation
     translation: float = 5.0
+    ranking: float = 0.0  # L_rank weight; 0 = the paper's loss
+    ranking_tau: float = 0.02  # temperature of the soft best-anchor target, in units of d
 
 
 class LossTerms(NamedTuple):
@@ -34,6 +42,7 @@ class LossTerms(NamedTuple):
     rotation: torch.Tensor  # L_R (or mean d for the regression baseline)
     regulariser: torch.Tensor
     translation: torch.Tensor
+    ranking: torch.Tensor  # L_rank (0 unless LossWeights.ranking > 0)
     shape_match: torch.Tensor  # B x A normalised ShapeMatch d_i, detached
 
 
@@ -71,6 +80,17 @@ def rotation_loss(d: torch.Tensor, sigma_logits: torch.Tensor) -> torch.Tensor:
     """L_R = mean(ln sigma + d / sigma), sigma = sigmoid(logits), computed stably from the logits."""
     log_sigma = F.logsigmoid(sigma_logits)
     return (log_sigma + d * torch.exp(-log_sigma)).mean()
+
+
+def ranking_loss(d: torch.Tensor, sigma_logits: torch.Tensor, tau: float = 0.02) -> torch.Tensor:
+    """L_rank: cross-entropy of the anchor choice softmax(-ln sigma) against softmax(-d / tau).
+
+    Minimal when the anchor with the lowest ShapeMatch error d also has the lowest
+    sigma; ``d`` is treated as a constant target.
+    """
+    target = torch.softmax(-d.detach() / tau, dim=-1)
+    logits = -F.logsigmoid(sigma_logits)  # -ln sigma: larger = more certain
+    return -(target * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
 
 
 def anchor_regulariser(quats: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
@@ -113,10 +133,14 @@ def pose_loss(
     d = shape_match(out.quats, R_gt, model_points, symmetric) / diameters[:, None]
     l_t = translation_loss(out.directions, points, t_gt)
     zero = d.new_zeros(())
+    l_rank = zero
     if regression:
         l_rot, l_reg = d.mean(), zero
     else:
         l_rot = rotation_loss(d, out.sigma_logits)
         l_reg = anchor_regulariser(out.quats, anchors) if weights.regulariser else zero
-    total = weights.rotation * l_rot + weights.regulariser * l_reg + weights.translation * l_t
-    return LossTerms(total, l_rot, l_reg, l_t, d.detach())
+        if weights.ranking:
+            l_rank = ranking_loss(d, out.sigma_logits, weights.ranking_tau)
+    total = (weights.rotation * l_rot + weights.regulariser * l_reg + weights.translation * l_t
+             + weights.ranking * l_rank)  # fmt: skip
+    return LossTerms(total, l_rot, l_reg, l_t, l_rank, d.detach())

@@ -42,6 +42,7 @@ class TrainPoseConfig:
     rotation: str = "anchors"  # "regression": the ablation baseline
     shared_global: bool = False
     regulariser_weight: float = 2.0  # 0: the "without L_reg" ablation
+    ranking_weight: float = 0.0  # L_rank (model/losses.py), beyond the paper; 0 = the paper's loss
     epochs: int = 20
     batch_size: int = 8
     lr: float = 1e-4
@@ -200,14 +201,15 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
     if resume and ckpt.exists():
         state = _resume(load_pose_checkpoint, ckpt, dev, net, opt)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
-    weights = LossWeights(regulariser=cfg.regulariser_weight)
+    weights = LossWeights(regulariser=cfg.regulariser_weight, ranking=cfg.ranking_weight)
     meta_objects = object_meta(objects)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_pose_log.csv"
     log = open(log_path, "a", newline="") if rank == 0 else None
     writer = csv.writer(log) if log else None
     if writer and log.tell() == 0:
-        writer.writerow(["epoch", "step", "total", "rotation", "regulariser", "translation", "lr", "seconds"])
+        writer.writerow(["epoch", "step", "total", "rotation", "regulariser", "translation", "ranking", "lr",
+                         "seconds"])  # fmt: skip
     t0 = time.perf_counter()
     try:
         for epoch in range(state["epoch"], cfg.epochs):
@@ -232,7 +234,7 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
                 opt.step()
                 state["step"] += 1
                 if writer:
-                    writer.writerow([epoch, state["step"], *(f"{float(x.detach()):.6f}" for x in terms[:4]),
+                    writer.writerow([epoch, state["step"], *(f"{float(x.detach()):.6f}" for x in terms[:5]),
                                      state["lr"], f"{time.perf_counter() - t0:.1f}"])  # fmt: skip
                 bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}")
             val = validate_pose(net, val_ds, val_idx, dev) if val_idx else {}

@@ -11,6 +11,7 @@ from model.losses import (
     LossWeights,
     anchor_regulariser,
     pose_loss,
+    ranking_loss,
     rotation_loss,
     shape_match,
     translation_loss,
@@ -92,6 +93,16 @@ def test_translation_loss_zero_for_true_vectors():
     assert translation_loss(-exact, pts, t).item() > 1.0
 
 
+def test_ranking_loss_prefers_lowest_sigma_on_lowest_error():
+    d = torch.tensor([[0.40, 0.03, 0.55, 0.30]])
+    right = torch.logit(torch.tensor([[0.5, 0.05, 0.6, 0.4]]))  # anchor 1 most certain, as it should be
+    wrong = torch.logit(torch.tensor([[0.05, 0.5, 0.6, 0.4]]))  # anchor 0 most certain
+    assert ranking_loss(d, right).item() < ranking_loss(d, wrong).item()
+    logits = wrong.clone().requires_grad_()
+    ranking_loss(d, logits).backward()
+    assert logits.grad[0, 0] < 0 < logits.grad[0, 1]  # a descent step raises sigma_0 and lowers sigma_1
+
+
 def test_total_weights_and_ablation_switches():
     net = build_pose_net("lite", n_objects=1)
     s = samples(2, net.cfg.n_points, net.cfg.crop_size)
@@ -102,6 +113,10 @@ def test_total_weights_and_ablation_switches():
     no_reg = pose_loss(out, net.anchors, *gt, weights=LossWeights(regulariser=0.0))
     assert no_reg.regulariser.item() == 0.0
     torch.testing.assert_close(no_reg.total, L.rotation + 5 * L.translation)
+    assert L.ranking.item() == 0.0
+    ranked = pose_loss(out, net.anchors, *gt, weights=LossWeights(ranking=0.5))
+    assert ranked.ranking.item() > 0.0
+    torch.testing.assert_close(ranked.total, L.total + 0.5 * ranked.ranking)
     reg_net = build_pose_net("lite", n_objects=1, rotation="regression")
     rout = reg_net(s["rgb"], s["points"], s["choose"], s["obj_idx"])
     R = pose_loss(rout, reg_net.anchors, *gt, regression=True)
