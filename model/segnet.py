@@ -122,3 +122,26 @@ def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None) -
             mask = comp == i
             out.append(Instance(int(c), mask, (x, y, x + w, y + h), float(prob_np[c][mask].mean()), area))
     return sorted(out, key=lambda inst: -inst.score)
+
+
+def instances_from_labels(labels: np.ndarray, class_of_label: dict[int, int], min_area: int = 100) -> list[Instance]:
+    """Instances of an external segmenter's label image: 8-connected regions per label value.
+
+    ``class_of_label`` maps a label value (e.g. a BOP obj_id) to the class id the
+    pose network uses (1-based, as :class:`Instance`); other values, and 0, are
+    ignored. Regions below ``min_area`` pixels are dropped. Score is 1.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise ValueError(f"a label image is H x W, got shape {labels.shape}")
+    out = []
+    for value in np.unique(labels):
+        c = class_of_label.get(int(value))
+        if not value or c is None:
+            continue
+        n, comp, stats, _ = cv2.connectedComponentsWithStats((labels == value).astype(np.uint8), connectivity=8)
+        for i in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[i])
+            if area >= min_area:
+                out.append(Instance(int(c), comp == i, (x, y, x + w, y + h), 1.0, area))
+    return sorted(out, key=lambda inst: -inst.area)

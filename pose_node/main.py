@@ -1,8 +1,10 @@
 """Entry point of the ``pose_node`` executable (``ros2 run rgbd_pose pose_node``).
 
-The node itself is built by the Node issue. Until then this entry point answers
-``--help`` and ``--version`` and refuses to start, saying so, rather than come up
-as a node that publishes nothing.
+Starts :class:`pose_node.node.PoseNode`. Unless the ``managed`` parameter is true
+it configures and activates itself, so ``ros2 run`` just works; a failed
+configure (missing checkpoint, unknown object, ...) exits with status 1 and says
+why. In managed mode it waits for lifecycle transitions
+(``/<node>/change_state``).
 """
 
 from __future__ import annotations
@@ -14,18 +16,19 @@ usage: ros2 run rgbd_pose pose_node [--help] [--version] [--ros-args ...]
 
 rgbd_pose pose_node: 6D pose of known objects from RGB-D.
 
-Subscribes (RealSense names by default, remap with --ros-args -r):
+Subscribes (RealSense names by default; set rgb_topic/depth_topic/camera_info_topic or remap):
   rgb          sensor_msgs/Image        /camera/color/image_raw
   depth        sensor_msgs/Image        /camera/aligned_depth_to_color/image_raw
   camera_info  sensor_msgs/CameraInfo   /camera/color/camera_info
+  mask         sensor_msgs/Image        /segmentation/labels  (only with use_external_mask:=true)
 Publishes:
   ~/<object>/pose   geometry_msgs/PoseStamped   (stamp and frame of the input image)
   ~/<object>/poses  geometry_msgs/PoseArray     (all instances of one class)
   /diagnostics      diagnostic_msgs/DiagnosticArray
+  ~/markers, ~/debug_image  (publish_markers / publish_debug)
 
-Parameters: --ros-args --params-file <share>/rgbd_pose/config/pose_node.yaml
-
-status: the node is not implemented yet (see README, "Status").
+Parameters: --ros-args --params-file <share>/rgbd_pose/config/pose_node.yaml, or -p name:=value
+(README, "Node interface", lists every parameter with its default and range).
 """
 
 
@@ -40,13 +43,37 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"pose_node (rgbd_pose) {__version__}")
         return 0
-    print(
-        "pose_node: not implemented yet; this release has the message adapters, voting, the networks "
-        "and their training, but no node and no trained checkpoint (see README, 'Status'). Refusing "
-        "to start a node that would publish nothing.",
-        file=sys.stderr,
-    )
-    return 1
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from .node import PoseNode
+
+    rclpy.init(args=[sys.argv[0], *args])
+    node = None
+    try:
+        try:
+            node = PoseNode()
+        except ValueError as exc:  # a parameter of the wrong type or out of range
+            print(f"pose_node: {exc}", file=sys.stderr)
+            return 1
+        if not node.p("managed"):
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                print(f"pose_node: configure failed: {node._config_error_text()}", file=sys.stderr)
+                return 1
+            node.trigger_activate()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
 
 
 if __name__ == "__main__":

@@ -61,3 +61,28 @@ def apply_loopback_dds(domain_id: int | None = None, env: MutableMapping[str, st
     settings = loopback_dds_env(pick_domain_id() if domain_id is None else domain_id)
     (os.environ if env is None else env).update(settings)
     return settings
+
+
+DEMO_CHECKPOINT = "demo"
+_SOURCE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def checkpoints_dir() -> Path:
+    """The shipped checkpoints/ folder: the source tree's or share/rgbd_pose/checkpoints."""
+    if _SOURCE_CHECKPOINTS.is_dir():
+        return _SOURCE_CHECKPOINTS
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory(PACKAGE)) / "checkpoints"
+
+
+def resolve_checkpoint(path: str | Path | None = None) -> Path:
+    """A checkpoint directory: ``path``, or the shipped checkpoints/demo when empty.
+
+    FileNotFoundError names the directory and what a checkpoint directory holds.
+    """
+    directory = Path(path) if path else checkpoints_dir() / DEMO_CHECKPOINT
+    if not (directory / "pose.pt").is_file():
+        hint = "" if path else " (the shipped demo checkpoint is missing: train one, docs/training.md)"
+        raise FileNotFoundError(f"checkpoint directory {directory} has no pose.pt{hint}")
+    return directory

@@ -1,0 +1,519 @@
+"""The rclpy lifecycle node: RGB-D + CameraInfo in, a PoseStamped per object and diagnostics out.
+
+Threads (docs/node.md):
+* executor callbacks only decode stamps and hand messages to the approximate-time
+  synchroniser; a completed set goes into a one-slot mailbox (newer replaces
+  older, counted as dropped), so callbacks never wait for inference;
+* one worker thread takes the newest set, decodes it (msg_adapters), runs
+  model.pipeline.PosePipeline (segmentation -> one pose batch -> voting) and
+  publishes;
+* a timer publishes /diagnostics every ``diagnostics_period`` seconds.
+
+Bad input never stops the node: each problem is named (the adapter's exception
+type and message), logged at most every few seconds per cause, counted and
+reported as ERROR/WARN on /diagnostics; the frame yields no pose and the next
+good frame is processed normally. A pose is published only for a detection the
+pipeline computed, with a voting centre that is not degenerate and sigma and
+inlier ratio inside the thresholds.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+import traceback
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray, PoseStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.lifecycle import Node as LifecycleNode
+from rclpy.lifecycle import State, TransitionCallbackReturn
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image
+from visualization_msgs.msg import MarkerArray
+
+from msg_adapters import (
+    MessageAdapterError,
+    OverlayPose,
+    debug_image,
+    decode_rgbd_frame,
+    diagnostic_array,
+    diagnostic_status,
+    image_to_numpy,
+    marker_array,
+    mesh_marker,
+    pose_array,
+    pose_stamped,
+)
+
+from .params import PARAMS, Param, check_value
+from .sync import ApproximateTimeSync
+from .worker import LatestSlot, RollingStats
+
+_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_LOG_EVERY_S = 5.0  # throttle: one log line per problem cause per this many seconds
+_COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
+
+
+class InputProblem(Exception):
+    """A frame the node cannot use: ``cause`` is a short stable key, ``level`` WARN or ERROR."""
+
+    def __init__(self, cause: str, message: str, level: str = "ERROR"):
+        super().__init__(message)
+        self.cause, self.level = cause, level
+
+
+@dataclass
+class _Frame:
+    rgb: Image
+    depth: Image
+    mask: Image | None
+    info: CameraInfo | None
+    arrived: float  # monotonic time the set completed (latency origin)
+
+
+@dataclass
+class _ObjectReport:
+    name: str
+    level: str
+    message: str
+    values: dict
+
+
+def _stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _descriptor(p: Param) -> ParameterDescriptor:
+    kind = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+            float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}[type(p.default)]  # fmt: skip
+    d = ParameterDescriptor(name=p.name, type=kind, description=p.description, read_only=p.read_only)
+    if p.choices:
+        d.additional_constraints = "one of: " + ", ".join(p.choices)
+    if p.range is not None and isinstance(p.default, float):
+        d.floating_point_range = [FloatingPointRange(from_value=float(p.range[0]), to_value=float(p.range[1]))]
+    elif p.range is not None and isinstance(p.default, int):
+        d.integer_range = [IntegerRange(from_value=int(p.range[0]), to_value=int(p.range[1]), step=1)]
+    return d
+
+
+class PoseNode(LifecycleNode):
+    def __init__(self, node_name: str = "pose_node", **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._lock = threading.Lock()  # guards the counters and reports below
+        self._pipeline = None
+        self._objects: list[dict] = []  # checkpoint metadata of the published objects
+        self._pubs: dict[str, tuple] = {}
+        self._subs = []
+        self._info: CameraInfo | None = None
+        self._slot = LatestSlot()
+        self._stats = RollingStats(self.p("latency_window"))
+        self._sync: ApproximateTimeSync | None = None
+        self._worker: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._diag_pub = None
+        self._diag_timer = None
+        self._markers_pub = self._debug_pub = None
+        self._problems: Counter = Counter()  # cause -> frames since the last diagnostics message
+        self._problem_msgs: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
+        self._problem_total = 0
+        self._last_log: dict[str, float] = {}
+        self._reports: list[_ObjectReport] = []
+        self._processed = 0
+        self._no_info = 0
+        self._last_sync_seen = (0, 0)  # (matched, received total) at the last diagnostics message
+        self._model_desc = ""
+        self._device = "cpu"
+
+    # ------------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> None:
+        for p in PARAMS:
+            try:
+                self.declare_parameter(p.name, p.default, _descriptor(p))
+            except Exception as exc:  # type/range errors of overrides from -p or a params file
+                raise ValueError(
+                    f"parameter {p.name!r}: {exc}. Expected a {type(p.default).__name__}"
+                    + (f" in [{p.range[0]}, {p.range[1]}]" if p.range else "")
+                    + (" (write 1.0, not 1, for a double)" if isinstance(p.default, float) else "")
+                ) from exc
+            reason = check_value(p.name, self.get_parameter(p.name).value)
+            if reason:
+                raise ValueError(f"parameter {reason}")
+
+    def p(self, name: str):
+        return self.get_parameter(name).value
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for prm in params:
+            reason = check_value(prm.name, prm.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        new = {prm.name: prm.value for prm in params}
+        get = lambda n: new.get(n, self.p(n))  # noqa: E731
+        if get("warn_sigma") > get("max_sigma"):
+            return SetParametersResult(successful=False, reason=f"warn_sigma ({get('warn_sigma')}) must not exceed "
+                                       f"max_sigma ({get('max_sigma')})")  # fmt: skip
+        if get("warn_inlier_ratio") < get("min_inlier_ratio"):
+            return SetParametersResult(successful=False, reason=f"warn_inlier_ratio ({get('warn_inlier_ratio')}) must "
+                                       f"not be below min_inlier_ratio ({get('min_inlier_ratio')})")  # fmt: skip
+        if self._sync is not None and ({"sync_slop", "sync_queue_size"} & set(new)):
+            self._sync.configure(get("sync_queue_size"), get("sync_slop"))
+        if self._pipeline is not None and set(new) & {"min_points", "min_area", "vote_hyps_per_round",
+                                                      "vote_max_rounds", "vote_inlier_threshold"}:  # fmt: skip
+            self._pipeline.cfg = self._pipeline_config(get)
+        if "latency_window" in new:
+            self._stats = RollingStats(new["latency_window"])
+        if "diagnostics_period" in new and self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = self.create_timer(new["diagnostics_period"], self._publish_diagnostics)
+        return SetParametersResult(successful=True)
+
+    def _pipeline_config(self, get=None):
+        from model.pipeline import PipelineConfig
+
+        get = get or self.p
+        return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
+                              hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
+                              inlier_threshold=get("vote_inlier_threshold"))  # fmt: skip
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        try:
+            self._load_model()
+        except Exception as exc:  # a missing or foreign checkpoint, an unknown object, no CUDA, ...
+            self.get_logger().error(f"configure failed: {exc}")
+            self._pipeline = None
+            self._config_error = str(exc)
+            return TransitionCallbackReturn.FAILURE
+        self._config_error = ""
+        for o in self._objects:
+            self._pubs[o["name"]] = (
+                self.create_lifecycle_publisher(PoseStamped, f"~/{o['name']}/pose", 10),
+                self.create_lifecycle_publisher(PoseArray, f"~/{o['name']}/poses", 10),
+            )
+        self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1)
+        self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
+        n_inputs = 3 if self.p("use_external_mask") else 2
+        self._sync = ApproximateTimeSync(n_inputs, self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced)
+        self._stop.clear()
+        self._slot.reopen()
+        self._worker = threading.Thread(target=self._run_worker, name="pose_node_worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"configured: {self._model_desc}; objects {[o['name'] for o in self._objects]}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self.p("qos_depth"),
+            reliability=ReliabilityPolicy.BEST_EFFORT if self.p("qos_reliability") == "best_effort"
+            else ReliabilityPolicy.RELIABLE,
+        )  # fmt: skip
+        self._subs = [
+            self.create_subscription(Image, self.p("rgb_topic"), lambda m: self._on_image(0, m), qos),
+            self.create_subscription(Image, self.p("depth_topic"), lambda m: self._on_image(1, m), qos),
+            self.create_subscription(CameraInfo, self.p("camera_info_topic"), self._on_info, qos),
+        ]
+        if self.p("use_external_mask"):
+            self._subs.append(self.create_subscription(Image, self.p("mask_topic"), lambda m: self._on_image(2, m),
+                                                       qos))  # fmt: skip
+        self.get_logger().info(f"active: rgb {self.p('rgb_topic')}, depth {self.p('depth_topic')}, "
+                               f"camera_info {self.p('camera_info_topic')}")  # fmt: skip
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        self._destroy_subscriptions()
+        self._slot.clear()
+        if self._sync is not None:
+            self._sync.clear()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _destroy_subscriptions(self) -> None:
+        for s in self._subs:
+            self.destroy_subscription(s)
+        self._subs = []
+
+    def _teardown(self) -> None:
+        self._destroy_subscriptions()
+        self._stop.set()
+        self._slot.close()
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout=30.0)
+        self._worker = None
+        for pose_pub, poses_pub in self._pubs.values():
+            self.destroy_lifecycle_publisher(pose_pub)
+            self.destroy_lifecycle_publisher(poses_pub)
+        self._pubs = {}
+        for pub in (self._markers_pub, self._debug_pub):
+            if pub is not None:
+                self.destroy_lifecycle_publisher(pub)
+        self._markers_pub = self._debug_pub = None
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        if self._diag_pub is not None:
+            self.destroy_publisher(self._diag_pub)
+            self._diag_pub = None
+        self._pipeline = None
+        self._sync = None
+
+    def destroy_node(self):
+        self._stop.set()
+        self._slot.close()
+        if self._worker is not None:
+            self._worker.join(timeout=30.0)
+        return super().destroy_node()
+
+    def _load_model(self) -> None:
+        import torch
+
+        from model.checkpoint import load_checkpoint_dir
+        from model.pipeline import PosePipeline
+        from rgbd_pose.resources import resolve_checkpoint
+
+        device = self.p("device")
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        elif device == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("device is 'cuda' but torch sees no CUDA device; use device:=cpu or auto")
+        if self.p("torch_threads"):
+            torch.set_num_threads(self.p("torch_threads"))
+        ckpt = resolve_checkpoint(self.p("checkpoint"))
+        pose, pose_meta, seg, _ = load_checkpoint_dir(ckpt, device)
+        if seg is None and not self.p("use_external_mask"):
+            raise RuntimeError(f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
+                               f"{self.p('mask_topic')}, or use a checkpoint with a segmentation network")  # fmt: skip
+        objects = pose_meta["objects"]
+        for o in objects:
+            if not _NAME_RE.match(o["name"]):
+                raise RuntimeError(f"object name {o['name']!r} of {ckpt} is not a valid ROS topic token")
+        wanted = [s.strip() for s in self.p("objects").split(",") if s.strip()]
+        unknown = sorted(set(wanted) - {o["name"] for o in objects})
+        if unknown:
+            raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o['name'] for o in objects]}")
+        self._objects = [o for o in objects if not wanted or o["name"] in wanted]
+        self._class_of_name = {o["name"]: i + 1 for i, o in enumerate(objects)}
+        self._meta_of_class = {i + 1: o for i, o in enumerate(objects)}
+        self._wanted_classes = {self._class_of_name[o["name"]] for o in self._objects}
+        self._pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], self._pipeline_config(),
+                                      device=device)  # fmt: skip
+        self._device = device
+        n_params = sum(t.numel() for t in pose.parameters()) / 1e6
+        self._model_desc = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "
+                            f"{n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
+                            f"{'seg net' if seg is not None else 'external masks'})")  # fmt: skip
+
+    # ------------------------------------------------------------------ callbacks (never block)
+    def _on_info(self, msg: CameraInfo) -> None:
+        self._info = msg
+
+    def _on_image(self, index: int, msg: Image) -> None:
+        sync = self._sync
+        if sync is not None:
+            sync.add(index, _stamp_ns(msg), msg)
+
+    def _on_synced(self, rgb: Image, depth: Image, mask: Image | None = None) -> None:
+        self._slot.put(_Frame(rgb, depth, mask, self._info, time.monotonic()))
+
+    # ------------------------------------------------------------------ worker
+    def _run_worker(self) -> None:
+        while not self._stop.is_set():
+            frame = self._slot.take(timeout=0.2)
+            if frame is None:
+                continue
+            try:
+                self._process(frame)
+            except InputProblem as exc:
+                self._problem(exc.cause, exc.level, str(exc))
+            except MessageAdapterError as exc:
+                self._problem(type(exc).__name__, "ERROR", str(exc))
+            except Exception as exc:  # never let one frame kill the worker
+                self._problem("internal_error", "ERROR", f"{type(exc).__name__}: {exc}")
+                self.get_logger().debug(traceback.format_exc())
+
+    def _problem(self, cause: str, level: str, message: str) -> None:
+        with self._lock:
+            self._problems[cause] += 1
+            self._problem_total += 1
+            self._problem_msgs[cause] = (level, message)
+            now = time.monotonic()
+            log = now - self._last_log.get(cause, -1e9) >= _LOG_EVERY_S
+            if log:
+                self._last_log[cause] = now
+        if log:
+            (self.get_logger().error if level == "ERROR" else self.get_logger().warning)(
+                f"frame rejected ({cause}): {message}")  # fmt: skip
+
+    def _check_size(self, name: str, msg: Image) -> None:
+        limit = self.p("max_image_pixels")
+        if int(msg.width) * int(msg.height) > limit:
+            raise InputProblem("image_too_large", f"{name} image {msg.width}x{msg.height} exceeds "
+                               f"max_image_pixels={limit}")  # fmt: skip
+
+    def _process(self, f: _Frame) -> None:
+        pipeline = self._pipeline
+        if pipeline is None:
+            return
+        if f.info is None:
+            with self._lock:
+                self._no_info += 1
+            raise InputProblem("no_camera_info", f"no CameraInfo received on {self.p('camera_info_topic')} yet")
+        self._check_size("rgb", f.rgb)
+        self._check_size("depth", f.depth)
+        frame = decode_rgbd_frame(f.rgb, f.depth, f.info, rectified=self.p("rectified"))
+        valid = int(np.count_nonzero(frame.depth_m > 0))
+        if valid == 0:
+            raise InputProblem("no_valid_depth", f"depth image ({f.depth.encoding}) has no valid value")
+        instances = None
+        if f.mask is not None:
+            self._check_size("mask", f.mask)
+            instances = self._mask_instances(f.mask, frame.rgb.shape[:2])
+        elif pipeline.seg_net is not None:
+            instances = pipeline.segment(frame.rgb)
+        instances = [i for i in instances if i.class_id in self._wanted_classes][: self.p("max_instances")]
+        detections, skipped = pipeline.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances=instances)
+        self._publish(frame, detections, skipped, f.arrived)
+
+    def _mask_instances(self, msg: Image, shape) -> list:
+        from model.segnet import instances_from_labels
+
+        labels = image_to_numpy(msg)
+        if labels.ndim != 2:
+            raise InputProblem("bad_mask", f"mask must be a one-channel label image, got encoding {msg.encoding!r}")
+        if labels.shape != tuple(shape):
+            raise InputProblem("bad_mask", f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image "
+                               f"{shape[1]}x{shape[0]}")  # fmt: skip
+        class_of_label = {int(o["obj_id"]): c for c, o in self._meta_of_class.items()}
+        return instances_from_labels(labels, class_of_label, min_area=self.p("min_area"))
+
+    def _publish(self, frame, detections, skipped, arrived: float) -> None:
+        max_sigma, min_ratio = self.p("max_sigma"), self.p("min_inlier_ratio")
+        warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
+        by_class: dict[int, list] = {}
+        for d in detections:
+            by_class.setdefault(d.class_idx + 1, []).append(d)
+        reports, overlay, markers = [], [], []
+        header = frame.header
+        for o in self._objects:
+            c = self._class_of_name[o["name"]]
+            dets = sorted(by_class.get(c, []), key=lambda d: d.sigma)
+            ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio]
+            pose_pub, poses_pub = self._pubs[o["name"]]
+            if ok:
+                pose_pub.publish(pose_stamped(ok[0].R_m2c, ok[0].t_m2c, header))
+            poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
+            for k, d in enumerate(ok):
+                overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o["model_points"].numpy(),
+                                           _COLORS[(c - 1) % len(_COLORS)], o["name"]))  # fmt: skip
+                markers.append(mesh_marker(o["mesh_vertices"].numpy(), o["mesh_faces"].numpy(), d.R_m2c, d.t_m2c,
+                                           header, ns=o["name"], marker_id=k))  # fmt: skip
+            if dets:
+                best = ok[0] if ok else dets[0]
+                values = {"sigma": best.sigma, "inlier_ratio": best.inlier_ratio, "inlier_count": best.inlier_count,
+                          "valid_points": best.valid_points, "anchor": best.anchor, "instances": len(dets),
+                          "published": len(ok), "segmentation_score": best.seg_score}  # fmt: skip
+                if not ok:
+                    why = "degenerate voting" if best.degenerate else (
+                        f"sigma {best.sigma:.3f} > max_sigma {max_sigma}" if best.sigma > max_sigma
+                        else f"inlier ratio {best.inlier_ratio:.2f} < min_inlier_ratio {min_ratio}")  # fmt: skip
+                    reports.append(_ObjectReport(o["name"], "WARN", f"not published: {why}", values))
+                elif best.sigma > warn_sigma or best.inlier_ratio < warn_ratio:
+                    reports.append(_ObjectReport(o["name"], "WARN", f"published, low confidence (sigma "
+                                                 f"{best.sigma:.3f}, inlier ratio {best.inlier_ratio:.2f})", values))
+                else:
+                    reports.append(_ObjectReport(o["name"], "OK", f"published {len(ok)} of {len(dets)}", values))
+        wanted_ids = {o["obj_id"] for o in self._objects}
+        for s in skipped:
+            if s.obj_id in wanted_ids:
+                name = next(o["name"] for o in self._objects if o["obj_id"] == s.obj_id)
+                if not any(r.name == name for r in reports):
+                    reports.append(_ObjectReport(name, "WARN", f"skipped: {s.reason}", {"published": 0}))
+        if self.p("publish_markers"):
+            self._markers_pub.publish(marker_array(markers))
+        if self.p("publish_debug"):
+            self._debug_pub.publish(debug_image(frame.rgb, frame.camera.K, overlay, header))
+        latency = time.monotonic() - arrived
+        self._stats.add(latency)
+        with self._lock:
+            self._processed += 1
+            self._reports = reports
+            self._last_latency = latency
+
+    # ------------------------------------------------------------------ diagnostics
+    def _publish_diagnostics(self) -> None:
+        pub = self._diag_pub
+        if pub is None:
+            return
+        name = self.get_name()
+        with self._lock:
+            problems, self._problems = self._problems, Counter()
+            messages = dict(self._problem_msgs)
+            reports = list(self._reports)
+            processed, rejected = self._processed, self._problem_total
+        sync = self._sync
+        stats = self._stats.summary()
+        statuses = []
+        # input status: ERROR/WARN while bad frames arrived in the last period, naming each cause
+        if problems:
+            worst = "ERROR" if any(messages[c][0] == "ERROR" for c in problems) else "WARN"
+            text = "; ".join(f"{c} x{n}: {messages[c][1]}" for c, n in problems.most_common())
+            values = {f"rejected_{c}": n for c, n in problems.items()}
+            statuses.append(diagnostic_status(f"{name}: input", worst, text, name, values))
+        else:
+            statuses.append(diagnostic_status(f"{name}: input", "OK", "no rejected frame in the last period", name))
+        level, notes = "OK", []
+        unsynced, received = 0, 0
+        if sync is not None:
+            st = sync.stats
+            unsynced, received = sum(st.evicted), sum(st.received)
+            matched_before, received_before = self._last_sync_seen
+            self._last_sync_seen = (st.matched, received)
+            if received > received_before and st.matched == matched_before and min(st.received) > 0:
+                level = "WARN"
+                notes.append(f"rgb/depth stamps do not synchronise within sync_slop={self.p('sync_slop')} s")
+            elif received > received_before and min(st.received) == 0:
+                level = "WARN"
+                missing = [t for t, n in zip(self._input_topics(), st.received, strict=False) if n == 0]
+                notes.append(f"nothing received on {', '.join(missing)}")
+        if self._config_error_text():
+            level, notes = "ERROR", [f"not configured: {self._config_error_text()}"]
+        dropped = self._slot.dropped
+        values = {
+            "state": self._state_label(), "rate_hz": stats["rate_hz"], "latency_p50_ms": stats["latency_p50_ms"],
+            "latency_p95_ms": stats["latency_p95_ms"], "frames_processed": processed, "frames_dropped": dropped,
+            "frames_rejected": rejected, "unsynced_dropped": unsynced, "messages_received": received,
+            "device": self._device, "model": self._model_desc,
+        }  # fmt: skip
+        statuses.append(diagnostic_status(f"{name}: node", level, "; ".join(notes) or "running", name, values))
+        for r in reports:
+            statuses.append(diagnostic_status(f"{name}: {r.name}", r.level, r.message, name, r.values))
+        pub.publish(diagnostic_array(statuses, self.get_clock().now().to_msg()))
+
+    def _input_topics(self) -> list[str]:
+        topics = [self.p("rgb_topic"), self.p("depth_topic")]
+        return topics + ([self.p("mask_topic")] if self.p("use_external_mask") else [])
+
+    def _config_error_text(self) -> str:
+        return getattr(self, "_config_error", "")
+
+    def _state_label(self) -> str:
+        try:
+            return self._state_machine.current_state[1]
+        except Exception:  # private API changed: still publish the rest
+            return "unknown"
+

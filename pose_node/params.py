@@ -1,0 +1,108 @@
+"""The node's parameters: one table, used to declare, validate and document them.
+
+Each entry gives the default, a description, a range or a set of choices, and
+whether it can change at run time. ``read_only`` ones shape the node (model,
+topics, QoS) and take effect when it is (re)configured: in managed mode
+``cleanup`` + ``configure``, otherwise a restart. The README's parameter table
+is checked against this one by test/test_node_params.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: bool | int | float | str
+    description: str
+    range: tuple[float, float] | None = None  # inclusive, for int and double
+    choices: tuple[str, ...] | None = None
+    read_only: bool = False
+
+
+PARAMS: tuple[Param, ...] = (
+    # --- what the node is: read at configure
+    Param("managed", False, "lifecycle-managed mode: wait for configure/activate transitions instead of "
+          "starting active", read_only=True),
+    Param("checkpoint", "", "checkpoint directory with pose.pt (and seg.pt); empty = the shipped "
+          "checkpoints/demo", read_only=True),
+    Param("device", "auto", "inference device", choices=("auto", "cpu", "cuda"), read_only=True),
+    Param("torch_threads", 0, "CPU threads for torch; 0 = torch's default", range=(0, 256), read_only=True),
+    Param("objects", "", "comma-separated object names to publish; empty = every object of the checkpoint",
+          read_only=True),
+    Param("rgb_topic", "/camera/color/image_raw", "colour image (sensor_msgs/Image)", read_only=True),
+    Param("depth_topic", "/camera/aligned_depth_to_color/image_raw",
+          "depth registered to the colour image: 16UC1 mm or 32FC1 m", read_only=True),
+    Param("camera_info_topic", "/camera/color/camera_info", "CameraInfo of the colour image; the latest "
+          "one is used", read_only=True),
+    Param("use_external_mask", False, "take instances from mask_topic instead of the segmentation network",
+          read_only=True),
+    Param("mask_topic", "/segmentation/labels", "label image (mono8/mono16/16UC1): pixel value = BOP obj_id, "
+          "0 = background; each connected region is one instance", read_only=True),
+    Param("rectified", False, "use CameraInfo.P (image_rect) instead of K", read_only=True),
+    Param("qos_reliability", "best_effort", "input QoS reliability (sensor data: best_effort)",
+          choices=("best_effort", "reliable"), read_only=True),
+    Param("qos_depth", 5, "input QoS history depth", range=(1, 1000), read_only=True),
+    # --- run-time tunables
+    Param("sync_slop", 0.02, "approximate-time sync: largest stamp difference within a set [s]",
+          range=(0.0, 1.0)),
+    Param("sync_queue_size", 10, "approximate-time sync: messages kept per input", range=(1, 1000)),
+    Param("max_sigma", 0.5, "publish a pose only when the chosen anchor's sigma is at most this",
+          range=(0.0, 1.0)),
+    Param("min_inlier_ratio", 0.2, "publish a pose only when the voting inlier ratio is at least this",
+          range=(0.0, 1.0)),
+    Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this",
+          range=(0.0, 1.0)),
+    Param("warn_inlier_ratio", 0.5, "diagnostics: WARN for a published object whose inlier ratio is below this",
+          range=(0.0, 1.0)),
+    Param("min_points", 30, "skip instances with fewer mask pixels of valid depth", range=(4, 1_000_000)),
+    Param("min_area", 100, "drop segmented regions smaller than this [px]", range=(1, 10_000_000)),
+    Param("max_instances", 20, "most instances per frame (highest segmentation score first)", range=(1, 1000)),
+    Param("vote_hyps_per_round", 128, "RANSAC centre hypotheses per round", range=(1, 65536)),
+    Param("vote_max_rounds", 20, "RANSAC rounds at most (early stop on a stable centre)", range=(1, 1000)),
+    Param("vote_inlier_threshold", 0.99, "cosine between a point's vector and the direction to the centre "
+          "for it to count as an inlier", range=(0.0, 1.0)),
+    Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) before decoding",
+          range=(1, 1 << 30)),
+    Param("publish_markers", False, "publish ~/markers (MarkerArray of the meshes at their poses)"),
+    Param("publish_debug", False, "publish ~/debug_image (projected model points and axes)"),
+    Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", range=(0.05, 60.0)),
+    Param("latency_window", 100, "frames in the rate / latency window of the diagnostics", range=(2, 100_000)),
+)
+
+BY_NAME = {p.name: p for p in PARAMS}
+
+
+def param_type_name(p: Param) -> str:
+    return {bool: "bool", int: "int", float: "double", str: "string"}[type(p.default)]
+
+
+def check_value(name: str, value) -> str | None:
+    """None when ``value`` is acceptable for parameter ``name``, else the reason (for SetParametersResult)."""
+    p = BY_NAME.get(name)
+    if p is None:
+        return None  # not ours (e.g. use_sim_time)
+    want = type(p.default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        return f"{name} is a double: write {value}.0, not {value}"
+    if not isinstance(value, want) or (want is int and isinstance(value, bool)):
+        return f"{name} must be a {param_type_name(p)}, got {type(value).__name__} {value!r}"
+    if p.range is not None and not (p.range[0] <= value <= p.range[1]):
+        return f"{name}={value!r} is outside [{p.range[0]}, {p.range[1]}]"
+    if p.choices is not None and value not in p.choices:
+        return f"{name}={value!r} is not one of {', '.join(p.choices)}"
+    return None
+
+
+def markdown_table() -> str:
+    """The README's parameter table."""
+    rows = ["| Parameter | Type | Default | Range / choices | Run time | Description |", "|---|---|---|---|---|---|"]
+    for p in PARAMS:
+        rng = ", ".join(p.choices) if p.choices else (f"{p.range[0]} .. {p.range[1]}" if p.range else "")
+        default = f'"{p.default}"' if isinstance(p.default, str) else str(p.default).lower() \
+            if isinstance(p.default, bool) else str(p.default)  # fmt: skip
+        rows.append(f"| `{p.name}` | {param_type_name(p)} | `{default}` | {rng} | "
+                    f"{'no' if p.read_only else 'yes'} | {p.description} |")  # fmt: skip
+    return "\n".join(rows)

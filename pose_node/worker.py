@@ -1,0 +1,84 @@
+"""The newest-frame handoff between subscription callbacks and the inference worker.
+
+Callbacks never wait for inference: they drop the synchronised frame into a
+one-slot mailbox. A frame still waiting when a newer one arrives is replaced and
+counted as dropped, so the worker always takes the newest frame and latency does
+not grow under load. No rclpy here.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+
+class LatestSlot:
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._item = None
+        self._closed = False
+        self.put_count = 0
+        self.dropped = 0  # replaced before the worker took them
+
+    def put(self, item) -> None:
+        with self._cond:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self.put_count += 1
+            self._cond.notify()
+
+    def take(self, timeout: float | None = None):
+        """The newest item, or None after ``timeout`` seconds or once closed."""
+        with self._cond:
+            if self._item is None and not self._closed:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+    def clear(self) -> None:
+        with self._cond:
+            self._item = None
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def reopen(self) -> None:
+        with self._cond:
+            self._closed = False
+
+
+class RollingStats:
+    """Latency percentiles and processing rate over the last ``window`` frames (thread-safe)."""
+
+    def __init__(self, window: int = 100):
+        self._lock = threading.Lock()
+        self._latency = deque(maxlen=window)
+        self._done = deque(maxlen=window)  # monotonic finish times
+
+    def add(self, latency_s: float, now: float | None = None) -> None:
+        with self._lock:
+            self._latency.append(float(latency_s))
+            self._done.append(time.monotonic() if now is None else now)
+
+    def summary(self, now: float | None = None) -> dict[str, float | None]:
+        with self._lock:
+            lat = np.asarray(self._latency, dtype=np.float64)
+            done = list(self._done)
+        now = time.monotonic() if now is None else now
+        rate = None
+        if len(done) >= 2 and done[-1] > done[0]:
+            # frames per second over the window; 0 once frames stop for well over one period
+            rate = (len(done) - 1) / max(done[-1] - done[0], 1e-9)
+            if now - done[-1] > 2.0 * (done[-1] - done[0]) / (len(done) - 1) + 1.0:
+                rate = 0.0  # stalled
+        return {
+            "latency_p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else None,
+            "latency_p95_ms": float(np.percentile(lat, 95) * 1e3) if lat.size else None,
+            "rate_hz": rate,
+        }

@@ -1,0 +1,108 @@
+"""Helpers for the node tests: a checkpoint, synthetic frames with ground truth, messages, a spinner.
+
+The checkpoint is the shipped demo one when it exists; otherwise networks with
+seeded random weights, saved in the real checkpoint format: enough to test the
+plumbing (topics, stamps, diagnostics, node == offline pipeline), not accuracy.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from rgbd_pose.resources import checkpoints_dir, config_file
+
+DEMO_OBJECTS = config_file("objects/demo.yaml")
+
+
+def demo_checkpoint() -> Path | None:
+    d = checkpoints_dir() / "demo"
+    return d if (d / "pose.pt").is_file() and (d / "seg.pt").is_file() else None
+
+
+def random_checkpoint(out: Path, seed: int = 0) -> Path:
+    import torch
+
+    from model import build_pose_net, build_seg_net
+    from model.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
+    from model.objects import load_object_set
+
+    objects = load_object_set(DEMO_OBJECTS)
+    torch.manual_seed(seed)
+    pose = build_pose_net("lite", n_objects=len(objects))
+    seg = build_seg_net("lite", n_classes=len(objects) + 1)
+    save_pose_checkpoint(out / "pose.pt", pose, object_meta(objects))
+    save_seg_checkpoint(out / "seg.pt", seg, [o.obj_id for o in objects])
+    return out
+
+
+def synthetic_scenes(out: Path, scenes: int = 1, images: int = 3, seed: int = 4242):
+    """A small synthetic BOP split ``test`` of the demo objects (other seeds than any training)."""
+    from model.bop import BopDataset
+    from model.synth import SynthConfig, generate
+
+    cfg = replace(SynthConfig(), objects_per_scene=(3, 4), distractors=(0, 1))
+    generate(DEMO_OBJECTS, out, scenes=scenes, images_per_scene=images, seed=seed, workers=1, cfg=cfg,
+             progress=False)  # fmt: skip
+    # the generator writes split "train"; expose it as the test split of a separate root
+    return BopDataset(out, split="train")
+
+
+def frame_messages(frame, stamp_ns: int, frame_id: str = "camera_color_optical_frame"):
+    """(rgb8 Image, 16UC1 depth Image, CameraInfo) of a BOP frame, all with one header."""
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import Header
+
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+
+    header = Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id)
+    depth_mm = np.round(np.nan_to_num(frame.depth_m) * 1000.0).clip(0, 65535).astype(np.uint16)
+    rgb = numpy_to_image(frame.rgb, "rgb8", header)
+    depth = numpy_to_image(depth_mm, "16UC1", header)
+    h, w = frame.depth_m.shape
+    info = intrinsics_to_camera_info(frame.K, w, h, header)
+    return rgb, depth, info
+
+
+class Spinner:
+    """Spin an executor with some nodes in a background thread (one rclpy context)."""
+
+    def __init__(self, context, *nodes):
+        from rclpy.executors import MultiThreadedExecutor
+
+        self.executor = MultiThreadedExecutor(num_threads=4, context=context)
+        for n in nodes:
+            self.executor.add_node(n)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._stop = False
+        self._thread.start()
+
+    def _spin(self):
+        while not self._stop:
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # shutdown races
+                if self._stop:
+                    return
+                raise
+
+    def add(self, node):
+        self.executor.add_node(node)
+
+    def stop(self):
+        self._stop = True
+        self._thread.join(timeout=5)
+        self.executor.shutdown(timeout_sec=1)
+
+
+def wait_for(predicate, timeout: float = 10.0, period: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(period)
+    return bool(predicate())
