@@ -1,15 +1,67 @@
-# Parameters of rgbd_pose's pose_node:
+# Parameters of rgbd_pose's pose_node (README, "Node interface", has types and ranges):
 #   ros2 run rgbd_pose pose_node --ros-args --params-file config/pose_node.yaml
-# The node that reads them is built by the Node issue; until then this file fixes
-# the topic names and input conventions the rest of the package already follows.
-pose_node:
+# The section is "/**" (any node name), like -p, so -p given after --params-file wins
+# and a renamed node (-r __node:=left_pose) still reads it. A "pose_node:" section
+# would beat every -p override.
+/**:
   ros__parameters:
-    # Inputs, RealSense naming (remap with --ros-args -r rgb:=...).
-    rgb_topic: /camera/color/image_raw
-    depth_topic: /camera/aligned_depth_to_color/image_raw
-    camera_info_topic: /camera/color/camera_info
-    # Use CameraInfo.P (image_rect) instead of K/D (image_raw).
+    # lifecycle-managed mode: wait for configure/activate transitions instead of starting active (read at configure)
+    managed: false
+    # checkpoint directory with pose.pt (and seg.pt); empty = the shipped checkpoints/demo (read at configure)
+    checkpoint: ""
+    # inference device (read at configure)
+    device: "auto"
+    # CPU threads for torch; 0 = torch's default (read at configure)
+    torch_threads: 0
+    # comma-separated object names to publish; empty = every object of the checkpoint (read at configure)
+    objects: ""
+    # colour image (sensor_msgs/Image) (read at configure)
+    rgb_topic: "/camera/color/image_raw"
+    # depth registered to the colour image: 16UC1 mm or 32FC1 m (read at configure)
+    depth_topic: "/camera/aligned_depth_to_color/image_raw"
+    # CameraInfo of the colour image; the latest one is used (read at configure)
+    camera_info_topic: "/camera/color/camera_info"
+    # take instances from mask_topic instead of the segmentation network (read at configure)
+    use_external_mask: false
+    # label image (mono8/mono16/16UC1): pixel value = BOP obj_id, 0 = background; each connected region is one instance (read at configure)
+    mask_topic: "/segmentation/labels"
+    # use CameraInfo.P (image_rect) instead of K (read at configure)
     rectified: false
-    # Sensor-data QoS (best effort, keep last 5) unless overridden.
-    qos_reliability: best_effort
+    # input QoS reliability (sensor data: best_effort) (read at configure)
+    qos_reliability: "best_effort"
+    # input QoS history depth (read at configure)
     qos_depth: 5
+    # approximate-time sync: largest stamp difference within a set [s]
+    sync_slop: 0.02
+    # approximate-time sync: messages kept per input
+    sync_queue_size: 10
+    # publish a pose only when the chosen anchor's sigma is at most this
+    max_sigma: 0.5
+    # publish a pose only when the voting inlier ratio is at least this
+    min_inlier_ratio: 0.2
+    # diagnostics: WARN for a published object whose sigma is above this
+    warn_sigma: 0.15
+    # diagnostics: WARN for a published object whose inlier ratio is below this
+    warn_inlier_ratio: 0.5
+    # skip instances with fewer mask pixels of valid depth
+    min_points: 30
+    # drop segmented regions smaller than this [px]
+    min_area: 100
+    # most instances per frame (highest segmentation score first)
+    max_instances: 20
+    # RANSAC centre hypotheses per round
+    vote_hyps_per_round: 128
+    # RANSAC rounds at most (early stop on a stable centre)
+    vote_max_rounds: 20
+    # cosine between a point's vector and the direction to the centre for it to count as an inlier
+    vote_inlier_threshold: 0.99
+    # reject larger images (width x height) before decoding
+    max_image_pixels: 16777216
+    # publish ~/markers (MarkerArray of the meshes at their poses)
+    publish_markers: false
+    # publish ~/debug_image (projected model points and axes)
+    publish_debug: false
+    # seconds between /diagnostics messages
+    diagnostics_period: 1.0
+    # frames in the rate / latency window of the diagnostics
+    latency_window: 100

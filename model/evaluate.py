@@ -59,29 +59,41 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         for d in detections:
             results.append(BopResult(scene_id, im_id, d.obj_id, float(np.clip(1.0 - d.sigma, 0, 1)),
                                      d.R_m2c, d.t_m2c, dt))  # fmt: skip
-        used = set()
-        for g in ds.gt(scene_id, im_id):  # scoring only, after inference
-            if g.obj_id not in objects:
-                continue
-            cands = [i for i, d in enumerate(detections) if d.obj_id == g.obj_id and i not in used and not d.degenerate]
-            rec = {"scene_id": scene_id, "im_id": im_id, "obj_id": g.obj_id}
-            if cands:
-                best = min(cands, key=lambda i: np.linalg.norm(detections[i].t_m2c - g.t_m2c))
-                used.add(best)
-                d = detections[best]
-                pts = objects[g.obj_id]["model_points"].numpy()
-                rec.update(add=add(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
-                           adds=adds(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
-                           re=re(d.R_m2c, g.R_m2c), te=te(d.t_m2c, g.t_m2c), sigma=d.sigma)  # fmt: skip
-            else:
-                rec.update(add=float("inf"), adds=float("inf"), re=float("inf"), te=float("inf"), sigma=None)
-            records.append(rec)
+        records.extend(score_frame(detections, ds.gt(scene_id, im_id), objects, scene_id, im_id))  # after inference
     save_bop_results(out / "results.csv", results)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")
     return metrics
+
+
+def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int) -> list[dict]:
+    """One record per ground-truth instance of a known object: errors of its matched detection.
+
+    ``detections``: anything with obj_id, R_m2c, t_m2c, sigma and degenerate (a
+    pipeline Detection, or a pose the node published). Per object id, each
+    ground-truth instance takes the unused detection nearest in translation;
+    without one its errors are infinite.
+    """
+    used, records = set(), []
+    for g in gts:
+        if g.obj_id not in objects:
+            continue
+        cands = [i for i, d in enumerate(detections) if d.obj_id == g.obj_id and i not in used and not d.degenerate]
+        rec = {"scene_id": scene_id, "im_id": im_id, "obj_id": g.obj_id}
+        if cands:
+            best = min(cands, key=lambda i: np.linalg.norm(detections[i].t_m2c - g.t_m2c))
+            used.add(best)
+            d = detections[best]
+            pts = objects[g.obj_id]["model_points"].numpy()
+            rec.update(add=add(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
+                       adds=adds(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
+                       re=re(d.R_m2c, g.R_m2c), te=te(d.t_m2c, g.t_m2c), sigma=d.sigma)  # fmt: skip
+        else:
+            rec.update(add=float("inf"), adds=float("inf"), re=float("inf"), te=float("inf"), sigma=None)
+        records.append(rec)
+    return records
 
 
 def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int, seconds: float) -> dict:

@@ -32,6 +32,7 @@ from geometry_msgs.msg import PoseArray, PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
+from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import MarkerArray
@@ -105,6 +106,7 @@ class PoseNode(LifecycleNode):
     def __init__(self, node_name: str = "pose_node", **kwargs):
         super().__init__(node_name, **kwargs)
         self._declare_parameters()
+        self.add_pre_set_parameters_callback(self._coerce_parameters)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._lock = threading.Lock()  # guards the counters and reports below
         self._pipeline = None
@@ -126,6 +128,8 @@ class PoseNode(LifecycleNode):
         self._last_log: dict[str, float] = {}
         self._reports: list[_ObjectReport] = []
         self._processed = 0
+        self._last_detections = 0
+        self._config_error = ""
         self._no_info = 0
         self._last_sync_seen = (0, 0)  # (matched, received total) at the last diagnostics message
         self._model_desc = ""
@@ -133,6 +137,13 @@ class PoseNode(LifecycleNode):
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
+        # `-p max_sigma:=1` arrives as an integer; for a double parameter that is what the user
+        # meant, so take it as 1.0 rather than fail (rclpy keeps the overrides in this dict).
+        overrides = getattr(self, "_parameter_overrides", {})
+        for p in PARAMS:
+            o = overrides.get(p.name)
+            if isinstance(p.default, float) and o is not None and o.type_ == RclpyParameter.Type.INTEGER:
+                overrides[p.name] = RclpyParameter(p.name, RclpyParameter.Type.DOUBLE, float(o.value))
         for p in PARAMS:
             try:
                 self.declare_parameter(p.name, p.default, _descriptor(p))
@@ -146,6 +157,16 @@ class PoseNode(LifecycleNode):
             if reason:
                 raise ValueError(f"parameter {reason}")
 
+    def _coerce_parameters(self, params: list) -> list:
+        """Pre-set callback: an integer for a double parameter (SetParameters, `ros2 param set`) becomes a double."""
+        out = []
+        for prm in params:
+            spec = next((q for q in PARAMS if q.name == prm.name), None)
+            if spec is not None and isinstance(spec.default, float) and prm.type_ == RclpyParameter.Type.INTEGER:
+                prm = RclpyParameter(prm.name, RclpyParameter.Type.DOUBLE, float(prm.value))
+            out.append(prm)
+        return out
+
     def p(self, name: str):
         return self.get_parameter(name).value
 
@@ -156,12 +177,6 @@ class PoseNode(LifecycleNode):
                 return SetParametersResult(successful=False, reason=reason)
         new = {prm.name: prm.value for prm in params}
         get = lambda n: new.get(n, self.p(n))  # noqa: E731
-        if get("warn_sigma") > get("max_sigma"):
-            return SetParametersResult(successful=False, reason=f"warn_sigma ({get('warn_sigma')}) must not exceed "
-                                       f"max_sigma ({get('max_sigma')})")  # fmt: skip
-        if get("warn_inlier_ratio") < get("min_inlier_ratio"):
-            return SetParametersResult(successful=False, reason=f"warn_inlier_ratio ({get('warn_inlier_ratio')}) must "
-                                       f"not be below min_inlier_ratio ({get('min_inlier_ratio')})")  # fmt: skip
         if self._sync is not None and ({"sync_slop", "sync_queue_size"} & set(new)):
             self._sync.configure(get("sync_queue_size"), get("sync_slop"))
         if self._pipeline is not None and set(new) & {"min_points", "min_area", "vote_hyps_per_round",
@@ -452,7 +467,7 @@ class PoseNode(LifecycleNode):
         with self._lock:
             self._processed += 1
             self._reports = reports
-            self._last_latency = latency
+            self._last_detections = len(detections)
 
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:
@@ -465,6 +480,7 @@ class PoseNode(LifecycleNode):
             messages = dict(self._problem_msgs)
             reports = list(self._reports)
             processed, rejected = self._processed, self._problem_total
+            detections = self._last_detections
         sync = self._sync
         stats = self._stats.summary()
         statuses = []
@@ -496,7 +512,8 @@ class PoseNode(LifecycleNode):
         values = {
             "state": self._state_label(), "rate_hz": stats["rate_hz"], "latency_p50_ms": stats["latency_p50_ms"],
             "latency_p95_ms": stats["latency_p95_ms"], "frames_processed": processed, "frames_dropped": dropped,
-            "frames_rejected": rejected, "unsynced_dropped": unsynced, "messages_received": received,
+            "frames_rejected": rejected, "detections_last_frame": detections, "unsynced_dropped": unsynced,
+            "messages_received": received,
             "device": self._device, "model": self._model_desc,
         }  # fmt: skip
         statuses.append(diagnostic_status(f"{name}: node", level, "; ".join(notes) or "running", name, values))
@@ -509,7 +526,7 @@ class PoseNode(LifecycleNode):
         return topics + ([self.p("mask_topic")] if self.p("use_external_mask") else [])
 
     def _config_error_text(self) -> str:
-        return getattr(self, "_config_error", "")
+        return self._config_error
 
     def _state_label(self) -> str:
         try:

@@ -69,7 +69,7 @@ _SOURCE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 def checkpoints_dir() -> Path:
     """The shipped checkpoints/ folder: the source tree's or share/rgbd_pose/checkpoints."""
-    if _SOURCE_CHECKPOINTS.is_dir():
+    if _SOURCE_CHECKPOINTS.is_dir() or _SOURCE_CONFIG.is_dir():  # a source tree (editable install)
         return _SOURCE_CHECKPOINTS
     from ament_index_python.packages import get_package_share_directory
 

@@ -52,17 +52,24 @@ def synthetic_scenes(out: Path, scenes: int = 1, images: int = 3, seed: int = 42
     return BopDataset(out, split="train")
 
 
-def frame_messages(frame, stamp_ns: int, frame_id: str = "camera_color_optical_frame"):
-    """(rgb8 Image, 16UC1 depth Image, CameraInfo) of a BOP frame, all with one header."""
+def frame_messages(frame, stamp_ns: int, frame_id: str = "camera_color_optical_frame", depth_encoding="32FC1"):
+    """(rgb8 Image, depth Image, CameraInfo) of a BOP frame, all with one header.
+
+    32FC1 (metres) carries the depth bit-exactly, so the node sees what offline
+    code sees; 16UC1 rounds to millimetres like a RealSense driver.
+    """
     from builtin_interfaces.msg import Time
     from std_msgs.msg import Header
 
     from msg_adapters import intrinsics_to_camera_info, numpy_to_image
 
     header = Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id)
-    depth_mm = np.round(np.nan_to_num(frame.depth_m) * 1000.0).clip(0, 65535).astype(np.uint16)
     rgb = numpy_to_image(frame.rgb, "rgb8", header)
-    depth = numpy_to_image(depth_mm, "16UC1", header)
+    if depth_encoding == "16UC1":
+        depth_mm = np.round(np.nan_to_num(frame.depth_m) * 1000.0).clip(0, 65535).astype(np.uint16)
+        depth = numpy_to_image(depth_mm, "16UC1", header)
+    else:
+        depth = numpy_to_image(np.asarray(frame.depth_m, np.float32), "32FC1", header)
     h, w = frame.depth_m.shape
     info = intrinsics_to_camera_info(frame.K, w, h, header)
     return rgb, depth, info

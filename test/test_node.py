@@ -1,0 +1,552 @@
+"""pose_node end to end over loopback DDS: in-process and as a separate process.
+
+Checked: poses on /pose_node/<object>/pose(s) with the input's stamp and frame,
+equal to the offline pipeline's and scoring the offline evaluation's ADD(-S);
+every bad input of the Node issue reported on /diagnostics by cause while the
+next good frame still comes out; sync with skewed stamps; SetParameters from
+another node; external masks; lifecycle transitions.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from conftest import DDS_ENV
+from node_harness import (
+    Spinner,
+    demo_checkpoint,
+    frame_messages,
+    random_checkpoint,
+    synthetic_scenes,
+    wait_for,
+)
+
+rclpy = pytest.importorskip("rclpy")
+
+from builtin_interfaces.msg import Time  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseArray, PoseStamped  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
+
+from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
+from pose_node.node import PoseNode  # noqa: E402
+
+OPEN_THRESHOLDS = [  # publish everything the pipeline computed: the tests compare against it
+    Parameter("max_sigma", value=1.0), Parameter("min_inlier_ratio", value=0.0),
+    Parameter("max_instances", value=1000), Parameter("diagnostics_period", value=0.2),
+]  # fmt: skip
+
+
+def stamp_of(ns: int) -> Time:
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def ns_of(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+class Client:
+    """The test's side: publishers of camera topics, recorders of everything the nodes publish."""
+
+    def __init__(self, context, names, prefix="", node_name="pose_node", tag="client"):
+        self.node = rclpy.create_node(f"test_{tag}", context=context)
+        self.lock = threading.Lock()
+        self.arrays, self.poses, self.diags = {}, {}, []
+        for name in names:
+            self.node.create_subscription(PoseArray, f"/{node_name}/{name}/poses",
+                                          lambda m, n=name: self._add(self.arrays, n, m), 10)  # fmt: skip
+            self.node.create_subscription(PoseStamped, f"/{node_name}/{name}/pose",
+                                          lambda m, n=name: self._add(self.poses, n, m), 10)  # fmt: skip
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diag, 50)
+        q = qos_profile_sensor_data
+        self.rgb = self.node.create_publisher(Image, f"{prefix}/camera/color/image_raw", q)
+        self.depth = self.node.create_publisher(Image, f"{prefix}/camera/aligned_depth_to_color/image_raw", q)
+        self.info = self.node.create_publisher(CameraInfo, f"{prefix}/camera/color/camera_info", q)
+        self.mask = self.node.create_publisher(Image, f"{prefix}/labels", q)
+        self.names = list(names)
+
+    def _add(self, store, name, msg):
+        with self.lock:
+            store.setdefault(ns_of(msg.header.stamp), {})[name] = msg
+
+    def _diag(self, msg):
+        with self.lock:
+            self.diags.append(msg)
+
+    def send(self, rgb, depth, info, mask=None, node=None):
+        self.info.publish(info)
+        if node is not None:  # camera_info is taken as the latest one: let it land first
+            wait_for(lambda: node._info is not None and ns_of(node._info.header.stamp) == ns_of(info.header.stamp), 5)
+        if mask is not None:
+            self.mask.publish(mask)
+        self.rgb.publish(rgb)
+        self.depth.publish(depth)
+
+    def arrays_at(self, stamp_ns, timeout=30.0):
+        ok = wait_for(lambda: len(self.arrays.get(stamp_ns, {})) == len(self.names), timeout)
+        assert ok, f"no PoseArray for every object at stamp {stamp_ns}: got {sorted(self.arrays.get(stamp_ns, {}))}"
+        return self.arrays[stamp_ns]
+
+    def status(self, suffix, predicate, timeout=15.0):
+        """The first status named '<node>: <suffix>' (any name: None) satisfying ``predicate``, arriving from now."""
+        start = len(self.diags)
+        found = []
+
+        def look():
+            with self.lock:
+                for arr in self.diags[start:]:
+                    for s in arr.status:
+                        if (suffix is None or s.name.endswith(": " + suffix)) and predicate(s):
+                            found.append(s)
+                            return True
+            return False
+
+        assert wait_for(look, timeout), f"no '{suffix}' diagnostic status matching in {timeout} s"
+        return found[0]
+
+
+def values(status) -> dict:
+    return {kv.key: kv.value for kv in status.values}
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("node")
+    ckpt = demo_checkpoint() or random_checkpoint(root / "ckpt")
+    ds = synthetic_scenes(root / "data", scenes=1, images=3)
+    from model.checkpoint import load_checkpoint_dir
+
+    pose, meta, seg, _ = load_checkpoint_dir(ckpt)
+    names = [o["name"] for o in meta["objects"]]
+    return SimpleNamespace(root=root, ckpt=ckpt, ds=ds, meta=meta, names=names, pose=pose, seg=seg)
+
+
+@pytest.fixture(scope="module")
+def rig(assets):
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = PoseNode(context=ctx, parameter_overrides=[Parameter("checkpoint", value=str(assets.ckpt)),
+                                                      *OPEN_THRESHOLDS])  # fmt: skip
+    assert node.trigger_configure().name == "SUCCESS"
+    assert node.trigger_activate().name == "SUCCESS"
+    client = Client(ctx, assets.names)
+    spinner = Spinner(ctx, node, client.node)
+    assert wait_for(lambda: client.rgb.get_subscription_count() and client.depth.get_subscription_count(), 10)
+    time.sleep(0.5)
+    yield SimpleNamespace(ctx=ctx, node=node, client=client, spinner=spinner, **vars(assets))
+    spinner.stop()
+    node.destroy_node()
+    client.node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def offline(assets, frame, instances=None):
+    from model.pipeline import PipelineConfig, PosePipeline
+
+    pipe = PosePipeline(assets.seg, assets.pose, [o["obj_id"] for o in assets.meta["objects"]], PipelineConfig())
+    dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
+    return [d for d in dets if not d.degenerate]
+
+
+def assert_same_poses(arrays, dets, meta):
+    for o in meta["objects"]:
+        mine = sorted([d for d in dets if d.obj_id == o["obj_id"]], key=lambda d: d.sigma)
+        got = arrays[o["name"]].poses
+        assert len(got) == len(mine), o["name"]
+        for pose, d in zip(got, mine, strict=True):
+            R, t = pose_to_matrix(pose)
+            np.testing.assert_allclose(t, d.t_m2c, atol=1e-6)
+            np.testing.assert_allclose(R, d.R_m2c, atol=1e-6)
+
+
+_stamp = [1_700_000_000 * 1_000_000_000]
+
+
+def next_stamp() -> int:
+    _stamp[0] += 100_000_000  # 10 Hz
+    return _stamp[0]
+
+
+def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
+    from model.evaluate import evaluate, score_frame
+
+    objects = {o["obj_id"]: o for o in rig.meta["objects"]}
+    records = []
+    for scene_id, im_id in rig.ds.frames():
+        frame = rig.ds.frame(scene_id, im_id)
+        stamp = next_stamp()
+        rgb, depth, info = frame_messages(frame, stamp, frame_id="cam_optical")
+        rig.client.send(rgb, depth, info, node=rig.node)
+        arrays = rig.client.arrays_at(stamp)
+        for name, msg in arrays.items():
+            assert ns_of(msg.header.stamp) == stamp and msg.header.frame_id == "cam_optical", name
+        dets = offline(rig, frame)
+        assert_same_poses(arrays, dets, rig.meta)
+        n_classes = len({d.obj_id for d in dets})
+        wait_for(lambda s=stamp, n=n_classes: len(rig.client.poses.get(s, {})) == n, 5)
+        for name, msg in rig.client.poses.get(stamp, {}).items():  # PoseStamped = lowest sigma instance
+            assert msg.header.frame_id == "cam_optical"
+            np.testing.assert_allclose(pose_to_matrix(msg.pose)[1], pose_to_matrix(arrays[name].poses[0])[1])
+        assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id]["name"] for d in dets}
+        published = [SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
+                     for objects_id, o in objects.items() for R, t in map(pose_to_matrix, arrays[o["name"]].poses)]
+        records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id)
+    metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False)
+    from model.evaluate import summarise
+
+    mine = summarise(records, objects, False, len(rig.ds.frames()), 0.0)
+    for obj_id, v in metrics["per_object"].items():
+        assert mine["per_object"][obj_id]["add_s_accuracy_0.1d"] == pytest.approx(v["add_s_accuracy_0.1d"])
+        assert mine["per_object"][obj_id]["add_s_auc"] == pytest.approx(v["add_s_auc"], abs=1e-9)
+    assert mine["mean"]["add_s_accuracy_0.1d"] == pytest.approx(metrics["mean"]["add_s_accuracy_0.1d"])
+    node_status = rig.client.status("node", lambda s: int(values(s)["frames_processed"]) >= 3)
+    v = values(node_status)
+    assert float(v["latency_p50_ms"]) > 0 and v["device"] == "cpu" and str(rig.ckpt) in v["model"]
+
+
+def good_frame(rig, k=0):
+    s, i = rig.ds.frames()[k]
+    return rig.ds.frame(s, i)
+
+
+def _bad_rgb_encoding(rgb, depth, info):
+    rgb.encoding = "yuv422"
+    return rgb, depth, info
+
+
+def _bad_depth_encoding(rgb, depth, info):
+    depth.encoding = "mono8"
+    return rgb, depth, info
+
+
+def _bad_step(rgb, depth, info):
+    rgb.step = rgb.width * 3 - 1
+    return rgb, depth, info
+
+
+def _bad_length(rgb, depth, info):
+    depth.data = depth.data[: len(depth.data) // 2]
+    return rgb, depth, info
+
+
+def _size_mismatch(rgb, depth, info):
+    half = np.zeros((depth.height // 2, depth.width // 2), np.uint16) + 700
+    return rgb, numpy_to_image(half, "16UC1", depth.header), info
+
+
+def _bad_camera_info(rgb, depth, info):
+    info.k = [0.0] * 9
+    return rgb, depth, info
+
+
+def _no_valid_depth(rgb, depth, info):
+    zero = np.zeros((depth.height, depth.width), np.uint16)
+    return rgb, numpy_to_image(zero, "16UC1", depth.header), info
+
+
+def _huge(rgb, depth, info):
+    rgb.width, rgb.height, rgb.step, rgb.data = 40000, 40000, 120000, b""
+    return rgb, depth, info
+
+
+BAD = {
+    "unsupported rgb encoding": (_bad_rgb_encoding, "UnsupportedEncodingError", "yuv422"),
+    "unsupported depth encoding": (_bad_depth_encoding, "UnsupportedEncodingError", "mono8"),
+    "wrong step": (_bad_step, "StepError", "step"),
+    "wrong data length": (_bad_length, "DataLengthError", "data"),
+    "rgb/depth sizes differ": (_size_mismatch, "ImageSizeMismatchError", "320"),
+    "invalid camera info": (_bad_camera_info, "InvalidCameraInfoError", "uncalibrated"),
+    "no valid depth": (_no_valid_depth, "no_valid_depth", "no valid value"),
+    "huge image": (_huge, "image_too_large", "40000x40000"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_is_named_on_diagnostics_and_the_next_good_frame_is_processed(rig, case):
+    spoil, cause, detail = BAD[case]
+    frame = good_frame(rig)
+    bad_stamp = next_stamp()
+    rig.client.send(*spoil(*frame_messages(frame, bad_stamp)), node=rig.node)
+    st = rig.client.status("input", lambda s: cause in s.message)
+    assert st.level in (b"\x01", b"\x02") and detail in st.message, st.message
+    assert values(st)[f"rejected_{cause}"] == "1"
+    good_stamp = next_stamp()
+    rig.client.send(*frame_messages(frame, good_stamp), node=rig.node)
+    rig.client.arrays_at(good_stamp)
+    assert bad_stamp not in rig.client.arrays and bad_stamp not in rig.client.poses  # nothing uncomputed
+
+
+def test_stamps_that_never_sync_are_reported(rig):
+    frame = good_frame(rig)
+    stamp = next_stamp()
+    rgb, depth, info = frame_messages(frame, stamp)
+    depth.header.stamp = stamp_of(stamp + 500_000_000)  # half a second apart, slop 20 ms
+    rig.client.send(rgb, depth, info, node=rig.node)
+    st = rig.client.status("node", lambda s: "do not synchronise" in s.message)
+    assert st.level == b"\x01"
+    assert stamp not in rig.client.arrays
+    good = next_stamp()
+    rig.client.send(*frame_messages(frame, good), node=rig.node)
+    rig.client.arrays_at(good)
+
+
+def test_skewed_stamps_inside_slop_are_synchronised_and_keep_the_rgb_stamp(rig):
+    frame = good_frame(rig, 1)
+    stamp = next_stamp()
+    rgb, depth, info = frame_messages(frame, stamp, depth_encoding="16UC1")  # millimetres, as from a RealSense
+    depth.header.stamp = stamp_of(stamp + 12_000_000)  # 12 ms late, slop 20 ms
+    rig.client.send(rgb, depth, info, node=rig.node)
+    arrays = rig.client.arrays_at(stamp)
+    assert all(ns_of(m.header.stamp) == stamp for m in arrays.values())
+
+
+def _set(client_node, target, params, timeout=5.0):
+    from rcl_interfaces.srv import SetParameters
+
+    cli = client_node.create_client(SetParameters, f"/{target}/set_parameters")
+    assert cli.wait_for_service(5.0)
+    fut = cli.call_async(SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
+                                                           for k, v in params.items()]))  # fmt: skip
+    assert wait_for(fut.done, timeout)
+    client_node.destroy_client(cli)
+    return fut.result().results
+
+
+def test_thresholds_change_at_run_time_through_set_parameters(rig):
+    node_name = rig.node.get_name()
+    bad = _set(rig.client.node, node_name, {"max_sigma": 2.0})
+    assert not bad[0].successful and "max_sigma" in bad[0].reason and "range" in bad[0].reason
+    assert _set(rig.client.node, node_name, {"min_inlier_ratio": 0})[0].successful  # an integer for a double: 0.0
+    assert rig.node.p("min_inlier_ratio") == 0.0 and isinstance(rig.node.p("min_inlier_ratio"), float)
+    bad = _set(rig.client.node, node_name, {"max_sigma": "high"})
+    assert not bad[0].successful and "DOUBLE" in bad[0].reason
+    bad = _set(rig.client.node, node_name, {"checkpoint": "/elsewhere"})
+    assert not bad[0].successful  # read-only: takes a reconfigure
+    ok = _set(rig.client.node, node_name, {"max_sigma": 0.0, "warn_sigma": 0.0})
+    assert all(r.successful for r in ok)
+    assert rig.node.p("max_sigma") == 0.0
+    try:
+        frame = good_frame(rig, 2)
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(frame, stamp), node=rig.node)
+        arrays = rig.client.arrays_at(stamp)
+        assert all(len(m.poses) == 0 for m in arrays.values())  # nothing passes sigma <= 0
+        time.sleep(0.3)
+        assert stamp not in rig.client.poses
+        if offline(rig, frame):
+            st = rig.client.status(None, lambda s: "not published" in s.message and "max_sigma" in s.message)
+            assert st.level == b"\x01"
+    finally:
+        _set(rig.client.node, node_name, {"max_sigma": 1.0, "warn_sigma": 0.15})
+
+
+# ---- external masks: empty, tiny, no depth under the mask, and the real thing ----
+
+
+@pytest.fixture(scope="module")
+def mask_rig(rig):
+    node = PoseNode("pose_node_mask", context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("use_external_mask", value=True),
+        Parameter("rgb_topic", value="/m/camera/color/image_raw"),
+        Parameter("depth_topic", value="/m/camera/aligned_depth_to_color/image_raw"),
+        Parameter("camera_info_topic", value="/m/camera/color/camera_info"), Parameter("mask_topic", value="/m/labels"),
+        *OPEN_THRESHOLDS])  # fmt: skip
+    assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
+    client = Client(rig.ctx, rig.names, prefix="/m", node_name="pose_node_mask", tag="mask_client")
+    rig.spinner.add(node)
+    rig.spinner.add(client.node)
+    assert wait_for(lambda: client.mask.get_subscription_count() > 0, 10)
+    time.sleep(0.5)
+    yield SimpleNamespace(node=node, client=client)
+    rig.spinner.executor.remove_node(node)
+    node.destroy_node()
+
+
+def _labels(rig, scene_id, im_id):
+    labels = np.zeros(rig.ds.frame(scene_id, im_id).depth_m.shape, np.uint16)
+    for k, g in enumerate(rig.ds.gt(scene_id, im_id)):
+        labels[rig.ds.mask(scene_id, im_id, k)] = g.obj_id
+    return labels
+
+
+def test_external_label_image_replaces_the_segmentation(rig, mask_rig):
+    from model.segnet import instances_from_labels
+
+    scene_id, im_id = rig.ds.frames()[0]
+    frame = rig.ds.frame(scene_id, im_id)
+    labels = _labels(rig, scene_id, im_id)
+    stamp = next_stamp()
+    rgb, depth, info = frame_messages(frame, stamp)
+    mask_rig.client.send(rgb, depth, info, numpy_to_image(labels, "16UC1", rgb.header), node=mask_rig.node)
+    arrays = mask_rig.client.arrays_at(stamp)
+    class_of = {o["obj_id"]: i + 1 for i, o in enumerate(rig.meta["objects"])}
+    dets = offline(rig, frame, instances_from_labels(labels, class_of, min_area=100))
+    assert dets, "the ground-truth labels give detections"
+    assert_same_poses(arrays, dets, rig.meta)
+
+
+@pytest.mark.parametrize("kind", ["empty", "tiny", "no depth under it"])
+def test_empty_and_tiny_masks_give_no_pose_and_keep_the_node_running(rig, mask_rig, kind):
+    frame = good_frame(rig)
+    stamp = next_stamp()
+    rgb, depth, info = frame_messages(frame, stamp)
+    labels = np.zeros(frame.depth_m.shape, np.uint16)
+    obj = rig.meta["objects"][0]
+    if kind == "tiny":
+        labels[10:13, 10:13] = obj["obj_id"]  # 9 px < min_area
+    elif kind == "no depth under it":
+        labels[0:20, 0:20] = obj["obj_id"]
+        d = frame.depth_m.copy()
+        d[0:20, 0:20] = 0.0
+        depth = frame_messages(SimpleNamespace(rgb=frame.rgb, depth_m=d, K=frame.K), stamp)[1]
+    mask_rig.client.send(rgb, depth, info, numpy_to_image(labels, "16UC1", rgb.header), node=mask_rig.node)
+    arrays = mask_rig.client.arrays_at(stamp)
+    assert all(len(m.poses) == 0 for m in arrays.values())
+    time.sleep(0.3)
+    assert stamp not in mask_rig.client.poses
+    if kind == "no depth under it":
+        st = mask_rig.client.status(obj["name"], lambda s: "skipped" in s.message)
+        assert st.level == b"\x01" and "valid depth" in st.message, st.message
+    else:
+        st = mask_rig.client.status("node", lambda s: values(s)["detections_last_frame"] == "0")
+        assert st.level == b"\x00"
+
+
+# ---- lifecycle ----
+
+
+def _lifecycle(client_node, target, transition=None):
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    if transition is None:
+        cli = client_node.create_client(GetState, f"/{target}/get_state")
+        req = GetState.Request()
+    else:
+        cli = client_node.create_client(ChangeState, f"/{target}/change_state")
+        req = ChangeState.Request(transition=Transition(id=getattr(Transition, f"TRANSITION_{transition.upper()}")))
+    assert cli.wait_for_service(5.0)
+    fut = cli.call_async(req)
+    assert wait_for(fut.done, 30.0)
+    client_node.destroy_client(cli)
+    res = fut.result()
+    return res.current_state.label if transition is None else res.success
+
+
+def test_lifecycle_transitions_in_managed_mode(rig):
+    node = PoseNode("pose_node_managed", context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("managed", value=True),
+        Parameter("rgb_topic", value="/l/camera/color/image_raw"),
+        Parameter("depth_topic", value="/l/camera/aligned_depth_to_color/image_raw"),
+        Parameter("camera_info_topic", value="/l/camera/color/camera_info"), *OPEN_THRESHOLDS])  # fmt: skip
+    client = Client(rig.ctx, rig.names, prefix="/l", node_name="pose_node_managed", tag="lifecycle_client")
+    rig.spinner.add(node)
+    rig.spinner.add(client.node)
+    c = client.node
+    try:
+        assert _lifecycle(c, "pose_node_managed") == "unconfigured"
+        assert client.rgb.get_subscription_count() == 0
+        assert _lifecycle(c, "pose_node_managed", "configure")
+        assert _lifecycle(c, "pose_node_managed") == "inactive"
+        assert client.rgb.get_subscription_count() == 0  # subscribes on activate only
+        assert _lifecycle(c, "pose_node_managed", "activate")
+        assert wait_for(lambda: client.rgb.get_subscription_count() > 0, 5)
+        time.sleep(0.5)
+        frame = good_frame(rig)
+        stamp = next_stamp()
+        client.send(*frame_messages(frame, stamp), node=node)
+        client.arrays_at(stamp)
+        assert _lifecycle(c, "pose_node_managed", "deactivate")
+        assert _lifecycle(c, "pose_node_managed") == "inactive"
+        assert wait_for(lambda: client.rgb.get_subscription_count() == 0, 5)
+        assert _lifecycle(c, "pose_node_managed", "cleanup")
+        assert _lifecycle(c, "pose_node_managed") == "unconfigured"
+        assert _lifecycle(c, "pose_node_managed", "configure")  # and again, model reloaded
+        assert _lifecycle(c, "pose_node_managed", "activate")
+        assert _lifecycle(c, "pose_node_managed") == "active"
+    finally:
+        rig.spinner.executor.remove_node(node)
+        rig.spinner.executor.remove_node(client.node)
+        node.destroy_node()
+        client.node.destroy_node()
+
+
+def test_configure_fails_with_a_reason_for_a_missing_checkpoint_or_unknown_object(rig, tmp_path):
+    node = PoseNode("pose_node_broken", context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(tmp_path / "nothing"))])  # fmt: skip
+    try:
+        assert node.trigger_configure().name == "FAILURE"
+        assert "no pose.pt" in node._config_error_text()
+    finally:
+        node.destroy_node()
+    node = PoseNode("pose_node_broken2", context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("objects", value="duck,unicorn")])  # fmt: skip
+    try:
+        assert node.trigger_configure().name == "FAILURE"
+        assert "unicorn" in node._config_error_text()
+    finally:
+        node.destroy_node()
+    with pytest.raises(ValueError, match="max_sigma"):
+        PoseNode("pose_node_badparam", context=rig.ctx, parameter_overrides=[Parameter("max_sigma", value=3.0)])
+
+
+# ---- a separate node process, as `ros2 run rgbd_pose pose_node` starts it ----
+
+
+def test_node_process_with_params_file_and_overrides(assets):
+    from rgbd_pose.resources import config_file, loopback_dds_env
+
+    domain = 1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + 50) % 100  # its own domain: no clash with the rig's pose_node
+    env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml")),
+           "-p", f"checkpoint:={assets.ckpt}", "-p", "max_sigma:=1", "-p", "min_inlier_ratio:=0.0",
+           "-p", "max_instances:=1000", "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    client = Client(ctx, assets.names, tag="xproc_client")
+    spinner = Spinner(ctx, client.node)
+    try:
+        assert wait_for(lambda: client.rgb.get_subscription_count() > 0 or proc.poll() is not None, 60)
+        assert proc.poll() is None, proc.stdout.read()
+        time.sleep(1.0)
+        scene_id, im_id = assets.ds.frames()[0]
+        frame = assets.ds.frame(scene_id, im_id)
+        stamp = next_stamp()
+        rgb, depth, info = frame_messages(frame, stamp, frame_id="xproc_optical")
+        client.info.publish(info)
+        time.sleep(0.3)
+        client.send(rgb, depth, info)
+        arrays = client.arrays_at(stamp, timeout=60)
+        assert all(m.header.frame_id == "xproc_optical" for m in arrays.values())
+        assert_same_poses(arrays, offline(assets, frame), assets.meta)
+    finally:
+        spinner.stop()
+        client.node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode in (0, -15), out
+
+
+def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
+    from rgbd_pose.resources import loopback_dds_env
+
+    env = {**os.environ, **loopback_dds_env(1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + 51) % 100)}
+    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", f"checkpoint:={tmp_path / 'missing'}"]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and "no pose.pt" in res.stderr + res.stdout
+    res = subprocess.run([sys.executable, "-m", "pose_node.main", "--ros-args", "-p", "max_sigma:=5"], env=env,
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode == 1 and "max_sigma" in res.stderr and "1.0" in res.stderr, res.stderr
+

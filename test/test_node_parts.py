@@ -1,0 +1,198 @@
+"""The node's ROS-free parts: approximate-time sync (message_filters semantics), the newest-frame
+slot, rolling statistics, and the parameter table against config/ and the README."""
+
+import itertools
+import threading
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pose_node.params import PARAMS, check_value, markdown_table
+from pose_node.sync import ApproximateTimeSync
+from pose_node.worker import LatestSlot, RollingStats
+from rgbd_pose.resources import config_file
+
+MS = 1_000_000
+
+
+class Collect:
+    def __init__(self):
+        self.sets = []
+
+    def __call__(self, *msgs):
+        self.sets.append(msgs)
+
+
+def test_exact_stamps_fire_once_and_leave_the_queues():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=5, slop_s=0.01, callback=out)
+    assert not sync.add(0, 100 * MS, "rgb")
+    assert sync.add(1, 100 * MS, "depth")
+    assert out.sets == [("rgb", "depth")]
+    assert sync.pending() == [0, 0]
+    assert sync.stats.matched == 1
+
+
+def test_skewed_stamps_inside_and_outside_slop():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=5, slop_s=0.02, callback=out)
+    sync.add(0, 1000 * MS, "rgb0")
+    assert sync.add(1, 1012 * MS, "depth0")  # 12 ms skew < 20 ms slop
+    sync.add(0, 2000 * MS, "rgb1")
+    assert not sync.add(1, 2030 * MS, "depth1")  # 30 ms skew: never a set
+    assert out.sets == [("rgb0", "depth0")]
+    sync.configure(queue_size=5, slop_s=0.05)  # run-time change takes effect on the next arrival
+    assert sync.add(1, 2031 * MS, "depth2")
+    assert out.sets[-1] == ("rgb1", "depth2")
+
+
+def test_nearest_stamp_wins_and_old_unmatched_messages_are_evicted_and_counted():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=3, slop_s=0.02, callback=out)
+    sync.add(1, 0 * MS, "d0")
+    sync.add(1, 15 * MS, "d15")
+    assert sync.add(0, 14 * MS, "r14")
+    assert out.sets == [("r14", "d15")]
+    for k in range(4):  # d0 stays queued (message_filters keeps older ones) until the queue overflows
+        sync.add(1, (100 + 100 * k) * MS, f"d{k}")
+    assert sync.stats.evicted == [0, 2]
+    assert sync.pending() == [0, 3]
+
+
+def test_zero_slop_matches_only_identical_stamps():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=5, slop_s=0.0, callback=out)
+    sync.add(0, 5 * MS, "a")
+    assert not sync.add(1, 5 * MS + 1, "b")
+    assert sync.add(1, 5 * MS, "c")
+    assert out.sets == [("a", "c")]
+
+
+def test_three_inputs_need_all_three():
+    out = Collect()
+    sync = ApproximateTimeSync(3, queue_size=5, slop_s=0.01, callback=out)
+    sync.add(0, 0, "rgb")
+    assert not sync.add(1, 2 * MS, "depth")
+    assert sync.add(2, 4 * MS, "mask")
+    assert out.sets == [("rgb", "depth", "mask")]
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="queue_size"):
+        ApproximateTimeSync(2, queue_size=0, slop_s=0.1, callback=print)
+    with pytest.raises(ValueError, match="slop"):
+        ApproximateTimeSync(2, queue_size=1, slop_s=-1.0, callback=print)
+
+
+def reference_message_filters(events, n, queue_size, slop):
+    """Python message_filters.ApproximateTimeSynchronizer.add, restated as the oracle."""
+    queues = [{} for _ in range(n)]
+    fired = []
+    for idx, stamp, msg in events:
+        q = queues[idx]
+        q[stamp] = msg
+        while len(q) > queue_size:
+            del q[min(q)]
+        if stamp not in q:
+            continue
+        others = [queues[j] for j in range(n) if j != idx]
+        stamps = []
+        for oq in others:
+            near = sorted((abs(s - stamp), s) for s in oq if abs(s - stamp) <= slop)
+            if not near:
+                break
+            stamps.append([s for _, s in near])
+        else:
+            for combo in itertools.product(*stamps):
+                vv = list(combo)
+                vv.insert(idx, stamp)
+                if max(vv) - min(vv) < slop or max(vv) == min(vv):
+                    fired.append(tuple(queues[j].pop(s) for j, s in enumerate(vv)))
+                    break
+    return fired
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(st.tuples(st.integers(0, 2), st.integers(0, 60)), min_size=1, max_size=40),
+    st.integers(1, 6),
+    st.integers(0, 8),
+    st.integers(2, 3),
+)
+def test_matches_message_filters_on_random_streams(raw, queue_size, slop_ms, n):
+    events = [(i % n, t * MS, f"{i % n}@{t}#{k}") for k, (i, t) in enumerate(raw)]
+    out = Collect()
+    sync = ApproximateTimeSync(n, queue_size=queue_size, slop_s=slop_ms / 1000, callback=out)
+    for idx, stamp, msg in events:
+        sync.add(idx, stamp, msg)
+    assert out.sets == reference_message_filters(events, n, queue_size, slop_ms * MS)
+
+
+def test_sync_is_thread_safe():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=1000, slop_s=0.0, callback=out)
+
+    def feed(i):
+        for t in range(500):
+            sync.add(i, t * MS, (i, t))
+
+    threads = [threading.Thread(target=feed, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(out.sets) == 500 and all(a[1] == b[1] for a, b in out.sets)
+
+
+def test_latest_slot_keeps_the_newest_and_counts_drops():
+    slot = LatestSlot()
+    slot.put(1)
+    slot.put(2)
+    slot.put(3)
+    assert slot.take(0.1) == 3
+    assert slot.dropped == 2
+    assert slot.take(0.01) is None
+    slot.close()
+    assert slot.take(5.0) is None  # closed: returns at once
+
+
+def test_rolling_stats_rate_and_percentiles():
+    s = RollingStats(window=10)
+    for k in range(11):
+        s.add(0.010 + 0.001 * k, now=100.0 + k / 30)
+    summary = s.summary(now=100.0 + 10 / 30)
+    assert summary["rate_hz"] == pytest.approx(30.0, rel=1e-6)
+    assert 10.0 < summary["latency_p50_ms"] < summary["latency_p95_ms"] <= 20.0
+    assert s.summary(now=200.0)["rate_hz"] == 0.0  # stalled
+    assert RollingStats().summary()["latency_p50_ms"] is None
+
+
+# ---- parameters ----
+
+
+def test_parameter_values_are_checked_with_reasons():
+    assert check_value("max_sigma", 0.3) is None
+    assert "write 1.0" in check_value("max_sigma", 1)
+    assert "outside" in check_value("max_sigma", 1.5)
+    assert "one of" in check_value("device", "tpu")
+    assert "must be a int" in check_value("min_points", 3.0) or "must be" in check_value("min_points", 3.0)
+    assert check_value("use_sim_time", True) is None  # not ours
+
+
+def test_every_default_is_valid_and_the_yaml_matches_the_table():
+    for p in PARAMS:
+        assert check_value(p.name, p.default) is None, p.name
+    data = yaml.safe_load(config_file("pose_node.yaml").read_text())
+    values = data["/**"]["ros__parameters"]
+    names = {p.name for p in PARAMS}
+    assert set(values) <= names, set(values) - names
+    for k, v in values.items():
+        assert check_value(k, v) is None, (k, v)
+
+
+def test_readme_documents_every_parameter():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert markdown_table() in readme, "README parameter table is stale: paste pose_node.params.markdown_table()"
