@@ -116,6 +116,8 @@ class PoseNode(LifecycleNode):
         self._info: CameraInfo | None = None
         self._slot = LatestSlot()
         self._stats = RollingStats(self.p("latency_window"))
+        # per-stage times [s] of processed frames: "ros" = decode + publish (the node's own overhead)
+        self._stage = {k: RollingStats(self.p("latency_window")) for k in ("ros", "inference")}
         self._sync: ApproximateTimeSync | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
@@ -184,6 +186,7 @@ class PoseNode(LifecycleNode):
             self._pipeline.cfg = self._pipeline_config(get)
         if "latency_window" in new:
             self._stats = RollingStats(new["latency_window"])
+            self._stage = {k: RollingStats(new["latency_window"]) for k in self._stage}
         if "diagnostics_period" in new and self._diag_timer is not None:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(new["diagnostics_period"], self._publish_diagnostics)
@@ -390,10 +393,12 @@ class PoseNode(LifecycleNode):
             raise InputProblem("no_camera_info", f"no CameraInfo received on {self.p('camera_info_topic')} yet")
         self._check_size("rgb", f.rgb)
         self._check_size("depth", f.depth)
+        t0 = time.perf_counter()
         frame = decode_rgbd_frame(f.rgb, f.depth, f.info, rectified=self.p("rectified"))
         valid = int(np.count_nonzero(frame.depth_m > 0))
         if valid == 0:
             raise InputProblem("no_valid_depth", f"depth image ({f.depth.encoding}) has no valid value")
+        t_decode = time.perf_counter() - t0
         instances = None
         if f.mask is not None:
             self._check_size("mask", f.mask)
@@ -402,7 +407,11 @@ class PoseNode(LifecycleNode):
             instances = pipeline.segment(frame.rgb)
         instances = [i for i in instances if i.class_id in self._wanted_classes][: self.p("max_instances")]
         detections, skipped = pipeline.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances=instances)
+        t1 = time.perf_counter()
         self._publish(frame, detections, skipped, f.arrived)
+        t_publish = time.perf_counter() - t1
+        self._stage["inference"].add(t1 - t0 - t_decode)
+        self._stage["ros"].add(t_decode + t_publish)
 
     def _mask_instances(self, msg: Image, shape) -> list:
         from model.segnet import instances_from_labels
@@ -514,6 +523,8 @@ class PoseNode(LifecycleNode):
             "latency_p95_ms": stats["latency_p95_ms"], "frames_processed": processed, "frames_dropped": dropped,
             "frames_rejected": rejected, "detections_last_frame": detections, "unsynced_dropped": unsynced,
             "messages_received": received,
+            "inference_p50_ms": self._stage["inference"].summary()["latency_p50_ms"],
+            "ros_overhead_p50_ms": self._stage["ros"].summary()["latency_p50_ms"],
             "device": self._device, "model": self._model_desc,
         }  # fmt: skip
         statuses.append(diagnostic_status(f"{name}: node", level, "; ".join(notes) or "running", name, values))

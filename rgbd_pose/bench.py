@@ -189,14 +189,69 @@ def bench_networks(repeats: int = 200) -> dict[str, dict[str, float]]:
     return out
 
 
+def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str, float]]:
+    """pose_node as a process against a 30 Hz stream publisher process, 1 and 5 objects per frame.
+
+    End-to-end latency is receive time of a frame's poses minus its stamp (the
+    publisher's wall clock at publish). The node reports its own ROS overhead
+    (decode + publish) and inference time per frame on /diagnostics.
+    """
+    import tempfile
+
+    from model.checkpoint import load_pose_checkpoint
+
+    from .resources import resolve_checkpoint
+    from .stream import make_stream_data, run_stream
+
+    seconds = 4 if repeats <= 50 else 15
+    try:
+        ckpt, label = resolve_checkpoint(""), "demo"
+    except FileNotFoundError:
+        ckpt, label = None, "random weights"
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        if ckpt is None:
+            from .demo import _checkpoint
+
+            ckpt, _ = _checkpoint(Path(tmp))
+        names = [o["name"] for o in load_pose_checkpoint(ckpt / "pose.pt")[1]["objects"]]
+        for n_obj in (1, 5):
+            data = make_stream_data(Path.home() / ".cache" / "rgbd_pose" / f"bench_stream_{n_obj}obj", frames=10,
+                                    objects_per_frame=(n_obj, n_obj), seed=900 + n_obj, distractors=(0, 0))  # fmt: skip
+            rec = run_stream(data, ckpt, names, rate_hz=rate_hz, frames=int(seconds * rate_hz),
+                             params={"torch_threads": os.cpu_count() or 1})  # fmt: skip
+            lat = rec.latencies_ms().tolist()
+            if not lat:
+                raise RuntimeError(f"node published nothing in the {n_obj}-object run:\n{rec.node_output[-2000:]}")
+            node = rec.last_status("node")
+            v = {kv.key: kv.value for kv in node.values} if node is not None else {}
+            r = _summary(lat)
+            r.update(
+                published_frames=len(rec.index), processed_frames=len(rec.arrays),
+                processed_rate_hz=rec.processed_rate_hz(), checkpoint=label,
+                poses_per_frame=float(np.mean([sum(len(m.poses) for _, m in per.values())
+                                               for per in rec.arrays.values()])),
+                node_inference_p50_ms=_float(v.get("inference_p50_ms")),
+                node_ros_overhead_p50_ms=_float(v.get("ros_overhead_p50_ms")),
+            )  # fmt: skip
+            out[f"e2e_{n_obj}obj_{rate_hz:g}hz"] = r
+    return out
+
+
+def _float(text):
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return None
+
+
 BENCHMARKS: dict[str, Callable[..., dict]] = {
     "adapters": bench_adapters,
     "voting": bench_voting,
     "networks": bench_networks,
+    "node": bench_node,
 }
 MISSING = [
-    "full per-frame pipeline latency (crop, sampling, publish) (Node issue)",
-    "node end-to-end rate against a 30 Hz publisher (Node issue)",
     "training throughput (Training issue)",
 ]
 
@@ -246,6 +301,17 @@ def to_markdown(results: dict) -> str:
     for bench, cases in results["results"].items():
         for case, r in cases.items():
             lines.append(f"| {bench} | {case} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['n']} |")
+    node = results["results"].get("node", {})
+    if node:
+        lines += ["", "| Node run | published | processed | processed rate [Hz] | poses / frame | "
+                  "node inference p50 [ms] | node ROS overhead p50 [ms] | checkpoint |",
+                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for case, r in node.items():
+            fmt = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+            lines.append(f"| {case} | {r['published_frames']} | {r['processed_frames']} | "
+                         f"{fmt(r['processed_rate_hz'])} | {r['poses_per_frame']:.1f} | "
+                         f"{fmt(r['node_inference_p50_ms'])} | {fmt(r['node_ros_overhead_p50_ms'])} | "
+                         f"{r['checkpoint']} |")  # fmt: skip
     if results.get("not_measured_yet"):
         lines += ["", "Not measured yet (the code does not exist):"] + [f"- {s}" for s in results["not_measured_yet"]]
     return "\n".join(lines) + "\n"

@@ -26,7 +26,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from . import demo
 
-    return demo.run(frames=args.frames)
+    return demo.run(frames=args.frames, rate_hz=args.rate, out=args.out)
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -161,8 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None)
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("demo", help="run what exists of the pipeline on synthetic data, over loopback DDS")
-    p.add_argument("--frames", type=int, default=60, help="frames to publish at 30 Hz (default: %(default)s)")
+    p = sub.add_parser("demo", help="pose_node on a synthetic camera stream over loopback DDS, scored against GT")
+    p.add_argument("--frames", type=int, default=40, help="frames to publish (default: %(default)s)")
+    p.add_argument("--rate", type=float, default=10.0, help="publish rate [Hz] (default: %(default)s)")
+    p.add_argument("--out", default="demo_out", help="folder for overlay.png (default: %(default)s)")
     p.set_defaults(func=_cmd_demo)
     return parser
 

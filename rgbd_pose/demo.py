@@ -1,97 +1,131 @@
-"""``make demo`` / ``rgbd-pose demo``: run what exists of the pipeline, say what does not.
+"""``make demo`` / ``rgbd-pose demo``: the main job end to end, over loopback DDS.
 
-Today that is the message layer (a synthetic 640x480 RGB-D frame through
-msg_adapters, frames between two processes over the loopback DDS profile), RANSAC
-centre voting on a synthetic noisy cloud, and the forward pass of the untrained
-networks. Every figure printed is measured in this run.
+1. a short synthetic camera stream of the demo objects (pybullet, cached);
+2. the ``pose_node`` executable with the demo checkpoint, as its own process;
+3. the stream published by another process (rgb8 + 32FC1 + CameraInfo);
+4. per object: the last pose, its sigma, and ADD(-S) against ground truth over
+   the frames the node processed; the node's rate, latency and drops;
+5. the node's ~/debug_image saved as an overlay PNG.
+
+Every figure printed is measured in this run.
 """
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+from types import SimpleNamespace
+
 import numpy as np
 
-from .resources import apply_loopback_dds
+from .resources import apply_loopback_dds, resolve_checkpoint
 
-NOT_YET = [
-    "trained networks: synthetic training data and the demo checkpoint (Data and Training issues)",
-    "pose_node publishing poses and diagnostics (Node issue)",
-]
+STREAM_SEED = 20261212  # not a training seed (docs/training.md)
 
 
-def run(frames: int = 60) -> int:
+def _checkpoint(tmp: Path) -> tuple[Path, bool]:
+    try:
+        return resolve_checkpoint(""), True
+    except FileNotFoundError as exc:
+        print(f"WARNING: {exc}\nWARNING: running with RANDOM weights: the plumbing is real, the poses are not.")
+        import torch
+
+        from model import build_pose_net, build_seg_net
+        from model.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
+        from model.objects import load_object_set
+
+        from .resources import config_file
+
+        objects = load_object_set(config_file("objects/demo.yaml"))
+        torch.manual_seed(0)
+        save_pose_checkpoint(tmp / "pose.pt", build_pose_net("lite", n_objects=len(objects)), object_meta(objects))
+        save_seg_checkpoint(tmp / "seg.pt", build_seg_net("lite", n_classes=len(objects) + 1),
+                            [o.obj_id for o in objects])  # fmt: skip
+        return tmp, False
+
+
+def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", images: int = 10) -> int:
     env = apply_loopback_dds()
-    print(
-        f"rgbd_pose demo: DDS on loopback (domain {env['ROS_DOMAIN_ID']}, "
-        f"profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']})"
-    )
+    print(f"rgbd_pose demo: DDS on loopback (domain {env['ROS_DOMAIN_ID']}, "
+          f"profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']})")  # fmt: skip
+    import cv2
 
-    from msg_adapters import camera_info_to_intrinsics, pose_stamped, rgbd_to_numpy
+    from model.bop import BopDataset
+    from model.checkpoint import load_pose_checkpoint
+    from model.evaluate import score_frame
+    from msg_adapters import image_to_numpy, pose_to_matrix, ros_to_quaternion
 
-    from .bench import bench_adapters, synthetic_rgbd_messages
-    from .dds_probe import measure
+    from .stream import make_stream_data, run_stream
 
-    rgb_msg, depth_msg, info = synthetic_rgbd_messages()
-    frame = rgbd_to_numpy(rgb_msg, depth_msg)
-    cam = camera_info_to_intrinsics(info, image_shape=frame.rgb.shape[:2])
-    valid = float(np.mean(frame.depth_m > 0))
-    print(f"decoded {cam.width}x{cam.height} rgb8 + 16UC1: depth {100 * valid:.1f}% valid, fx={cam.fx:.1f}")
-    pair = bench_adapters(repeats=100)["decode_rgb8_depth16_pair"]
-    print(f"adapter decode of the pair: p50 {pair['p50_ms']:.3f} ms, p95 {pair['p95_ms']:.3f} ms")
-    pose = pose_stamped(np.eye(3), [0.0, 0.0, 0.5], rgb_msg.header)
-    q = pose.pose.orientation
-    print(f"PoseStamped builder: frame {pose.header.frame_id!r}, identity as ROS xyzw ({q.x}, {q.y}, {q.z}, {q.w})")
-
-    result = measure(frames=frames, rate_hz=30.0)
-    lat = f"{result.latency_ms_p50:.2f} ms" if result.latency_ms_p50 is not None else "n/a"
-    print(f"loopback DDS, sensor-data QoS, {frames} frames at 30 Hz: received "
-          + ", ".join(f"{t} {n}/{frames}" for t, n in result.received.items()) + f"; rgb latency p50 {lat}")
-
-    _demo_geometry()
-
-    print("\nNot available yet, so no pose is estimated in this demo:")
-    for item in NOT_YET:
-        print(f"  - {item}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path.home() / ".cache" / "rgbd_pose" / f"demo_stream_{STREAM_SEED}_{images}"
+    data = make_stream_data(cache, frames=images, objects_per_frame=(3, 5), seed=STREAM_SEED)
+    ds = BopDataset(data, "train")
+    print(f"stream: {images} synthetic 640x480 frames of the demo objects (seed {STREAM_SEED}), "
+          f"published {frames} times at {rate_hz:g} Hz")  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt, trained = _checkpoint(Path(tmp))
+        _, meta = load_pose_checkpoint(ckpt / "pose.pt")
+        objects = {o["obj_id"]: o for o in meta["objects"]}
+        names = [o["name"] for o in meta["objects"]]
+        print(f"pose_node: checkpoint {ckpt}{'' if trained else ' (random weights)'}")
+        rec = run_stream(data, ckpt, names, rate_hz=rate_hz, frames=frames, params={"publish_debug": True})
+    frame_of = {r["stamp_ns"]: (r["scene_id"], r["im_id"]) for r in rec.index}
+    records = []
+    for stamp, per in rec.arrays.items():
+        if stamp not in frame_of:
+            continue
+        scene_id, im_id = frame_of[stamp]
+        published = [SimpleNamespace(obj_id=o["obj_id"], R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
+                     for o in meta["objects"] for R, t in map(pose_to_matrix, per[o["name"]][1].poses)]  # fmt: skip
+        records += score_frame(published, ds.gt(scene_id, im_id), objects, scene_id, im_id)
+    print(f"\nprocessed {len(rec.arrays)} of {len(rec.index)} published frames "
+          f"(the node always takes the newest frame; the rest are dropped and counted)\n")  # fmt: skip
+    print("| object | sym | last pose t [m] | last pose q (x, y, z, w) | sigma | ADD(-S) < 0.1 d | mean ADD(-S) [mm] |")
+    print("|---|---|---|---|---|---|---|")
+    accs = []
+    for o in meta["objects"]:
+        name = o["name"]
+        last = max((s for s in rec.poses if name in rec.poses[s]), default=None)
+        t_txt = q_txt = "not published"
+        if last is not None:
+            t = pose_to_matrix(rec.poses[last][name].pose)[1]
+            q = ros_to_quaternion(rec.poses[last][name].pose.orientation)  # internal (w, x, y, z)
+            t_txt = ", ".join(f"{v:+.3f}" for v in t)
+            q_txt = ", ".join(f"{v:+.3f}" for v in (q[1], q[2], q[3], q[0]))
+        st = rec.last_status(name)
+        sigma = next((kv.value for kv in st.values if kv.key == "sigma"), "") if st else ""
+        rs = [r for r in records if r["obj_id"] == o["obj_id"]]
+        err = np.array([r["adds"] if o["symmetric"] else r["add"] for r in rs])
+        if err.size:
+            acc = float(np.mean(err < 0.1 * o["diameter"]))
+            accs.append(acc)
+            finite = err[np.isfinite(err)]
+            mean_mm = f"{1000 * finite.mean():.1f}" if finite.size else "-"
+            acc_txt = f"{100 * acc:.0f}% of {err.size}"
+        else:
+            acc_txt, mean_mm = "not in view", "-"
+        print(f"| {name} | {'yes' if o['symmetric'] else 'no'} | {t_txt} | {q_txt} | {sigma} | {acc_txt} | {mean_mm} |")
+    if accs:
+        print(f"\nmean ADD(-S) accuracy over objects in view: {100 * np.mean(accs):.1f}%"
+              + ("" if trained else " (random weights: meaningless)"))  # fmt: skip
+    node = rec.last_status("node")
+    if node is not None:
+        v = {kv.key: kv.value for kv in node.values}
+        print(f"node: rate {v.get('rate_hz')} Hz, latency p50 {v.get('latency_p50_ms')} ms / p95 "
+              f"{v.get('latency_p95_ms')} ms (sync to published), inference p50 {v.get('inference_p50_ms')} ms, "
+              f"ROS overhead p50 {v.get('ros_overhead_p50_ms')} ms, dropped {v.get('frames_dropped')}, "
+              f"device {v.get('device')}")  # fmt: skip
+    lat = rec.latencies_ms()
+    if lat.size:
+        print(f"end to end (publish -> pose received, across processes): p50 {np.percentile(lat, 50):.0f} ms, "
+              f"p95 {np.percentile(lat, 95):.0f} ms; processed rate {rec.processed_rate_hz() or 0:.1f} Hz")
+    if rec.debug_image is not None:
+        png = out / "overlay.png"
+        cv2.imwrite(str(png), cv2.cvtColor(np.ascontiguousarray(image_to_numpy(rec.debug_image)), cv2.COLOR_RGB2BGR))
+        print(f"overlay (projected model points and axes, from ~/debug_image): {png}")
+    if not rec.arrays:
+        print("ERROR: the node published no pose; its output:\n" + rec.node_output[-3000:])
+        return 1
     return 0
-
-
-def _demo_geometry() -> None:
-    import time
-
-    import torch
-
-    from model import build_pose_net, build_seg_net
-    from voting_cuda import ransac_vote
-
-    g = torch.Generator().manual_seed(0)
-    centre = torch.tensor([0.05, -0.02, 0.7])
-    offsets = torch.nn.functional.normalize(torch.randn(1, 500, 3, generator=g), dim=-1) * 0.04
-    dirs = torch.nn.functional.normalize(-offsets + 0.0175 * 0.04 * torch.randn(1, 500, 3, generator=g), dim=-1)
-    bad = torch.rand(1, 500, generator=g) < 0.5
-    dirs[bad] = torch.nn.functional.normalize(torch.randn(int(bad.sum()), 3, generator=g), dim=-1)
-    t0 = time.perf_counter()
-    vote = ransac_vote(centre + offsets, dirs, generator=torch.Generator().manual_seed(1))
-    ms = (time.perf_counter() - t0) * 1e3
-    err_mm = float((vote.center[0] - centre).norm()) * 1000
-    print(
-        f"RANSAC voting, 500 points, ~1 deg noise, 50% outlier directions: centre error {err_mm:.2f} mm, "
-        f"inlier ratio {float(vote.inlier_ratio[0]):.2f}, {int(vote.n_hypotheses[0])} hypotheses, "
-        f"{ms:.1f} ms ({vote.backend})"
-    )
-    net = build_pose_net("lite", n_objects=8).eval()
-    c = net.cfg
-    args = (torch.randn(5, 3, c.crop_size, c.crop_size), torch.randn(5, c.n_points, 3) * 0.05 + centre,
-            torch.randint(0, c.crop_size**2, (5, c.n_points)), torch.zeros(5, dtype=torch.int64))  # fmt: skip
-    seg = build_seg_net("lite", n_classes=9).eval()
-    with torch.no_grad():
-        net(*args)
-        t0 = time.perf_counter()
-        net(*args)
-        pose_ms = (time.perf_counter() - t0) * 1e3
-        seg(torch.randn(1, 3, 480, 640))
-        t0 = time.perf_counter()
-        seg(torch.randn(1, 3, 480, 640))
-        seg_ms = (time.perf_counter() - t0) * 1e3
-    print(
-        f"untrained lite networks (timing only, their outputs mean nothing yet): pose net, 5 instances in one "
-        f"batch {pose_ms:.1f} ms; SegNet 640x480 {seg_ms:.1f} ms"
-    )

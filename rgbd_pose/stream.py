@@ -1,0 +1,238 @@
+"""A synthetic camera stream through a pose_node process, for ``make demo`` and the node benchmark.
+
+Three processes, all on the loopback DDS profile:
+
+* ``python -m rgbd_pose.stream publish``: plays the frames of a BOP dataset as
+  rgb8 + 32FC1 depth + CameraInfo at a fixed rate. Each frame's stamp is the wall
+  clock at publish time, and the stamp -> (scene_id, im_id) index is written to a
+  JSON file, so any listener can match outputs to ground truth and compute
+  end-to-end latency as receive time minus stamp (one clock, one machine);
+* the ``pose_node`` executable, started with the given parameters;
+* this process, which records every PoseArray, PoseStamped and /diagnostics
+  message with its receive time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .resources import apply_loopback_dds, config_file, loopback_dds_env, pick_domain_id
+
+FRAME_ID = "camera_color_optical_frame"
+
+
+def make_stream_data(out: Path, frames: int, objects_per_frame: tuple[int, int], seed: int,
+                     distractors: tuple[int, int] = (0, 2)) -> Path:  # fmt: skip
+    """A one-scene synthetic BOP dataset (split ``train``) of the demo objects; reused when present."""
+    from model.synth import SynthConfig, generate
+
+    out = Path(out)
+    if (out / "synth_stats.json").exists():
+        return out
+    cfg = replace(SynthConfig(), objects_per_scene=objects_per_frame, distractors=distractors)
+    generate(config_file("objects/demo.yaml"), out, scenes=1, images_per_scene=frames, seed=seed, workers=1,
+             cfg=cfg, progress=False)  # fmt: skip
+    return out
+
+
+def _publish_main(args) -> int:
+    import rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image
+    from std_msgs.msg import Header
+
+    from model.bop import BopDataset
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+
+    ds = BopDataset(args.data, args.split)
+    frames = ds.frames()
+    msgs = []
+    for scene_id, im_id in frames:  # build every message first: publishing must keep the rate
+        f = ds.frame(scene_id, im_id)
+        h = Header(frame_id=FRAME_ID)
+        msgs.append(((scene_id, im_id), numpy_to_image(f.rgb, "rgb8", h),
+                     numpy_to_image(np.asarray(f.depth_m, np.float32), "32FC1", h),
+                     intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h)))  # fmt: skip
+    rclpy.init()
+    node = rclpy.create_node("rgbd_pose_stream")
+    q = qos_profile_sensor_data
+    pubs = [node.create_publisher(Image, args.rgb_topic, q), node.create_publisher(Image, args.depth_topic, q),
+            node.create_publisher(CameraInfo, args.info_topic, q)]  # fmt: skip
+    deadline = time.monotonic() + args.match_timeout
+    while any(p.get_subscription_count() == 0 for p in pubs):
+        if time.monotonic() > deadline:
+            print("stream: no subscriber matched", file=sys.stderr)
+            return 3
+        time.sleep(0.05)
+    time.sleep(1.0)  # matched is not ready: readers lose the first messages without a settle
+    index = []
+    period = 1.0 / args.rate
+    t_next = time.monotonic()
+    n = args.frames or len(msgs)
+    for k in range(n):
+        key, rgb, depth, info = msgs[k % len(msgs)]
+        now = time.time_ns()
+        stamp = rclpy.time.Time(nanoseconds=now).to_msg()
+        for msg in (rgb, depth, info):
+            msg.header.stamp = stamp
+        pubs[2].publish(info)
+        pubs[0].publish(rgb)
+        pubs[1].publish(depth)
+        index.append({"stamp_ns": now, "scene_id": key[0], "im_id": key[1]})
+        t_next += period
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    Path(args.index).write_text(json.dumps(index) + "\n")
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
+@dataclass
+class Recording:
+    index: list[dict]  # published frames: stamp_ns, scene_id, im_id
+    arrays: dict[int, dict[str, tuple[float, object]]] = field(default_factory=dict)  # stamp -> name -> (t, msg)
+    poses: dict[int, dict[str, object]] = field(default_factory=dict)
+    diagnostics: list = field(default_factory=list)
+    debug_image: object = None
+    node_output: str = ""
+
+    def latencies_ms(self) -> np.ndarray:
+        """Per processed frame: receive time of its last PoseArray minus its stamp."""
+        return np.array([(max(t for t, _ in per.values()) * 1e9 - stamp) / 1e6 for stamp, per in self.arrays.items()])
+
+    def processed_rate_hz(self) -> float | None:
+        stamps = sorted(self.arrays)
+        if len(stamps) < 2:
+            return None
+        return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+
+    def last_status(self, suffix: str):
+        for arr in reversed(self.diagnostics):
+            for s in arr.status:
+                if s.name.endswith(": " + suffix):
+                    return s
+        return None
+
+
+def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rate_hz: float, frames: int,
+               params: dict | None = None, domain_id: int | None = None, timeout_s: float = 600.0,
+               settle_s: float = 3.0) -> Recording:  # fmt: skip
+    """Start pose_node and the stream publisher as processes, record what the node publishes."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseArray, PoseStamped
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+
+    domain = pick_domain_id() if domain_id is None else domain_id
+    env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
+    apply_loopback_dds(domain)
+    node_args = {"diagnostics_period": 0.5, **(params or {})}
+    if checkpoint is not None:
+        node_args["checkpoint"] = str(checkpoint)
+    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml"))]
+    for k, v in node_args.items():
+        cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
+    node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out_lines: list[str] = []
+    threading.Thread(target=lambda: out_lines.extend(node_proc.stdout), daemon=True).start()
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    listener = rclpy.create_node("rgbd_pose_stream_listener", context=ctx)
+    lock = threading.Lock()
+    rec = Recording(index=[])
+
+    def on_array(msg, name):
+        t = time.time()
+        with lock:
+            rec.arrays.setdefault(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, {})[name] = (t, msg)
+
+    def on_pose(msg, name):
+        with lock:
+            rec.poses.setdefault(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, {})[name] = msg
+
+    for name in object_names:
+        listener.create_subscription(PoseArray, f"/pose_node/{name}/poses", lambda m, n=name: on_array(m, n), 50)
+        listener.create_subscription(PoseStamped, f"/pose_node/{name}/pose", lambda m, n=name: on_pose(m, n), 50)
+    listener.create_subscription(DiagnosticArray, "/diagnostics", lambda m: rec.diagnostics.append(m), 50)
+    listener.create_subscription(Image, "/pose_node/debug_image", lambda m: setattr(rec, "debug_image", m), 2)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(listener)
+    spin = threading.Thread(target=lambda: _spin(executor, ctx), daemon=True)
+    spin.start()
+    index_file = Path(tempfile.mkstemp(prefix="rgbd_pose_stream_", suffix=".json")[1])
+    pub_proc = None
+    try:
+        # wait for the node to come up (it subscribes on activate), then play the stream
+        deadline = time.monotonic() + 120
+        while not any(s.name.endswith(": node") for a in rec.diagnostics for s in a.status):
+            if node_proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("pose_node did not start:\n" + "".join(out_lines))
+            time.sleep(0.1)
+        pub_cmd = [sys.executable, "-m", "rgbd_pose.stream", "publish", "--data", str(data), "--rate", str(rate_hz),
+                   "--frames", str(frames), "--index", str(index_file)]  # fmt: skip
+        pub_proc = subprocess.run(pub_cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
+        if pub_proc.returncode != 0:
+            raise RuntimeError(f"stream publisher failed ({pub_proc.returncode}): {pub_proc.stderr[-2000:]}")
+        time.sleep(settle_s)  # the last frames are still in the node
+        rec.index = json.loads(index_file.read_text())
+    finally:
+        node_proc.terminate()
+        try:
+            node_proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+        executor.shutdown(timeout_sec=1)
+        listener.destroy_node()
+        rclpy.shutdown(context=ctx)
+        index_file.unlink(missing_ok=True)
+        rec.node_output = "".join(out_lines)
+    return rec
+
+
+def _spin(executor, ctx):
+    while ctx.ok():
+        try:
+            executor.spin_once(timeout_sec=0.05)
+        except Exception:  # shutdown race
+            return
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rgbd_pose.stream")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("publish", help="play a BOP split as a camera stream")
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="train")
+    p.add_argument("--rate", type=float, default=30.0)
+    p.add_argument("--frames", type=int, default=0, help="frames to publish (0: each once); loops over the split")
+    p.add_argument("--index", required=True, help="JSON file for the stamp -> frame index")
+    p.add_argument("--rgb-topic", default="/camera/color/image_raw")
+    p.add_argument("--depth-topic", default="/camera/aligned_depth_to_color/image_raw")
+    p.add_argument("--info-topic", default="/camera/color/camera_info")
+    p.add_argument("--match-timeout", type=float, default=60.0)
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (loopback DDS is always applied)")
+    args = ap.parse_args(argv)
+    own = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "FASTRTPS_DEFAULT_PROFILES_FILE")
+    if args.domain_id is not None or not all(k in os.environ for k in own):
+        env = apply_loopback_dds(args.domain_id)  # started by hand: still loopback only
+        print(f"stream: loopback DDS, domain {env['ROS_DOMAIN_ID']}", file=sys.stderr)
+    return _publish_main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
