@@ -34,11 +34,11 @@ def test_help_lists_subcommands():
     assert run(BIN / "rgbd-pose").returncode == 2  # no subcommand: help and a usage error
 
 
-def test_pose_node_help_ignores_ros_args_and_refuses_to_run_unbuilt():
+def test_pose_node_help_ignores_ros_args_and_a_missing_checkpoint_is_a_clear_exit(tmp_path):
     helped = run(BIN / "pose_node", "--help", "--ros-args", "-p", "x:=1")
     assert helped.returncode == 0 and "usage: ros2 run rgbd_pose pose_node" in helped.stdout
-    refused = run(BIN / "pose_node", "--ros-args", "-p", "x:=1")
-    assert refused.returncode == 1 and "not implemented yet" in refused.stderr
+    refused = run(BIN / "pose_node", "--ros-args", "-p", f"checkpoint:={tmp_path / 'nowhere'}")
+    assert refused.returncode == 1 and "has no pose.pt" in refused.stderr and "nowhere" in refused.stderr
 
 
 def test_bench_quick_writes_measured_figures(tmp_path):
@@ -57,10 +57,14 @@ def test_bench_unknown_name_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_runs_what_exists_and_says_what_is_missing():
-    out = run(BIN / "rgbd-pose", "demo", "--frames", "30", timeout=180)
-    assert out.returncode == 0, out.stderr
-    assert re.search(r"received probe/rgb (\d+)/30", out.stdout)
-    received = int(re.search(r"received probe/rgb (\d+)/30", out.stdout).group(1))
-    assert received >= 24
-    assert "Not available yet" in out.stdout and "pose_node" in out.stdout
+def test_demo_runs_the_node_end_to_end(tmp_path):
+    out = run(BIN / "rgbd-pose", "demo", "--frames", "20", "--rate", "10", "--out", str(tmp_path), timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    m = re.search(r"processed (\d+) of 20 published frames", out.stdout)
+    assert m and int(m.group(1)) >= 2, out.stdout
+    assert "| duck |" in out.stdout and "mean ADD(-S) accuracy" in out.stdout
+    assert re.search(r"end to end .*p50 \d+ ms", out.stdout)
+    import cv2
+
+    overlay = cv2.imread(str(tmp_path / "overlay.png"))
+    assert overlay is not None and overlay.shape == (480, 640, 3)

@@ -350,6 +350,42 @@ def test_thresholds_change_at_run_time_through_set_parameters(rig):
         _set(rig.client.node, node_name, {"max_sigma": 1.0, "warn_sigma": 0.15})
 
 
+def test_markers_and_debug_image_when_enabled_at_run_time(rig):
+    from visualization_msgs.msg import MarkerArray
+
+    from msg_adapters import image_to_numpy
+
+    got = {}
+    subs = [rig.client.node.create_subscription(MarkerArray, "/pose_node/markers", lambda m: got.setdefault("m", m), 5),
+            rig.client.node.create_subscription(Image, "/pose_node/debug_image", lambda m: got.setdefault("d", m), 5)]
+    assert all(r.successful for r in _set(rig.client.node, rig.node.get_name(),
+                                          {"publish_markers": True, "publish_debug": True}))  # fmt: skip
+    try:
+        frame = good_frame(rig)
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(frame, stamp, frame_id="dbg_optical"), node=rig.node)
+        arrays = rig.client.arrays_at(stamp)
+        assert wait_for(lambda: "m" in got and "d" in got, 10)
+        img = image_to_numpy(got["d"])
+        assert img.shape == frame.rgb.shape and got["d"].header.frame_id == "dbg_optical"
+        assert ns_of(got["d"].header.stamp) == stamp
+        n_poses = sum(len(m.poses) for m in arrays.values())
+        meshes = [mk for mk in got["m"].markers if mk.action == mk.ADD]
+        assert len(meshes) == n_poses and all(mk.header.frame_id == "dbg_optical" for mk in meshes)
+        # the overlay draws each published pose that lies in front of the camera and inside the image
+        # (random weights may put a pose anywhere, so only those are required to show)
+        K = frame.K
+        visible = [p for m in arrays.values() for p in m.poses if p.position.z > 0.05
+                   and 0 <= K[0, 0] * p.position.x / p.position.z + K[0, 2] < img.shape[1]
+                   and 0 <= K[1, 1] * p.position.y / p.position.z + K[1, 2] < img.shape[0]]  # fmt: skip
+        if visible:
+            assert not np.array_equal(img, frame.rgb)
+    finally:
+        _set(rig.client.node, rig.node.get_name(), {"publish_markers": False, "publish_debug": False})
+        for sub in subs:
+            rig.client.node.destroy_subscription(sub)
+
+
 # ---- external masks: empty, tiny, no depth under the mask, and the real thing ----
 
 
