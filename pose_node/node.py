@@ -19,14 +19,12 @@ inlier ratio inside the thresholds.
 
 from __future__ import annotations
 
-import re
 import threading
 import time
 import traceback
 from collections import Counter
 from dataclasses import dataclass
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
@@ -41,10 +39,8 @@ from msg_adapters import (
     MessageAdapterError,
     OverlayPose,
     debug_image,
-    decode_rgbd_frame,
     diagnostic_array,
     diagnostic_status,
-    image_to_numpy,
     marker_array,
     mesh_marker,
     pose_array,
@@ -52,20 +48,12 @@ from msg_adapters import (
 )
 
 from .params import PARAMS, Param, check_value
+from .processing import FrameProcessor, InputProblem, Outcome
 from .sync import ApproximateTimeSync
 from .worker import LatestSlot, RollingStats
 
-_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _LOG_EVERY_S = 5.0  # throttle: one log line per problem cause per this many seconds
 _COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
-
-
-class InputProblem(Exception):
-    """A frame the node cannot use: ``cause`` is a short stable key, ``level`` WARN or ERROR."""
-
-    def __init__(self, cause: str, message: str, level: str = "ERROR"):
-        super().__init__(message)
-        self.cause, self.level = cause, level
 
 
 @dataclass
@@ -109,7 +97,7 @@ class PoseNode(LifecycleNode):
         self.add_pre_set_parameters_callback(self._coerce_parameters)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._lock = threading.Lock()  # guards the counters and reports below
-        self._pipeline = None
+        self._proc: FrameProcessor | None = None  # checkpoint, pipeline, object tables (processing.py)
         self._objects: list[dict] = []  # checkpoint metadata of the published objects
         self._pubs: dict[str, tuple] = {}
         self._subs = []
@@ -181,9 +169,8 @@ class PoseNode(LifecycleNode):
         get = lambda n: new.get(n, self.p(n))  # noqa: E731
         if self._sync is not None and ({"sync_slop", "sync_queue_size"} & set(new)):
             self._sync.configure(get("sync_queue_size"), get("sync_slop"))
-        if self._pipeline is not None and set(new) & {"min_points", "min_area", "vote_hyps_per_round",
-                                                      "vote_max_rounds", "vote_inlier_threshold"}:  # fmt: skip
-            self._pipeline.cfg = self._pipeline_config(get)
+        if self._proc is not None:
+            self._proc.reconfigure(lambda n: new[n] if n in new else self.p(n))
         if "latency_window" in new:
             self._stats = RollingStats(new["latency_window"])
             self._stage = {k: RollingStats(new["latency_window"]) for k in self._stage}
@@ -192,21 +179,13 @@ class PoseNode(LifecycleNode):
             self._diag_timer = self.create_timer(new["diagnostics_period"], self._publish_diagnostics)
         return SetParametersResult(successful=True)
 
-    def _pipeline_config(self, get=None):
-        from model.pipeline import PipelineConfig
-
-        get = get or self.p
-        return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
-                              hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
-                              inlier_threshold=get("vote_inlier_threshold"))  # fmt: skip
-
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         try:
             self._load_model()
         except Exception as exc:  # a missing or foreign checkpoint, an unknown object, no CUDA, ...
             self.get_logger().error(f"configure failed: {exc}")
-            self._pipeline = None
+            self._proc = None
             self._config_error = str(exc)
             return TransitionCallbackReturn.FAILURE
         self._config_error = ""
@@ -287,7 +266,7 @@ class PoseNode(LifecycleNode):
         if self._diag_pub is not None:
             self.destroy_publisher(self._diag_pub)
             self._diag_pub = None
-        self._pipeline = None
+        self._proc = None
         self._sync = None
 
     def destroy_node(self):
@@ -298,43 +277,10 @@ class PoseNode(LifecycleNode):
         return super().destroy_node()
 
     def _load_model(self) -> None:
-        import torch
-
-        from model.checkpoint import load_checkpoint_dir
-        from model.pipeline import PosePipeline
-        from rgbd_pose.resources import resolve_checkpoint
-
-        device = self.p("device")
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        elif device == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError("device is 'cuda' but torch sees no CUDA device; use device:=cpu or auto")
-        if self.p("torch_threads"):
-            torch.set_num_threads(self.p("torch_threads"))
-        ckpt = resolve_checkpoint(self.p("checkpoint"))
-        pose, pose_meta, seg, _ = load_checkpoint_dir(ckpt, device)
-        if seg is None and not self.p("use_external_mask"):
-            raise RuntimeError(f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
-                               f"{self.p('mask_topic')}, or use a checkpoint with a segmentation network")  # fmt: skip
-        objects = pose_meta["objects"]
-        for o in objects:
-            if not _NAME_RE.match(o["name"]):
-                raise RuntimeError(f"object name {o['name']!r} of {ckpt} is not a valid ROS topic token")
-        wanted = [s.strip() for s in self.p("objects").split(",") if s.strip()]
-        unknown = sorted(set(wanted) - {o["name"] for o in objects})
-        if unknown:
-            raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o['name'] for o in objects]}")
-        self._objects = [o for o in objects if not wanted or o["name"] in wanted]
-        self._class_of_name = {o["name"]: i + 1 for i, o in enumerate(objects)}
-        self._meta_of_class = {i + 1: o for i, o in enumerate(objects)}
-        self._wanted_classes = {self._class_of_name[o["name"]] for o in self._objects}
-        self._pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], self._pipeline_config(),
-                                      device=device)  # fmt: skip
-        self._device = device
-        n_params = sum(t.numel() for t in pose.parameters()) / 1e6
-        self._model_desc = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "
-                            f"{n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
-                            f"{'seg net' if seg is not None else 'external masks'})")  # fmt: skip
+        proc = FrameProcessor(self.p)  # reads thresholds through self.p, so run-time changes apply per frame
+        self._objects = proc.objects
+        self._device, self._model_desc = proc.device, proc.description
+        self._proc = proc
 
     # ------------------------------------------------------------------ callbacks (never block)
     def _on_info(self, msg: CameraInfo) -> None:
@@ -377,66 +323,29 @@ class PoseNode(LifecycleNode):
             (self.get_logger().error if level == "ERROR" else self.get_logger().warning)(
                 f"frame rejected ({cause}): {message}")  # fmt: skip
 
-    def _check_size(self, name: str, msg: Image) -> None:
-        limit = self.p("max_image_pixels")
-        if int(msg.width) * int(msg.height) > limit:
-            raise InputProblem("image_too_large", f"{name} image {msg.width}x{msg.height} exceeds "
-                               f"max_image_pixels={limit}")  # fmt: skip
-
     def _process(self, f: _Frame) -> None:
-        pipeline = self._pipeline
-        if pipeline is None:
+        proc = self._proc
+        if proc is None:
             return
         if f.info is None:
             with self._lock:
                 self._no_info += 1
-            raise InputProblem("no_camera_info", f"no CameraInfo received on {self.p('camera_info_topic')} yet")
-        self._check_size("rgb", f.rgb)
-        self._check_size("depth", f.depth)
-        t0 = time.perf_counter()
-        frame = decode_rgbd_frame(f.rgb, f.depth, f.info, rectified=self.p("rectified"))
-        valid = int(np.count_nonzero(frame.depth_m > 0))
-        if valid == 0:
-            raise InputProblem("no_valid_depth", f"depth image ({f.depth.encoding}) has no valid value")
-        t_decode = time.perf_counter() - t0
-        instances = None
-        if f.mask is not None:
-            self._check_size("mask", f.mask)
-            instances = self._mask_instances(f.mask, frame.rgb.shape[:2])
-        elif pipeline.seg_net is not None:
-            instances = pipeline.segment(frame.rgb)
-        instances = [i for i in instances if i.class_id in self._wanted_classes][: self.p("max_instances")]
-        detections, skipped = pipeline.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances=instances)
+        out = proc(f.rgb, f.depth, f.info, f.mask)
         t1 = time.perf_counter()
-        self._publish(frame, detections, skipped, f.arrived)
-        t_publish = time.perf_counter() - t1
-        self._stage["inference"].add(t1 - t0 - t_decode)
-        self._stage["ros"].add(t_decode + t_publish)
+        self._publish(out, f.arrived)
+        self._stage["inference"].add(out.inference_s)
+        self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
 
-    def _mask_instances(self, msg: Image, shape) -> list:
-        from model.segnet import instances_from_labels
-
-        labels = image_to_numpy(msg)
-        if labels.ndim != 2:
-            raise InputProblem("bad_mask", f"mask must be a one-channel label image, got encoding {msg.encoding!r}")
-        if labels.shape != tuple(shape):
-            raise InputProblem("bad_mask", f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image "
-                               f"{shape[1]}x{shape[0]}")  # fmt: skip
-        class_of_label = {int(o["obj_id"]): c for c, o in self._meta_of_class.items()}
-        return instances_from_labels(labels, class_of_label, min_area=self.p("min_area"))
-
-    def _publish(self, frame, detections, skipped, arrived: float) -> None:
+    def _publish(self, out: Outcome, arrived: float) -> None:
         max_sigma, min_ratio = self.p("max_sigma"), self.p("min_inlier_ratio")
         warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
-        by_class: dict[int, list] = {}
-        for d in detections:
-            by_class.setdefault(d.class_idx + 1, []).append(d)
         reports, overlay, markers = [], [], []
+        frame = out.frame
         header = frame.header
-        for o in self._objects:
-            c = self._class_of_name[o["name"]]
-            dets = sorted(by_class.get(c, []), key=lambda d: d.sigma)
-            ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio]
+        meta = {o["name"]: o for o in self._objects}
+        for r in out.objects:
+            o, dets, ok = meta[r.name], r.detections, r.selected
+            c = self._proc.class_of_name[r.name]
             pose_pub, poses_pub = self._pubs[o["name"]]
             if ok:
                 pose_pub.publish(pose_stamped(ok[0].R_m2c, ok[0].t_m2c, header))
@@ -462,7 +371,7 @@ class PoseNode(LifecycleNode):
                 else:
                     reports.append(_ObjectReport(o["name"], "OK", f"published {len(ok)} of {len(dets)}", values))
         wanted_ids = {o["obj_id"] for o in self._objects}
-        for s in skipped:
+        for s in out.skipped:
             if s.obj_id in wanted_ids:
                 name = next(o["name"] for o in self._objects if o["obj_id"] == s.obj_id)
                 if not any(r.name == name for r in reports):
@@ -476,7 +385,7 @@ class PoseNode(LifecycleNode):
         with self._lock:
             self._processed += 1
             self._reports = reports
-            self._last_detections = len(detections)
+            self._last_detections = out.n_detections
 
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:

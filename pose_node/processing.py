@@ -1,0 +1,185 @@
+"""One frame, messages in, selected detections out: the part of pose_node that replay shares.
+
+``FrameProcessor`` loads a checkpoint the way the node's configure does and turns one
+synchronised (rgb, depth, CameraInfo[, label mask]) set into detections, applying the
+node's thresholds. The node publishes its result; ``rgbd-pose replay-eval`` in its
+in-process mode calls it directly on messages read from a bag, so both paths run the
+same code and (voting is seeded per frame) give the same poses for the same frame.
+
+No rclpy here: parameters come through a getter (the node's ``get_parameter``, or the
+defaults of pose_node/params.py with overrides).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msg_adapters import decode_rgbd_frame, image_to_numpy
+
+from .params import PARAMS
+
+_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+
+
+class InputProblem(Exception):
+    """A frame the node cannot use: ``cause`` is a short stable key, ``level`` WARN or ERROR."""
+
+    def __init__(self, cause: str, message: str, level: str = "ERROR"):
+        super().__init__(message)
+        self.cause, self.level = cause, level
+
+
+def default_params(overrides: dict | None = None) -> Callable[[str], object]:
+    """A parameter getter with pose_node's defaults, ``overrides`` (name -> value) applied and checked."""
+    from .params import check_value
+
+    values = {p.name: p.default for p in PARAMS}
+    for k, v in (overrides or {}).items():
+        if k not in values:
+            raise ValueError(f"unknown pose_node parameter {k!r}")
+        if isinstance(values[k], float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if type(v) is not type(values[k]):
+            raise ValueError(f"parameter {k!r}: expected a {type(values[k]).__name__}, got {v!r}")
+        reason = check_value(k, v)
+        if reason:
+            raise ValueError(f"parameter {reason}")
+        values[k] = v
+    return values.__getitem__
+
+
+def pipeline_config(get):
+    from model.pipeline import PipelineConfig
+
+    return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
+                          hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
+                          inlier_threshold=get("vote_inlier_threshold"))  # fmt: skip
+
+
+@dataclass
+class ObjectResult:
+    """One object of the published set in one frame."""
+
+    name: str
+    obj_id: int
+    detections: list  # every instance estimated, lowest sigma first
+    selected: list  # those that pass the thresholds (what the node publishes), lowest sigma first
+
+
+@dataclass
+class Outcome:
+    frame: object  # msg_adapters.RGBDFrame
+    objects: list[ObjectResult]
+    skipped: list  # model.pipeline.Skipped
+    n_detections: int
+    decode_s: float
+    inference_s: float
+    extra: dict = field(default_factory=dict)
+
+
+class FrameProcessor:
+    """Checkpoint + parameters -> a callable from one message set to an :class:`Outcome`."""
+
+    def __init__(self, get: Callable[[str], object]):
+        import torch
+
+        from model.checkpoint import load_checkpoint_dir
+        from model.pipeline import PosePipeline
+        from rgbd_pose.resources import resolve_checkpoint
+
+        self.get = get
+        device = get("device")
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        elif device == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("device is 'cuda' but torch sees no CUDA device; use device:=cpu or auto")
+        if get("torch_threads"):
+            torch.set_num_threads(get("torch_threads"))
+        ckpt = resolve_checkpoint(get("checkpoint"))
+        pose, pose_meta, seg, _ = load_checkpoint_dir(ckpt, device)
+        if seg is None and not get("use_external_mask"):
+            raise RuntimeError(f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
+                               f"{get('mask_topic')}, or use a checkpoint with a segmentation network")  # fmt: skip
+        objects = pose_meta["objects"]
+        for o in objects:
+            if not _NAME_RE.match(o["name"]):
+                raise RuntimeError(f"object name {o['name']!r} of {ckpt} is not a valid ROS topic token")
+        wanted = [s.strip() for s in get("objects").split(",") if s.strip()]
+        unknown = sorted(set(wanted) - {o["name"] for o in objects})
+        if unknown:
+            raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o['name'] for o in objects]}")
+        self.checkpoint = ckpt
+        self.all_objects = objects
+        self.objects = [o for o in objects if not wanted or o["name"] in wanted]  # the published ones
+        self.class_of_name = {o["name"]: i + 1 for i, o in enumerate(objects)}
+        self.meta_of_class = {i + 1: o for i, o in enumerate(objects)}
+        self.wanted_classes = {self.class_of_name[o["name"]] for o in self.objects}
+        self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device)
+        self.device = device
+        n_params = sum(t.numel() for t in pose.parameters()) / 1e6
+        self.description = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "
+                            f"{n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
+                            f"{'seg net' if seg is not None else 'external masks'})")  # fmt: skip
+
+    def reconfigure(self, get) -> None:
+        """Pipeline settings from run-time parameters not yet visible through ``self.get`` (on-set callback)."""
+        self.pipeline.cfg = pipeline_config(get)
+
+    def check_size(self, name: str, msg) -> None:
+        limit = self.get("max_image_pixels")
+        if int(msg.width) * int(msg.height) > limit:
+            raise InputProblem("image_too_large", f"{name} image {msg.width}x{msg.height} exceeds "
+                               f"max_image_pixels={limit}")  # fmt: skip
+
+    def __call__(self, rgb, depth, info, mask=None) -> Outcome:
+        """Raises InputProblem or msg_adapters.MessageAdapterError for a frame that cannot be used."""
+        get = self.get
+        if info is None:
+            raise InputProblem("no_camera_info", f"no CameraInfo received on {get('camera_info_topic')} yet")
+        self.check_size("rgb", rgb)
+        self.check_size("depth", depth)
+        t0 = time.perf_counter()
+        frame = decode_rgbd_frame(rgb, depth, info, rectified=get("rectified"))
+        if not np.any(frame.depth_m > 0):
+            raise InputProblem("no_valid_depth", f"depth image ({depth.encoding}) has no valid value")
+        t_decode = time.perf_counter() - t0
+        instances = None
+        if mask is not None:
+            self.check_size("mask", mask)
+            instances = self._mask_instances(mask, frame.rgb.shape[:2])
+        elif self.pipeline.seg_net is not None:
+            instances = self.pipeline.segment(frame.rgb)
+        instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
+        detections, skipped = self.pipeline.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances=instances)
+        t1 = time.perf_counter()
+        return Outcome(frame, self.select(detections), skipped, len(detections), t_decode, t1 - t0 - t_decode)
+
+    def select(self, detections) -> list[ObjectResult]:
+        """Per published object: its detections, and those passing max_sigma / min_inlier_ratio / not degenerate."""
+        max_sigma, min_ratio = self.get("max_sigma"), self.get("min_inlier_ratio")
+        by_class: dict[int, list] = {}
+        for d in detections:
+            by_class.setdefault(d.class_idx + 1, []).append(d)
+        out = []
+        for o in self.objects:
+            dets = sorted(by_class.get(self.class_of_name[o["name"]], []), key=lambda d: d.sigma)
+            ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio]
+            out.append(ObjectResult(o["name"], int(o["obj_id"]), dets, ok))
+        return out
+
+    def _mask_instances(self, msg, shape) -> list:
+        from model.segnet import instances_from_labels
+
+        labels = image_to_numpy(msg)
+        if labels.ndim != 2:
+            raise InputProblem("bad_mask", f"mask must be a one-channel label image, got encoding {msg.encoding!r}")
+        if labels.shape != tuple(shape):
+            raise InputProblem("bad_mask", f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image "
+                               f"{shape[1]}x{shape[0]}")  # fmt: skip
+        class_of_label = {int(o["obj_id"]): c for c, o in self.meta_of_class.items()}
+        return instances_from_labels(labels, class_of_label, min_area=self.get("min_area"))
