@@ -20,11 +20,19 @@ from .errors import (
     UnsupportedEncodingError,
 )
 from .frame import RGBDFrame, decode_rgbd_frame
-from .header import copy_header, copy_stamp
+from .header import clock_msg, copy_header, copy_stamp, ns_to_stamp, stamp_to_ns
 from .image import INVALID_DEPTH, RGBD, depth_to_metres, image_to_numpy, numpy_to_image, rgbd_to_numpy
 from .markers import marker_array, mesh_marker
 from .overlay import OverlayPose, debug_image, draw_overlay
-from .poses import pose_array, pose_msg, pose_stamped, pose_to_matrix, quaternion_to_ros, ros_to_quaternion
+from .poses import (
+    pose_array,
+    pose_array_to_matrices,
+    pose_msg,
+    pose_stamped,
+    pose_to_matrix,
+    quaternion_to_ros,
+    ros_to_quaternion,
+)
 
 __all__ = [
     "ArrayFormatError",
@@ -47,6 +55,7 @@ __all__ = [
     "StepError",
     "UnsupportedEncodingError",
     "camera_info_to_intrinsics",
+    "clock_msg",
     "copy_header",
     "copy_stamp",
     "debug_image",
@@ -62,12 +71,15 @@ __all__ = [
     "marker_array",
     "mesh_marker",
     "numpy_to_image",
+    "ns_to_stamp",
     "pose_array",
+    "pose_array_to_matrices",
     "pose_msg",
     "pose_stamped",
     "pose_to_matrix",
     "quaternion_to_ros",
     "rgbd_to_numpy",
+    "stamp_to_ns",
     "ros_to_quaternion",
     "status_level",
     "status_values",

@@ -74,3 +74,8 @@ def pose_to_matrix(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidPoseError("Pose.orientation is the zero quaternion")
     t = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=np.float64)
     return quaternion_to_matrix(q), t
+
+
+def pose_array_to_matrices(msg: PoseArray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """geometry_msgs/PoseArray -> [(R_m2c, t_m2c [m]), ...] in message order."""
+    return [pose_to_matrix(p) for p in msg.poses]

@@ -97,6 +97,52 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0 if m["instances"] else 1
 
 
+def _cmd_bag_from_bop(args: argparse.Namespace) -> int:
+    from .bags import BagTopics, bag_from_bop
+
+    topics = BagTopics(gt_prefix=args.gt_topic_prefix).with_overrides(args.topics)
+    s = bag_from_bop(args.data, args.out, split=args.split, storage=args.storage, rate_hz=args.rate,
+                     objects_yaml=args.objects, topics=topics, max_frames=args.max_frames, masks=args.masks,
+                     progress=True)  # fmt: skip
+    print(f"wrote {s['bag']} ({s['storage']}): {s['frames']} frames at {s['rate_hz']} Hz, "
+          f"ground truth for {', '.join(s['objects'])}")  # fmt: skip
+    if s["ground_truth_ids_not_in_object_set"]:
+        print(f"note: obj_ids {s['ground_truth_ids_not_in_object_set']} are not in the object set; no ground truth "
+              "topic was written for them")  # fmt: skip
+    return 0
+
+
+def _node_param(text: str) -> tuple[str, object]:
+    import yaml
+
+    key, sep, value = text.partition(":=") if ":=" in text else text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--param takes NAME=VALUE (a pose_node parameter), got {text!r}")
+    return key, yaml.safe_load(value) if value else ""
+
+
+def _cmd_replay_eval(args: argparse.Namespace) -> int:
+    from .bags import BagError, BagTopics
+    from .replay import replay_eval
+
+    try:
+        topics = BagTopics(gt_prefix=args.gt_topic_prefix).with_overrides(args.topics)
+        m = replay_eval(args.bag, args.checkpoint, args.out, topics=topics, gt_dir=args.gt, gt_split=args.gt_split,
+                        mode=args.mode, realtime=args.realtime, min_add=args.min_add,
+                        params=dict(args.param or []))  # fmt: skip
+    except BagError as exc:
+        print(f"rgbd-pose replay-eval: error: {exc}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "metrics.md").read_text(), end="")
+    print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
+    passed = m["replay"]["passed"]
+    if passed is False:
+        print(f"rgbd-pose replay-eval: mean ADD(-S) {m['mean']['add_s_accuracy_0.1d']:.3f} is below --min-add "
+              f"{args.min_add}", file=sys.stderr)  # fmt: skip
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rgbd-pose",
@@ -160,6 +206,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-frames", type=int, default=None)
     p.set_defaults(func=_cmd_evaluate)
+
+    topics_help = ("topics: KEY=/topic with KEY rgb, depth, camera_info or mask (defaults: /camera/color/image_raw, "
+                   "/camera/aligned_depth_to_color/image_raw, /camera/color/camera_info, /segmentation/labels)")
+    p = sub.add_parser("bag-from-bop", help="write a BOP split as a rosbag2: rgb8, 16UC1 mm, camera_info, ground truth")
+    p.add_argument("data", help="BOP dataset folder")
+    p.add_argument("--out", required=True, help="bag folder to create")
+    p.add_argument("--split", default="test")
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    p.add_argument("--rate", type=float, default=10.0, help="frames per second of the bag (default: %(default)s)")
+    p.add_argument("--objects", default=None, help="object-set YAML naming the ground-truth topics (default: demo)")
+    p.add_argument("--topics", nargs="+", metavar="KEY=TOPIC", help=topics_help)
+    p.add_argument("--gt-topic-prefix", default="/ground_truth", help="ground truth on PREFIX/<object>/poses")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--masks", action="store_true", help="also write ground-truth label images on /segmentation/labels "
+                   "(replay-eval --param use_external_mask=true then scores the pose stage alone)")  # fmt: skip
+    p.set_defaults(func=_cmd_bag_from_bop)
+
+    p = sub.add_parser("replay-eval", help="replay a bag through pose_node and score it against ground truth")
+    p.add_argument("bag", help="rosbag2 folder (mcap or sqlite3), e.g. from ros2 bag record or bag-from-bop")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped checkpoints/demo)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--topics", nargs="+", metavar="KEY=TOPIC", help=topics_help)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--gt", default=None, metavar="BOP_DIR", help="ground truth from the BOP dataset the bag was made "
+                   "from (frame i = its i-th image)")  # fmt: skip
+    g.add_argument("--gt-topic-prefix", default="/ground_truth", help="ground truth from PoseArrays on "
+                   "PREFIX/<object>/poses in the bag (default: %(default)s)")  # fmt: skip
+    p.add_argument("--gt-split", default="test", help="split of --gt (default: %(default)s)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--realtime", action="store_true", help="keep the bag's timing; the node drops what it cannot "
+                   "keep up with")  # fmt: skip
+    g.add_argument("--as-fast-as-possible", dest="realtime", action="store_false",
+                   help="next frame once the previous one is answered (default)")  # fmt: skip
+    p.add_argument("--mode", choices=["node", "in-process"], default="node",
+                   help="a pose_node process over loopback DDS (default), or its frame code in this process")
+    p.add_argument("--min-add", type=float, default=None, help="exit 1 when mean ADD(-S) accuracy is below this")
+    p.add_argument("--param", type=_node_param, action="append", metavar="NAME=VALUE",
+                   help="a pose_node parameter, e.g. --param max_sigma=0.4 (repeatable)")  # fmt: skip
+    p.set_defaults(func=_cmd_replay_eval)
 
     p = sub.add_parser("demo", help="pose_node on a synthetic camera stream over loopback DDS, scored against GT")
     p.add_argument("--frames", type=int, default=40, help="frames to publish (default: %(default)s)")
