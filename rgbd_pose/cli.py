@@ -97,6 +97,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0 if m["instances"] else 1
 
 
+def _cmd_ablation(args: argparse.Namespace) -> int:
+    from model.ablation import markdown, run_ablation
+    from model.train import TrainPoseConfig, load_config
+
+    base = load_config(TrainPoseConfig, args.config, {"epochs": args.epochs, "seed": args.seed,
+                                                      "max_steps_per_epoch": args.max_steps_per_epoch})  # fmt: skip
+    rows = run_ablation(args.data, _objects_arg(args.objects), args.out, base, args.test_data or args.data,
+                        test_split=args.test_split, variants=args.variants, train_split=args.split,
+                        device=args.device)  # fmt: skip
+    print(markdown(rows), end="")
+    print(f"wrote {args.out}/ablation.json, ablation.md")
+    return 0
+
+
 def _cmd_bag_from_bop(args: argparse.Namespace) -> int:
     from .bags import BagTopics, bag_from_bop
 
@@ -206,6 +220,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-frames", type=int, default=None)
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("ablation", help="train and score each variant of the method (anchors, L_reg, regression, ...)")
+    p.add_argument("--data", required=True, help="BOP dataset to train on")
+    p.add_argument("--split", default="train")
+    p.add_argument("--test-data", default=None, help="BOP dataset to score on (default: --data)")
+    p.add_argument("--test-split", default="test")
+    p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--config", default=None, help="base training config: the full method (config/train_pose_lite.yaml)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--max-steps-per-epoch", type=int, help="the same budget for every variant")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--variants", nargs="+", metavar="NAME", help="a subset of model/ablation.py VARIANTS")
+    p.add_argument("--device", default="auto")
+    p.set_defaults(func=_cmd_ablation)
 
     topics_help = ("topics: KEY=/topic with KEY rgb, depth, camera_info or mask (defaults: /camera/color/image_raw, "
                    "/camera/aligned_depth_to_color/image_raw, /camera/color/camera_info, /segmentation/labels)")

@@ -114,3 +114,29 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
         assert all(r.obj_id in {o.obj_id for o in load_object_set(DEMO)} for r in results)
         if gt_masks:
             assert len(results) == m["instances"], "with GT masks every instance gets an estimate"
+
+
+def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
+    from model.ablation import VARIANTS, _slug, markdown, run_ablation
+
+    base = TrainPoseConfig(epochs=1, max_steps_per_epoch=2, batch_size=2, n_model_points=50)
+    names = ["12 anchors", "regression (ShapeMatch, no anchors)"]
+    rows = run_ablation(tiny_data, DEMO, tmp_path, base, tiny_data, test_split="train", variants=names,
+                        device="cpu", progress=False)  # fmt: skip
+    assert [r["variant"] for r in rows] == names
+    assert rows[0]["n_anchors"] == 12 and rows[1]["rotation"] == "regression"
+    for r in rows:
+        assert r["test_instances"] > 0 and r["epochs"] == 1 and r["max_steps_per_epoch"] == 2
+        for key in ("add_s_accuracy_symmetric", "add_s_accuracy_asymmetric", "add_s_accuracy_mean"):
+            assert r[key] is None or 0.0 <= r[key] <= 1.0
+    net, _ = load_pose_checkpoint(tmp_path / _slug(names[0]) / "pose.pt")
+    assert net.cfg.n_anchors == 12  # each variant trained its own network
+    assert (tmp_path / _slug(names[1]) / "eval" / "metrics.json").exists()
+    saved = json.loads((tmp_path / "ablation.json").read_text())
+    assert [r["variant"] for r in saved] == names
+    md = markdown(rows)
+    assert md.count("\n") == 2 + len(names) and "| 12 anchors |" in md
+    assert (tmp_path / "ablation.md").read_text() == md
+    with pytest.raises(ValueError, match="unknown ablation variants"):
+        run_ablation(tiny_data, DEMO, tmp_path, base, tiny_data, variants=["99 anchors"])
+    assert set(VARIANTS) >= set(names)
