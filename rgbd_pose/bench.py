@@ -238,6 +238,55 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     return out
 
 
+def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, float]]:
+    """Training throughput of the pose net (lite): forward, loss (L_rank on, half the batch symmetric), backward, Adam.
+
+    Random tensors of the real shapes, so this is the compute alone; the data
+    pipeline's share shows in a real run's train_pose_log.csv (seconds per step).
+    """
+    import torch
+
+    from model import build_pose_net, quaternion_to_matrix
+    from model.losses import LossWeights, pose_loss
+
+    steps = max(3, repeats // 40)
+    out = {}
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        g = torch.Generator().manual_seed(0)
+        net = build_pose_net("lite", n_objects=8).to(device).train()
+        c = net.cfg
+        opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+        q = torch.randn(batch, 4, generator=g)
+        b = {"rgb": torch.randn(batch, 3, c.crop_size, c.crop_size, generator=g),
+             "points": torch.randn(batch, c.n_points, 3, generator=g) * 0.03 + torch.tensor([0, 0, 0.6]),
+             "choose": torch.randint(0, c.crop_size**2, (batch, c.n_points), generator=g),
+             "obj_idx": torch.arange(batch) % 8, "R_gt": quaternion_to_matrix(q / q.norm(dim=-1, keepdim=True)),
+             "t_gt": torch.tensor([0, 0, 0.6]).expand(batch, 3).clone(),
+             "model_points": torch.randn(batch, 200, 3, generator=g) * 0.03,
+             "diameter": torch.full((batch,), 0.12), "symmetric": torch.arange(batch) % 2 == 0}  # fmt: skip
+        b = {k: v.to(device) for k, v in b.items()}
+        weights = LossWeights(ranking=1.0)
+
+        def step(b=b, net=net, opt=opt, device=device, weights=weights):
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device == "cuda"):
+                o = net(b["rgb"], b["points"], b["choose"], b["obj_idx"])
+            o = type(o)(*(x.float() for x in o))
+            L = pose_loss(o, net.anchors, b["R_gt"], b["t_gt"], b["points"], b["model_points"], b["diameter"],
+                          b["symmetric"], weights)  # fmt: skip
+            opt.zero_grad(set_to_none=True)
+            L.total.backward()
+            opt.step()
+            if device == "cuda":
+                torch.cuda.synchronize()
+
+        r = _timeit(step, steps, warmup=1)
+        r["samples_per_s"] = batch / (r["p50_ms"] / 1e3)
+        r["batch"] = batch
+        out[f"{device}_posenet_lite_train_step_b{batch}"] = r
+    return out
+
+
 def _float(text):
     try:
         return float(text)
@@ -250,10 +299,9 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {
     "voting": bench_voting,
     "networks": bench_networks,
     "node": bench_node,
+    "training": bench_training,
 }
-MISSING = [
-    "training throughput (Training issue)",
-]
+MISSING: list[str] = []
 
 
 def machine_info() -> dict[str, object]:
@@ -312,6 +360,9 @@ def to_markdown(results: dict) -> str:
                          f"{fmt(r['processed_rate_hz'])} | {r['poses_per_frame']:.1f} | "
                          f"{fmt(r['node_inference_p50_ms'])} | {fmt(r['node_ros_overhead_p50_ms'])} | "
                          f"{r['checkpoint']} |")  # fmt: skip
+    for case, r in results["results"].get("training", {}).items():
+        lines += ["", f"Training throughput, {case}: {r['samples_per_s']:.1f} samples/s (compute only, "
+                  f"batch {r['batch']})"]
     if results.get("not_measured_yet"):
         lines += ["", "Not measured yet (the code does not exist):"] + [f"- {s}" for s in results["not_measured_yet"]]
     return "\n".join(lines) + "\n"

@@ -42,13 +42,16 @@ def test_pose_node_help_ignores_ros_args_and_a_missing_checkpoint_is_a_clear_exi
 
 
 def test_bench_quick_writes_measured_figures(tmp_path):
-    out = run(BIN / "rgbd-pose", "bench", "--quick", "--only", "adapters", "--out", tmp_path)
+    out = run(BIN / "rgbd-pose", "bench", "--quick", "--only", "adapters", "training", "--out", tmp_path)
     assert out.returncode == 0, out.stderr
     data = json.loads((tmp_path / "bench.json").read_text())
     pair = data["results"]["adapters"]["decode_rgb8_depth16_pair"]
     assert pair["n"] == 50 and 0 < pair["min_ms"] <= pair["p50_ms"] <= pair["p95_ms"]
     assert "decode_rgb8_depth16_pair" in (tmp_path / "bench.md").read_text()
     assert data["machine"]["cpus"] >= 1
+    train = data["results"]["training"]["cpu_posenet_lite_train_step_b8"]
+    assert train["samples_per_s"] == pytest.approx(8 / (train["p50_ms"] / 1e3))
+    assert "samples/s" in (tmp_path / "bench.md").read_text() and data["not_measured_yet"] == []
 
 
 def test_bench_unknown_name_is_a_clear_error(tmp_path):
