@@ -368,7 +368,7 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
         "frames_in_bag": n_frames, "frames_answered": len(run.outputs),
         "frames_without_answer": n_frames - len(run.outputs), "frames_dropped": run.dropped,
         "frames_rejected": run.rejected,
-        "latency_ms": {"p50": _pct(lat, 50), "p95": _pct(lat, 95), "max": float(np.nanmax(lat)) if lat.size else None,
+        "latency_ms": {"p50": _pct(lat, 50), "p95": _pct(lat, 95), "max": _pct(lat, 100),
                        "what": "node: rgb published -> last PoseArray received; in-process: synchronised -> done"},
         "seconds": run.seconds, "node_status": run.node_status,
         "min_add": min_add, "passed": None if min_add is None else bool(mean_add >= min_add),

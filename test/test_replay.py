@@ -200,3 +200,50 @@ def test_custom_topic_names_as_recorded_by_ros2_bag_record(data, ckpt, tmp_path)
     assert m["replay"]["frames_answered"] == 2 and m["instances"] > 0
     with pytest.raises(BagError, match="no rgb topic '/camera/color/image_raw'"):
         replay_eval(bag, ckpt, tmp_path / "o2", mode="in-process", params=MASKED)
+
+
+def _rerecord(src: Path, dst: Path, storage: str) -> None:
+    """Rewrite a generated bag the way `ros2 bag record` of a RealSense leaves it: log time = receive
+    time (after the stamp, jittered, depth sometimes logged before colour), depth stamped 3 ms after
+    colour, CameraInfo on its own stamp."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from msg_adapters import ns_to_stamp, stamp_to_ns
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    rng = np.random.default_rng(5)
+    with Reader(src) as r, Writer(dst, version=9, storage_plugin={"mcap": StoragePlugin.MCAP,
+                                                                  "sqlite3": StoragePlugin.SQLITE3}[storage]) as w:
+        conns = {c.topic: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in r.connections}
+        rows = []
+        for c, t, raw in r.messages():
+            shift, cls = {"/camera/aligned_depth_to_color/image_raw": (3_000_000, Image),
+                          "/camera/color/camera_info": (1_000_000, CameraInfo)}.get(c.topic, (0, None))  # fmt: skip
+            if cls is not None:
+                msg = deserialize_message(bytes(raw), cls)
+                msg.header.stamp = ns_to_stamp(stamp_to_ns(msg.header.stamp) + shift)
+                raw = serialize_message(msg)
+            rows.append((t + shift + int(rng.integers(2_000_000, 30_000_000)), c.topic, bytes(raw)))
+        for t, topic, raw in sorted(rows):
+            w.write(conns[topic], t, raw)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_bag_as_ros2_bag_record_leaves_it_replays_with_the_same_poses(bags, ckpt, tmp_path, storage):
+    from rgbd_pose.replay import replay_eval
+
+    rec = tmp_path / "recorded"
+    _rerecord(bags["mcap"], rec, storage)
+    b = read_bag(rec, mask=True)
+    assert any(m.log_ns != m.stamp_ns for m in b.messages) and b.storage == storage
+    replay_eval(bags["mcap"], ckpt, tmp_path / "ref", mode="in-process", params=MASKED)
+    got = replay_eval(rec, ckpt, tmp_path / "rec", mode="in-process", params={**MASKED, "sync_slop": 0.01})
+    assert got["replay"]["frames_answered"] == 4
+    ref_poses, rec_poses = _poses_by_frame(tmp_path / "ref"), _poses_by_frame(tmp_path / "rec")
+    assert sorted(ref_poses) == sorted(rec_poses) and all(_same_poses(rec_poses[i], ref_poses[i]) for i in ref_poses)
+    # with exact-stamp sync (slop 0) the 3 ms skew pairs nothing: every frame is unanswered, none is invented
+    none = replay_eval(rec, ckpt, tmp_path / "exact", mode="in-process", params={**MASKED, "sync_slop": 0.0})
+    assert none["replay"]["frames_answered"] == 0 and none["replay"]["frames_without_answer"] == 4
