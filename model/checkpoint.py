@@ -145,3 +145,26 @@ def load_checkpoint_dir(directory, device="cpu"):
         if seg_meta["obj_ids"] != pose_ids:
             raise CheckpointError(f"{directory}: seg.pt objects {seg_meta['obj_ids']} != pose.pt objects {pose_ids}")
     return pose, pose_meta, seg, seg_meta
+
+
+def export_checkpoint_dir(src, dst) -> dict[str, int]:
+    """Copy ``pose.pt`` / ``seg.pt`` of ``src`` to ``dst`` without the optimizer state (to ship).
+
+    The training history, epoch and config stay (a shipped checkpoint says how it was
+    trained); ``--resume`` from the copy restarts Adam's moments. Returns bytes per file.
+    """
+    src, dst = Path(src), Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    sizes = {}
+    for name, fmt in (("pose.pt", POSE_FORMAT), ("seg.pt", SEG_FORMAT)):
+        if not (src / name).exists():
+            continue
+        payload = _load(src / name, fmt)
+        payload["train"] = {k: v for k, v in payload.get("train", {}).items() if k != "optimizer"}
+        tmp = dst / (name + ".tmp")
+        torch.save(payload, tmp)
+        tmp.replace(dst / name)
+        sizes[name] = (dst / name).stat().st_size
+    if "pose.pt" not in sizes:
+        raise CheckpointError(f"{src} has no pose.pt")
+    return sizes

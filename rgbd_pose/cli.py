@@ -97,6 +97,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0 if m["instances"] else 1
 
 
+def _cmd_export_checkpoint(args: argparse.Namespace) -> int:
+    from model.checkpoint import export_checkpoint_dir
+
+    sizes = export_checkpoint_dir(args.src, args.dst)
+    print(", ".join(f"{args.dst}/{k}: {v / 1e6:.1f} MB" for k, v in sizes.items()))
+    return 0
+
+
 def _cmd_ablation(args: argparse.Namespace) -> int:
     from model.ablation import markdown, run_ablation
     from model.train import TrainPoseConfig, load_config
@@ -220,6 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-frames", type=int, default=None)
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")
+    p.add_argument("src")
+    p.add_argument("dst")
+    p.set_defaults(func=_cmd_export_checkpoint)
 
     p = sub.add_parser("ablation", help="train and score each variant of the method (anchors, L_reg, regression, ...)")
     p.add_argument("--data", required=True, help="BOP dataset to train on")

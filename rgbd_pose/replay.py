@@ -133,8 +133,9 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
             out = proc(deserialize_message(rgb_m.raw, Image), deserialize_message(depth_m.raw, Image),
                        None if info_m is None else deserialize_message(info_m.raw, CameraInfo),
                        None if mask_m is None else deserialize_message(mask_m.raw, Image))  # fmt: skip
-        except (InputProblem, MessageAdapterError) as exc:
-            cause = exc.cause if isinstance(exc, InputProblem) else type(exc).__name__
+        except Exception as exc:  # as in the node: a bad frame is counted by cause, the replay goes on
+            cause = exc.cause if isinstance(exc, InputProblem) else (
+                type(exc).__name__ if isinstance(exc, MessageAdapterError) else "internal_error")  # fmt: skip
             rejected[cause] = rejected.get(cause, 0) + 1
             return
         poses = [Pose(r.obj_id, d.R_m2c, d.t_m2c, d.sigma, k) for r in out.objects for k, d in enumerate(r.selected)]

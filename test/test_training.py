@@ -56,6 +56,31 @@ def test_checkpoint_round_trip_keeps_everything_needed(tmp_path):
     assert seg_meta["obj_ids"] == [o.obj_id for o in objects]
 
 
+def test_export_drops_the_optimizer_and_keeps_the_rest(tmp_path):
+    from model.checkpoint import export_checkpoint_dir
+
+    objects = load_object_set(DEMO)
+    pose = build_pose_net("lite", n_objects=len(objects))
+    opt = torch.optim.Adam(pose.parameters())
+    pose(torch.randn(2, 3, pose.cfg.crop_size, pose.cfg.crop_size), torch.randn(2, pose.cfg.n_points, 3),
+         torch.zeros(2, pose.cfg.n_points, dtype=torch.int64), torch.tensor([0, 1]))[0].sum().backward()
+    opt.step()
+    src = tmp_path / "src"
+    save_pose_checkpoint(src / "pose.pt", pose, object_meta(objects),
+                         {"epoch": 4, "history": [{"epoch": 4}], "optimizer": opt.state_dict()})  # fmt: skip
+    save_seg_checkpoint(src / "seg.pt", build_seg_net("lite", n_classes=len(objects) + 1), [o.obj_id for o in objects],
+                        {"epoch": 2, "optimizer": {"state": {}}})  # fmt: skip
+    sizes = export_checkpoint_dir(src, tmp_path / "dst")
+    assert set(sizes) == {"pose.pt", "seg.pt"} and sizes["pose.pt"] < (src / "pose.pt").stat().st_size
+    pose2, meta, _, seg_meta = load_checkpoint_dir(tmp_path / "dst")
+    assert "optimizer" not in meta["train"] and meta["train"]["history"] == [{"epoch": 4}]
+    assert "optimizer" not in seg_meta["train"] and seg_meta["train"]["epoch"] == 2
+    for k, v in pose.state_dict().items():
+        assert torch.equal(pose2.state_dict()[k], v)
+    with pytest.raises(CheckpointError, match=r"has no pose\.pt"):
+        export_checkpoint_dir(tmp_path / "empty", tmp_path / "x")
+
+
 class _Exploit:
     def __init__(self, marker):
         self.marker = marker
