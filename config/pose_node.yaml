@@ -55,6 +55,12 @@
     vote_max_rounds: 20
     # cosine between a point's vector and the direction to the centre for it to count as an inlier
     vote_inlier_threshold: 0.99
+    # ICP from each of the k lowest-sigma anchors and keep the best depth fit (docs/refine.md); 0 = the lowest sigma alone, as in the paper
+    verify_top_k: 10
+    # point-to-point ICP steps per hypothesis (0 = none)
+    icp_iters: 5
+    # ICP / fit: observed points farther than this from the model are ignored [m]
+    refine_trunc: 0.02
     # reject larger images (width x height) before decoding
     max_image_pixels: 16777216
     # publish ~/markers (MarkerArray of the meshes at their poses)

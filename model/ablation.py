@@ -2,7 +2,8 @@
 
 Every variant trains the pose network from the same seed on the same data with the
 same budget (``epochs`` x ``max_steps_per_epoch``), then is scored on a held-out split
-with ground-truth masks, so only the pose stage differs. The table splits the mean
+with ground-truth masks, so only the pose stage differs: first with the paper's
+choice (lowest sigma), then with verification + ICP (model/refine.py). The table splits the mean
 ADD(-S) accuracy into symmetric and asymmetric objects: the anchors are there for the
 symmetric ones (method.md), and the regression baseline is expected to fail there.
 """
@@ -35,6 +36,7 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
                  train_split: str = "train", device: str = "auto", progress: bool = True) -> list[dict]:  # fmt: skip
     """Train and score each variant; writes OUT/<variant>/, OUT/ablation.json and OUT/ablation.md."""
     from .evaluate import evaluate
+    from .pipeline import PipelineConfig
     from .train import train_pose
 
     out = Path(out)
@@ -49,6 +51,8 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
         d = out / _slug(name)
         summary = train_pose(data, objects_yaml, d, cfg, split=train_split, device=device, progress=progress)
         m = evaluate(d, test_data, test_split, d / "eval", gt_masks=True, device="cpu", progress=progress)
+        refined = evaluate(d, test_data, test_split, d / "eval_refined", gt_masks=True, device="cpu", progress=progress,
+                           config=PipelineConfig(verify_top_k=10, icp_iters=5))  # fmt: skip
         per = list(m["per_object"].values())
         sym = [v["add_s_accuracy_0.1d"] for v in per if v["symmetric"]]
         asym = [v["add_s_accuracy_0.1d"] for v in per if not v["symmetric"]]
@@ -57,6 +61,7 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
             "add_s_accuracy_symmetric": float(np.mean(sym)) if sym else None,
             "add_s_accuracy_asymmetric": float(np.mean(asym)) if asym else None,
             "add_s_accuracy_mean": m["mean"]["add_s_accuracy_0.1d"], "add_s_auc_mean": m["mean"]["add_s_auc"],
+            "add_s_accuracy_mean_refined": refined["mean"]["add_s_accuracy_0.1d"],
             "rotation_error_deg_median": m["mean"]["rotation_error_deg_median"],
             "train_seconds": summary["seconds"], "train_instances": summary["train_instances"],
             "epochs": cfg.epochs, "max_steps_per_epoch": cfg.max_steps_per_epoch, "test_instances": m["instances"],
@@ -68,10 +73,11 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
 
 def markdown(rows: list[dict]) -> str:
     pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}"  # noqa: E731
-    lines = ["| Variant | ADD(-S) 0.1d symmetric | asymmetric | mean | ADD(-S) AUC | rot err med [deg] | train [s] |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| Variant | ADD(-S) 0.1d symmetric | asymmetric | mean | ADD(-S) AUC | rot err med [deg] | "
+             "mean, verified + ICP | train [s] |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['variant']} | {pct(r['add_s_accuracy_symmetric'])} | {pct(r['add_s_accuracy_asymmetric'])} "
                      f"| {pct(r['add_s_accuracy_mean'])} | {pct(r['add_s_auc_mean'])} | "
-                     f"{r['rotation_error_deg_median']:.1f} | {r['train_seconds']:.0f} |")  # fmt: skip
+                     f"{r['rotation_error_deg_median']:.1f} | {pct(r['add_s_accuracy_mean_refined'])} | "
+                     f"{r['train_seconds']:.0f} |")  # fmt: skip
     return "\n".join(lines) + "\n"

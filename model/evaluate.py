@@ -27,7 +27,8 @@ from .segnet import Instance
 
 
 def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: str = "cpu",
-             max_frames: int | None = None, progress: bool = True) -> dict:  # fmt: skip
+             max_frames: int | None = None, progress: bool = True,
+             config: PipelineConfig | None = None) -> dict:  # fmt: skip
     from tqdm import tqdm
 
     out = Path(out)
@@ -37,7 +38,9 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     obj_ids = [o["obj_id"] for o in pose_meta["objects"]]
     if seg_net is None and not gt_masks:
         raise ValueError(f"{ckpt_dir} has no seg.pt: pass --gt-masks to evaluate the pose stage alone")
-    pipe = PosePipeline(seg_net, pose_net, obj_ids, PipelineConfig(), device)
+    config = config or PipelineConfig()
+    pipe = PosePipeline(seg_net, pose_net, obj_ids, config, device,
+                        model_points=[o["model_points"] for o in pose_meta["objects"]])  # fmt: skip
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
     records, results = [], []
@@ -62,6 +65,7 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         records.extend(score_frame(detections, ds.gt(scene_id, im_id), objects, scene_id, im_id))  # after inference
     save_bop_results(out / "results.csv", results)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
+    metrics["pipeline"] = {k: getattr(config, k) for k in ("verify_top_k", "icp_iters", "refine_trunc")}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")

@@ -25,6 +25,11 @@ class PipelineConfig:
     max_rounds: int = 20
     inlier_threshold: float = 0.99
     seed: int = 0  # voting generator seed: the same frame gives the same poses
+    # depth-based verification of the top-k anchors and ICP (model/refine.py; 0 = the paper's choice)
+    verify_top_k: int = 0
+    icp_iters: int = 0
+    refine_trunc: float = 0.02  # [m] correspondences farther than this are ignored
+    refine_model_points: int = 256
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,6 +47,7 @@ class Detection:
     degenerate: bool  # voting could not fix a centre: never publish
     box: tuple[int, int, int, int]
     seg_score: float
+    fit_residual_m: float = float("nan")  # mean observed->model distance after refinement (when on)
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,15 +60,37 @@ class Skipped:
 
 
 class PosePipeline:
-    def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu"):
-        """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1."""
+    def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu",
+                 model_points: list | None = None):  # fmt: skip
+        """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
+
+        ``model_points[i]``: M x 3 model points [m] of row i, needed for verification / ICP.
+        """
         if pose_net.cfg.n_objects != len(obj_ids):
             raise ValueError(f"pose net has {pose_net.cfg.n_objects} object rows but {len(obj_ids)} obj_ids given")
+        self.model_points = None
+        if model_points is not None:
+            if len(model_points) != len(obj_ids):
+                raise ValueError(f"{len(model_points)} model point sets for {len(obj_ids)} objects")
+            self.model_points = [torch.as_tensor(np.asarray(m), dtype=torch.float32) for m in model_points]
         self.seg_net = seg_net.to(device).eval() if seg_net is not None else None
         self.pose_net = pose_net.to(device).eval()
         self.obj_ids = list(obj_ids)
         self.cfg = cfg
         self.device = torch.device(device)
+        self._check_refine(cfg)
+
+    def _check_refine(self, cfg: PipelineConfig) -> None:
+        if (cfg.verify_top_k > 0 or cfg.icp_iters > 0) and self.model_points is None:
+            raise ValueError("verify_top_k / icp_iters need the objects' model points (PosePipeline model_points=)")
+
+    def _model_batch(self, rows: list[int], m: int) -> torch.Tensor:
+        out = []
+        for r in rows:
+            pts = self.model_points[r]
+            pick = torch.linspace(0, len(pts) - 1, min(m, len(pts))).round().long()  # deterministic spread
+            out.append(pts[pick])
+        return torch.stack(out).to(self.device)
 
     @torch.no_grad()
     def segment(self, rgb: np.ndarray) -> list[Instance]:
@@ -103,14 +131,29 @@ class PosePipeline:
         vote = ransac_vote(batch.points, pred.directions, hyps_per_round=self.cfg.hyps_per_round,
                            max_rounds=self.cfg.max_rounds, inlier_threshold=self.cfg.inlier_threshold,
                            generator=gen)  # fmt: skip
+        R, t, anchor = pred.R, vote.center, pred.anchor
+        residual = torch.full((len(kept),), float("nan"))
+        cfg = self.cfg
+        if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
+            from .refine import verify_and_refine
+
+            self._check_refine(cfg)
+            model = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points)
+            valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
+            R, t, anchor, residual = verify_and_refine(
+                batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
+                top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
+                trunc=cfg.refine_trunc)  # fmt: skip
+            t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
         out = []
         for i, (inst, inp) in enumerate(zip(kept, inputs, strict=True)):
-            a = int(pred.anchor[i])
+            a = int(anchor[i])
             out.append(Detection(
                 obj_id=self.obj_ids[inst.class_id - 1], class_idx=inst.class_id - 1,
-                R_m2c=pred.R[i].double().cpu().numpy(), t_m2c=vote.center[i].double().cpu().numpy(),
+                R_m2c=R[i].double().cpu().numpy(), t_m2c=t[i].double().cpu().numpy(),
                 sigma=float(pred.sigma[i, a]), sigma_all=pred.sigma[i].cpu().numpy(), anchor=a,
                 inlier_ratio=float(vote.inlier_ratio[i]), inlier_count=int(vote.inlier_count[i]),
                 valid_points=inp.n_valid, degenerate=bool(vote.degenerate[i]), box=inst.box, seg_score=inst.score,
+                fit_residual_m=float(residual[i]),
             ))  # fmt: skip
         return out, skipped

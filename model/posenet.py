@@ -71,6 +71,7 @@ class Prediction(NamedTuple):
     anchor: torch.Tensor  # B int64, argmin sigma
     sigma: torch.Tensor  # B x A
     directions: torch.Tensor  # B x N x 3
+    quats: torch.Tensor | None = None  # B x A x 4, every anchor's rotation (w, x, y, z)
 
 
 def knn(points: torch.Tensor, k: int) -> torch.Tensor:
@@ -204,7 +205,7 @@ class PoseNet(nn.Module):
             self.train(was_training)
         best = out.sigma.argmin(dim=1)
         q = out.quats[torch.arange(len(best), device=best.device), best]
-        return Prediction(quaternion_to_matrix(q), best, out.sigma, out.directions)
+        return Prediction(quaternion_to_matrix(q), best, out.sigma, out.directions, out.quats)
 
 
 def build_pose_net(config: str | PoseNetConfig = "paper", n_objects: int = 1, n_anchors: int = 60, **overrides):

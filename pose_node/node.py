@@ -359,7 +359,8 @@ class PoseNode(LifecycleNode):
                 best = ok[0] if ok else dets[0]
                 values = {"sigma": best.sigma, "inlier_ratio": best.inlier_ratio, "inlier_count": best.inlier_count,
                           "valid_points": best.valid_points, "anchor": best.anchor, "instances": len(dets),
-                          "published": len(ok), "segmentation_score": best.seg_score}  # fmt: skip
+                          "published": len(ok), "segmentation_score": best.seg_score,
+                          "fit_residual_mm": best.fit_residual_m * 1000.0}  # fmt: skip
                 if not ok:
                     why = "degenerate voting" if best.degenerate else (
                         f"sigma {best.sigma:.3f} > max_sigma {max_sigma}" if best.sigma > max_sigma

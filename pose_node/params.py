@@ -64,6 +64,11 @@ PARAMS: tuple[Param, ...] = (
     Param("vote_max_rounds", 20, "RANSAC rounds at most (early stop on a stable centre)", range=(1, 1000)),
     Param("vote_inlier_threshold", 0.99, "cosine between a point's vector and the direction to the centre "
           "for it to count as an inlier", range=(0.0, 1.0)),
+    Param("verify_top_k", 10, "ICP from each of the k lowest-sigma anchors and keep the best depth fit "
+          "(docs/refine.md); 0 = the lowest sigma alone, as in the paper", range=(0, 60)),
+    Param("icp_iters", 5, "point-to-point ICP steps per hypothesis (0 = none)", range=(0, 100)),
+    Param("refine_trunc", 0.02, "ICP / fit: observed points farther than this from the model are ignored [m]",
+          range=(0.001, 0.5)),
     Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) before decoding",
           range=(1, 1 << 30)),
     Param("publish_markers", False, "publish ~/markers (MarkerArray of the meshes at their poses)"),

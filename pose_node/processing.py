@@ -58,7 +58,8 @@ def pipeline_config(get):
 
     return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
                           hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
-                          inlier_threshold=get("vote_inlier_threshold"))  # fmt: skip
+                          inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
+                          icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"))  # fmt: skip
 
 
 @dataclass
@@ -119,7 +120,8 @@ class FrameProcessor:
         self.class_of_name = {o["name"]: i + 1 for i, o in enumerate(objects)}
         self.meta_of_class = {i + 1: o for i, o in enumerate(objects)}
         self.wanted_classes = {self.class_of_name[o["name"]] for o in self.objects}
-        self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device)
+        self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device,
+                                     model_points=[o["model_points"] for o in objects])  # fmt: skip
         self.device = device
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "

@@ -89,9 +89,11 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate
+    from model.pipeline import PipelineConfig
 
+    cfg = PipelineConfig(verify_top_k=args.verify_top_k, icp_iters=args.icp_iters)
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
-                 max_frames=args.max_frames)  # fmt: skip
+                 max_frames=args.max_frames, config=cfg)  # fmt: skip
     print((Path(args.out) / "metrics.md").read_text(), end="")
     print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
     return 0 if m["instances"] else 1
@@ -227,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-masks", action="store_true", help="use ground-truth masks: scores the pose stage alone")
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--verify-top-k", type=int, default=10, help="ICP from each of the k lowest-sigma anchors, keep "
+                   "the best depth fit (docs/refine.md; default %(default)s, as pose_node); 0 = the paper's choice")
+    p.add_argument("--icp-iters", type=int, default=5, help="ICP steps per hypothesis (default %(default)s; 0 = none)")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")

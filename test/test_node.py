@@ -150,10 +150,19 @@ def rig(assets):
     rclpy.shutdown(context=ctx)
 
 
-def offline(assets, frame, instances=None):
-    from model.pipeline import PipelineConfig, PosePipeline
+def node_pipeline_config():
+    """The pipeline settings of a node with default parameters (verification + ICP on)."""
+    from pose_node.processing import default_params, pipeline_config
 
-    pipe = PosePipeline(assets.seg, assets.pose, [o["obj_id"] for o in assets.meta["objects"]], PipelineConfig())
+    return pipeline_config(default_params())
+
+
+def offline(assets, frame, instances=None):
+    from model.pipeline import PosePipeline
+
+    objects = assets.meta["objects"]
+    pipe = PosePipeline(assets.seg, assets.pose, [o["obj_id"] for o in objects], node_pipeline_config(),
+                        model_points=[o["model_points"] for o in objects])  # fmt: skip
     dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
     return [d for d in dets if not d.degenerate]
 
@@ -201,7 +210,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
         published = [SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
                      for objects_id, o in objects.items() for R, t in map(pose_to_matrix, arrays[o["name"]].poses)]
         records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id)
-    metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False)
+    metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False, config=node_pipeline_config())
     from model.evaluate import summarise
 
     mine = summarise(records, objects, False, len(rig.ds.frames()), 0.0)

@@ -12,7 +12,17 @@ objects:
   - {id: 2, name: mug, mesh: "pybullet_data:objects/mug.obj", scale: 1.0, symmetry: none}
   - {id: 3, name: bunny, mesh: "pybullet_data:bunny.obj", scale: 0.05, symmetry: none}
   - {id: 4, name: teddy, mesh: "pybullet_data:teddy2_VHACD_CHs.obj", scale: 0.12, symmetry: none}
-  - {id: 5, name: lego, mesh: "pybullet_data:lego/lego.obj", scale: 0.2, symmetry: none}
+  # A 2 x 2 brick, 63.5 x 46 x 63.5 mm, studs up (+y): quarter turns about y map it onto itself
+  # (0.1 mm mean surface distance), so ADD without them would call correct poses wrong.
+  - id: 5
+    name: lego
+    mesh: "pybullet_data:lego/lego.obj"
+    scale: 0.2
+    symmetry:
+      discrete:
+        - [0, 0, 1, 0,   0, 1, 0, 0,   -1, 0, 0, 0,   0, 0, 0, 1]
+        - [-1, 0, 0, 0,  0, 1, 0, 0,   0, 0, -1, 0,   0, 0, 0, 1]
+        - [0, 0, -1, 0,  0, 1, 0, 0,   1, 0, 0, 0,    0, 0, 0, 1]
   # A jenga block, 75 x 25 x 15 mm: the three 180-degree turns about its axes map it onto itself.
   - id: 6
     name: jenga

@@ -1,0 +1,85 @@
+"""Depth-based verification of the top-k anchors and ICP (model/refine.py)."""
+
+import math
+
+import pytest
+import torch
+from synthetic_pose import asymmetric_model, random_rotations
+
+from model import geodesic_angle, matrix_to_quaternion, quaternion_to_matrix
+from model.refine import icp, kabsch, verify_and_refine
+
+
+def _axis_angle(axis, deg):
+    a = torch.tensor(axis, dtype=torch.float32)
+    a = a / a.norm()
+    h = math.radians(deg) / 2
+    return quaternion_to_matrix(torch.cat([torch.tensor([math.cos(h)]), a * math.sin(h)]))
+
+
+def _observed(model, R, t, n=256, seed=0):
+    """The camera-facing half of the posed model, subsampled (a partial view, as a depth camera sees it)."""
+    cam = model @ R.T + t
+    front = cam[cam[:, 2] < t[2]]
+    g = torch.Generator().manual_seed(seed)
+    return front[torch.randint(0, len(front), (n,), generator=g)] + 0.0005 * torch.randn(n, 3, generator=g)
+
+
+def test_kabsch_recovers_a_rigid_motion_and_ignores_zero_weights():
+    src = torch.randn(1, 50, 3)
+    R = random_rotations(1, seed=3)
+    t = torch.tensor([[0.1, -0.2, 0.7]])
+    dst = src @ R.transpose(1, 2) + t[:, None]
+    dst[0, :5] += 1.0  # outliers, weighted out
+    w = torch.ones(1, 50)
+    w[0, :5] = 0
+    R2, t2 = kabsch(src, dst, w)
+    torch.testing.assert_close(R2, R, atol=1e-5, rtol=0)
+    torch.testing.assert_close(t2, t, atol=1e-5, rtol=0)
+    assert torch.linalg.det(R2).item() == pytest.approx(1.0, abs=1e-5)  # a rotation, never a reflection
+
+
+def test_icp_converges_from_a_small_error_on_a_partial_view():
+    model = asymmetric_model(400, seed=1)
+    R = random_rotations(1, seed=7)[0]
+    t = torch.tensor([0.02, -0.01, 0.6])
+    obs = _observed(model, R, t)[None]
+    R0 = (_axis_angle([1, 2, 0.5], 12) @ R)[None]
+    t0 = (t + torch.tensor([0.006, -0.004, 0.005]))[None]
+    R1, t1 = icp(obs, torch.ones(1, 256, dtype=torch.bool), model[None], R0, t0, iters=20, trunc=0.03)
+    assert math.degrees(geodesic_angle(R0, R[None]).item()) > 11
+    assert math.degrees(geodesic_angle(R1, R[None]).item()) < 2.0
+    assert (t1[0] - t).norm().item() < 0.002
+
+
+def test_verification_finds_the_right_anchor_that_sigma_ranked_low():
+    model = asymmetric_model(400, seed=2)
+    R = random_rotations(2, seed=11)
+    t = torch.tensor([[0.0, 0.0, 0.6], [0.05, 0.02, 0.7]])
+    obs = torch.stack([_observed(model, R[i], t[i], seed=i) for i in range(2)])
+    A = 8
+    # anchors: the truth perturbed by 10 degrees at index 5, far-off rotations elsewhere
+    quats = torch.stack([matrix_to_quaternion(torch.stack([_axis_angle([1, 0, 0], 60 + 30 * a) @ R[i]
+                                                          for a in range(A)])) for i in range(2)])  # fmt: skip
+    quats[:, 5] = matrix_to_quaternion(torch.stack([_axis_angle([0, 1, 1], 10) @ R[i] for i in range(2)]))
+    sigma = torch.arange(A, dtype=torch.float32).expand(2, A).clone()  # the network ranks anchor 5 sixth
+    valid = torch.ones(2, 256, dtype=torch.bool)
+    mdl = model.expand(2, -1, -1)
+    R1, _, a1, _ = verify_and_refine(obs, valid, quats, sigma, t, mdl, top_k=1, icp_iters=5)
+    Rk, tk, ak, res = verify_and_refine(obs, valid, quats, sigma, t, mdl, top_k=8, icp_iters=5)
+    assert a1.tolist() == [0, 0] and ak.tolist() == [5, 5]
+    assert (geodesic_angle(R1, R) > math.radians(30)).all()  # the lowest sigma alone: far off
+    assert (geodesic_angle(Rk, R) < math.radians(2)).all()  # verified and refined: right
+    assert ((tk - t).norm(dim=-1) < 0.003).all() and (res < 0.002).all()
+
+
+def test_the_pipeline_needs_model_points_for_refinement():
+    from model import build_pose_net
+    from model.pipeline import PipelineConfig, PosePipeline
+
+    net = build_pose_net("lite", n_objects=1)
+    with pytest.raises(ValueError, match="need the objects' model points"):
+        PosePipeline(None, net, [5], PipelineConfig(verify_top_k=10))
+    with pytest.raises(ValueError, match="1 objects"):
+        PosePipeline(None, net, [5], PipelineConfig(), model_points=[torch.zeros(10, 3)] * 2)
+    PosePipeline(None, net, [5], PipelineConfig(verify_top_k=10, icp_iters=5), model_points=[torch.zeros(10, 3)])
