@@ -31,7 +31,7 @@ def test_demo_object_set():
     assert not by["duck"].symmetric and by["cylinder"].symmetric
 
 
-@pytest.mark.parametrize("name", ["jenga", "torus", "cylinder"])
+@pytest.mark.parametrize("name", ["lego", "jenga", "torus", "cylinder"])
 def test_declared_symmetries_map_the_mesh_onto_itself(name):
     """Checked on the mesh itself: every symmetry transform maps vertices onto the surface."""
     from scipy.spatial import cKDTree
@@ -42,6 +42,24 @@ def test_declared_symmetries_map_the_mesh_onto_itself(name):
     for T in obj.symmetry_transforms(step_deg=45):
         moved = pts @ T[:3, :3].T + T[:3, 3]
         assert np.median(tree.query(moved)[0]) < 0.002, f"{name}: symmetry {T.round(3).tolist()}"
+
+
+@pytest.mark.parametrize("name", ["duck", "mug", "bunny", "teddy"])
+def test_objects_declared_asymmetric_have_no_quarter_or_half_turn_symmetry(name):
+    """The converse check (lego failed it before it was declared): no 90/180 degree turn about a
+    model axis maps an "asymmetric" object onto itself, else ADD would score right poses wrong (mean
+    surface distance: mug 2.2 mm under a half turn about y, its handle; lego 0.7 mm under a quarter turn)."""
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    obj = next(o for o in load_object_set(DEMO) if o.name == name)
+    assert not obj.symmetric
+    pts = obj.sample_points(2000, seed=1)
+    tree = cKDTree(obj.sample_points(20000, seed=2))
+    for axis in np.eye(3):
+        for deg in (90, 180, 270):
+            R = Rotation.from_rotvec(axis * np.radians(deg)).as_matrix()
+            assert tree.query(pts @ R.T)[0].mean() > 0.0015, f"{name}: {deg} deg about {axis} maps it onto itself"
 
 
 def test_object_set_errors_name_the_problem(tmp_path):
