@@ -34,13 +34,11 @@ def _publish(frames: int, rate_hz: float, match_timeout_s: float) -> int:
         node.create_publisher(CameraInfo, TOPICS[2], qos_profile_sensor_data),
     ]
     msgs = synthetic_rgbd_messages()
-    deadline = time.monotonic() + match_timeout_s
-    while any(p.get_subscription_count() == 0 for p in pubs):
-        if time.monotonic() > deadline:
-            print("dds_probe: no subscriber matched", file=sys.stderr)
-            return 3
-        time.sleep(0.05)
-    time.sleep(1.0)  # matched is not ready: readers lose the first messages without a settle
+    from .stream import wait_matched
+
+    if not wait_matched(pubs, match_timeout_s):
+        print("dds_probe: no subscriber matched", file=sys.stderr)
+        return 3
     period = 1.0 / rate_hz
     t_next = time.monotonic()
     for _ in range(frames):

@@ -27,9 +27,6 @@ node answered; frames without an answer are counted separately.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -38,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 from .bags import CAMERA_INFO, IMAGE, BagContents, BagError, BagTopics, read_bag
-from .resources import apply_loopback_dds, config_file, loopback_dds_env, pick_domain_id
 
 
 @dataclass
@@ -185,21 +181,16 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
 def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], params: dict, realtime: bool,
              topics: BagTopics, frame_timeout_s: float = 20.0, domain_id: int | None = None) -> RunResult:  # fmt: skip
     """A pose_node process with use_sim_time; this process plays /clock and the camera topics."""
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
 
     from msg_adapters import clock_msg, pose_array_to_matrices, stamp_to_ns, status_values
 
     from .bags import message_class
+    from .stream import NodeProcess, wait_matched
 
-    domain = pick_domain_id() if domain_id is None else domain_id
-    env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
-    apply_loopback_dds(domain)
     names = [o["name"] for o in objects]
     wanted = [s.strip() for s in str(params.get("objects", "")).split(",") if s.strip()]
     names = [n for n in names if not wanted or n in wanted]
@@ -208,16 +199,8 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
                    "checkpoint": str(checkpoint), "use_sim_time": True, "rgb_topic": topics.rgb,
                    "depth_topic": topics.depth, "camera_info_topic": topics.camera_info,
                    "mask_topic": topics.mask}  # fmt: skip
-    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml"))]
-    for k, v in node_params.items():
-        cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
-    node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    log_lines: list[str] = []
-    threading.Thread(target=lambda: log_lines.extend(node_proc.stdout), daemon=True).start()
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    player = rclpy.create_node("rgbd_pose_replay", context=ctx)
+    np_ = NodeProcess(node_params, domain_id, "rgbd_pose_replay")
+    player = np_.node
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
     pubs = {"rgb": player.create_publisher(message_class(IMAGE), topics.rgb, qos),
             "depth": player.create_publisher(message_class(IMAGE), topics.depth, qos),
@@ -244,22 +227,14 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
     for n in names:
         player.create_subscription(PoseArray, f"/pose_node/{n}/poses", lambda m, n=n: on_array(m, n), 50)
     player.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(player)
-    spinner = threading.Thread(target=lambda: _spin(executor, ctx), daemon=True)
-    spinner.start()
 
     def done(stamp: int) -> bool:
         with lock:
             return len(got.get(stamp, {})) == len(names)
 
     try:
-        deadline = time.monotonic() + 180  # checkpoint load on a busy machine
-        while any(p.get_subscription_count() == 0 for p in pubs.values()):
-            if node_proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("pose_node did not start:\n" + "".join(log_lines[-40:]))
-            time.sleep(0.05)
-        time.sleep(1.0)  # matched is not ready: the first messages are lost without a settle
+        if not wait_matched(list(pubs.values()), 180, np_.alive):  # 180 s: checkpoint load on a busy machine
+            raise RuntimeError("pose_node did not start:\n" + np_.log(40))
         first_log = contents.messages[0].log_ns
         start = time.perf_counter()
         last_clock = -1
@@ -270,14 +245,14 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
                 time.sleep(max(0.0, (m.log_ns - first_log) / 1e9 - (time.perf_counter() - start)))
             elif m.kind == "rgb" and prev_rgb is not None:  # lockstep: the previous frame is answered first
                 wait_until = time.monotonic() + frame_timeout_s
-                while not done(prev_rgb) and time.monotonic() < wait_until and node_proc.poll() is None:
+                while not done(prev_rgb) and time.monotonic() < wait_until and np_.alive():
                     time.sleep(0.002)
                 misses = 0 if done(prev_rgb) else misses + 1
                 if misses >= 3:
                     raise RuntimeError(f"pose_node answered none of 3 frames in a row within {frame_timeout_s} s "
-                                       "each:\n" + "".join(log_lines[-40:]))  # fmt: skip
-            if node_proc.poll() is not None:
-                raise RuntimeError(f"pose_node exited ({node_proc.returncode}):\n" + "".join(log_lines[-40:]))
+                                       "each:\n" + np_.log(40))  # fmt: skip
+            if not np_.alive():
+                raise RuntimeError(f"pose_node exited ({np_.proc.returncode}):\n" + np_.log(40))
             if m.log_ns > last_clock:
                 clock_pub.publish(clock_msg(m.log_ns))
                 last_clock = m.log_ns
@@ -294,14 +269,7 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
         clock_pub.publish(clock_msg(last_clock + 1_000_000_000))  # one more diagnostics period of sim time
         time.sleep(0.5)
     finally:
-        node_proc.terminate()
-        try:
-            node_proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            node_proc.kill()
-        executor.shutdown(timeout_sec=1)
-        player.destroy_node()
-        rclpy.shutdown(context=ctx)
+        np_.close()
     outputs = {}
     with lock:
         for stamp, per in got.items():
@@ -314,15 +282,7 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
     dropped = int(float(status.get("frames_dropped", 0) or 0))
     n_rejected = int(float(status.get("frames_rejected", 0) or 0))
     rejected = {"rejected (see pose_node.log)": n_rejected} if n_rejected else {}
-    return RunResult(outputs, dropped, rejected, seconds, "".join(log_lines), dict(status))
-
-
-def _spin(executor, ctx):
-    while ctx.ok():
-        try:
-            executor.spin_once(timeout_sec=0.05)
-        except Exception:  # shutdown race
-            return
+    return RunResult(outputs, dropped, rejected, seconds, np_.log(), dict(status))
 
 
 # ---------------------------------------------------------------------- scoring and reports

@@ -46,6 +46,18 @@ def make_stream_data(out: Path, frames: int, objects_per_frame: tuple[int, int],
     return out
 
 
+def wait_matched(pubs, timeout_s: float, alive=lambda: True) -> bool:
+    """True once every publisher has a subscriber (plus a settle: matched is not ready, and readers
+    lose the first messages without it); False after ``timeout_s`` or when ``alive()`` turns false."""
+    deadline = time.monotonic() + timeout_s
+    while any(p.get_subscription_count() == 0 for p in pubs):
+        if time.monotonic() > deadline or not alive():
+            return False
+        time.sleep(0.05)
+    time.sleep(1.0)
+    return True
+
+
 def _publish_main(args) -> int:
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
@@ -69,13 +81,9 @@ def _publish_main(args) -> int:
     q = qos_profile_sensor_data
     pubs = [node.create_publisher(Image, args.rgb_topic, q), node.create_publisher(Image, args.depth_topic, q),
             node.create_publisher(CameraInfo, args.info_topic, q)]  # fmt: skip
-    deadline = time.monotonic() + args.match_timeout
-    while any(p.get_subscription_count() == 0 for p in pubs):
-        if time.monotonic() > deadline:
-            print("stream: no subscriber matched", file=sys.stderr)
-            return 3
-        time.sleep(0.05)
-    time.sleep(1.0)  # matched is not ready: readers lose the first messages without a settle
+    if not wait_matched(pubs, args.match_timeout):
+        print("stream: no subscriber matched", file=sys.stderr)
+        return 3
     index = []
     period = 1.0 / args.rate
     t_next = time.monotonic()
@@ -97,6 +105,58 @@ def _publish_main(args) -> int:
     node.destroy_node()
     rclpy.shutdown()
     return 0
+
+
+class NodeProcess:
+    """A ``pose_node`` process (the shipped YAML, ``params`` as ``-p``) and, in this process, an rclpy
+    context spun in the background for the node that talks to it. Used by run_stream and replay."""
+
+    def __init__(self, params: dict, domain_id: int | None = None, client_name: str = "rgbd_pose_client"):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.domain = pick_domain_id() if domain_id is None else domain_id
+        self.env = {**os.environ, **loopback_dds_env(self.domain), "PYTHONUNBUFFERED": "1"}
+        apply_loopback_dds(self.domain)
+        cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file",
+               str(config_file("pose_node.yaml"))]  # fmt: skip
+        for k, v in params.items():
+            cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
+        self.proc = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=self.domain)
+        self.node = rclpy.create_node(client_name, context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        threading.Thread(target=self._spin, daemon=True).start()
+
+    def _spin(self) -> None:
+        while self.ctx.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # shutdown race
+                return
+
+    def log(self, last: int | None = None) -> str:
+        return "".join(self.lines[-last:] if last else self.lines)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self) -> None:
+        import rclpy
+
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
 
 
 @dataclass
@@ -130,29 +190,15 @@ def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rat
                params: dict | None = None, domain_id: int | None = None, timeout_s: float = 600.0,
                settle_s: float = 3.0) -> Recording:  # fmt: skip
     """Start pose_node and the stream publisher as processes, record what the node publishes."""
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray, PoseStamped
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image
 
-    domain = pick_domain_id() if domain_id is None else domain_id
-    env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
-    apply_loopback_dds(domain)
     node_args = {"diagnostics_period": 0.5, **(params or {})}
     if checkpoint is not None:
         node_args["checkpoint"] = str(checkpoint)
-    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml"))]
-    for k, v in node_args.items():
-        cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
-    node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    out_lines: list[str] = []
-    threading.Thread(target=lambda: out_lines.extend(node_proc.stdout), daemon=True).start()
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    listener = rclpy.create_node("rgbd_pose_stream_listener", context=ctx)
+    np_ = NodeProcess(node_args, domain_id, "rgbd_pose_stream_listener")
+    listener, env = np_.node, np_.env
     lock = threading.Lock()
     rec = Recording(index=[])
 
@@ -170,18 +216,14 @@ def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rat
         listener.create_subscription(PoseStamped, f"/pose_node/{name}/pose", lambda m, n=name: on_pose(m, n), 50)
     listener.create_subscription(DiagnosticArray, "/diagnostics", lambda m: rec.diagnostics.append(m), 50)
     listener.create_subscription(Image, "/pose_node/debug_image", lambda m: setattr(rec, "debug_image", m), 2)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(listener)
-    spin = threading.Thread(target=lambda: _spin(executor, ctx), daemon=True)
-    spin.start()
     index_file = Path(tempfile.mkstemp(prefix="rgbd_pose_stream_", suffix=".json")[1])
     pub_proc = None
     try:
         # wait for the node to come up (it subscribes on activate), then play the stream
         deadline = time.monotonic() + 120
         while not any(s.name.endswith(": node") for a in rec.diagnostics for s in a.status):
-            if node_proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("pose_node did not start:\n" + "".join(out_lines))
+            if not np_.alive() or time.monotonic() > deadline:
+                raise RuntimeError("pose_node did not start:\n" + np_.log())
             time.sleep(0.1)
         pub_cmd = [sys.executable, "-m", "rgbd_pose.stream", "publish", "--data", str(data), "--rate", str(rate_hz),
                    "--frames", str(frames), "--index", str(index_file)]  # fmt: skip
@@ -191,25 +233,10 @@ def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rat
         time.sleep(settle_s)  # the last frames are still in the node
         rec.index = json.loads(index_file.read_text())
     finally:
-        node_proc.terminate()
-        try:
-            node_proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            node_proc.kill()
-        executor.shutdown(timeout_sec=1)
-        listener.destroy_node()
-        rclpy.shutdown(context=ctx)
+        np_.close()
         index_file.unlink(missing_ok=True)
-        rec.node_output = "".join(out_lines)
+        rec.node_output = np_.log()
     return rec
-
-
-def _spin(executor, ctx):
-    while ctx.ok():
-        try:
-            executor.spin_once(timeout_sec=0.05)
-        except Exception:  # shutdown race
-            return
 
 
 def main(argv=None) -> int:
