@@ -84,13 +84,22 @@ class PoseSamples(Dataset):
         min_pixels: int = 50,
         augment: Augment | None = None,
         seed: int = 0,
+        symmetric: dict[int, bool] | None = None,
     ):
+        """``symmetric``: obj_id -> the object set's declaration. It wins over the dataset's
+        models_info.json (written when the data was made, possibly from an older object set);
+        ``symmetry_overrides`` lists the obj_ids where the two disagree."""
         self.ds = BopDataset(root, split)
         self.obj_ids = list(obj_ids)
         missing = sorted(set(self.obj_ids) - set(self.ds.models_info))
         if missing:
             raise ValueError(f"objects {missing} are not in {self.ds.models_dir / 'models_info.json'}")
         self.class_of = {o: i for i, o in enumerate(self.obj_ids)}
+        self.symmetric = {o: bool(self.ds.models_info[o].symmetric) for o in self.obj_ids}
+        self.symmetry_overrides = sorted(o for o in self.obj_ids
+                                         if symmetric and o in symmetric and symmetric[o] != self.symmetric[o])
+        for o in self.symmetry_overrides:
+            self.symmetric[o] = bool(symmetric[o])
         self.n_points, self.crop_size, self.augment, self.seed = n_points, crop_size, augment, seed
         self.model_points = {}
         rng = np.random.default_rng(seed)
@@ -171,7 +180,7 @@ class PoseSamples(Dataset):
             "target_dirs": torch.from_numpy(dirs.astype(np.float32)),
             "model_points": self.model_points[g.obj_id],
             "diameter": torch.tensor(info.diameter, dtype=torch.float32),
-            "symmetric": torch.tensor(info.symmetric),
+            "symmetric": torch.tensor(self.symmetric[g.obj_id]),
         }
 
 

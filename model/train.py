@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -176,16 +177,23 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
                          shared_global=cfg.shared_global).to(dev)  # fmt: skip
     c = net.cfg
     aug = Augment() if cfg.augment else None
+    declared = {o.obj_id: o.symmetric for o in objects}  # the object set wins over the data's models_info
     train_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
                            n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract, augment=aug,
-                           seed=cfg.seed)  # fmt: skip
+                           seed=cfg.seed, symmetric=declared)  # fmt: skip
+    if train_ds.symmetry_overrides and rank == 0:
+        names = [o.name for o in objects if o.obj_id in train_ds.symmetry_overrides]
+        print(f"train-pose: {names}: symmetry as declared in {objects_yaml}, not as in {data}/models/models_info.json "
+              "(the dataset was made from another object set)", file=sys.stderr)  # fmt: skip
     if val_split:
         val_ds = PoseSamples(data, val_split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
-                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract)  # fmt: skip
+                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract,
+                             symmetric=declared)  # fmt: skip
         train_idx, val_idx = list(range(len(train_ds))), list(range(len(val_ds)))
     else:
         val_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
-                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract)  # fmt: skip
+                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract,
+                             symmetric=declared)  # fmt: skip
         train_idx, val_idx = _split_by_scene(train_ds.items, cfg.val_fraction, cfg.seed)
     if len(train_idx) < 2:
         raise ValueError(f"{data}/{split}: only {len(train_idx)} training instances of objects {obj_ids}")

@@ -165,3 +165,18 @@ def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="unknown ablation variants"):
         run_ablation(tiny_data, DEMO, tmp_path, base, tiny_data, variants=["99 anchors"])
     assert set(VARIANTS) >= set(names)
+
+
+def test_the_object_set_symmetry_wins_over_the_datasets_models_info(tiny_data):
+    from model.dataset import PoseSamples
+
+    objects = load_object_set(DEMO)
+    ids = [o.obj_id for o in objects]
+    plain = PoseSamples(tiny_data, "train", ids, n_points=64, crop_size=32, n_model_points=50)
+    assert plain.symmetry_overrides == []  # made from this object set: they agree
+    flip = ids[0]
+    declared = {o.obj_id: o.symmetric for o in objects} | {flip: not plain.symmetric[flip]}
+    ds = PoseSamples(tiny_data, "train", ids, n_points=64, crop_size=32, n_model_points=50, symmetric=declared)
+    assert ds.symmetry_overrides == [flip] and ds.symmetric[flip] == declared[flip]
+    k = next(i for i, (s, im, j) in enumerate(ds.items) if ds.ds.gt(s, im)[j].obj_id == flip)
+    assert bool(ds[k]["symmetric"]) == declared[flip]
