@@ -8,6 +8,7 @@ rigged to fail.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,17 @@ class PosePipeline:
         self.cfg = cfg
         self.device = torch.device(device)
         self._check_refine(cfg)
+        # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
+        # on CUDA each stage ends with a synchronize only when ``sync_timings`` is set
+        self.last_timings: dict[str, float] = {}
+        self.sync_timings = False
+
+    def _lap(self, stage: str, t0: float) -> float:
+        if self.sync_timings and self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        t1 = time.perf_counter()
+        self.last_timings[stage] = t1 - t0
+        return t1
 
     def _check_refine(self, cfg: PipelineConfig) -> None:
         if (cfg.verify_top_k > 0 or cfg.icp_iters > 0) and self.model_points is None:
@@ -96,8 +108,11 @@ class PosePipeline:
     def segment(self, rgb: np.ndarray) -> list[Instance]:
         if self.seg_net is None:
             raise ValueError("PosePipeline has no segmentation network: pass instances explicitly")
+        t0 = time.perf_counter()
         x = torch.from_numpy(normalise_rgb(np.ascontiguousarray(rgb)))[None].to(self.device)
-        return extract_instances(self.seg_net(x)[0], min_area=self.cfg.min_area)
+        out = extract_instances(self.seg_net(x)[0], min_area=self.cfg.min_area)
+        self._lap("segmentation", t0)
+        return out
 
     @torch.no_grad()
     def estimate(
@@ -108,6 +123,9 @@ class PosePipeline:
 
         if instances is None:
             instances = self.segment(rgb)
+        for stage in ("crops", "pose_net", "voting", "refine"):
+            self.last_timings.pop(stage, None)
+        t0 = time.perf_counter()
         inputs, kept, skipped = [], [], []
         c = self.pose_net.cfg
         for inst in instances:
@@ -126,11 +144,14 @@ class PosePipeline:
         if not inputs:
             return [], skipped
         batch = collate(inputs, [i.class_id - 1 for i in kept], device=self.device)
+        t0 = self._lap("crops", t0)
         pred = self.pose_net.predict(*batch)
+        t0 = self._lap("pose_net", t0)
         gen = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
         vote = ransac_vote(batch.points, pred.directions, hyps_per_round=self.cfg.hyps_per_round,
                            max_rounds=self.cfg.max_rounds, inlier_threshold=self.cfg.inlier_threshold,
                            generator=gen)  # fmt: skip
+        t0 = self._lap("voting", t0)
         R, t, anchor = pred.R, vote.center, pred.anchor
         residual = torch.full((len(kept),), float("nan"))
         cfg = self.cfg
@@ -145,6 +166,7 @@ class PosePipeline:
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
                 trunc=cfg.refine_trunc)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
+            self._lap("refine", t0)
         out = []
         for i, (inst, inp) in enumerate(zip(kept, inputs, strict=True)):
             a = int(anchor[i])

@@ -238,6 +238,87 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     return out
 
 
+def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
+    """Per-stage latency of one 640x480 frame through the node's code path, 1 / 5 / 10 instances.
+
+    Stages: decode (rgb8 + 16UC1 + CameraInfo messages -> arrays), segmentation (SegNet +
+    instance extraction, per frame), crops (cropping and point sampling), pose_net (one
+    batch), voting, refine (verification + ICP, the node's defaults) and publish
+    (PoseArray + PoseStamped per instance, CDR-serialised as the middleware would). The
+    instances are a frame's ground-truth masks, cycled to reach 10 (the demo set has 8
+    objects), so the counts are exact whatever the segmentation finds.
+    """
+    import tempfile
+
+    import torch
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Header
+
+    from model.bop import BopDataset
+    from model.checkpoint import load_checkpoint_dir
+    from model.crops import mask_box
+    from model.pipeline import PosePipeline
+    from model.segnet import Instance
+    from msg_adapters import decode_rgbd_frame, intrinsics_to_camera_info, numpy_to_image, pose_array, pose_stamped
+    from pose_node.processing import default_params, pipeline_config
+
+    from .demo import _checkpoint
+    from .stream import make_stream_data
+
+    repeats = max(5, repeats // 10)
+    data = make_stream_data(Path.home() / ".cache" / "rgbd_pose" / "bench_stream_8obj", frames=2,
+                            objects_per_frame=(8, 8), seed=908, distractors=(0, 0))  # fmt: skip
+    ds = BopDataset(data, "train")
+    scene_id, im_id = ds.frames()[0]
+    f = ds.frame(scene_id, im_id)
+    h = Header(frame_id="camera_color_optical_frame")
+    msgs = (numpy_to_image(f.rgb, "rgb8", h),
+            numpy_to_image(np.round(f.depth_m * 1000).astype(np.uint16), "16UC1", h),
+            intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h))  # fmt: skip
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt, trained = _checkpoint(Path(tmp))
+        label = "demo" if trained else "random weights"
+        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+        for device in devices:
+            pose, meta, seg, _ = load_checkpoint_dir(ckpt, device)
+            objects = meta["objects"]
+            row = {o["obj_id"]: i for i, o in enumerate(objects)}
+            pipe = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(default_params()),
+                                device, model_points=[o["model_points"] for o in objects])  # fmt: skip
+            pipe.sync_timings = True
+            gts = [(k, g) for k, g in enumerate(ds.gt(scene_id, im_id)) if g.obj_id in row]
+            base = []
+            for k, g in gts:
+                m = ds.mask(scene_id, im_id, k, visible=True)
+                base.append(Instance(row[g.obj_id] + 1, m, mask_box(m), 1.0, int(m.sum())))
+            for n in (1, 5, 10):
+                instances = [base[i % len(base)] for i in range(n)]
+                stages: dict[str, list[float]] = {}
+                for rep in range(repeats + 2):
+                    t0 = time.perf_counter()
+                    frame = decode_rgbd_frame(*msgs)
+                    t_decode = time.perf_counter() - t0
+                    pipe.segment(frame.rgb)
+                    dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances)
+                    t0 = time.perf_counter()
+                    for d in dets:
+                        serialize_message(pose_stamped(d.R_m2c, d.t_m2c, frame.header))
+                        serialize_message(pose_array([d.R_m2c], [d.t_m2c], frame.header))
+                    t_publish = time.perf_counter() - t0
+                    if rep < 2:
+                        continue  # warm-up
+                    for k, v in {"decode": t_decode, **pipe.last_timings, "publish": t_publish}.items():
+                        stages.setdefault(k, []).append(v * 1e3)
+                    total = t_decode + t_publish + sum(pipe.last_timings.values())
+                    stages.setdefault("total", []).append(total * 1e3)
+                for k, v in stages.items():
+                    r = _summary(v)
+                    r["checkpoint"] = label
+                    out[f"{device}_{n}inst_{k}"] = r
+    return out
+
+
 def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, float]]:
     """Training throughput of the pose net (lite): forward, loss (L_rank on, half the batch symmetric), backward, Adam.
 
@@ -298,6 +379,7 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {
     "adapters": bench_adapters,
     "voting": bench_voting,
     "networks": bench_networks,
+    "pipeline": bench_pipeline,
     "node": bench_node,
     "training": bench_training,
 }

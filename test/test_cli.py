@@ -42,7 +42,8 @@ def test_pose_node_help_ignores_ros_args_and_a_missing_checkpoint_is_a_clear_exi
 
 
 def test_bench_quick_writes_measured_figures(tmp_path):
-    out = run(BIN / "rgbd-pose", "bench", "--quick", "--only", "adapters", "training", "--out", tmp_path)
+    out = run(BIN / "rgbd-pose", "bench", "--quick", "--only", "adapters", "training", "pipeline", "--out", tmp_path,
+              timeout=300)  # fmt: skip
     assert out.returncode == 0, out.stderr
     data = json.loads((tmp_path / "bench.json").read_text())
     pair = data["results"]["adapters"]["decode_rgb8_depth16_pair"]
@@ -52,6 +53,11 @@ def test_bench_quick_writes_measured_figures(tmp_path):
     train = data["results"]["training"]["cpu_posenet_lite_train_step_b8"]
     assert train["samples_per_s"] == pytest.approx(8 / (train["p50_ms"] / 1e3))
     assert "samples/s" in (tmp_path / "bench.md").read_text() and data["not_measured_yet"] == []
+    stages = data["results"]["pipeline"]
+    for n in (1, 5, 10):  # every stage of the frame path, per instance count
+        parts = [stages[f"cpu_{n}inst_{k}"]["p50_ms"] for k in ("decode", "segmentation", "crops", "pose_net",
+                                                                 "voting", "refine", "publish")]  # fmt: skip
+        assert all(p > 0 for p in parts) and stages[f"cpu_{n}inst_total"]["n"] == 5
 
 
 def test_bench_unknown_name_is_a_clear_error(tmp_path):
