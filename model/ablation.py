@@ -35,12 +35,15 @@ def _slug(name: str) -> str:
 def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "test", variants=None,
                  train_split: str = "train", device: str = "auto", progress: bool = True) -> list[dict]:  # fmt: skip
     """Train and score each variant; writes OUT/<variant>/, OUT/ablation.json and OUT/ablation.md."""
+    import torch
+
     from .evaluate import evaluate
     from .pipeline import PipelineConfig
     from .train import train_pose
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    eval_device = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
     names = list(variants or VARIANTS)
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
@@ -50,9 +53,9 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
         cfg = replace(base, **VARIANTS[name])
         d = out / _slug(name)
         summary = train_pose(data, objects_yaml, d, cfg, split=train_split, device=device, progress=progress)
-        m = evaluate(d, test_data, test_split, d / "eval", gt_masks=True, device="cpu", progress=progress)
-        refined = evaluate(d, test_data, test_split, d / "eval_refined", gt_masks=True, device="cpu", progress=progress,
-                           config=PipelineConfig(verify_top_k=10, icp_iters=5))  # fmt: skip
+        m = evaluate(d, test_data, test_split, d / "eval", gt_masks=True, device=eval_device, progress=progress)
+        refined = evaluate(d, test_data, test_split, d / "eval_refined", gt_masks=True, device=eval_device,
+                           progress=progress, config=PipelineConfig(verify_top_k=10, icp_iters=5))  # fmt: skip
         per = list(m["per_object"].values())
         sym = [v["add_s_accuracy_0.1d"] for v in per if v["symmetric"]]
         asym = [v["add_s_accuracy_0.1d"] for v in per if not v["symmetric"]]

@@ -154,10 +154,13 @@ def export_checkpoint_dir(src, dst) -> dict[str, int]:
     trained); ``--resume`` from the copy restarts Adam's moments. Returns bytes per file.
     """
     src, dst = Path(src), Path(dst)
+    if not (src / "pose.pt").exists():
+        raise CheckpointError(f"{src} has no pose.pt")
     dst.mkdir(parents=True, exist_ok=True)
     sizes = {}
     for name, fmt in (("pose.pt", POSE_FORMAT), ("seg.pt", SEG_FORMAT)):
         if not (src / name).exists():
+            (dst / name).unlink(missing_ok=True)  # a stale one would pair with the new pose net
             continue
         payload = _load(src / name, fmt)
         payload["train"] = {k: v for k, v in payload.get("train", {}).items() if k != "optimizer"}
@@ -165,6 +168,4 @@ def export_checkpoint_dir(src, dst) -> dict[str, int]:
         torch.save(payload, tmp)
         tmp.replace(dst / name)
         sizes[name] = (dst / name).stat().st_size
-    if "pose.pt" not in sizes:
-        raise CheckpointError(f"{src} has no pose.pt")
     return sizes

@@ -1,20 +1,22 @@
-"""Depth-based hypothesis verification and ICP refinement (beyond the paper; off in its config).
+"""Depth-based hypothesis verification with ICP (beyond the paper; off in its config).
 
 Why: on the demo set the deviation heads usually place *some* anchor's rotation near
 the truth, but the sigma head often ranks another first (docs/training.md measures
 this). The observed point cloud can tell them apart: under the right rotation the
 model's surface passes through the observed points. So, per instance:
 
-1. verification: of the ``top_k`` anchors with the lowest sigma, keep the one whose
-   posed model points lie closest to the observed points (mean truncated distance
-   from each observed point to its nearest model point: one-sided, since the camera
-   sees a partial surface; truncated, so that segmentation outliers cannot dominate);
-2. refinement: ``icp_iters`` point-to-point ICP steps (nearest model point for each
-   observed point within the truncation, weighted Kabsch) starting from that pose.
+1. ICP from each of the ``top_k`` anchors with the lowest sigma, at the voted centre:
+   ``icp_iters`` point-to-point steps (each observed point pairs with its nearest
+   posed model point within the truncation; weighted Kabsch);
+2. keep the hypothesis whose refined pose fits best: mean truncated distance from
+   each observed point to its nearest model point (one-sided, since the camera sees
+   a partial surface; truncated, so that segmentation outliers cannot dominate).
 
-Symmetric objects need nothing special: equivalent poses fit equally well. The
-reported uncertainty stays the network's sigma of the chosen anchor; the fit residual
-is reported beside it. Batched over instances, torch only (CPU or GPU).
+A hypothesis near the truth converges onto it and a wrong one stalls, so refined fits
+separate them better than raw ones (docs/refine.md). Symmetric objects need nothing
+special: equivalent poses fit equally well. The reported uncertainty stays the
+network's sigma of the chosen anchor; the fit residual is reported beside it.
+Batched over instances and hypotheses (in chunks, to bound memory), torch only.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from __future__ import annotations
 import torch
 
 from .rotations import quaternion_to_matrix
+
+_MAX_HYPOTHESES = 256  # per batched ICP call: 256 x 256 points x 256 model points = 64 MB of distances
 
 
 def _nearest(obs: torch.Tensor, model: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,14 +83,21 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
     B, A = sigma.shape
-    N, M = points.shape[1], model.shape[1]
     k = max(1, min(int(top_k), A))
+    chunk = max(1, _MAX_HYPOTHESES // k)
+    if B > chunk:  # bound the B*k x N x M distance tensors
+        parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
+                                   t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc)
+                 for i in range(0, B, chunk)]  # fmt: skip
+        return tuple(torch.cat(x) for x in zip(*parts, strict=True))
+    N, M = points.shape[1], model.shape[1]
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
     flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
     obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
     R_k, t_k = icp(obs, ok, mdl, R_k, t[:, None].expand(B, k, 3).reshape(B * k, 3), icp_iters, trunc)
     fit = fit_residual(obs, ok, mdl @ R_k.transpose(1, 2) + t_k[:, None], trunc).reshape(B, k)
+    fit = fit.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
     best = fit.argmin(dim=1)
     ar = torch.arange(B, device=sigma.device)
     sel = ar * k + best

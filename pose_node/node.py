@@ -120,7 +120,6 @@ class PoseNode(LifecycleNode):
         self._processed = 0
         self._last_detections = 0
         self._config_error = ""
-        self._no_info = 0
         self._last_sync_seen = (0, 0)  # (matched, received total) at the last diagnostics message
         self._model_desc = ""
         self._device = "cpu"
@@ -327,16 +326,13 @@ class PoseNode(LifecycleNode):
         proc = self._proc
         if proc is None:
             return
-        if f.info is None:
-            with self._lock:
-                self._no_info += 1
-        out = proc(f.rgb, f.depth, f.info, f.mask)
+        out = proc(f.rgb, f.depth, f.info, f.mask)  # no CameraInfo yet: InputProblem("no_camera_info")
         t1 = time.perf_counter()
-        self._publish(out, f.arrived)
+        self._publish(proc, out, f.arrived)
         self._stage["inference"].add(out.inference_s)
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
 
-    def _publish(self, out: Outcome, arrived: float) -> None:
+    def _publish(self, proc: FrameProcessor, out: Outcome, arrived: float) -> None:
         max_sigma, min_ratio = self.p("max_sigma"), self.p("min_inlier_ratio")
         warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
         reports, overlay, markers = [], [], []
@@ -345,7 +341,7 @@ class PoseNode(LifecycleNode):
         meta = {o["name"]: o for o in self._objects}
         for r in out.objects:
             o, dets, ok = meta[r.name], r.detections, r.selected
-            c = self._proc.class_of_name[r.name]
+            c = proc.class_of_name[r.name]
             pose_pub, poses_pub = self._pubs[o["name"]]
             if ok:
                 pose_pub.publish(pose_stamped(ok[0].R_m2c, ok[0].t_m2c, header))

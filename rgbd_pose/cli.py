@@ -142,7 +142,13 @@ def _node_param(text: str) -> tuple[str, object]:
     key, sep, value = text.partition(":=") if ":=" in text else text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"--param takes NAME=VALUE (a pose_node parameter), got {text!r}")
-    return key, yaml.safe_load(value) if value else ""
+    parsed = yaml.safe_load(value) if value else ""
+    if isinstance(parsed, str):  # YAML 1.1 reads 1e-3 as a string; ROS reads it as a double
+        try:
+            parsed = float(parsed)
+        except ValueError:
+            pass
+    return key, parsed
 
 
 def _cmd_replay_eval(args: argparse.Namespace) -> int:
@@ -157,6 +163,9 @@ def _cmd_replay_eval(args: argparse.Namespace) -> int:
     except BagError as exc:
         print(f"rgbd-pose replay-eval: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:  # the node did not start, died or answered nothing: not a quality verdict
+        print(f"rgbd-pose replay-eval: the replay failed: {exc}", file=sys.stderr)
+        return 3
     print((Path(args.out) / "metrics.md").read_text(), end="")
     print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
     passed = m["replay"]["passed"]

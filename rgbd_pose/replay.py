@@ -149,16 +149,22 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
     input_of = {"rgb": 0, "depth": 1, "mask": 2}
     t0 = time.perf_counter()
 
+    failure: list[BaseException] = []
+
     def feed() -> None:
-        first = contents.messages[0].log_ns
-        for m in contents.messages:
-            if realtime:
-                time.sleep(max(0.0, (m.log_ns - first) / 1e9 - (time.perf_counter() - t0)))
-            if m.kind == "camera_info":
-                info_now[0] = m
-            elif m.kind != "mask" or masked:
-                sync.add(input_of[m.kind], m.stamp_ns, m)
-        slot.close()
+        try:
+            first = contents.messages[0].log_ns
+            for m in contents.messages:
+                if realtime:
+                    time.sleep(max(0.0, (m.log_ns - first) / 1e9 - (time.perf_counter() - t0)))
+                if m.kind == "camera_info":
+                    info_now[0] = m
+                elif m.kind != "mask" or masked:
+                    sync.add(input_of[m.kind], m.stamp_ns, m)
+        except BaseException as exc:  # re-raised in the caller's thread below
+            failure.append(exc)
+        finally:
+            slot.close()
 
     if realtime:  # the feeder keeps the bag's clock; this thread is the node's worker
         feeder = threading.Thread(target=feed, daemon=True)
@@ -172,6 +178,8 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
         feeder.join()
     else:
         feed()
+    if failure:
+        raise failure[0]
     return RunResult(outputs, slot.dropped, rejected, time.perf_counter() - t0)
 
 
@@ -181,15 +189,7 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
 def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], params: dict, realtime: bool,
              topics: BagTopics, frame_timeout_s: float = 20.0, domain_id: int | None = None) -> RunResult:  # fmt: skip
     """A pose_node process with use_sim_time; this process plays /clock and the camera topics."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseArray
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from rosgraph_msgs.msg import Clock
-
-    from msg_adapters import clock_msg, pose_array_to_matrices, stamp_to_ns, status_values
-
-    from .bags import message_class
-    from .stream import NodeProcess, wait_matched
+    from .stream import NodeProcess
 
     names = [o["name"] for o in objects]
     wanted = [s.strip() for s in str(params.get("objects", "")).split(",") if s.strip()]
@@ -200,6 +200,24 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
                    "depth_topic": topics.depth, "camera_info_topic": topics.camera_info,
                    "mask_topic": topics.mask}  # fmt: skip
     np_ = NodeProcess(node_params, domain_id, "rgbd_pose_replay")
+    try:
+        return _play(np_, contents, names, id_of, params, realtime, topics, frame_timeout_s)
+    finally:
+        np_.close()
+
+
+def _play(np_, contents: BagContents, names: list[str], id_of: dict, params: dict, realtime: bool,
+          topics: BagTopics, frame_timeout_s: float) -> RunResult:  # fmt: skip
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseArray
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    from msg_adapters import clock_msg, pose_array_to_matrices, stamp_to_ns, status_values
+
+    from .bags import message_class
+    from .stream import wait_matched
+
     player = np_.node
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
     pubs = {"rgb": player.create_publisher(message_class(IMAGE), topics.rgb, qos),
@@ -232,44 +250,57 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
         with lock:
             return len(got.get(stamp, {})) == len(names)
 
-    try:
-        if not wait_matched(list(pubs.values()), 180, np_.alive):  # 180 s: checkpoint load on a busy machine
-            raise RuntimeError("pose_node did not start:\n" + np_.log(40))
-        first_log = contents.messages[0].log_ns
-        start = time.perf_counter()
-        last_clock = -1
-        prev_rgb = None
-        misses = 0
-        for m in contents.messages:
-            if realtime:
-                time.sleep(max(0.0, (m.log_ns - first_log) / 1e9 - (time.perf_counter() - start)))
-            elif m.kind == "rgb" and prev_rgb is not None:  # lockstep: the previous frame is answered first
-                wait_until = time.monotonic() + frame_timeout_s
-                while not done(prev_rgb) and time.monotonic() < wait_until and np_.alive():
-                    time.sleep(0.002)
-                misses = 0 if done(prev_rgb) else misses + 1
-                if misses >= 3:
-                    raise RuntimeError(f"pose_node answered none of 3 frames in a row within {frame_timeout_s} s "
-                                       "each:\n" + np_.log(40))  # fmt: skip
-            if not np_.alive():
-                raise RuntimeError(f"pose_node exited ({np_.proc.returncode}):\n" + np_.log(40))
-            if m.log_ns > last_clock:
-                clock_pub.publish(clock_msg(m.log_ns))
-                last_clock = m.log_ns
-            if m.kind == "rgb":
-                sent.setdefault(m.stamp_ns, time.perf_counter())
-                prev_rgb = m.stamp_ns
-            if m.kind in pubs:
-                pubs[m.kind].publish(m.raw)  # the recorded bytes, as ros2 bag play does
-        wait_until = time.monotonic() + frame_timeout_s  # the last frame(s)
-        while prev_rgb is not None and not done(prev_rgb) and time.monotonic() < wait_until:
-            time.sleep(0.01)
-        seconds = time.perf_counter() - start  # first frame out -> last answer in
-        time.sleep(0.5 if not realtime else 2.0)
-        clock_pub.publish(clock_msg(last_clock + 1_000_000_000))  # one more diagnostics period of sim time
-        time.sleep(0.5)
-    finally:
-        np_.close()
+    # 180 s: checkpoint load on a busy machine; /clock and the node's outputs must be matched too,
+    # or the first answers are lost
+    outputs_up = lambda: all(player.count_publishers(f"/pose_node/{n}/poses") for n in names)  # noqa: E731
+    if not wait_matched([*pubs.values(), clock_pub], 180, lambda: np_.alive()) or not _wait(outputs_up, 30):
+        raise RuntimeError("pose_node did not start:\n" + np_.log(40))
+    first_info = next((m for m in contents.messages if m.kind == "camera_info"), None)
+    if first_info is not None:  # CameraInfo before the first images, whatever order callbacks run in
+        clock_pub.publish(clock_msg(contents.messages[0].log_ns))
+        pubs["camera_info"].publish(first_info.raw)
+        time.sleep(0.2)
+    first_log = contents.messages[0].log_ns
+    start = time.perf_counter()
+    last_clock = -1
+    prev_rgb = None
+    misses, answered_ms = 0, []
+    for m in contents.messages:
+        if realtime:
+            time.sleep(max(0.0, (m.log_ns - first_log) / 1e9 - (time.perf_counter() - start)))
+        elif m.kind == "rgb" and prev_rgb is not None:  # lockstep: the previous frame is answered first
+            # a frame the node rejects is never answered: after the first answers, wait a generous
+            # multiple of the typical frame time, not the full timeout
+            limit = frame_timeout_s if not answered_ms else min(frame_timeout_s,
+                                                                max(3.0, 20e-3 * float(np.median(answered_ms))))
+            wait_until = time.monotonic() + limit
+            while not done(prev_rgb) and time.monotonic() < wait_until and np_.alive():
+                time.sleep(0.002)
+            if done(prev_rgb):
+                misses = 0
+                answered_ms.append((time.perf_counter() - sent[prev_rgb]) * 1e3)
+            else:
+                misses += 1
+            if misses >= 3 and not answered_ms:
+                raise RuntimeError(f"pose_node answered none of the first 3 frames within {frame_timeout_s} s "
+                                   "each:\n" + np_.log(40))  # fmt: skip
+        if not np_.alive():
+            raise RuntimeError(f"pose_node exited ({np_.proc.returncode}):\n" + np_.log(40))
+        if m.log_ns > last_clock:
+            clock_pub.publish(clock_msg(m.log_ns))
+            last_clock = m.log_ns
+        if m.kind == "rgb":
+            sent.setdefault(m.stamp_ns, time.perf_counter())
+            prev_rgb = m.stamp_ns
+        if m.kind in pubs:
+            pubs[m.kind].publish(m.raw)  # the recorded bytes, as ros2 bag play does
+    wait_until = time.monotonic() + frame_timeout_s  # the last frame(s)
+    while prev_rgb is not None and not done(prev_rgb) and time.monotonic() < wait_until and np_.alive():
+        time.sleep(0.01)
+    seconds = time.perf_counter() - start  # first frame out -> last answer in
+    time.sleep(0.5 if not realtime else 2.0)
+    clock_pub.publish(clock_msg(last_clock + 1_000_000_000))  # one more diagnostics period of sim time
+    time.sleep(0.5)
     outputs = {}
     with lock:
         for stamp, per in got.items():
@@ -283,6 +314,15 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
     n_rejected = int(float(status.get("frames_rejected", 0) or 0))
     rejected = {"rejected (see pose_node.log)": n_rejected} if n_rejected else {}
     return RunResult(outputs, dropped, rejected, seconds, np_.log(), dict(status))
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 # ---------------------------------------------------------------------- scoring and reports
@@ -300,9 +340,14 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
     topics = topics or BagTopics()
     if mode not in ("node", "in-process"):
         raise BagError(f"mode must be node or in-process, got {mode!r}")
+    from pose_node.processing import default_params
+
     ckpt = resolve_checkpoint(checkpoint)
-    objects = _objects_of(ckpt)
     params = dict(params or {})
+    default_params({**params, "checkpoint": str(ckpt)})  # unknown names and bad values fail here, in both modes
+    objects = _objects_of(ckpt)
+    wanted = [s.strip() for s in str(params.get("objects", "")).split(",") if s.strip()]
+    objects = [o for o in objects if not wanted or o["name"] in wanted]  # score what the node publishes
     contents = read_bag(bag, topics, gt_names=[o["name"] for o in objects], mask=bool(params.get("use_external_mask")))
     gts = _ground_truth(contents, objects, gt_dir, gt_split, topics)
     if mode == "in-process":

@@ -125,20 +125,38 @@ class NodeProcess:
             cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
         self.proc = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
-        threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
+        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
+        self._reader.start()
         self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=self.domain)
-        self.node = rclpy.create_node(client_name, context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
+        try:
+            rclpy.init(context=self.ctx, domain_id=self.domain)
+            self.node = rclpy.create_node(client_name, context=self.ctx)
+            self.executor = SingleThreadedExecutor(context=self.ctx)
+            self.executor.add_node(self.node)
+        except BaseException:
+            self._stop_process()  # never leave a pose_node behind
+            raise
         threading.Thread(target=self._spin, daemon=True).start()
 
     def _spin(self) -> None:
+        import traceback
+
         while self.ctx.ok():
             try:
                 self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # shutdown race
-                return
+            except Exception:
+                if not self.ctx.ok():
+                    return  # shutdown race
+                traceback.print_exc()  # a failing callback: say so, keep receiving
+
+    def _stop_process(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=20)
+        self._reader.join(timeout=5)  # the log's last lines
 
     def log(self, last: int | None = None) -> str:
         return "".join(self.lines[-last:] if last else self.lines)
@@ -149,11 +167,7 @@ class NodeProcess:
     def close(self) -> None:
         import rclpy
 
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        self._stop_process()
         self.executor.shutdown(timeout_sec=1)
         self.node.destroy_node()
         rclpy.shutdown(context=self.ctx)

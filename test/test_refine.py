@@ -83,3 +83,25 @@ def test_the_pipeline_needs_model_points_for_refinement():
     with pytest.raises(ValueError, match="1 objects"):
         PosePipeline(None, net, [5], PipelineConfig(), model_points=[torch.zeros(10, 3)] * 2)
     PosePipeline(None, net, [5], PipelineConfig(verify_top_k=10, icp_iters=5), model_points=[torch.zeros(10, 3)])
+
+
+def test_many_instances_are_refined_in_chunks_with_the_same_result():
+    from model import refine
+
+    model = asymmetric_model(200, seed=4)
+    B = 5
+    R = random_rotations(B, seed=5)
+    t = torch.tensor([0.0, 0.0, 0.6]).expand(B, 3).clone()
+    obs = torch.stack([_observed(model, R[i], t[i], n=64, seed=i) for i in range(B)])
+    q = matrix_to_quaternion(R)[:, None].expand(B, 4, 4).clone()
+    sigma = torch.rand(B, 4, generator=torch.Generator().manual_seed(0))
+    args = (obs, torch.ones(B, 64, dtype=torch.bool), q, sigma, t, model.expand(B, -1, -1))
+    whole = verify_and_refine(*args, top_k=4, icp_iters=2)
+    old = refine._MAX_HYPOTHESES
+    refine._MAX_HYPOTHESES = 8  # 2 instances x 4 hypotheses per call
+    try:
+        chunked = verify_and_refine(*args, top_k=4, icp_iters=2)
+    finally:
+        refine._MAX_HYPOTHESES = old
+    for a, b in zip(whole, chunked, strict=True):
+        torch.testing.assert_close(a, b)

@@ -200,6 +200,12 @@ def test_custom_topic_names_as_recorded_by_ros2_bag_record(data, ckpt, tmp_path)
     assert m["replay"]["frames_answered"] == 2 and m["instances"] > 0
     with pytest.raises(BagError, match="no rgb topic '/camera/color/image_raw'"):
         replay_eval(bag, ckpt, tmp_path / "o2", mode="in-process", params=MASKED)
+    # an object subset: only those are published, so only those are scored
+    some = replay_eval(bag, ckpt, tmp_path / "o3", topics=topics, mode="in-process",
+                       params={**MASKED, "objects": "duck,torus,lego"})  # fmt: skip
+    assert {v["name"] for v in some["per_object"].values()} <= {"duck", "torus", "lego"}
+    with pytest.raises(ValueError, match="unknown pose_node parameter 'max_sigmaa'"):
+        replay_eval(bag, ckpt, tmp_path / "o4", topics=topics, mode="node", params={"max_sigmaa": 0.4})
 
 
 def _rerecord(src: Path, dst: Path, storage: str) -> None:
