@@ -57,6 +57,8 @@
     vote_inlier_threshold: 0.99
     # ICP from each of the k lowest-sigma anchors and keep the best depth fit (docs/refine.md); 0 = the lowest sigma alone, as in the paper
     verify_top_k: 10
+    # drop mask pixels whose depth is farther than this many object diameters from the mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off
+    depth_gate: 0.5
     # point-to-point ICP steps per hypothesis (0 = none)
     icp_iters: 5
     # ICP / fit: observed points farther than this from the model are ignored [m]

@@ -31,6 +31,9 @@ class PipelineConfig:
     icp_iters: int = 0
     refine_trunc: float = 0.02  # [m] correspondences farther than this are ignored
     refine_model_points: int = 256
+    # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
+    # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
+    depth_gate: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +77,7 @@ class PosePipeline:
             if len(model_points) != len(obj_ids):
                 raise ValueError(f"{len(model_points)} model point sets for {len(obj_ids)} objects")
             self.model_points = [torch.as_tensor(np.asarray(m), dtype=torch.float32) for m in model_points]
+            self.diameters = [float(torch.cdist(m, m).max()) for m in self.model_points]
         self.seg_net = seg_net.to(device).eval() if seg_net is not None else None
         self.pose_net = pose_net.to(device).eval()
         self.obj_ids = list(obj_ids)
@@ -93,8 +97,17 @@ class PosePipeline:
         return t1
 
     def _check_refine(self, cfg: PipelineConfig) -> None:
-        if (cfg.verify_top_k > 0 or cfg.icp_iters > 0) and self.model_points is None:
-            raise ValueError("verify_top_k / icp_iters need the objects' model points (PosePipeline model_points=)")
+        if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0) and self.model_points is None:
+            raise ValueError("verify_top_k / icp_iters / depth_gate need the objects' model points "
+                             "(PosePipeline model_points=)")  # fmt: skip
+
+    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int) -> np.ndarray:
+        valid = mask & (depth_m > 0)
+        if self.cfg.depth_gate <= 0 or not valid.any():
+            return mask
+        med = float(np.median(depth_m[valid]))
+        kept = valid & (np.abs(depth_m - med) < self.cfg.depth_gate * self.diameters[row])
+        return kept if kept.sum() >= self.cfg.min_points else mask
 
     def _model_batch(self, rows: list[int], m: int) -> torch.Tensor:
         out = []
@@ -134,7 +147,8 @@ class PosePipeline:
                 skipped.append(Skipped(obj_id, inst.box, f"class {inst.class_id} is not a known object"))
                 continue
             try:
-                inp = make_pose_input(rgb, depth_m, K, inst.mask, n_points=c.n_points, crop_size=c.crop_size,
+                mask = self._gate(inst.mask, depth_m, inst.class_id - 1)
+                inp = make_pose_input(rgb, depth_m, K, mask, n_points=c.n_points, crop_size=c.crop_size,
                                       min_points=self.cfg.min_points)  # fmt: skip
             except ValueError as exc:
                 skipped.append(Skipped(obj_id, inst.box, str(exc)))

@@ -59,7 +59,8 @@ def pipeline_config(get):
     return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
                           hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
                           inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
-                          icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"))  # fmt: skip
+                          icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
+                          depth_gate=get("depth_gate"))  # fmt: skip
 
 
 @dataclass

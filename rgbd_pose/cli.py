@@ -91,7 +91,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate
     from model.pipeline import PipelineConfig
 
-    cfg = PipelineConfig(verify_top_k=args.verify_top_k, icp_iters=args.icp_iters)
+    cfg = PipelineConfig(verify_top_k=args.verify_top_k, icp_iters=args.icp_iters, depth_gate=args.depth_gate)
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
                  max_frames=args.max_frames, config=cfg)  # fmt: skip
     print((Path(args.out) / "metrics.md").read_text(), end="")
@@ -241,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verify-top-k", type=int, default=10, help="ICP from each of the k lowest-sigma anchors, keep "
                    "the best depth fit (docs/refine.md; default %(default)s, as pose_node); 0 = the paper's choice")
     p.add_argument("--icp-iters", type=int, default=5, help="ICP steps per hypothesis (default %(default)s; 0 = none)")
+    p.add_argument("--depth-gate", type=float, default=0.5, help="drop mask pixels farther than this many diameters "
+                   "from the mask's median depth (default %(default)s, as pose_node; 0 = off)")  # fmt: skip
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")

@@ -105,3 +105,26 @@ def test_many_instances_are_refined_in_chunks_with_the_same_result():
         refine._MAX_HYPOTHESES = old
     for a, b in zip(whole, chunked, strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
+    import numpy as np
+
+    from model import build_pose_net
+    from model.pipeline import PipelineConfig, PosePipeline
+
+    cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
+    pipe = PosePipeline(None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(depth_gate=0.5),
+                        model_points=[cube])  # fmt: skip
+    assert pipe.diameters[0] == pytest.approx(0.1 * math.sqrt(3))
+    depth = np.zeros((20, 20), np.float32)
+    depth[:, :12] = 0.60  # the object: most of the mask, so the median is its depth
+    depth[:, 12:] = 0.95  # the table behind it, 35 cm away
+    depth[0, 0] = 0.0  # a hole
+    mask = np.ones((20, 20), bool)  # the predicted mask covers both
+    kept = pipe._gate(mask, depth, 0)
+    assert kept[:, :12].sum() == 239 and not kept[:, 12:].any()
+    pipe.cfg = PipelineConfig(depth_gate=0.0)
+    assert pipe._gate(mask, depth, 0) is mask  # off
+    pipe.cfg = PipelineConfig(depth_gate=0.5, min_points=500)
+    assert pipe._gate(mask, depth, 0) is mask  # too little would be left: keep the mask as it is
