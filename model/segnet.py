@@ -105,9 +105,8 @@ def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None) -
     """
     if logits.ndim != 3:
         raise ValueError(f"extract_instances takes C x H x W logits of one image, got {tuple(logits.shape)}")
-    prob = torch.softmax(logits.detach().float(), dim=0)
-    labels = prob.argmax(0).cpu().numpy().astype(np.int32)
-    prob_np = prob.cpu().numpy()
+    logits_np = logits.detach().float().cpu().numpy()
+    labels = logits_np.argmax(0).astype(np.int32)  # argmax of the logits = argmax of the softmax
     out = []
     wanted = range(1, logits.shape[0]) if classes is None else classes
     for c in wanted:
@@ -119,8 +118,14 @@ def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None) -
             x, y, w, h, area = (int(v) for v in stats[i])
             if area < min_area:
                 continue
-            mask = comp == i
-            out.append(Instance(int(c), mask, (x, y, x + w, y + h), float(prob_np[c][mask].mean()), area))
+            # work inside the component's box only: full-image passes per component cost ~1 ms each
+            in_box = comp[y:y + h, x:x + w] == i
+            mask = np.zeros(labels.shape, dtype=bool)
+            mask[y:y + h, x:x + w] = in_box
+            z = logits_np[:, y:y + h, x:x + w][:, in_box]  # C x area
+            z = np.exp(z - z.max(axis=0, keepdims=True))
+            score = float((z[c] / z.sum(axis=0)).mean())  # mean softmax probability of class c
+            out.append(Instance(int(c), mask, (x, y, x + w, y + h), score, area))
     return sorted(out, key=lambda inst: -inst.score)
 
 

@@ -336,6 +336,7 @@ class PoseNode(LifecycleNode):
         max_sigma, min_ratio = self.p("max_sigma"), self.p("min_inlier_ratio")
         warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
         reports, overlay, markers = [], [], []
+        want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
         frame = out.frame
         header = frame.header
         meta = {o["name"]: o for o in self._objects}
@@ -346,11 +347,13 @@ class PoseNode(LifecycleNode):
             if ok:
                 pose_pub.publish(pose_stamped(ok[0].R_m2c, ok[0].t_m2c, header))
             poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
-            for k, d in enumerate(ok):
-                overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o["model_points"].numpy(),
-                                           _COLORS[(c - 1) % len(_COLORS)], o["name"]))  # fmt: skip
-                markers.append(mesh_marker(o["mesh_vertices"].numpy(), o["mesh_faces"].numpy(), d.R_m2c, d.t_m2c,
-                                           header, ns=o["name"], marker_id=k))  # fmt: skip
+            for k, d in enumerate(ok):  # built only when enabled: a mesh marker costs ~10 ms per pose
+                if want_debug:
+                    overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o["model_points"].numpy(),
+                                               _COLORS[(c - 1) % len(_COLORS)], o["name"]))  # fmt: skip
+                if want_markers:
+                    markers.append(mesh_marker(o["mesh_vertices"].numpy(), o["mesh_faces"].numpy(), d.R_m2c,
+                                               d.t_m2c, header, ns=o["name"], marker_id=k))  # fmt: skip
             if dets:
                 best = ok[0] if ok else dets[0]
                 values = {"sigma": best.sigma, "inlier_ratio": best.inlier_ratio, "inlier_count": best.inlier_count,
@@ -373,9 +376,9 @@ class PoseNode(LifecycleNode):
                 name = next(o["name"] for o in self._objects if o["obj_id"] == s.obj_id)
                 if not any(r.name == name for r in reports):
                     reports.append(_ObjectReport(name, "WARN", f"skipped: {s.reason}", {"published": 0}))
-        if self.p("publish_markers"):
+        if want_markers:
             self._markers_pub.publish(marker_array(markers))
-        if self.p("publish_debug"):
+        if want_debug:
             self._debug_pub.publish(debug_image(frame.rgb, frame.camera.K, overlay, header))
         latency = time.monotonic() - arrived
         self._stats.add(latency)
