@@ -216,7 +216,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
     mine = summarise(records, objects, False, len(rig.ds.frames()), 0.0)
     for obj_id, v in metrics["per_object"].items():
         assert mine["per_object"][obj_id]["add_s_accuracy_0.1d"] == pytest.approx(v["add_s_accuracy_0.1d"])
-        assert mine["per_object"][obj_id]["add_s_auc"] == pytest.approx(v["add_s_auc"], abs=1e-9)
+        assert mine["per_object"][obj_id]["add_s_auc"] == pytest.approx(v["add_s_auc"], abs=1e-6)  # via quaternions
     assert mine["mean"]["add_s_accuracy_0.1d"] == pytest.approx(metrics["mean"]["add_s_accuracy_0.1d"])
     node_status = rig.client.status("node", lambda s: int(values(s)["frames_processed"]) >= 3)
     v = values(node_status)
