@@ -44,6 +44,14 @@ def _checkpoint(tmp: Path) -> tuple[Path, bool]:
         return tmp, False
 
 
+def _number(text) -> float | None:
+    try:
+        x = float(text)
+    except (TypeError, ValueError):
+        return None
+    return x if np.isfinite(x) else None
+
+
 def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", images: int = 10) -> int:
     env = apply_loopback_dds()
     print(f"rgbd_pose demo: DDS on loopback (domain {env['ROS_DOMAIN_ID']}, "
@@ -113,7 +121,13 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
     node = rec.last_status("node")
     if node is not None:
         v = {kv.key: kv.value for kv in node.values}
-        print(f"node: rate {v.get('rate_hz')} Hz, latency p50 {v.get('latency_p50_ms')} ms / p95 "
+        # the last message comes after the stream ended, when the node rightly reports 0 Hz: quote the
+        # highest rate it reported while frames were arriving
+        rates = [_number(kv.value) for a in rec.diagnostics for st in a.status if st.name.endswith(": node")
+                 for kv in st.values if kv.key == "rate_hz"]  # fmt: skip
+        rates = [r for r in rates if r is not None]
+        v["rate_hz"] = f"{max(rates):.1f}" if rates else v.get("rate_hz")
+        print(f"node: rate {v.get('rate_hz')} Hz (while streaming), latency p50 {v.get('latency_p50_ms')} ms / p95 "
               f"{v.get('latency_p95_ms')} ms (sync to published), inference p50 {v.get('inference_p50_ms')} ms, "
               f"ROS overhead p50 {v.get('ros_overhead_p50_ms')} ms, dropped {v.get('frames_dropped')}, "
               f"device {v.get('device')}")  # fmt: skip
