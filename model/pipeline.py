@@ -81,9 +81,9 @@ class PosePipeline:
         self.seg_net = seg_net.to(device).eval() if seg_net is not None else None
         self.pose_net = pose_net.to(device).eval()
         self.obj_ids = list(obj_ids)
-        self.cfg = cfg
+        self._model_cache: dict[tuple[int, int], torch.Tensor] = {}
         self.device = torch.device(device)
-        self._check_refine(cfg)
+        self.cfg = cfg  # checked by the setter
         # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
         # on CUDA each stage ends with a synchronize only when ``sync_timings`` is set
         self.last_timings: dict[str, float] = {}
@@ -96,10 +96,17 @@ class PosePipeline:
         self.last_timings[stage] = t1 - t0
         return t1
 
-    def _check_refine(self, cfg: PipelineConfig) -> None:
+    @property
+    def cfg(self) -> PipelineConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, cfg: PipelineConfig) -> None:
+        """Also at run time (the node's parameter updates): refinement needs model points."""
         if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0) and self.model_points is None:
             raise ValueError("verify_top_k / icp_iters / depth_gate need the objects' model points "
                              "(PosePipeline model_points=)")  # fmt: skip
+        self._cfg = cfg
 
     def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int) -> np.ndarray:
         valid = mask & (depth_m > 0)
@@ -110,12 +117,12 @@ class PosePipeline:
         return kept if kept.sum() >= self.cfg.min_points else mask
 
     def _model_batch(self, rows: list[int], m: int) -> torch.Tensor:
-        out = []
         for r in rows:
-            pts = self.model_points[r]
-            pick = torch.linspace(0, len(pts) - 1, min(m, len(pts))).round().long()  # deterministic spread
-            out.append(pts[pick])
-        return torch.stack(out).to(self.device)
+            if (r, m) not in self._model_cache:  # once per object, not per frame
+                pts = self.model_points[r]
+                pick = torch.linspace(0, len(pts) - 1, min(m, len(pts))).round().long()  # deterministic spread
+                self._model_cache[r, m] = pts[pick].to(self.device)
+        return torch.stack([self._model_cache[r, m] for r in rows])
 
     @torch.no_grad()
     def segment(self, rgb: np.ndarray) -> list[Instance]:
@@ -172,7 +179,6 @@ class PosePipeline:
         if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
             from .refine import verify_and_refine
 
-            self._check_refine(cfg)
             model = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points)
             valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
             R, t, anchor, residual = verify_and_refine(

@@ -169,7 +169,7 @@ class PoseNode(LifecycleNode):
         if self._sync is not None and ({"sync_slop", "sync_queue_size"} & set(new)):
             self._sync.configure(get("sync_queue_size"), get("sync_slop"))
         if self._proc is not None:
-            self._proc.reconfigure(lambda n: new[n] if n in new else self.p(n))
+            self._proc.reconfigure(get)
         if "latency_window" in new:
             self._stats = RollingStats(new["latency_window"])
             self._stage = {k: RollingStats(new["latency_window"]) for k in self._stage}
@@ -339,9 +339,8 @@ class PoseNode(LifecycleNode):
         want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
         frame = out.frame
         header = frame.header
-        meta = {o["name"]: o for o in self._objects}
         for r in out.objects:
-            o, dets, ok = meta[r.name], r.detections, r.selected
+            o, dets, ok = r.meta, r.detections, r.selected
             c = proc.class_of_name[r.name]
             pose_pub, poses_pub = self._pubs[o["name"]]
             if ok:

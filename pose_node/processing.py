@@ -15,7 +15,7 @@ from __future__ import annotations
 import re
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -53,6 +53,11 @@ def default_params(overrides: dict | None = None) -> Callable[[str], object]:
     return values.__getitem__
 
 
+def parse_object_names(spec: str) -> list[str]:
+    """The ``objects`` parameter ("mug, duck") as names; empty = every object of the checkpoint."""
+    return [s.strip() for s in str(spec).split(",") if s.strip()]
+
+
 def pipeline_config(get):
     from model.pipeline import PipelineConfig
 
@@ -67,10 +72,17 @@ def pipeline_config(get):
 class ObjectResult:
     """One object of the published set in one frame."""
 
-    name: str
-    obj_id: int
+    meta: dict  # the checkpoint's object entry: name, obj_id, model points, mesh, ...
     detections: list  # every instance estimated, lowest sigma first
     selected: list  # those that pass the thresholds (what the node publishes), lowest sigma first
+
+    @property
+    def name(self) -> str:
+        return self.meta["name"]
+
+    @property
+    def obj_id(self) -> int:
+        return int(self.meta["obj_id"])
 
 
 @dataclass
@@ -81,7 +93,6 @@ class Outcome:
     n_detections: int
     decode_s: float
     inference_s: float
-    extra: dict = field(default_factory=dict)
 
 
 class FrameProcessor:
@@ -111,12 +122,10 @@ class FrameProcessor:
         for o in objects:
             if not _NAME_RE.match(o["name"]):
                 raise RuntimeError(f"object name {o['name']!r} of {ckpt} is not a valid ROS topic token")
-        wanted = [s.strip() for s in get("objects").split(",") if s.strip()]
+        wanted = parse_object_names(get("objects"))
         unknown = sorted(set(wanted) - {o["name"] for o in objects})
         if unknown:
             raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o['name'] for o in objects]}")
-        self.checkpoint = ckpt
-        self.all_objects = objects
         self.objects = [o for o in objects if not wanted or o["name"] in wanted]  # the published ones
         self.class_of_name = {o["name"]: i + 1 for i, o in enumerate(objects)}
         self.meta_of_class = {i + 1: o for i, o in enumerate(objects)}
@@ -172,7 +181,7 @@ class FrameProcessor:
         for o in self.objects:
             dets = sorted(by_class.get(self.class_of_name[o["name"]], []), key=lambda d: d.sigma)
             ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio]
-            out.append(ObjectResult(o["name"], int(o["obj_id"]), dets, ok))
+            out.append(ObjectResult(o, dets, ok))
         return out
 
     def _mask_instances(self, msg, shape) -> list:

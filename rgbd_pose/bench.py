@@ -200,20 +200,14 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
 
     from model.checkpoint import load_pose_checkpoint
 
-    from .resources import resolve_checkpoint
+    from .demo import _checkpoint
     from .stream import make_stream_data, run_stream
 
     seconds = 4 if repeats <= 50 else 15
-    try:
-        ckpt, label = resolve_checkpoint(""), "demo"
-    except FileNotFoundError:
-        ckpt, label = None, "random weights"
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        if ckpt is None:
-            from .demo import _checkpoint
-
-            ckpt, _ = _checkpoint(Path(tmp))
+        ckpt, trained = _checkpoint(Path(tmp))
+        label = "demo" if trained else "random weights"
         names = [o["name"] for o in load_pose_checkpoint(ckpt / "pose.pt")[1]["objects"]]
         for n_obj in (1, 5):
             data = make_stream_data(Path.home() / ".cache" / "rgbd_pose" / f"bench_stream_{n_obj}obj", frames=10,

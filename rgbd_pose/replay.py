@@ -191,9 +191,7 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
     """A pose_node process with use_sim_time; this process plays /clock and the camera topics."""
     from .stream import NodeProcess
 
-    names = [o["name"] for o in objects]
-    wanted = [s.strip() for s in str(params.get("objects", "")).split(",") if s.strip()]
-    names = [n for n in names if not wanted or n in wanted]
+    names = [o["name"] for o in objects]  # replay_eval passes the published subset
     id_of = {o["name"]: int(o["obj_id"]) for o in objects}
     node_params = {"qos_reliability": "reliable", "qos_depth": 10, "diagnostics_period": 0.5, **params,
                    "checkpoint": str(checkpoint), "use_sim_time": True, "rgb_topic": topics.rgb,
@@ -340,13 +338,13 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
     topics = topics or BagTopics()
     if mode not in ("node", "in-process"):
         raise BagError(f"mode must be node or in-process, got {mode!r}")
-    from pose_node.processing import default_params
+    from pose_node.processing import default_params, parse_object_names
 
     ckpt = resolve_checkpoint(checkpoint)
     params = dict(params or {})
     default_params({**params, "checkpoint": str(ckpt)})  # unknown names and bad values fail here, in both modes
     objects = _objects_of(ckpt)
-    wanted = [s.strip() for s in str(params.get("objects", "")).split(",") if s.strip()]
+    wanted = parse_object_names(params.get("objects", ""))
     objects = [o for o in objects if not wanted or o["name"] in wanted]  # score what the node publishes
     contents = read_bag(bag, topics, gt_names=[o["name"] for o in objects], mask=bool(params.get("use_external_mask")))
     gts = _ground_truth(contents, objects, gt_dir, gt_split, topics)

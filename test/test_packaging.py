@@ -97,8 +97,6 @@ def test_installed_executable_runs_the_installed_code(colcon_install):
 
 @pytest.mark.slow
 def test_the_installed_package_finds_its_shipped_checkpoint(colcon_install):
-    if not (ROOT / "checkpoints/demo/pose.pt").is_file():
-        pytest.skip("no checkpoint ships in this tree")
     env = run_env(colcon_install)
     code = "from rgbd_pose.resources import resolve_checkpoint; print(resolve_checkpoint())"
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=colcon_install, capture_output=True, text=True)
