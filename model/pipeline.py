@@ -14,13 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .crops import collate, make_pose_input, normalise_rgb
-from .segnet import Instance, extract_instances
+from .crops import collate, make_pose_input
+from .segnet import Instance, extract_instances, seg_input
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    min_area: int = 100  # segmentation components below this are dropped [px]
+    min_area: int = 100  # segmentation regions below this are dropped [px]
+    seg_min_conf: float = 0.6  # a class is an object of its region when this sure (model/segnet.py)
     min_points: int = 30  # instances with fewer mask & depth pixels are skipped
     hyps_per_round: int = 128
     max_rounds: int = 20
@@ -125,12 +126,14 @@ class PosePipeline:
         return torch.stack([self._model_cache[r, m] for r in rows])
 
     @torch.no_grad()
-    def segment(self, rgb: np.ndarray) -> list[Instance]:
+    def segment(self, rgb: np.ndarray, depth_m: np.ndarray | None = None, K: np.ndarray | None = None
+                ) -> list[Instance]:  # fmt: skip
+        """Instances of one frame; depth and K are needed when the network takes depth (SegNetConfig)."""
         if self.seg_net is None:
             raise ValueError("PosePipeline has no segmentation network: pass instances explicitly")
         t0 = time.perf_counter()
-        x = torch.from_numpy(normalise_rgb(np.ascontiguousarray(rgb)))[None].to(self.device)
-        out = extract_instances(self.seg_net(x)[0], min_area=self.cfg.min_area)
+        x = torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None].to(self.device)
+        out = extract_instances(self.seg_net(x)[0], min_area=self.cfg.min_area, min_conf=self.cfg.seg_min_conf)
         self._lap("segmentation", t0)
         return out
 
@@ -142,7 +145,7 @@ class PosePipeline:
         from voting_cuda import ransac_vote
 
         if instances is None:
-            instances = self.segment(rgb)
+            instances = self.segment(rgb, depth_m, K)
         for stage in ("crops", "pose_net", "voting", "refine"):
             self.last_timings.pop(stage, None)
         t0 = time.perf_counter()

@@ -1,9 +1,22 @@
 """Segmentation: a SegNet encoder-decoder with pooling-index unpooling, and instance extraction.
 
-Per-pixel logits cover background (class 0) plus the object classes. Instances
-are the connected components of each class's argmax mask that pass a minimum
-area; each gets its class, mask, box and score (the mean class probability over
-the component). Several instances of one class come out as separate instances.
+Per-pixel logits cover background (class 0) plus the object classes.
+
+Instances (``extract_instances``) are built per foreground region, not per class
+label: a SegNet that is unsure between two shapes labels one object's pixels with
+both (on the demo set a teddy is half "bunny", and bunnies carry "lego" patches), and
+per-label components then cut the object into pieces and invent small objects. So:
+8-connected components of "not background"; in each, the classes that hold at least
+``min_area`` pixels *confidently* (mean probability >= ``min_conf`` over their pixels)
+are its objects; with one, the whole region is one instance; with several, each pixel
+goes to the most probable of them. Unsure patches join their neighbours.
+
+Tried and dropped (2026-12-16): letting the depth choose among each region's 2-3
+likeliest classes (ICP fit residual of each class's model, docs/refine.md). On the demo
+test split the segmentation's class was already right for 91% of well-masked regions,
+the fit picked right 83% alone and 92% combined with the class probability, and the
+end-to-end figure went down (58.5% -> 55.8% with two classes): a wrong, larger model
+often fits a bleeding mask better.
 """
 
 from __future__ import annotations
@@ -24,11 +37,19 @@ class SegNetConfig:
     # channels per encoder stage and convs per stage; the decoder mirrors them.
     stages: tuple[tuple[int, int], ...] = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))  # SegNet-VGG16
     input_scale: float = 1.0  # run at this fraction of the image size; logits are upsampled back
+    # "none": RGB only (the paper). "normals": RGB + the depth image's surface normals (3 more input
+    # channels, ``depth_normals``): the demo objects get a random colour per scene, so shape is the cue
+    depth_input: str = "none"
+
+    @property
+    def in_channels(self) -> int:
+        return 3 + (3 if self.depth_input == "normals" else 0)
 
 
 PAPER = SegNetConfig()
 LITE = SegNetConfig(stages=((16, 1), (32, 1), (64, 2), (64, 2)), input_scale=0.5)
 CONFIGS = {"paper": PAPER, "lite": LITE}
+DEPTH_INPUTS = ("none", "normals")
 
 
 def _block(cin: int, cout: int, n: int) -> nn.Sequential:
@@ -40,12 +61,14 @@ def _block(cin: int, cout: int, n: int) -> nn.Sequential:
 
 
 class SegNet(nn.Module):
-    """B x 3 x H x W (ImageNet-normalised RGB) -> B x n_classes x H x W logits, any H, W."""
+    """B x in_channels x H x W (``seg_input``) -> B x n_classes x H x W logits, any H, W."""
 
     def __init__(self, cfg: SegNetConfig):
         super().__init__()
         self.cfg = cfg
-        chans = [3] + [c for c, _ in cfg.stages]
+        if cfg.depth_input not in DEPTH_INPUTS:
+            raise ValueError(f"SegNetConfig.depth_input must be one of {DEPTH_INPUTS}, got {cfg.depth_input!r}")
+        chans = [cfg.in_channels] + [c for c, _ in cfg.stages]
         self.enc = nn.ModuleList(_block(chans[i], c, n) for i, (c, n) in enumerate(cfg.stages))
         dec = []
         for i in reversed(range(len(cfg.stages))):
@@ -79,7 +102,7 @@ class SegNet(nn.Module):
         return logits
 
 
-def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2) -> SegNet:
+def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, depth_input: str | None = None) -> SegNet:
     """SegNet of ``config`` ("paper" = SegNet-VGG16 widths, "lite") with background + objects classes."""
     if isinstance(config, str):
         if config not in CONFIGS:
@@ -87,7 +110,46 @@ def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2) -> S
         config = CONFIGS[config]
     if n_classes < 2:
         raise ValueError(f"build_seg_net: n_classes counts background too and must be >= 2, got {n_classes}")
+    if depth_input is not None:
+        config = replace(config, depth_input=depth_input)
     return SegNet(replace(config, n_classes=n_classes))
+
+
+def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02) -> np.ndarray:
+    """H x W depth [m] -> 3 x H x W float32 unit surface normals in the camera frame (0 where unknown).
+
+    From central differences: n ~ (-dz/du * fx / z, -dz/dv * fy / z, 1), the small-angle
+    form (exact on the optical axis). Pixels without depth, or across a jump of more
+    than ``max_step`` metres between neighbours (an object's silhouette), get 0.
+    """
+    z = np.asarray(depth_m, dtype=np.float32)
+    if z.ndim != 2:
+        raise ValueError(f"depth_normals takes an H x W depth image, got shape {z.shape}")
+    pad = np.pad(z, 1, mode="edge")
+    dzdu = (pad[1:-1, 2:] - pad[1:-1, :-2]) * 0.5
+    dzdv = (pad[2:, 1:-1] - pad[:-2, 1:-1]) * 0.5
+    ok = (z > 0) & (pad[1:-1, 2:] > 0) & (pad[1:-1, :-2] > 0) & (pad[2:, 1:-1] > 0) & (pad[:-2, 1:-1] > 0)
+    ok &= (np.abs(dzdu) < max_step) & (np.abs(dzdv) < max_step)
+    zs = np.where(ok, z, 1.0)
+    n = np.stack([-dzdu * float(K[0, 0]) / zs, -dzdv * float(K[1, 1]) / zs, np.ones_like(z)])
+    n /= np.linalg.norm(n, axis=0, keepdims=True)
+    n[:, ~ok] = 0.0
+    return n.astype(np.float32)
+
+
+def seg_input(cfg: SegNetConfig, rgb: np.ndarray, depth_m: np.ndarray | None = None,
+              K: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """The network input of one frame: C x H x W float32 (normalised RGB, plus normals if the net takes them)."""
+    from .crops import normalise_rgb
+
+    x = normalise_rgb(np.ascontiguousarray(rgb))
+    if cfg.depth_input == "none":
+        return x
+    if depth_m is None or K is None:
+        raise ValueError(f"this segmentation network takes depth ({cfg.depth_input}): pass depth_m and K")
+    if depth_m.shape != rgb.shape[:2]:
+        raise ValueError(f"depth {depth_m.shape} and rgb {rgb.shape[:2]} differ in size")
+    return np.concatenate([x, depth_normals(depth_m, K)])
 
 
 class Instance(NamedTuple):
@@ -98,34 +160,51 @@ class Instance(NamedTuple):
     area: int
 
 
-def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None) -> list[Instance]:
-    """Instances of one image's C x H x W logits: 8-connected components per class, area >= min_area.
+def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None, min_conf: float = 0.6) -> list[Instance]:
+    """Instances of one image's C x H x W logits, by foreground region (module docstring).
 
-    Sorted by score, highest first. ``classes`` restricts the search to those ids.
+    Sorted by score, highest first. ``classes`` keeps only instances of those ids.
+    ``min_conf=0`` makes every class with ``min_area`` pixels in a region an object of its own.
     """
     if logits.ndim != 3:
         raise ValueError(f"extract_instances takes C x H x W logits of one image, got {tuple(logits.shape)}")
-    logits_np = logits.detach().float().cpu().numpy()
-    labels = logits_np.argmax(0).astype(np.int32)  # argmax of the logits = argmax of the softmax
+    z = logits.detach().float()
+    probs = torch.softmax(z, 0).cpu().numpy()
+    labels = z.argmax(0).cpu().numpy().astype(np.int32)
+    C = probs.shape[0]
+    n, comp, stats, _ = cv2.connectedComponentsWithStats((labels > 0).astype(np.uint8), connectivity=8)
     out = []
-    wanted = range(1, logits.shape[0]) if classes is None else classes
-    for c in wanted:
-        class_mask = (labels == c).astype(np.uint8)
-        if not class_mask.any():
+    for i in range(1, n):
+        x, y, w, h, area = (int(v) for v in stats[i])
+        if area < min_area:
             continue
-        n, comp, stats, _ = cv2.connectedComponentsWithStats(class_mask, connectivity=8)
-        for i in range(1, n):
-            x, y, w, h, area = (int(v) for v in stats[i])
-            if area < min_area:
+        # work inside the region's box only: full-image passes per region cost ~1 ms each
+        region = comp[y:y + h, x:x + w] == i
+        lab = labels[y:y + h, x:x + w][region]
+        p = probs[:, y:y + h, x:x + w][:, region]  # C x area
+        counts = np.bincount(lab, minlength=C)
+        objects = [c for c in range(1, C) if counts[c] >= min_area and p[c, lab == c].mean() >= min_conf]
+        if not objects:
+            objects = [int(np.argmax(counts[1:])) + 1]
+        if len(objects) == 1:
+            parts = [(objects[0], region)]
+        else:  # each pixel to the most probable of the region's objects, then their components
+            sel = np.asarray(objects)[p[objects].argmax(0)]
+            assign = np.zeros(region.shape, np.int32)
+            assign[region] = sel
+            parts = []
+            for c in objects:
+                m, sub, sub_stats, _ = cv2.connectedComponentsWithStats((assign == c).astype(np.uint8), connectivity=8)
+                parts += [(c, sub == j) for j in range(1, m) if sub_stats[j, 4] >= min_area]
+        for c, part in parts:
+            if classes is not None and c not in classes:
                 continue
-            # work inside the component's box only: full-image passes per component cost ~1 ms each
-            in_box = comp[y:y + h, x:x + w] == i
+            score = float(probs[c, y:y + h, x:x + w][part].mean())
+            ys, xs = np.nonzero(part)
             mask = np.zeros(labels.shape, dtype=bool)
-            mask[y:y + h, x:x + w] = in_box
-            z = logits_np[:, y:y + h, x:x + w][:, in_box]  # C x area
-            z = np.exp(z - z.max(axis=0, keepdims=True))
-            score = float((z[c] / z.sum(axis=0)).mean())  # mean softmax probability of class c
-            out.append(Instance(int(c), mask, (x, y, x + w, y + h), score, area))
+            mask[y:y + h, x:x + w] = part
+            box = (x + int(xs.min()), y + int(ys.min()), x + int(xs.max()) + 1, y + int(ys.max()) + 1)
+            out.append(Instance(int(c), mask, box, score, int(part.sum())))
     return sorted(out, key=lambda inst: -inst.score)
 
 

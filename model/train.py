@@ -33,7 +33,7 @@ from .dataset import Augment, PoseSamples, color_jitter
 from .losses import LossWeights, pose_loss
 from .objects import load_object_set
 from .posenet import build_pose_net
-from .segnet import build_seg_net
+from .segnet import SegNetConfig, build_seg_net, seg_input
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,7 @@ class TrainSegConfig:
     batch_size: int = 4
     lr: float = 1e-3
     background_weight: float = 0.3  # background outnumbers objects ~50:1
+    depth_input: str = "none"  # "normals": the SegNet also sees the depth's surface normals (model/segnet.py)
     augment: bool = True
     workers: int = 0
     seed: int = 0
@@ -268,19 +269,19 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
 class SegFrames(torch.utils.data.Dataset):
     """Whole frames with label images: 0 background, k + 1 for obj_ids[k] (visible masks)."""
 
-    def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0):
+    def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0, depth_input: str = "none"):
         from .bop import BopDataset
 
         self.ds = BopDataset(data, split)
         self.frames = self.ds.frames()
         self.class_of = {o: i + 1 for i, o in enumerate(obj_ids)}
         self.augment, self.seed, self.epoch = augment, seed, 0
+        self.depth_input = depth_input
 
     def __len__(self):
         return len(self.frames)
 
     def __getitem__(self, idx):
-        from .crops import normalise_rgb
 
         scene_id, im_id = self.frames[idx]
         f = self.ds.frame(scene_id, im_id)
@@ -289,12 +290,17 @@ class SegFrames(torch.utils.data.Dataset):
             if g.obj_id in self.class_of:
                 labels[self.ds.mask(scene_id, im_id, k, visible=True)] = self.class_of[g.obj_id]
         rgb = f.rgb
+        flip = False
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, idx])
             rgb = color_jitter(rgb, (0.2, 0.2, 0.2, 0.05), rng)
-            if rng.random() < 0.5:
-                rgb, labels = rgb[:, ::-1], labels[:, ::-1]
-        return torch.from_numpy(normalise_rgb(np.ascontiguousarray(rgb))), torch.from_numpy(labels.copy())
+            flip = rng.random() < 0.5
+        x = seg_input(SegNetConfig(depth_input=self.depth_input), rgb, f.depth_m, f.K)
+        if flip:  # a mirrored image has mirrored normals: x component negated
+            x, labels = x[:, :, ::-1].copy(), labels[:, ::-1]
+            if self.depth_input == "normals":
+                x[3] *= -1
+        return torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(labels.copy())
 
 
 def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train", resume: bool = False,
@@ -306,8 +312,8 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
     out = Path(out)
     torch.manual_seed(cfg.seed + rank)
     obj_ids = [o.obj_id for o in load_object_set(objects_yaml)]
-    net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1).to(dev)
-    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed)
+    net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1, depth_input=cfg.depth_input).to(dev)
+    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed, cfg.depth_input)
     sampler = torch.utils.data.distributed.DistributedSampler(ds, seed=cfg.seed) if world > 1 else None
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
                                          num_workers=cfg.workers, drop_last=len(ds) > cfg.batch_size,

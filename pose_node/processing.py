@@ -165,7 +165,7 @@ class FrameProcessor:
             self.check_size("mask", mask)
             instances = self._mask_instances(mask, frame.rgb.shape[:2])
         elif self.pipeline.seg_net is not None:
-            instances = self.pipeline.segment(frame.rgb)
+            instances = self.pipeline.segment(frame.rgb, frame.depth_m, frame.camera.K)
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
         detections, skipped = self.pipeline.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances=instances)
         t1 = time.perf_counter()

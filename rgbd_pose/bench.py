@@ -293,7 +293,7 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
                     t0 = time.perf_counter()
                     frame = decode_rgbd_frame(*msgs)
                     t_decode = time.perf_counter() - t0
-                    pipe.segment(frame.rgb)
+                    pipe.segment(frame.rgb, frame.depth_m, frame.camera.K)
                     dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances)
                     t0 = time.perf_counter()
                     for d in dets:

@@ -79,7 +79,8 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
     from model.train import TrainSegConfig, load_config, train_seg
 
     cfg = load_config(TrainSegConfig, args.config, {"epochs": args.epochs, "batch_size": args.batch_size,
-                                                    "lr": args.lr, "net": args.net, "seed": args.seed})  # fmt: skip
+                                                    "lr": args.lr, "net": args.net, "seed": args.seed,
+                                                    "depth_input": args.depth_input})  # fmt: skip
     summary = train_seg(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split, resume=args.resume,
                         device=args.device)  # fmt: skip
     print(f"seg net: {summary['frames']} frames, {summary['seconds']:.0f} s on {summary['device']}; "
@@ -228,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--lr-schedule", choices=["none", "paper"])
             p.set_defaults(func=_cmd_train_pose)
         else:
+            p.add_argument("--depth-input", choices=["none", "normals"],
+                           help="normals: the SegNet also sees the depth's surface normals")
             p.set_defaults(func=_cmd_train_seg)
 
     p = sub.add_parser("evaluate", help="run the full pipeline on a BOP split and score it")

@@ -206,6 +206,74 @@ def test_extract_instances_splits_components_and_filters_small_ones():
     assert extract_instances(logits, min_area=50, classes=[2])[0].class_id == 2
 
 
+def _logits(labels: np.ndarray, sure: np.ndarray, n_classes: int) -> torch.Tensor:
+    """Logits whose argmax is ``labels``; pixels where ``sure`` is False get probability ~0.5 for their label."""
+    z = torch.full((n_classes, *labels.shape), -6.0)
+    lab = torch.from_numpy(labels)
+    z.scatter_(0, lab[None], torch.where(torch.from_numpy(sure), 6.0, 0.0)[None])
+    runner_up = torch.where(lab == 1, 2, 1)  # the unsure pixels' second choice, nearly as likely
+    z.scatter_(0, runner_up[None], torch.where(torch.from_numpy(sure), -6.0, -0.1)[None])
+    return z
+
+
+def test_extract_instances_joins_unsure_patches_and_splits_sure_neighbours():
+    labels = np.zeros((60, 80), np.int64)
+    sure = np.ones((60, 80), bool)
+    labels[5:35, 5:35] = 1  # one object, class 1 (900 px) ...
+    labels[5:15, 5:15] = 2  # ... with an unsure class-2 patch (100 px) inside its region
+    sure[5:15, 5:15] = False
+    labels[40:55, 5:45] = 3  # a sure class 3 object (600 px) touching a sure class 1 one (450 px)
+    labels[40:55, 45:75] = 1
+    inst = extract_instances(_logits(labels, sure, 4), min_area=50)
+    got = sorted((i.class_id, i.box, i.area) for i in inst)
+    assert got == [(1, (5, 5, 35, 35), 900), (1, (45, 40, 75, 55), 450), (3, (5, 40, 45, 55), 600)]
+    # min_conf=0: every class with enough pixels is an object, the per-label behaviour
+    per_label = extract_instances(_logits(labels, sure, 4), min_area=50, min_conf=0.0)
+    assert sorted((i.class_id, i.area) for i in per_label) == [(1, 450), (1, 800), (2, 100), (3, 600)]
+    assert all(i.mask.sum() == i.area and i.mask.dtype == bool for i in inst)
+
+
+def test_depth_normals_of_a_tilted_plane():
+    from model.segnet import depth_normals
+
+    K = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    u = np.mgrid[0:48, 0:64][1].astype(np.float64)
+    # the plane z = 1 + 0.5 x (x = (u - cx) z / fx): its normal is (-0.5, 0, 1) / |.|
+    z = 1.0 / (1.0 - 0.5 * (u - 32) / 500.0)
+    n = depth_normals(z.astype(np.float32), K)
+    expected = np.array([-0.5, 0.0, 1.0]) / np.sqrt(1.25)
+    centre = n[:, 20:28, 28:36].reshape(3, -1)
+    assert np.allclose(centre, expected[:, None], atol=0.01)
+    z_hole = z.copy()
+    z_hole[10, 10] = 0.0  # no depth: unknown, and so are its neighbours' differences
+    z_hole[:, 50:] += 0.3  # a 30 cm step: the silhouette's pixels are unknown, not a steep slope
+    n2 = depth_normals(z_hole.astype(np.float32), K)
+    assert not n2[:, 10, 10].any() and not n2[:, 10, 11].any() and not n2[:, 5, 49:51].any()
+    assert np.allclose(np.linalg.norm(n2[:, 30, 60]), 1.0)
+    # a mirrored image has mirrored normals (the training flip relies on it)
+    K_mirror = np.array([[500.0, 0, 31], [0, 500.0, 24], [0, 0, 1]])  # cx of the mirrored image: W - 1 - cx
+    m = depth_normals(np.ascontiguousarray(z[:, ::-1]).astype(np.float32), K_mirror)
+    assert np.allclose(m[0, :, ::-1][2:-2, 2:-2], -n[0][2:-2, 2:-2], atol=1e-4)
+    assert np.allclose(m[2, :, ::-1][2:-2, 2:-2], n[2][2:-2, 2:-2], atol=1e-4)
+
+
+def test_segnet_with_normals_takes_depth_and_says_so_without_it():
+    from model.segnet import seg_input
+
+    net = build_seg_net("lite", n_classes=3, depth_input="normals").eval()
+    assert net.cfg.in_channels == 6
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    K = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    x = seg_input(net.cfg, rgb, np.full((48, 64), 0.7, np.float32), K)
+    assert x.shape == (6, 48, 64) and np.allclose(x[3:], np.array([0, 0, 1.0])[:, None, None])
+    with torch.no_grad():
+        assert net(torch.from_numpy(x)[None]).shape == (1, 3, 48, 64)
+    with pytest.raises(ValueError, match="takes depth"):
+        seg_input(net.cfg, rgb)
+    with pytest.raises(ValueError, match="depth_input"):
+        build_seg_net("lite", n_classes=3, depth_input="disparity")
+
+
 def test_knn_skips_copies_of_wrap_padded_points():
     """A 5-point cloud wrap-padded to 40: no point's neighbours are its own copies (zero edges)."""
     from model.posenet import knn

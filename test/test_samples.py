@@ -13,7 +13,7 @@ from model.crops import crop_square, mask_box
 from model.dataset import Augment, PoseSamples, make_loader
 from model.objects import load_object_set
 from model.pipeline import PosePipeline
-from model.segnet import Instance
+from model.segnet import Instance, SegNetConfig
 from model.synth import SynthConfig, generate
 from rgbd_pose.resources import config_file
 
@@ -88,6 +88,7 @@ class FixedSegmenter(torch.nn.Module):
         super().__init__()
         self.labels = torch.from_numpy(labels)
         self.n_classes = n_classes
+        self.cfg = SegNetConfig(n_classes=n_classes)  # an RGB-only network, as far as the pipeline can tell
 
     def forward(self, x):
         logits = torch.nn.functional.one_hot(self.labels.long(), self.n_classes).permute(2, 0, 1).float() * 10

@@ -12,6 +12,7 @@ from model.checkpoint import (
     CheckpointError,
     load_checkpoint_dir,
     load_pose_checkpoint,
+    load_seg_checkpoint,
     object_meta,
     save_pose_checkpoint,
     save_seg_checkpoint,
@@ -139,6 +140,13 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
         assert all(r.obj_id in {o.obj_id for o in load_object_set(DEMO)} for r in results)
         if gt_masks:
             assert len(results) == m["instances"], "with GT masks every instance gets an estimate"
+    # a SegNet that also sees the depth's normals: trained, saved, loaded and run by evaluate alike
+    train_seg(tiny_data, DEMO, out, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1,
+                                                   depth_input="normals"), progress=False)  # fmt: skip
+    seg_net, _ = load_seg_checkpoint(out / "seg.pt")
+    assert seg_net.cfg.depth_input == "normals" and seg_net.enc[0][0].in_channels == 6
+    m = evaluate(out, tiny_data, "train", tmp_path / "eval_normals", progress=False)
+    assert m["instances"] > 0
 
 
 def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
