@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: test demo bench lint venv clean
+.PHONY: test demo bench gpu-prep lint venv clean
 
 venv: $(STAMP)
 
@@ -32,5 +32,9 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/rgbd-pose bench --out bench_out
 
+# the benchmark frame for scripts/gpu_check.sh (the GPU machine has no pybullet): carry gpu_cache
+gpu-prep: $(STAMP)
+	RGBD_POSE_CACHE=gpu_cache $(PY) -c "from rgbd_pose.bench import bench_frame; bench_frame()"
+
 clean:
-	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache bench_out
+	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache bench_out gpu_cache gpu_out

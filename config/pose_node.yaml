@@ -13,6 +13,10 @@
     device: "auto"
     # CPU threads for torch; 0 = torch's default (read at configure)
     torch_threads: 0
+    # network precision fp32 | bf16 | fp16 (CUDA only), NHWC layout, torch.compile mode (read at configure)
+    precision: fp32
+    channels_last: false
+    compile: none
     # comma-separated object names to publish; empty = every object of the checkpoint (read at configure)
     objects: ""
     # colour image (sensor_msgs/Image) (read at configure)
@@ -47,6 +51,8 @@
     min_points: 30
     # drop segmented regions smaller than this [px]
     min_area: 100
+    # a class is an object of its segmented region when its pixels' mean probability reaches this (0 = every class)
+    seg_min_conf: 0.6
     # most instances per frame (highest segmentation score first)
     max_instances: 20
     # RANSAC centre hypotheses per round

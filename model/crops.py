@@ -134,6 +134,13 @@ class PoseBatch(NamedTuple):
     obj_idx: torch.Tensor  # B int64, row of the object in the network's per-class heads
 
 
+def to_device(t: torch.Tensor, device) -> torch.Tensor:
+    """Host tensor -> ``device``; to CUDA through pinned memory, asynchronously (stream-ordered)."""
+    if device is not None and torch.device(device).type == "cuda":
+        return t.pin_memory().to(device, non_blocking=True)
+    return t.to(device)
+
+
 def collate(inputs: list[PoseInput], obj_idx: list[int], device=None) -> PoseBatch:
     """Stack instances (all of one crop size and point count) into a batch."""
     if not inputs:
@@ -142,8 +149,8 @@ def collate(inputs: list[PoseInput], obj_idx: list[int], device=None) -> PoseBat
     if len(sizes) != 1:
         raise ValueError(f"collate: instances differ in crop size or point count: {sorted(sizes)}")
     return PoseBatch(
-        torch.from_numpy(np.stack([p.rgb for p in inputs])).to(device),
-        torch.from_numpy(np.stack([p.points for p in inputs])).to(device),
-        torch.from_numpy(np.stack([p.choose for p in inputs])).to(device),
-        torch.as_tensor(obj_idx, dtype=torch.int64, device=device),
+        to_device(torch.from_numpy(np.stack([p.rgb for p in inputs])), device),
+        to_device(torch.from_numpy(np.stack([p.points for p in inputs])), device),
+        to_device(torch.from_numpy(np.stack([p.choose for p in inputs])), device),
+        to_device(torch.as_tensor(obj_idx, dtype=torch.int64), device),
     )

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .crops import collate, make_pose_input
+from .crops import collate, make_pose_input, to_device
 from .segnet import Instance, extract_instances, seg_input
 
 
@@ -35,6 +35,27 @@ class PipelineConfig:
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
     depth_gate: float = 0.0
+
+
+@dataclass(frozen=True)
+class InferenceOptions:
+    """How the two networks run (fixed for a pipeline's life; docs/benchmarks.md measures them).
+
+    precision: "fp32", or autocast to "bf16" / "fp16" (fp16 on CUDA only). Only the networks
+    run in it: their outputs come back as float32, and voting, ICP and the poses stay
+    float32. channels_last: NHWC convolutions (faster on tensor cores and oneDNN).
+    compile: torch.compile mode of both networks ("none", "default", "reduce-overhead" =
+    CUDA graphs, "max-autotune"); the pose batch is then padded to a power of two, so a
+    handful of shapes cover every instance count.
+    """
+
+    precision: str = "fp32"
+    channels_last: bool = False
+    compile: str = "none"
+
+
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,11 +87,18 @@ class Skipped:
 
 class PosePipeline:
     def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu",
-                 model_points: list | None = None):  # fmt: skip
+                 model_points: list | None = None, options: InferenceOptions = InferenceOptions()):  # fmt: skip
         """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
 
         ``model_points[i]``: M x 3 model points [m] of row i, needed for verification / ICP.
         """
+        device = torch.device(device)
+        if options.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {options.precision!r}")
+        if options.precision == "fp16" and device.type != "cuda":
+            raise ValueError("precision fp16 needs CUDA; on CPU use bf16 (or fp32)")
+        if options.compile not in COMPILE_MODES:
+            raise ValueError(f"compile must be one of {COMPILE_MODES}, got {options.compile!r}")
         if pose_net.cfg.n_objects != len(obj_ids):
             raise ValueError(f"pose net has {pose_net.cfg.n_objects} object rows but {len(obj_ids)} obj_ids given")
         self.model_points = None
@@ -79,16 +107,37 @@ class PosePipeline:
                 raise ValueError(f"{len(model_points)} model point sets for {len(obj_ids)} objects")
             self.model_points = [torch.as_tensor(np.asarray(m), dtype=torch.float32) for m in model_points]
             self.diameters = [float(torch.cdist(m, m).max()) for m in self.model_points]
-        self.seg_net = seg_net.to(device).eval() if seg_net is not None else None
-        self.pose_net = pose_net.to(device).eval()
+        fmt = torch.channels_last if options.channels_last else torch.contiguous_format
+        self.seg_net = seg_net.to(device, memory_format=fmt).eval() if seg_net is not None else None
+        self.pose_net = pose_net.to(device, memory_format=fmt).eval()
+        self.options, self._fmt, self._amp = options, fmt, PRECISIONS[options.precision]
+        if options.compile != "none":  # in place: predict() and segment() call the compiled modules
+            self.pose_net.compile(mode=options.compile, dynamic=False)
+            if self.seg_net is not None:
+                self.seg_net.compile(mode=options.compile, dynamic=False)
         self.obj_ids = list(obj_ids)
         self._model_cache: dict[tuple[int, int], torch.Tensor] = {}
-        self.device = torch.device(device)
+        self.device = device
         self.cfg = cfg  # checked by the setter
         # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
         # on CUDA each stage ends with a synchronize only when ``sync_timings`` is set
         self.last_timings: dict[str, float] = {}
         self.sync_timings = False
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=self._amp or torch.float32, enabled=self._amp is not None)
+
+    def _predict(self, batch):
+        """The pose network on one batch, in the options' precision / layout / padding."""
+        n = batch.rgb.shape[0]
+        if self.options.compile != "none":  # a power-of-two batch: few shapes to compile (and capture)
+            pad = (1 << (n - 1).bit_length()) - n
+            if pad:
+                batch = type(batch)(*(torch.cat([x, x[:1].expand(pad, *x.shape[1:])]) for x in batch))
+        rgb = batch.rgb.contiguous(memory_format=self._fmt)
+        with self._autocast():
+            pred = self.pose_net.predict(rgb, batch.points, batch.choose, batch.obj_idx)
+        return type(pred)(*(x[:n] for x in pred))
 
     def _lap(self, stage: str, t0: float) -> float:
         if self.sync_timings and self.device.type == "cuda":
@@ -132,8 +181,10 @@ class PosePipeline:
         if self.seg_net is None:
             raise ValueError("PosePipeline has no segmentation network: pass instances explicitly")
         t0 = time.perf_counter()
-        x = torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None].to(self.device)
-        out = extract_instances(self.seg_net(x)[0], min_area=self.cfg.min_area, min_conf=self.cfg.seg_min_conf)
+        x = to_device(torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None], self.device)
+        with self._autocast():
+            logits = self.seg_net(x.contiguous(memory_format=self._fmt))
+        out = extract_instances(logits[0], min_area=self.cfg.min_area, min_conf=self.cfg.seg_min_conf)
         self._lap("segmentation", t0)
         return out
 
@@ -169,7 +220,7 @@ class PosePipeline:
             return [], skipped
         batch = collate(inputs, [i.class_id - 1 for i in kept], device=self.device)
         t0 = self._lap("crops", t0)
-        pred = self.pose_net.predict(*batch)
+        pred = self._predict(batch)
         t0 = self._lap("pose_net", t0)
         gen = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
         vote = ransac_vote(batch.points, pred.directions, hyps_per_round=self.cfg.hyps_per_round,

@@ -160,7 +160,8 @@ class PoseNet(nn.Module):
                 f"PoseNet.forward: rgb {tuple(rgb.shape)}, points {tuple(points.shape)}, choose "
                 f"{tuple(choose.shape)} and obj_idx {tuple(obj_idx.shape)} disagree on B={B}, N={N}"
             )
-        if int(obj_idx.min()) < 0 or int(obj_idx.max()) >= self.cfg.n_objects:
+        # a data-dependent check would break a compiled graph (the pipeline builds obj_idx from known classes)
+        if not torch.compiler.is_compiling() and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= self.cfg.n_objects):
             raise ValueError(f"PoseNet.forward: obj_idx {obj_idx.tolist()} outside 0..{self.cfg.n_objects - 1}")
         feat = self.color(rgb)  # B x C x S x S
         C = feat.shape[1]
@@ -203,6 +204,7 @@ class PoseNet(nn.Module):
             out = self(rgb, points, choose, obj_idx)
         finally:
             self.train(was_training)
+        out = PoseOutput(*(x.float() for x in out))  # under autocast: the rotations are built in float32
         best = out.sigma.argmin(dim=1)
         q = out.quats[torch.arange(len(best), device=best.device), best]
         return Prediction(quaternion_to_matrix(q), best, out.sigma, out.directions, out.quats)

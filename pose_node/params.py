@@ -9,6 +9,7 @@ is checked against this one by test/test_node_params.py.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -30,6 +31,12 @@ PARAMS: tuple[Param, ...] = (
           "checkpoints/demo", read_only=True),
     Param("device", "auto", "inference device", choices=("auto", "cpu", "cuda"), read_only=True),
     Param("torch_threads", 0, "CPU threads for torch; 0 = torch's default", range=(0, 256), read_only=True),
+    Param("precision", "fp32", "network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, "
+          "ICP and poses stay fp32", choices=("fp32", "bf16", "fp16"), read_only=True),
+    Param("channels_last", False, "run the networks' convolutions in NHWC layout", read_only=True),
+    Param("compile", "none", "torch.compile mode of the networks (reduce-overhead = CUDA graphs); the first "
+          "frames of each batch size compile", choices=("none", "default", "reduce-overhead", "max-autotune"),
+          read_only=True),
     Param("objects", "", "comma-separated object names to publish; empty = every object of the checkpoint",
           read_only=True),
     Param("rgb_topic", "/camera/color/image_raw", "colour image (sensor_msgs/Image)", read_only=True),
@@ -59,6 +66,8 @@ PARAMS: tuple[Param, ...] = (
           range=(0.0, 1.0)),
     Param("min_points", 30, "skip instances with fewer mask pixels of valid depth", range=(4, 1_000_000)),
     Param("min_area", 100, "drop segmented regions smaller than this [px]", range=(1, 10_000_000)),
+    Param("seg_min_conf", 0.6, "a class is an object of its segmented region when its pixels' mean probability "
+          "reaches this; unsure patches join their neighbour (0 = every class is an object)", range=(0.0, 1.0)),
     Param("max_instances", 20, "most instances per frame (highest segmentation score first)", range=(1, 1000)),
     Param("vote_hyps_per_round", 128, "RANSAC centre hypotheses per round", range=(1, 65536)),
     Param("vote_max_rounds", 20, "RANSAC rounds at most (early stop on a stable centre)", range=(1, 1000)),
@@ -113,3 +122,36 @@ def markdown_table() -> str:
         rows.append(f"| `{p.name}` | {param_type_name(p)} | `{default}` | {rng} | "
                     f"{'no' if p.read_only else 'yes'} | {p.description} |")  # fmt: skip
     return "\n".join(rows)
+
+
+def default_params(overrides: dict | None = None) -> Callable[[str], object]:
+    """A parameter getter with pose_node's defaults, ``overrides`` (name -> value) applied and checked."""
+    values = {p.name: p.default for p in PARAMS}
+    for k, v in (overrides or {}).items():
+        if k not in values:
+            raise ValueError(f"unknown pose_node parameter {k!r}")
+        if isinstance(values[k], float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if type(v) is not type(values[k]):
+            raise ValueError(f"parameter {k!r}: expected a {type(values[k]).__name__}, got {v!r}")
+        reason = check_value(k, v)
+        if reason:
+            raise ValueError(f"parameter {reason}")
+        values[k] = v
+    return values.__getitem__
+
+
+def pipeline_config(get):
+    from model.pipeline import PipelineConfig
+
+    return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
+                          hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
+                          inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
+                          icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
+                          depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"))  # fmt: skip
+
+
+def inference_options(get):
+    from model.pipeline import InferenceOptions
+
+    return InferenceOptions(precision=get("precision"), channels_last=get("channels_last"), compile=get("compile"))

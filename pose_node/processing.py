@@ -21,7 +21,7 @@ import numpy as np
 
 from msg_adapters import decode_rgbd_frame, image_to_numpy
 
-from .params import PARAMS
+from .params import PARAMS, default_params, inference_options, pipeline_config  # noqa: F401 (re-exported)
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -34,38 +34,9 @@ class InputProblem(Exception):
         self.cause, self.level = cause, level
 
 
-def default_params(overrides: dict | None = None) -> Callable[[str], object]:
-    """A parameter getter with pose_node's defaults, ``overrides`` (name -> value) applied and checked."""
-    from .params import check_value
-
-    values = {p.name: p.default for p in PARAMS}
-    for k, v in (overrides or {}).items():
-        if k not in values:
-            raise ValueError(f"unknown pose_node parameter {k!r}")
-        if isinstance(values[k], float) and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        if type(v) is not type(values[k]):
-            raise ValueError(f"parameter {k!r}: expected a {type(values[k]).__name__}, got {v!r}")
-        reason = check_value(k, v)
-        if reason:
-            raise ValueError(f"parameter {reason}")
-        values[k] = v
-    return values.__getitem__
-
-
 def parse_object_names(spec: str) -> list[str]:
     """The ``objects`` parameter ("mug, duck") as names; empty = every object of the checkpoint."""
     return [s.strip() for s in str(spec).split(",") if s.strip()]
-
-
-def pipeline_config(get):
-    from model.pipeline import PipelineConfig
-
-    return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
-                          hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
-                          inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
-                          icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
-                          depth_gate=get("depth_gate"))  # fmt: skip
 
 
 @dataclass
@@ -131,7 +102,8 @@ class FrameProcessor:
         self.meta_of_class = {i + 1: o for i, o in enumerate(objects)}
         self.wanted_classes = {self.class_of_name[o["name"]] for o in self.objects}
         self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device,
-                                     model_points=[o["model_points"] for o in objects])  # fmt: skip
+                                     model_points=[o["model_points"] for o in objects],
+                                     options=inference_options(get))  # fmt: skip
         self.device = device
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "

@@ -11,11 +11,14 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+from .resources import cache_dir
 
 
 def _timeit(fn: Callable[[], object], repeats: int, warmup: int = 5) -> dict[str, float]:
@@ -210,7 +213,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         label = "demo" if trained else "random weights"
         names = [o["name"] for o in load_pose_checkpoint(ckpt / "pose.pt")[1]["objects"]]
         for n_obj in (1, 5):
-            data = make_stream_data(Path.home() / ".cache" / "rgbd_pose" / f"bench_stream_{n_obj}obj", frames=10,
+            data = make_stream_data(cache_dir() / f"bench_stream_{n_obj}obj", frames=10,
                                     objects_per_frame=(n_obj, n_obj), seed=900 + n_obj, distractors=(0, 0))  # fmt: skip
             rec = run_stream(data, ckpt, names, rate_hz=rate_hz, frames=int(seconds * rate_hz),
                              params={"torch_threads": os.cpu_count() or 1})  # fmt: skip
@@ -232,6 +235,29 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     return out
 
 
+# inference options measured besides the default (fp32, NCHW, eager): (name, device types, options,
+# instance counts); the compiled one compiles per batch shape (a minute or so each), so one count
+PIPELINE_VARIANTS = (
+    ("bf16_cl", ("cpu", "cuda"), dict(precision="bf16", channels_last=True), (1, 5, 10)),
+    ("fp16_cl", ("cuda",), dict(precision="fp16", channels_last=True), (1, 5, 10)),
+    ("bf16_cl_graphs", ("cuda",), dict(precision="bf16", channels_last=True, compile="reduce-overhead"), (5,)),
+)
+
+
+def bench_frame():
+    """The benchmark frame: 640x480, the 8 demo objects, no distractors (generated once, then cached)."""
+    from model.bop import BopDataset
+
+    from .stream import make_stream_data
+
+    data = make_stream_data(cache_dir() / "bench_stream_8obj", frames=2, objects_per_frame=(8, 8), seed=908,
+                            distractors=(0, 0))  # fmt: skip
+    ds = BopDataset(data, "train")
+    scene_id, im_id = ds.frames()[0]
+    masks = [(g.obj_id, ds.mask(scene_id, im_id, k, visible=True)) for k, g in enumerate(ds.gt(scene_id, im_id))]
+    return ds.frame(scene_id, im_id), masks
+
+
 def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
     """Per-stage latency of one 640x480 frame through the node's code path, 1 / 5 / 10 instances.
 
@@ -240,76 +266,103 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
     batch), voting, refine (verification + ICP, the node's defaults) and publish
     (PoseArray + PoseStamped per instance, CDR-serialised as the middleware would). The
     instances are a frame's ground-truth masks, cycled to reach 10 (the demo set has 8
-    objects), so the counts are exact whatever the segmentation finds.
+    objects), so the counts are exact whatever the segmentation finds. Then the same frame
+    with each of PIPELINE_VARIANTS' inference options (keys ``<device>_<variant>_...``).
+    Without rclpy (the GPU machine) decode and publish are left out and the frame comes
+    from arrays; without pybullet the frame must be in the cache already (cache_dir()).
     """
     import tempfile
 
     import torch
-    from rclpy.serialization import serialize_message
-    from std_msgs.msg import Header
-
-    from model.bop import BopDataset
-    from model.checkpoint import load_checkpoint_dir
-    from model.crops import mask_box
-    from model.pipeline import PosePipeline
-    from model.segnet import Instance
-    from msg_adapters import decode_rgbd_frame, intrinsics_to_camera_info, numpy_to_image, pose_array, pose_stamped
-    from pose_node.processing import default_params, pipeline_config
 
     from .demo import _checkpoint
-    from .stream import make_stream_data
 
+    try:
+        from std_msgs.msg import Header
+
+        from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+    except ImportError:
+        Header = None
     repeats = max(5, repeats // 10)
-    data = make_stream_data(Path.home() / ".cache" / "rgbd_pose" / "bench_stream_8obj", frames=2,
-                            objects_per_frame=(8, 8), seed=908, distractors=(0, 0))  # fmt: skip
-    ds = BopDataset(data, "train")
-    scene_id, im_id = ds.frames()[0]
-    f = ds.frame(scene_id, im_id)
-    h = Header(frame_id="camera_color_optical_frame")
-    msgs = (numpy_to_image(f.rgb, "rgb8", h),
-            numpy_to_image(np.round(f.depth_m * 1000).astype(np.uint16), "16UC1", h),
-            intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h))  # fmt: skip
+    f, masks = bench_frame()
+    msgs = None
+    if Header is not None:
+        h = Header(frame_id="camera_color_optical_frame")
+        msgs = (numpy_to_image(f.rgb, "rgb8", h),
+                numpy_to_image(np.round(f.depth_m * 1000).astype(np.uint16), "16UC1", h),
+                intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h))  # fmt: skip
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
-        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-        for device in devices:
-            pose, meta, seg, _ = load_checkpoint_dir(ckpt, device)
-            objects = meta["objects"]
-            row = {o["obj_id"]: i for i, o in enumerate(objects)}
-            pipe = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(default_params()),
-                                device, model_points=[o["model_points"] for o in objects])  # fmt: skip
-            pipe.sync_timings = True
-            gts = [(k, g) for k, g in enumerate(ds.gt(scene_id, im_id)) if g.obj_id in row]
-            base = []
-            for k, g in gts:
-                m = ds.mask(scene_id, im_id, k, visible=True)
-                base.append(Instance(row[g.obj_id] + 1, m, mask_box(m), 1.0, int(m.sum())))
-            for n in (1, 5, 10):
-                instances = [base[i % len(base)] for i in range(n)]
-                stages: dict[str, list[float]] = {}
-                for rep in range(repeats + 2):
-                    t0 = time.perf_counter()
-                    frame = decode_rgbd_frame(*msgs)
-                    t_decode = time.perf_counter() - t0
-                    pipe.segment(frame.rgb, frame.depth_m, frame.camera.K)
-                    dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances)
-                    t0 = time.perf_counter()
-                    for d in dets:
-                        serialize_message(pose_stamped(d.R_m2c, d.t_m2c, frame.header))
-                        serialize_message(pose_array([d.R_m2c], [d.t_m2c], frame.header))
-                    t_publish = time.perf_counter() - t0
-                    if rep < 2:
-                        continue  # warm-up
-                    for k, v in {"decode": t_decode, **pipe.last_timings, "publish": t_publish}.items():
-                        stages.setdefault(k, []).append(v * 1e3)
-                    total = t_decode + t_publish + sum(pipe.last_timings.values())
-                    stages.setdefault("total", []).append(total * 1e3)
-                for k, v in stages.items():
-                    r = _summary(v)
-                    r["checkpoint"] = label
-                    out[f"{device}_{n}inst_{k}"] = r
+        for device in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
+            variants = [("", {}, (1, 5, 10))] + [(n, o, c) for n, kinds, o, c in PIPELINE_VARIANTS if device in kinds]
+            for variant, options, counts in variants:
+                try:
+                    rows = _bench_frames(ckpt, device, options, counts, f, masks, msgs if not variant else None,
+                                         repeats)  # fmt: skip
+                except Exception as exc:  # an option this machine cannot run (e.g. no compiler): say so, go on
+                    if not variant:
+                        raise
+                    print(f"bench pipeline: {device} {variant} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                    continue
+                for key, r in rows.items():
+                    out[f"{device}_{variant + '_' if variant else ''}{key}"] = {**r, "checkpoint": label}
+    return out
+
+
+def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dict:
+    """Per-stage latency rows ``<n>inst_<stage>`` of one device and set of inference options.
+
+    ``msgs`` (rgb, depth, CameraInfo messages) adds the decode and publish stages; None
+    times the pipeline from arrays.
+    """
+    from model.checkpoint import load_checkpoint_dir
+    from model.crops import mask_box
+    from model.pipeline import InferenceOptions, PosePipeline
+    from model.segnet import Instance
+    from pose_node.params import default_params, pipeline_config
+
+    if msgs is not None:
+        from rclpy.serialization import serialize_message
+
+        from msg_adapters import decode_rgbd_frame, pose_array, pose_stamped
+    pose, meta, seg, _ = load_checkpoint_dir(ckpt, device)
+    objects = meta["objects"]
+    row = {o["obj_id"]: i for i, o in enumerate(objects)}
+    pipe = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(default_params()), device,
+                        model_points=[o["model_points"] for o in objects],
+                        options=InferenceOptions(**options))  # fmt: skip
+    pipe.sync_timings = True
+    base = [Instance(row[o] + 1, m, mask_box(m), 1.0, int(m.sum())) for o, m in masks if o in row]
+    warmup = 2 if options.get("compile", "none") == "none" else 4  # compiling (and capturing) takes a few calls
+    out = {}
+    for n in counts:
+        instances = [base[i % len(base)] for i in range(n)]
+        stages: dict[str, list[float]] = {}
+        for rep in range(repeats + warmup):
+            timed = {}
+            rgb, depth, K = f.rgb, f.depth_m, f.K
+            if msgs is not None:
+                t0 = time.perf_counter()
+                frame = decode_rgbd_frame(*msgs)
+                timed["decode"] = time.perf_counter() - t0
+                rgb, depth, K = frame.rgb, frame.depth_m, frame.camera.K
+            pipe.segment(rgb, depth, K)
+            seg_timings = dict(pipe.last_timings)
+            dets, _ = pipe.estimate(rgb, depth, K, instances)
+            timed.update(seg_timings, **pipe.last_timings)
+            if msgs is not None:
+                t0 = time.perf_counter()
+                for d in dets:
+                    serialize_message(pose_stamped(d.R_m2c, d.t_m2c, frame.header))
+                    serialize_message(pose_array([d.R_m2c], [d.t_m2c], frame.header))
+                timed["publish"] = time.perf_counter() - t0
+            if rep < warmup:
+                continue
+            for k, v in {**timed, "total": sum(timed.values())}.items():
+                stages.setdefault(k, []).append(v * 1e3)
+        out.update({f"{n}inst_{k}": _summary(v) for k, v in stages.items()})
     return out
 
 

@@ -18,7 +18,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .resources import apply_loopback_dds, resolve_checkpoint
+from .resources import apply_loopback_dds, cache_dir, resolve_checkpoint
 
 STREAM_SEED = 20261212  # not a training seed (docs/training.md)
 
@@ -67,7 +67,7 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cache = Path.home() / ".cache" / "rgbd_pose" / f"demo_stream_{STREAM_SEED}_{images}"
+    cache = cache_dir() / f"demo_stream_{STREAM_SEED}_{images}"
     data = make_stream_data(cache, frames=images, objects_per_frame=(3, 5), seed=STREAM_SEED)
     ds = BopDataset(data, "train")
     print(f"stream: {images} synthetic 640x480 frames of the demo objects (seed {STREAM_SEED}), "

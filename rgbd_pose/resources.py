@@ -67,6 +67,16 @@ DEMO_CHECKPOINT = "demo"
 _SOURCE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
+def cache_dir() -> Path:
+    """Where generated benchmark / demo data is kept: $RGBD_POSE_CACHE, else $XDG_CACHE_HOME or ~/.cache, /rgbd_pose.
+
+    The GPU check points it into the working tree, so data made here travels to the device.
+    """
+    if os.environ.get("RGBD_POSE_CACHE"):
+        return Path(os.environ["RGBD_POSE_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rgbd_pose"
+
+
 def checkpoints_dir() -> Path:
     """The shipped checkpoints/ folder: the source tree's or share/rgbd_pose/checkpoints."""
     if _SOURCE_CHECKPOINTS.is_dir() or _SOURCE_CONFIG.is_dir():  # a source tree (editable install)

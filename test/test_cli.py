@@ -58,6 +58,24 @@ def test_bench_quick_writes_measured_figures(tmp_path):
         parts = [stages[f"cpu_{n}inst_{k}"]["p50_ms"] for k in ("decode", "segmentation", "crops", "pose_net",
                                                                  "voting", "refine", "publish")]  # fmt: skip
         assert all(p > 0 for p in parts) and stages[f"cpu_{n}inst_total"]["n"] == 5
+        # the same frame with bf16 autocast + channels_last, from arrays (no decode / publish rows)
+        assert stages[f"cpu_bf16_cl_{n}inst_pose_net"]["p50_ms"] > 0 and f"cpu_bf16_cl_{n}inst_decode" not in stages
+
+
+def test_pipeline_bench_runs_without_ros(tmp_path, monkeypatch):
+    """The GPU machine has no rclpy or pybullet: the frame path bench must run from arrays and the cache."""
+    code = ("import sys; sys.modules.update(dict.fromkeys(['rclpy', 'std_msgs', 'sensor_msgs', 'geometry_msgs', "
+            "'pybullet'])); from rgbd_pose import bench; r = bench.bench_pipeline(repeats=50); "
+            "print(sorted(k for k in r if k.startswith('cpu_1inst')))")  # fmt: skip
+    import os
+
+    from rgbd_pose.bench import bench_frame
+
+    monkeypatch.setenv("RGBD_POSE_CACHE", str(tmp_path))
+    bench_frame()  # rendered here, with pybullet; the child finds it in the cache
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=os.environ)
+    assert out.returncode == 0, out.stderr
+    assert "cpu_1inst_pose_net" in out.stdout and "cpu_1inst_decode" not in out.stdout
 
 
 def test_bench_unknown_name_is_a_clear_error(tmp_path):
