@@ -137,7 +137,7 @@ class PosePipeline:
         rgb = batch.rgb.contiguous(memory_format=self._fmt)
         with self._autocast():
             pred = self.pose_net.predict(rgb, batch.points, batch.choose, batch.obj_idx)
-        return type(pred)(*(x[:n] for x in pred))
+        return type(pred)(*(x[:n] if x is not None else None for x in pred))
 
     def _lap(self, stage: str, t0: float) -> float:
         if self.sync_timings and self.device.type == "cuda":

@@ -126,15 +126,18 @@ def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02) ->
     if z.ndim != 2:
         raise ValueError(f"depth_normals takes an H x W depth image, got shape {z.shape}")
     pad = np.pad(z, 1, mode="edge")
-    dzdu = (pad[1:-1, 2:] - pad[1:-1, :-2]) * 0.5
-    dzdv = (pad[2:, 1:-1] - pad[:-2, 1:-1]) * 0.5
-    ok = (z > 0) & (pad[1:-1, 2:] > 0) & (pad[1:-1, :-2] > 0) & (pad[2:, 1:-1] > 0) & (pad[:-2, 1:-1] > 0)
+    right, left, down, up = pad[1:-1, 2:], pad[1:-1, :-2], pad[2:, 1:-1], pad[:-2, 1:-1]
+    dzdu = (right - left) * np.float32(0.5)
+    dzdv = (down - up) * np.float32(0.5)
+    ok = (z > 0) & (right > 0) & (left > 0) & (down > 0) & (up > 0)
     ok &= (np.abs(dzdu) < max_step) & (np.abs(dzdv) < max_step)
-    zs = np.where(ok, z, 1.0)
-    n = np.stack([-dzdu * float(K[0, 0]) / zs, -dzdv * float(K[1, 1]) / zs, np.ones_like(z)])
-    n /= np.linalg.norm(n, axis=0, keepdims=True)
-    n[:, ~ok] = 0.0
-    return n.astype(np.float32)
+    n = np.empty((3, *z.shape), np.float32)
+    inv_z = np.float32(1.0) / np.where(ok, z, np.float32(1.0))
+    np.multiply(dzdu, inv_z * np.float32(-K[0, 0]), out=n[0])
+    np.multiply(dzdv, inv_z * np.float32(-K[1, 1]), out=n[1])
+    n[2] = 1.0
+    n *= (np.float32(1.0) / np.sqrt(n[0] * n[0] + n[1] * n[1] + np.float32(1.0))) * ok  # unit, 0 where unknown
+    return n
 
 
 def seg_input(cfg: SegNetConfig, rgb: np.ndarray, depth_m: np.ndarray | None = None,

@@ -267,7 +267,8 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
     (PoseArray + PoseStamped per instance, CDR-serialised as the middleware would). The
     instances are a frame's ground-truth masks, cycled to reach 10 (the demo set has 8
     objects), so the counts are exact whatever the segmentation finds. Then the same frame
-    with each of PIPELINE_VARIANTS' inference options (keys ``<device>_<variant>_...``).
+    with each of PIPELINE_VARIANTS' inference options (keys ``<device>_<variant>_...``; 5 instances
+    only with --quick).
     Without rclpy (the GPU machine) decode and publish are left out and the frame comes
     from arrays; without pybullet the frame must be in the cache already (cache_dir()).
     """
@@ -283,6 +284,7 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
         from msg_adapters import intrinsics_to_camera_info, numpy_to_image
     except ImportError:
         Header = None
+    quick = repeats < 100  # --quick: the options for 5 instances only
     repeats = max(5, repeats // 10)
     f, masks = bench_frame()
     msgs = None
@@ -296,7 +298,8 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         for device in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
-            variants = [("", {}, (1, 5, 10))] + [(n, o, c) for n, kinds, o, c in PIPELINE_VARIANTS if device in kinds]
+            variants = [("", {}, (1, 5, 10))] + [(n, o, c if not quick else (5,))
+                                                 for n, kinds, o, c in PIPELINE_VARIANTS if device in kinds]
             for variant, options, counts in variants:
                 try:
                     rows = _bench_frames(ckpt, device, options, counts, f, masks, msgs if not variant else None,

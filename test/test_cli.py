@@ -58,8 +58,9 @@ def test_bench_quick_writes_measured_figures(tmp_path):
         parts = [stages[f"cpu_{n}inst_{k}"]["p50_ms"] for k in ("decode", "segmentation", "crops", "pose_net",
                                                                  "voting", "refine", "publish")]  # fmt: skip
         assert all(p > 0 for p in parts) and stages[f"cpu_{n}inst_total"]["n"] == 5
-        # the same frame with bf16 autocast + channels_last, from arrays (no decode / publish rows)
-        assert stages[f"cpu_bf16_cl_{n}inst_pose_net"]["p50_ms"] > 0 and f"cpu_bf16_cl_{n}inst_decode" not in stages
+    # the same frame with bf16 autocast + channels_last, from arrays (no decode / publish rows); --quick: 5 only
+    assert stages["cpu_bf16_cl_5inst_pose_net"]["p50_ms"] > 0 and "cpu_bf16_cl_5inst_decode" not in stages
+    assert "cpu_bf16_cl_1inst_total" not in stages
 
 
 def test_pipeline_bench_runs_without_ros(tmp_path, monkeypatch):
