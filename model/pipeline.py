@@ -162,9 +162,13 @@ class PosePipeline:
         valid = mask & (depth_m > 0)
         if self.cfg.depth_gate <= 0 or not valid.any():
             return mask
-        med = float(np.median(depth_m[valid]))
-        kept = valid & (np.abs(depth_m - med) < self.cfg.depth_gate * self.diameters[row])
-        return kept if kept.sum() >= self.cfg.min_points else mask
+        z = depth_m[valid]  # the mask's pixels only: a full-image pass per instance costs ~1 ms
+        near = np.abs(z - np.median(z)) < self.cfg.depth_gate * self.diameters[row]
+        if near.sum() < self.cfg.min_points:
+            return mask
+        kept = np.zeros_like(valid)
+        kept[valid] = near
+        return kept
 
     def _model_batch(self, rows: list[int], m: int) -> torch.Tensor:
         for r in rows:

@@ -282,7 +282,6 @@ class SegFrames(torch.utils.data.Dataset):
         return len(self.frames)
 
     def __getitem__(self, idx):
-
         scene_id, im_id = self.frames[idx]
         f = self.ds.frame(scene_id, im_id)
         labels = np.zeros(f.depth_m.shape, np.int64)

@@ -21,7 +21,7 @@ import numpy as np
 
 from msg_adapters import decode_rgbd_frame, image_to_numpy
 
-from .params import PARAMS, default_params, inference_options, pipeline_config  # noqa: F401 (re-exported)
+from .params import inference_options, pipeline_config
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 

@@ -203,7 +203,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
 
     from model.checkpoint import load_pose_checkpoint
 
-    from .demo import _checkpoint
+    from .demo import _checkpoint, _number
     from .stream import make_stream_data, run_stream
 
     seconds = 4 if repeats <= 50 else 15
@@ -228,8 +228,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 processed_rate_hz=rec.processed_rate_hz(), checkpoint=label,
                 poses_per_frame=float(np.mean([sum(len(m.poses) for _, m in per.values())
                                                for per in rec.arrays.values()])),
-                node_inference_p50_ms=_float(v.get("inference_p50_ms")),
-                node_ros_overhead_p50_ms=_float(v.get("ros_overhead_p50_ms")),
+                node_inference_p50_ms=_number(v.get("inference_p50_ms")),
+                node_ros_overhead_p50_ms=_number(v.get("ros_overhead_p50_ms")),
             )  # fmt: skip
             out[f"e2e_{n_obj}obj_{rate_hz:g}hz"] = r
     return out
@@ -416,13 +416,6 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
         r["batch"] = batch
         out[f"{device}_posenet_lite_train_step_b{batch}"] = r
     return out
-
-
-def _float(text):
-    try:
-        return float(text)
-    except (TypeError, ValueError):
-        return None
 
 
 BENCHMARKS: dict[str, Callable[..., dict]] = {

@@ -45,6 +45,7 @@ def _checkpoint(tmp: Path) -> tuple[Path, bool]:
 
 
 def _number(text) -> float | None:
+    """A diagnostics value as a float; None when it is not a finite number."""
     try:
         x = float(text)
     except (TypeError, ValueError):

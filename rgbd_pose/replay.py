@@ -111,7 +111,8 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
     from sensor_msgs.msg import CameraInfo, Image
 
     from msg_adapters import MessageAdapterError
-    from pose_node.processing import FrameProcessor, InputProblem, default_params
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor, InputProblem
     from pose_node.sync import ApproximateTimeSync
     from pose_node.worker import LatestSlot
 
@@ -251,7 +252,7 @@ def _play(np_, contents: BagContents, names: list[str], id_of: dict, params: dic
     # 180 s: checkpoint load on a busy machine; /clock and the node's outputs must be matched too,
     # or the first answers are lost
     outputs_up = lambda: all(player.count_publishers(f"/pose_node/{n}/poses") for n in names)  # noqa: E731
-    if not wait_matched([*pubs.values(), clock_pub], 180, lambda: np_.alive()) or not _wait(outputs_up, 30):
+    if not wait_matched([*pubs.values(), clock_pub], 180, np_.alive) or not _wait(outputs_up, 30):
         raise RuntimeError("pose_node did not start:\n" + np_.log(40))
     first_info = next((m for m in contents.messages if m.kind == "camera_info"), None)
     if first_info is not None:  # CameraInfo before the first images, whatever order callbacks run in
@@ -338,7 +339,8 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
     topics = topics or BagTopics()
     if mode not in ("node", "in-process"):
         raise BagError(f"mode must be node or in-process, got {mode!r}")
-    from pose_node.processing import default_params, parse_object_names
+    from pose_node.params import default_params
+    from pose_node.processing import parse_object_names
 
     ckpt = resolve_checkpoint(checkpoint)
     params = dict(params or {})

@@ -152,7 +152,7 @@ def rig(assets):
 
 def node_pipeline_config():
     """The pipeline settings of a node with default parameters (verification + ICP on)."""
-    from pose_node.processing import default_params, pipeline_config
+    from pose_node.params import default_params, pipeline_config
 
     return pipeline_config(default_params())
 
