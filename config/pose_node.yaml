@@ -67,6 +67,12 @@
     depth_gate: 0.5
     # point-to-point ICP steps per hypothesis (0 = none)
     icp_iters: 5
+    # verification: add this x refine_trunc x the fraction of model points a hypothesis puts in front of the observed depth (surface where the camera saw through; docs/refine.md); 0 = the depth fit alone
+    free_space_weight: 1.0
+    # free-space test: a model point counts when the observed depth is more than this behind it [m]
+    free_space_tol: 0.01
+    # free-space test: read the nearest depth within this many pixels (a right pose's rim, a few pixels off, does not see the background)
+    free_space_margin_px: 4
     # ICP / fit: observed points farther than this from the model are ignored [m]
     refine_trunc: 0.02
     # reject larger images (width x height) before decoding

@@ -28,7 +28,7 @@ from .segnet import Instance
 
 def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: str = "cpu",
              max_frames: int | None = None, progress: bool = True,
-             config: PipelineConfig | None = None) -> dict:  # fmt: skip
+             config: PipelineConfig | None = None, min_visib_fract: float = 0.1) -> dict:  # fmt: skip
     from tqdm import tqdm
 
     out = Path(out)
@@ -62,9 +62,11 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         for d in detections:
             results.append(BopResult(scene_id, im_id, d.obj_id, float(np.clip(1.0 - d.sigma, 0, 1)),
                                      d.R_m2c, d.t_m2c, dt))  # fmt: skip
-        records.extend(score_frame(detections, ds.gt(scene_id, im_id), objects, scene_id, im_id))  # after inference
+        records.extend(score_frame(detections, ds.gt(scene_id, im_id), objects, scene_id, im_id,
+                                   visib_fractions(ds, scene_id, im_id), min_visib_fract))  # after inference
     save_bop_results(out / "results.csv", results)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
+    metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = {k: getattr(config, k) for k in ("verify_top_k", "icp_iters", "refine_trunc")}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
@@ -72,17 +74,30 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     return metrics
 
 
-def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int) -> list[dict]:
+def visib_fractions(ds, scene_id: int, im_id: int) -> list[float] | None:
+    """The visible fraction of each ground-truth instance (scene_gt_info.json), or None without it."""
+    infos = ds.gt_info(scene_id, im_id)
+    return [float(i.get("visib_fract", 1.0)) for i in infos] if infos else None
+
+
+def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int,
+                visib_fract: list[float] | None = None, min_visib_fract: float = 0.0) -> list[dict]:  # fmt: skip
     """One record per ground-truth instance of a known object: errors of its matched detection.
 
     ``detections``: anything with obj_id, R_m2c, t_m2c, sigma and degenerate (a
     pipeline Detection, or a pose the node published). Per object id, each
     ground-truth instance takes the unused detection nearest in translation;
     without one its errors are infinite.
+    An instance less visible than ``min_visib_fract`` (BOP's rule is 0.1: an object the camera
+    cannot see cannot be estimated) gets a record marked ``excluded``, which ``summarise``
+    counts apart; it takes no detection.
     """
     used, records = set(), []
-    for g in gts:
+    for k, g in enumerate(gts):
         if g.obj_id not in objects:
+            continue
+        if visib_fract is not None and visib_fract[k] < min_visib_fract:
+            records.append({"scene_id": scene_id, "im_id": im_id, "obj_id": g.obj_id, "excluded": True})
             continue
         cands = [i for i, d in enumerate(detections) if d.obj_id == g.obj_id and i not in used and not d.degenerate]
         rec = {"scene_id": scene_id, "im_id": im_id, "obj_id": g.obj_id}
@@ -101,6 +116,8 @@ def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int) -> li
 
 
 def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int, seconds: float) -> dict:
+    excluded = sum(1 for r in records if r.get("excluded"))
+    records = [r for r in records if not r.get("excluded")]
     per = {}
     for obj_id, o in objects.items():
         rs = [r for r in records if r["obj_id"] == obj_id]
@@ -123,7 +140,7 @@ def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int,
     mean = lambda key: float(np.mean([v[key] for v in per.values()])) if per else float("nan")  # noqa: E731
     return {
         "masks": "ground truth (pose stage only)" if gt_masks else "predicted (full pipeline)",
-        "frames": n_frames, "instances": len(records), "seconds_per_frame": seconds / max(n_frames, 1),
+        "frames": n_frames, "instances": len(records), "excluded_instances": excluded, "seconds_per_frame": seconds / max(n_frames, 1),
         "per_object": per,
         "mean": {"add_s_accuracy_0.1d": mean("add_s_accuracy_0.1d"), "adds_auc": mean("adds_auc"),
                  "add_s_auc": mean("add_s_auc"), "rotation_error_deg_median": mean("rotation_error_deg_median"),
@@ -158,7 +175,8 @@ def plot_curves(records: list[dict], objects: dict, path: Path) -> None:
     thresholds = np.linspace(0, 0.1, 101)
     fig, ax = plt.subplots(figsize=(6, 4))
     for obj_id, o in objects.items():
-        e = np.array([r["adds"] if o["symmetric"] else r["add"] for r in records if r["obj_id"] == obj_id])
+        e = np.array([r["adds"] if o["symmetric"] else r["add"] for r in records
+                      if r["obj_id"] == obj_id and not r.get("excluded")])  # fmt: skip
         if e.size:
             ax.plot(thresholds * 100, [(e < t).mean() for t in thresholds], label=o["name"])
     ax.set_xlabel("ADD(-S) threshold [cm]")

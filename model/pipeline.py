@@ -32,6 +32,11 @@ class PipelineConfig:
     icp_iters: int = 0
     refine_trunc: float = 0.02  # [m] correspondences farther than this are ignored
     refine_model_points: int = 256
+    # verification: + weight x refine_trunc x the fraction of model points the pose puts in front of the
+    # observed depth (more than free_space_tol) — surface where the camera saw through (0 = off)
+    free_space_weight: float = 0.0
+    free_space_tol: float = 0.01  # [m]
+    free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (model/refine.py)
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
     depth_gate: float = 0.0
@@ -239,10 +244,16 @@ class PosePipeline:
 
             model = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points)
             valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
+            fs = {}
+            if cfg.free_space_weight > 0:
+                fs = dict(depth=to_device(torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)), self.device),
+                          K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device),
+                          free_space_weight=cfg.free_space_weight, free_space_tol=cfg.free_space_tol,
+                          free_space_margin_px=cfg.free_space_margin_px)  # fmt: skip
             R, t, anchor, residual = verify_and_refine(
                 batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
-                trunc=cfg.refine_trunc)  # fmt: skip
+                trunc=cfg.refine_trunc, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             self._lap("refine", t0)
         out = []

@@ -10,7 +10,13 @@ model's surface passes through the observed points. So, per instance:
    posed model point within the truncation; weighted Kabsch);
 2. keep the hypothesis whose refined pose fits best: mean truncated distance from
    each observed point to its nearest model point (one-sided, since the camera sees
-   a partial surface; truncated, so that segmentation outliers cannot dominate).
+   a partial surface; truncated, so that segmentation outliers cannot dominate);
+3. optionally plus a free-space penalty (``free_space_weight``): the fraction of posed
+   model points that project in front of the observed depth image. The one-sided fit
+   cannot see a part the pose invents where the camera saw through (a mug handle
+   turned towards the camera over the table); the depth image can: that part would
+   have hidden what lies behind it. Points behind the observed surface are occluded
+   (by the object itself or by others), so they cost nothing.
 
 A hypothesis near the truth converges onto it and a wrong one stalls, so refined fits
 separate them better than raw ones (docs/refine.md). Symmetric objects need nothing
@@ -40,6 +46,53 @@ def fit_residual(obs: torch.Tensor, valid: torch.Tensor, model_posed: torch.Tens
     d = d.clamp(max=trunc)
     w = valid.to(d.dtype)
     return (d * w).sum(-1) / w.sum(-1).clamp(min=1.0)
+
+
+def nearest_depth(depth: torch.Tensor, radius: int) -> torch.Tensor:
+    """The nearest valid depth within ``radius`` pixels (a min filter, separable; a hole anywhere in the
+    window gives 0 = unknown); H x W [m] -> H x W.
+
+    The free-space test reads this instead of the raw depth, so a right pose whose silhouette is off by a
+    few pixels (ICP's residual error, the mask's edge) does not see the background behind its rim.
+    """
+    if radius <= 0:
+        return depth
+    x = -depth[None, None]
+    k = 2 * radius + 1
+    x = torch.nn.functional.max_pool2d(x, (1, k), stride=1, padding=(0, radius))
+    x = torch.nn.functional.max_pool2d(x, (k, 1), stride=1, padding=(radius, 0))
+    return -x[0, 0]
+
+
+def free_space_violation(model_posed: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, tol: float,
+                         margin_px: int = 0) -> torch.Tensor:  # fmt: skip
+    """Fraction of posed model points in front of the observed depth; model_posed ... x M x 3 [m] (camera frame),
+    depth H x W [m] (0 = no reading), K 3 x 3 -> ...
+
+    A point counts when it projects into the image onto a valid depth reading that is more than ``tol``
+    behind it: the camera saw through where the pose puts surface. The reading is the
+    ``nearest_depth`` within ``margin_px``, computed on the box the points project into only
+    (a full 640 x 480 filter costs ~20 ms on a CPU core, the boxes of a frame's objects a few).
+    """
+    H, W = depth.shape
+    z = model_posed[..., 2]
+    zs = z.clamp(min=1e-6)
+    u = torch.round(K[0, 0] * model_posed[..., 0] / zs + K[0, 2])
+    v = torch.round(K[1, 1] * model_posed[..., 1] / zs + K[1, 2])
+    inside = (z > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    if not bool(inside.any()):
+        return torch.zeros(model_posed.shape[:-1], dtype=model_posed.dtype, device=model_posed.device).mean(-1)
+    u = u.clamp(0, W - 1).long()
+    v = v.clamp(0, H - 1).long()
+    u0 = max(0, int(u[inside].min()) - margin_px)
+    u1 = min(W, int(u[inside].max()) + margin_px + 1)
+    v0 = max(0, int(v[inside].min()) - margin_px)
+    v1 = min(H, int(v[inside].max()) + margin_px + 1)
+    crop = nearest_depth(depth[v0:v1, u0:u1], margin_px)
+    flat = ((v - v0).clamp(0, v1 - v0 - 1) * (u1 - u0) + (u - u0).clamp(0, u1 - u0 - 1))
+    d = crop.reshape(-1)[flat]
+    bad = inside & (d > 0) & (z < d - tol)
+    return bad.to(model_posed.dtype).mean(-1)
 
 
 def kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -73,21 +126,29 @@ def icp(points: torch.Tensor, valid: torch.Tensor, model: torch.Tensor, R: torch
 @torch.no_grad()
 def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Tensor, sigma: torch.Tensor,
                       t: torch.Tensor, model: torch.Tensor, top_k: int = 10, icp_iters: int = 5,
-                      trunc: float = 0.02) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                      trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
+                      free_space_weight: float = 0.0, free_space_tol: float = 0.01,
+                      free_space_margin_px: int = 4) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
     of every anchor, sigma B x A, t B x 3 voted centre, model B x M x 3 model points [m].
-    Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m] of the kept pose).
+    With ``free_space_weight`` > 0, ``depth`` (H x W [m], the frame every instance is from) and
+    ``K``, a hypothesis's score is its fit plus weight x trunc x its free-space violation, read on the
+    nearest depth within ``free_space_margin_px`` (``free_space_violation``).
+    Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m] of the kept pose: the fit alone).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
     B, A = sigma.shape
+    if free_space_weight > 0 and (depth is None or K is None):
+        raise ValueError("free_space_weight > 0 needs the depth image and K")
     k = max(1, min(int(top_k), A))
     chunk = max(1, _MAX_HYPOTHESES // k)
     if B > chunk:  # bound the B*k x N x M distance tensors
         parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
-                                   t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc)
+                                   t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
+                                   free_space_weight, free_space_tol, free_space_margin_px)
                  for i in range(0, B, chunk)]  # fmt: skip
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     N, M = points.shape[1], model.shape[1]
@@ -96,9 +157,16 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
     obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
     R_k, t_k = icp(obs, ok, mdl, R_k, t[:, None].expand(B, k, 3).reshape(B * k, 3), icp_iters, trunc)
-    fit = fit_residual(obs, ok, mdl @ R_k.transpose(1, 2) + t_k[:, None], trunc).reshape(B, k)
-    fit = fit.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
-    best = fit.argmin(dim=1)
+    posed = mdl @ R_k.transpose(1, 2) + t_k[:, None]
+    fit = fit_residual(obs, ok, posed, trunc).reshape(B, k)
+    score = fit
+    if free_space_weight > 0:
+        posed_b = posed.reshape(B, k, M, 3)  # per instance: its own box in the image
+        fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px)
+                          for b in range(B)])  # fmt: skip
+        score = fit + free_space_weight * trunc * fs
+    score = score.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
+    best = score.argmin(dim=1)
     ar = torch.arange(B, device=sigma.device)
     sel = ar * k + best
     return R_k[sel], t_k[sel], idx[ar, best], fit[ar, best]

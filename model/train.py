@@ -64,6 +64,10 @@ class TrainSegConfig:
     epochs: int = 20
     batch_size: int = 4
     lr: float = 1e-3
+    # step schedule: from epoch lr_drop_epoch on (counted from 0; 0 = never) the rate is lr x lr_drop_factor;
+    # set per epoch from the config, so a resumed run can enter its fine-tuning phase
+    lr_drop_epoch: int = 0
+    lr_drop_factor: float = 0.1
     background_weight: float = 0.3  # background outnumbers objects ~50:1
     depth_input: str = "none"  # "normals": the SegNet also sees the depth's surface normals (model/segnet.py)
     augment: bool = True
@@ -302,6 +306,13 @@ class SegFrames(torch.utils.data.Dataset):
         return torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(labels.copy())
 
 
+def seg_lr(cfg: TrainSegConfig, epoch: int) -> float:
+    """The SegNet's learning rate in ``epoch`` (0-based): cfg.lr, x lr_drop_factor from lr_drop_epoch on."""
+    if cfg.lr_drop_epoch > 0 and epoch >= cfg.lr_drop_epoch:
+        return cfg.lr * cfg.lr_drop_factor
+    return cfg.lr
+
+
 def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train", resume: bool = False,
               device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
     from tqdm import tqdm
@@ -331,6 +342,8 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
         ds.epoch = epoch
         if sampler is not None:
             sampler.set_epoch(epoch)
+        for group in opt.param_groups:
+            group["lr"] = seg_lr(cfg, epoch)
         net.train()
         losses = []
         for i, (x, y) in enumerate(tqdm(loader, desc=f"seg epoch {epoch + 1}/{cfg.epochs}",
@@ -348,7 +361,7 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
             losses.append(float(loss.detach()))
         state["epoch"] = epoch + 1
         state["history"].append({"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None,
-                                 "seconds": time.perf_counter() - t0})  # fmt: skip
+                                 "lr": seg_lr(cfg, epoch), "seconds": time.perf_counter() - t0})  # fmt: skip
         if rank == 0:
             save_seg_checkpoint(ckpt, net, obj_ids, {**state, "optimizer": opt.state_dict(), "config": asdict(cfg)})
     summary = {"config": asdict(cfg), "objects": obj_ids, "frames": len(ds), "device": str(dev),

@@ -78,6 +78,13 @@ PARAMS: tuple[Param, ...] = (
     Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
     Param("icp_iters", 5, "point-to-point ICP steps per hypothesis (0 = none)", range=(0, 100)),
+    Param("free_space_weight", 1.0, "verification: add this x refine_trunc x the fraction of model points a "
+          "hypothesis puts in front of the observed depth (surface where the camera saw through; "
+          "docs/refine.md); 0 = the depth fit alone", range=(0.0, 100.0)),
+    Param("free_space_tol", 0.01, "free-space test: a model point counts when the observed depth is more than "
+          "this behind it [m]", range=(0.0, 0.5)),
+    Param("free_space_margin_px", 4, "free-space test: read the nearest depth within this many pixels (a right "
+          "pose's rim, a few pixels off, does not see the background)", range=(0, 50)),
     Param("refine_trunc", 0.02, "ICP / fit: observed points farther than this from the model are ignored [m]",
           range=(0.001, 0.5)),
     Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) before decoding",
@@ -148,7 +155,9 @@ def pipeline_config(get):
                           hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
                           inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
                           icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
-                          depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"))  # fmt: skip
+                          depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"),
+                          free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
+                          free_space_margin_px=get("free_space_margin_px"))  # fmt: skip
 
 
 def inference_options(get):

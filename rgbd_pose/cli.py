@@ -80,7 +80,8 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
 
     cfg = load_config(TrainSegConfig, args.config, {"epochs": args.epochs, "batch_size": args.batch_size,
                                                     "lr": args.lr, "net": args.net, "seed": args.seed,
-                                                    "depth_input": args.depth_input})  # fmt: skip
+                                                    "depth_input": args.depth_input,
+                                                    "lr_drop_epoch": args.lr_drop_epoch})  # fmt: skip
     summary = train_seg(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split, resume=args.resume,
                         device=args.device)  # fmt: skip
     print(f"seg net: {summary['frames']} frames, {summary['seconds']:.0f} s on {summary['device']}; "
@@ -92,9 +93,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate
     from model.pipeline import PipelineConfig
 
-    cfg = PipelineConfig(verify_top_k=args.verify_top_k, icp_iters=args.icp_iters, depth_gate=args.depth_gate)
+    from pose_node.params import default_params, pipeline_config
+
+    cfg = pipeline_config(default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
+                                          "depth_gate": args.depth_gate,
+                                          "free_space_weight": args.free_space_weight}))  # fmt: skip
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
-                 max_frames=args.max_frames, config=cfg)  # fmt: skip
+                 max_frames=args.max_frames, config=cfg, min_visib_fract=args.min_visib_fract)  # fmt: skip
     print((Path(args.out) / "metrics.md").read_text(), end="")
     print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
     return 0 if m["instances"] else 1
@@ -231,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--depth-input", choices=["none", "normals"],
                            help="normals: the SegNet also sees the depth's surface normals")
+            p.add_argument("--lr-drop-epoch", type=int,
+                           help="from this epoch on (0-based) the rate is lr x lr_drop_factor (0 = never)")
             p.set_defaults(func=_cmd_train_seg)
 
     p = sub.add_parser("evaluate", help="run the full pipeline on a BOP split and score it")
@@ -241,11 +248,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-masks", action="store_true", help="use ground-truth masks: scores the pose stage alone")
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-frames", type=int, default=None)
-    p.add_argument("--verify-top-k", type=int, default=10, help="ICP from each of the k lowest-sigma anchors, keep "
-                   "the best depth fit (docs/refine.md; default %(default)s, as pose_node); 0 = the paper's choice")
-    p.add_argument("--icp-iters", type=int, default=5, help="ICP steps per hypothesis (default %(default)s; 0 = none)")
-    p.add_argument("--depth-gate", type=float, default=0.5, help="drop mask pixels farther than this many diameters "
-                   "from the mask's median depth (default %(default)s, as pose_node; 0 = off)")  # fmt: skip
+    # the pipeline's defaults are pose_node's (pose_node/params.py), so evaluate scores what the node publishes
+    from pose_node.params import PARAMS as NODE_PARAMS  # rclpy-free
+
+    node = {q.name: q.default for q in NODE_PARAMS}
+    p.add_argument("--verify-top-k", type=int, default=node["verify_top_k"], help="ICP from each of the k "
+                   "lowest-sigma anchors, keep the best depth fit (docs/refine.md; default %(default)s, as "
+                   "pose_node); 0 = the paper's choice")  # fmt: skip
+    p.add_argument("--icp-iters", type=int, default=node["icp_iters"],
+                   help="ICP steps per hypothesis (default %(default)s; 0 = none)")
+    p.add_argument("--depth-gate", type=float, default=node["depth_gate"], help="drop mask pixels farther than "
+                   "this many diameters from the mask's median depth (default %(default)s, as pose_node; 0 = off)")
+    p.add_argument("--free-space-weight", type=float, default=node["free_space_weight"], help="verification's "
+                   "free-space penalty (docs/refine.md; default %(default)s, as pose_node; 0 = off)")
+    p.add_argument("--min-visib-fract", type=float, default=0.1, help="score only ground-truth instances at least "
+                   "this visible (BOP's rule; default %(default)s; 0 = all, hidden ones count as failures)")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")

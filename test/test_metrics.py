@@ -175,3 +175,23 @@ def test_bop_csv_reader_errors(tmp_path):
     bad.write_text("scene_id,im_id,obj_id,score,R,t,time\n1,2,3,1.0,1 0 0,0 0 1,0\n")
     with pytest.raises(ValueError, match="R needs 9 values"):
         load_bop_results(bad)
+
+
+def test_scoring_leaves_out_hidden_instances_and_counts_them():
+    from types import SimpleNamespace
+
+    from model.bop import GtPose
+    from model.evaluate import score_frame, summarise
+
+    pts = torch.rand(50, 3) * 0.1
+    objects = {1: {"name": "a", "symmetric": False, "diameter": 0.1, "model_points": pts}}
+    R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
+    gts = [GtPose(1, R, t), GtPose(1, R, t + 0.3)]  # the second is 2% visible and has no detection
+    dets = [SimpleNamespace(obj_id=1, R_m2c=R, t_m2c=t + 0.001, sigma=0.1, degenerate=False)]
+    every = summarise(score_frame(dets, gts, objects, 0, 0), objects, False, 1, 0.0)
+    assert every["per_object"]["1"]["add_s_accuracy_0.1d"] == 0.5 and every["excluded_instances"] == 0
+    recs = score_frame(dets, gts, objects, 0, 0, visib_fract=[0.9, 0.02], min_visib_fract=0.1)
+    assert [r.get("excluded", False) for r in recs] == [False, True]
+    seen = summarise(recs, objects, False, 1, 0.0)
+    assert seen["per_object"]["1"]["add_s_accuracy_0.1d"] == 1.0
+    assert seen["instances"] == 1 and seen["excluded_instances"] == 1

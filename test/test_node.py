@@ -187,7 +187,7 @@ def next_stamp() -> int:
 
 
 def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
-    from model.evaluate import evaluate, score_frame
+    from model.evaluate import evaluate, score_frame, visib_fractions
 
     objects = {o["obj_id"]: o for o in rig.meta["objects"]}
     records = []
@@ -209,7 +209,8 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
         assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id]["name"] for d in dets}
         published = [SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
                      for objects_id, o in objects.items() for R, t in map(pose_to_matrix, arrays[o["name"]].poses)]
-        records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id)
+        records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id,
+                               visib_fractions(rig.ds, scene_id, im_id), 0.1)  # evaluate's default
     metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False, config=node_pipeline_config())
     from model.evaluate import summarise
 

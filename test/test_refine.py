@@ -128,3 +128,79 @@ def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
     assert pipe._gate(mask, depth, 0) is mask  # off
     pipe.cfg = PipelineConfig(depth_gate=0.5, min_points=500)
     assert pipe._gate(mask, depth, 0) is mask  # too little would be left: keep the mask as it is
+
+
+def _plate_with_stalk():
+    """A 4 cm square plate (z = 0) with a 3 cm stalk along +z: turned over, the stalk points the other way,
+    and the plate alone cannot tell the two apart."""
+    g = torch.linspace(-0.02, 0.02, 9)
+    plate = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    plate = torch.cat([plate, torch.zeros(len(plate), 1)], 1)
+    stalk = torch.stack([torch.zeros(15), torch.zeros(15), torch.linspace(0.002, 0.03, 15)], 1)
+    return torch.cat([plate, stalk])
+
+
+def _plate_scene():
+    """Camera at the origin looking along +z; the plate faces it at 0.5 m with the stalk pointing away (hidden
+    behind it); the table at 0.8 m. Returns model, depth, K, observed points, the true and the flipped pose."""
+    model = _plate_with_stalk()
+    K = torch.tensor([[500.0, 0, 50], [0, 500.0, 50], [0, 0, 1]])
+    depth = torch.full((100, 100), 0.8)
+    depth[30:71, 30:71] = 0.5  # the plate: +-2 cm at 0.5 m = +-20 px
+    t = torch.tensor([0.0, 0.0, 0.5])
+    R_true = torch.eye(3)
+    R_flip = _axis_angle([1, 0, 0], 180)  # the plate onto itself, the stalk towards the camera
+    obs = model[: 81] + t  # the camera sees the plate only
+    return model, depth, K, obs, R_true, R_flip, t
+
+
+def test_free_space_tells_a_hidden_part_from_one_the_camera_would_see():
+    from model.refine import free_space_violation
+
+    model, depth, K, _, R_true, R_flip, t = _plate_scene()
+    posed = torch.stack([model @ R_true.T + t, model @ R_flip.T + t])
+    v = free_space_violation(posed, depth, K, tol=0.01, margin_px=4)
+    assert v[0].item() == 0.0  # the stalk is behind the plate: occluded, costs nothing
+    # flipped, the stalk's points more than 1 cm in front of the plate (z < 0.49 m) are where the camera saw it
+    n_front = int((posed[1, 81:, 2] < 0.49).sum())
+    assert n_front >= 10
+    assert v[1].item() == pytest.approx(n_front / len(model))
+
+
+def test_free_space_reads_the_nearest_depth_near_a_rim_and_holes_as_unknown():
+    from model.refine import free_space_violation, nearest_depth
+
+    depth = torch.full((20, 30), 0.8)
+    depth[:, :10] = 0.5
+    depth[15, 25] = 0.0  # a hole
+    near = nearest_depth(depth, 2)
+    assert near[5, 11].item() == 0.5 and near[5, 12].item() == pytest.approx(0.8)  # the rim reaches 2 px out
+    assert near[15, 23].item() == 0.0 and near[15, 22].item() == pytest.approx(0.8)  # a hole: unknown, 2 px out
+    assert torch.equal(nearest_depth(depth, 0), depth)
+    K = torch.tensor([[100.0, 0, 0], [0, 100.0, 0], [0, 0, 1]])
+    # a point at 0.6 m over pixel (11, 5): the table (0.8) is behind it, but the object's rim is 2 px away
+    p = torch.tensor([[[11 * 0.6 / 100, 5 * 0.6 / 100, 0.6]]])
+    assert free_space_violation(p, depth, K, tol=0.01, margin_px=0).item() == 1.0
+    assert free_space_violation(p, depth, K, tol=0.01, margin_px=2).item() == 0.0
+    # the crop the test filters gives what a full-image filter gives
+    pts = torch.rand(3, 50, 3) * torch.tensor([0.2, 0.15, 0.5]) + torch.tensor([0.0, 0.0, 0.4])
+    near = nearest_depth(depth, 3)
+    u, v = (100 * pts[..., 0] / pts[..., 2]).round(), (100 * pts[..., 1] / pts[..., 2]).round()
+    d = near[v.long().clamp(0, 19), u.long().clamp(0, 29)]
+    full = (u <= 29) & (v <= 19) & (d > 0) & (pts[..., 2] < d - 0.01)
+    assert 0 < full.float().mean() < 1
+    torch.testing.assert_close(free_space_violation(pts, depth, K, tol=0.01, margin_px=3), full.float().mean(-1))
+
+
+def test_verification_with_free_space_rejects_the_pose_that_invents_a_visible_part():
+    model, depth, K, obs, R_true, R_flip, t = _plate_scene()
+    quats = matrix_to_quaternion(torch.stack([R_flip, R_true]))[None]  # B=1, A=2
+    sigma = torch.tensor([[0.1, 0.2]])  # the flipped pose ranks first
+    args = (obs[None], torch.ones(1, 81, dtype=torch.bool), quats, sigma, t[None], model[None])
+    _, _, anchor, res = verify_and_refine(*args, top_k=2, icp_iters=0, trunc=0.02)
+    assert anchor.item() == 0 and res.item() < 1e-6  # both fit the plate perfectly: the depth fit cannot choose
+    _, _, anchor, res = verify_and_refine(*args, top_k=2, icp_iters=0, trunc=0.02, depth=depth, K=K,
+                                          free_space_weight=1.0)  # fmt: skip
+    assert anchor.item() == 1 and res.item() < 1e-6
+    with pytest.raises(ValueError, match="depth image and K"):
+        verify_and_refine(*args, top_k=2, icp_iters=0, free_space_weight=1.0)

@@ -111,6 +111,14 @@ def test_paper_lr_schedule():
     assert paper_lr_decay(0.3e-4, 2, 0.001) == pytest.approx((0.3e-4, 2))
 
 
+def test_seg_lr_drop_is_set_by_the_epoch_so_a_resumed_run_enters_it():
+    from model.train import TrainSegConfig, seg_lr
+
+    assert [seg_lr(TrainSegConfig(lr=1e-3), e) for e in (0, 30)] == [1e-3, 1e-3]  # 0 = never
+    cfg = TrainSegConfig(lr=1e-3, lr_drop_epoch=27, lr_drop_factor=0.1)
+    assert seg_lr(cfg, 26) == 1e-3 and seg_lr(cfg, 27) == pytest.approx(1e-4) and seg_lr(cfg, 40) == pytest.approx(1e-4)
+
+
 @pytest.mark.slow
 def test_train_resume_and_evaluate(tiny_data, tmp_path):
     out = tmp_path / "ckpt"
