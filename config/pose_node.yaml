@@ -43,6 +43,8 @@
     max_sigma: 0.5
     # publish a pose only when the voting inlier ratio is at least this
     min_inlier_ratio: 0.2
+    # publish a pose only when its segmented region's score (the mean probability of its class over the mask) is at least this; external masks score 1 (docs/node.md)
+    min_seg_score: 0.8
     # diagnostics: WARN for a published object whose sigma is above this
     warn_sigma: 0.15
     # diagnostics: WARN for a published object whose inlier ratio is below this

@@ -60,6 +60,8 @@ PARAMS: tuple[Param, ...] = (
           range=(0.0, 1.0)),
     Param("min_inlier_ratio", 0.2, "publish a pose only when the voting inlier ratio is at least this",
           range=(0.0, 1.0)),
+    Param("min_seg_score", 0.8, "publish a pose only when its segmented region's score (the mean probability "
+          "of its class over the mask) is at least this; external masks score 1 (docs/node.md)", range=(0.0, 1.0)),
     Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this",
           range=(0.0, 1.0)),
     Param("warn_inlier_ratio", 0.5, "diagnostics: WARN for a published object whose inlier ratio is below this",

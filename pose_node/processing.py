@@ -144,15 +144,17 @@ class FrameProcessor:
         return Outcome(frame, self.select(detections), skipped, len(detections), t_decode, t1 - t0 - t_decode)
 
     def select(self, detections) -> list[ObjectResult]:
-        """Per published object: its detections, and those passing max_sigma / min_inlier_ratio / not degenerate."""
-        max_sigma, min_ratio = self.get("max_sigma"), self.get("min_inlier_ratio")
+        """Per published object: its detections, and those passing max_sigma / min_inlier_ratio / min_seg_score /
+        not degenerate."""
+        max_sigma, min_ratio, min_score = self.get("max_sigma"), self.get("min_inlier_ratio"), self.get("min_seg_score")
         by_class: dict[int, list] = {}
         for d in detections:
             by_class.setdefault(d.class_idx + 1, []).append(d)
         out = []
         for o in self.objects:
             dets = sorted(by_class.get(self.class_of_name[o["name"]], []), key=lambda d: d.sigma)
-            ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio]
+            ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio
+                  and d.seg_score >= min_score]  # fmt: skip
             out.append(ObjectResult(o, dets, ok))
         return out
 

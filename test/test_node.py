@@ -42,7 +42,7 @@ from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
 from pose_node.node import PoseNode  # noqa: E402
 
 OPEN_THRESHOLDS = [  # publish everything the pipeline computed: the tests compare against it
-    Parameter("max_sigma", value=1.0), Parameter("min_inlier_ratio", value=0.0),
+    Parameter("max_sigma", value=1.0), Parameter("min_inlier_ratio", value=0.0), Parameter("min_seg_score", value=0.0),
     Parameter("max_instances", value=1000), Parameter("diagnostics_period", value=0.2),
 ]  # fmt: skip
 
@@ -556,7 +556,7 @@ def test_node_process_with_params_file_and_overrides(assets):
     env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml")),
            "-p", f"checkpoint:={assets.ckpt}", "-p", "max_sigma:=1", "-p", "min_inlier_ratio:=0.0",
-           "-p", "max_instances:=1000", "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
+           "-p", "min_seg_score:=0.0", "-p", "max_instances:=1000", "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)

@@ -196,3 +196,21 @@ def test_every_default_is_valid_and_the_yaml_matches_the_table():
 def test_readme_documents_every_parameter():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert markdown_table() in readme, "README parameter table is stale: paste pose_node.params.markdown_table()"
+
+
+def test_select_publishes_only_detections_passing_every_threshold():
+    from types import SimpleNamespace
+
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor
+
+    def det(sigma=0.1, ratio=0.9, score=0.95, degenerate=False):
+        return SimpleNamespace(class_idx=0, sigma=sigma, inlier_ratio=ratio, seg_score=score, degenerate=degenerate)
+
+    proc = SimpleNamespace(get=default_params(), objects=[{"name": "duck"}], class_of_name={"duck": 1})
+    good, unsure = det(sigma=0.05), det(score=0.7)  # a segmented region this unsure is usually a false detection
+    dets = [det(sigma=0.6), det(ratio=0.1), unsure, det(degenerate=True), good]
+    (r,) = FrameProcessor.select(proc, dets)
+    assert r.selected == [good] and len(r.detections) == 5
+    proc.get = default_params({"min_seg_score": 0.5})
+    assert FrameProcessor.select(proc, dets)[0].selected == [good, unsure]  # lowest sigma first

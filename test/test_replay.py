@@ -15,7 +15,7 @@ from rgbd_pose.bags import START_NS, BagError, BagTopics, bag_from_bop, read_bag
 BIN = Path(sys.executable).parent
 # score every pose the network makes: with random weights (no shipped checkpoint yet) the
 # thresholds would hide them all, and the comparisons below need poses to compare
-OPEN = {"max_sigma": 1.0, "min_inlier_ratio": 0.0}
+OPEN = {"max_sigma": 1.0, "min_inlier_ratio": 0.0, "min_seg_score": 0.0}
 MASKED = {**OPEN, "use_external_mask": True}
 
 
