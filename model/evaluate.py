@@ -140,7 +140,8 @@ def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int,
     mean = lambda key: float(np.mean([v[key] for v in per.values()])) if per else float("nan")  # noqa: E731
     return {
         "masks": "ground truth (pose stage only)" if gt_masks else "predicted (full pipeline)",
-        "frames": n_frames, "instances": len(records), "excluded_instances": excluded, "seconds_per_frame": seconds / max(n_frames, 1),
+        "frames": n_frames, "instances": len(records), "excluded_instances": excluded,
+        "seconds_per_frame": seconds / max(n_frames, 1),
         "per_object": per,
         "mean": {"add_s_accuracy_0.1d": mean("add_s_accuracy_0.1d"), "adds_auc": mean("adds_auc"),
                  "add_s_auc": mean("add_s_auc"), "rotation_error_deg_median": mean("rotation_error_deg_median"),

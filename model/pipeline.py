@@ -246,7 +246,8 @@ class PosePipeline:
             valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
             fs = {}
             if cfg.free_space_weight > 0:
-                fs = dict(depth=to_device(torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)), self.device),
+                depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))
+                fs = dict(depth=to_device(depth, self.device),
                           K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device),
                           free_space_weight=cfg.free_space_weight, free_space_tol=cfg.free_space_tol,
                           free_space_margin_px=cfg.free_space_margin_px)  # fmt: skip

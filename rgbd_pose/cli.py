@@ -91,8 +91,6 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate
-    from model.pipeline import PipelineConfig
-
     from pose_node.params import default_params, pipeline_config
 
     cfg = pipeline_config(default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,

@@ -556,7 +556,8 @@ def test_node_process_with_params_file_and_overrides(assets):
     env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml")),
            "-p", f"checkpoint:={assets.ckpt}", "-p", "max_sigma:=1", "-p", "min_inlier_ratio:=0.0",
-           "-p", "min_seg_score:=0.0", "-p", "max_instances:=1000", "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
+           "-p", "min_seg_score:=0.0", "-p", "max_instances:=1000",
+           "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)
