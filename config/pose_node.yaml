@@ -69,6 +69,8 @@
     depth_gate: 0.5
     # point-to-point ICP steps per hypothesis (0 = none)
     icp_iters: 5
+    # more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)
+    polish_iters: 10
     # verification: add this x refine_trunc x the fraction of model points a hypothesis puts in front of the observed depth (surface where the camera saw through; docs/refine.md); 0 = the depth fit alone
     free_space_weight: 1.0
     # free-space test: a model point counts when the observed depth is more than this behind it [m]

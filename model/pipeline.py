@@ -37,6 +37,7 @@ class PipelineConfig:
     free_space_weight: float = 0.0
     free_space_tol: float = 0.01  # [m]
     free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (model/refine.py)
+    polish_iters: int = 0  # more ICP steps for the kept hypothesis only
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
     depth_gate: float = 0.0
@@ -254,7 +255,7 @@ class PosePipeline:
             R, t, anchor, residual = verify_and_refine(
                 batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
-                trunc=cfg.refine_trunc, **fs)  # fmt: skip
+                trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             self._lap("refine", t0)
         out = []

@@ -128,14 +128,16 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
                       t: torch.Tensor, model: torch.Tensor, top_k: int = 10, icp_iters: int = 5,
                       trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
                       free_space_weight: float = 0.0, free_space_tol: float = 0.01,
-                      free_space_margin_px: int = 4) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                      free_space_margin_px: int = 4, polish_iters: int = 0) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
     of every anchor, sigma B x A, t B x 3 voted centre, model B x M x 3 model points [m].
     With ``free_space_weight`` > 0, ``depth`` (H x W [m], the frame every instance is from) and
     ``K``, a hypothesis's score is its fit plus weight x trunc x its free-space violation, read on the
-    nearest depth within ``free_space_margin_px`` (``free_space_violation``).
+    nearest depth within ``free_space_margin_px`` (``free_space_violation``). The kept pose then gets
+    ``polish_iters`` more ICP steps (one hypothesis per instance: cheap; the comparison needed only
+    enough steps to separate right from wrong, the answer wants to converge).
     Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m] of the kept pose: the fit alone).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
@@ -148,7 +150,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     if B > chunk:  # bound the B*k x N x M distance tensors
         parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
                                    t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
-                                   free_space_weight, free_space_tol, free_space_margin_px)
+                                   free_space_weight, free_space_tol, free_space_margin_px, polish_iters)
                  for i in range(0, B, chunk)]  # fmt: skip
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     N, M = points.shape[1], model.shape[1]
@@ -169,4 +171,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     best = score.argmin(dim=1)
     ar = torch.arange(B, device=sigma.device)
     sel = ar * k + best
-    return R_k[sel], t_k[sel], idx[ar, best], fit[ar, best]
+    R, t, residual = R_k[sel], t_k[sel], fit[ar, best]
+    if polish_iters > 0:
+        R, t = icp(points, valid, model, R, t, polish_iters, trunc)
+        residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)
+    return R, t, idx[ar, best], residual

@@ -80,6 +80,8 @@ PARAMS: tuple[Param, ...] = (
     Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
     Param("icp_iters", 5, "point-to-point ICP steps per hypothesis (0 = none)", range=(0, 100)),
+    Param("polish_iters", 10, "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
+          range=(0, 100)),
     Param("free_space_weight", 1.0, "verification: add this x refine_trunc x the fraction of model points a "
           "hypothesis puts in front of the observed depth (surface where the camera saw through; "
           "docs/refine.md); 0 = the depth fit alone", range=(0.0, 100.0)),
@@ -159,7 +161,8 @@ def pipeline_config(get):
                           icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
                           depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"),
                           free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
-                          free_space_margin_px=get("free_space_margin_px"))  # fmt: skip
+                          free_space_margin_px=get("free_space_margin_px"),
+                          polish_iters=get("polish_iters"))  # fmt: skip
 
 
 def inference_options(get):

@@ -204,3 +204,17 @@ def test_verification_with_free_space_rejects_the_pose_that_invents_a_visible_pa
     assert anchor.item() == 1 and res.item() < 1e-6
     with pytest.raises(ValueError, match="depth image and K"):
         verify_and_refine(*args, top_k=2, icp_iters=0, free_space_weight=1.0)
+
+
+def test_polish_refines_the_kept_pose_and_reports_its_residual():
+    model = asymmetric_model(400, seed=1)
+    R = random_rotations(1, seed=7)[0]
+    t = torch.tensor([0.02, -0.01, 0.6])
+    obs = _observed(model, R, t)[None]
+    q0 = matrix_to_quaternion(_axis_angle([1, 2, 0.5], 10) @ R)[None, None]  # one anchor, 10 degrees off
+    args = (obs, torch.ones(1, 256, dtype=torch.bool), q0, torch.zeros(1, 1), t[None], model[None])
+    R0, _, _, res0 = verify_and_refine(*args, top_k=1, icp_iters=0, trunc=0.03)
+    R1, t1, _, res1 = verify_and_refine(*args, top_k=1, icp_iters=0, trunc=0.03, polish_iters=20)
+    assert math.degrees(geodesic_angle(R0, R[None]).item()) > 9
+    assert math.degrees(geodesic_angle(R1, R[None]).item()) < 2.0 and (t1[0] - t).norm().item() < 0.002
+    assert res1.item() < 0.5 * res0.item()
