@@ -65,14 +65,16 @@ def nearest_depth(depth: torch.Tensor, radius: int) -> torch.Tensor:
 
 
 def free_space_violation(model_posed: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, tol: float,
-                         margin_px: int = 0) -> torch.Tensor:  # fmt: skip
+                         margin_px: int = 0, box: bool | None = None) -> torch.Tensor:  # fmt: skip
     """Fraction of posed model points in front of the observed depth; model_posed ... x M x 3 [m] (camera frame),
     depth H x W [m] (0 = no reading), K 3 x 3 -> ...
 
     A point counts when it projects into the image onto a valid depth reading that is more than ``tol``
     behind it: the camera saw through where the pose puts surface. The reading is the
-    ``nearest_depth`` within ``margin_px``, computed on the box the points project into only
-    (a full 640 x 480 filter costs ~20 ms on a CPU core, the boxes of a frame's objects a few).
+    ``nearest_depth`` within ``margin_px``, computed on the box the points project into only when
+    ``box`` (default: on CPU, where a full 640 x 480 filter costs ~20 ms a core and the boxes of a
+    frame's objects a few), else over the whole frame (on a GPU: cheap, and a box would need its
+    bounds on the host). Both give the same result.
     """
     H, W = depth.shape
     z = model_posed[..., 2]
@@ -82,8 +84,13 @@ def free_space_violation(model_posed: torch.Tensor, depth: torch.Tensor, K: torc
     inside = (z > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     if not bool(inside.any()):
         return torch.zeros(model_posed.shape[:-1], dtype=model_posed.dtype, device=model_posed.device).mean(-1)
-    u = u.clamp(0, W - 1).long()
-    v = v.clamp(0, H - 1).long()
+    u = u.nan_to_num(-1.0).clamp(0, W - 1).long()  # a pose gone NaN: outside, never an index error
+    v = v.nan_to_num(-1.0).clamp(0, H - 1).long()
+    if box is None:
+        box = depth.device.type == "cpu"
+    if margin_px <= 0 or not box:  # one filter over the frame, no host sync
+        d = nearest_depth(depth, margin_px).reshape(-1)[v * W + u]
+        return (inside & (d > 0) & (z < d - tol)).to(model_posed.dtype).mean(-1)
     u0 = max(0, int(u[inside].min()) - margin_px)
     u1 = min(W, int(u[inside].max()) + margin_px + 1)
     v0 = max(0, int(v[inside].min()) - margin_px)
@@ -138,7 +145,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     nearest depth within ``free_space_margin_px`` (``free_space_violation``). The kept pose then gets
     ``polish_iters`` more ICP steps (one hypothesis per instance: cheap; the comparison needed only
     enough steps to separate right from wrong, the answer wants to converge).
-    Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m] of the kept pose: the fit alone).
+    Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m]: the fit of the kept, polished pose).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -163,9 +170,12 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     fit = fit_residual(obs, ok, posed, trunc).reshape(B, k)
     score = fit
     if free_space_weight > 0:
-        posed_b = posed.reshape(B, k, M, 3)  # per instance: its own box in the image
-        fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px)
-                          for b in range(B)])  # fmt: skip
+        posed_b = posed.reshape(B, k, M, 3)
+        if depth.device.type == "cpu":  # per instance: its own box in the image
+            fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px)
+                              for b in range(B)])  # fmt: skip
+        else:
+            fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px)
         score = fit + free_space_weight * trunc * fs
     score = score.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
     best = score.argmin(dim=1)

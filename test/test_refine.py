@@ -218,3 +218,17 @@ def test_polish_refines_the_kept_pose_and_reports_its_residual():
     assert math.degrees(geodesic_angle(R0, R[None]).item()) > 9
     assert math.degrees(geodesic_angle(R1, R[None]).item()) < 2.0 and (t1[0] - t).norm().item() < 0.002
     assert res1.item() < 0.5 * res0.item()
+
+
+def test_free_space_on_the_whole_frame_equals_the_boxes_and_survives_nan_poses():
+    from model.refine import free_space_violation
+
+    model, depth, K, _, R_true, R_flip, t = _plate_scene()
+    posed = torch.stack([model @ R_true.T + t, model @ R_flip.T + t, model @ R_flip.T + t + 0.03])
+    boxes = torch.stack([free_space_violation(p, depth, K, 0.01, margin_px=4, box=True) for p in posed])
+    whole = free_space_violation(posed, depth, K, 0.01, margin_px=4, box=False)  # what a GPU runs
+    assert boxes[0] == 0 and boxes[1] > 0
+    torch.testing.assert_close(boxes, whole)
+    posed[0, :5] = float("nan")
+    for box in (True, False):
+        assert torch.isfinite(free_space_violation(posed, depth, K, 0.01, margin_px=4, box=box)).all()
