@@ -140,7 +140,8 @@ def test_replay_eval_in_process_writes_the_reports_and_gates(bags, ckpt, data, t
     # ground truth from the BOP split instead of the bag's topics: the same scores
     out = cli(*args, "--out", tmp_path / "b", "--gt", data, "--gt-split", "train")
     assert out.returncode == 0, out.stderr
-    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["mean"] == m["mean"]
+    # (to rounding: the bag carries ground truth as quaternions)
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["mean"] == pytest.approx(m["mean"], rel=1e-12)
     # the CI gate: at the measured accuracy it passes, just above it fails with exit 1
     acc = m["mean"]["add_s_accuracy_0.1d"]
     assert cli(*args, "--out", tmp_path / "c", "--min-add", acc).returncode == 0
