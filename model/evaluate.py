@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +68,7 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     save_bop_results(out / "results.csv", results)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     metrics["min_visib_fract"] = min_visib_fract
-    metrics["pipeline"] = {k: getattr(config, k) for k in ("verify_top_k", "icp_iters", "refine_trunc")}
+    metrics["pipeline"] = asdict(config)  # every setting the poses were made with
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")

@@ -94,7 +94,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pose_node.params import default_params, pipeline_config
 
     cfg = pipeline_config(default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
-                                          "depth_gate": args.depth_gate,
+                                          "depth_gate": args.depth_gate, "polish_iters": args.polish_iters,
                                           "free_space_weight": args.free_space_weight}))  # fmt: skip
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
                  max_frames=args.max_frames, config=cfg, min_visib_fract=args.min_visib_fract)  # fmt: skip
@@ -257,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ICP steps per hypothesis (default %(default)s; 0 = none)")
     p.add_argument("--depth-gate", type=float, default=node["depth_gate"], help="drop mask pixels farther than "
                    "this many diameters from the mask's median depth (default %(default)s, as pose_node; 0 = off)")
+    p.add_argument("--polish-iters", type=int, default=node["polish_iters"],
+                   help="ICP steps for the kept hypothesis only (default %(default)s; 0 = none)")
     p.add_argument("--free-space-weight", type=float, default=node["free_space_weight"], help="verification's "
                    "free-space penalty (docs/refine.md; default %(default)s, as pose_node; 0 = off)")
     p.add_argument("--min-visib-fract", type=float, default=0.1, help="score only ground-truth instances at least "

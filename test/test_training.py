@@ -2,7 +2,7 @@
 
 import csv
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import pytest
 import torch
@@ -32,6 +32,23 @@ def tiny_data(tmp_path_factory):
     cfg = replace(SynthConfig(), objects_per_scene=(3, 4), distractors=(0, 1))
     generate(DEMO, root, scenes=2, images_per_scene=2, seed=21, workers=2, cfg=cfg, progress=False)
     return root
+
+
+def test_evaluate_cli_defaults_are_the_nodes_and_its_flags_reach_the_pipeline(tiny_data, tmp_path):
+    from pose_node.params import default_params, pipeline_config
+    from rgbd_pose.cli import main
+
+    base = ["evaluate", "--checkpoint", "checkpoints/demo", "--data", str(tiny_data), "--split", "train",
+            "--max-frames", "1", "--gt-masks"]  # fmt: skip
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    m = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert m["pipeline"] == asdict(pipeline_config(default_params())) and m["min_visib_fract"] == 0.1
+    assert main([*base, "--out", str(tmp_path / "b"), "--polish-iters", "0", "--free-space-weight", "0",
+                 "--verify-top-k", "3", "--min-visib-fract", "0"]) == 0  # fmt: skip
+    m = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    got = m["pipeline"]
+    assert (got["polish_iters"], got["free_space_weight"], got["verify_top_k"]) == (0, 0, 3)
+    assert m["min_visib_fract"] == 0.0 and m["excluded_instances"] == 0
 
 
 def test_checkpoint_round_trip_keeps_everything_needed(tmp_path):
