@@ -82,24 +82,19 @@ def free_space_violation(model_posed: torch.Tensor, depth: torch.Tensor, K: torc
     u = torch.round(K[0, 0] * model_posed[..., 0] / zs + K[0, 2])
     v = torch.round(K[1, 1] * model_posed[..., 1] / zs + K[1, 2])
     inside = (z > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    if not bool(inside.any()):
-        return torch.zeros(model_posed.shape[:-1], dtype=model_posed.dtype, device=model_posed.device).mean(-1)
     u = u.nan_to_num(-1.0).clamp(0, W - 1).long()  # a pose gone NaN: outside, never an index error
     v = v.nan_to_num(-1.0).clamp(0, H - 1).long()
-    if box is None:
-        box = depth.device.type == "cpu"
-    if margin_px <= 0 or not box:  # one filter over the frame, no host sync
-        d = nearest_depth(depth, margin_px).reshape(-1)[v * W + u]
-        return (inside & (d > 0) & (z < d - tol)).to(model_posed.dtype).mean(-1)
-    u0 = max(0, int(u[inside].min()) - margin_px)
-    u1 = min(W, int(u[inside].max()) + margin_px + 1)
-    v0 = max(0, int(v[inside].min()) - margin_px)
-    v1 = min(H, int(v[inside].max()) + margin_px + 1)
-    crop = nearest_depth(depth[v0:v1, u0:u1], margin_px)
-    flat = ((v - v0).clamp(0, v1 - v0 - 1) * (u1 - u0) + (u - u0).clamp(0, u1 - u0 - 1))
-    d = crop.reshape(-1)[flat]
-    bad = inside & (d > 0) & (z < d - tol)
-    return bad.to(model_posed.dtype).mean(-1)
+    u0 = v0 = 0
+    if (depth.device.type == "cpu" if box is None else box) and margin_px > 0:
+        if not bool(inside.any()):
+            return torch.zeros(model_posed.shape[:-2], dtype=model_posed.dtype, device=model_posed.device)
+        u0, v0 = max(0, int(u[inside].min()) - margin_px), max(0, int(v[inside].min()) - margin_px)
+        u1, v1 = min(W, int(u[inside].max()) + margin_px + 1), min(H, int(v[inside].max()) + margin_px + 1)
+        depth = depth[v0:v1, u0:u1]
+    near = nearest_depth(depth, margin_px)
+    h, w = near.shape
+    d = near.reshape(-1)[(v - v0).clamp(0, h - 1) * w + (u - u0).clamp(0, w - 1)]
+    return (inside & (d > 0) & (z < d - tol)).to(model_posed.dtype).mean(-1)
 
 
 def kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,10 +167,10 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     if free_space_weight > 0:
         posed_b = posed.reshape(B, k, M, 3)
         if depth.device.type == "cpu":  # per instance: its own box in the image
-            fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px)
+            fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px, box=True)
                               for b in range(B)])  # fmt: skip
-        else:
-            fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px)
+        else:  # all at once on the whole frame: no host sync
+            fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px, box=False)
         score = fit + free_space_weight * trunc * fs
     score = score.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
     best = score.argmin(dim=1)

@@ -333,7 +333,6 @@ class PoseNode(LifecycleNode):
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
 
     def _publish(self, proc: FrameProcessor, out: Outcome, arrived: float) -> None:
-        max_sigma, min_ratio, min_score = self.p("max_sigma"), self.p("min_inlier_ratio"), self.p("min_seg_score")
         warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
         reports, overlay, markers = [], [], []
         want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
@@ -360,12 +359,7 @@ class PoseNode(LifecycleNode):
                           "published": len(ok), "segmentation_score": best.seg_score,
                           "fit_residual_mm": best.fit_residual_m * 1000.0}  # fmt: skip
                 if not ok:
-                    why = "degenerate voting" if best.degenerate else (
-                        f"sigma {best.sigma:.3f} > max_sigma {max_sigma}" if best.sigma > max_sigma
-                        else f"inlier ratio {best.inlier_ratio:.2f} < min_inlier_ratio {min_ratio}"
-                        if best.inlier_ratio < min_ratio
-                        else f"segmentation score {best.seg_score:.2f} < min_seg_score {min_score}")  # fmt: skip
-                    reports.append(_ObjectReport(o["name"], "WARN", f"not published: {why}", values))
+                    reports.append(_ObjectReport(o["name"], "WARN", f"not published: {r.rejected}", values))
                 elif best.sigma > warn_sigma or best.inlier_ratio < warn_ratio:
                     reports.append(_ObjectReport(o["name"], "WARN", f"published, low confidence (sigma "
                                                  f"{best.sigma:.3f}, inlier ratio {best.inlier_ratio:.2f})", values))

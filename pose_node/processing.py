@@ -46,6 +46,7 @@ class ObjectResult:
     meta: dict  # the checkpoint's object entry: name, obj_id, model points, mesh, ...
     detections: list  # every instance estimated, lowest sigma first
     selected: list  # those that pass the thresholds (what the node publishes), lowest sigma first
+    rejected: str | None = None  # when none passes: why the lowest-sigma one did not (for /diagnostics)
 
     @property
     def name(self) -> str:
@@ -64,6 +65,19 @@ class Outcome:
     n_detections: int
     decode_s: float
     inference_s: float
+
+
+def rejection(d, max_sigma: float, min_ratio: float, min_score: float) -> str | None:
+    """Why detection ``d`` is not published, or None when it passes every threshold."""
+    if d.degenerate:
+        return "degenerate voting"
+    if d.sigma > max_sigma:
+        return f"sigma {d.sigma:.3f} > max_sigma {max_sigma}"
+    if d.inlier_ratio < min_ratio:
+        return f"inlier ratio {d.inlier_ratio:.2f} < min_inlier_ratio {min_ratio}"
+    if d.seg_score < min_score:
+        return f"segmentation score {d.seg_score:.2f} < min_seg_score {min_score}"
+    return None
 
 
 class FrameProcessor:
@@ -145,17 +159,17 @@ class FrameProcessor:
 
     def select(self, detections) -> list[ObjectResult]:
         """Per published object: its detections, and those passing max_sigma / min_inlier_ratio / min_seg_score /
-        not degenerate."""
-        max_sigma, min_ratio, min_score = self.get("max_sigma"), self.get("min_inlier_ratio"), self.get("min_seg_score")
+        not degenerate (the thresholds read once, so the reason matches the choice)."""
+        limits = self.get("max_sigma"), self.get("min_inlier_ratio"), self.get("min_seg_score")
         by_class: dict[int, list] = {}
         for d in detections:
             by_class.setdefault(d.class_idx + 1, []).append(d)
         out = []
         for o in self.objects:
             dets = sorted(by_class.get(self.class_of_name[o["name"]], []), key=lambda d: d.sigma)
-            ok = [d for d in dets if not d.degenerate and d.sigma <= max_sigma and d.inlier_ratio >= min_ratio
-                  and d.seg_score >= min_score]  # fmt: skip
-            out.append(ObjectResult(o, dets, ok))
+            why = [rejection(d, *limits) for d in dets]
+            ok = [d for d, w in zip(dets, why, strict=True) if w is None]
+            out.append(ObjectResult(o, dets, ok, why[0] if dets and not ok else None))
         return out
 
     def _mask_instances(self, msg, shape) -> list:

@@ -211,6 +211,8 @@ def test_select_publishes_only_detections_passing_every_threshold():
     good, unsure = det(sigma=0.05), det(score=0.7)  # a segmented region this unsure is usually a false detection
     dets = [det(sigma=0.6), det(ratio=0.1), unsure, det(degenerate=True), good]
     (r,) = FrameProcessor.select(proc, dets)
-    assert r.selected == [good] and len(r.detections) == 5
+    assert r.selected == [good] and len(r.detections) == 5 and r.rejected is None
+    (r,) = FrameProcessor.select(proc, [unsure])
+    assert r.selected == [] and r.rejected == "segmentation score 0.70 < min_seg_score 0.8"
     proc.get = default_params({"min_seg_score": 0.5})
     assert FrameProcessor.select(proc, dets)[0].selected == [good, unsure]  # lowest sigma first
