@@ -352,9 +352,8 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
                 timed["decode"] = time.perf_counter() - t0
                 rgb, depth, K = frame.rgb, frame.depth_m, frame.camera.K
             pipe.segment(rgb, depth, K)
-            seg_timings = dict(pipe.last_timings)
-            dets, _ = pipe.estimate(rgb, depth, K, instances)
-            timed.update(seg_timings, **pipe.last_timings)
+            dets, _ = pipe.estimate(rgb, depth, K, instances)  # keeps segment()'s timing beside its own
+            timed.update(pipe.last_timings)
             if msgs is not None:
                 t0 = time.perf_counter()
                 for d in dets:
