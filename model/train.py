@@ -56,6 +56,10 @@ class TrainPoseConfig:
     seed: int = 0
     amp: bool = True  # bf16 autocast, CUDA only
     max_steps_per_epoch: int = 0  # 0 = the whole dataset
+    # fine-tuning phase, as TrainSegConfig's: from epoch lr_drop_epoch on (0-based; 0 = never) the rate is the
+    # schedule's rate x lr_drop_factor, set per epoch so a resumed run enters it
+    lr_drop_epoch: int = 0
+    lr_drop_factor: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -229,8 +233,9 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
             train_ds.set_epoch(epoch)
             if sampler is not None:
                 sampler.set_epoch(epoch)
+            lr = dropped_lr(state["lr"], cfg, epoch)  # state["lr"] stays the paper schedule's
             for g in opt.param_groups:
-                g["lr"] = state["lr"]
+                g["lr"] = lr
             net.train()
             bar = tqdm(loader, desc=f"pose epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)
             for i, b in enumerate(bar):
@@ -248,7 +253,7 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
                 state["step"] += 1
                 if writer:
                     writer.writerow([epoch, state["step"], *(f"{float(x.detach()):.6f}" for x in terms[:5]),
-                                     state["lr"], f"{time.perf_counter() - t0:.1f}"])  # fmt: skip
+                                     lr, f"{time.perf_counter() - t0:.1f}"])  # fmt: skip
                 bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}")
             val = validate_pose(net, val_ds, val_idx, dev) if val_idx else {}
             if cfg.lr_schedule == "paper" and val:
@@ -306,11 +311,16 @@ class SegFrames(torch.utils.data.Dataset):
         return torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(labels.copy())
 
 
+def dropped_lr(lr: float, cfg: TrainSegConfig | TrainPoseConfig, epoch: int) -> float:
+    """``lr`` in ``epoch`` (0-based), x cfg.lr_drop_factor from cfg.lr_drop_epoch on (0 = never)."""
+    if cfg.lr_drop_epoch > 0 and epoch >= cfg.lr_drop_epoch:
+        return lr * cfg.lr_drop_factor
+    return lr
+
+
 def seg_lr(cfg: TrainSegConfig, epoch: int) -> float:
     """The SegNet's learning rate in ``epoch`` (0-based): cfg.lr, x lr_drop_factor from lr_drop_epoch on."""
-    if cfg.lr_drop_epoch > 0 and epoch >= cfg.lr_drop_epoch:
-        return cfg.lr * cfg.lr_drop_factor
-    return cfg.lr
+    return dropped_lr(cfg.lr, cfg, epoch)
 
 
 def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train", resume: bool = False,

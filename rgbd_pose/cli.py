@@ -66,6 +66,7 @@ def _cmd_train_pose(args: argparse.Namespace) -> int:
     cfg = load_config(TrainPoseConfig, args.config, {
         "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "net": args.net,
         "n_anchors": args.n_anchors, "seed": args.seed, "workers": args.workers, "lr_schedule": args.lr_schedule,
+        "lr_drop_epoch": args.lr_drop_epoch, "lr_drop_factor": args.lr_drop_factor,
     })  # fmt: skip
     summary = train_pose(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split,
                          val_split=args.val_split, resume=args.resume, device=args.device)  # fmt: skip
@@ -81,7 +82,8 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
     cfg = load_config(TrainSegConfig, args.config, {"epochs": args.epochs, "batch_size": args.batch_size,
                                                     "lr": args.lr, "net": args.net, "seed": args.seed,
                                                     "depth_input": args.depth_input,
-                                                    "lr_drop_epoch": args.lr_drop_epoch})  # fmt: skip
+                                                    "lr_drop_epoch": args.lr_drop_epoch,
+                                                    "lr_drop_factor": args.lr_drop_factor})  # fmt: skip
     summary = train_seg(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split, resume=args.resume,
                         device=args.device)  # fmt: skip
     print(f"seg net: {summary['frames']} frames, {summary['seconds']:.0f} s on {summary['device']}; "
@@ -234,9 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--depth-input", choices=["none", "normals"],
                            help="normals: the SegNet also sees the depth's surface normals")
-            p.add_argument("--lr-drop-epoch", type=int,
-                           help="from this epoch on (0-based) the rate is lr x lr_drop_factor (0 = never)")
             p.set_defaults(func=_cmd_train_seg)
+        p.add_argument("--lr-drop-epoch", type=int,
+                       help="from this epoch on (0-based) the rate is lr x lr_drop_factor (0 = never)")
+        p.add_argument("--lr-drop-factor", type=float, help="the factor of --lr-drop-epoch (default 0.1)")
 
     p = sub.add_parser("evaluate", help="run the full pipeline on a BOP split and score it")
     p.add_argument("--checkpoint", required=True, help="checkpoint directory with pose.pt and seg.pt")

@@ -96,3 +96,24 @@ def test_demo_runs_the_node_end_to_end(tmp_path):
 
     overlay = cv2.imread(str(tmp_path / "overlay.png"))
     assert overlay is not None and overlay.shape == (480, 640, 3)
+
+
+@pytest.mark.parametrize("cmd, train_fn", [("train-pose", "train_pose"), ("train-seg", "train_seg")])
+def test_train_commands_pass_the_lr_drop_to_the_config(cmd, train_fn, monkeypatch, tmp_path):
+    """docs/training.md's fine-tuning commands: --lr-drop-epoch / --lr-drop-factor reach the config."""
+    import model.train
+    from rgbd_pose.cli import main
+
+    seen = {}
+
+    def fake(data, objects, out, cfg, **kw):
+        seen["cfg"] = cfg
+        return {"history": [], "train_instances": 0, "frames": 0, "seconds": 0.0, "device": "cpu"}
+
+    monkeypatch.setattr(model.train, train_fn, fake)
+    assert main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--epochs", "24",
+                 "--lr-drop-epoch", "20", "--lr-drop-factor", "0.3"]) == 0  # fmt: skip
+    cfg = seen["cfg"]
+    assert (cfg.epochs, cfg.lr_drop_epoch, cfg.lr_drop_factor) == (24, 20, 0.3)
+    main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert (seen["cfg"].lr_drop_epoch, seen["cfg"].lr_drop_factor) == (0, 0.1), "unset: the config's defaults"

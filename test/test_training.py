@@ -128,8 +128,11 @@ def test_paper_lr_schedule():
     assert paper_lr_decay(0.3e-4, 2, 0.001) == pytest.approx((0.3e-4, 2))
 
 
-def test_seg_lr_drop_is_set_by_the_epoch_so_a_resumed_run_enters_it():
-    from model.train import TrainSegConfig, seg_lr
+def test_lr_drop_is_set_by_the_epoch_so_a_resumed_run_enters_it():
+    from model.train import TrainPoseConfig, TrainSegConfig, dropped_lr, seg_lr
+
+    pose = TrainPoseConfig(lr_drop_epoch=20, lr_drop_factor=0.3)  # on top of the paper schedule's rate
+    assert dropped_lr(9e-5, pose, 19) == 9e-5 and dropped_lr(9e-5, pose, 20) == pytest.approx(2.7e-5)
 
     assert [seg_lr(TrainSegConfig(lr=1e-3), e) for e in (0, 30)] == [1e-3, 1e-3]  # 0 = never
     cfg = TrainSegConfig(lr=1e-3, lr_drop_epoch=27, lr_drop_factor=0.1)
@@ -144,12 +147,16 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     assert first["history"][-1]["epoch"] == 1 and (out / "pose.pt").is_file()
     _, meta = load_pose_checkpoint(out / "pose.pt")
     assert meta["train"]["step"] == 2 and "optimizer" in meta["train"]
-    again = train_pose(tiny_data, DEMO, out, replace(cfg, epochs=2), resume=True, progress=False)
+    # resumed into a fine-tuning phase (the shipped checkpoint's last epochs): the step drop applies from epoch 1
+    again = train_pose(tiny_data, DEMO, out, replace(cfg, epochs=2, lr_drop_epoch=1, lr_drop_factor=0.3),
+                       resume=True, progress=False)  # fmt: skip
     assert [h["epoch"] for h in again["history"]] == [1, 2]
     _, meta = load_pose_checkpoint(out / "pose.pt")
     assert meta["train"]["step"] == 4, "resume continues the step count"
+    assert meta["train"]["lr"] == pytest.approx(1e-3), "the schedule's own rate is kept apart from the drop"
     rows = list(csv.DictReader(open(out / "train_pose_log.csv")))
     assert [int(r["step"]) for r in rows] == [1, 2, 3, 4] and all(float(r["total"]) == float(r["total"]) for r in rows)
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3, 1e-3, 3e-4, 3e-4])
     seg = train_seg(tiny_data, DEMO, out, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1), progress=False)
     assert seg["history"][0]["loss"] > 0 and (out / "seg.pt").is_file()
 
