@@ -33,6 +33,11 @@ class Augment:
     point_clip_m: float = 0.005
     occlusion: float = 0.0  # probability of pasting an occluder over part of the object
     background_swap: float = 0.0  # probability of replacing the background with noise texture
+    # probability of a predicted-mask-like error (beyond the paper): the ground-truth mask grown by a rim
+    # of 1-4 px, or bleeding onto a blob of what lies beside it (a neighbour, the table). Inference runs
+    # on the segmenter's masks, and the raw pose net trained on clean ones loses most on them
+    # (docs/training.md)
+    mask_noise: float = 0.0
 
 
 def color_jitter(rgb: np.ndarray, amount, rng: np.random.Generator) -> np.ndarray:
@@ -50,6 +55,22 @@ def color_jitter(rgb: np.ndarray, amount, rng: np.random.Generator) -> np.ndarra
         hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + int(rng.uniform(-h, h) * 180)) % 180).astype(np.uint8)
         img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
     return img
+
+
+def _mask_error(mask: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``mask`` with a segmenter-like error: a rim of 1-4 px, or a blob beside it (on valid depth only)."""
+    if rng.random() < 0.5:
+        r = int(rng.integers(1, 5))
+        grown = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        return grown.astype(bool) & valid
+    edge = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(edge if edge.any() else mask)
+    i = rng.integers(len(ys))
+    r = max(3, int(np.sqrt(mask.sum()) * rng.uniform(0.15, 0.4)))
+    blob = np.zeros(mask.shape, np.uint8)
+    cv2.ellipse(blob, (int(xs[i]), int(ys[i])), (r, int(r * rng.uniform(0.5, 1.5))), float(rng.uniform(0, 180)),
+                0, 360, 1, -1)  # fmt: skip
+    return mask | (blob.astype(bool) & valid)
 
 
 def _occlude(rgb, depth, mask, rng):
@@ -155,6 +176,8 @@ class PoseSamples(Dataset):
                 rgb = np.where(self.ds.mask(scene_id, im_id, k, visible=True)[..., None], rgb, noise)
             if aug.occlusion and rng.random() < aug.occlusion:
                 rgb, depth, mask = _occlude(rgb, depth, mask, rng)
+            if aug.mask_noise and rng.random() < aug.mask_noise:
+                mask = _mask_error(mask, depth > 0, rng)
             if aug.color_jitter:
                 rgb = color_jitter(rgb, aug.color_jitter, rng)
         inp = make_pose_input(rgb, depth, frame.K, mask, n_points=self.n_points, crop_size=self.crop_size,

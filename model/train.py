@@ -50,6 +50,7 @@ class TrainPoseConfig:
     lr_schedule: str = "none"  # "paper": decay on validation ADD(-S), method.md
     n_model_points: int = 500
     augment: bool = True
+    mask_noise: float = 0.0  # probability of a segmenter-like mask error per sample (model/dataset.py Augment)
     min_visib_fract: float = 0.2
     val_fraction: float = 0.1  # held-out instances for validation (by scene) when no val split is given
     workers: int = 0
@@ -185,7 +186,7 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
     net = build_pose_net(cfg.net, n_objects=len(objects), n_anchors=cfg.n_anchors, rotation=cfg.rotation,
                          shared_global=cfg.shared_global).to(dev)  # fmt: skip
     c = net.cfg
-    aug = Augment() if cfg.augment else None
+    aug = Augment(mask_noise=cfg.mask_noise) if cfg.augment else None
     declared = {o.obj_id: o.symmetric for o in objects}  # the object set wins over the data's models_info
     train_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
                            n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract, augment=aug,

@@ -66,7 +66,7 @@ def _cmd_train_pose(args: argparse.Namespace) -> int:
     cfg = load_config(TrainPoseConfig, args.config, {
         "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "net": args.net,
         "n_anchors": args.n_anchors, "seed": args.seed, "workers": args.workers, "lr_schedule": args.lr_schedule,
-        "lr_drop_epoch": args.lr_drop_epoch, "lr_drop_factor": args.lr_drop_factor,
+        "lr_drop_epoch": args.lr_drop_epoch, "lr_drop_factor": args.lr_drop_factor, "mask_noise": args.mask_noise,
     })  # fmt: skip
     summary = train_pose(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split,
                          val_split=args.val_split, resume=args.resume, device=args.device)  # fmt: skip
@@ -232,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--n-anchors", type=int, choices=[12, 24, 60])
             p.add_argument("--workers", type=int)
             p.add_argument("--lr-schedule", choices=["none", "paper"])
+            p.add_argument("--mask-noise", type=float,
+                           help="probability of a segmenter-like error in a sample's mask (default 0: clean masks)")
             p.set_defaults(func=_cmd_train_pose)
         else:
             p.add_argument("--depth-input", choices=["none", "normals"],

@@ -111,9 +111,11 @@ def test_train_commands_pass_the_lr_drop_to_the_config(cmd, train_fn, monkeypatc
         return {"history": [], "train_instances": 0, "frames": 0, "seconds": 0.0, "device": "cpu"}
 
     monkeypatch.setattr(model.train, train_fn, fake)
+    extra = ["--mask-noise", "0.5"] if cmd == "train-pose" else []
     assert main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--epochs", "24",
-                 "--lr-drop-epoch", "20", "--lr-drop-factor", "0.3"]) == 0  # fmt: skip
+                 "--lr-drop-epoch", "20", "--lr-drop-factor", "0.3", *extra]) == 0  # fmt: skip
     cfg = seen["cfg"]
     assert (cfg.epochs, cfg.lr_drop_epoch, cfg.lr_drop_factor) == (24, 20, 0.3)
+    assert cmd != "train-pose" or cfg.mask_noise == 0.5
     main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o")])
     assert (seen["cfg"].lr_drop_epoch, seen["cfg"].lr_drop_factor) == (0, 0.1), "unset: the config's defaults"

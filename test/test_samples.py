@@ -169,3 +169,41 @@ def test_pipeline_does_not_import_dataset_or_ground_truth_code():
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     assert not {m for m in imported if m and m.split(".")[-1] in {"dataset", "bop", "evaluate", "synth"}}
+
+
+def test_mask_noise_makes_segmenter_like_errors_on_valid_depth_only():
+    from model.dataset import _mask_error
+
+    mask = np.zeros((120, 160), bool)
+    mask[40:80, 60:100] = True
+    valid = np.ones_like(mask)
+    valid[:, 110:] = False  # no depth there: never added, a mask pixel without depth gives no point
+    grown = [_mask_error(mask, valid, np.random.default_rng(s)) for s in range(40)]
+    for g in grown:
+        assert (g >= mask).all(), "an error adds pixels, it never drops the object's own"
+        assert not (g & ~valid).any()
+    extra = [int((g & ~mask).sum()) for g in grown]
+    assert min(extra) > 0 and len(set(extra)) > 5, "every call errs, and by varying amounts"
+    # both kinds occur: a rim stays within 4 px of the mask, a blob reaches farther out on one side
+    import cv2
+
+    band = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))).astype(bool)
+    rims = sum(not (g & ~band).any() for g in grown)
+    assert 0 < rims < len(grown)
+
+
+@pytest.mark.slow
+def test_mask_noise_reaches_the_training_samples(synth_root):
+    still = dict(shift_m=0.0, point_noise_m=0.0)
+    clean = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64, augment=Augment(**still))
+    noisy = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64,
+                        augment=Augment(mask_noise=1.0, **still))  # fmt: skip
+
+    def foreign(ds, i):  # fraction of points off the object's posed surface: from outside the true mask
+        s = ds[i]
+        dist, _ = cKDTree((s["model_points"] @ s["R_gt"].T + s["t_gt"]).numpy()).query(s["points"].numpy())
+        return float((dist > 0.006).mean())
+
+    n = min(8, len(clean))
+    off_clean, off_noisy = (np.mean([foreign(ds, i) for i in range(n)]) for ds in (clean, noisy))
+    assert off_noisy > off_clean + 0.02, (off_clean, off_noisy)
