@@ -172,6 +172,8 @@ def test_pipeline_does_not_import_dataset_or_ground_truth_code():
 
 
 def test_mask_noise_makes_segmenter_like_errors_on_valid_depth_only():
+    import cv2
+
     from model.dataset import _mask_error
 
     mask = np.zeros((120, 160), bool)
@@ -185,8 +187,6 @@ def test_mask_noise_makes_segmenter_like_errors_on_valid_depth_only():
     extra = [int((g & ~mask).sum()) for g in grown]
     assert min(extra) > 0 and len(set(extra)) > 5, "every call errs, and by varying amounts"
     # both kinds occur: a rim stays within 4 px of the mask, a blob reaches farther out on one side
-    import cv2
-
     band = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))).astype(bool)
     rims = sum(not (g & ~band).any() for g in grown)
     assert 0 < rims < len(grown)
