@@ -38,9 +38,14 @@ class PipelineConfig:
     free_space_tol: float = 0.01  # [m]
     free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (model/refine.py)
     polish_iters: int = 0  # more ICP steps for the kept hypothesis only
+    # ICP: "point" = point-to-point (Kabsch); "plane" = point-to-plane on the model's normals (model/refine.py)
+    icp_mode: str = "point"
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
     depth_gate: float = 0.0
+
+
+ICP_MODES = ("point", "plane")
 
 
 @dataclass(frozen=True)
@@ -122,7 +127,8 @@ class PosePipeline:
             if self.seg_net is not None:
                 self.seg_net.compile(mode=options.compile, dynamic=False)
         self.obj_ids = list(obj_ids)
-        self._model_cache: dict[tuple[int, int], torch.Tensor] = {}
+        # (row, m) -> (points, their indices); (row, m, "normals") -> their normals
+        self._model_cache: dict[tuple, tuple | torch.Tensor] = {}
         self.device = device
         self.cfg = cfg  # checked by the setter
         # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
@@ -162,6 +168,8 @@ class PosePipeline:
         if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0) and self.model_points is None:
             raise ValueError("verify_top_k / icp_iters / depth_gate need the objects' model points "
                              "(PosePipeline model_points=)")  # fmt: skip
+        if cfg.icp_mode not in ICP_MODES:
+            raise ValueError(f"icp_mode must be one of {', '.join(ICP_MODES)}, got {cfg.icp_mode!r}")
         self._cfg = cfg
 
     def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int) -> np.ndarray:
@@ -176,13 +184,21 @@ class PosePipeline:
         kept[valid] = near
         return kept
 
-    def _model_batch(self, rows: list[int], m: int) -> torch.Tensor:
+    def _model_batch(self, rows: list[int], m: int, normals: bool = False
+                     ) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+        """The rows' m model points (B x m x 3) and, with ``normals``, their surface normals (B x m x 3)."""
+        from .refine import model_normals
+
         for r in rows:
             if (r, m) not in self._model_cache:  # once per object, not per frame
                 pts = self.model_points[r]
                 pick = torch.linspace(0, len(pts) - 1, min(m, len(pts))).round().long()  # deterministic spread
-                self._model_cache[r, m] = pts[pick].to(self.device)
-        return torch.stack([self._model_cache[r, m] for r in rows])
+                self._model_cache[r, m] = pts[pick].to(self.device), pick
+            if normals and (r, m, "normals") not in self._model_cache:  # from all points: denser neighbourhoods
+                pick = self._model_cache[r, m][1]
+                self._model_cache[r, m, "normals"] = model_normals(self.model_points[r])[pick].to(self.device)
+        pts = torch.stack([self._model_cache[r, m][0] for r in rows])
+        return pts, torch.stack([self._model_cache[r, m, "normals"] for r in rows]) if normals else None
 
     @torch.no_grad()
     def segment(self, rgb: np.ndarray, depth_m: np.ndarray | None = None, K: np.ndarray | None = None
@@ -243,7 +259,8 @@ class PosePipeline:
         if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
             from .refine import verify_and_refine
 
-            model = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points)
+            model, normals = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points,
+                                               normals=cfg.icp_mode == "plane")  # fmt: skip
             valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
             fs = {}
             if cfg.free_space_weight > 0:
@@ -255,7 +272,7 @@ class PosePipeline:
             R, t, anchor, residual = verify_and_refine(
                 batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
-                trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, **fs)  # fmt: skip
+                trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, normals=normals, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             self._lap("refine", t0)
         out = []

@@ -110,9 +110,42 @@ def kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch
     return R, cd - (R @ cs[..., None])[..., 0]
 
 
+def model_normals(model: torch.Tensor, k: int = 10) -> torch.Tensor:
+    """Unit surface normals of model points (M x 3 [m] -> M x 3, sign arbitrary): the smallest principal
+    axis of each point's ``k`` nearest neighbours. Point-to-plane ICP needs no consistent sign."""
+    k = max(3, min(int(k), len(model)))
+    idx = torch.cdist(model, model).topk(k, dim=1, largest=False).indices
+    nb = model[idx]  # M x k x 3
+    nb = nb - nb.mean(1, keepdim=True)
+    _, vecs = torch.linalg.eigh(nb.transpose(1, 2) @ nb)
+    return vecs[..., 0]
+
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros_like(w[..., 0])
+    x, y, zz = w.unbind(-1)
+    return torch.stack([z, -zz, y, zz, z, -x, -y, x, z], dim=-1).reshape(*w.shape[:-1], 3, 3)
+
+
+def _rotvec_to_matrix(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: B x 3 rotation vectors -> B x 3 x 3."""
+    th = w.norm(dim=-1).clamp(min=1e-12)[..., None, None]
+    Kx = _skew(w) / th
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(Kx)
+    return eye + torch.sin(th) * Kx + (1 - torch.cos(th)) * (Kx @ Kx)
+
+
 def icp(points: torch.Tensor, valid: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-        iters: int, trunc: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Point-to-point ICP of B poses: each observed point pairs with its nearest posed model point."""
+        iters: int, trunc: float, normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """ICP of B poses: each observed point pairs with its nearest posed model point.
+
+    Point-to-point (weighted Kabsch) without ``normals``; with them (B x M x 3, model frame),
+    point-to-plane: one damped Gauss-Newton step per iteration on the distances of the observed points
+    to the tangent planes of their partners, which lets the model slide along its surface, so it is
+    not held at the spacing of the model points.
+    """
+    if normals is not None:
+        return _icp_plane(points, valid, model, normals, R, t, iters, trunc)
     for _ in range(max(0, int(iters))):
         posed = model @ R.transpose(1, 2) + t[:, None]
         d, j = _nearest(points, posed)
@@ -125,12 +158,43 @@ def icp(points: torch.Tensor, valid: torch.Tensor, model: torch.Tensor, R: torch
     return R, t
 
 
+def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
+    for _ in range(max(0, int(iters))):
+        posed = model @ R.transpose(1, 2) + t[:, None]
+        d, j = _nearest(points, posed)
+        w = (valid & (d < trunc)).to(points.dtype)
+        enough = w.sum(-1) >= 6
+        q = posed.gather(1, j[..., None].expand(-1, -1, 3))  # partner, camera frame
+        n = (normals.gather(1, j[..., None].expand(-1, -1, 3))) @ R.transpose(1, 2)
+        c = (w[..., None] * q).sum(1) / w.sum(-1, keepdim=True).clamp(min=1e-9)  # rotate about the pairs' centroid
+        qc = q - c[:, None]
+        J = torch.cat([torch.cross(qc, n, dim=-1), n], dim=-1)  # B x N x 6
+        e = ((q - points) * n).sum(-1)  # signed distance to the partner's plane
+        A = (J * w[..., None]).transpose(1, 2) @ J
+        b = -((J * (w * e)[..., None]).sum(1))
+        # Marquardt damping, plus a floor for a direction no pair constrains (a cylinder's turn about its axis)
+        diag = A.diagonal(dim1=1, dim2=2)
+        lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdim=True) + 1e-12)
+        x = torch.linalg.solve_ex(A + torch.diag_embed(lam), b[..., None])[0][..., 0]  # never raises
+        om, tau = x[:, :3], x[:, 3:]
+        scale = (0.3 / om.norm(dim=-1).clamp(min=1e-12)).clamp(max=1.0)  # at most ~17 degrees a step
+        om, tau = om * scale[:, None], tau * scale[:, None]
+        dR = _rotvec_to_matrix(om)
+        R_new = dR @ R
+        t_new = (dR @ (t - c)[..., None])[..., 0] + c + tau
+        ok = enough & torch.isfinite(x).all(-1)
+        R = torch.where(ok[:, None, None], R_new, R)
+        t = torch.where(ok[:, None], t_new, t)
+    return R, t
+
+
 @torch.no_grad()
 def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Tensor, sigma: torch.Tensor,
                       t: torch.Tensor, model: torch.Tensor, top_k: int = 10, icp_iters: int = 5,
                       trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
                       free_space_weight: float = 0.0, free_space_tol: float = 0.01,
-                      free_space_margin_px: int = 4, polish_iters: int = 0) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                      free_space_margin_px: int = 4, polish_iters: int = 0,
+                      normals: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
@@ -152,7 +216,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     if B > chunk:  # bound the B*k x N x M distance tensors
         parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
                                    t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
-                                   free_space_weight, free_space_tol, free_space_margin_px, polish_iters)
+                                   free_space_weight, free_space_tol, free_space_margin_px, polish_iters,
+                                   None if normals is None else normals[i:i + chunk])
                  for i in range(0, B, chunk)]  # fmt: skip
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     N, M = points.shape[1], model.shape[1]
@@ -160,7 +225,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
     flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
     obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
-    R_k, t_k = icp(obs, ok, mdl, R_k, t[:, None].expand(B, k, 3).reshape(B * k, 3), icp_iters, trunc)
+    nrm = None if normals is None else flat(normals, M)
+    R_k, t_k = icp(obs, ok, mdl, R_k, t[:, None].expand(B, k, 3).reshape(B * k, 3), icp_iters, trunc, nrm)
     posed = mdl @ R_k.transpose(1, 2) + t_k[:, None]
     fit = fit_residual(obs, ok, posed, trunc).reshape(B, k)
     score = fit
@@ -178,6 +244,6 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     sel = ar * k + best
     R, t, residual = R_k[sel], t_k[sel], fit[ar, best]
     if polish_iters > 0:
-        R, t = icp(points, valid, model, R, t, polish_iters, trunc)
+        R, t = icp(points, valid, model, R, t, polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)
     return R, t, idx[ar, best], residual

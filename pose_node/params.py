@@ -80,7 +80,9 @@ PARAMS: tuple[Param, ...] = (
           "checkpoint on predicted masks drops from 85% to 69% mean ADD(-S): docs/training.md)", range=(0, 60)),
     Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
-    Param("icp_iters", 5, "point-to-point ICP steps per hypothesis (0 = none)", range=(0, 100)),
+    Param("icp_iters", 5, "ICP steps per hypothesis (0 = none)", range=(0, 100)),
+    Param("icp_mode", "plane", "ICP: point-to-plane on the model's surface normals, or point-to-point "
+          "(docs/refine.md)", choices=("plane", "point")),
     Param("polish_iters", 10, "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
           range=(0, 100)),
     Param("free_space_weight", 1.0, "verification: add this x refine_trunc x the fraction of model points a "
@@ -163,7 +165,7 @@ def pipeline_config(get):
                           depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"),
                           free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
                           free_space_margin_px=get("free_space_margin_px"),
-                          polish_iters=get("polish_iters"))  # fmt: skip
+                          polish_iters=get("polish_iters"), icp_mode=get("icp_mode"))  # fmt: skip
 
 
 def inference_options(get):

@@ -97,7 +97,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     cfg = pipeline_config(default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
                                           "depth_gate": args.depth_gate, "polish_iters": args.polish_iters,
-                                          "free_space_weight": args.free_space_weight}))  # fmt: skip
+                                          "free_space_weight": args.free_space_weight,
+                                          "icp_mode": args.icp_mode}))  # fmt: skip
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
                  max_frames=args.max_frames, config=cfg, min_visib_fract=args.min_visib_fract)  # fmt: skip
     print((Path(args.out) / "metrics.md").read_text(), end="")
@@ -260,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "pose_node); 0 = the paper's choice")  # fmt: skip
     p.add_argument("--icp-iters", type=int, default=node["icp_iters"],
                    help="ICP steps per hypothesis (default %(default)s; 0 = none)")
+    p.add_argument("--icp-mode", choices=("plane", "point"), default=node["icp_mode"],
+                   help="point-to-plane or point-to-point ICP (default %(default)s, as pose_node)")
     p.add_argument("--depth-gate", type=float, default=node["depth_gate"], help="drop mask pixels farther than "
                    "this many diameters from the mask's median depth (default %(default)s, as pose_node; 0 = off)")
     p.add_argument("--polish-iters", type=int, default=node["polish_iters"],

@@ -232,3 +232,76 @@ def test_free_space_on_the_whole_frame_equals_the_boxes_and_survives_nan_poses()
     posed[0, :5] = float("nan")
     for box in (True, False):
         assert torch.isfinite(free_space_violation(posed, depth, K, 0.01, margin_px=4, box=box)).all()
+
+
+def _ellipsoid(n, seed, axes=(0.05, 0.03, 0.02)):
+    """n points on an ellipsoid's surface and their unit normals (model frame) [m]."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    a = torch.tensor(axes)
+    return u * a, torch.nn.functional.normalize(u / a, dim=-1)
+
+
+def test_model_normals_are_the_surface_normals_up_to_sign():
+    from model.refine import model_normals
+
+    pts, true = _ellipsoid(1000, seed=0)
+    n = model_normals(pts)
+    torch.testing.assert_close(n.norm(dim=-1), torch.ones(1000))
+    assert (n * true).sum(-1).abs().median() > 0.99
+    g = torch.linspace(-0.02, 0.02, 10)
+    plane = torch.cat([torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), torch.zeros(100, 1)], 1)
+    assert (model_normals(plane)[:, 2].abs() > 0.999).all()
+
+
+def test_point_to_plane_icp_is_not_held_at_the_model_points_spacing():
+    """The observed surface is sampled elsewhere than the model's few points: point-to-point pairs each observed
+    point with a model point up to half a spacing away and stalls there; point-to-plane slides onto the surface."""
+    from model.refine import model_normals
+
+    dense, _ = _ellipsoid(4000, seed=1)
+    model = dense[:300]  # sparse: ~5 mm between points
+    normals = model_normals(dense)[:300]
+    R = random_rotations(1, seed=5)[0]
+    t = torch.tensor([0.01, 0.02, 0.5])
+    obs = _observed(dense[300:], R, t, seed=2)[None]
+    valid = torch.ones(1, 256, dtype=torch.bool)
+    R0 = (_axis_angle([0.3, 1, 0.2], 8) @ R)[None]
+    t0 = (t + torch.tensor([0.004, -0.003, 0.004]))[None]
+    err = {}
+    for mode, nrm in (("point", None), ("plane", normals[None])):
+        R1, t1 = icp(obs, valid, model[None], R0, t0, iters=15, trunc=0.02, normals=nrm)
+        err[mode] = (math.degrees(geodesic_angle(R1, R[None]).item()), (t1[0] - t).norm().item())
+    assert err["plane"][0] < 1.0 and err["plane"][1] < 0.001
+    assert err["plane"][0] < 0.5 * err["point"][0]
+
+
+def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a_symmetric_object():
+    from model.refine import model_normals
+
+    R = random_rotations(2, seed=9)
+    t = torch.tensor([[0.0, 0.0, 0.6], [0.02, 0.0, 0.7]])
+    # a cylinder: the turn about its axis is constrained by no pair (the damping keeps it finite)
+    th = torch.linspace(0, 2 * math.pi, 400)
+    cyl = torch.stack([0.03 * th.cos(), 0.03 * th.sin(), torch.linspace(-0.04, 0.04, 400)[torch.randperm(400)]], 1)
+    nrm = model_normals(cyl)
+    obs = torch.stack([_observed(cyl, R[i], t[i], seed=i) for i in range(2)])
+    valid = torch.ones(2, 256, dtype=torch.bool)
+    valid[1] = False  # no observed point: the pose stays as it is
+    R1, t1 = icp(obs, valid, cyl[None].expand(2, -1, -1), R, t + 0.003, iters=10, trunc=0.02,
+                 normals=nrm[None].expand(2, -1, -1))  # fmt: skip
+    assert torch.isfinite(R1).all() and torch.isfinite(t1).all()
+    torch.testing.assert_close(R1 @ R1.transpose(1, 2), torch.eye(3).expand(2, 3, 3), atol=1e-5, rtol=0)
+    cam = cyl @ R1[0].T + t1[0]
+    assert torch.cdist(cam, cyl @ R[0].T + t[0]).min(1).values.mean() < 0.001  # on the surface (ADD-S)
+    torch.testing.assert_close(t1[1], t[1] + 0.003)
+    torch.testing.assert_close(R1[1], R[1])
+
+
+def test_the_pipeline_rejects_an_unknown_icp_mode():
+    from model import build_pose_net
+    from model.pipeline import PipelineConfig, PosePipeline
+
+    net = build_pose_net("lite", n_objects=1)
+    with pytest.raises(ValueError, match="icp_mode must be one of point, plane, got 'planar'"):
+        PosePipeline(None, net, [5], PipelineConfig(icp_mode="planar"), model_points=[torch.zeros(10, 3)])
