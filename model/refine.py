@@ -6,8 +6,10 @@ this). The observed point cloud can tell them apart: under the right rotation th
 model's surface passes through the observed points. So, per instance:
 
 1. ICP from each of the ``top_k`` anchors with the lowest sigma, at the voted centre:
-   ``icp_iters`` point-to-point steps (each observed point pairs with its nearest
-   posed model point within the truncation; weighted Kabsch);
+   ``icp_iters`` steps (each observed point pairs with its nearest posed model point
+   within the truncation), point-to-point (weighted Kabsch) or, given the model's
+   normals, point-to-plane (damped Gauss-Newton: the model slides along its surface
+   instead of being held at its points' spacing; docs/refine.md measures the gain);
 2. keep the hypothesis whose refined pose fits best: mean truncated distance from
    each observed point to its nearest model point (one-sided, since the camera sees
    a partial surface; truncated, so that segmentation outliers cannot dominate);
@@ -159,6 +161,8 @@ def icp(points: torch.Tensor, valid: torch.Tensor, model: torch.Tensor, R: torch
 
 
 def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
+    """Point-to-plane ICP (``icp`` with normals): per step, the small motion (rotation about the pairs' centroid,
+    then translation) that minimises the pairs' squared distances to their partners' tangent planes."""
     for _ in range(max(0, int(iters))):
         posed = model @ R.transpose(1, 2) + t[:, None]
         d, j = _nearest(points, posed)
@@ -204,6 +208,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     nearest depth within ``free_space_margin_px`` (``free_space_violation``). The kept pose then gets
     ``polish_iters`` more ICP steps (one hypothesis per instance: cheap; the comparison needed only
     enough steps to separate right from wrong, the answer wants to converge).
+    ``normals`` (B x M x 3, model frame, ``model_normals``) make every ICP step point-to-plane.
     Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m]: the fit of the kept, polished pose).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
