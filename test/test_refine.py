@@ -26,7 +26,7 @@ def _observed(model, R, t, n=256, seed=0):
 
 
 def test_kabsch_recovers_a_rigid_motion_and_ignores_zero_weights():
-    src = torch.randn(1, 50, 3)
+    src = torch.randn(1, 50, 3, generator=torch.Generator().manual_seed(1))
     R = random_rotations(1, seed=3)
     t = torch.tensor([[0.1, -0.2, 0.7]])
     dst = src @ R.transpose(1, 2) + t[:, None]
@@ -183,7 +183,8 @@ def test_free_space_reads_the_nearest_depth_near_a_rim_and_holes_as_unknown():
     assert free_space_violation(p, depth, K, tol=0.01, margin_px=0).item() == 1.0
     assert free_space_violation(p, depth, K, tol=0.01, margin_px=2).item() == 0.0
     # the crop the test filters gives what a full-image filter gives
-    pts = torch.rand(3, 50, 3) * torch.tensor([0.2, 0.15, 0.5]) + torch.tensor([0.0, 0.0, 0.4])
+    g = torch.Generator().manual_seed(2)
+    pts = torch.rand(3, 50, 3, generator=g) * torch.tensor([0.2, 0.15, 0.5]) + torch.tensor([0.0, 0.0, 0.4])
     near = nearest_depth(depth, 3)
     u, v = (100 * pts[..., 0] / pts[..., 2]).round(), (100 * pts[..., 1] / pts[..., 2]).round()
     d = near[v.long().clamp(0, 19), u.long().clamp(0, 29)]
@@ -283,7 +284,8 @@ def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a
     t = torch.tensor([[0.0, 0.0, 0.6], [0.02, 0.0, 0.7]])
     # a cylinder: the turn about its axis is constrained by no pair (the damping keeps it finite)
     th = torch.linspace(0, 2 * math.pi, 400)
-    cyl = torch.stack([0.03 * th.cos(), 0.03 * th.sin(), torch.linspace(-0.04, 0.04, 400)[torch.randperm(400)]], 1)
+    z = torch.linspace(-0.04, 0.04, 400)[torch.randperm(400, generator=torch.Generator().manual_seed(0))]
+    cyl = torch.stack([0.03 * th.cos(), 0.03 * th.sin(), z], 1)
     nrm = model_normals(cyl)
     obs = torch.stack([_observed(cyl, R[i], t[i], seed=i) for i in range(2)])
     valid = torch.ones(2, 256, dtype=torch.bool)
@@ -292,8 +294,11 @@ def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a
                  normals=nrm[None].expand(2, -1, -1))  # fmt: skip
     assert torch.isfinite(R1).all() and torch.isfinite(t1).all()
     torch.testing.assert_close(R1 @ R1.transpose(1, 2), torch.eye(3).expand(2, 3, 3), atol=1e-5, rtol=0)
-    cam = cyl @ R1[0].T + t1[0]
-    assert torch.cdist(cam, cyl @ R[0].T + t[0]).min(1).values.mean() < 0.001  # on the surface (ADD-S)
+    # on the true surface: the refined model, seen in the true model frame, lies on the 3 cm cylinder (the turn
+    # about the axis and the slide along it are free, so this is the test, not a point-to-point distance)
+    back = (cyl @ R1[0].T + t1[0] - t[0]) @ R[0]
+    assert (back[:, :2].norm(dim=1) - 0.03).abs().mean() < 0.0005
+    assert (R1[0][:, 2] @ R[0][:, 2]).abs() > math.cos(math.radians(1.0))  # the axis is found
     torch.testing.assert_close(t1[1], t[1] + 0.003)
     torch.testing.assert_close(R1[1], R[1])
 
