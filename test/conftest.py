@@ -7,8 +7,21 @@ package's loopback Fast DDS profile, and a ROS_DOMAIN_ID of this run's own
 """
 
 import os
+import random
+
+import pytest
+import torch
 
 from rgbd_pose.resources import apply_loopback_dds, pick_domain_id
 
 _seed = os.environ.get("RGBD_POSE_TEST_DOMAIN_SEED")
 DDS_ENV = apply_loopback_dds(pick_domain_id(int(_seed) if _seed else None))
+
+
+@pytest.fixture(autouse=True)
+def _seeded_rngs():
+    """Every test starts from the same global torch and Python RNG state, whatever ran before it: a test that
+    draws without its own generator is still reproducible (one that failed once fails again). numpy draws
+    come from seeded Generators only (ruff NPY002)."""
+    torch.manual_seed(0)
+    random.seed(0)
