@@ -115,8 +115,12 @@ def kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch
 def model_normals(model: torch.Tensor, k: int = 10) -> torch.Tensor:
     """Unit surface normals of model points (M x 3 [m] -> M x 3, sign arbitrary): the smallest principal
     axis of each point's ``k`` nearest neighbours. Point-to-plane ICP needs no consistent sign."""
-    k = max(3, min(int(k), len(model)))
-    idx = torch.cdist(model, model).topk(k, dim=1, largest=False).indices
+    if len(model) == 0:
+        return model.clone()
+    k = min(max(3, int(k)), len(model))  # fewer than 3 points: some unit vector, there is no plane to find
+    # in blocks of rows: a checkpoint with many model points must not need an M x M matrix at once
+    idx = torch.cat([torch.cdist(model[i:i + 2048], model).topk(k, dim=1, largest=False).indices
+                     for i in range(0, len(model), 2048)])  # fmt: skip
     nb = model[idx]  # M x k x 3
     nb = nb - nb.mean(1, keepdim=True)
     _, vecs = torch.linalg.eigh(nb.transpose(1, 2) @ nb)

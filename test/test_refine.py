@@ -253,6 +253,10 @@ def test_model_normals_are_the_surface_normals_up_to_sign():
     g = torch.linspace(-0.02, 0.02, 10)
     plane = torch.cat([torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), torch.zeros(100, 1)], 1)
     assert (model_normals(plane)[:, 2].abs() > 0.999).all()
+    big, big_true = _ellipsoid(5000, seed=1)  # more points than one distance block
+    assert (model_normals(big) * big_true).sum(-1).abs().median() > 0.99
+    for m in (0, 1, 2):  # no plane to find: still unit vectors, no error
+        torch.testing.assert_close(model_normals(torch.rand(m, 3)).norm(dim=-1), torch.ones(m))
 
 
 def test_point_to_plane_icp_is_not_held_at_the_model_points_spacing():
