@@ -67,8 +67,12 @@
     verify_top_k: 10
     # drop mask pixels whose depth is farther than this many object diameters from the mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off
     depth_gate: 0.5
-    # point-to-point ICP steps per hypothesis (0 = none)
+    # ICP steps per hypothesis (0 = none)
     icp_iters: 5
+    # ICP and verification: point-to-plane on the model's surface normals, scored against the surface, or point-to-point, scored against the points (docs/refine.md)
+    icp_mode: plane
+    # verification: also ICP from the kept pose turned by 360/n degree steps about each of the model's principal axes (3 (n-1) more hypotheses; docs/refine.md); 0 = off, which about halves the refinement's CPU time
+    twin_steps: 8
     # more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)
     polish_iters: 10
     # verification: add this x refine_trunc x the fraction of model points a hypothesis puts in front of the observed depth (surface where the camera saw through; docs/refine.md); 0 = the depth fit alone

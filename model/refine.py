@@ -29,6 +29,8 @@ Batched over instances and hypotheses (in chunks, to bound memory), torch only.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .rotations import quaternion_to_matrix
@@ -48,6 +50,30 @@ def fit_residual(obs: torch.Tensor, valid: torch.Tensor, model_posed: torch.Tens
     d = d.clamp(max=trunc)
     w = valid.to(d.dtype)
     return (d * w).sum(-1) / w.sum(-1).clamp(min=1.0)
+
+
+def surface_fit(obs: torch.Tensor, valid: torch.Tensor, model_posed: torch.Tensor, normals_posed: torch.Tensor,
+                trunc: float, spacing: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    """``fit_residual`` against the model's surface rather than its points: each observed point's distance to
+    the tangent plane of its nearest model point, or its distance to that point less the model's point
+    ``spacing`` (... [m]) where that is larger (a point off the surface's edge). Truncated, averaged.
+
+    With a few hundred model points, the point distance has a floor of about half their spacing (~6 mm on a
+    12 cm mug at 256 points) that buries a thin part such as a handle; against the surface, the right pose
+    fits to the depth noise and a wrong one does not (docs/refine.md)."""
+    d, j = _nearest(obs, model_posed)
+    q = model_posed.gather(-2, j[..., None].expand(*j.shape, 3))
+    n = normals_posed.gather(-2, j[..., None].expand(*j.shape, 3))
+    r = torch.maximum(((obs - q) * n).sum(-1).abs(), d - spacing[..., None]).clamp(max=trunc)
+    w = valid.to(r.dtype)
+    return (r * w).sum(-1) / w.sum(-1).clamp(min=1.0)
+
+
+def point_spacing(model: torch.Tensor) -> torch.Tensor:
+    """Mean distance from each model point to its nearest other point; ... x M x 3 -> ... [m]."""
+    d = torch.cdist(model, model)
+    d = d + torch.eye(model.shape[-2], dtype=d.dtype, device=d.device) * d.max().clamp(min=1.0)
+    return d.min(-1).values.mean(-1)
 
 
 def nearest_depth(depth: torch.Tensor, radius: int) -> torch.Tensor:
@@ -196,13 +222,50 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
     return R, t
 
 
+def _refine_and_score(points, valid, model, normals, R, t, k, icp_iters, trunc, depth, K, free_space_weight,
+                      free_space_tol, free_space_margin_px):  # fmt: skip
+    """ICP from B*k starting poses (k per instance), then each one's verification score: B x k fit, B x k score."""
+    B, N, M = points.shape[0], points.shape[1], model.shape[1]
+    flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
+    obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
+    nrm = None if normals is None else flat(normals, M)
+    R, t = icp(obs, ok, mdl, R, t, icp_iters, trunc, nrm)
+    posed = mdl @ R.transpose(1, 2) + t[:, None]
+    fit = fit_residual(obs, ok, posed, trunc).reshape(B, k)
+    if nrm is None:
+        score = fit
+    else:  # the verification compares against the surface (surface_fit); ``fit`` stays the reported residual
+        spacing = point_spacing(model)[:, None].expand(B, k).reshape(B * k)
+        score = surface_fit(obs, ok, posed, nrm @ R.transpose(1, 2), trunc, spacing).reshape(B, k)
+    if free_space_weight > 0:
+        posed_b = posed.reshape(B, k, M, 3)
+        if depth.device.type == "cpu":  # per instance: its own box in the image
+            fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px, box=True)
+                              for b in range(B)])  # fmt: skip
+        else:  # all at once on the whole frame: no host sync
+            fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px, box=False)
+        score = score + free_space_weight * trunc * fs
+    return R, t, fit, score.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
+
+
+def _twin_rotations(model: torch.Tensor, steps: int) -> torch.Tensor:
+    """B x M x 3 model points -> B x 3 (steps - 1) x 3 x 3, model frame: the turns by 2 pi i / steps (i = 1 ..
+    steps - 1) about each of the model's principal axes."""
+    x = model - model.mean(1, keepdim=True)
+    _, axes = torch.linalg.eigh(x.transpose(1, 2) @ x)  # columns
+    ang = torch.arange(1, steps, dtype=model.dtype, device=model.device) * (2 * math.pi / steps)
+    w = axes.transpose(1, 2)[:, :, None, :] * ang[None, None, :, None]  # B x 3 x T x 3
+    return _rotvec_to_matrix(w.reshape(-1, 3)).reshape(model.shape[0], -1, 3, 3)
+
+
 @torch.no_grad()
 def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Tensor, sigma: torch.Tensor,
                       t: torch.Tensor, model: torch.Tensor, top_k: int = 10, icp_iters: int = 5,
                       trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
                       free_space_weight: float = 0.0, free_space_tol: float = 0.01,
                       free_space_margin_px: int = 4, polish_iters: int = 0,
-                      normals: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                      normals: torch.Tensor | None = None, twin_steps: int = 0
+                      ) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
@@ -221,38 +284,42 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     if free_space_weight > 0 and (depth is None or K is None):
         raise ValueError("free_space_weight > 0 needs the depth image and K")
     k = max(1, min(int(top_k), A))
-    chunk = max(1, _MAX_HYPOTHESES // k)
+    chunk = max(1, _MAX_HYPOTHESES // max(k, 3 * (int(twin_steps) - 1)))
     if B > chunk:  # bound the B*k x N x M distance tensors
         parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
                                    t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
                                    free_space_weight, free_space_tol, free_space_margin_px, polish_iters,
-                                   None if normals is None else normals[i:i + chunk])
+                                   None if normals is None else normals[i:i + chunk], twin_steps)
                  for i in range(0, B, chunk)]  # fmt: skip
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
-    N, M = points.shape[1], model.shape[1]
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
-    flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
-    obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
-    nrm = None if normals is None else flat(normals, M)
-    R_k, t_k = icp(obs, ok, mdl, R_k, t[:, None].expand(B, k, 3).reshape(B * k, 3), icp_iters, trunc, nrm)
-    posed = mdl @ R_k.transpose(1, 2) + t_k[:, None]
-    fit = fit_residual(obs, ok, posed, trunc).reshape(B, k)
-    score = fit
-    if free_space_weight > 0:
-        posed_b = posed.reshape(B, k, M, 3)
-        if depth.device.type == "cpu":  # per instance: its own box in the image
-            fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px, box=True)
-                              for b in range(B)])  # fmt: skip
-        else:  # all at once on the whole frame: no host sync
-            fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px, box=False)
-        score = fit + free_space_weight * trunc * fs
-    score = score.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
+    t_k = t[:, None].expand(B, k, 3).reshape(B * k, 3)
+    score_args = (depth, K, free_space_weight, free_space_tol, free_space_margin_px)
+    R_k, t_k, fit, score = _refine_and_score(points, valid, model, normals, R_k, t_k, k, icp_iters, trunc, *score_args)
     best = score.argmin(dim=1)
     ar = torch.arange(B, device=sigma.device)
     sel = ar * k + best
-    R, t, residual = R_k[sel], t_k[sel], fit[ar, best]
+    R, t, residual, best_score = R_k[sel], t_k[sel], fit[ar, best], score[ar, best]
+    anchor = idx[ar, best]
+    if twin_steps > 1:
+        # turns of the kept pose about the model's principal axes (through its centroid): a pose that put a
+        # part on the wrong side (a bunny's ears, a mug's handle) or the object upside down starts again from
+        # its twins; ICP alone cannot cross the ridge between them (docs/refine.md)
+        P = _twin_rotations(model, twin_steps)  # B x E x 3 x 3, model frame
+        E = P.shape[1]
+        c = model.mean(1)  # B x 3, model frame
+        Rc = (R @ c[..., None])[..., 0]
+        R_e = (R[:, None] @ P).reshape(B * E, 3, 3)
+        t_e = ((Rc + t)[:, None] - (R_e.reshape(B, E, 3, 3) @ c[:, None, :, None])[..., 0]).reshape(B * E, 3)
+        R_e, t_e, fit_e, score_e = _refine_and_score(points, valid, model, normals, R_e, t_e, E, icp_iters, trunc,
+                                                     *score_args)  # fmt: skip
+        be = score_e.argmin(dim=1)
+        win = score_e[ar, be] < best_score
+        R = torch.where(win[:, None, None], R_e[ar * E + be], R)
+        t = torch.where(win[:, None], t_e[ar * E + be], t)
+        residual = torch.where(win, fit_e[ar, be], residual)
     if polish_iters > 0:
         R, t = icp(points, valid, model, R, t, polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)
-    return R, t, idx[ar, best], residual
+    return R, t, anchor, residual

@@ -81,8 +81,12 @@ PARAMS: tuple[Param, ...] = (
     Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
     Param("icp_iters", 5, "ICP steps per hypothesis (0 = none)", range=(0, 100)),
-    Param("icp_mode", "plane", "ICP: point-to-plane on the model's surface normals, or point-to-point "
-          "(docs/refine.md)", choices=("plane", "point")),
+    Param("icp_mode", "plane", "ICP and verification: point-to-plane on the model's surface normals, scored "
+          "against the surface, or point-to-point, scored against the points (docs/refine.md)",
+          choices=("plane", "point")),
+    Param("twin_steps", 8, "verification: also ICP from the kept pose turned by 360/n degree steps about each of "
+          "the model's principal axes (3 (n-1) more hypotheses; docs/refine.md); 0 = off, which about halves "
+          "the refinement's CPU time", range=(0, 36)),
     Param("polish_iters", 10, "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
           range=(0, 100)),
     Param("free_space_weight", 1.0, "verification: add this x refine_trunc x the fraction of model points a "
@@ -165,7 +169,8 @@ def pipeline_config(get):
                           depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"),
                           free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
                           free_space_margin_px=get("free_space_margin_px"),
-                          polish_iters=get("polish_iters"), icp_mode=get("icp_mode"))  # fmt: skip
+                          polish_iters=get("polish_iters"), icp_mode=get("icp_mode"),
+                          twin_steps=get("twin_steps"))  # fmt: skip
 
 
 def inference_options(get):

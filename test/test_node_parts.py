@@ -188,9 +188,9 @@ def test_every_default_is_valid_and_the_yaml_matches_the_table():
     data = yaml.safe_load(config_file("pose_node.yaml").read_text())
     values = data["/**"]["ros__parameters"]
     names = {p.name for p in PARAMS}
-    assert set(values) <= names, set(values) - names
-    for k, v in values.items():
-        assert check_value(k, v) is None, (k, v)
+    assert set(values) == names, set(values) ^ names  # the file lists them all (README), no unknown one
+    for p in PARAMS:
+        assert values[p.name] == p.default and check_value(p.name, values[p.name]) is None, p.name
 
 
 def test_readme_documents_every_parameter():

@@ -73,6 +73,31 @@ def test_verification_finds_the_right_anchor_that_sigma_ranked_low():
     assert ((tk - t).norm(dim=-1) < 0.003).all() and (res < 0.002).all()
 
 
+def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
+    """Every anchor holds the object turned 135 degrees about one of its principal axes (a handle on the wrong
+    side, a bunny facing backwards): ICP from them stalls; the twins of the kept pose include the way back."""
+    model = asymmetric_model(400, seed=2)
+    x = model - model.mean(0)
+    axes = torch.linalg.eigh(x.T @ x)[1]
+    R = random_rotations(2, seed=5)
+    t = torch.tensor([[0.0, 0.0, 0.6], [0.03, -0.02, 0.65]])
+    obs = torch.stack([_observed(model, R[i], t[i], seed=i) for i in range(2)])
+    c = model.mean(0)
+    quats, t0 = [], []
+    for i, j in ((0, 0), (1, 2)):  # instance i: turned about principal axis j, about the model's centroid
+        P = _axis_angle(axes[:, j].tolist(), 135)
+        Rw = R[i] @ P
+        quats.append(matrix_to_quaternion(Rw)[None].expand(4, 4))
+        t0.append(R[i] @ c + t[i] - Rw @ c)  # the same centroid: the voted centre is right
+    quats, t0 = torch.stack(quats), torch.stack(t0)
+    args = (obs, torch.ones(2, 256, dtype=torch.bool), quats, torch.rand(2, 4), t0, model.expand(2, -1, -1))
+    R0, _, _, res0 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5)
+    R8, t8, _, res8 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, twin_steps=8)
+    assert (geodesic_angle(R0, R) > math.radians(30)).all()  # ICP alone stays on the wrong side
+    assert (geodesic_angle(R8, R) < math.radians(2)).all() and ((t8 - t).norm(dim=-1) < 0.003).all()
+    assert (res8 < res0).all()
+
+
 def test_the_pipeline_needs_model_points_for_refinement():
     from model import build_pose_net
     from model.pipeline import PipelineConfig, PosePipeline
@@ -259,6 +284,27 @@ def test_model_normals_are_the_surface_normals_up_to_sign():
         torch.testing.assert_close(model_normals(torch.rand(m, 3)).norm(dim=-1), torch.ones(m))
 
 
+def test_surface_fit_measures_the_distance_to_the_surface_not_to_the_sparse_points():
+    from model.refine import fit_residual, model_normals, point_spacing, surface_fit
+
+    g = torch.linspace(-0.05, 0.05, 11)  # a 10 cm plate sampled every 1 cm
+    plate = torch.cat([torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), torch.zeros(121, 1)], 1)
+    torch.testing.assert_close(point_spacing(plate), torch.tensor(0.01))
+    nrm = model_normals(plate)
+    fine = torch.linspace(-0.045, 0.045, 31)  # observed on the plate between the model points
+    obs = torch.cat([torch.stack(torch.meshgrid(fine, fine, indexing="ij"), -1).reshape(-1, 2),
+                     torch.zeros(961, 1)], 1)  # fmt: skip
+    ok = torch.ones(961, dtype=torch.bool)
+    sp = point_spacing(plate)
+    assert fit_residual(obs, ok, plate, 0.02) > 0.003  # the point distance: held up by the spacing
+    assert surface_fit(obs, ok, plate, nrm, 0.02, sp) < 1e-6  # on the surface
+    above = obs + torch.tensor([0.0, 0.0, 0.004])
+    torch.testing.assert_close(surface_fit(above, ok, plate, nrm, 0.02, sp), torch.tensor(0.004))
+    beside = torch.tensor([[0.05 + 0.03, 0.0, 0.0]])  # 3 cm past the edge, in the plate's plane
+    torch.testing.assert_close(surface_fit(beside, ok[:1], plate, nrm, 0.05, sp), torch.tensor(0.02))
+    assert surface_fit(beside, ok[:1], plate, nrm, 0.015, sp) == 0.015  # truncated
+
+
 def test_point_to_plane_icp_is_not_held_at_the_model_points_spacing():
     """The observed surface is sampled elsewhere than the model's few points: point-to-point pairs each observed
     point with a model point up to half a spacing away and stalls there; point-to-plane slides onto the surface."""
@@ -314,3 +360,5 @@ def test_the_pipeline_rejects_an_unknown_icp_mode():
     net = build_pose_net("lite", n_objects=1)
     with pytest.raises(ValueError, match="icp_mode must be one of point, plane, got 'planar'"):
         PosePipeline(None, net, [5], PipelineConfig(icp_mode="planar"), model_points=[torch.zeros(10, 3)])
+    with pytest.raises(ValueError, match="twin_steps must be >= 0"):
+        PosePipeline(None, net, [5], PipelineConfig(twin_steps=-1), model_points=[torch.zeros(10, 3)])
