@@ -71,8 +71,10 @@
     icp_iters: 5
     # ICP and verification: point-to-plane on the model's surface normals, scored against the surface, or point-to-point, scored against the points (docs/refine.md)
     icp_mode: plane
-    # verification: also ICP from the kept pose turned by 360/n degree steps about each of the model's principal axes (3 (n-1) more hypotheses; docs/refine.md); 0 = off, which about halves the refinement's CPU time
+    # verification: the kept pose turned by 360/n degree steps about each of the model's principal axes makes 3 (n-1) twin hypotheses, which compete with it (docs/refine.md); 0 = off
     twin_steps: 8
+    # verification: only the k twins that fit best as they are get ICP (0 = all of them: about 1.4x the refinement's CPU time at twin_steps 8)
+    twin_keep: 4
     # more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)
     polish_iters: 10
     # verification: add this x refine_trunc x the fraction of model points a hypothesis puts in front of the observed depth (surface where the camera saw through; docs/refine.md); 0 = the depth fit alone

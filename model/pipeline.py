@@ -43,6 +43,7 @@ class PipelineConfig:
     # verification: also ICP from the kept pose turned by 2 pi i / twin_steps about each of the model's principal
     # axes, and keep a twin that scores better (model/refine.py; 0 = off)
     twin_steps: int = 0
+    twin_keep: int = 0  # of the twins, only these many that score best before ICP get it (0 = all)
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
     depth_gate: float = 0.0
@@ -171,8 +172,9 @@ class PosePipeline:
         if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0) and self.model_points is None:
             raise ValueError("verify_top_k / icp_iters / depth_gate need the objects' model points "
                              "(PosePipeline model_points=)")  # fmt: skip
-        if cfg.twin_steps < 0:
-            raise ValueError(f"twin_steps must be >= 0 (0 = off), got {cfg.twin_steps}")
+        if cfg.twin_steps < 0 or cfg.twin_keep < 0:
+            raise ValueError(f"twin_steps and twin_keep must be >= 0 (0 = off / all), got {cfg.twin_steps} and "
+                             f"{cfg.twin_keep}")  # fmt: skip
         if cfg.icp_mode not in ICP_MODES:
             raise ValueError(f"icp_mode must be one of {', '.join(ICP_MODES)}, got {cfg.icp_mode!r}")
         self._cfg = cfg
@@ -278,7 +280,7 @@ class PosePipeline:
                 batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
                 trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, normals=normals,
-                twin_steps=cfg.twin_steps, **fs)  # fmt: skip
+                twin_steps=cfg.twin_steps, twin_keep=cfg.twin_keep, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             self._lap("refine", t0)
         out = []

@@ -264,7 +264,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
                       trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
                       free_space_weight: float = 0.0, free_space_tol: float = 0.01,
                       free_space_margin_px: int = 4, polish_iters: int = 0,
-                      normals: torch.Tensor | None = None, twin_steps: int = 0
+                      normals: torch.Tensor | None = None, twin_steps: int = 0, twin_keep: int = 0
                       ) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
@@ -275,8 +275,13 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     nearest depth within ``free_space_margin_px`` (``free_space_violation``). The kept pose then gets
     ``polish_iters`` more ICP steps (one hypothesis per instance: cheap; the comparison needed only
     enough steps to separate right from wrong, the answer wants to converge).
-    ``normals`` (B x M x 3, model frame, ``model_normals``) make every ICP step point-to-plane.
-    Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m]: the fit of the kept, polished pose).
+    ``normals`` (B x M x 3, model frame, ``model_normals``) make every ICP step point-to-plane and score
+    the hypotheses against the surface (``surface_fit``) instead of the points. ``twin_steps`` n > 1: the
+    kept pose turned by 2 pi i / n (i = 1 .. n-1) about each of the model's principal axes, through its
+    centroid, makes 3 (n-1) twins; the ``twin_keep`` of them that score best unrefined (0 = all) get
+    ``icp_iters`` steps, and one that then scores lower than the kept pose replaces it (before the polish).
+    Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m]: the point fit of the kept, polished
+    pose). A twin that wins keeps its parent's anchor (and so the sigma the node reports).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -289,7 +294,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
                                    t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
                                    free_space_weight, free_space_tol, free_space_margin_px, polish_iters,
-                                   None if normals is None else normals[i:i + chunk], twin_steps)
+                                   None if normals is None else normals[i:i + chunk], twin_steps, twin_keep)
                  for i in range(0, B, chunk)]  # fmt: skip
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
@@ -312,6 +317,10 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         Rc = (R @ c[..., None])[..., 0]
         R_e = (R[:, None] @ P).reshape(B * E, 3, 3)
         t_e = ((Rc + t)[:, None] - (R_e.reshape(B, E, 3, 3) @ c[:, None, :, None])[..., 0]).reshape(B * E, 3)
+        if 0 < twin_keep < E:  # only the twins that score best as they are get ICP: a third of the cost
+            _, _, _, raw = _refine_and_score(points, valid, model, normals, R_e, t_e, E, 0, trunc, *score_args)
+            keep = (raw.topk(int(twin_keep), dim=1, largest=False).indices + ar[:, None] * E).reshape(-1)
+            R_e, t_e, E = R_e[keep], t_e[keep], int(twin_keep)
         R_e, t_e, fit_e, score_e = _refine_and_score(points, valid, model, normals, R_e, t_e, E, icp_iters, trunc,
                                                      *score_args)  # fmt: skip
         be = score_e.argmin(dim=1)

@@ -84,9 +84,11 @@ PARAMS: tuple[Param, ...] = (
     Param("icp_mode", "plane", "ICP and verification: point-to-plane on the model's surface normals, scored "
           "against the surface, or point-to-point, scored against the points (docs/refine.md)",
           choices=("plane", "point")),
-    Param("twin_steps", 8, "verification: also ICP from the kept pose turned by 360/n degree steps about each of "
-          "the model's principal axes (3 (n-1) more hypotheses; docs/refine.md); 0 = off, which about halves "
-          "the refinement's CPU time", range=(0, 36)),
+    Param("twin_steps", 8, "verification: the kept pose turned by 360/n degree steps about each of the model's "
+          "principal axes makes 3 (n-1) twin hypotheses, which compete with it (docs/refine.md); 0 = off",
+          range=(0, 36)),
+    Param("twin_keep", 4, "verification: only the k twins that fit best as they are get ICP (0 = all of them: "
+          "about 1.4x the refinement's CPU time at twin_steps 8)", range=(0, 105)),
     Param("polish_iters", 10, "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
           range=(0, 100)),
     Param("free_space_weight", 1.0, "verification: add this x refine_trunc x the fraction of model points a "
@@ -170,7 +172,7 @@ def pipeline_config(get):
                           free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
                           free_space_margin_px=get("free_space_margin_px"),
                           polish_iters=get("polish_iters"), icp_mode=get("icp_mode"),
-                          twin_steps=get("twin_steps"))  # fmt: skip
+                          twin_steps=get("twin_steps"), twin_keep=get("twin_keep"))  # fmt: skip
 
 
 def inference_options(get):

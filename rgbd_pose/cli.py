@@ -98,7 +98,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = pipeline_config(default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
                                           "depth_gate": args.depth_gate, "polish_iters": args.polish_iters,
                                           "free_space_weight": args.free_space_weight,
-                                          "icp_mode": args.icp_mode, "twin_steps": args.twin_steps}))  # fmt: skip
+                                          "icp_mode": args.icp_mode, "twin_steps": args.twin_steps,
+                                          "twin_keep": args.twin_keep}))  # fmt: skip
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
                  max_frames=args.max_frames, config=cfg, min_visib_fract=args.min_visib_fract)  # fmt: skip
     print((Path(args.out) / "metrics.md").read_text(), end="")
@@ -266,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--twin-steps", type=int, default=node["twin_steps"], help="verification's twin hypotheses: "
                    "turns in 360/n degree steps about the model's principal axes (default %(default)s, as pose_node; "
                    "0 = off)")  # fmt: skip
+    p.add_argument("--twin-keep", type=int, default=node["twin_keep"], help="of the twins, only this many that fit "
+                   "best before ICP get it (default %(default)s, as pose_node; 0 = all)")  # fmt: skip
     p.add_argument("--depth-gate", type=float, default=node["depth_gate"], help="drop mask pixels farther than "
                    "this many diameters from the mask's median depth (default %(default)s, as pose_node; 0 = off)")
     p.add_argument("--polish-iters", type=int, default=node["polish_iters"],

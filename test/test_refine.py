@@ -96,6 +96,9 @@ def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
     assert (geodesic_angle(R0, R) > math.radians(30)).all()  # ICP alone stays on the wrong side
     assert (geodesic_angle(R8, R) < math.radians(2)).all() and ((t8 - t).norm(dim=-1) < 0.003).all()
     assert (res8 < res0).all()
+    # pruned: of the 21 twins only the 2 that fit best unrefined get ICP; the way back is one of them
+    R2, _, _, _ = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, twin_keep=2)
+    assert (geodesic_angle(R2, R) < math.radians(2)).all()
 
 
 def test_the_pipeline_needs_model_points_for_refinement():
@@ -360,5 +363,6 @@ def test_the_pipeline_rejects_an_unknown_icp_mode():
     net = build_pose_net("lite", n_objects=1)
     with pytest.raises(ValueError, match="icp_mode must be one of point, plane, got 'planar'"):
         PosePipeline(None, net, [5], PipelineConfig(icp_mode="planar"), model_points=[torch.zeros(10, 3)])
-    with pytest.raises(ValueError, match="twin_steps must be >= 0"):
-        PosePipeline(None, net, [5], PipelineConfig(twin_steps=-1), model_points=[torch.zeros(10, 3)])
+    for bad in ({"twin_steps": -1}, {"twin_keep": -2}):
+        with pytest.raises(ValueError, match="twin_steps and twin_keep must be >= 0"):
+            PosePipeline(None, net, [5], PipelineConfig(**bad), model_points=[torch.zeros(10, 3)])

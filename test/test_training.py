@@ -45,11 +45,11 @@ def test_evaluate_cli_defaults_are_the_nodes_and_its_flags_reach_the_pipeline(ti
     assert m["pipeline"] == asdict(pipeline_config(default_params())) and m["min_visib_fract"] == 0.1
     assert main([*base, "--out", str(tmp_path / "b"), "--polish-iters", "0", "--free-space-weight", "0",
                  "--verify-top-k", "3", "--min-visib-fract", "0", "--icp-mode", "point",
-                 "--twin-steps", "0"]) == 0  # fmt: skip
+                 "--twin-steps", "0", "--twin-keep", "2"]) == 0  # fmt: skip
     m = json.loads((tmp_path / "b" / "metrics.json").read_text())
     got = m["pipeline"]
-    keys = ("polish_iters", "free_space_weight", "verify_top_k", "icp_mode", "twin_steps")
-    assert tuple(got[k] for k in keys) == (0, 0, 3, "point", 0)
+    keys = ("polish_iters", "free_space_weight", "verify_top_k", "icp_mode", "twin_steps", "twin_keep")
+    assert tuple(got[k] for k in keys) == (0, 0, 3, "point", 0, 2)
     assert m["min_visib_fract"] == 0.0 and m["excluded_instances"] == 0
 
 
