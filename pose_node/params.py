@@ -77,7 +77,7 @@ PARAMS: tuple[Param, ...] = (
           "for it to count as an inlier", range=(0.0, 1.0)),
     Param("verify_top_k", 10, "ICP from each of the k lowest-sigma anchors and keep the best depth fit "
           "(docs/refine.md); 0 = the lowest sigma alone, as in the paper (with icp_iters 0 too, the demo "
-          "checkpoint on predicted masks drops from 87% to 69% mean ADD(-S): docs/training.md)", range=(0, 60)),
+          "checkpoint on predicted masks drops from 88% to 69% mean ADD(-S): docs/training.md)", range=(0, 60)),
     Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
     Param("icp_iters", 5, "ICP steps per hypothesis (0 = none)", range=(0, 100)),
