@@ -11,14 +11,17 @@ model's surface passes through the observed points. So, per instance:
    normals, point-to-plane (damped Gauss-Newton: the model slides along its surface
    instead of being held at its points' spacing; docs/refine.md measures the gain);
 2. keep the hypothesis whose refined pose fits best: mean truncated distance from
-   each observed point to its nearest model point (one-sided, since the camera sees
-   a partial surface; truncated, so that segmentation outliers cannot dominate);
+   each observed point to the model (one-sided, since the camera sees a partial
+   surface; truncated, so that segmentation outliers cannot dominate): to the tangent
+   planes of its points when it has normals (``surface_fit``), else to its points;
 3. optionally plus a free-space penalty (``free_space_weight``): the fraction of posed
    model points that project in front of the observed depth image. The one-sided fit
    cannot see a part the pose invents where the camera saw through (a mug handle
    turned towards the camera over the table); the depth image can: that part would
    have hidden what lies behind it. Points behind the observed surface are occluded
-   (by the object itself or by others), so they cost nothing.
+   (by the object itself or by others), so they cost nothing;
+4. optionally twins (``twin_steps``): the kept pose turned about each of the model's
+   principal axes, refined and scored the same way; one that scores lower wins.
 
 A hypothesis near the truth converges onto it and a wrong one stalls, so refined fits
 separate them better than raw ones (docs/refine.md). Symmetric objects need nothing
@@ -317,7 +320,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         Rc = (R @ c[..., None])[..., 0]
         R_e = (R[:, None] @ P).reshape(B * E, 3, 3)
         t_e = ((Rc + t)[:, None] - (R_e.reshape(B, E, 3, 3) @ c[:, None, :, None])[..., 0]).reshape(B * E, 3)
-        if 0 < twin_keep < E:  # only the twins that score best as they are get ICP: a third of the cost
+        if 0 < twin_keep < E:  # only the twins that score best as they are get ICP: about half the cost
             _, _, _, raw = _refine_and_score(points, valid, model, normals, R_e, t_e, E, 0, trunc, *score_args)
             keep = (raw.topk(int(twin_keep), dim=1, largest=False).indices + ar[:, None] * E).reshape(-1)
             R_e, t_e, E = R_e[keep], t_e[keep], int(twin_keep)
