@@ -89,6 +89,8 @@ class Detection:
     box: tuple[int, int, int, int]
     seg_score: float
     fit_residual_m: float = float("nan")  # mean observed->model distance after refinement (when on)
+    # the pose is a twin's (model/refine.py): turned away from the anchor whose sigma is reported
+    from_twin: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -261,6 +263,7 @@ class PosePipeline:
                            generator=gen)  # fmt: skip
         t0 = self._lap("voting", t0)
         R, t, anchor = pred.R, vote.center, pred.anchor
+        refine_info = {}
         residual = torch.full((len(kept),), float("nan"))
         cfg = self.cfg
         if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
@@ -280,7 +283,8 @@ class PosePipeline:
                 batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
                 trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, normals=normals,
-                twin_steps=cfg.twin_steps, twin_keep=cfg.twin_keep, **fs)  # fmt: skip
+                twin_steps=cfg.twin_steps, twin_keep=cfg.twin_keep,
+                info=refine_info, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             self._lap("refine", t0)
         out = []
@@ -293,5 +297,6 @@ class PosePipeline:
                 inlier_ratio=float(vote.inlier_ratio[i]), inlier_count=int(vote.inlier_count[i]),
                 valid_points=inp.n_valid, degenerate=bool(vote.degenerate[i]), box=inst.box, seg_score=inst.score,
                 fit_residual_m=float(residual[i]),
+                from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
             ))  # fmt: skip
         return out, skipped

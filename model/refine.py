@@ -267,8 +267,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
                       trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
                       free_space_weight: float = 0.0, free_space_tol: float = 0.01,
                       free_space_margin_px: int = 4, polish_iters: int = 0,
-                      normals: torch.Tensor | None = None, twin_steps: int = 0, twin_keep: int = 0
-                      ) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                      normals: torch.Tensor | None = None, twin_steps: int = 0, twin_keep: int = 0,
+                      info: dict | None = None) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
@@ -284,7 +284,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     centroid, makes 3 (n-1) twins; the ``twin_keep`` of them that score best unrefined (0 = all) get
     ``icp_iters`` steps, and one that then scores lower than the kept pose replaces it (before the polish).
     Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m]: the point fit of the kept, polished
-    pose). A twin that wins keeps its parent's anchor (and so the sigma the node reports).
+    pose). A twin that wins keeps its parent's anchor (and so the sigma the node reports); ``info``, a dict
+    when given, gets ``"from_twin"``: B bool, which poses came from a twin.
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -294,11 +295,15 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     k = max(1, min(int(top_k), A))
     chunk = max(1, _MAX_HYPOTHESES // max(k, 3 * (int(twin_steps) - 1)))
     if B > chunk:  # bound the B*k x N x M distance tensors
+        infos = [{} for _ in range(0, B, chunk)]
         parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
                                    t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
                                    free_space_weight, free_space_tol, free_space_margin_px, polish_iters,
-                                   None if normals is None else normals[i:i + chunk], twin_steps, twin_keep)
-                 for i in range(0, B, chunk)]  # fmt: skip
+                                   None if normals is None else normals[i:i + chunk], twin_steps, twin_keep,
+                                   infos[n])
+                 for n, i in enumerate(range(0, B, chunk))]  # fmt: skip
+        if info is not None:
+            info["from_twin"] = torch.cat([x["from_twin"] for x in infos])
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
@@ -310,6 +315,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     sel = ar * k + best
     R, t, residual, best_score = R_k[sel], t_k[sel], fit[ar, best], score[ar, best]
     anchor = idx[ar, best]
+    from_twin = torch.zeros(B, dtype=torch.bool, device=R.device)
     if twin_steps > 1:
         # turns of the kept pose about the model's principal axes (through its centroid): a pose that put a
         # part on the wrong side (a bunny's ears, a mug's handle) or the object upside down starts again from
@@ -331,6 +337,9 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         R = torch.where(win[:, None, None], R_e[ar * E + be], R)
         t = torch.where(win[:, None], t_e[ar * E + be], t)
         residual = torch.where(win, fit_e[ar, be], residual)
+        from_twin = win
+    if info is not None:
+        info["from_twin"] = from_twin
     if polish_iters > 0:
         R, t = icp(points, valid, model, R, t, polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)

@@ -356,6 +356,8 @@ def test_thresholds_change_at_run_time_through_set_parameters(rig):
         if offline(rig, frame):
             st = rig.client.status(None, lambda s: "not published" in s.message and "max_sigma" in s.message)
             assert st.level == b"\x01"
+            v = values(st)  # the per-object values, among them whether the pose is a twin's (docs/refine.md)
+            assert {"sigma", "anchor", "fit_residual_mm"} <= set(v) and v["from_twin"] in ("true", "false")
     finally:
         _set(rig.client.node, node_name, {"max_sigma": 1.0, "warn_sigma": 0.15})
 

@@ -91,8 +91,10 @@ def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
         t0.append(R[i] @ c + t[i] - Rw @ c)  # the same centroid: the voted centre is right
     quats, t0 = torch.stack(quats), torch.stack(t0)
     args = (obs, torch.ones(2, 256, dtype=torch.bool), quats, torch.rand(2, 4), t0, model.expand(2, -1, -1))
-    R0, _, _, res0 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5)
-    R8, t8, _, res8 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, twin_steps=8)
+    info0, info8 = {}, {}
+    R0, _, _, res0 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, info=info0)
+    R8, t8, _, res8 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, info=info8)
+    assert info0["from_twin"].tolist() == [False, False] and info8["from_twin"].tolist() == [True, True]
     assert (geodesic_angle(R0, R) > math.radians(30)).all()  # ICP alone stays on the wrong side
     assert (geodesic_angle(R8, R) < math.radians(2)).all() and ((t8 - t).norm(dim=-1) < 0.003).all()
     assert (res8 < res0).all()
@@ -124,15 +126,17 @@ def test_many_instances_are_refined_in_chunks_with_the_same_result():
     q = matrix_to_quaternion(R)[:, None].expand(B, 4, 4).clone()
     sigma = torch.rand(B, 4, generator=torch.Generator().manual_seed(0))
     args = (obs, torch.ones(B, 64, dtype=torch.bool), q, sigma, t, model.expand(B, -1, -1))
-    whole = verify_and_refine(*args, top_k=4, icp_iters=2)
+    info_w, info_c = {}, {}
+    whole = verify_and_refine(*args, top_k=4, icp_iters=2, twin_steps=2, info=info_w)  # + 3 half-turn twins
     old = refine._MAX_HYPOTHESES
     refine._MAX_HYPOTHESES = 8  # 2 instances x 4 hypotheses per call
     try:
-        chunked = verify_and_refine(*args, top_k=4, icp_iters=2)
+        chunked = verify_and_refine(*args, top_k=4, icp_iters=2, twin_steps=2, info=info_c)
     finally:
         refine._MAX_HYPOTHESES = old
     for a, b in zip(whole, chunked, strict=True):
         torch.testing.assert_close(a, b)
+    assert info_c["from_twin"].shape == (B,) and info_c["from_twin"].tolist() == info_w["from_twin"].tolist()
 
 
 def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
