@@ -133,8 +133,8 @@ class PosePipeline:
             if self.seg_net is not None:
                 self.seg_net.compile(mode=options.compile, dynamic=False)
         self.obj_ids = list(obj_ids)
-        # (row, m) -> (points, their indices); (row, m, "normals") -> their normals
-        self._model_cache: dict[tuple, tuple | torch.Tensor] = {}
+        self._model_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> m model points
+        self._normal_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> their surface normals
         self.device = device
         self.cfg = cfg  # checked by the setter
         # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
@@ -199,15 +199,16 @@ class PosePipeline:
         from .refine import model_normals
 
         for r in rows:
-            if (r, m) not in self._model_cache:  # once per object, not per frame
+            need_pts, need_nrm = (r, m) not in self._model_cache, normals and (r, m) not in self._normal_cache
+            if need_pts or need_nrm:  # once per object, not per frame
                 pts = self.model_points[r]
                 pick = torch.linspace(0, len(pts) - 1, min(m, len(pts))).round().long()  # deterministic spread
-                self._model_cache[r, m] = pts[pick].to(self.device), pick
-            if normals and (r, m, "normals") not in self._model_cache:  # from all points: denser neighbourhoods
-                pick = self._model_cache[r, m][1]
-                self._model_cache[r, m, "normals"] = model_normals(self.model_points[r])[pick].to(self.device)
-        pts = torch.stack([self._model_cache[r, m][0] for r in rows])
-        return pts, torch.stack([self._model_cache[r, m, "normals"] for r in rows]) if normals else None
+                if need_pts:
+                    self._model_cache[r, m] = pts[pick].to(self.device)
+                if need_nrm:  # from all points (denser neighbourhoods), then the same pick
+                    self._normal_cache[r, m] = model_normals(pts)[pick].to(self.device)
+        pts = torch.stack([self._model_cache[r, m] for r in rows])
+        return pts, torch.stack([self._normal_cache[r, m] for r in rows]) if normals else None
 
     @torch.no_grad()
     def segment(self, rgb: np.ndarray, depth_m: np.ndarray | None = None, K: np.ndarray | None = None

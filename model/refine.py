@@ -36,7 +36,7 @@ import math
 
 import torch
 
-from .rotations import quaternion_to_matrix
+from .rotations import quaternion_to_matrix, rotvec_to_matrix
 
 _MAX_HYPOTHESES = 256  # per batched ICP call: 256 x 256 points x 256 model points = 64 MB of distances
 
@@ -156,20 +156,6 @@ def model_normals(model: torch.Tensor, k: int = 10) -> torch.Tensor:
     return vecs[..., 0]
 
 
-def _skew(w: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(w[..., 0])
-    x, y, zz = w.unbind(-1)
-    return torch.stack([z, -zz, y, zz, z, -x, -y, x, z], dim=-1).reshape(*w.shape[:-1], 3, 3)
-
-
-def _rotvec_to_matrix(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: B x 3 rotation vectors -> B x 3 x 3."""
-    th = w.norm(dim=-1).clamp(min=1e-12)[..., None, None]
-    Kx = _skew(w) / th
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(Kx)
-    return eye + torch.sin(th) * Kx + (1 - torch.cos(th)) * (Kx @ Kx)
-
-
 def icp(points: torch.Tensor, valid: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
         iters: int, trunc: float, normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """ICP of B poses: each observed point pairs with its nearest posed model point.
@@ -216,7 +202,7 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
         om, tau = x[:, :3], x[:, 3:]
         scale = (0.3 / om.norm(dim=-1).clamp(min=1e-12)).clamp(max=1.0)  # at most ~17 degrees a step
         om, tau = om * scale[:, None], tau * scale[:, None]
-        dR = _rotvec_to_matrix(om)
+        dR = rotvec_to_matrix(om)
         R_new = dR @ R
         t_new = (dR @ (t - c)[..., None])[..., 0] + c + tau
         ok = enough & torch.isfinite(x).all(-1)
@@ -225,9 +211,10 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
     return R, t
 
 
-def _refine_and_score(points, valid, model, normals, R, t, k, icp_iters, trunc, depth, K, free_space_weight,
+def _refine_and_score(points, valid, model, normals, spacing, R, t, k, icp_iters, trunc, depth, K, free_space_weight,
                       free_space_tol, free_space_margin_px):  # fmt: skip
-    """ICP from B*k starting poses (k per instance), then each one's verification score: B x k fit, B x k score."""
+    """ICP from B*k starting poses (k per instance), then each one's verification score: B x k fit, B x k score.
+    ``spacing``: B, the models' ``point_spacing`` (with ``normals``)."""
     B, N, M = points.shape[0], points.shape[1], model.shape[1]
     flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
     obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
@@ -238,8 +225,8 @@ def _refine_and_score(points, valid, model, normals, R, t, k, icp_iters, trunc, 
     if nrm is None:
         score = fit
     else:  # the verification compares against the surface (surface_fit); ``fit`` stays the reported residual
-        spacing = point_spacing(model)[:, None].expand(B, k).reshape(B * k)
-        score = surface_fit(obs, ok, posed, nrm @ R.transpose(1, 2), trunc, spacing).reshape(B, k)
+        sp = spacing[:, None].expand(B, k).reshape(B * k)
+        score = surface_fit(obs, ok, posed, nrm @ R.transpose(1, 2), trunc, sp).reshape(B, k)
     if free_space_weight > 0:
         posed_b = posed.reshape(B, k, M, 3)
         if depth.device.type == "cpu":  # per instance: its own box in the image
@@ -258,7 +245,7 @@ def _twin_rotations(model: torch.Tensor, steps: int) -> torch.Tensor:
     _, axes = torch.linalg.eigh(x.transpose(1, 2) @ x)  # columns
     ang = torch.arange(1, steps, dtype=model.dtype, device=model.device) * (2 * math.pi / steps)
     w = axes.transpose(1, 2)[:, :, None, :] * ang[None, None, :, None]  # B x 3 x T x 3
-    return _rotvec_to_matrix(w.reshape(-1, 3)).reshape(model.shape[0], -1, 3, 3)
+    return rotvec_to_matrix(w.reshape(-1, 3)).reshape(model.shape[0], -1, 3, 3)
 
 
 @torch.no_grad()
@@ -309,7 +296,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
     t_k = t[:, None].expand(B, k, 3).reshape(B * k, 3)
     score_args = (depth, K, free_space_weight, free_space_tol, free_space_margin_px)
-    R_k, t_k, fit, score = _refine_and_score(points, valid, model, normals, R_k, t_k, k, icp_iters, trunc, *score_args)
+    geom = (points, valid, model, normals, None if normals is None else point_spacing(model))  # once per call
+    R_k, t_k, fit, score = _refine_and_score(*geom, R_k, t_k, k, icp_iters, trunc, *score_args)
     best = score.argmin(dim=1)
     ar = torch.arange(B, device=sigma.device)
     sel = ar * k + best
@@ -327,11 +315,10 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         R_e = (R[:, None] @ P).reshape(B * E, 3, 3)
         t_e = ((Rc + t)[:, None] - (R_e.reshape(B, E, 3, 3) @ c[:, None, :, None])[..., 0]).reshape(B * E, 3)
         if 0 < twin_keep < E:  # only the twins that score best as they are get ICP: about half the cost
-            _, _, _, raw = _refine_and_score(points, valid, model, normals, R_e, t_e, E, 0, trunc, *score_args)
+            _, _, _, raw = _refine_and_score(*geom, R_e, t_e, E, 0, trunc, *score_args)
             keep = (raw.topk(int(twin_keep), dim=1, largest=False).indices + ar[:, None] * E).reshape(-1)
             R_e, t_e, E = R_e[keep], t_e[keep], int(twin_keep)
-        R_e, t_e, fit_e, score_e = _refine_and_score(points, valid, model, normals, R_e, t_e, E, icp_iters, trunc,
-                                                     *score_args)  # fmt: skip
+        R_e, t_e, fit_e, score_e = _refine_and_score(*geom, R_e, t_e, E, icp_iters, trunc, *score_args)
         be = score_e.argmin(dim=1)
         win = score_e[ar, be] < best_score
         R = torch.where(win[:, None, None], R_e[ar * E + be], R)

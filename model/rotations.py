@@ -117,6 +117,17 @@ def quaternion_angle(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
     return 2.0 * torch.atan2(torch.linalg.vector_norm(rel[..., 1:], dim=-1), rel[..., 0].abs())
 
 
+def rotvec_to_matrix(w: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (..., 3) [rad, axis x angle] -> (..., 3, 3) matrices (Rodrigues)."""
+    z = torch.zeros_like(w[..., 0])
+    x, y, zz = w.unbind(-1)
+    skew = torch.stack([z, -zz, y, zz, z, -x, -y, x, z], dim=-1).reshape(*w.shape[:-1], 3, 3)
+    th = w.norm(dim=-1).clamp(min=1e-12)[..., None, None]
+    Kx = skew / th
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(Kx)
+    return eye + torch.sin(th) * Kx + (1 - torch.cos(th)) * (Kx @ Kx)
+
+
 def geodesic_angle(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     """Geodesic angle [rad] in [0, pi] between (..., 3, 3) rotation matrices.
 

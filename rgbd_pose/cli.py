@@ -257,12 +257,13 @@ def build_parser() -> argparse.ArgumentParser:
     from pose_node.params import PARAMS as NODE_PARAMS  # rclpy-free
 
     node = {q.name: q.default for q in NODE_PARAMS}
+    choices = {q.name: q.choices for q in NODE_PARAMS}
     p.add_argument("--verify-top-k", type=int, default=node["verify_top_k"], help="ICP from each of the k "
                    "lowest-sigma anchors, keep the best depth fit (docs/refine.md; default %(default)s, as "
                    "pose_node); 0 = the paper's choice")  # fmt: skip
     p.add_argument("--icp-iters", type=int, default=node["icp_iters"],
                    help="ICP steps per hypothesis (default %(default)s; 0 = none)")
-    p.add_argument("--icp-mode", choices=("plane", "point"), default=node["icp_mode"],
+    p.add_argument("--icp-mode", choices=choices["icp_mode"], default=node["icp_mode"],
                    help="point-to-plane or point-to-point ICP (default %(default)s, as pose_node)")
     p.add_argument("--twin-steps", type=int, default=node["twin_steps"], help="verification's twin hypotheses: "
                    "turns in 360/n degree steps about the model's principal axes (default %(default)s, as pose_node; "

@@ -193,3 +193,13 @@ def test_covering_radius_of_60():
     refined = max(-minimize(neg_nearest, w.numpy(), method="Nelder-Mead",
                             options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 3000}).fun for w in worst)  # fmt: skip
     assert 44.2 <= math.degrees(refined) <= 44.6
+
+
+def test_rotvec_to_matrix_matches_scipy_including_zero_and_half_turns():
+    from model.rotations import rotvec_to_matrix
+
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    w = torch.cat([w, torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.0, math.pi, 0.0]], dtype=torch.float64)])
+    torch.testing.assert_close(rotvec_to_matrix(w), torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix()),
+                               atol=1e-12, rtol=0)  # fmt: skip
