@@ -147,11 +147,35 @@ def load_checkpoint_dir(directory, device="cpu"):
     return pose, pose_meta, seg, seg_meta
 
 
-def export_checkpoint_dir(src, dst) -> dict[str, int]:
+def refresh_symmetries(objects: list[dict], objects_yaml) -> list[dict]:
+    """``objects`` (a pose checkpoint's entries) with the symmetries ``objects_yaml`` declares now.
+
+    The weights do not depend on which symmetries are declared beyond "symmetric or not" (the
+    loss matches nearest points for every symmetric object), so a declaration completed after
+    training can be written into the checkpoint; a change of that flag cannot, and is an error.
+    """
+    from .objects import load_object_set
+
+    declared = {o.obj_id: o for o in load_object_set(objects_yaml)}
+    out = []
+    for e in objects:
+        o = declared.get(e["obj_id"])
+        if o is None or o.name != e["name"]:
+            raise CheckpointError(f"{objects_yaml} has no object {e['obj_id']} named {e['name']!r}")
+        if bool(o.symmetric) != bool(e["symmetric"]):
+            raise CheckpointError(f"{e['name']}: {objects_yaml} declares it {'' if o.symmetric else 'a'}symmetric, "
+                                  "the pose net was trained otherwise: retrain it")  # fmt: skip
+        new = object_meta([o])[0]
+        out.append({**e, "symmetries_discrete": new["symmetries_discrete"], "continuous_axis": new["continuous_axis"]})
+    return out
+
+
+def export_checkpoint_dir(src, dst, objects_yaml=None) -> dict[str, int]:
     """Copy ``pose.pt`` / ``seg.pt`` of ``src`` to ``dst`` without the optimizer state (to ship).
 
     The training history, epoch and config stay (a shipped checkpoint says how it was
-    trained); ``--resume`` from the copy restarts Adam's moments. Returns bytes per file.
+    trained); ``--resume`` from the copy restarts Adam's moments. With ``objects_yaml``, the
+    objects' symmetries are refreshed from it (``refresh_symmetries``). Returns bytes per file.
     """
     src, dst = Path(src), Path(dst)
     if not (src / "pose.pt").exists():
@@ -164,6 +188,8 @@ def export_checkpoint_dir(src, dst) -> dict[str, int]:
             continue
         payload = _load(src / name, fmt)
         payload["train"] = {k: v for k, v in payload.get("train", {}).items() if k != "optimizer"}
+        if objects_yaml is not None and name == "pose.pt":
+            payload["objects"] = refresh_symmetries(payload["objects"], objects_yaml)
         tmp = dst / (name + ".tmp")
         torch.save(payload, tmp)
         tmp.replace(dst / name)

@@ -8,6 +8,18 @@ pose stage, and is reported as such.
 Matching: per frame and object id, each ground-truth instance takes the unused
 detection nearest in translation; a ground-truth instance without a detection
 scores an infinite error (a failure at every threshold).
+
+``publish``: the node's publish thresholds (``PublishThresholds``; the CLI's
+``--publish-thresholds`` passes pose_node's defaults): only detections the node would
+publish count, so the figures are those of what it publishes. Without them every
+non-degenerate detection counts.
+
+The first stage (segmentation and detection) is scored on its own too (``first_stage``):
+each detection's box is matched to a ground-truth instance's visible box, whatever the
+class, greedily by IoU (at least ``DETECTION_IOU``). A match of the same object is a true
+detection; one of another object is a class confusion (a miss of the true object and a
+false detection of the other); a detection without a match is a false detection. A
+detection matched to an instance too hidden to score is ignored.
 """
 
 from __future__ import annotations
@@ -23,13 +35,16 @@ from .bop import BopDataset
 from .checkpoint import load_checkpoint_dir
 from .crops import mask_box
 from .metrics import BopResult, add, adds, auc, re, save_bop_results, te
-from .pipeline import PipelineConfig, PosePipeline
+from .pipeline import PipelineConfig, PosePipeline, PublishThresholds
 from .segnet import Instance
+
+DETECTION_IOU = 0.5  # box IoU for a detection to find its ground-truth instance (PASCAL VOC's rule)
 
 
 def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: str = "cpu",
              max_frames: int | None = None, progress: bool = True,
-             config: PipelineConfig | None = None, min_visib_fract: float = 0.1) -> dict:  # fmt: skip
+             config: PipelineConfig | None = None, min_visib_fract: float = 0.1,
+             publish: PublishThresholds | None = None) -> dict:  # fmt: skip
     from tqdm import tqdm
 
     out = Path(out)
@@ -41,10 +56,11 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         raise ValueError(f"{ckpt_dir} has no seg.pt: pass --gt-masks to evaluate the pose stage alone")
     config = config or PipelineConfig()
     pipe = PosePipeline(seg_net, pose_net, obj_ids, config, device,
-                        model_points=[o["model_points"] for o in pose_meta["objects"]])  # fmt: skip
+                        model_points=[o["model_points"] for o in pose_meta["objects"]],
+                        symmetries=pose_meta["objects"])  # fmt: skip
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
-    records, results = [], []
+    records, results, stage = [], [], []
     t_total = 0.0
     for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
         frame = ds.frame(scene_id, im_id)
@@ -60,13 +76,19 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         detections, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
         dt = time.perf_counter() - t0
         t_total += dt
+        detections = [d for d in detections if not d.degenerate and (publish is None or publish.accepts(d))]
         for d in detections:
             results.append(BopResult(scene_id, im_id, d.obj_id, float(np.clip(1.0 - d.sigma, 0, 1)),
                                      d.R_m2c, d.t_m2c, dt))  # fmt: skip
-        records.extend(score_frame(detections, ds.gt(scene_id, im_id), objects, scene_id, im_id,
-                                   visib_fractions(ds, scene_id, im_id), min_visib_fract))  # after inference
+        visib = visib_fractions(ds, scene_id, im_id)
+        gts = ds.gt(scene_id, im_id)  # after inference
+        records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
+        stage.append(match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib,
+                                      min_visib_fract))  # fmt: skip
     save_bop_results(out / "results.csv", results)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
+    metrics["first_stage"] = summarise_first_stage(stage, objects)
+    metrics["publish_thresholds"] = asdict(publish) if publish is not None else None
     metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = asdict(config)  # every setting the poses were made with
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
@@ -79,6 +101,19 @@ def visib_fractions(ds, scene_id: int, im_id: int) -> list[float] | None:
     """The visible fraction of each ground-truth instance (scene_gt_info.json), or None without it."""
     infos = ds.gt_info(scene_id, im_id)
     return [float(i.get("visib_fract", 1.0)) for i in infos] if infos else None
+
+
+def visible_boxes(ds, scene_id: int, im_id: int) -> list:
+    """Each ground-truth instance's visible box [x, y, w, h]: scene_gt_info's, or from its visible mask."""
+    infos = ds.gt_info(scene_id, im_id)
+    if infos:
+        return [i.get("bbox_visib") for i in infos]
+    boxes = []
+    for k in range(len(ds.gt(scene_id, im_id))):
+        m = ds.mask(scene_id, im_id, k, visible=True)
+        x0, y0, x1, y1 = mask_box(m) if m.any() else (-1, -1, -1, -1)
+        boxes.append([x0, y0, x1 - x0, y1 - y0] if m.any() else [-1, -1, -1, -1])
+    return boxes
 
 
 def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int,
@@ -114,6 +149,80 @@ def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int,
             rec.update(add=float("inf"), adds=float("inf"), re=float("inf"), te=float("inf"), sigma=None)
         records.append(rec)
     return records
+
+
+def box_iou(a, b) -> float:
+    """IoU of two (x0, y0, x1, y1) boxes, exclusive ends."""
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    inter = w * h
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract: list[float] | None = None,
+                     min_visib_fract: float = 0.0) -> dict:  # fmt: skip
+    """One frame of the first stage: which ground-truth instance each detection found (module docstring).
+
+    ``gt_boxes_xywh``: BOP ``bbox_visib`` of each ground-truth instance ([x, y, w, h]; w <= 0 = unseen).
+    Returns {"gt": [(obj_id, found_as or None)] for scored instances, "false": [obj_id of each false
+    detection]}; ``found_as`` is the class of the detection matched to it.
+    """
+    boxes = []
+    for k, b in enumerate(gt_boxes_xywh):
+        ok = b is not None and b[2] > 0 and b[3] > 0 and gts[k].obj_id in objects
+        boxes.append((b[0], b[1], b[0] + b[2], b[1] + b[3]) if ok else None)
+    pairs = sorted(((box_iou(d.box, boxes[k]), i, k) for i, d in enumerate(detections)
+                    for k in range(len(gts)) if boxes[k] is not None), reverse=True)  # fmt: skip
+    det_of, gt_of = {}, {}
+    for iou, i, k in pairs:
+        if iou < DETECTION_IOU:
+            break
+        if i not in gt_of and k not in det_of:
+            det_of[k], gt_of[i] = i, k
+    scored = [visib_fract is None or visib_fract[k] >= min_visib_fract for k in range(len(gts))]
+    out = {"gt": [], "false": []}
+    for k, g in enumerate(gts):
+        if g.obj_id in objects and scored[k]:
+            out["gt"].append((g.obj_id, detections[det_of[k]].obj_id if k in det_of else None))
+    for i, d in enumerate(detections):
+        k = gt_of.get(i)
+        if k is None:
+            out["false"].append(d.obj_id)
+        elif scored[k] and gts[k].obj_id != d.obj_id:
+            out["false"].append(d.obj_id)  # a class confusion is a false detection of the class it names
+    return out
+
+
+def summarise_first_stage(frames: list[dict], objects: dict) -> dict:
+    """Per object: recall, precision, what it was confused with; and false detections per image."""
+    per, confusions = {}, {}
+    for obj_id, o in objects.items():
+        found = [f for fr in frames for (g, f) in fr["gt"] if g == obj_id]
+        tp = sum(1 for f in found if f == obj_id)
+        false = sum(1 for fr in frames for c in fr["false"] if c == obj_id)
+        if not found and not false:
+            continue
+        conf = {}
+        for f in found:
+            if f is not None and f != obj_id:
+                conf[objects[f]["name"]] = conf.get(objects[f]["name"], 0) + 1
+        confusions[o["name"]] = conf
+        per[str(obj_id)] = {"name": o["name"], "instances": len(found), "found": tp,
+                            "missed": sum(1 for f in found if f is None), "confused": sum(conf.values()),
+                            "recall": tp / len(found) if found else float("nan"),
+                            "false_detections": false,
+                            "precision": tp / (tp + false) if tp + false else float("nan")}  # fmt: skip
+    n = max(len(frames), 1)
+    n_false = sum(len(fr["false"]) for fr in frames)
+    recalls = [v["recall"] for v in per.values() if v["instances"]]
+    return {
+        "iou": DETECTION_IOU, "per_object": per, "confusions": confusions,
+        "false_detections_per_image": n_false / n,
+        "min_recall": float(min(recalls)) if recalls else float("nan"),
+        "mean_recall": float(np.mean(recalls)) if recalls else float("nan"),
+    }  # fmt: skip
 
 
 def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int, seconds: float) -> dict:
@@ -165,6 +274,16 @@ def markdown_table(m: dict) -> str:
     lines.append(f"| **mean** | | {m['instances']} | | {100 * mm['add_s_accuracy_0.1d']:.1f} | "
                  f"{100 * mm['adds_auc']:.1f} | {100 * mm['add_s_auc']:.1f} | {mm['rotation_error_deg_median']:.1f} | "
                  f"{mm['translation_error_mm_median']:.1f} |")  # fmt: skip
+    fs = m.get("first_stage")
+    if fs:
+        lines += ["", f"First stage (box IoU >= {fs['iou']}): {fs['false_detections_per_image']:.2f} false "
+                  "detections per image.", "", "| Object | n | found | missed | confused | recall | false det. | "
+                  "precision | confused with |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for v in fs["per_object"].values():
+            conf = ", ".join(f"{k} {c}" for k, c in sorted(fs["confusions"][v["name"]].items(), key=lambda x: -x[1]))
+            lines.append(f"| {v['name']} | {v['instances']} | {v['found']} | {v['missed']} | {v['confused']} | "
+                         f"{100 * v['recall']:.1f} | {v['false_detections']} | {100 * v['precision']:.1f} | "
+                         f"{conf} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

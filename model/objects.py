@@ -43,15 +43,20 @@ class ObjectModel:
         return bool(self.symmetries_discrete) or self.continuous_axis is not None
 
     def symmetry_transforms(self, step_deg: float = CONTINUOUS_STEP_DEG) -> list[np.ndarray]:
-        """All symmetry transforms (4 x 4, identity first); continuous axes sampled every step_deg."""
-        out = [np.eye(4)] + [np.asarray(s) for s in self.symmetries_discrete]
-        if self.continuous_axis is not None:
-            from scipy.spatial.transform import Rotation
+        """All symmetry transforms (4 x 4, identity first); continuous axes sampled every step_deg.
 
-            for k in range(1, round(360.0 / step_deg)):
-                T = np.eye(4)
-                T[:3, :3] = Rotation.from_rotvec(self.continuous_axis * math.radians(k * step_deg)).as_matrix()
-                out.append(T)
+        With both kinds, every product of a turn about the axis and a discrete transform.
+        """
+        discrete = [np.eye(4)] + [np.asarray(s) for s in self.symmetries_discrete]
+        if self.continuous_axis is None:
+            return discrete
+        from scipy.spatial.transform import Rotation
+
+        out = []
+        for k in range(round(360.0 / step_deg)):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(self.continuous_axis * math.radians(k * step_deg)).as_matrix()
+            out += [T @ D for D in discrete]
         return out
 
     def sample_points(self, n: int, seed: int = 0) -> np.ndarray:
@@ -81,31 +86,35 @@ def _scale(value, where: str) -> np.ndarray:
 
 
 def _symmetry(value, where: str) -> tuple[tuple[np.ndarray, ...], np.ndarray | None]:
+    """(discrete transforms, continuous axis) of a symmetry entry; both keys may be given, as BOP's
+    models_info lists both kinds for a cylinder: turns about its axis and a half turn across it."""
     if value in (None, "none"):
         return (), None
-    if not isinstance(value, dict) or len(value) != 1:
-        raise ObjectSetError(f"{where}: symmetry must be none, {{continuous_axis: [...]}} or {{discrete: [...]}}")
+    if not isinstance(value, dict) or not value:
+        raise ObjectSetError(f"{where}: symmetry must be none or a mapping with continuous_axis and/or discrete")
+    unknown = sorted(set(value) - {"continuous_axis", "discrete"})
+    if unknown:
+        raise ObjectSetError(f"{where}: unknown symmetry key {unknown[0]!r} (known: continuous_axis, discrete)")
+    axis = None
     if "continuous_axis" in value:
         axis = np.asarray(value["continuous_axis"], dtype=np.float64)
         if axis.shape != (3,) or np.linalg.norm(axis) < 1e-9:
             raise ObjectSetError(f"{where}: continuous_axis must be 3 numbers, not all zero, got {axis.tolist()}")
-        return (), axis / np.linalg.norm(axis)
-    if "discrete" in value:
-        out = []
-        for k, m in enumerate(value["discrete"]):
-            T = np.asarray(m, dtype=np.float64)
-            if T.size != 16:
-                raise ObjectSetError(f"{where}: discrete[{k}] needs 16 numbers (row-major 4x4), got {T.size}")
-            T = T.reshape(4, 4)
-            R = T[:3, :3]
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(
-                T[3], [0, 0, 0, 1]
-            ):
-                raise ObjectSetError(f"{where}: discrete[{k}] is not a rigid transform: {T.tolist()}")
-            if not np.allclose(T, np.eye(4)):
-                out.append(T)
-        return tuple(out), None
-    raise ObjectSetError(f"{where}: unknown symmetry key {next(iter(value))!r}")
+        axis = axis / np.linalg.norm(axis)
+    out = []
+    for k, m in enumerate(value.get("discrete") or []):
+        T = np.asarray(m, dtype=np.float64)
+        if T.size != 16:
+            raise ObjectSetError(f"{where}: discrete[{k}] needs 16 numbers (row-major 4x4), got {T.size}")
+        T = T.reshape(4, 4)
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(
+            T[3], [0, 0, 0, 1]
+        ):
+            raise ObjectSetError(f"{where}: discrete[{k}] is not a rigid transform: {T.tolist()}")
+        if not np.allclose(T, np.eye(4)):
+            out.append(T)
+    return tuple(out), axis
 
 
 def load_mesh(path: Path, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

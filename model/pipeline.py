@@ -93,6 +93,31 @@ class Detection:
     from_twin: bool = False
 
 
+def rejection(d: Detection, max_sigma: float, min_ratio: float, min_score: float) -> str | None:
+    """Why detection ``d`` is not published (pose_node's thresholds), or None when it passes every one."""
+    if d.degenerate:
+        return "degenerate voting"
+    if d.sigma > max_sigma:
+        return f"sigma {d.sigma:.3f} > max_sigma {max_sigma}"
+    if d.inlier_ratio < min_ratio:
+        return f"inlier ratio {d.inlier_ratio:.2f} < min_inlier_ratio {min_ratio}"
+    if d.seg_score < min_score:
+        return f"segmentation score {d.seg_score:.2f} < min_seg_score {min_score}"
+    return None
+
+
+@dataclass(frozen=True)
+class PublishThresholds:
+    """pose_node's publish thresholds (its max_sigma, min_inlier_ratio, min_seg_score parameters)."""
+
+    max_sigma: float
+    min_inlier_ratio: float
+    min_seg_score: float
+
+    def accepts(self, d: Detection) -> bool:
+        return rejection(d, self.max_sigma, self.min_inlier_ratio, self.min_seg_score) is None
+
+
 @dataclass(frozen=True, eq=False)
 class Skipped:
     """An instance that could not be estimated, and why (for diagnostics)."""
@@ -104,10 +129,14 @@ class Skipped:
 
 class PosePipeline:
     def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu",
-                 model_points: list | None = None, options: InferenceOptions = InferenceOptions()):  # fmt: skip
+                 model_points: list | None = None, options: InferenceOptions = InferenceOptions(),
+                 symmetries: list[dict] | None = None):  # fmt: skip
         """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
 
         ``model_points[i]``: M x 3 model points [m] of row i, needed for verification / ICP.
+        ``symmetries[i]``: row i's declared symmetries as a checkpoint's object entry holds them
+        (``symmetries_discrete``, ``continuous_axis``; the entries themselves may be passed): twin
+        hypotheses that are symmetries of the object are skipped (model/refine.py).
         """
         device = torch.device(device)
         if options.precision not in PRECISIONS:
@@ -118,6 +147,9 @@ class PosePipeline:
             raise ValueError(f"compile must be one of {COMPILE_MODES}, got {options.compile!r}")
         if pose_net.cfg.n_objects != len(obj_ids):
             raise ValueError(f"pose net has {pose_net.cfg.n_objects} object rows but {len(obj_ids)} obj_ids given")
+        if symmetries is not None and len(symmetries) != len(obj_ids):
+            raise ValueError(f"{len(symmetries)} symmetry entries for {len(obj_ids)} objects")
+        self.symmetries = symmetries
         self.model_points = None
         if model_points is not None:
             if len(model_points) != len(obj_ids):
@@ -268,8 +300,10 @@ class PosePipeline:
         residual = torch.full((len(kept),), float("nan"))
         cfg = self.cfg
         if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
-            from .refine import verify_and_refine
+            from .refine import symmetry_tensors, verify_and_refine
 
+            rows = [i.class_id - 1 for i in kept]
+            sym = symmetry_tensors(self.symmetries, rows, self.device) if self.symmetries is not None else None
             model, normals = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points,
                                                normals=cfg.icp_mode == "plane")  # fmt: skip
             valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
@@ -285,7 +319,7 @@ class PosePipeline:
                 top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
                 trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, normals=normals,
                 twin_steps=cfg.twin_steps, twin_keep=cfg.twin_keep,
-                info=refine_info, **fs)  # fmt: skip
+                info=refine_info, symmetry=sym, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             self._lap("refine", t0)
         out = []

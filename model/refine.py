@@ -248,6 +248,34 @@ def _twin_rotations(model: torch.Tensor, steps: int) -> torch.Tensor:
     return rotvec_to_matrix(w.reshape(-1, 3)).reshape(model.shape[0], -1, 3, 3)
 
 
+def symmetric_twins(P: torch.Tensor, discrete: torch.Tensor, axis: torch.Tensor, tol_deg: float = 5.0) -> torch.Tensor:
+    """Which twin turns are symmetries of their object: B x E bool (such a twin is the same pose).
+
+    P B x E x 3 x 3 turns (model frame); discrete B x G x 3 x 3 the objects' discrete symmetry rotations,
+    identity included (padded with identities); axis B x 3 the continuous symmetry axis, zero for none.
+    P is a symmetry when P D^T, for some D, is the identity, or a turn about the axis (it keeps the axis).
+    """
+    Q = P[:, :, None] @ discrete[:, None].transpose(-1, -2)  # B x E x G x 3 x 3
+    cos_tol = math.cos(math.radians(tol_deg))
+    identity = (Q.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2 > cos_tol
+    a = axis[:, None, None, :, None]  # B x 1 x 1 x 3 x 1
+    has_axis = axis.norm(dim=-1) > 0.5
+    keeps_axis = ((Q @ a)[..., 0] * a[..., 0]).sum(-1) > cos_tol
+    return (identity | (keeps_axis & has_axis[:, None, None])).any(-1)
+
+
+def symmetry_tensors(objects: list[dict], rows: list[int], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(discrete B x G x 3 x 3 with identity first, axis B x 3) of ``rows`` of checkpoint object entries
+    (``symmetries_discrete``: row-major 4 x 4 lists, ``continuous_axis``: 3 numbers or None)."""
+    rots = [[torch.eye(3)] + [torch.tensor(T, dtype=torch.float32).reshape(4, 4)[:3, :3]
+                              for T in objects[r].get("symmetries_discrete") or []] for r in rows]  # fmt: skip
+    G = max(len(x) for x in rots)
+    discrete = torch.stack([torch.stack(x + [torch.eye(3)] * (G - len(x))) for x in rots])
+    axis = torch.stack([torch.tensor(objects[r].get("continuous_axis") or [0.0, 0.0, 0.0], dtype=torch.float32)
+                        for r in rows])  # fmt: skip
+    return discrete.to(device), axis.to(device)
+
+
 @torch.no_grad()
 def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Tensor, sigma: torch.Tensor,
                       t: torch.Tensor, model: torch.Tensor, top_k: int = 10, icp_iters: int = 5,
@@ -255,7 +283,8 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
                       free_space_weight: float = 0.0, free_space_tol: float = 0.01,
                       free_space_margin_px: int = 4, polish_iters: int = 0,
                       normals: torch.Tensor | None = None, twin_steps: int = 0, twin_keep: int = 0,
-                      info: dict | None = None) -> tuple[torch.Tensor, ...]:  # fmt: skip
+                      info: dict | None = None, symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
+                      ) -> tuple[torch.Tensor, ...]:  # fmt: skip
     """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
@@ -272,7 +301,10 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     ``icp_iters`` steps, and one that then scores lower than the kept pose replaces it (before the polish).
     Returns (R B x 3 x 3, t B x 3, anchor B int64, residual B [m]: the point fit of the kept, polished
     pose). A twin that wins keeps its parent's anchor (and so the sigma the node reports); ``info``, a dict
-    when given, gets ``"from_twin"``: B bool, which poses came from a twin.
+    when given, gets ``"from_twin"``: B bool, which poses came from a twin. ``symmetry`` (``symmetry_tensors``:
+    discrete B x G x 3 x 3, axis B x 3): twins that are symmetries of their object are the kept pose
+    itself, so they never compete and ``twin_keep`` picks among the others; ``info["symmetric_twins"]``
+    (B int) counts them.
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -287,10 +319,11 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
                                    t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
                                    free_space_weight, free_space_tol, free_space_margin_px, polish_iters,
                                    None if normals is None else normals[i:i + chunk], twin_steps, twin_keep,
-                                   infos[n])
+                                   infos[n], None if symmetry is None else tuple(x[i:i + chunk] for x in symmetry))
                  for n, i in enumerate(range(0, B, chunk))]  # fmt: skip
         if info is not None:
-            info["from_twin"] = torch.cat([x["from_twin"] for x in infos])
+            for key in infos[0]:
+                info[key] = torch.cat([x[key] for x in infos])
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
@@ -304,6 +337,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     R, t, residual, best_score = R_k[sel], t_k[sel], fit[ar, best], score[ar, best]
     anchor = idx[ar, best]
     from_twin = torch.zeros(B, dtype=torch.bool, device=R.device)
+    n_same = torch.zeros(B, dtype=torch.int64, device=R.device)
     if twin_steps > 1:
         # turns of the kept pose about the model's principal axes (through its centroid): a pose that put a
         # part on the wrong side (a bunny's ears, a mug's handle) or the object upside down starts again from
@@ -314,11 +348,17 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         Rc = (R @ c[..., None])[..., 0]
         R_e = (R[:, None] @ P).reshape(B * E, 3, 3)
         t_e = ((Rc + t)[:, None] - (R_e.reshape(B, E, 3, 3) @ c[:, None, :, None])[..., 0]).reshape(B * E, 3)
+        same = symmetric_twins(P, *symmetry) if symmetry is not None else torch.zeros(B, E, dtype=torch.bool,
+                                                                                     device=R.device)  # fmt: skip
+        n_same = same.sum(1)
         if 0 < twin_keep < E:  # only the twins that score best as they are get ICP: about half the cost
             _, _, _, raw = _refine_and_score(*geom, R_e, t_e, E, 0, trunc, *score_args)
-            keep = (raw.topk(int(twin_keep), dim=1, largest=False).indices + ar[:, None] * E).reshape(-1)
+            keep_idx = raw.masked_fill(same, float("inf")).topk(int(twin_keep), dim=1, largest=False).indices
+            same = same.gather(1, keep_idx)
+            keep = (keep_idx + ar[:, None] * E).reshape(-1)
             R_e, t_e, E = R_e[keep], t_e[keep], int(twin_keep)
         R_e, t_e, fit_e, score_e = _refine_and_score(*geom, R_e, t_e, E, icp_iters, trunc, *score_args)
+        score_e = score_e.masked_fill(same, float("inf"))  # a symmetry of the object is the kept pose itself
         be = score_e.argmin(dim=1)
         win = score_e[ar, be] < best_score
         R = torch.where(win[:, None, None], R_e[ar * E + be], R)
@@ -326,7 +366,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         residual = torch.where(win, fit_e[ar, be], residual)
         from_twin = win
     if info is not None:
-        info["from_twin"] = from_twin
+        info["from_twin"], info["symmetric_twins"] = from_twin, n_same
     if polish_iters > 0:
         R, t = icp(points, valid, model, R, t, polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)

@@ -40,6 +40,10 @@ class SegNetConfig:
     # "none": RGB only (the paper). "normals": RGB + the depth image's surface normals (3 more input
     # channels, ``depth_normals``): the demo objects get a random colour per scene, so shape is the cue
     depth_input: str = "none"
+    # normals from the depth averaged over (2 w + 1)^2 valid pixels and differences over +-w pixels
+    # (``depth_normals``): 0 = neighbours' central differences, which sensor noise of a few mm at 0.5 m
+    # already turns into noise of ~50 degrees (docs/robustness.md)
+    normal_window: int = 0
 
     @property
     def in_channels(self) -> int:
@@ -102,7 +106,8 @@ class SegNet(nn.Module):
         return logits
 
 
-def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, depth_input: str | None = None) -> SegNet:
+def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, depth_input: str | None = None,
+                  normal_window: int | None = None) -> SegNet:  # fmt: skip
     """SegNet of ``config`` ("paper" = SegNet-VGG16 widths, "lite") with background + objects classes."""
     if isinstance(config, str):
         if config not in CONFIGS:
@@ -112,26 +117,47 @@ def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, dept
         raise ValueError(f"build_seg_net: n_classes counts background too and must be >= 2, got {n_classes}")
     if depth_input is not None:
         config = replace(config, depth_input=depth_input)
+    if normal_window is not None:
+        config = replace(config, normal_window=normal_window)
     return SegNet(replace(config, n_classes=n_classes))
 
 
-def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02) -> np.ndarray:
+def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02, window: int = 0) -> np.ndarray:
     """H x W depth [m] -> 3 x H x W float32 unit surface normals in the camera frame (0 where unknown).
 
     From central differences: n ~ (-dz/du * fx / z, -dz/dv * fy / z, 1), the small-angle
     form (exact on the optical axis). Pixels without depth, or across a jump of more
-    than ``max_step`` metres between neighbours (an object's silhouette), get 0.
+    than ``max_step`` metres per pixel between neighbours (an object's silhouette), get 0.
+    ``window`` w > 0: the depth is first averaged over the valid pixels of a (2 w + 1)^2 box
+    (holes filled from their neighbours), and the differences span +-w pixels. Against
+    structured-light-like noise (model/synth.py) the median normal error drops from ~50 to
+    ~3 degrees at w = 3; on clean depth it costs ~1 degree.
     """
     z = np.asarray(depth_m, dtype=np.float32)
     if z.ndim != 2:
         raise ValueError(f"depth_normals takes an H x W depth image, got shape {z.shape}")
-    pad = np.pad(z, 1, mode="edge")
-    right, left, down, up = pad[1:-1, 2:], pad[1:-1, :-2], pad[2:, 1:-1], pad[:-2, 1:-1]
-    dzdu = (right - left) * np.float32(0.5)
-    dzdv = (down - up) * np.float32(0.5)
-    ok = (z > 0) & (right > 0) & (left > 0) & (down > 0) & (up > 0)
+    s = int(window)
+    if s < 0:
+        raise ValueError(f"depth_normals: window must be >= 0, got {window}")
+    measured = z > 0
+    if s > 0:
+        import cv2
+
+        k = (2 * s + 1, 2 * s + 1)
+        valid = measured.astype(np.float32)
+        num = cv2.boxFilter(z * valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        z = np.where(den > 0.5, num / np.maximum(den, np.float32(1e-6)), np.float32(0.0)).astype(np.float32)
+    step = max(s, 1)
+    pad = np.pad(z, step, mode="edge")
+    H, W = z.shape
+    right, left = pad[step:step + H, 2 * step:], pad[step:step + H, :W]
+    down, up = pad[2 * step:, step:step + W], pad[:H, step:step + W]
+    dzdu = (right - left) * np.float32(0.5 / step)
+    dzdv = (down - up) * np.float32(0.5 / step)
+    ok = measured & (z > 0) & (right > 0) & (left > 0) & (down > 0) & (up > 0)
     ok &= (np.abs(dzdu) < max_step) & (np.abs(dzdv) < max_step)
-    n = np.empty((3, *z.shape), np.float32)
+    n = np.empty((3, H, W), np.float32)
     inv_z = np.float32(1.0) / np.where(ok, z, np.float32(1.0))
     np.multiply(dzdu, inv_z * np.float32(-K[0, 0]), out=n[0])
     np.multiply(dzdv, inv_z * np.float32(-K[1, 1]), out=n[1])
@@ -152,7 +178,7 @@ def seg_input(cfg: SegNetConfig, rgb: np.ndarray, depth_m: np.ndarray | None = N
         raise ValueError(f"this segmentation network takes depth ({cfg.depth_input}): pass depth_m and K")
     if depth_m.shape != rgb.shape[:2]:
         raise ValueError(f"depth {depth_m.shape} and rgb {rgb.shape[:2]} differ in size")
-    return np.concatenate([x, depth_normals(depth_m, K)])
+    return np.concatenate([x, depth_normals(depth_m, K, window=cfg.normal_window)])
 
 
 class Instance(NamedTuple):

@@ -1,9 +1,23 @@
 """Synthetic RGB-D scenes of the user's objects, written as a BOP dataset (pybullet, CPU).
 
 Per scene: pybullet physics drops a random subset of the object set and random
-distractors onto a plane with a procedural texture; per image, a camera on the
-upper hemisphere around the pile (distance range configurable), random lighting,
-TinyRenderer at 640 x 480 for RGB, depth and the visible-object segmentation.
+distractors onto a plane with a texture; per image, a camera on the upper hemisphere
+around the pile, random lighting, TinyRenderer for RGB, depth and the visible-object
+segmentation.
+
+Every way a user's data can differ from the training data is a ``SynthConfig`` field,
+so the same generator makes the training data, widely randomised training data and
+the shifted test splits of the robustness suite (``config/robustness_suite.yaml``,
+docs/robustness.md): camera intrinsics (``focal``, ``principal_offset``, image size),
+``distance`` / ``elevation_deg``, object ``appearance``, ``distractor_set``, ``floor``,
+lighting ranges, ``depth_model`` / ``depth_holes``, and clutter (``objects_per_scene``,
+``distractors``, ``drop_area``). Each categorical field also takes ``mixed``: a random
+choice per scene or object among the kinds listed for it.
+
+Determinism: a scene depends on (seed, scene id) only. The draws of the original
+generator come from one stream and stay in their order, so the default config writes
+the same scenes as before these options existed; the draws the options add come from a
+second stream.
 
 Camera model: TinyRenderer is one pixel row off an ideal pinhole camera (measured,
 ../shared/docs/environment.md), so the OpenGL projection is built with cy + 1; the
@@ -37,6 +51,28 @@ from .bop import (
 )
 from .objects import ObjectModel, load_object_set
 
+APPEARANCES = ("random", "material", "flat", "texture", "grey")
+DISTRACTOR_SETS = ("random_urdfs", "primitives", "meshes")
+FLOORS = ("procedural", "flat", "images")
+DEPTH_MODELS = ("none", "gaussian", "structured_light", "tof")
+# What ``mixed`` draws from: the kinds of widely randomised training data. "meshes" and
+# "images" are left out on purpose, so that the suite's distractor and floor splits show
+# families no training set of this package has seen.
+MIXED = {
+    "appearance": ("random", "material", "flat", "texture", "grey"),
+    "distractor_set": ("random_urdfs", "primitives"),
+    "floor": ("procedural", "flat"),
+    "depth_model": ("none", "gaussian", "structured_light", "tof"),
+}
+# pybullet_data models used as the "meshes" distractors, scaled to 4-14 cm (none is a demo object)
+DISTRACTOR_MESHES = ("soccerball.urdf", "cube.urdf", "block.urdf", "domino/domino.urdf", "sphere2red.urdf",
+                     "tray/traybox.urdf", "r2d2.urdf", "cube_small.urdf", "sphere_small.urdf", "table/table.urdf",
+                     "samurai.urdf", "racecar/racecar.urdf")  # fmt: skip
+# pybullet_data images used by floor "images"
+FLOOR_IMAGES = ("table/table.png", "tray/tray.jpg", "domino/domino.jpg", "checker_grid.jpg", "laikago/laikago_tex.jpg",
+                "roboschool/models_outdoor/stadium/stadium_grass.jpg", "racecar/meshes/wheel.jpg", "uvmap.png",
+                "colors16.png", "tex256.png", "jenga/jenga.png", "duckCM.png")  # fmt: skip
+
 
 @dataclass(frozen=True)
 class SynthConfig:
@@ -46,30 +82,77 @@ class SynthConfig:
     fy: float = 600.0
     cx: float = 319.5
     cy: float = 239.5
+    # per scene, when set: focal length drawn from this range [px] (fx = fy), and the principal
+    # point moved by up to this many pixels from (cx, cy) in each direction
+    focal: tuple[float, float] | None = None
+    principal_offset: float = 0.0
     distance: tuple[float, float] = (0.45, 0.85)  # camera to pile centre [m]
     elevation_deg: tuple[float, float] = (25.0, 80.0)
     objects_per_scene: tuple[int, int] = (3, 8)  # drawn from the set, one instance each
     distractors: tuple[int, int] = (1, 4)
     drop_area: float = 0.25  # side of the square the objects are dropped over [m]
-    depth_noise: bool = False  # z-dependent Gaussian noise, ~1 mm at 0.5 m
+    # per object: random = a random flat colour for untextured meshes, textured ones keep their
+    # texture; material = the mesh's own material or texture (untextured meshes render white/grey);
+    # flat = a random flat colour for every object; texture = a random procedural texture;
+    # grey = a random grey; mixed = one of these per object
+    appearance: str = "random"
+    distractor_set: str = "random_urdfs"  # random_urdfs | primitives | meshes | mixed (per distractor)
+    floor: str = "procedural"  # procedural | flat | images (pybullet_data pictures) | mixed (per scene)
+    ambient: tuple[float, float] = (0.3, 0.7)  # lighting coefficients, drawn per image
+    diffuse: tuple[float, float] = (0.4, 0.8)
+    specular: tuple[float, float] = (0.0, 0.3)
+    light_colour_min: float = 0.7  # each RGB channel of the light's colour in [this, 1]
+    shadow: tuple[int, int] = (0, 1)  # shadows off/on, drawn per image from this range
+    # none; gaussian = z-dependent noise (~1 mm at 0.5 m); structured_light = disparity quantised to
+    # 1/8 px with noise, and the projector's shadow beside depth edges missing; tof = noise growing
+    # with depth and darker surfaces, mixed pixels at depth edges; mixed = one of them per image
+    depth_model: str = "none"
+    depth_noise_scale: float = 1.0  # multiplies the depth model's noise
     depth_holes: float = 0.0  # fraction of pixels zeroed, plus holes at depth edges when > 0
     depth_scale: float = 0.1  # BOP depth png units: 0.1 mm
     near: float = 0.05
     far: float = 5.0
     split: str = "train"
 
+    def __post_init__(self):
+        for name, kinds in (("appearance", APPEARANCES), ("distractor_set", DISTRACTOR_SETS), ("floor", FLOORS),
+                            ("depth_model", DEPTH_MODELS)):  # fmt: skip
+            value = getattr(self, name)
+            if value not in (*kinds, "mixed"):
+                raise ValueError(f"SynthConfig.{name} must be one of {(*kinds, 'mixed')}, got {value!r}")
+
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
-def projection_matrix(cfg: SynthConfig) -> list[float]:
-    """OpenGL projection of the pinhole K, with TinyRenderer's one-row offset (cy + 1)."""
+def synth_config(**overrides) -> SynthConfig:
+    """A SynthConfig from plain values (YAML, JSON): lists become the tuples the fields hold."""
+    fields = SynthConfig.__dataclass_fields__
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown SynthConfig fields {unknown}; known: {sorted(fields)}")
+    return SynthConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+
+
+def scene_camera_K(cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
+    """The scene's intrinsics: cfg's, or drawn from its ``focal`` / ``principal_offset`` ranges."""
+    K = cfg.K
+    if cfg.focal is not None:
+        K[0, 0] = K[1, 1] = rng.uniform(*cfg.focal)
+    if cfg.principal_offset > 0:
+        K[:2, 2] += rng.uniform(-cfg.principal_offset, cfg.principal_offset, 2)
+    return K
+
+
+def projection_matrix(cfg: SynthConfig, K: np.ndarray | None = None) -> list[float]:
+    """OpenGL projection of the pinhole K (default cfg.K), with TinyRenderer's one-row offset (cy + 1)."""
+    K = cfg.K if K is None else K
     W, H, n, f = cfg.width, cfg.height, cfg.near, cfg.far
-    cy = cfg.cy + 1.0
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2] + 1.0
     P = np.array([
-        [2 * cfg.fx / W, 0.0, 1 - 2 * cfg.cx / W, 0.0],
-        [0.0, 2 * cfg.fy / H, 2 * cy / H - 1, 0.0],
+        [2 * fx / W, 0.0, 1 - 2 * cx / W, 0.0],
+        [0.0, 2 * fy / H, 2 * cy / H - 1, 0.0],
         [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
         [0.0, 0.0, -1.0, 0.0],
     ])  # fmt: skip
@@ -143,11 +226,19 @@ def _random_quat_xyzw(rng: np.random.Generator) -> list[float]:
     return (q / np.linalg.norm(q)).tolist()
 
 
-def _noisy_depth(depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
+def _noisy_depth(depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator, rng2: np.random.Generator,
+                 rgb: np.ndarray, fx: float) -> np.ndarray:  # fmt: skip
+    """The sensor's depth: ``rng`` draws what the original generator drew (gaussian, holes), ``rng2`` the rest."""
     out = depth.copy()
-    if cfg.depth_noise:
-        sigma = 0.004 * out**2  # ~1 mm at 0.5 m, ~4 mm at 1 m (structured-light-like)
+    model = cfg.depth_model if cfg.depth_model != "mixed" else MIXED["depth_model"][rng2.integers(4)]
+    k = cfg.depth_noise_scale
+    if model == "gaussian":
+        sigma = 0.004 * k * out**2  # ~1 mm at 0.5 m, ~4 mm at 1 m (structured-light-like)
         out += rng.normal(size=out.shape).astype(np.float32) * sigma.astype(np.float32)
+    elif model == "structured_light":
+        out = _structured_light(out, rng2, fx, k)
+    elif model == "tof":
+        out = _time_of_flight(out, rng2, rgb, k)
     if cfg.depth_holes > 0:
         out[rng.random(out.shape) < cfg.depth_holes] = 0.0
         edges = cv2.Canny((np.clip(depth, 0, 2.55) * 100).astype(np.uint8), 5, 15) > 0
@@ -155,12 +246,150 @@ def _noisy_depth(depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator) 
     return out
 
 
+def _structured_light(depth: np.ndarray, rng: np.random.Generator, fx: float, k: float,
+                      baseline: float = 0.05) -> np.ndarray:  # fmt: skip
+    """A stereo / projector sensor: disparity noise and 1/8 px quantisation, the projector's shadow missing.
+
+    Depth z <-> disparity d = fx * b / z. Noise of 0.08 px (x k) on d gives ~1 mm at 0.5 m with
+    fx 600 and grows with z^2; a pixel is missing where a surface in front of it, up to the
+    disparity change to the right, hides it from a projector ``baseline`` to the right: a band left of
+    each near object's left edge, as wide as the disparity jump.
+    """
+    valid = depth > 0
+    disp = np.where(valid, fx * baseline / np.maximum(depth, 1e-6), 0.0)
+    disp = disp + rng.normal(0.0, 0.08 * k, depth.shape) * valid
+    disp = np.round(disp * 8) / 8
+    out = np.where(valid & (disp > 0), fx * baseline / np.maximum(disp, 1e-6), 0.0).astype(np.float32)
+    # projector shadow: pixel x is occluded when some pixel x + j (j <= shift) is nearer by enough
+    # that its disparity exceeds this pixel's by j
+    d0 = np.where(valid, fx * baseline / np.maximum(depth, 1e-6), 0.0)
+    shadow = np.zeros(depth.shape, bool)
+    jump = d0.max(initial=0) - d0[valid].min(initial=0) if valid.any() else 0.0
+    for j in range(1, int(min(64, math.ceil(jump))) + 1):  # the widest a shadow can be
+        nb = np.zeros_like(d0)
+        nb[:, :-j] = d0[:, j:]
+        shadow |= nb - d0 > j
+    out[shadow] = 0.0
+    out[rng.random(depth.shape) < 0.003 * k] = 0.0  # speckle dropouts
+    return out
+
+
+def _time_of_flight(depth: np.ndarray, rng: np.random.Generator, rgb: np.ndarray, k: float) -> np.ndarray:
+    """A ToF sensor: noise growing with depth and falling with the surface's brightness, mixed edge pixels."""
+    valid = depth > 0
+    bright = rgb.mean(-1) / 255.0
+    sigma = k * (0.001 + 0.002 * depth) / np.sqrt(np.clip(bright, 0.05, 1.0))
+    out = depth + rng.normal(size=depth.shape) * sigma
+    # flying pixels: at a depth edge a pixel sees both surfaces and reports a depth between them
+    edges = cv2.Canny((np.clip(depth, 0, 2.55) * 100).astype(np.uint8), 5, 15) > 0
+    edges = cv2.dilate(edges.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    near = cv2.erode(np.where(valid, depth, 100.0).astype(np.float32), np.ones((5, 5), np.uint8))
+    far = cv2.dilate(depth.astype(np.float32), np.ones((5, 5), np.uint8))
+    w = rng.random(depth.shape)
+    mixed = edges & (rng.random(depth.shape) < 0.5)
+    out[mixed] = (w * near + (1 - w) * far)[mixed]
+    out[bright < 0.04] = 0.0  # too little light comes back from black surfaces
+    return np.where(valid, out, 0.0).astype(np.float32)
+
+
+def _white_texture(p, cid: int, tmp: Path) -> int:
+    path = tmp / "white.png"
+    cv2.imwrite(str(path), np.full((4, 4, 3), 255, np.uint8))
+    return p.loadTexture(str(path), physicsClientId=cid)
+
+
+def _set_floor(p, cid: int, plane: int, kind: str, rng: np.random.Generator, rng2: np.random.Generator,
+               tmp: Path) -> None:  # fmt: skip
+    if kind == "mixed":
+        kind = MIXED["floor"][rng2.integers(len(MIXED["floor"]))]
+    tex_path = tmp / "plane.png"
+    _procedural_texture(rng, tex_path)  # always drawn, so the other draws keep their order
+    if kind == "flat":
+        colour = rng2.integers(0, 256, 3)
+        img = np.clip(colour + rng2.normal(0, 4, (64, 64, 3)), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(tex_path), img)
+    elif kind == "images":
+        import pybullet_data
+
+        src = Path(pybullet_data.getDataPath()) / FLOOR_IMAGES[rng2.integers(len(FLOOR_IMAGES))]
+        img = cv2.imread(str(src))
+        if img is None:
+            raise FileNotFoundError(f"floor image {src} is missing from pybullet_data")
+        cv2.imwrite(str(tex_path), img)
+    tex = p.loadTexture(str(tex_path), physicsClientId=cid)
+    p.changeVisualShape(plane, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
+
+
+def _set_appearance(p, cid: int, body: int, obj: ObjectModel, kind: str, rng: np.random.Generator,
+                    rng2: np.random.Generator, tmp: Path, white: int) -> None:  # fmt: skip
+    if kind == "mixed":
+        kind = MIXED["appearance"][rng2.integers(len(MIXED["appearance"]))]
+    if kind == "random":
+        if not _has_texture(obj.mesh_path):
+            p.changeVisualShape(body, -1, rgbaColor=[*(0.2 + 0.8 * rng.random(3)), 1.0], physicsClientId=cid)
+    elif kind == "flat":
+        p.changeVisualShape(body, -1, textureUniqueId=white, rgbaColor=[*(0.15 + 0.85 * rng2.random(3)), 1.0],
+                            physicsClientId=cid)  # fmt: skip
+    elif kind == "grey":
+        g = float(rng2.uniform(0.3, 0.95))
+        p.changeVisualShape(body, -1, textureUniqueId=white, rgbaColor=[g, g, g, 1.0], physicsClientId=cid)
+    elif kind == "texture":
+        path = tmp / f"obj_{body}.png"
+        _procedural_texture(rng2, path, size=128)
+        tex = p.loadTexture(str(path), physicsClientId=cid)
+        p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
+    # "material": the mesh as its files describe it
+
+
+def _add_distractor(p, cid: int, kind: str, pos_z: float, cfg: SynthConfig, rng: np.random.Generator,
+                    rng2: np.random.Generator) -> None:  # fmt: skip
+    """One distractor dropped from height ``pos_z``; ``rng`` draws as the original generator did."""
+    if kind == "mixed":
+        kind = MIXED["distractor_set"][rng2.integers(len(MIXED["distractor_set"]))]
+    n = int(rng.integers(0, 1000))
+    pos = [*((rng.random(2) - 0.5) * cfg.drop_area * 1.6), pos_z]
+    quat = _random_quat_xyzw(rng)
+    scale = float(0.6 + 0.6 * rng.random())
+    if kind == "random_urdfs":
+        try:
+            d = p.loadURDF(f"random_urdfs/{n:03d}/{n:03d}.urdf", pos, quat, globalScaling=scale, physicsClientId=cid)
+            p.changeVisualShape(d, -1, rgbaColor=[*(0.2 + 0.8 * rng.random(3)), 1.0], physicsClientId=cid)
+        except p.error:
+            pass
+    elif kind == "primitives":  # a box, sphere, cylinder or capsule of 3-14 cm in a random colour
+        shape = int(rng2.integers(4))
+        size = rng2.uniform(0.015, 0.07, 3)
+        colour = [*(0.15 + 0.85 * rng2.random(3)), 1.0]
+        if shape == 0:
+            vis_kw = col_kw = dict(shapeType=p.GEOM_BOX, halfExtents=size.tolist())
+        elif shape == 1:
+            vis_kw = col_kw = dict(shapeType=p.GEOM_SPHERE, radius=float(size[0]))
+        else:
+            geom = p.GEOM_CYLINDER if shape == 2 else p.GEOM_CAPSULE
+            vis_kw = dict(shapeType=geom, radius=float(size[0]), length=float(2 * size[1]))
+            col_kw = dict(shapeType=geom, radius=float(size[0]), height=float(2 * size[1]))
+        vis = p.createVisualShape(rgbaColor=colour, physicsClientId=cid, **vis_kw)
+        col = p.createCollisionShape(physicsClientId=cid, **col_kw)
+        p.createMultiBody(0.05, col, vis, pos, quat, physicsClientId=cid)
+    else:  # "meshes": a pybullet_data model scaled to 4-14 cm, in its own colours
+        urdf = DISTRACTOR_MESHES[rng2.integers(len(DISTRACTOR_MESHES))]
+        try:
+            d = p.loadURDF(urdf, pos, quat, physicsClientId=cid)
+            lo, hi = p.getAABB(d, physicsClientId=cid)
+            p.removeBody(d, physicsClientId=cid)
+            extent = max(float(np.max(np.subtract(hi, lo))), 1e-3)
+            p.loadURDF(urdf, pos, quat, globalScaling=float(rng2.uniform(0.04, 0.14) / extent), physicsClientId=cid)
+        except p.error:
+            pass
+
+
 def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str, seed: int, out_dir: str) -> dict:
     """Simulate one scene and write its images; deterministic in (seed, scene_id)."""
     import pybullet as p
     import pybullet_data
 
-    rng = np.random.default_rng([seed, scene_id])
+    rng = np.random.default_rng([seed, scene_id])  # the original generator's draws, in their order
+    rng2 = np.random.default_rng([seed, scene_id, 1])  # the draws of the options added since
     objects = load_object_set(objects_yaml)
     scene_dir = Path(out_dir) / cfg.split / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
@@ -171,37 +400,25 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         plane = p.loadURDF("plane.urdf", physicsClientId=cid)
-        with tempfile.TemporaryDirectory() as tmp:
-            tex_path = Path(tmp) / "plane.png"
-            _procedural_texture(rng, tex_path)
-            tex = p.loadTexture(str(tex_path), physicsClientId=cid)
-            p.changeVisualShape(plane, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
-
-        lo, hi = cfg.objects_per_scene
-        n_obj = int(rng.integers(min(lo, len(objects)), min(hi, len(objects)) + 1))
-        chosen = [objects[i] for i in sorted(rng.choice(len(objects), n_obj, replace=False))]
-        bodies: list[tuple[int, ObjectModel]] = []
-        for k, obj in enumerate(chosen):
-            kw = dict(fileName=str(obj.mesh_path), meshScale=obj.scale.tolist(), physicsClientId=cid)
-            vis = p.createVisualShape(p.GEOM_MESH, visualFramePosition=obj.mesh_offset.tolist(), **kw)
-            col = p.createCollisionShape(p.GEOM_MESH, collisionFramePosition=obj.mesh_offset.tolist(), **kw)
-            pos = [*((rng.random(2) - 0.5) * cfg.drop_area), 0.05 + 0.06 * k]
-            body = p.createMultiBody(0.1, col, vis, pos, _random_quat_xyzw(rng), physicsClientId=cid)
-            if not _has_texture(obj.mesh_path):
-                colour = [*(0.2 + 0.8 * rng.random(3)), 1.0]
-                p.changeVisualShape(body, -1, rgbaColor=colour, physicsClientId=cid)
-            bodies.append((body, obj))
-        lo, hi = cfg.distractors
-        for k in range(int(rng.integers(lo, hi + 1))):
-            n = int(rng.integers(0, 1000))
-            urdf = f"random_urdfs/{n:03d}/{n:03d}.urdf"
-            pos = [*((rng.random(2) - 0.5) * cfg.drop_area * 1.6), 0.05 + 0.06 * (k + len(bodies))]
-            try:
-                d = p.loadURDF(urdf, pos, _random_quat_xyzw(rng), globalScaling=float(0.6 + 0.6 * rng.random()),
-                               physicsClientId=cid)  # fmt: skip
-                p.changeVisualShape(d, -1, rgbaColor=[*(0.2 + 0.8 * rng.random(3)), 1.0], physicsClientId=cid)
-            except p.error:
-                pass
+        with tempfile.TemporaryDirectory() as tmp_name:
+            tmp = Path(tmp_name)
+            _set_floor(p, cid, plane, cfg.floor, rng, rng2, tmp)
+            white = _white_texture(p, cid, tmp)
+            lo, hi = cfg.objects_per_scene
+            n_obj = int(rng.integers(min(lo, len(objects)), min(hi, len(objects)) + 1))
+            chosen = [objects[i] for i in sorted(rng.choice(len(objects), n_obj, replace=False))]
+            bodies: list[tuple[int, ObjectModel]] = []
+            for k, obj in enumerate(chosen):
+                kw = dict(fileName=str(obj.mesh_path), meshScale=obj.scale.tolist(), physicsClientId=cid)
+                vis = p.createVisualShape(p.GEOM_MESH, visualFramePosition=obj.mesh_offset.tolist(), **kw)
+                col = p.createCollisionShape(p.GEOM_MESH, collisionFramePosition=obj.mesh_offset.tolist(), **kw)
+                pos = [*((rng.random(2) - 0.5) * cfg.drop_area), 0.05 + 0.06 * k]
+                body = p.createMultiBody(0.1, col, vis, pos, _random_quat_xyzw(rng), physicsClientId=cid)
+                _set_appearance(p, cid, body, obj, cfg.appearance, rng, rng2, tmp, white)
+                bodies.append((body, obj))
+            lo, hi = cfg.distractors
+            for k in range(int(rng.integers(lo, hi + 1))):
+                _add_distractor(p, cid, cfg.distractor_set, 0.05 + 0.06 * (k + len(bodies)), cfg, rng, rng2)
         for _ in range(480):  # 2 s at 240 Hz: everything has settled
             p.stepSimulation(physicsClientId=cid)
 
@@ -213,8 +430,8 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
         centre = np.mean([pos for *_, pos in poses], axis=0) if poses else np.zeros(3)
 
         cameras, gts, infos = {}, {}, {}
-        proj = projection_matrix(cfg)
-        K = cfg.K
+        K = scene_camera_K(cfg, rng2)
+        proj = projection_matrix(cfg, K)
         for im_id in range(images):
             az = rng.uniform(0, 2 * math.pi)
             el = math.radians(rng.uniform(*cfg.elevation_deg))
@@ -227,15 +444,17 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
             img = p.getCameraImage(
                 cfg.width, cfg.height, view_matrix(R_w2c, t_w2c), proj, renderer=p.ER_TINY_RENDERER,
                 lightDirection=(light / np.linalg.norm(light)).tolist(),
-                lightColor=(0.7 + 0.3 * rng.random(3)).tolist(), lightDistance=2.0,
-                lightAmbientCoeff=float(rng.uniform(0.3, 0.7)), lightDiffuseCoeff=float(rng.uniform(0.4, 0.8)),
-                lightSpecularCoeff=float(rng.uniform(0.0, 0.3)), shadow=int(rng.integers(0, 2)),
+                lightColor=(cfg.light_colour_min + (1 - cfg.light_colour_min) * rng.random(3)).tolist(),
+                lightDistance=2.0, lightAmbientCoeff=float(rng.uniform(*cfg.ambient)),
+                lightDiffuseCoeff=float(rng.uniform(*cfg.diffuse)),
+                lightSpecularCoeff=float(rng.uniform(*cfg.specular)),
+                shadow=int(rng.integers(cfg.shadow[0], cfg.shadow[1] + 1)),
                 physicsClientId=cid,
             )  # fmt: skip
             rgb = np.reshape(np.asarray(img[2], dtype=np.uint8), (cfg.height, cfg.width, 4))[..., :3]
             depth = depth_from_buffer(np.reshape(np.asarray(img[3], dtype=np.float32), (cfg.height, cfg.width)), cfg)
             seg = np.reshape(np.asarray(img[4], dtype=np.int64), (cfg.height, cfg.width))
-            depth_out = _noisy_depth(depth, cfg, rng)
+            depth_out = _noisy_depth(depth, cfg, rng, rng2, rgb, float(K[0, 0]))
             cv2.imwrite(str(scene_dir / "rgb" / f"{im_id:06d}.png"), np.ascontiguousarray(rgb[..., ::-1]))
             save_depth_m(scene_dir / "depth" / f"{im_id:06d}.png", depth_out, cfg.depth_scale)
             cameras[im_id] = Camera(K, cfg.depth_scale, R_w2c, t_w2c)
@@ -295,17 +514,23 @@ def generate(
     workers: int | None = None,
     cfg: SynthConfig = SynthConfig(),
     progress: bool = True,
+    first_scene: int = 0,
 ) -> dict:
-    """Write a BOP dataset: models (mm) + models_info, and ``scenes`` scenes of the split."""
+    """Write a BOP dataset: models (mm) + models_info, and scenes first_scene .. first_scene + scenes - 1.
+
+    A scene depends on (seed, scene id) alone, so a dataset grows by later calls with a
+    larger ``first_scene`` and the same seed and config.
+    """
     out = Path(out)
     objects = load_object_set(objects_yaml)
     for o in objects:
         save_model_ply(out / "models" / f"obj_{o.obj_id:06d}.ply", o.vertices, o.faces)
     save_models_info(out / "models" / "models_info.json", objects)
-    (out / "camera.json").write_text(json.dumps(
+    (out / "camera.json").write_text(json.dumps(  # nominal; scene_camera.json has each image's K
         {"cx": cfg.cx, "cy": cfg.cy, "fx": cfg.fx, "fy": cfg.fy, "width": cfg.width, "height": cfg.height,
          "depth_scale": cfg.depth_scale}, indent=1) + "\n")  # fmt: skip
-    jobs = [(s, images_per_scene, cfg, str(objects_yaml), seed, str(out)) for s in range(scenes)]
+    jobs = [(s, images_per_scene, cfg, str(objects_yaml), seed, str(out))
+            for s in range(first_scene, first_scene + scenes)]  # fmt: skip
     workers = max(1, min(workers or os.cpu_count() or 1, scenes))
     t0 = time.perf_counter()
     from tqdm import tqdm
@@ -326,6 +551,7 @@ def generate(
     stats = {
         "scenes": scenes, "images": scenes * images_per_scene, "workers": workers, "seconds": seconds,
         "fps": scenes * images_per_scene / seconds if seconds > 0 else None, "seed": seed, "config": asdict(cfg),
+        "first_scene": first_scene,
     }  # fmt: skip
-    (out / "synth_stats.json").write_text(json.dumps(stats, indent=1) + "\n")
+    (out / f"synth_stats_{cfg.split}.json").write_text(json.dumps(stats, indent=1) + "\n")
     return stats

@@ -75,6 +75,7 @@ class TrainSegConfig:
     lr_drop_factor: float = 0.1
     background_weight: float = 0.3  # background outnumbers objects ~50:1
     depth_input: str = "none"  # "normals": the SegNet also sees the depth's surface normals (model/segnet.py)
+    normal_window: int = 0  # those normals from the depth smoothed over +-w pixels (SegNetConfig.normal_window)
     augment: bool = True
     workers: int = 0
     seed: int = 0
@@ -133,6 +134,15 @@ def _split_by_scene(items, fraction: float, seed: int):
 
 
 @torch.no_grad()
+def _init_weights(load_fn, ckpt: Path, dev, net) -> None:
+    """Start from another checkpoint's weights (fine-tuning): same architecture, fresh optimizer and epoch 0."""
+    loaded, _ = load_fn(ckpt, dev)
+    try:
+        net.load_state_dict(loaded.state_dict())
+    except RuntimeError as e:
+        raise ValueError(f"--init {ckpt}: its network does not match this config's ({e})") from e
+
+
 def _resume(load_fn, ckpt: Path, dev, net, opt) -> dict:
     """Weights and optimizer from our own checkpoint; returns the saved training state."""
     loaded, meta = load_fn(ckpt, dev)
@@ -173,8 +183,12 @@ def validate_pose(net, dataset, indices, device, batch_size: int = 16) -> dict:
 
 def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg: TrainPoseConfig,
                split: str = "train", val_split: str | None = None, resume: bool = False, device: str = "auto",
-               progress: bool = True) -> dict:  # fmt: skip
-    """Train the pose network on a BOP dataset of ``objects_yaml``'s objects; returns the summary."""
+               progress: bool = True, init: str | Path | None = None) -> dict:  # fmt: skip
+    """Train the pose network on a BOP dataset of ``objects_yaml``'s objects; returns the summary.
+
+    ``init``: a checkpoint directory whose pose.pt weights start the run (fine-tuning); ignored
+    when ``resume`` finds a checkpoint in ``out``.
+    """
     from tqdm import tqdm
 
     rank, world = _dist()
@@ -218,6 +232,8 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
     ckpt = out / "pose.pt"
     if resume and ckpt.exists():
         state = _resume(load_pose_checkpoint, ckpt, dev, net, opt)
+    elif init is not None:
+        _init_weights(load_pose_checkpoint, Path(init) / "pose.pt", dev, net)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     weights = LossWeights(regulariser=cfg.regulariser_weight, ranking=cfg.ranking_weight)
     meta_objects = object_meta(objects)
@@ -279,7 +295,8 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
 class SegFrames(torch.utils.data.Dataset):
     """Whole frames with label images: 0 background, k + 1 for obj_ids[k] (visible masks)."""
 
-    def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0, depth_input: str = "none"):
+    def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0, depth_input: str = "none",
+                 normal_window: int = 0):  # fmt: skip
         from .bop import BopDataset
 
         self.ds = BopDataset(data, split)
@@ -287,6 +304,7 @@ class SegFrames(torch.utils.data.Dataset):
         self.class_of = {o: i + 1 for i, o in enumerate(obj_ids)}
         self.augment, self.seed, self.epoch = augment, seed, 0
         self.depth_input = depth_input
+        self.input_cfg = SegNetConfig(depth_input=depth_input, normal_window=normal_window)
 
     def __len__(self):
         return len(self.frames)
@@ -304,7 +322,7 @@ class SegFrames(torch.utils.data.Dataset):
             rng = np.random.default_rng([self.seed, self.epoch, idx])
             rgb = color_jitter(rgb, (0.2, 0.2, 0.2, 0.05), rng)
             flip = rng.random() < 0.5
-        x = seg_input(SegNetConfig(depth_input=self.depth_input), rgb, f.depth_m, f.K)
+        x = seg_input(self.input_cfg, rgb, f.depth_m, f.K)
         if flip:  # a mirrored image has mirrored normals: x component negated
             x, labels = x[:, :, ::-1].copy(), labels[:, ::-1]
             if self.depth_input == "normals":
@@ -325,7 +343,8 @@ def seg_lr(cfg: TrainSegConfig, epoch: int) -> float:
 
 
 def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train", resume: bool = False,
-              device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
+              device: str = "auto", progress: bool = True, init: str | Path | None = None) -> dict:  # fmt: skip
+    """Train the SegNet; ``init`` as train_pose's (seg.pt of that directory)."""
     from tqdm import tqdm
 
     rank, world = _dist()
@@ -333,8 +352,9 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
     out = Path(out)
     torch.manual_seed(cfg.seed + rank)
     obj_ids = [o.obj_id for o in load_object_set(objects_yaml)]
-    net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1, depth_input=cfg.depth_input).to(dev)
-    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed, cfg.depth_input)
+    net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1, depth_input=cfg.depth_input,
+                        normal_window=cfg.normal_window).to(dev)  # fmt: skip
+    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed, cfg.depth_input, cfg.normal_window)
     sampler = torch.utils.data.distributed.DistributedSampler(ds, seed=cfg.seed) if world > 1 else None
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
                                          num_workers=cfg.workers, drop_last=len(ds) > cfg.batch_size,
@@ -344,6 +364,8 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
     ckpt = out / "seg.pt"
     if resume and ckpt.exists():
         state = _resume(load_seg_checkpoint, ckpt, dev, net, opt)
+    elif init is not None:
+        _init_weights(load_seg_checkpoint, Path(init) / "seg.pt", dev, net)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     weight = torch.ones(len(obj_ids) + 1, device=dev)
     weight[0] = cfg.background_weight

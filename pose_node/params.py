@@ -175,6 +175,13 @@ def pipeline_config(get):
                           twin_steps=get("twin_steps"), twin_keep=get("twin_keep"))  # fmt: skip
 
 
+def publish_thresholds(get):
+    from model.pipeline import PublishThresholds
+
+    return PublishThresholds(max_sigma=get("max_sigma"), min_inlier_ratio=get("min_inlier_ratio"),
+                             min_seg_score=get("min_seg_score"))  # fmt: skip
+
+
 def inference_options(get):
     from model.pipeline import InferenceOptions
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.pipeline import rejection
 from msg_adapters import decode_rgbd_frame, image_to_numpy
 
 from .params import inference_options, pipeline_config
@@ -67,19 +68,6 @@ class Outcome:
     inference_s: float
 
 
-def rejection(d, max_sigma: float, min_ratio: float, min_score: float) -> str | None:
-    """Why detection ``d`` is not published, or None when it passes every threshold."""
-    if d.degenerate:
-        return "degenerate voting"
-    if d.sigma > max_sigma:
-        return f"sigma {d.sigma:.3f} > max_sigma {max_sigma}"
-    if d.inlier_ratio < min_ratio:
-        return f"inlier ratio {d.inlier_ratio:.2f} < min_inlier_ratio {min_ratio}"
-    if d.seg_score < min_score:
-        return f"segmentation score {d.seg_score:.2f} < min_seg_score {min_score}"
-    return None
-
-
 class FrameProcessor:
     """Checkpoint + parameters -> a callable from one message set to an :class:`Outcome`."""
 
@@ -117,7 +105,7 @@ class FrameProcessor:
         self.wanted_classes = {self.class_of_name[o["name"]] for o in self.objects}
         self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device,
                                      model_points=[o["model_points"] for o in objects],
-                                     options=inference_options(get))  # fmt: skip
+                                     options=inference_options(get), symmetries=objects)  # fmt: skip
         self.device = device
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "

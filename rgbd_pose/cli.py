@@ -29,28 +29,52 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return demo.run(frames=args.frames, rate_hz=args.rate, out=args.out)
 
 
+# rgbd-pose synth flags -> SynthConfig fields (model/synth.py documents each)
+SYNTH_FLAGS = ("width", "height", "focal", "principal_offset", "distance", "elevation_deg", "objects_per_scene",
+               "distractors", "drop_area", "appearance", "distractor_set", "floor", "ambient", "diffuse", "specular",
+               "light_colour_min", "shadow", "depth_model", "depth_noise_scale", "depth_holes")  # fmt: skip
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from dataclasses import replace
+    import yaml
 
-    from model.synth import SynthConfig, generate
+    from model.synth import generate, synth_config
 
-    cfg = replace(
-        SynthConfig(),
-        distance=tuple(args.distance),
-        objects_per_scene=tuple(args.objects_per_scene),
-        distractors=tuple(args.distractors),
-        depth_noise=args.depth_noise,
-        depth_holes=args.depth_holes,
-        split=args.split,
-    )
     from .resources import config_file
 
+    values = yaml.safe_load(Path(args.config).read_text()) or {} if args.config else {}
+    values.update({k: getattr(args, k) for k in SYNTH_FLAGS if getattr(args, k) is not None})
+    if args.depth_noise:
+        values["depth_model"] = "gaussian"
+    if "width" in values and "cx" not in values:  # principal point at the centre of another image size
+        values["cx"] = (values["width"] - 1) / 2
+    if "height" in values and "cy" not in values:
+        values["cy"] = (values["height"] - 1) / 2
+    cfg = synth_config(split=args.split, **values)
     objects = args.objects or str(config_file("objects/demo.yaml"))
-    stats = generate(objects, args.out, args.scenes, args.images_per_scene, args.seed, args.workers, cfg)
+    stats = generate(objects, args.out, args.scenes, args.images_per_scene, args.seed, args.workers, cfg,
+                     first_scene=args.first_scene)  # fmt: skip
     print(
         f"wrote {stats['images']} images in {stats['scenes']} scenes to {args.out}/{args.split} in "
         f"{stats['seconds']:.1f} s: {stats['fps']:.2f} frames/s with {stats['workers']} worker(s)"
     )
+    return 0
+
+
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from . import robustness
+
+    splits = robustness.select(robustness.load_suite(args.suite), args.splits, args.role)
+    robustness.render(args.data, splits, args.objects, args.workers)
+    if args.render_only:
+        return 0
+    from .resources import resolve_checkpoint
+
+    result = robustness.run(resolve_checkpoint(args.checkpoint), args.data, splits, args.out,
+                            min_visib_fract=args.min_visib_fract, gt_masks=not args.no_gt_masks, device=args.device,
+                            params=dict(args.param or []))  # fmt: skip
+    print(robustness.markdown(result), end="")
+    print(f"wrote {args.out}/robustness.md, robustness.json and one evaluation folder per split")
     return 0
 
 
@@ -69,7 +93,7 @@ def _cmd_train_pose(args: argparse.Namespace) -> int:
         "lr_drop_epoch": args.lr_drop_epoch, "lr_drop_factor": args.lr_drop_factor, "mask_noise": args.mask_noise,
     })  # fmt: skip
     summary = train_pose(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split,
-                         val_split=args.val_split, resume=args.resume, device=args.device)  # fmt: skip
+                         val_split=args.val_split, resume=args.resume, device=args.device, init=args.init)  # fmt: skip
     last = summary["history"][-1] if summary["history"] else {}
     print(f"pose net: {summary['train_instances']} training instances, {summary['seconds']:.0f} s on "
           f"{summary['device']}; last validation {json.dumps(last)}; wrote {args.out}/pose.pt")  # fmt: skip
@@ -82,10 +106,11 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
     cfg = load_config(TrainSegConfig, args.config, {"epochs": args.epochs, "batch_size": args.batch_size,
                                                     "lr": args.lr, "net": args.net, "seed": args.seed,
                                                     "depth_input": args.depth_input,
+                                                    "normal_window": args.normal_window,
                                                     "lr_drop_epoch": args.lr_drop_epoch,
                                                     "lr_drop_factor": args.lr_drop_factor})  # fmt: skip
     summary = train_seg(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split, resume=args.resume,
-                        device=args.device)  # fmt: skip
+                        device=args.device, init=args.init)  # fmt: skip
     print(f"seg net: {summary['frames']} frames, {summary['seconds']:.0f} s on {summary['device']}; "
           f"wrote {args.out}/seg.pt")
     return 0
@@ -93,15 +118,15 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate
-    from pose_node.params import default_params, pipeline_config
+    from pose_node.params import default_params, pipeline_config, publish_thresholds
 
-    cfg = pipeline_config(default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
-                                          "depth_gate": args.depth_gate, "polish_iters": args.polish_iters,
-                                          "free_space_weight": args.free_space_weight,
-                                          "icp_mode": args.icp_mode, "twin_steps": args.twin_steps,
-                                          "twin_keep": args.twin_keep}))  # fmt: skip
+    get = default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
+                          "depth_gate": args.depth_gate, "polish_iters": args.polish_iters,
+                          "free_space_weight": args.free_space_weight, "icp_mode": args.icp_mode,
+                          "twin_steps": args.twin_steps, "twin_keep": args.twin_keep})  # fmt: skip
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
-                 max_frames=args.max_frames, config=cfg, min_visib_fract=args.min_visib_fract)  # fmt: skip
+                 max_frames=args.max_frames, config=pipeline_config(get), min_visib_fract=args.min_visib_fract,
+                 publish=publish_thresholds(get) if args.publish_thresholds else None)  # fmt: skip
     print((Path(args.out) / "metrics.md").read_text(), end="")
     print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
     return 0 if m["instances"] else 1
@@ -110,7 +135,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_export_checkpoint(args: argparse.Namespace) -> int:
     from model.checkpoint import export_checkpoint_dir
 
-    sizes = export_checkpoint_dir(args.src, args.dst)
+    sizes = export_checkpoint_dir(args.src, args.dst, args.objects)
     print(", ".join(f"{args.dst}/{k}: {v / 1e6:.1f} MB" for k, v in sizes.items()))
     return 0
 
@@ -202,17 +227,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped config/objects/demo.yaml)")
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--scenes", type=int, default=10)
+    p.add_argument("--first-scene", type=int, default=0, help="id of the first scene (grows a dataset; default 0)")
     p.add_argument("--images-per-scene", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
     p.add_argument("--split", default="train", help="BOP split folder name (default: %(default)s)")
-    p.add_argument("--distance", type=float, nargs=2, default=(0.45, 0.85), metavar=("MIN", "MAX"),
-                   help="camera distance range [m] (default: %(default)s)")  # fmt: skip
-    p.add_argument("--objects-per-scene", type=int, nargs=2, default=(3, 8), metavar=("MIN", "MAX"))
-    p.add_argument("--distractors", type=int, nargs=2, default=(1, 4), metavar=("MIN", "MAX"))
-    p.add_argument("--depth-noise", action="store_true", help="add z-dependent Gaussian depth noise")
-    p.add_argument("--depth-holes", type=float, default=0.0, help="fraction of depth pixels dropped (and edges)")
+    p.add_argument("--config", default=None, help="SynthConfig YAML (e.g. config/synth_wide.yaml); flags win")
+    from model.synth import APPEARANCES, DEPTH_MODELS, DISTRACTOR_SETS, FLOORS, SynthConfig
+
+    d = SynthConfig()
+    for flag, kind, nargs, helptext in (
+        ("width", int, None, "image width [px]"), ("height", int, None, "image height [px]"),
+        ("focal", float, 2, "focal length range [px], drawn per scene (default: fx = fy = 600)"),
+        ("principal_offset", float, None, "principal point moved up to this many px from the centre, per scene"),
+        ("distance", float, 2, "camera distance range [m]"), ("elevation_deg", float, 2, "camera elevation range"),
+        ("objects_per_scene", int, 2, "objects of the set per scene, one instance each"),
+        ("distractors", int, 2, "distractors per scene"),
+        ("drop_area", float, None, "side of the square the objects are dropped over [m] (smaller: more occlusion)"),
+        ("ambient", float, 2, "lighting: ambient coefficient range"), ("diffuse", float, 2, "diffuse range"),
+        ("specular", float, 2, "specular range"), ("light_colour_min", float, None, "light colour channels in [x, 1]"),
+        ("shadow", int, 2, "shadows off (0) / on (1), drawn from this range"),
+        ("depth_noise_scale", float, None, "multiplies the depth model's noise"),
+        ("depth_holes", float, None, "fraction of depth pixels dropped (and edges)"),
+    ):  # fmt: skip
+        flagname = "--" + flag.replace("_", "-").replace("-deg", "")
+        p.add_argument(flagname, dest=flag, type=kind, nargs=nargs, default=None,
+                       help=f"{helptext} (default: {getattr(d, flag)})")  # fmt: skip
+    for flag, kinds in (("appearance", APPEARANCES), ("distractor_set", DISTRACTOR_SETS), ("floor", FLOORS),
+                        ("depth_model", DEPTH_MODELS)):  # fmt: skip
+        p.add_argument("--" + flag.replace("_", "-"), dest=flag, choices=(*kinds, "mixed"), default=None,
+                       help=f"model/synth.py SynthConfig.{flag} (default: {getattr(d, flag)})")
+    p.add_argument("--depth-noise", action="store_true", help="the same as --depth-model gaussian")
     p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("robustness", help="render the robustness suite's splits and score a checkpoint on each")
+    p.add_argument("--data", required=True, help="dataset folder of the suite's splits (rendered when missing)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped checkpoints/demo)")
+    p.add_argument("--out", default="eval/robustness", help="output folder (default: %(default)s)")
+    p.add_argument("--suite", default=None, help="suite YAML (default: config/robustness_suite.yaml)")
+    p.add_argument("--splits", nargs="+", metavar="NAME", help="only these splits")
+    p.add_argument("--role", choices=["all", "val", "test"], default="all", help="only val or test splits")
+    p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+    p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
+    p.add_argument("--render-only", action="store_true", help="render the missing splits and stop")
+    p.add_argument("--no-gt-masks", action="store_true", help="skip the ground-truth-mask (pose stage) runs")
+    p.add_argument("--min-visib-fract", type=float, default=0.3,
+                   help="score instances at least this visible (default %(default)s)")
+    p.add_argument("--param", action="append", type=_node_param, metavar="NAME=VALUE",
+                   help="a pose_node parameter other than its default (repeatable)")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=_cmd_robustness)
 
     for name, helptext in (("train-pose", "train the pose network on a BOP dataset"),
                            ("train-seg", "train the segmentation network on a BOP dataset")):  # fmt: skip
@@ -228,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--net", choices=["lite", "paper"])
         p.add_argument("--seed", type=int)
         p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+        p.add_argument("--init", metavar="CKPT_DIR", help="start from this checkpoint directory's weights "
+                       "(fine-tuning: fresh optimizer, epoch 0); --resume wins once --out holds a checkpoint")
         p.add_argument("--device", default="auto", help="auto, cpu or cuda")
         if name == "train-pose":
             p.add_argument("--val-split", default=None, help="validation split (default: hold out scenes)")
@@ -240,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--depth-input", choices=["none", "normals"],
                            help="normals: the SegNet also sees the depth's surface normals")
+            p.add_argument("--normal-window", type=int, help="those normals from the depth smoothed over +-w "
+                           "pixels (default 0: neighbours; docs/robustness.md)")
             p.set_defaults(func=_cmd_train_seg)
         p.add_argument("--lr-drop-epoch", type=int,
                        help="from this epoch on (0-based) the rate is lr x lr_drop_factor (0 = never)")
@@ -278,11 +346,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "free-space penalty (docs/refine.md; default %(default)s, as pose_node; 0 = off)")
     p.add_argument("--min-visib-fract", type=float, default=0.1, help="score only ground-truth instances at least "
                    "this visible (BOP's rule; default %(default)s; 0 = all, hidden ones count as failures)")
+    p.add_argument("--publish-thresholds", action="store_true", help="count only the detections pose_node would "
+                   "publish (its max_sigma, min_inlier_ratio and min_seg_score defaults): what the node publishes")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")
     p.add_argument("src")
     p.add_argument("dst")
+    p.add_argument("--objects", default=None, help="object-set YAML whose symmetry declarations replace the pose "
+                   "checkpoint's (the same objects; a symmetric/asymmetric change needs retraining)")
     p.set_defaults(func=_cmd_export_checkpoint)
 
     p = sub.add_parser("ablation", help="train and score each variant of the method (anchors, L_reg, regression, ...)")

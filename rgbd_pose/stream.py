@@ -38,7 +38,7 @@ def make_stream_data(out: Path, frames: int, objects_per_frame: tuple[int, int],
     from model.synth import SynthConfig, generate
 
     out = Path(out)
-    if (out / "synth_stats.json").exists():
+    if (out / "synth_stats_train.json").exists():
         return out
     cfg = replace(SynthConfig(), objects_per_scene=objects_per_frame, distractors=distractors)
     generate(config_file("objects/demo.yaml"), out, scenes=1, images_per_scene=frames, seed=seed, workers=1,

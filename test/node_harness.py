@@ -1,8 +1,6 @@
 """Helpers for the node tests: a checkpoint, synthetic frames with ground truth, messages, a spinner.
 
-The checkpoint is the shipped demo one when it exists; otherwise networks with
-seeded random weights, saved in the real checkpoint format: enough to test the
-plumbing (topics, stamps, diagnostics, node == offline pipeline), not accuracy.
+The checkpoint is the shipped demo one; a test that needs it fails when it is missing.
 """
 
 from __future__ import annotations
@@ -19,25 +17,16 @@ from rgbd_pose.resources import checkpoints_dir, config_file
 DEMO_OBJECTS = config_file("objects/demo.yaml")
 
 
-def demo_checkpoint() -> Path | None:
+def demo_checkpoint() -> Path:
+    """The shipped checkpoints/demo; the test fails, naming it, when it is missing (no random-weight stand-in:
+    a node test that passed with random weights would say nothing about the poses it publishes)."""
+    import pytest
+
     d = checkpoints_dir() / "demo"
-    return d if (d / "pose.pt").is_file() and (d / "seg.pt").is_file() else None
-
-
-def random_checkpoint(out: Path, seed: int = 0) -> Path:
-    import torch
-
-    from model import build_pose_net, build_seg_net
-    from model.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
-    from model.objects import load_object_set
-
-    objects = load_object_set(DEMO_OBJECTS)
-    torch.manual_seed(seed)
-    pose = build_pose_net("lite", n_objects=len(objects))
-    seg = build_seg_net("lite", n_classes=len(objects) + 1)
-    save_pose_checkpoint(out / "pose.pt", pose, object_meta(objects))
-    save_seg_checkpoint(out / "seg.pt", seg, [o.obj_id for o in objects])
-    return out
+    if not ((d / "pose.pt").is_file() and (d / "seg.pt").is_file()):
+        pytest.fail(f"the shipped checkpoint {d} (pose.pt and seg.pt) is missing: restore it (git checkout) or "
+                    "train one (docs/training.md)")  # fmt: skip
+    return d
 
 
 def synthetic_scenes(out: Path, scenes: int = 1, images: int = 3, seed: int = 4242):

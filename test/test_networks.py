@@ -257,6 +257,35 @@ def test_depth_normals_of_a_tilted_plane():
     assert np.allclose(m[2, :, ::-1][2:-2, 2:-2], n[2][2:-2, 2:-2], atol=1e-4)
 
 
+def test_smoothed_normals_keep_a_plane_and_survive_sensor_noise():
+    """window w: the same normal on a clean plane, holes filled from their neighbours, and against
+    structured-light-like disparity noise an error of a few degrees where neighbours' differences give ~50."""
+    from model.segnet import depth_normals
+    from model.synth import _structured_light
+
+    K = np.array([[600.0, 0, 80], [0, 600.0, 60], [0, 0, 1]])
+    u = np.mgrid[0:120, 0:160][1].astype(np.float64)
+    z = (0.7 / (1.0 - 0.5 * (u - 80) / 600.0)).astype(np.float32)
+    expected = np.array([-0.5, 0.0, 1.0]) / np.sqrt(1.25)
+    clean = depth_normals(z, K, window=3)  # the small-angle form is exact near the optical axis
+    assert np.allclose(clean[:, 50:70, 70:90].reshape(3, -1), expected[:, None], atol=0.01)
+    holed = z.copy()
+    holed[50, 50] = 0.0
+    n = depth_normals(holed, K, window=3)
+    assert not n[:, 50, 50].any() and np.allclose(n[:, 50, 52], expected, atol=0.01)  # unknown stays unknown
+    noisy = _structured_light(z, np.random.default_rng(0), fx=600.0, k=1.0)
+
+    def median_error(n):
+        n = n[:, 40:80, 60:100]
+        ok = np.abs(n).sum(0) > 0
+        return np.degrees(np.median(np.arccos(np.clip(np.einsum("chw,c->hw", n, expected)[ok], -1, 1))))
+
+    assert median_error(depth_normals(noisy, K)) > 25
+    assert median_error(depth_normals(noisy, K, window=3)) < 6
+    with pytest.raises(ValueError, match="window must be >= 0"):
+        depth_normals(z, K, window=-1)
+
+
 def test_segnet_with_normals_takes_depth_and_says_so_without_it():
     from model.segnet import seg_input
 

@@ -23,7 +23,6 @@ from node_harness import (
     Spinner,
     demo_checkpoint,
     frame_messages,
-    random_checkpoint,
     synthetic_scenes,
     wait_for,
 )
@@ -122,7 +121,7 @@ def values(status) -> dict:
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
     root = tmp_path_factory.mktemp("node")
-    ckpt = demo_checkpoint() or random_checkpoint(root / "ckpt")
+    ckpt = demo_checkpoint()
     ds = synthetic_scenes(root / "data", scenes=1, images=3)
     from model.checkpoint import load_checkpoint_dir
 
@@ -385,13 +384,12 @@ def test_markers_and_debug_image_when_enabled_at_run_time(rig):
         meshes = [mk for mk in got["m"].markers if mk.action == mk.ADD]
         assert len(meshes) == n_poses and all(mk.header.frame_id == "dbg_optical" for mk in meshes)
         # the overlay draws each published pose that lies in front of the camera and inside the image
-        # (random weights may put a pose anywhere, so only those are required to show)
         K = frame.K
         visible = [p for m in arrays.values() for p in m.poses if p.position.z > 0.05
                    and 0 <= K[0, 0] * p.position.x / p.position.z + K[0, 2] < img.shape[1]
                    and 0 <= K[1, 1] * p.position.y / p.position.z + K[1, 2] < img.shape[0]]  # fmt: skip
-        if visible:
-            assert not np.array_equal(img, frame.rgb)
+        assert visible, "the shipped checkpoint published no pose inside the image for this frame"
+        assert not np.array_equal(img, frame.rgb)
     finally:
         _set(rig.client.node, rig.node.get_name(), {"publish_markers": False, "publish_debug": False})
         for sub in subs:

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from node_harness import demo_checkpoint, random_checkpoint, synthetic_scenes
+from node_harness import demo_checkpoint, synthetic_scenes
 
 from rgbd_pose.bags import START_NS, BagError, BagTopics, bag_from_bop, read_bag
 
 BIN = Path(sys.executable).parent
-# score every pose the network makes: with random weights (no shipped checkpoint yet) the
-# thresholds would hide them all, and the comparisons below need poses to compare
+# score every pose the network makes: the comparisons below need poses to compare, also those
+# the publish thresholds would hide
 OPEN = {"max_sigma": 1.0, "min_inlier_ratio": 0.0, "min_seg_score": 0.0}
 MASKED = {**OPEN, "use_external_mask": True}
 
@@ -28,7 +28,7 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    return demo_checkpoint() or random_checkpoint(tmp_path_factory.mktemp("replay_ckpt"))
+    return demo_checkpoint()
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,8 @@
 #   name:     topic-safe; poses go out on /pose_node/<name>/pose
 #   mesh:     a path relative to this file, an absolute path, or pybullet_data:<path>
 #   scale:    mesh units -> metres: one number, or [sx, sy, sz]
-#   symmetry: none | {continuous_axis: [x, y, z]} | {discrete: [[16 numbers, row-major 4x4, t in m], ...]}
+#   symmetry: none | {continuous_axis: [x, y, z], discrete: [[16 numbers, row-major 4x4, t in m], ...]}
+#             (either key or both: a cylinder turns about its axis and flips end over end)
 # The model frame is the scaled mesh shifted so that its axis-aligned bounding-box
 # centre is the origin (as BOP models are); symmetries are given in that frame.
 objects:
@@ -33,8 +34,23 @@ objects:
         - [1, 0, 0, 0,   0, -1, 0, 0,   0, 0, -1, 0,   0, 0, 0, 1]
         - [-1, 0, 0, 0,  0, 1, 0, 0,    0, 0, -1, 0,   0, 0, 0, 1]
         - [-1, 0, 0, 0,  0, -1, 0, 0,   0, 0, 1, 0,    0, 0, 0, 1]
-  # The torus's axis is the mesh's y axis.
-  - {id: 7, name: torus, mesh: "pybullet_data:torus/torus_textured.obj", scale: 0.06, symmetry: {continuous_axis: [0, 1, 0]}}
+  # The torus's axis is the mesh's y axis; a half turn about x (across the axis) maps it onto itself too.
+  - id: 7
+    name: torus
+    mesh: "pybullet_data:torus/torus_textured.obj"
+    scale: 0.06
+    symmetry:
+      continuous_axis: [0, 1, 0]
+      discrete:
+        - [1, 0, 0, 0,   0, -1, 0, 0,   0, 0, -1, 0,   0, 0, 0, 1]
   # pybullet_data's toys/cylinder.obj is a half cylinder (shape-sorter piece), so the
   # set ships a generated round one: 48 sections, unit diameter and height, axis z.
-  - {id: 8, name: cylinder, mesh: meshes/cylinder.obj, scale: [0.05, 0.05, 0.09], symmetry: {continuous_axis: [0, 0, 1]}}
+  # Axis z; the half turn about x flips it end over end.
+  - id: 8
+    name: cylinder
+    mesh: meshes/cylinder.obj
+    scale: [0.05, 0.05, 0.09]
+    symmetry:
+      continuous_axis: [0, 0, 1]
+      discrete:
+        - [1, 0, 0, 0,   0, -1, 0, 0,   0, 0, -1, 0,   0, 0, 0, 1]
