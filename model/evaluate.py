@@ -1,5 +1,8 @@
 """``rgbd-pose evaluate``: the full pipeline over a BOP split, scored against its ground truth.
 
+Writes results.csv (BOP), detections.csv (each counted detection's scores and its first-stage
+label), metrics.json / metrics.md and accuracy_curves.png.
+
 Inference sees sensor data only (model/pipeline.py). Ground truth is read after a
 frame's poses are estimated, to match and score them; ``gt_masks=True`` hands the
 pipeline the ground-truth visible masks instead of the segmentation, to isolate the
@@ -60,7 +63,7 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
                         symmetries=pose_meta["objects"])  # fmt: skip
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
-    records, results, stage = [], [], []
+    records, results, stage, scores = [], [], [], []
     t_total = 0.0
     for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
         frame = ds.frame(scene_id, im_id)
@@ -85,7 +88,12 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
         stage.append(match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib,
                                       min_visib_fract))  # fmt: skip
+        scores.extend([scene_id, im_id, d.obj_id, d.seg_score, d.sigma, d.inlier_ratio, label]
+                      for d, label in zip(detections, stage[-1]["label"], strict=True))  # fmt: skip
     save_bop_results(out / "results.csv", results)
+    with open(out / "detections.csv", "w") as fh:  # every counted detection, for threshold sweeps
+        fh.write("scene_id,im_id,obj_id,seg_score,sigma,inlier_ratio,first_stage\n")
+        fh.writelines(",".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row) + "\n" for row in scores)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     metrics["first_stage"] = summarise_first_stage(stage, objects)
     metrics["publish_thresholds"] = asdict(publish) if publish is not None else None
@@ -167,7 +175,8 @@ def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract:
 
     ``gt_boxes_xywh``: BOP ``bbox_visib`` of each ground-truth instance ([x, y, w, h]; w <= 0 = unseen).
     Returns {"gt": [(obj_id, found_as or None)] for scored instances, "false": [obj_id of each false
-    detection]}; ``found_as`` is the class of the detection matched to it.
+    detection], "label": ["true" | "false" | "ignored" per detection]}; ``found_as`` is the class of the
+    detection matched to it.
     """
     boxes = []
     for k, b in enumerate(gt_boxes_xywh):
@@ -182,16 +191,17 @@ def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract:
         if i not in gt_of and k not in det_of:
             det_of[k], gt_of[i] = i, k
     scored = [visib_fract is None or visib_fract[k] >= min_visib_fract for k in range(len(gts))]
-    out = {"gt": [], "false": []}
+    out = {"gt": [], "false": [], "label": []}
     for k, g in enumerate(gts):
         if g.obj_id in objects and scored[k]:
             out["gt"].append((g.obj_id, detections[det_of[k]].obj_id if k in det_of else None))
     for i, d in enumerate(detections):
         k = gt_of.get(i)
-        if k is None:
+        if k is None or (scored[k] and gts[k].obj_id != d.obj_id):  # a confusion: false for the class it names
             out["false"].append(d.obj_id)
-        elif scored[k] and gts[k].obj_id != d.obj_id:
-            out["false"].append(d.obj_id)  # a class confusion is a false detection of the class it names
+            out["label"].append("false")
+        else:
+            out["label"].append("true" if scored[k] else "ignored")
     return out
 
 

@@ -70,10 +70,20 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
         return 0
     from .resources import resolve_checkpoint
 
+    params = dict(args.param or [])
+    if args.sweep_seg_score:
+        params["min_seg_score"] = 0.0  # every detection the other thresholds pass, for the sweep
     result = robustness.run(resolve_checkpoint(args.checkpoint), args.data, splits, args.out,
-                            min_visib_fract=args.min_visib_fract, gt_masks=not args.no_gt_masks, device=args.device,
-                            params=dict(args.param or []))  # fmt: skip
+                            min_visib_fract=args.min_visib_fract, masks=args.masks, device=args.device,
+                            params=params)  # fmt: skip
     print(robustness.markdown(result), end="")
+    if args.sweep_seg_score and args.masks != "true":
+        sweep = robustness.sweep_seg_score([Path(args.out) / s.name for s in splits])
+        print("\nmin_seg_score sweep over these splits:\n\n"
+              "| min_seg_score | min recall | mean recall | false / image |\n|---|---|---|---|")  # fmt: skip
+        for r in sweep:
+            print(f"| {r['min_seg_score']:.2f} | {100 * r['min_recall']:.1f} | {100 * r['mean_recall']:.1f} | "
+                  f"{r['false_per_image']:.2f} |")  # fmt: skip
     print(f"wrote {args.out}/robustness.md, robustness.json and one evaluation folder per split")
     return 0
 
@@ -270,11 +280,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
     p.add_argument("--render-only", action="store_true", help="render the missing splits and stop")
-    p.add_argument("--no-gt-masks", action="store_true", help="skip the ground-truth-mask (pose stage) runs")
+    p.add_argument("--masks", choices=["both", "predicted", "true"], default="both", help="end to end (predicted), "
+                   "the pose stage alone (true: does not depend on the SegNet), or both (default)")
     p.add_argument("--min-visib-fract", type=float, default=0.3,
                    help="score instances at least this visible (default %(default)s)")
     p.add_argument("--param", action="append", type=_node_param, metavar="NAME=VALUE",
                    help="a pose_node parameter other than its default (repeatable)")
+    p.add_argument("--sweep-seg-score", action="store_true", help="score with min_seg_score 0 and print recall and "
+                   "false detections per image at other min_seg_score values (choose it on val splits only)")
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=_cmd_robustness)
 

@@ -26,6 +26,8 @@ from model.synth import SynthConfig, generate, synth_config
 
 from .resources import config_file
 
+MASKS = ("both", "predicted", "true")
+
 
 @dataclass(frozen=True)
 class SuiteSplit:
@@ -76,9 +78,15 @@ def render(data: str | Path, splits: list[SuiteSplit], objects_yaml: str | Path 
 
 
 def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out: str | Path,
-        min_visib_fract: float = 0.3, gt_masks: bool = True, device: str = "cpu", progress: bool = True,
+        min_visib_fract: float = 0.3, masks: str = "both", device: str = "cpu", progress: bool = True,
         params: dict | None = None) -> dict:  # fmt: skip
-    """Score ``checkpoint`` on each split with pose_node's defaults (plus ``params``); writes the tables."""
+    """Score ``checkpoint`` on each split with pose_node's defaults (plus ``params``); writes the tables.
+
+    ``masks``: "both", "predicted" (end to end only) or "true" (the pose stage only: it does not
+    depend on the segmentation network, so a new SegNet needs only the predicted runs).
+    """
+    if masks not in MASKS:
+        raise ValueError(f"masks must be one of {MASKS}, got {masks!r}")
     from model.evaluate import evaluate
     from pose_node.params import default_params, pipeline_config, publish_thresholds
 
@@ -87,26 +95,29 @@ def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out:
     rows = {}
     for s in splits:
         row = {"role": s.role, "seed": s.seed, "frames": s.scenes * s.images_per_scene}
-        m = evaluate(checkpoint, data, s.name, out / s.name, device=device, progress=progress,
-                     config=pipeline_config(get), min_visib_fract=min_visib_fract,
-                     publish=publish_thresholds(get))  # fmt: skip
-        fs = m["first_stage"]
-        row.update(instances=m["instances"], add_s=m["mean"]["add_s_accuracy_0.1d"],
-                   add_s_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
-                   recall_min=fs["min_recall"], recall_mean=fs["mean_recall"],
-                   recall_per_object={v["name"]: v["recall"] for v in fs["per_object"].values()},
-                   false_per_image=fs["false_detections_per_image"],
-                   seconds_per_frame=m["seconds_per_frame"])  # fmt: skip
-        if gt_masks:
+        if masks != "true":
+            m = evaluate(checkpoint, data, s.name, out / s.name, device=device, progress=progress,
+                         config=pipeline_config(get), min_visib_fract=min_visib_fract,
+                         publish=publish_thresholds(get))  # fmt: skip
+            fs = m["first_stage"]
+            row.update(instances=m["instances"], add_s=m["mean"]["add_s_accuracy_0.1d"],
+                       add_s_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
+                       recall_min=fs["min_recall"], recall_mean=fs["mean_recall"],
+                       recall_per_object={v["name"]: v["recall"] for v in fs["per_object"].values()},
+                       false_per_image=fs["false_detections_per_image"],
+                       seconds_per_frame=m["seconds_per_frame"])  # fmt: skip
+        if masks != "predicted":
             g = evaluate(checkpoint, data, s.name, out / f"{s.name}_gt", gt_masks=True, device=device,
                          progress=progress, config=pipeline_config(get), min_visib_fract=min_visib_fract)  # fmt: skip
+            row.setdefault("instances", g["instances"])
             row.update(add_s_gt=g["mean"]["add_s_accuracy_0.1d"],
                        add_s_gt_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in g["per_object"].values()})
         rows[s.name] = row
         if progress:
-            print(f"robustness: {s.name}: end to end {100 * row['add_s']:.1f}%, min recall "
-                  f"{100 * row['recall_min']:.1f}%, {row['false_per_image']:.2f} false / image"
-                  + (f", true masks {100 * row['add_s_gt']:.1f}%" if gt_masks else ""))  # fmt: skip
+            print(f"robustness: {s.name}: " + ", ".join(
+                ([f"end to end {100 * row['add_s']:.1f}%", f"min recall {100 * row['recall_min']:.1f}%",
+                  f"{row['false_per_image']:.2f} false / image"] if "add_s" in row else [])
+                + ([f"true masks {100 * row['add_s_gt']:.1f}%"] if "add_s_gt" in row else [])))  # fmt: skip
     result = {"checkpoint": str(checkpoint), "min_visib_fract": min_visib_fract, "params": params or {},
               "splits": rows}  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -117,7 +128,7 @@ def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out:
 
 def markdown(result: dict) -> str:
     rows = result["splits"]
-    names = sorted({n for r in rows.values() for n in r["add_s_per_object"]})
+    names = sorted({n for r in rows.values() for n in r.get("add_s_per_object", {})})
     lines = [f"Checkpoint `{result['checkpoint']}`, pose_node's defaults and publish thresholds, instances at least "
              f"{100 * result['min_visib_fract']:.0f}% visible. ADD(-S) at 0.1 d, mean over objects; recall of the "
              "first stage (box IoU >= 0.5, right class).", "",
@@ -126,14 +137,49 @@ def markdown(result: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     pct = lambda v: f"{100 * v:.1f}" if v == v else "-"  # noqa: E731  (NaN -> "-")
     for name, r in rows.items():
-        lines.append(f"| {name} | {r['role']} | {r['frames']} | {r['instances']} | {pct(r['add_s'])} | "
-                     f"{pct(r['add_s_gt']) if 'add_s_gt' in r else '-'} | {pct(r['recall_min'])} | "
-                     f"{pct(r['recall_mean'])} | {r['false_per_image']:.2f} |")  # fmt: skip
+        nan = float("nan")
+        lines.append(f"| {name} | {r['role']} | {r['frames']} | {r['instances']} | {pct(r.get('add_s', nan))} | "
+                     f"{pct(r.get('add_s_gt', nan))} | {pct(r.get('recall_min', nan))} | "
+                     f"{pct(r.get('recall_mean', nan))} | {r.get('false_per_image', nan):.2f} |")  # fmt: skip
     lines += ["", "Per object, end to end ADD(-S) / recall:", "",
               "| Split | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]  # fmt: skip
     for name, r in rows.items():
+        if "add_s_per_object" not in r:
+            continue
         nan = float("nan")
         cells = [f"{pct(r['add_s_per_object'].get(n, nan))} / {pct(r['recall_per_object'].get(n, nan))}"
                  for n in names]  # fmt: skip
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def sweep_seg_score(eval_dirs: list[str | Path], thresholds=(0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)) -> list[dict]:
+    """Recall and false detections per image if only detections scoring at least each threshold counted.
+
+    ``eval_dirs``: evaluate outputs (metrics.json + detections.csv) made with ``min_seg_score`` 0, so
+    that every detection the other thresholds pass is in them. Recall is per object, then its minimum
+    and mean over the objects; false detections are pooled over the frames of all the folders.
+    """
+    import csv
+
+    import numpy as np
+
+    rows, gt_per_object, frames = [], {}, 0
+    for d in eval_dirs:
+        m = json.loads((Path(d) / "metrics.json").read_text())
+        frames += m["frames"]
+        for v in m["first_stage"]["per_object"].values():
+            gt_per_object[v["name"]] = gt_per_object.get(v["name"], 0) + v["instances"]
+        names = {int(k): v["name"] for k, v in m["per_object"].items()}
+        with open(Path(d) / "detections.csv") as fh:
+            rows += [(names.get(int(r["obj_id"]), r["obj_id"]), float(r["seg_score"]), r["first_stage"])
+                     for r in csv.DictReader(fh)]  # fmt: skip
+    out = []
+    for tau in thresholds:
+        kept = [(n, label) for n, s, label in rows if s >= tau]
+        recall = {n: sum(1 for k, label in kept if k == n and label == "true") / g
+                  for n, g in gt_per_object.items() if g}  # fmt: skip
+        out.append({"min_seg_score": tau, "min_recall": float(min(recall.values())) if recall else float("nan"),
+                    "mean_recall": float(np.mean(list(recall.values()))) if recall else float("nan"),
+                    "false_per_image": sum(1 for _, label in kept if label == "false") / max(frames, 1)})
+    return out

@@ -26,7 +26,7 @@ def pipeline(device="cpu", **options) -> PosePipeline:
     pose, meta, seg, _ = load_checkpoint_dir(resolve_checkpoint(), device)
     return PosePipeline(seg, pose, [o["obj_id"] for o in meta["objects"]], CFG, device,
                         model_points=[o["model_points"] for o in meta["objects"]],
-                        options=InferenceOptions(**options))  # fmt: skip
+                        options=InferenceOptions(**options), symmetries=meta["objects"])  # fmt: skip
 
 
 def run(pipe, frame):

@@ -161,7 +161,7 @@ def offline(assets, frame, instances=None):
 
     objects = assets.meta["objects"]
     pipe = PosePipeline(assets.seg, assets.pose, [o["obj_id"] for o in objects], node_pipeline_config(),
-                        model_points=[o["model_points"] for o in objects])  # fmt: skip
+                        model_points=[o["model_points"] for o in objects], symmetries=objects)  # fmt: skip
     dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
     return [d for d in dets if not d.degenerate]
 

@@ -208,6 +208,7 @@ def test_first_stage_counts_found_confused_missed_and_false_detections():
     fr = match_detections(dets, gts, boxes, OBJECTS, visib, 0.1)
     assert fr["gt"] == [(1, 1), (2, 3), (3, None)]
     assert sorted(fr["false"]) == [2, 3]
+    assert fr["label"] == ["true", "false", "false", "ignored"]
     s = summarise_first_stage([fr, fr], OBJECTS)
     per = {v["name"]: v for v in s["per_object"].values()}
     assert per["duck"]["recall"] == 1.0 and per["duck"]["precision"] == 1.0
@@ -314,3 +315,38 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
     unsym = {}
     verify_and_refine(*args, top_k=1, icp_iters=3, twin_steps=8, twin_keep=4, info=unsym)
     assert unsym["symmetric_twins"].tolist() == [0, 0]
+
+
+# ---- rgbd-pose robustness ----
+def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
+    """A two-split suite of one small frame each: rendered, scored end to end and with true masks, the
+    table written, and the min_seg_score sweep read back from the evaluation folders."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rgbd_pose.robustness import sweep_seg_score
+
+    suite = tmp_path / "suite.yaml"
+    suite.write_text("""splits:
+  mine_val: {role: val, seed: 9001, scenes: 1, images_per_scene: 1,
+             synth: {width: 320, height: 240, cx: 159.5, cy: 119.5, fx: 300, fy: 300, objects_per_scene: [3, 3]}}
+  mine_test: {role: test, seed: 9002, scenes: 1, images_per_scene: 1,
+              synth: {width: 320, height: 240, cx: 159.5, cy: 119.5, fx: 300, fy: 300, appearance: grey}}
+""")
+    cli = [str(Path(sys.executable).parent / "rgbd-pose"), "robustness", "--data", str(tmp_path / "data"),
+           "--suite", str(suite), "--out", str(tmp_path / "out"), "--workers", "1", "--param", "min_seg_score=0"]
+    run = subprocess.run(cli, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads((tmp_path / "out" / "robustness.json").read_text())
+    assert set(result["splits"]) == {"mine_val", "mine_test"} and result["params"] == {"min_seg_score": 0.0}
+    row = result["splits"]["mine_val"]
+    assert row["role"] == "val" and row["instances"] >= 2 and 0 <= row["add_s"] <= 1 and 0 <= row["add_s_gt"] <= 1
+    assert "| mine_test | test |" in (tmp_path / "out" / "robustness.md").read_text()
+    sweep = sweep_seg_score([tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"], (0.0, 0.5, 1.01))
+    assert [s["min_seg_score"] for s in sweep] == [0.0, 0.5, 1.01]
+    assert sweep[0]["mean_recall"] >= sweep[1]["mean_recall"] >= sweep[2]["mean_recall"] == 0.0
+    assert sweep[0]["false_per_image"] >= sweep[2]["false_per_image"] == 0.0
+    # rendered once: a second run finds the splits and renders nothing
+    again = subprocess.run([*cli[:-2], "--render-only"], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "rendered" not in again.stdout
