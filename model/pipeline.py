@@ -251,7 +251,7 @@ class PosePipeline:
         t0 = time.perf_counter()
         x = to_device(torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None], self.device)
         with self._autocast():
-            logits = self.seg_net(x.contiguous(memory_format=self._fmt))
+            logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=self.seg_net.input_scale_for(K))
         out = extract_instances(logits[0], min_area=self.cfg.min_area, min_conf=self.cfg.seg_min_conf)
         self._lap("segmentation", t0)
         return out

@@ -37,6 +37,9 @@ class SegNetConfig:
     # channels per encoder stage and convs per stage; the decoder mirrors them.
     stages: tuple[tuple[int, int], ...] = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))  # SegNet-VGG16
     input_scale: float = 1.0  # run at this fraction of the image size; logits are upsampled back
+    # > 0: instead, run at the scale that makes the camera's focal length this many pixels, so that an
+    # object at a given distance has the same size in the network whatever the camera (docs/robustness.md)
+    input_focal: float = 0.0
     # "none": RGB only (the paper). "normals": RGB + the depth image's surface normals (3 more input
     # channels, ``depth_normals``): the demo objects get a random colour per scene, so shape is the cue
     depth_input: str = "none"
@@ -82,10 +85,21 @@ class SegNet(nn.Module):
         self.dec = nn.ModuleList(dec)
         self.classifier = nn.Conv2d(cfg.stages[0][0], cfg.n_classes, 3, padding=1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def input_scale_for(self, K: np.ndarray | None) -> float:
+        """The scale the network runs an image of intrinsics K at (``input_focal`` / fx, or ``input_scale``)."""
+        if self.cfg.input_focal <= 0:
+            return self.cfg.input_scale
+        if K is None:
+            raise ValueError("this segmentation network scales its input by the focal length: pass K")
+        return float(np.clip(self.cfg.input_focal / float(K[0][0]), 0.1, 2.0))
+
+    def forward(self, x: torch.Tensor, scale: float | None = None) -> torch.Tensor:
+        """``scale``: run at this fraction of the input size (default cfg.input_scale; the pipeline passes
+        ``input_scale_for(K)``); the logits come back at the input size."""
         H, W = x.shape[-2:]
-        if self.cfg.input_scale != 1.0:
-            x = F.interpolate(x, scale_factor=self.cfg.input_scale, mode="bilinear", align_corners=False,
+        scale = self.cfg.input_scale if scale is None else float(scale)
+        if scale != 1.0:
+            x = F.interpolate(x, scale_factor=scale, mode="bilinear", align_corners=False,
                               recompute_scale_factor=False)  # fmt: skip
         h, w = x.shape[-2:]
         m = 2 ** len(self.enc)
@@ -107,7 +121,7 @@ class SegNet(nn.Module):
 
 
 def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, depth_input: str | None = None,
-                  normal_window: int | None = None) -> SegNet:  # fmt: skip
+                  normal_window: int | None = None, input_focal: float | None = None) -> SegNet:  # fmt: skip
     """SegNet of ``config`` ("paper" = SegNet-VGG16 widths, "lite") with background + objects classes."""
     if isinstance(config, str):
         if config not in CONFIGS:
@@ -119,6 +133,8 @@ def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, dept
         config = replace(config, depth_input=depth_input)
     if normal_window is not None:
         config = replace(config, normal_window=normal_window)
+    if input_focal is not None:
+        config = replace(config, input_focal=input_focal)
     return SegNet(replace(config, n_classes=n_classes))
 
 

@@ -76,6 +76,11 @@ class TrainSegConfig:
     background_weight: float = 0.3  # background outnumbers objects ~50:1
     depth_input: str = "none"  # "normals": the SegNet also sees the depth's surface normals (model/segnet.py)
     normal_window: int = 0  # those normals from the depth smoothed over +-w pixels (SegNetConfig.normal_window)
+    # > 0: every frame is scaled so that its focal length is this many pixels (SegNetConfig.input_focal),
+    # times exp(U(-j, j)) with j = focal_jitter (apparent distance), and trained on random crop_size crops
+    input_focal: float = 0.0
+    focal_jitter: float = 0.2
+    crop_size: tuple[int, int] = (320, 240)  # width, height
     augment: bool = True
     workers: int = 0
     seed: int = 0
@@ -296,7 +301,11 @@ class SegFrames(torch.utils.data.Dataset):
     """Whole frames with label images: 0 background, k + 1 for obj_ids[k] (visible masks)."""
 
     def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0, depth_input: str = "none",
-                 normal_window: int = 0):  # fmt: skip
+                 normal_window: int = 0, input_focal: float = 0.0, focal_jitter: float = 0.0,
+                 crop_size: tuple[int, int] = (320, 240)):  # fmt: skip
+        """``input_focal`` > 0: frames come scaled to that focal length (x exp(U(-focal_jitter, focal_jitter))
+        when augmenting) and cropped to ``crop_size`` (padding labelled -100, ignored by the loss), to be
+        run at scale 1; otherwise whole frames, run at the network's input_scale."""
         from .bop import BopDataset
 
         self.ds = BopDataset(data, split)
@@ -305,6 +314,7 @@ class SegFrames(torch.utils.data.Dataset):
         self.augment, self.seed, self.epoch = augment, seed, 0
         self.depth_input = depth_input
         self.input_cfg = SegNetConfig(depth_input=depth_input, normal_window=normal_window)
+        self.input_focal, self.focal_jitter, self.crop_size = float(input_focal), float(focal_jitter), crop_size
 
     def __len__(self):
         return len(self.frames)
@@ -318,16 +328,39 @@ class SegFrames(torch.utils.data.Dataset):
                 labels[self.ds.mask(scene_id, im_id, k, visible=True)] = self.class_of[g.obj_id]
         rgb = f.rgb
         flip = False
+        rng = np.random.default_rng([self.seed, self.epoch, idx])
         if self.augment:
-            rng = np.random.default_rng([self.seed, self.epoch, idx])
             rgb = color_jitter(rgb, (0.2, 0.2, 0.2, 0.05), rng)
             flip = rng.random() < 0.5
         x = seg_input(self.input_cfg, rgb, f.depth_m, f.K)
+        if self.input_focal > 0:
+            x, labels = self._scaled_crop(x, labels, f.K, rng)
         if flip:  # a mirrored image has mirrored normals: x component negated
             x, labels = x[:, :, ::-1].copy(), labels[:, ::-1]
             if self.depth_input == "normals":
                 x[3] *= -1
         return torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(labels.copy())
+
+    def _scaled_crop(self, x: np.ndarray, labels: np.ndarray, K: np.ndarray, rng: np.random.Generator):
+        import cv2
+
+        s = self.input_focal / float(K[0, 0])
+        if self.augment and self.focal_jitter > 0:
+            s *= float(np.exp(rng.uniform(-self.focal_jitter, self.focal_jitter)))
+        H, W = labels.shape
+        w, h = max(1, round(W * s)), max(1, round(H * s))
+        xs = cv2.resize(np.ascontiguousarray(x.transpose(1, 2, 0)), (w, h), interpolation=cv2.INTER_LINEAR)
+        xs = xs.reshape(h, w, -1).transpose(2, 0, 1)
+        ls = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST).astype(np.int64)
+        cw, ch = self.crop_size
+        out_x = np.zeros((x.shape[0], ch, cw), np.float32)
+        out_l = np.full((ch, cw), -100, np.int64)  # padding: ignored by the loss
+        x0 = int(rng.integers(0, w - cw + 1)) if w > cw else 0
+        y0 = int(rng.integers(0, h - ch + 1)) if h > ch else 0
+        cx, cy = min(cw, w), min(ch, h)
+        out_x[:, :cy, :cx] = xs[:, y0:y0 + cy, x0:x0 + cx]
+        out_l[:cy, :cx] = ls[y0:y0 + cy, x0:x0 + cx]
+        return out_x, out_l
 
 
 def dropped_lr(lr: float, cfg: TrainSegConfig | TrainPoseConfig, epoch: int) -> float:
@@ -353,8 +386,9 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
     torch.manual_seed(cfg.seed + rank)
     obj_ids = [o.obj_id for o in load_object_set(objects_yaml)]
     net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1, depth_input=cfg.depth_input,
-                        normal_window=cfg.normal_window).to(dev)  # fmt: skip
-    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed, cfg.depth_input, cfg.normal_window)
+                        normal_window=cfg.normal_window, input_focal=cfg.input_focal).to(dev)  # fmt: skip
+    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed, cfg.depth_input, cfg.normal_window, cfg.input_focal,
+                   cfg.focal_jitter, tuple(cfg.crop_size))  # fmt: skip
     sampler = torch.utils.data.distributed.DistributedSampler(ds, seed=cfg.seed) if world > 1 else None
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
                                          num_workers=cfg.workers, drop_last=len(ds) > cfg.batch_size,
@@ -385,7 +419,7 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
                 break
             x, y = x.to(dev), y.to(dev)
             with _autocast(dev, cfg.amp):
-                logits = model(x)
+                logits = model(x, scale=1.0) if cfg.input_focal > 0 else model(x)  # SegFrames scaled them
             loss = F.cross_entropy(logits.float(), y, weight=weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -117,6 +117,7 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
                                                     "lr": args.lr, "net": args.net, "seed": args.seed,
                                                     "depth_input": args.depth_input,
                                                     "normal_window": args.normal_window,
+                                                    "input_focal": args.input_focal,
                                                     "lr_drop_epoch": args.lr_drop_epoch,
                                                     "lr_drop_factor": args.lr_drop_factor})  # fmt: skip
     summary = train_seg(args.data, _objects_arg(args.objects), args.out, cfg, split=args.split, resume=args.resume,
@@ -321,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="normals: the SegNet also sees the depth's surface normals")
             p.add_argument("--normal-window", type=int, help="those normals from the depth smoothed over +-w "
                            "pixels (default 0: neighbours; docs/robustness.md)")
+            p.add_argument("--input-focal", type=float, help="run the SegNet on images scaled to this focal "
+                           "length [px] (default 0: a fixed input_scale; docs/robustness.md)")
             p.set_defaults(func=_cmd_train_seg)
         p.add_argument("--lr-drop-epoch", type=int,
                        help="from this epoch on (0-based) the rate is lr x lr_drop_factor (0 = never)")

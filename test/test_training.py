@@ -4,6 +4,7 @@ import csv
 import json
 from dataclasses import asdict, replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -181,6 +182,45 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     assert seg_net.cfg.depth_input == "normals" and seg_net.enc[0][0].in_channels == 6
     m = evaluate(out, tiny_data, "train", tmp_path / "eval_normals", progress=False)
     assert m["instances"] > 0
+    # fine-tuned (--init) into a focal-normalised SegNet with smoothed normals: the weights start from the
+    # checkpoint's, the config is the new one, and inference scales each image by its own focal length
+    before, _ = load_seg_checkpoint(out / "seg.pt")
+    tuned = tmp_path / "tuned"
+    train_seg(tiny_data, DEMO, tuned, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1, lr=1e-9,
+                                                     depth_input="normals", normal_window=3, input_focal=300.0),
+              progress=False, init=out)  # fmt: skip
+    after, _ = load_seg_checkpoint(tuned / "seg.pt")
+    assert after.cfg.normal_window == 3 and after.cfg.input_focal == 300.0
+    w0, w1 = before.enc[0][0].weight, after.enc[0][0].weight
+    assert torch.allclose(w0, w1, atol=1e-5) and not torch.equal(w0, torch.zeros_like(w0))
+    assert after.input_scale_for(np.diag([600.0, 600.0, 1.0])) == pytest.approx(0.5)
+    m = evaluate(tuned, tiny_data, "train", tmp_path / "eval_tuned", progress=False)
+    assert m["instances"] > 0
+    with pytest.raises(ValueError, match="does not match"):
+        train_seg(tiny_data, DEMO, tmp_path / "bad", TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1,
+                                                                    net="paper", depth_input="normals"),
+                  progress=False, init=out)  # fmt: skip
+
+
+def test_focal_normalised_seg_frames_are_scaled_crops_with_ignored_padding(tiny_data):
+    from model.train import SegFrames
+
+    obj_ids = [o.obj_id for o in load_object_set(DEMO)]
+    plain = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals")
+    x0, y0 = plain[0]
+    K = plain.ds.frame(*plain.frames[0]).K
+    big = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals",
+                    input_focal=float(K[0, 0]) * 2, crop_size=(64, 48))  # fmt: skip
+    x, y = big[0]
+    assert x.shape == (6, 48, 64) and y.shape == (48, 64) and (y >= 0).all()  # a crop of the 2x image
+    small = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals",
+                      input_focal=float(K[0, 0]) * 0.25, crop_size=(x0.shape[2], x0.shape[1]))  # fmt: skip
+    x, y = small[0]
+    h, w = round(y0.shape[0] * 0.25), round(y0.shape[1] * 0.25)
+    assert (y[:h, :w] >= 0).all() and (y[h:, :] == -100).all() and (y[:, w:] == -100).all()
+    assert not x[:, h:, :].any()
+    # the labels keep their classes under scaling
+    assert set(y[:h, :w].unique().tolist()) <= set(y0.unique().tolist())
 
 
 def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
