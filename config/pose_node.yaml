@@ -67,6 +67,8 @@
     verify_top_k: 10
     # drop mask pixels whose depth is farther than this many object diameters from the mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off
     depth_gate: 0.5
+    # skip a segmented region whose points spread wider across the view than this many object diameters (a patch of floor or a larger distractor named as the object; docs/robustness.md); 0 = off
+    size_gate: 1.5
     # ICP steps per hypothesis (0 = none)
     icp_iters: 5
     # ICP and verification: point-to-plane on the model's surface normals, scored against the surface, or point-to-point, scored against the points (docs/refine.md)

@@ -47,6 +47,10 @@ class PipelineConfig:
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
     depth_gate: float = 0.0
+    # skip a region whose points spread wider across the view than size_gate x the object's diameter (5th
+    # to 95th percentile of x and of y, after the depth gate): a patch of floor or a larger distractor that
+    # the segmentation named, which no pose of the object can explain (0 = off)
+    size_gate: float = 0.0
 
 
 ICP_MODES = ("point", "plane")
@@ -203,8 +207,9 @@ class PosePipeline:
     @cfg.setter
     def cfg(self, cfg: PipelineConfig) -> None:
         """Also at run time (the node's parameter updates): refinement needs model points."""
-        if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0) and self.model_points is None:
-            raise ValueError("verify_top_k / icp_iters / depth_gate need the objects' model points "
+        if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0 or cfg.size_gate > 0) \
+                and self.model_points is None:  # fmt: skip
+            raise ValueError("verify_top_k / icp_iters / depth_gate / size_gate need the objects' model points "
                              "(PosePipeline model_points=)")  # fmt: skip
         if cfg.twin_steps < 0 or cfg.twin_keep < 0:
             raise ValueError(f"twin_steps and twin_keep must be >= 0 (0 = off / all), got {cfg.twin_steps} and "
@@ -224,6 +229,20 @@ class PosePipeline:
         kept = np.zeros_like(valid)
         kept[valid] = near
         return kept
+
+    def _size_gate(self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int) -> None:
+        """ValueError (the instance is skipped, with this reason) when the region is wider than the object."""
+        if self.cfg.size_gate <= 0:
+            return
+        v, u = np.nonzero(mask & (depth_m > 0))
+        if u.size < self.cfg.min_points:
+            return  # make_pose_input says why
+        z = depth_m[v, u]
+        x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+        spread = max(np.subtract(*np.percentile(x, [95, 5])), np.subtract(*np.percentile(y, [95, 5])))
+        if spread > self.cfg.size_gate * self.diameters[row]:
+            raise ValueError(f"region spans {spread * 1000:.0f} mm, more than size_gate {self.cfg.size_gate} x the "
+                             f"object's diameter ({self.diameters[row] * 1000:.0f} mm)")  # fmt: skip
 
     def _model_batch(self, rows: list[int], m: int, normals: bool = False
                      ) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
@@ -277,6 +296,7 @@ class PosePipeline:
                 continue
             try:
                 mask = self._gate(inst.mask, depth_m, inst.class_id - 1)
+                self._size_gate(mask, depth_m, K, inst.class_id - 1)
                 inp = make_pose_input(rgb, depth_m, K, mask, n_points=c.n_points, crop_size=c.crop_size,
                                       min_points=self.cfg.min_points)  # fmt: skip
             except ValueError as exc:

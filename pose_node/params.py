@@ -80,6 +80,9 @@ PARAMS: tuple[Param, ...] = (
           "checkpoint on predicted masks drops from 88% to 69% mean ADD(-S): docs/training.md)", range=(0, 60)),
     Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
+    Param("size_gate", 1.5, "skip a segmented region whose points spread wider across the view than this many "
+          "object diameters (a patch of floor or a larger distractor named as the object; docs/robustness.md); "
+          "0 = off", range=(0.0, 100.0)),
     Param("icp_iters", 5, "ICP steps per hypothesis (0 = none)", range=(0, 100)),
     Param("icp_mode", "plane", "ICP and verification: point-to-plane on the model's surface normals, scored "
           "against the surface, or point-to-point, scored against the points (docs/refine.md)",
@@ -168,7 +171,7 @@ def pipeline_config(get):
                           hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
                           inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
                           icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
-                          depth_gate=get("depth_gate"), seg_min_conf=get("seg_min_conf"),
+                          depth_gate=get("depth_gate"), size_gate=get("size_gate"), seg_min_conf=get("seg_min_conf"),
                           free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
                           free_space_margin_px=get("free_space_margin_px"),
                           polish_iters=get("polish_iters"), icp_mode=get("icp_mode"),
