@@ -162,6 +162,35 @@ def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
     assert pipe._gate(mask, depth, 0) is mask  # too little would be left: keep the mask as it is
 
 
+def test_the_size_gate_skips_a_region_wider_than_the_object_and_says_so():
+    """A 10 cm cube at 0.6 m: its own 100 px mask passes; a floor patch named as the cube, 1.2 m wide at
+    1.2 m, is skipped with the reason; the whole frame's pipeline reports it among the skipped."""
+    import numpy as np
+
+    from model import build_pose_net
+    from model.pipeline import PipelineConfig, PosePipeline
+    from model.segnet import Instance
+
+    cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
+    pipe = PosePipeline(None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(size_gate=1.5),
+                        model_points=[cube])  # fmt: skip
+    K = np.array([[500.0, 0, 200], [0, 500.0, 150], [0, 0, 1]])
+    depth = np.full((300, 400), 1.2, np.float32)
+    depth[100:200, 150:250] = 0.6  # the cube: 100 px = 12 cm at 0.6 m
+    cube_mask = np.zeros_like(depth, bool)
+    cube_mask[100:200, 150:250] = True
+    pipe._size_gate(cube_mask, depth, K, 0)  # passes
+    floor = np.zeros_like(depth, bool)
+    floor[250:, :] = True  # 400 px at 1.2 m = 0.96 m across
+    with pytest.raises(ValueError, match=r"region spans \d+ mm, more than size_gate 1.5"):
+        pipe._size_gate(floor, depth, K, 0)
+    rgb = np.zeros((300, 400, 3), np.uint8)
+    _, skipped = pipe.estimate(rgb, depth, K, [Instance(1, floor, (0, 250, 400, 300), 0.9, int(floor.sum()))])
+    assert len(skipped) == 1 and "size_gate" in skipped[0].reason
+    pipe.cfg = PipelineConfig(size_gate=0.0)
+    pipe._size_gate(floor, depth, K, 0)  # off
+
+
 def _plate_with_stalk():
     """A 4 cm square plate (z = 0) with a 3 cm stalk along +z: turned over, the stalk points the other way,
     and the plate alone cannot tell the two apart."""

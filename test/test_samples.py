@@ -90,7 +90,10 @@ class FixedSegmenter(torch.nn.Module):
         self.n_classes = n_classes
         self.cfg = SegNetConfig(n_classes=n_classes)  # an RGB-only network, as far as the pipeline can tell
 
-    def forward(self, x):
+    def input_scale_for(self, K):
+        return 1.0
+
+    def forward(self, x, scale=None):
         logits = torch.nn.functional.one_hot(self.labels.long(), self.n_classes).permute(2, 0, 1).float() * 10
         return logits[None].expand(x.shape[0], -1, -1, -1)
 

@@ -194,6 +194,7 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     w0, w1 = before.enc[0][0].weight, after.enc[0][0].weight
     assert torch.allclose(w0, w1, atol=1e-5) and not torch.equal(w0, torch.zeros_like(w0))
     assert after.input_scale_for(np.diag([600.0, 600.0, 1.0])) == pytest.approx(0.5)
+    (tuned / "pose.pt").write_bytes((out / "pose.pt").read_bytes())
     m = evaluate(tuned, tiny_data, "train", tmp_path / "eval_tuned", progress=False)
     assert m["instances"] > 0
     with pytest.raises(ValueError, match="does not match"):

@@ -1,0 +1,65 @@
+"""The shipped checkpoint's accuracy under shift, end to end, as pose_node publishes it.
+
+A small split of the robustness suite's all-shifted kind (config/robustness_suite.yaml,
+``test_all``: another camera and image size, farther, the meshes' own materials, other
+distractors and floors, other light, structured-light depth) is rendered at test time with
+a fixed seed of its own, and the shipped checkpoint runs on it with the node's defaults
+and publish thresholds. The floors sit under the measured values (docs/robustness.md)
+with a margin for run-to-run and machine noise; random weights score near zero on each.
+"""
+
+from dataclasses import replace
+
+import pytest
+from node_harness import demo_checkpoint
+
+from model.evaluate import evaluate
+from model.synth import generate
+from pose_node.params import default_params, pipeline_config, publish_thresholds
+from rgbd_pose.resources import config_file
+from rgbd_pose.robustness import load_suite
+
+SEED = 5950  # no split of the suite and no training set uses it
+SCENES, IMAGES = 3, 3
+MIN_VISIB = 0.3  # the suite's rule
+# Measured with the shipped checkpoint on this split (52 instances; docs/robustness.md, "CI accuracy test"):
+# ADD(-S) pooled over instances 0.31 end to end, 0.885 with true masks; recall 0.31; 1.56 false detections
+# per image. One instance is ~2 points, so the floors leave ~6 instances of noise. The SegNet before the
+# robustness work scored 0.06 / 0.035 here: it fails both first-stage floors.
+FLOOR_END_TO_END = 0.18
+FLOOR_TRUE_MASKS = 0.75
+FLOOR_RECALL = 0.18
+CEILING_FALSE_PER_IMAGE = 2.5
+
+
+@pytest.fixture(scope="module")
+def shifted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("shifted")
+    cfg = replace(load_suite()["test_all"].synth, split="ci_shifted")
+    generate(config_file("objects/demo.yaml"), root, SCENES, IMAGES, seed=SEED, workers=1, cfg=cfg, progress=False)
+    return root
+
+
+def _pooled(metrics) -> float:
+    per = metrics["per_object"].values()
+    return sum(v["add_s_accuracy_0.1d"] * v["instances"] for v in per) / sum(v["instances"] for v in per)
+
+
+def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
+    get = default_params()
+    m = evaluate(demo_checkpoint(), shifted, "ci_shifted", tmp_path / "e2e", progress=False,
+                 config=pipeline_config(get), min_visib_fract=MIN_VISIB, publish=publish_thresholds(get))  # fmt: skip
+    assert m["instances"] >= 25
+    fs = m["first_stage"]
+    print(f"shifted split: mean ADD(-S) {m['mean']['add_s_accuracy_0.1d']:.3f}, pooled {_pooled(m):.3f}, "
+          f"mean recall {fs['mean_recall']:.3f}, false/image {fs['false_detections_per_image']:.2f}")
+    assert _pooled(m) >= FLOOR_END_TO_END
+    assert fs["mean_recall"] >= FLOOR_RECALL
+    assert fs["false_detections_per_image"] <= CEILING_FALSE_PER_IMAGE
+
+
+def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
+    m = evaluate(demo_checkpoint(), shifted, "ci_shifted", tmp_path / "gt", gt_masks=True, progress=False,
+                 config=pipeline_config(default_params()), min_visib_fract=MIN_VISIB)  # fmt: skip
+    print(f"shifted split, true masks: pooled ADD(-S) {_pooled(m):.3f}")
+    assert _pooled(m) >= FLOOR_TRUE_MASKS
