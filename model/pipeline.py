@@ -153,7 +153,11 @@ class PosePipeline:
             raise ValueError(f"pose net has {pose_net.cfg.n_objects} object rows but {len(obj_ids)} obj_ids given")
         if symmetries is not None and len(symmetries) != len(obj_ids):
             raise ValueError(f"{len(symmetries)} symmetry entries for {len(obj_ids)} objects")
-        self.symmetries = symmetries
+        self._symmetry = None  # every row's (discrete rotations, continuous axis), built once
+        if symmetries is not None:
+            from .refine import symmetry_tensors
+
+            self._symmetry = symmetry_tensors(symmetries, list(range(len(obj_ids))), device)
         self.model_points = None
         if model_points is not None:
             if len(model_points) != len(obj_ids):
@@ -320,12 +324,11 @@ class PosePipeline:
         residual = torch.full((len(kept),), float("nan"))
         cfg = self.cfg
         if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
-            from .refine import symmetry_tensors, verify_and_refine
+            from .refine import verify_and_refine
 
             rows = [i.class_id - 1 for i in kept]
-            sym = symmetry_tensors(self.symmetries, rows, self.device) if self.symmetries is not None else None
-            model, normals = self._model_batch([i.class_id - 1 for i in kept], cfg.refine_model_points,
-                                               normals=cfg.icp_mode == "plane")  # fmt: skip
+            sym = None if self._symmetry is None else tuple(x[rows] for x in self._symmetry)
+            model, normals = self._model_batch(rows, cfg.refine_model_points, normals=cfg.icp_mode == "plane")
             valid = torch.ones(batch.points.shape[:2], dtype=torch.bool, device=self.device)
             fs = {}
             if cfg.free_space_weight > 0:

@@ -59,11 +59,16 @@ DEPTH_MODELS = ("none", "gaussian", "structured_light", "tof")
 # "images" are left out on purpose, so that the suite's distractor and floor splits show
 # families no training set of this package has seen.
 MIXED = {
-    "appearance": ("random", "material", "flat", "texture", "grey"),
+    "appearance": APPEARANCES,
     "distractor_set": ("random_urdfs", "primitives"),
     "floor": ("procedural", "flat"),
-    "depth_model": ("none", "gaussian", "structured_light", "tof"),
+    "depth_model": DEPTH_MODELS,
 }
+
+
+def _kind(field: str, value: str, rng: np.random.Generator) -> str:
+    """``value``, or for "mixed" one of MIXED[field] drawn from ``rng``."""
+    return MIXED[field][rng.integers(len(MIXED[field]))] if value == "mixed" else value
 # pybullet_data models used as the "meshes" distractors, scaled to 4-14 cm (none is a demo object)
 DISTRACTOR_MESHES = ("soccerball.urdf", "cube.urdf", "block.urdf", "domino/domino.urdf", "sphere2red.urdf",
                      "tray/traybox.urdf", "r2d2.urdf", "cube_small.urdf", "sphere_small.urdf", "table/table.urdf",
@@ -127,12 +132,17 @@ class SynthConfig:
 
 
 def synth_config(**overrides) -> SynthConfig:
-    """A SynthConfig from plain values (YAML, JSON): lists become the tuples the fields hold."""
+    """A SynthConfig from plain values (YAML, JSON, flags): lists become the tuples the fields hold, and
+    another image size without a principal point puts it at the new image's centre."""
     fields = SynthConfig.__dataclass_fields__
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
         raise ValueError(f"unknown SynthConfig fields {unknown}; known: {sorted(fields)}")
-    return SynthConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    for size, centre in (("width", "cx"), ("height", "cy")):
+        if size in values and centre not in values:
+            values[centre] = (values[size] - 1) / 2
+    return SynthConfig(**values)
 
 
 def scene_camera_K(cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
@@ -230,7 +240,7 @@ def _noisy_depth(depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator, 
                  rgb: np.ndarray, fx: float) -> np.ndarray:  # fmt: skip
     """The sensor's depth: ``rng`` draws what the original generator drew (gaussian, holes), ``rng2`` the rest."""
     out = depth.copy()
-    model = cfg.depth_model if cfg.depth_model != "mixed" else MIXED["depth_model"][rng2.integers(4)]
+    model = _kind("depth_model", cfg.depth_model, rng2)
     k = cfg.depth_noise_scale
     if model == "gaussian":
         sigma = 0.004 * k * out**2  # ~1 mm at 0.5 m, ~4 mm at 1 m (structured-light-like)
@@ -256,13 +266,11 @@ def _structured_light(depth: np.ndarray, rng: np.random.Generator, fx: float, k:
     each near object's left edge, as wide as the disparity jump.
     """
     valid = depth > 0
-    disp = np.where(valid, fx * baseline / np.maximum(depth, 1e-6), 0.0)
-    disp = disp + rng.normal(0.0, 0.08 * k, depth.shape) * valid
-    disp = np.round(disp * 8) / 8
-    out = np.where(valid & (disp > 0), fx * baseline / np.maximum(disp, 1e-6), 0.0).astype(np.float32)
-    # projector shadow: pixel x is occluded when some pixel x + j (j <= shift) is nearer by enough
-    # that its disparity exceeds this pixel's by j
     d0 = np.where(valid, fx * baseline / np.maximum(depth, 1e-6), 0.0)
+    disp = np.round((d0 + rng.normal(0.0, 0.08 * k, depth.shape) * valid) * 8) / 8
+    out = np.where(valid & (disp > 0), fx * baseline / np.maximum(disp, 1e-6), 0.0).astype(np.float32)
+    # projector shadow: pixel x is occluded when some pixel x + j is nearer by enough that its
+    # disparity exceeds this pixel's by j
     shadow = np.zeros(depth.shape, bool)
     jump = d0.max(initial=0) - d0[valid].min(initial=0) if valid.any() else 0.0
     for j in range(1, int(min(64, math.ceil(jump))) + 1):  # the widest a shadow can be
@@ -300,8 +308,7 @@ def _white_texture(p, cid: int, tmp: Path) -> int:
 
 def _set_floor(p, cid: int, plane: int, kind: str, rng: np.random.Generator, rng2: np.random.Generator,
                tmp: Path) -> None:  # fmt: skip
-    if kind == "mixed":
-        kind = MIXED["floor"][rng2.integers(len(MIXED["floor"]))]
+    kind = _kind("floor", kind, rng2)
     tex_path = tmp / "plane.png"
     _procedural_texture(rng, tex_path)  # always drawn, so the other draws keep their order
     if kind == "flat":
@@ -322,8 +329,7 @@ def _set_floor(p, cid: int, plane: int, kind: str, rng: np.random.Generator, rng
 
 def _set_appearance(p, cid: int, body: int, obj: ObjectModel, kind: str, rng: np.random.Generator,
                     rng2: np.random.Generator, tmp: Path, white: int) -> None:  # fmt: skip
-    if kind == "mixed":
-        kind = MIXED["appearance"][rng2.integers(len(MIXED["appearance"]))]
+    kind = _kind("appearance", kind, rng2)
     if kind == "random":
         if not _has_texture(obj.mesh_path):
             p.changeVisualShape(body, -1, rgbaColor=[*(0.2 + 0.8 * rng.random(3)), 1.0], physicsClientId=cid)
@@ -344,8 +350,7 @@ def _set_appearance(p, cid: int, body: int, obj: ObjectModel, kind: str, rng: np
 def _add_distractor(p, cid: int, kind: str, pos_z: float, cfg: SynthConfig, rng: np.random.Generator,
                     rng2: np.random.Generator) -> None:  # fmt: skip
     """One distractor dropped from height ``pos_z``; ``rng`` draws as the original generator did."""
-    if kind == "mixed":
-        kind = MIXED["distractor_set"][rng2.integers(len(MIXED["distractor_set"]))]
+    kind = _kind("distractor_set", kind, rng2)
     n = int(rng.integers(0, 1000))
     pos = [*((rng.random(2) - 0.5) * cfg.drop_area * 1.6), pos_z]
     quat = _random_quat_xyzw(rng)

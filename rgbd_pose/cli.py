@@ -29,27 +29,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return demo.run(frames=args.frames, rate_hz=args.rate, out=args.out)
 
 
-# rgbd-pose synth flags -> SynthConfig fields (model/synth.py documents each)
-SYNTH_FLAGS = ("width", "height", "focal", "principal_offset", "distance", "elevation_deg", "objects_per_scene",
-               "distractors", "drop_area", "appearance", "distractor_set", "floor", "ambient", "diffuse", "specular",
-               "light_colour_min", "shadow", "depth_model", "depth_noise_scale", "depth_holes")  # fmt: skip
-
-
 def _cmd_synth(args: argparse.Namespace) -> int:
     import yaml
 
-    from model.synth import generate, synth_config
+    from model.synth import SynthConfig, generate, synth_config
 
     from .resources import config_file
 
     values = yaml.safe_load(Path(args.config).read_text()) or {} if args.config else {}
-    values.update({k: getattr(args, k) for k in SYNTH_FLAGS if getattr(args, k) is not None})
+    values.update({k: v for k in SynthConfig.__dataclass_fields__  # the field flags that were given
+                   if k != "split" and (v := getattr(args, k, None)) is not None})  # fmt: skip
     if args.depth_noise:
         values["depth_model"] = "gaussian"
-    if "width" in values and "cx" not in values:  # principal point at the centre of another image size
-        values["cx"] = (values["width"] - 1) / 2
-    if "height" in values and "cy" not in values:
-        values["cy"] = (values["height"] - 1) / 2
     cfg = synth_config(split=args.split, **values)
     objects = args.objects or str(config_file("objects/demo.yaml"))
     stats = generate(objects, args.out, args.scenes, args.images_per_scene, args.seed, args.workers, cfg,
