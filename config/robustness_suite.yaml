@@ -113,3 +113,18 @@ splits:
     scenes: 8
     images_per_scene: 5
     synth: *all
+  # fitting data of the detection confidence (rgbd-pose calibrate, model/confidence.py): the two
+  # training generators' settings with seeds no other split or training set uses
+  calib_wide:
+    role: calib
+    seed: 7500
+    scenes: 24
+    images_per_scene: 5
+    synth_config: synth_wide.yaml
+    synth: {}
+  calib_default:
+    role: calib
+    seed: 7600
+    scenes: 24
+    images_per_scene: 5
+    synth: {}

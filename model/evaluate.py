@@ -1,7 +1,8 @@
 """``rgbd-pose evaluate``: the full pipeline over a BOP split, scored against its ground truth.
 
-Writes results.csv (BOP), detections.csv (each counted detection's scores and its first-stage
-label), metrics.json / metrics.md and accuracy_curves.png.
+Writes results.csv (BOP), detections.csv (each counted detection's scores, pose features, first-stage
+label and whether its pose is right: ``DETECTION_COLUMNS``), metrics.json / metrics.md and
+accuracy_curves.png.
 
 Inference sees sensor data only (model/pipeline.py). Ground truth is read after a
 frame's poses are estimated, to match and score them; ``gt_masks=True`` hands the
@@ -36,12 +37,17 @@ import numpy as np
 
 from .bop import BopDataset
 from .checkpoint import load_checkpoint_dir
+from .confidence import FEATURES, load_confidence
 from .crops import mask_box
-from .metrics import BopResult, add, adds, auc, re, save_bop_results, te
+from .metrics import BopResult, add, add_s, adds, auc, re, save_bop_results, te
 from .pipeline import PipelineConfig, PosePipeline, PublishThresholds
 from .segnet import Instance
 
 DETECTION_IOU = 0.5  # box IoU for a detection to find its ground-truth instance (PASCAL VOC's rule)
+# detections.csv: every counted detection's scores and pose features (model/confidence.py), its
+# first-stage label (true / false / ignored) and whether its pose is right (ADD(-S) < 0.1 d)
+DETECTION_COLUMNS = ("scene_id", "im_id", "obj_id", "seg_score", "sigma", "inlier_ratio", "confidence",
+                     *(f"f_{n}" for n in FEATURES), "first_stage", "pose_right")  # fmt: skip
 
 
 def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: str = "cpu",
@@ -53,6 +59,7 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pose_net, pose_meta, seg_net, _ = load_checkpoint_dir(ckpt_dir, device)
+    confidence = load_confidence(ckpt_dir)
     objects = {o["obj_id"]: o for o in pose_meta["objects"]}
     obj_ids = [o["obj_id"] for o in pose_meta["objects"]]
     if seg_net is None and not gt_masks:
@@ -60,7 +67,8 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     config = config or PipelineConfig()
     pipe = PosePipeline(seg_net, pose_net, obj_ids, config, device,
                         model_points=[o["model_points"] for o in pose_meta["objects"]],
-                        symmetries=pose_meta["objects"])  # fmt: skip
+                        symmetries=pose_meta["objects"], confidence=confidence)  # fmt: skip
+    pipe.pose_features = True  # detections.csv carries them, for rgbd-pose calibrate
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
     records, results, stage, scores = [], [], [], []
@@ -81,18 +89,20 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         t_total += dt
         detections = [d for d in detections if not d.degenerate and (publish is None or publish.accepts(d))]
         for d in detections:
-            results.append(BopResult(scene_id, im_id, d.obj_id, float(np.clip(1.0 - d.sigma, 0, 1)),
-                                     d.R_m2c, d.t_m2c, dt))  # fmt: skip
+            score = d.confidence if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0, 1))
+            results.append(BopResult(scene_id, im_id, d.obj_id, score, d.R_m2c, d.t_m2c, dt))
         visib = visib_fractions(ds, scene_id, im_id)
         gts = ds.gt(scene_id, im_id)  # after inference
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
         stage.append(match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib,
                                       min_visib_fract))  # fmt: skip
-        scores.extend([scene_id, im_id, d.obj_id, d.seg_score, d.sigma, d.inlier_ratio, label]
-                      for d, label in zip(detections, stage[-1]["label"], strict=True))  # fmt: skip
+        labels = zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
+        scores.extend([scene_id, im_id, d.obj_id, d.seg_score, d.sigma, d.inlier_ratio, d.confidence,
+                       *(d.features if d.features is not None else [float("nan")] * len(FEATURES)), label,
+                       int(label == "true" and pose_right(d, gts[k], objects))] for d, label, k in labels)
     save_bop_results(out / "results.csv", results)
     with open(out / "detections.csv", "w") as fh:  # every counted detection, for threshold sweeps
-        fh.write("scene_id,im_id,obj_id,seg_score,sigma,inlier_ratio,first_stage\n")
+        fh.write(",".join(DETECTION_COLUMNS) + "\n")
         fh.writelines(",".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row) + "\n" for row in scores)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     metrics["first_stage"] = summarise_first_stage(stage, objects)
@@ -103,6 +113,13 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")
     return metrics
+
+
+def pose_right(d, g, objects: dict, threshold: float = 0.1) -> bool:
+    """Detection ``d``'s pose has ADD(-S) below ``threshold`` x the diameter against ground truth ``g``."""
+    o = objects[g.obj_id]
+    err = add_s(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o["model_points"].numpy(), bool(o.get("symmetric", False)))
+    return err < threshold * o["diameter"]
 
 
 def visib_fractions(ds, scene_id: int, im_id: int) -> list[float] | None:
@@ -175,8 +192,9 @@ def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract:
 
     ``gt_boxes_xywh``: BOP ``bbox_visib`` of each ground-truth instance ([x, y, w, h]; w <= 0 = unseen).
     Returns {"gt": [(obj_id, found_as or None)] for scored instances, "false": [obj_id of each false
-    detection], "label": ["true" | "false" | "ignored" per detection]}; ``found_as`` is the class of the
-    detection matched to it.
+    detection], "label": ["true" | "false" | "ignored" per detection], "gt_index": [the index into gts of
+    the instance each detection overlaps best, or None]}; ``found_as`` is the class of the detection
+    matched to it.
     """
     boxes = []
     for k, b in enumerate(gt_boxes_xywh):
@@ -191,7 +209,7 @@ def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract:
         if i not in gt_of and k not in det_of:
             det_of[k], gt_of[i] = i, k
     scored = [visib_fract is None or visib_fract[k] >= min_visib_fract for k in range(len(gts))]
-    out = {"gt": [], "false": [], "label": []}
+    out = {"gt": [], "false": [], "label": [], "gt_index": [gt_of.get(i) for i in range(len(detections))]}
     for k, g in enumerate(gts):
         if g.obj_id in objects and scored[k]:
             out["gt"].append((g.obj_id, detections[det_of[k]].obj_id if k in det_of else None))

@@ -9,7 +9,7 @@ rigged to fail.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -95,31 +95,41 @@ class Detection:
     fit_residual_m: float = float("nan")  # mean observed->model distance after refinement (when on)
     # the pose is a twin's (model/refine.py): turned away from the anchor whose sigma is reported
     from_twin: bool = False
+    # p(the pose is right) from the checkpoint's ConfidenceModel (model/confidence.py); NaN without one
+    confidence: float = float("nan")
+    features: np.ndarray | None = None  # model/confidence.py's FEATURES, when the pipeline computes them
 
 
-def rejection(d: Detection, max_sigma: float, min_ratio: float, min_score: float) -> str | None:
-    """Why detection ``d`` is not published (pose_node's thresholds), or None when it passes every one."""
-    if d.degenerate:
-        return "degenerate voting"
-    if d.sigma > max_sigma:
-        return f"sigma {d.sigma:.3f} > max_sigma {max_sigma}"
-    if d.inlier_ratio < min_ratio:
-        return f"inlier ratio {d.inlier_ratio:.2f} < min_inlier_ratio {min_ratio}"
-    if d.seg_score < min_score:
-        return f"segmentation score {d.seg_score:.2f} < min_seg_score {min_score}"
-    return None
+def most_confident_first(detections: list) -> list:
+    """Detections by falling confidence; by rising sigma where they have none (no confidence model)."""
+    return sorted(detections, key=lambda d: (-d.confidence if np.isfinite(d.confidence) else 0.0, d.sigma))
 
 
 @dataclass(frozen=True)
 class PublishThresholds:
-    """pose_node's publish thresholds (its max_sigma, min_inlier_ratio, min_seg_score parameters)."""
+    """pose_node's publish thresholds (its max_sigma, min_inlier_ratio, min_seg_score, min_confidence)."""
 
     max_sigma: float
     min_inlier_ratio: float
     min_seg_score: float
+    min_confidence: float = 0.0
+
+    def reason(self, d: Detection) -> str | None:
+        """Why detection ``d`` is not published, or None when it passes every threshold."""
+        if d.degenerate:
+            return "degenerate voting"
+        if d.sigma > self.max_sigma:
+            return f"sigma {d.sigma:.3f} > max_sigma {self.max_sigma}"
+        if d.inlier_ratio < self.min_inlier_ratio:
+            return f"inlier ratio {d.inlier_ratio:.2f} < min_inlier_ratio {self.min_inlier_ratio}"
+        if d.seg_score < self.min_seg_score:
+            return f"segmentation score {d.seg_score:.2f} < min_seg_score {self.min_seg_score}"
+        if self.min_confidence > 0 and not d.confidence >= self.min_confidence:  # NaN (no model): not published
+            return f"confidence {d.confidence:.2f} < min_confidence {self.min_confidence}"
+        return None
 
     def accepts(self, d: Detection) -> bool:
-        return rejection(d, self.max_sigma, self.min_inlier_ratio, self.min_seg_score) is None
+        return self.reason(d) is None
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,13 +144,15 @@ class Skipped:
 class PosePipeline:
     def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu",
                  model_points: list | None = None, options: InferenceOptions = InferenceOptions(),
-                 symmetries: list[dict] | None = None):  # fmt: skip
+                 symmetries: list[dict] | None = None, confidence=None):  # fmt: skip
         """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
 
         ``model_points[i]``: M x 3 model points [m] of row i, needed for verification / ICP.
         ``symmetries[i]``: row i's declared symmetries as a checkpoint's object entry holds them
         (``symmetries_discrete``, ``continuous_axis``; the entries themselves may be passed): twin
         hypotheses that are symmetries of the object are skipped (model/refine.py).
+        ``confidence``: a ``ConfidenceModel`` (model/confidence.py; needs ``model_points``) that gives
+        each detection its ``confidence``.
         """
         device = torch.device(device)
         if options.precision not in PRECISIONS:
@@ -164,6 +176,10 @@ class PosePipeline:
                 raise ValueError(f"{len(model_points)} model point sets for {len(obj_ids)} objects")
             self.model_points = [torch.as_tensor(np.asarray(m), dtype=torch.float32) for m in model_points]
             self.diameters = [float(torch.cdist(m, m).max()) for m in self.model_points]
+        if confidence is not None and model_points is None:
+            raise ValueError("a confidence model reads the posed model points: pass model_points")
+        self.confidence = confidence
+        self.pose_features = confidence is not None  # each Detection's features (always with a confidence model)
         fmt = torch.channels_last if options.channels_last else torch.contiguous_format
         self.seg_net = seg_net.to(device, memory_format=fmt).eval() if seg_net is not None else None
         self.pose_net = pose_net.to(device, memory_format=fmt).eval()
@@ -288,7 +304,7 @@ class PosePipeline:
 
         if instances is None:
             instances = self.segment(rgb, depth_m, K)
-        for stage in ("crops", "pose_net", "voting", "refine"):
+        for stage in ("crops", "pose_net", "voting", "refine", "confidence"):
             self.last_timings.pop(stage, None)
         t0 = time.perf_counter()
         inputs, kept, skipped = [], [], []
@@ -344,7 +360,7 @@ class PosePipeline:
                 twin_steps=cfg.twin_steps, twin_keep=cfg.twin_keep,
                 info=refine_info, symmetry=sym, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
-            self._lap("refine", t0)
+            t0 = self._lap("refine", t0)
         out = []
         for i, (inst, inp) in enumerate(zip(kept, inputs, strict=True)):
             a = int(anchor[i])
@@ -357,4 +373,17 @@ class PosePipeline:
                 fit_residual_m=float(residual[i]),
                 from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
             ))  # fmt: skip
+        if self.pose_features or self.confidence is not None:
+            out = [self._with_confidence(d, inst.mask, depth_m, K) for d, inst in zip(out, kept, strict=True)]
+            self._lap("confidence", t0)
         return out, skipped
+
+    def _with_confidence(self, d: Detection, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Detection:
+        from .confidence import pose_features
+
+        r = d.class_idx
+        feats = pose_features(d.R_m2c, d.t_m2c, mask, depth_m, K, self.model_points[r].double().numpy(),
+                              self.diameters[r], d.seg_score, d.sigma, d.inlier_ratio, d.fit_residual_m,
+                              d.valid_points)  # fmt: skip
+        conf = self.confidence(feats) if self.confidence is not None else float("nan")
+        return replace(d, confidence=conf, features=feats)

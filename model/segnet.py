@@ -55,7 +55,11 @@ class SegNetConfig:
 
 PAPER = SegNetConfig()
 LITE = SegNetConfig(stages=((16, 1), (32, 1), (64, 2), (64, 2)), input_scale=0.5)
-CONFIGS = {"paper": PAPER, "lite": LITE}
+# lite with its two deepest stages widened (64 -> 96, 128 channels): 2.5x the parameters at about 1.25x
+# lite's training step on CPU, where they run at 1/4 and 1/8 resolution; starts from a lite net by
+# ``widen_state`` (docs/robustness.md)
+MID = replace(LITE, stages=((16, 1), (32, 1), (96, 2), (128, 2)))
+CONFIGS = {"paper": PAPER, "lite": LITE, "mid": MID}
 DEPTH_INPUTS = ("none", "normals")
 
 
@@ -118,6 +122,27 @@ class SegNet(nn.Module):
         if (h, w) != (H, W):
             logits = F.interpolate(logits, size=(H, W), mode="bilinear", align_corners=False)
         return logits
+
+
+def widen_state(src: dict[str, torch.Tensor], dst: nn.Module) -> dict[str, torch.Tensor]:
+    """A state dict for ``dst`` from ``src``, that of a network with the same layers but fewer channels
+    in some: each tensor is copied into the leading slice of dst's, the other output channels keep dst's
+    initialisation and the other *input* channels of every conv get zero weights. So the widened network
+    computes what the narrow one did (its extra channels are read by nothing until they are trained).
+    """
+    out = {}
+    for name, t in dst.state_dict().items():
+        if name not in src:
+            raise ValueError(f"widen_state: {name} is missing from the narrower network")
+        s = src[name]
+        if s.dim() != t.dim() or any(a > b for a, b in zip(s.shape, t.shape, strict=True)):
+            raise ValueError(f"widen_state: {name} {tuple(s.shape)} does not fit into {tuple(t.shape)}")
+        w = t.clone()
+        if w.dim() == 4:  # conv weight out x in x kh x kw: a new input channel must not change old outputs
+            w[:, s.shape[1]:] = 0
+        w[tuple(slice(0, n) for n in s.shape)] = s
+        out[name] = w
+    return out
 
 
 def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, depth_input: str | None = None,

@@ -140,11 +140,17 @@ def _split_by_scene(items, fraction: float, seed: int):
 
 @torch.no_grad()
 def _init_weights(load_fn, ckpt: Path, dev, net) -> None:
-    """Start from another checkpoint's weights (fine-tuning): same architecture, fresh optimizer and epoch 0."""
+    """Start from another checkpoint's weights (fine-tuning): same architecture, fresh optimizer and epoch 0.
+    A SegNet may start from a narrower one (``widen_state``: lite -> mid)."""
+    from .segnet import SegNet, widen_state
+
     loaded, _ = load_fn(ckpt, dev)
     try:
-        net.load_state_dict(loaded.state_dict())
-    except RuntimeError as e:
+        state = loaded.state_dict()
+        if isinstance(net, SegNet) and loaded.cfg.stages != net.cfg.stages:
+            state = widen_state(state, net)
+        net.load_state_dict(state)
+    except (RuntimeError, ValueError) as e:
         raise ValueError(f"--init {ckpt}: its network does not match this config's ({e})") from e
 
 

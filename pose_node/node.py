@@ -357,7 +357,8 @@ class PoseNode(LifecycleNode):
                 values = {"sigma": best.sigma, "inlier_ratio": best.inlier_ratio, "inlier_count": best.inlier_count,
                           "valid_points": best.valid_points, "anchor": best.anchor, "instances": len(dets),
                           "published": len(ok), "segmentation_score": best.seg_score,
-                          "fit_residual_mm": best.fit_residual_m * 1000.0, "from_twin": best.from_twin}  # fmt: skip
+                          "fit_residual_mm": best.fit_residual_m * 1000.0, "from_twin": best.from_twin,
+                          "confidence": best.confidence}  # fmt: skip
                 if not ok:
                     reports.append(_ObjectReport(o["name"], "WARN", f"not published: {r.rejected}", values))
                 elif best.sigma > warn_sigma or best.inlier_ratio < warn_ratio:

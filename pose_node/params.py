@@ -60,8 +60,12 @@ PARAMS: tuple[Param, ...] = (
           range=(0.0, 1.0)),
     Param("min_inlier_ratio", 0.2, "publish a pose only when the voting inlier ratio is at least this",
           range=(0.0, 1.0)),
-    Param("min_seg_score", 0.8, "publish a pose only when its segmented region's score (the mean probability "
+    Param("min_seg_score", 0.5, "publish a pose only when its segmented region's score (the mean probability "
           "of its class over the mask) is at least this; external masks score 1 (docs/node.md)", range=(0.0, 1.0)),
+    Param("min_confidence", 0.5, "publish a pose only when its confidence (the probability that it is right, "
+          "from how the posed model fits the depth and the mask: the checkpoint's confidence.json, "
+          "model/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0",
+          range=(0.0, 1.0)),
     Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this",
           range=(0.0, 1.0)),
     Param("warn_inlier_ratio", 0.5, "diagnostics: WARN for a published object whose inlier ratio is below this",
@@ -182,7 +186,7 @@ def publish_thresholds(get):
     from model.pipeline import PublishThresholds
 
     return PublishThresholds(max_sigma=get("max_sigma"), min_inlier_ratio=get("min_inlier_ratio"),
-                             min_seg_score=get("min_seg_score"))  # fmt: skip
+                             min_seg_score=get("min_seg_score"), min_confidence=get("min_confidence"))  # fmt: skip
 
 
 def inference_options(get):

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.pipeline import rejection
+from model.pipeline import most_confident_first
 from msg_adapters import decode_rgbd_frame, image_to_numpy
 
-from .params import inference_options, pipeline_config
+from .params import inference_options, pipeline_config, publish_thresholds
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -45,9 +45,9 @@ class ObjectResult:
     """One object of the published set in one frame."""
 
     meta: dict  # the checkpoint's object entry: name, obj_id, model points, mesh, ...
-    detections: list  # every instance estimated, lowest sigma first
-    selected: list  # those that pass the thresholds (what the node publishes), lowest sigma first
-    rejected: str | None = None  # when none passes: why the lowest-sigma one did not (for /diagnostics)
+    detections: list  # every instance estimated, most confident first (most_confident_first)
+    selected: list  # those that pass the thresholds (what the node publishes), in that order
+    rejected: str | None = None  # when none passes: why the first of them did not (for /diagnostics)
 
     @property
     def name(self) -> str:
@@ -75,6 +75,7 @@ class FrameProcessor:
         import torch
 
         from model.checkpoint import load_checkpoint_dir
+        from model.confidence import CONFIDENCE_FILE, load_confidence
         from model.pipeline import PosePipeline
         from rgbd_pose.resources import resolve_checkpoint
 
@@ -91,6 +92,10 @@ class FrameProcessor:
         if seg is None and not get("use_external_mask"):
             raise RuntimeError(f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
                                f"{get('mask_topic')}, or use a checkpoint with a segmentation network")  # fmt: skip
+        confidence = load_confidence(ckpt)
+        if confidence is None and get("min_confidence") > 0:
+            raise RuntimeError(f"min_confidence is {get('min_confidence')} but {ckpt} has no {CONFIDENCE_FILE}: "
+                               "fit one with rgbd-pose calibrate, or set min_confidence:=0")  # fmt: skip
         objects = pose_meta["objects"]
         for o in objects:
             if not _NAME_RE.match(o["name"]):
@@ -105,7 +110,8 @@ class FrameProcessor:
         self.wanted_classes = {self.class_of_name[o["name"]] for o in self.objects}
         self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device,
                                      model_points=[o["model_points"] for o in objects],
-                                     options=inference_options(get), symmetries=objects)  # fmt: skip
+                                     options=inference_options(get), symmetries=objects,
+                                     confidence=confidence)  # fmt: skip
         self.device = device
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "
@@ -146,16 +152,17 @@ class FrameProcessor:
         return Outcome(frame, self.select(detections), skipped, len(detections), t_decode, t1 - t0 - t_decode)
 
     def select(self, detections) -> list[ObjectResult]:
-        """Per published object: its detections, and those passing max_sigma / min_inlier_ratio / min_seg_score /
-        not degenerate (the thresholds read once, so the reason matches the choice)."""
-        limits = self.get("max_sigma"), self.get("min_inlier_ratio"), self.get("min_seg_score")
+        """Per published object: its detections, most confident first (lowest sigma without a confidence
+        model), and those passing max_sigma / min_inlier_ratio / min_seg_score / min_confidence / not
+        degenerate (the thresholds read once, so the reason matches the choice)."""
+        limits = publish_thresholds(self.get)
         by_class: dict[int, list] = {}
         for d in detections:
             by_class.setdefault(d.class_idx + 1, []).append(d)
         out = []
         for o in self.objects:
-            dets = sorted(by_class.get(self.class_of_name[o["name"]], []), key=lambda d: d.sigma)
-            why = [rejection(d, *limits) for d in dets]
+            dets = most_confident_first(by_class.get(self.class_of_name[o["name"]], []))
+            why = [limits.reason(d) for d in dets]
             ok = [d for d, w in zip(dets, why, strict=True) if w is None]
             out.append(ObjectResult(o, dets, ok, why[0] if dets and not ok else None))
         return out

@@ -62,20 +62,44 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from .resources import resolve_checkpoint
 
     params = dict(args.param or [])
-    if args.sweep_seg_score:
-        params["min_seg_score"] = 0.0  # every detection the other thresholds pass, for the sweep
+    if args.sweep:
+        params.update(min_seg_score=0.0, min_confidence=0.0)  # every detection the others pass, for the sweep
     result = robustness.run(resolve_checkpoint(args.checkpoint), args.data, splits, args.out,
                             min_visib_fract=args.min_visib_fract, masks=args.masks, device=args.device,
                             params=params)  # fmt: skip
     print(robustness.markdown(result), end="")
-    if args.sweep_seg_score and args.masks != "true":
-        sweep = robustness.sweep_seg_score([Path(args.out) / s.name for s in splits])
-        print("\nmin_seg_score sweep over these splits:\n\n"
-              "| min_seg_score | min recall | mean recall | false / image |\n|---|---|---|---|")  # fmt: skip
-        for r in sweep:
-            print(f"| {r['min_seg_score']:.2f} | {100 * r['min_recall']:.1f} | {100 * r['mean_recall']:.1f} | "
-                  f"{r['false_per_image']:.2f} |")  # fmt: skip
+    if args.sweep and args.masks != "true":
+        dirs = [Path(args.out) / s.name for s in splits]
+        print("\nthreshold sweep per split (right: instances found with ADD(-S) < 0.1 d, mean over objects):\n\n"
+              "| split | min_seg_score | min_confidence | min recall | mean recall | right | false / image |\n"
+              "|---|---|---|---|---|---|---|")  # fmt: skip
+        for d in dirs:
+            for r in robustness.sweep_scores([d], confidences=robustness.CONFIDENCES):
+                print(f"| {d.name} | {r['min_seg_score']:.2f} | {r['min_confidence']:.2f} | "
+                      f"{100 * r['min_recall']:.1f} | {100 * r['mean_recall']:.1f} | {100 * r['mean_right']:.1f} | "
+                      f"{r['false_per_image']:.2f} |")
+        best = robustness.choose_thresholds(dirs)
+        print("\nbest: none keeps every split at <= 0.2 false detections per image" if best is None else
+              f"\nbest (highest mean right with <= 0.2 false detections per image on every split): min_seg_score "
+              f"{best['min_seg_score']}, min_confidence {best['min_confidence']}, mean right "
+              f"{100 * best['mean_right']:.1f}")  # fmt: skip
     print(f"wrote {args.out}/robustness.md, robustness.json and one evaluation folder per split")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from . import robustness
+    from .calibrate import calibrate
+    from .resources import resolve_checkpoint
+
+    splits = robustness.select(robustness.load_suite(args.suite), args.splits, "calib")
+    ckpt = resolve_checkpoint(args.checkpoint)
+    model = calibrate(ckpt, args.data, splits, args.work, args.out, device=args.device, objects_yaml=args.objects,
+                      workers=args.workers)  # fmt: skip
+    fit = model.fitted_on or {}
+    print(f"fitted on {fit.get('detections')} detections ({fit.get('right')} right) of {fit.get('splits')}: "
+          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(model.features, model.weights, strict=True)))
+    print(f"wrote {args.out or Path(ckpt) / 'confidence.json'}")
     return 0
 
 
@@ -268,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="eval/robustness", help="output folder (default: %(default)s)")
     p.add_argument("--suite", default=None, help="suite YAML (default: config/robustness_suite.yaml)")
     p.add_argument("--splits", nargs="+", metavar="NAME", help="only these splits")
-    p.add_argument("--role", choices=["all", "val", "test"], default="all", help="only val or test splits")
+    p.add_argument("--role", choices=["all", "val", "test", "calib"], default="all",
+                   help="only val, test or calib splits (all: val and test)")
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
     p.add_argument("--render-only", action="store_true", help="render the missing splits and stop")
@@ -278,10 +303,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score instances at least this visible (default %(default)s)")
     p.add_argument("--param", action="append", type=_node_param, metavar="NAME=VALUE",
                    help="a pose_node parameter other than its default (repeatable)")
-    p.add_argument("--sweep-seg-score", action="store_true", help="score with min_seg_score 0 and print recall and "
-                   "false detections per image at other min_seg_score values (choose it on val splits only)")
+    p.add_argument("--sweep", action="store_true", help="score with min_seg_score and min_confidence 0, print "
+                   "recall, right poses and false detections per image per split at other values of both, and the "
+                   "pair with the most right poses at <= 0.2 false detections per image on every split (run it "
+                   "on val splits only)")
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=_cmd_robustness)
+
+    p = sub.add_parser("calibrate", help="fit a checkpoint's detection confidence (confidence.json) on the robustness "
+                       "suite's calib splits")
+    p.add_argument("--data", required=True, help="dataset folder of the suite's splits (rendered when missing)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped checkpoints/demo)")
+    p.add_argument("--out", default=None, help="confidence file to write (default: the checkpoint's confidence.json)")
+    p.add_argument("--work", default="eval/calibrate", help="evaluation folders (default: %(default)s)")
+    p.add_argument("--suite", default=None, help="suite YAML (default: config/robustness_suite.yaml)")
+    p.add_argument("--splits", nargs="+", metavar="NAME", help="only these calib splits (default: every one)")
+    p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+    p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=_cmd_calibrate)
 
     for name, helptext in (("train-pose", "train the pose network on a BOP dataset"),
                            ("train-seg", "train the segmentation network on a BOP dataset")):  # fmt: skip
@@ -294,7 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--epochs", type=int)
         p.add_argument("--batch-size", type=int)
         p.add_argument("--lr", type=float)
-        p.add_argument("--net", choices=["lite", "paper"])
+        p.add_argument("--net", choices=["lite", "paper"] if name == "train-pose" else ["lite", "mid", "paper"],
+                       help="network config" + ("" if name == "train-pose" else " (mid: lite with wider deep stages; "
+                                                "--init from a lite checkpoint widens it)"))
         p.add_argument("--seed", type=int)
         p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
         p.add_argument("--init", metavar="CKPT_DIR", help="start from this checkpoint directory's weights "

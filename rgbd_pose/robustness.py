@@ -5,7 +5,8 @@ set, each a ``model/synth.py`` SynthConfig that moves one way a user's data diff
 the training data (camera, distance, appearance, distractors, floor, lighting, depth
 sensor, clutter) beyond the training range, one that moves all of them, and the
 in-distribution splits. Splits have a role: ``val`` ones are for choices, ``test`` ones
-are held out.
+are held out, ``calib`` ones (the training generators' settings, other seeds) are what
+``rgbd-pose calibrate`` fits the detection confidence on (model/confidence.py).
 
 Per split, the checkpoint is scored end to end as pose_node publishes (its defaults and
 publish thresholds) and with ground-truth masks (the pose stage alone), on instances at
@@ -27,12 +28,13 @@ from model.synth import SynthConfig, generate, synth_config
 from .resources import config_file
 
 MASKS = ("both", "predicted", "true")
+ROLES = ("calib", "val", "test")
 
 
 @dataclass(frozen=True)
 class SuiteSplit:
     name: str
-    role: str  # "val" (for choices) or "test" (held out)
+    role: str  # "val" (for choices), "test" (held out) or "calib" (fitting data for the detection confidence)
     seed: int
     scenes: int
     images_per_scene: int
@@ -44,8 +46,8 @@ def load_suite(path: str | Path | None = None) -> dict[str, SuiteSplit]:
     data = yaml.safe_load(path.read_text())
     out = {}
     for name, spec in data["splits"].items():
-        if spec.get("role") not in ("val", "test"):
-            raise ValueError(f"{path}: split {name!r} needs role val or test, got {spec.get('role')!r}")
+        if spec.get("role") not in ROLES:
+            raise ValueError(f"{path}: split {name!r} needs a role of {ROLES}, got {spec.get('role')!r}")
         values = {}
         if spec.get("synth_config"):
             values.update(yaml.safe_load((path.parent / spec["synth_config"]).read_text()) or {})
@@ -56,11 +58,13 @@ def load_suite(path: str | Path | None = None) -> dict[str, SuiteSplit]:
 
 
 def select(suite: dict[str, SuiteSplit], names: list[str] | None = None, role: str = "all") -> list[SuiteSplit]:
+    """The named splits (default: all) of ``role``; "all" is the val and test splits, calib ones only by name."""
     unknown = sorted(set(names or []) - set(suite))
     if unknown:
         raise ValueError(f"unknown suite split(s) {unknown}; the suite has {sorted(suite)}")
-    chosen = [suite[n] for n in names] if names else list(suite.values())
-    return [s for s in chosen if role == "all" or s.role == role]
+    if names:
+        return [suite[n] for n in names if role == "all" or suite[n].role == role]
+    return [s for s in suite.values() if s.role == role or (role == "all" and s.role != "calib")]
 
 
 def render(data: str | Path, splits: list[SuiteSplit], objects_yaml: str | Path | None = None,
@@ -153,12 +157,19 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def sweep_seg_score(eval_dirs: list[str | Path], thresholds=(0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)) -> list[dict]:
-    """Recall and false detections per image if only detections scoring at least each threshold counted.
+SEG_SCORES = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9)
+CONFIDENCES = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
-    ``eval_dirs``: evaluate outputs (metrics.json + detections.csv) made with ``min_seg_score`` 0, so
-    that every detection the other thresholds pass is in them. Recall is per object, then its minimum
-    and mean over the objects; false detections are pooled over the frames of all the folders.
+
+def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences=(0.0,)) -> list[dict]:
+    """Recall, false detections per image and right poses if only detections reaching each pair of
+    ``min_seg_score`` x ``min_confidence`` counted.
+
+    ``eval_dirs``: evaluate outputs (metrics.json + detections.csv) made with both thresholds 0, so
+    that every detection the other thresholds pass is in them. Recall and ``right`` (the fraction of
+    instances found by a detection whose pose is right: ADD(-S) < 0.1 d; evaluate's end-to-end figure
+    up to its matching) are per object, then their minimum / mean over the objects; false detections
+    are pooled over the frames of all the folders.
     """
     import csv
 
@@ -172,14 +183,40 @@ def sweep_seg_score(eval_dirs: list[str | Path], thresholds=(0.0, 0.3, 0.4, 0.5,
             gt_per_object[v["name"]] = gt_per_object.get(v["name"], 0) + v["instances"]
         names = {int(k): v["name"] for k, v in m["per_object"].items()}
         with open(Path(d) / "detections.csv") as fh:
-            rows += [(names.get(int(r["obj_id"]), r["obj_id"]), float(r["seg_score"]), r["first_stage"])
-                     for r in csv.DictReader(fh)]  # fmt: skip
+            rows += [(names.get(int(r["obj_id"]), r["obj_id"]), float(r["seg_score"]), float(r["confidence"]),
+                      r["first_stage"], r["pose_right"] == "1") for r in csv.DictReader(fh)]  # fmt: skip
     out = []
-    for tau in thresholds:
-        kept = [(n, label) for n, s, label in rows if s >= tau]
-        recall = {n: sum(1 for k, label in kept if k == n and label == "true") / g
-                  for n, g in gt_per_object.items() if g}  # fmt: skip
-        out.append({"min_seg_score": tau, "min_recall": float(min(recall.values())) if recall else float("nan"),
-                    "mean_recall": float(np.mean(list(recall.values()))) if recall else float("nan"),
-                    "false_per_image": sum(1 for _, label in kept if label == "false") / max(frames, 1)})
+    for tau in seg_scores:
+        for conf in confidences:
+            # NaN confidence (no confidence model) passes only the 0 threshold, as in PublishThresholds
+            kept = [(n, label, ok) for n, s, c, label, ok in rows if s >= tau and (conf <= 0 or c >= conf)]
+            recall = {n: sum(1 for k, label, _ in kept if k == n and label == "true") / g
+                      for n, g in gt_per_object.items() if g}  # fmt: skip
+            right = {n: sum(1 for k, label, ok in kept if k == n and label == "true" and ok) / g
+                     for n, g in gt_per_object.items() if g}  # fmt: skip
+            out.append({"min_seg_score": tau, "min_confidence": conf,
+                        "min_recall": float(min(recall.values())) if recall else float("nan"),
+                        "mean_recall": float(np.mean(list(recall.values()))) if recall else float("nan"),
+                        "mean_right": float(np.mean(list(right.values()))) if right else float("nan"),
+                        "false_per_image": sum(1 for _, label, _ in kept if label == "false") / max(frames, 1)})
     return out
+
+
+def choose_thresholds(eval_dirs: list[str | Path], max_false_per_image: float = 0.2, seg_scores=SEG_SCORES,
+                      confidences=CONFIDENCES) -> dict:  # fmt: skip
+    """The (min_seg_score, min_confidence) pair that maximises the mean over the folders (one per val
+    split) of ``mean_right``, with at most ``max_false_per_image`` false detections per image in each;
+    ties go to the higher thresholds. Returns {"min_seg_score", "min_confidence", "mean_right", "per_split"}
+    or None when no pair keeps every split under the limit."""
+    per = {str(d): sweep_scores([d], seg_scores, confidences) for d in eval_dirs}
+    best = None
+    for k, row in enumerate(next(iter(per.values()))):
+        rows = [p[k] for p in per.values()]
+        if any(r["false_per_image"] > max_false_per_image for r in rows):
+            continue
+        right = sum(r["mean_right"] for r in rows) / len(rows)
+        key = (round(right, 6), row["min_seg_score"], row["min_confidence"])
+        if best is None or key > best[0]:
+            best = (key, {"min_seg_score": row["min_seg_score"], "min_confidence": row["min_confidence"],
+                          "mean_right": right, "per_split": {Path(d).name: p[k] for d, p in per.items()}})
+    return best[1] if best else None

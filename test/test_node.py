@@ -37,12 +37,14 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
+from model.pipeline import most_confident_first  # noqa: E402
 from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
 from pose_node.node import PoseNode  # noqa: E402
 
 OPEN_THRESHOLDS = [  # publish everything the pipeline computed: the tests compare against it
     Parameter("max_sigma", value=1.0), Parameter("min_inlier_ratio", value=0.0), Parameter("min_seg_score", value=0.0),
-    Parameter("max_instances", value=1000), Parameter("diagnostics_period", value=0.2),
+    Parameter("min_confidence", value=0.0), Parameter("max_instances", value=1000),
+    Parameter("diagnostics_period", value=0.2),
 ]  # fmt: skip
 
 
@@ -157,18 +159,20 @@ def node_pipeline_config():
 
 
 def offline(assets, frame, instances=None):
+    from model.confidence import load_confidence
     from model.pipeline import PosePipeline
 
     objects = assets.meta["objects"]
     pipe = PosePipeline(assets.seg, assets.pose, [o["obj_id"] for o in objects], node_pipeline_config(),
-                        model_points=[o["model_points"] for o in objects], symmetries=objects)  # fmt: skip
+                        model_points=[o["model_points"] for o in objects], symmetries=objects,
+                        confidence=load_confidence(assets.ckpt))  # fmt: skip
     dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
     return [d for d in dets if not d.degenerate]
 
 
 def assert_same_poses(arrays, dets, meta):
     for o in meta["objects"]:
-        mine = sorted([d for d in dets if d.obj_id == o["obj_id"]], key=lambda d: d.sigma)
+        mine = most_confident_first([d for d in dets if d.obj_id == o["obj_id"]])  # the node's order
         got = arrays[o["name"]].poses
         assert len(got) == len(mine), o["name"]
         for pose, d in zip(got, mine, strict=True):
@@ -202,7 +206,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
         assert_same_poses(arrays, dets, rig.meta)
         n_classes = len({d.obj_id for d in dets})
         wait_for(lambda s=stamp, n=n_classes: len(rig.client.poses.get(s, {})) == n, 5)
-        for name, msg in rig.client.poses.get(stamp, {}).items():  # PoseStamped = lowest sigma instance
+        for name, msg in rig.client.poses.get(stamp, {}).items():  # PoseStamped = the most confident instance
             assert msg.header.frame_id == "cam_optical"
             np.testing.assert_allclose(pose_to_matrix(msg.pose)[1], pose_to_matrix(arrays[name].poses[0])[1])
         assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id]["name"] for d in dets}
@@ -556,7 +560,7 @@ def test_node_process_with_params_file_and_overrides(assets):
     env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml")),
            "-p", f"checkpoint:={assets.ckpt}", "-p", "max_sigma:=1", "-p", "min_inlier_ratio:=0.0",
-           "-p", "min_seg_score:=0.0", "-p", "max_instances:=1000",
+           "-p", "min_seg_score:=0.0", "-p", "min_confidence:=0.0", "-p", "max_instances:=1000",
            "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = Context()

@@ -204,15 +204,35 @@ def test_select_publishes_only_detections_passing_every_threshold():
     from pose_node.params import default_params
     from pose_node.processing import FrameProcessor
 
-    def det(sigma=0.1, ratio=0.9, score=0.95, degenerate=False):
-        return SimpleNamespace(class_idx=0, sigma=sigma, inlier_ratio=ratio, seg_score=score, degenerate=degenerate)
+    def det(sigma=0.1, ratio=0.9, score=0.95, degenerate=False, confidence=0.9):
+        return SimpleNamespace(class_idx=0, sigma=sigma, inlier_ratio=ratio, seg_score=score, degenerate=degenerate,
+                               confidence=confidence)  # fmt: skip
 
     proc = SimpleNamespace(get=default_params(), objects=[{"name": "duck"}], class_of_name={"duck": 1})
-    good, unsure = det(sigma=0.05), det(score=0.7)  # a segmented region this unsure is usually a false detection
-    dets = [det(sigma=0.6), det(ratio=0.1), unsure, det(degenerate=True), good]
+    good, unsure, doubtful = det(sigma=0.05, confidence=0.8), det(score=0.4), det(confidence=0.3)
+    dets = [det(sigma=0.6), det(ratio=0.1), unsure, det(degenerate=True), doubtful, good]
     (r,) = FrameProcessor.select(proc, dets)
-    assert r.selected == [good] and len(r.detections) == 5 and r.rejected is None
+    assert r.selected == [good] and len(r.detections) == 6 and r.rejected is None
     (r,) = FrameProcessor.select(proc, [unsure])
-    assert r.selected == [] and r.rejected == "segmentation score 0.70 < min_seg_score 0.8"
-    proc.get = default_params({"min_seg_score": 0.5})
-    assert FrameProcessor.select(proc, dets)[0].selected == [good, unsure]  # lowest sigma first
+    assert r.selected == [] and r.rejected == "segmentation score 0.40 < min_seg_score 0.5"
+    (r,) = FrameProcessor.select(proc, [doubtful])
+    assert r.selected == [] and r.rejected == "confidence 0.30 < min_confidence 0.5"
+    proc.get = default_params({"min_seg_score": 0.3, "min_confidence": 0.0})
+    assert FrameProcessor.select(proc, dets)[0].selected == [unsure, good, doubtful]  # most confident first
+    nan = float("nan")
+    no_model = [det(sigma=0.2, confidence=nan), det(sigma=0.05, confidence=nan)]
+    assert FrameProcessor.select(proc, no_model)[0].selected == no_model[::-1]  # without one: lowest sigma first
+
+
+def test_configure_needs_a_confidence_model_when_min_confidence_is_set(tmp_path):
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor
+
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
+    for f in ("pose.pt", "seg.pt"):
+        (tmp_path / f).symlink_to(shipped / f)
+    with pytest.raises(RuntimeError, match=r"has no confidence\.json.*min_confidence:=0"):
+        FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu"}))
+    proc = FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu", "min_confidence": 0.0}))
+    assert proc.pipeline.confidence is None
+    assert FrameProcessor(default_params({"checkpoint": str(shipped), "device": "cpu"})).pipeline.confidence

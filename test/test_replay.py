@@ -15,7 +15,7 @@ from rgbd_pose.bags import START_NS, BagError, BagTopics, bag_from_bop, read_bag
 BIN = Path(sys.executable).parent
 # score every pose the network makes: the comparisons below need poses to compare, also those
 # the publish thresholds would hide
-OPEN = {"max_sigma": 1.0, "min_inlier_ratio": 0.0, "min_seg_score": 0.0}
+OPEN = {"max_sigma": 1.0, "min_inlier_ratio": 0.0, "min_seg_score": 0.0, "min_confidence": 0.0}
 MASKED = {**OPEN, "use_external_mask": True}
 
 

@@ -185,6 +185,10 @@ def test_the_suite_has_a_held_out_split_per_axis_and_validation_splits_apart():
     assert by["test_distractors"].distractor_set not in MIXED["distractor_set"]
     assert by["test_floor"].floor not in MIXED["floor"]
     assert by["test_lighting"].ambient[1] < wide.ambient[0]
+    calib = {s.name: s.synth for s in select(suite, role="calib")}
+    assert set(calib) == {"calib_wide", "calib_default"} and not set(calib) & {s.name for s in select(suite)}
+    assert calib["calib_default"] == replace(d, split="calib_default")  # the training generators' settings
+    assert calib["calib_wide"] == replace(wide, split="calib_wide")
     with pytest.raises(ValueError, match="unknown suite split"):
         select(suite, ["test_nope"])
 
@@ -320,12 +324,14 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
 # ---- rgbd-pose robustness ----
 def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     """A two-split suite of one small frame each: rendered, scored end to end and with true masks, the
-    table written, and the min_seg_score sweep read back from the evaluation folders."""
+    table written, the threshold sweep read back from the evaluation folders; and a calib split that
+    only ``rgbd-pose calibrate`` uses, fitting a confidence.json."""
     import subprocess
     import sys
     from pathlib import Path
 
-    from rgbd_pose.robustness import sweep_seg_score
+    from model.confidence import FEATURES, load_confidence
+    from rgbd_pose.robustness import choose_thresholds, sweep_scores
 
     suite = tmp_path / "suite.yaml"
     suite.write_text("""splits:
@@ -333,6 +339,8 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
              synth: {width: 320, height: 240, cx: 159.5, cy: 119.5, fx: 300, fy: 300, objects_per_scene: [3, 3]}}
   mine_test: {role: test, seed: 9002, scenes: 1, images_per_scene: 1,
               synth: {width: 320, height: 240, cx: 159.5, cy: 119.5, fx: 300, fy: 300, appearance: grey}}
+  mine_calib: {role: calib, seed: 9003, scenes: 2, images_per_scene: 3,
+               synth: {width: 320, height: 240, cx: 159.5, cy: 119.5, fx: 300, fy: 300, objects_per_scene: [6, 6]}}
 """)
     cli = [str(Path(sys.executable).parent / "rgbd-pose"), "robustness", "--data", str(tmp_path / "data"),
            "--suite", str(suite), "--out", str(tmp_path / "out"), "--workers", "1", "--param", "min_seg_score=0"]
@@ -343,10 +351,32 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     row = result["splits"]["mine_val"]
     assert row["role"] == "val" and row["instances"] >= 2 and 0 <= row["add_s"] <= 1 and 0 <= row["add_s_gt"] <= 1
     assert "| mine_test | test |" in (tmp_path / "out" / "robustness.md").read_text()
-    sweep = sweep_seg_score([tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"], (0.0, 0.5, 1.01))
-    assert [s["min_seg_score"] for s in sweep] == [0.0, 0.5, 1.01]
-    assert sweep[0]["mean_recall"] >= sweep[1]["mean_recall"] >= sweep[2]["mean_recall"] == 0.0
-    assert sweep[0]["false_per_image"] >= sweep[2]["false_per_image"] == 0.0
+    assert not (tmp_path / "data" / "mine_calib").exists()  # calib splits are not part of "all"
+    sweep = sweep_scores([tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"], (0.0, 0.5, 1.01),
+                         (0.0, 0.9))  # fmt: skip
+    assert [(s["min_seg_score"], s["min_confidence"]) for s in sweep] == [(a, b) for a in (0.0, 0.5, 1.01)
+                                                                          for b in (0.0, 0.9)]  # fmt: skip
+    assert sweep[0]["mean_recall"] >= sweep[2]["mean_recall"] >= sweep[4]["mean_recall"] == 0.0
+    assert sweep[0]["mean_recall"] >= sweep[0]["mean_right"]
+    assert sweep[0]["false_per_image"] >= sweep[4]["false_per_image"] == 0.0
+    dirs = [tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"]
+    best = choose_thresholds(dirs, max_false_per_image=10.0, seg_scores=(0.0, 1.01), confidences=(0.0,))
+    assert best["min_seg_score"] == 0.0 and best["mean_right"] == pytest.approx(
+        np.mean([sweep_scores([d], (0.0,))[0]["mean_right"] for d in dirs]))  # fmt: skip
+    strict = choose_thresholds(dirs, max_false_per_image=0.0, seg_scores=(0.0, 1.01), confidences=(0.0,))
+    pooled_false = sweep[0]["false_per_image"]  # (over both folders: > 0 when either has one)
+    assert strict["min_seg_score"] == (1.01 if pooled_false > 0 else 0.0)  # 1.01 publishes nothing, nothing false
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    for f in ("pose.pt", "seg.pt"):
+        (ckpt / f).symlink_to(Path(__file__).resolve().parents[1] / "checkpoints" / "demo" / f)
+    calib = subprocess.run([str(Path(sys.executable).parent / "rgbd-pose"), "calibrate", "--data",
+                            str(tmp_path / "data"), "--suite", str(suite), "--checkpoint", str(ckpt), "--work",
+                            str(tmp_path / "calib"), "--workers", "1"], capture_output=True, text=True, timeout=600)
+    assert calib.returncode == 0, calib.stderr[-2000:]
+    model = load_confidence(ckpt)
+    assert model.features == FEATURES and model.fitted_on["splits"] == ["mine_calib"]
+    assert 0 < model.fitted_on["right"] < model.fitted_on["detections"]
     # rendered once: a second run finds the splits and renders nothing
     again = subprocess.run([*cli[:-2], "--render-only"], capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "rendered" not in again.stdout
