@@ -44,7 +44,7 @@
     # publish a pose only when the voting inlier ratio is at least this
     min_inlier_ratio: 0.2
     # publish a pose only when its segmented region's score (the mean probability of its class over the mask) is at least this; external masks score 1 (docs/node.md)
-    min_seg_score: 0.5
+    min_seg_score: 0.6
     # publish a pose only when its confidence (the probability that it is right, from how the posed model fits the depth and the mask: the checkpoint's confidence.json, model/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0
     min_confidence: 0.5
     # diagnostics: WARN for a published object whose sigma is above this
@@ -56,7 +56,7 @@
     # drop segmented regions smaller than this [px]
     min_area: 100
     # a class is an object of its segmented region when its pixels' mean probability reaches this (0 = every class)
-    seg_min_conf: 0.6
+    seg_min_conf: 0.35
     # most instances per frame (highest segmentation score first)
     max_instances: 20
     # RANSAC centre hypotheses per round

@@ -49,9 +49,11 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def pose_features(R: np.ndarray, t: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray,
                   model_points: np.ndarray, diameter: float, seg_score: float, sigma: float,
-                  inlier_ratio: float, fit_residual_m: float, valid_points: int) -> np.ndarray:  # fmt: skip
+                  inlier_ratio: float, fit_residual_m: float, valid_points: int,
+                  box: tuple[int, int, int, int] | None = None) -> np.ndarray:  # fmt: skip
     """The ``FEATURES`` of one detection (module docstring): pose R (3 x 3), t (3,) [m] of the model
-    points (M x 3 [m], model frame), its segmented region ``mask`` (H x W bool), the frame's depth."""
+    points (M x 3 [m], model frame), its segmented region ``mask`` (H x W bool) and that region's box
+    (x0, y0, x1, y1, exclusive; default: found from the mask), the frame's depth."""
     from .refine import free_space_violation
 
     H, W = depth_m.shape
@@ -66,13 +68,20 @@ def pose_features(R: np.ndarray, t: np.ndarray, mask: np.ndarray, depth_m: np.nd
         hidden = ~in_mask & (obs > 0) & (obs < z - OCCLUSION_TOL)
         seen = in_mask.sum() + (~in_mask & ~hidden).sum()
         silhouette = float(in_mask.sum() / seen) if seen else 0.0
-        footprint = np.zeros((H, W), np.uint8)
-        footprint[v, u] = 1
-        # grow each projected point by the points' spacing in pixels, so the footprint is a surface
+        # grow each projected point by the points' spacing in pixels, so the footprint is a surface; drawn
+        # on the box of the points and the region only (a full-frame dilation costs ~1 ms)
         extent = float(np.ptp(u) + np.ptp(v)) / 2
         r = max(1, round(1.5 * extent / np.sqrt(len(model_points))))
-        footprint = cv2.dilate(footprint, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-        coverage = float(footprint[mask].mean()) if mask.any() else 0.0
+        bx0, by0, bx1, by1 = box if box is not None else (0, 0, W, H)
+        mv, mu = np.nonzero(mask[by0:by1, bx0:bx1])
+        mv, mu = mv + by0, mu + bx0
+        if mu.size:
+            u0, v0 = max(0, min(u.min(), mu.min()) - r), max(0, min(v.min(), mv.min()) - r)
+            u1, v1 = min(W, max(u.max(), mu.max()) + r + 1), min(H, max(v.max(), mv.max()) + r + 1)
+            footprint = np.zeros((v1 - v0, u1 - u0), np.uint8)
+            footprint[v - v0, u - u0] = 1
+            footprint = cv2.dilate(footprint, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+            coverage = float(footprint[mv - v0, mu - u0].mean())
     depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))
     free = float(free_space_violation(torch.from_numpy(posed.astype(np.float32)), depth,
                                       torch.as_tensor(np.asarray(K, dtype=np.float32)), FREE_SPACE_TOL))

@@ -384,6 +384,6 @@ class PosePipeline:
         r = d.class_idx
         feats = pose_features(d.R_m2c, d.t_m2c, mask, depth_m, K, self.model_points[r].double().numpy(),
                               self.diameters[r], d.seg_score, d.sigma, d.inlier_ratio, d.fit_residual_m,
-                              d.valid_points)  # fmt: skip
+                              d.valid_points, box=d.box)  # fmt: skip
         conf = self.confidence(feats) if self.confidence is not None else float("nan")
         return replace(d, confidence=conf, features=feats)

@@ -60,7 +60,7 @@ PARAMS: tuple[Param, ...] = (
           range=(0.0, 1.0)),
     Param("min_inlier_ratio", 0.2, "publish a pose only when the voting inlier ratio is at least this",
           range=(0.0, 1.0)),
-    Param("min_seg_score", 0.5, "publish a pose only when its segmented region's score (the mean probability "
+    Param("min_seg_score", 0.6, "publish a pose only when its segmented region's score (the mean probability "
           "of its class over the mask) is at least this; external masks score 1 (docs/node.md)", range=(0.0, 1.0)),
     Param("min_confidence", 0.5, "publish a pose only when its confidence (the probability that it is right, "
           "from how the posed model fits the depth and the mask: the checkpoint's confidence.json, "
@@ -72,7 +72,7 @@ PARAMS: tuple[Param, ...] = (
           range=(0.0, 1.0)),
     Param("min_points", 30, "skip instances with fewer mask pixels of valid depth", range=(4, 1_000_000)),
     Param("min_area", 100, "drop segmented regions smaller than this [px]", range=(1, 10_000_000)),
-    Param("seg_min_conf", 0.6, "a class is an object of its segmented region when its pixels' mean probability "
+    Param("seg_min_conf", 0.35, "a class is an object of its segmented region when its pixels' mean probability "
           "reaches this; unsure patches join their neighbour (0 = every class is an object)", range=(0.0, 1.0)),
     Param("max_instances", 20, "most instances per frame (highest segmentation score first)", range=(1, 1000)),
     Param("vote_hyps_per_round", 128, "RANSAC centre hypotheses per round", range=(1, 65536)),

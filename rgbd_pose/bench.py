@@ -321,6 +321,7 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
     times the pipeline from arrays.
     """
     from model.checkpoint import load_checkpoint_dir
+    from model.confidence import load_confidence
     from model.crops import mask_box
     from model.pipeline import InferenceOptions, PosePipeline
     from model.segnet import Instance
@@ -335,7 +336,8 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
     row = {o["obj_id"]: i for i, o in enumerate(objects)}
     pipe = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(default_params()), device,
                         model_points=[o["model_points"] for o in objects],
-                        options=InferenceOptions(**options), symmetries=objects)  # fmt: skip
+                        options=InferenceOptions(**options), symmetries=objects,
+                        confidence=load_confidence(ckpt))  # fmt: skip
     pipe.sync_timings = True
     base = [Instance(row[o] + 1, m, mask_box(m), 1.0, int(m.sum())) for o, m in masks if o in row]
     warmup = 2 if options.get("compile", "none") == "none" else 4  # compiling (and capturing) takes a few calls

@@ -8,6 +8,7 @@ and publish thresholds. The floors sit under the measured values (docs/robustnes
 with a margin for run-to-run and machine noise; random weights score near zero on each.
 """
 
+import csv
 from dataclasses import replace
 
 import pytest
@@ -22,14 +23,16 @@ from rgbd_pose.robustness import load_suite
 SEED = 5950  # no split of the suite and no training set uses it
 SCENES, IMAGES = 3, 3
 MIN_VISIB = 0.3  # the suite's rule
-# Measured with the shipped checkpoint on this split (52 instances; docs/robustness.md, "CI accuracy test"):
-# ADD(-S) pooled over instances 0.31 end to end, 0.885 with true masks; recall 0.31; 1.56 false detections
-# per image. One instance is ~2 points, so the floors leave ~6 instances of noise. The SegNet before the
-# robustness work scored 0.06 / 0.035 here: it fails both first-stage floors.
-FLOOR_END_TO_END = 0.18
+# Measured with the shipped checkpoint and the node's defaults on this split (52 instances; docs/robustness.md,
+# "CI accuracy test"): ADD(-S) pooled over instances 0.42 end to end, 0.885 with true masks; recall 0.48;
+# 0.67 false detections per image; 31 poses published, 71% of them right. One instance is ~2 points, so
+# the floors leave ~6 instances (poses) of noise. The SegNet before the robustness work scored 0.06 / 0.035
+# here: it fails both first-stage floors.
+FLOOR_END_TO_END = 0.30
 FLOOR_TRUE_MASKS = 0.75
-FLOOR_RECALL = 0.18
-CEILING_FALSE_PER_IMAGE = 2.5
+FLOOR_RECALL = 0.33
+CEILING_FALSE_PER_IMAGE = 1.5
+FLOOR_PUBLISHED_RIGHT = 0.5  # of the published poses, the fraction with ADD(-S) < 0.1 d
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +56,14 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     fs = m["first_stage"]
     print(f"shifted split: mean ADD(-S) {m['mean']['add_s_accuracy_0.1d']:.3f}, pooled {_pooled(m):.3f}, "
           f"mean recall {fs['mean_recall']:.3f}, false/image {fs['false_detections_per_image']:.2f}")
+    with open(tmp_path / "e2e" / "detections.csv") as fh:
+        published = [r["pose_right"] == "1" for r in csv.DictReader(fh) if r["first_stage"] != "ignored"]
+    right = sum(published) / max(len(published), 1)
+    print(f"shifted split: {len(published)} poses published, {100 * right:.1f}% right (ADD(-S) < 0.1 d)")
     assert _pooled(m) >= FLOOR_END_TO_END
     assert fs["mean_recall"] >= FLOOR_RECALL
     assert fs["false_detections_per_image"] <= CEILING_FALSE_PER_IMAGE
+    assert len(published) >= 10 and right >= FLOOR_PUBLISHED_RIGHT
 
 
 def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):

@@ -53,6 +53,11 @@ def test_a_right_pose_fits_the_mask_and_a_shifted_one_does_not():
     assert beside["silhouette"] < 0.2 and beside["coverage"] < 0.2
     nearer = _features(R, t - np.array([0.0, 0.0, 0.1]), pts, depth, mask)  # 10 cm in front of what was seen
     assert nearer["free_space"] > 0.9
+    from model.crops import mask_box
+
+    t2 = t + np.array([0.07, 0.0, 0.0])
+    boxed = pose_features(R, t2, mask, depth, K, pts, 0.104, 0.9, 0.1, 0.95, 0.004, 800, box=mask_box(mask))
+    np.testing.assert_allclose(boxed, list(beside.values()))  # the region's box only speeds it up
 
 
 def test_confidence_model_round_trips_and_checks_itself(tmp_path):

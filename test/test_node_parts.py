@@ -214,7 +214,7 @@ def test_select_publishes_only_detections_passing_every_threshold():
     (r,) = FrameProcessor.select(proc, dets)
     assert r.selected == [good] and len(r.detections) == 6 and r.rejected is None
     (r,) = FrameProcessor.select(proc, [unsure])
-    assert r.selected == [] and r.rejected == "segmentation score 0.40 < min_seg_score 0.5"
+    assert r.selected == [] and r.rejected == "segmentation score 0.40 < min_seg_score 0.6"
     (r,) = FrameProcessor.select(proc, [doubtful])
     assert r.selected == [] and r.rejected == "confidence 0.30 < min_confidence 0.5"
     proc.get = default_params({"min_seg_score": 0.3, "min_confidence": 0.0})

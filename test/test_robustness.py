@@ -322,6 +322,44 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
 
 
 # ---- rgbd-pose robustness ----
+def _eval_dir(path, frames, instances, rows):
+    """An evaluate output with ``instances`` of one object (duck) and detections.csv rows of
+    (seg_score, confidence, first_stage, pose_right)."""
+    from model.evaluate import DETECTION_COLUMNS
+
+    path.mkdir(parents=True)
+    (path / "metrics.json").write_text(json.dumps({
+        "frames": frames, "per_object": {"1": {"name": "duck"}},
+        "first_stage": {"per_object": {"1": {"name": "duck", "instances": instances}}}}))  # fmt: skip
+    lines = [",".join(DETECTION_COLUMNS)]
+    for seg, conf, label, right in rows:
+        values = dict.fromkeys(DETECTION_COLUMNS, "0")
+        values.update(obj_id="1", seg_score=str(seg), confidence=str(conf), first_stage=label, pose_right=str(right))
+        lines.append(",".join(values[c] for c in DETECTION_COLUMNS))
+    (path / "detections.csv").write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_threshold_choice_keeps_every_split_under_the_false_detection_limit(tmp_path):
+    from rgbd_pose.robustness import choose_thresholds, sweep_scores
+
+    # split a: 4 instances; two right detections (confident), one true but wrong, two false (one confident)
+    a = _eval_dir(tmp_path / "a", 10, 4, [(0.9, 0.9, "true", 1), (0.9, 0.8, "true", 1), (0.9, 0.3, "true", 0),
+                                          (0.9, 0.6, "false", 0), (0.4, 0.2, "false", 0)])  # fmt: skip
+    b = _eval_dir(tmp_path / "b", 10, 2, [(0.7, 0.7, "true", 1), (0.5, 0.1, "false", 0)])
+    (r,) = sweep_scores([a], (0.0,), (0.0,))
+    assert (r["mean_recall"], r["mean_right"], r["false_per_image"]) == (0.75, 0.5, 0.2)
+    (r,) = sweep_scores([a, b], (0.0,), (0.7,))  # pooled: 6 instances, 3 right, no false one left
+    assert (r["mean_right"], r["false_per_image"]) == (0.5, 0.0)
+    got = choose_thresholds([a, b], max_false_per_image=0.05, seg_scores=(0.0, 0.5, 0.8), confidences=(0.0, 0.5, 0.7))
+    # (0.0 / 0.7) and (0.5 / 0.7) both find every right pose with no false one; ties go to the higher threshold
+    assert (got["min_seg_score"], got["min_confidence"]) == (0.5, 0.7) and got["mean_right"] == pytest.approx(0.5)
+    assert got["per_split"]["a"]["false_per_image"] == 0.0
+    loose = choose_thresholds([a, b], max_false_per_image=0.2, seg_scores=(0.0,), confidences=(0.0, 0.7))
+    assert loose["min_confidence"] == 0.7  # at 0.0, split a has 0.2 and b 0.1 false per image, but no more right
+    assert choose_thresholds([a], max_false_per_image=0.0, seg_scores=(0.0,), confidences=(0.0, 0.5)) is None
+
+
 def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     """A two-split suite of one small frame each: rendered, scored end to end and with true masks, the
     table written, the threshold sweep read back from the evaluation folders; and a calib split that
@@ -331,7 +369,7 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     from pathlib import Path
 
     from model.confidence import FEATURES, load_confidence
-    from rgbd_pose.robustness import choose_thresholds, sweep_scores
+    from rgbd_pose.robustness import sweep_scores
 
     suite = tmp_path / "suite.yaml"
     suite.write_text("""splits:
@@ -359,13 +397,6 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     assert sweep[0]["mean_recall"] >= sweep[2]["mean_recall"] >= sweep[4]["mean_recall"] == 0.0
     assert sweep[0]["mean_recall"] >= sweep[0]["mean_right"]
     assert sweep[0]["false_per_image"] >= sweep[4]["false_per_image"] == 0.0
-    dirs = [tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"]
-    best = choose_thresholds(dirs, max_false_per_image=10.0, seg_scores=(0.0, 1.01), confidences=(0.0,))
-    assert best["min_seg_score"] == 0.0 and best["mean_right"] == pytest.approx(
-        np.mean([sweep_scores([d], (0.0,))[0]["mean_right"] for d in dirs]))  # fmt: skip
-    strict = choose_thresholds(dirs, max_false_per_image=0.0, seg_scores=(0.0, 1.01), confidences=(0.0,))
-    pooled_false = sweep[0]["false_per_image"]  # (over both folders: > 0 when either has one)
-    assert strict["min_seg_score"] == (1.01 if pooled_false > 0 else 0.0)  # 1.01 publishes nothing, nothing false
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     for f in ("pose.pt", "seg.pt"):
