@@ -89,8 +89,7 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         t_total += dt
         detections = [d for d in detections if not d.degenerate and (publish is None or publish.accepts(d))]
         for d in detections:
-            score = d.confidence if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0, 1))
-            results.append(BopResult(scene_id, im_id, d.obj_id, score, d.R_m2c, d.t_m2c, dt))
+            results.append(BopResult(scene_id, im_id, d.obj_id, bop_score(d), d.R_m2c, d.t_m2c, dt))
         visib = visib_fractions(ds, scene_id, im_id)
         gts = ds.gt(scene_id, im_id)  # after inference
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
@@ -113,6 +112,11 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")
     return metrics
+
+
+def bop_score(d) -> float:
+    """A detection's score in BOP results: its confidence (model/confidence.py), else 1 - sigma."""
+    return float(d.confidence) if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0, 1))
 
 
 def pose_right(d, g, objects: dict, threshold: float = 0.1) -> bool:

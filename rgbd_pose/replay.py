@@ -45,6 +45,7 @@ class Pose:
     R_m2c: np.ndarray
     t_m2c: np.ndarray
     sigma: float = float("nan")  # the node does not publish sigma per pose; in-process has it
+    confidence: float = float("nan")  # likewise (model/confidence.py)
     rank: int = 0  # 0 = the object's most certain instance in that frame
     degenerate: bool = False
 
@@ -135,7 +136,8 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
                 type(exc).__name__ if isinstance(exc, MessageAdapterError) else "internal_error")  # fmt: skip
             rejected[cause] = rejected.get(cause, 0) + 1
             return
-        poses = [Pose(r.obj_id, d.R_m2c, d.t_m2c, d.sigma, k) for r in out.objects for k, d in enumerate(r.selected)]
+        poses = [Pose(r.obj_id, d.R_m2c, d.t_m2c, d.sigma, d.confidence, k)
+                 for r in out.objects for k, d in enumerate(r.selected)]  # fmt: skip
         i = index[rgb_m.stamp_ns]
         outputs[i] = FrameOutput(i, rgb_m.stamp_ns, poses, (time.perf_counter() - arrived) * 1e3)
 
@@ -331,7 +333,7 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
                 gt_split: str = "test", mode: str = "node", realtime: bool = False, min_add: float | None = None,
                 params: dict | None = None, domain_id: int | None = None) -> dict:  # fmt: skip
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
-    from model.evaluate import plot_curves, score_frame, summarise
+    from model.evaluate import bop_score, plot_curves, score_frame, summarise
     from model.metrics import BopResult, save_bop_results
 
     from .resources import resolve_checkpoint
@@ -360,8 +362,9 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
         fo = run.outputs[i]
         records.extend(score_frame(fo.poses, gts[i], by_id, 0, i))
         for p in fo.poses:
-            # BOP score: 1 - sigma in-process; the node publishes no sigma, only its order (most certain first)
-            score = float(np.clip(1.0 - p.sigma, 0, 1)) if np.isfinite(p.sigma) else 1.0 / (1 + p.rank)
+            # BOP score: evaluate's in-process (confidence, else 1 - sigma); the node publishes neither, only
+            # its order (most confident first)
+            score = bop_score(p) if np.isfinite(p.sigma) else 1.0 / (1 + p.rank)
             results.append(BopResult(0, i, p.obj_id, score, p.R_m2c, p.t_m2c, fo.latency_ms / 1e3))
     n_frames = len(gts)
     lat = np.array([fo.latency_ms for fo in run.outputs.values()]) if run.outputs else np.array([np.nan])
