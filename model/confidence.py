@@ -65,8 +65,7 @@ def pose_features(R: np.ndarray, t: np.ndarray, mask: np.ndarray, depth_m: np.nd
     if len(u):
         in_mask = mask[v, u]
         obs = depth_m[v, u]
-        hidden = ~in_mask & (obs > 0) & (obs < z - OCCLUSION_TOL)
-        seen = in_mask.sum() + (~in_mask & ~hidden).sum()
+        seen = (~(~in_mask & (obs > 0) & (obs < z - OCCLUSION_TOL))).sum()  # not hidden behind nearer depth
         silhouette = float(in_mask.sum() / seen) if seen else 0.0
         # grow each projected point by the points' spacing in pixels, so the footprint is a surface; drawn
         # on the box of the points and the region only (a full-frame dilation costs ~1 ms)

@@ -179,7 +179,7 @@ class PosePipeline:
         if confidence is not None and model_points is None:
             raise ValueError("a confidence model reads the posed model points: pass model_points")
         self.confidence = confidence
-        self.pose_features = confidence is not None  # each Detection's features (always with a confidence model)
+        self.pose_features = False  # each Detection's features even without a confidence model (evaluate)
         fmt = torch.channels_last if options.channels_last else torch.contiguous_format
         self.seg_net = seg_net.to(device, memory_format=fmt).eval() if seg_net is not None else None
         self.pose_net = pose_net.to(device, memory_format=fmt).eval()
@@ -373,7 +373,7 @@ class PosePipeline:
                 fit_residual_m=float(residual[i]),
                 from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
             ))  # fmt: skip
-        if self.pose_features or self.confidence is not None:
+        if self.confidence is not None or self.pose_features:
             out = [self._with_confidence(d, inst.mask, depth_m, K) for d, inst in zip(out, kept, strict=True)]
             self._lap("confidence", t0)
         return out, skipped

@@ -73,12 +73,13 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
         print("\nthreshold sweep per split (right: instances found with ADD(-S) < 0.1 d, mean over objects):\n\n"
               "| split | min_seg_score | min_confidence | min recall | mean recall | right | false / image |\n"
               "|---|---|---|---|---|---|---|")  # fmt: skip
-        for d in dirs:
-            for r in robustness.sweep_scores([d], confidences=robustness.CONFIDENCES):
-                print(f"| {d.name} | {r['min_seg_score']:.2f} | {r['min_confidence']:.2f} | "
+        per_split = {d.name: robustness.sweep_scores([d], confidences=robustness.CONFIDENCES) for d in dirs}
+        for name, sweep in per_split.items():
+            for r in sweep:
+                print(f"| {name} | {r['min_seg_score']:.2f} | {r['min_confidence']:.2f} | "
                       f"{100 * r['min_recall']:.1f} | {100 * r['mean_recall']:.1f} | {100 * r['mean_right']:.1f} | "
                       f"{r['false_per_image']:.2f} |")
-        best = robustness.choose_thresholds(dirs)
+        best = robustness.choose_thresholds(per_split)
         print("\nbest: none keeps every split at <= 0.2 false detections per image" if best is None else
               f"\nbest (highest mean right with <= 0.2 false detections per image on every split): min_seg_score "
               f"{best['min_seg_score']}, min_confidence {best['min_confidence']}, mean right "
@@ -88,6 +89,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from model.confidence import CONFIDENCE_FILE
+
     from . import robustness
     from .calibrate import calibrate
     from .resources import resolve_checkpoint
@@ -99,7 +102,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     fit = model.fitted_on or {}
     print(f"fitted on {fit.get('detections')} detections ({fit.get('right')} right) of {fit.get('splits')}: "
           + ", ".join(f"{n} {w:+.2f}" for n, w in zip(model.features, model.weights, strict=True)))
-    print(f"wrote {args.out or Path(ckpt) / 'confidence.json'}")
+    print(f"wrote {args.out or Path(ckpt) / CONFIDENCE_FILE}")
     return 0
 
 

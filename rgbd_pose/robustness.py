@@ -172,8 +172,11 @@ def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences
     are pooled over the frames of all the folders.
     """
     import csv
+    from types import SimpleNamespace
 
     import numpy as np
+
+    from model.pipeline import PublishThresholds
 
     rows, gt_per_object, frames = [], {}, 0
     for d in eval_dirs:
@@ -183,13 +186,16 @@ def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences
             gt_per_object[v["name"]] = gt_per_object.get(v["name"], 0) + v["instances"]
         names = {int(k): v["name"] for k, v in m["per_object"].items()}
         with open(Path(d) / "detections.csv") as fh:
-            rows += [(names.get(int(r["obj_id"]), r["obj_id"]), float(r["seg_score"]), float(r["confidence"]),
+            rows += [(names.get(int(r["obj_id"]), r["obj_id"]),
+                      SimpleNamespace(degenerate=False, sigma=float(r["sigma"]), inlier_ratio=float(r["inlier_ratio"]),
+                                      seg_score=float(r["seg_score"]), confidence=float(r["confidence"])),
                       r["first_stage"], r["pose_right"] == "1") for r in csv.DictReader(fh)]  # fmt: skip
     out = []
     for tau in seg_scores:
         for conf in confidences:
-            # NaN confidence (no confidence model) passes only the 0 threshold, as in PublishThresholds
-            kept = [(n, label, ok) for n, s, c, label, ok in rows if s >= tau and (conf <= 0 or c >= conf)]
+            gate = PublishThresholds(max_sigma=float("inf"), min_inlier_ratio=0.0, min_seg_score=tau,
+                                     min_confidence=conf)  # the node's rule (NaN confidence: only at 0)
+            kept = [(n, label, ok) for n, d, label, ok in rows if gate.accepts(d)]
             recall = {n: sum(1 for k, label, _ in kept if k == n and label == "true") / g
                       for n, g in gt_per_object.items() if g}  # fmt: skip
             right = {n: sum(1 for k, label, ok in kept if k == n and label == "true" and ok) / g
@@ -202,21 +208,20 @@ def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences
     return out
 
 
-def choose_thresholds(eval_dirs: list[str | Path], max_false_per_image: float = 0.2, seg_scores=SEG_SCORES,
-                      confidences=CONFIDENCES) -> dict:  # fmt: skip
-    """The (min_seg_score, min_confidence) pair that maximises the mean over the folders (one per val
-    split) of ``mean_right``, with at most ``max_false_per_image`` false detections per image in each;
-    ties go to the higher thresholds. Returns {"min_seg_score", "min_confidence", "mean_right", "per_split"}
+def choose_thresholds(per_split: dict[str, list[dict]], max_false_per_image: float = 0.2) -> dict | None:
+    """The (min_seg_score, min_confidence) pair that maximises the mean over the splits of
+    ``mean_right``, with at most ``max_false_per_image`` false detections per image in each;
+    ties go to the higher thresholds. ``per_split``: each val split's ``sweep_scores`` (one folder
+    each, the same grid). Returns {"min_seg_score", "min_confidence", "mean_right", "per_split"},
     or None when no pair keeps every split under the limit."""
-    per = {str(d): sweep_scores([d], seg_scores, confidences) for d in eval_dirs}
     best = None
-    for k, row in enumerate(next(iter(per.values()))):
-        rows = [p[k] for p in per.values()]
-        if any(r["false_per_image"] > max_false_per_image for r in rows):
+    for k, row in enumerate(next(iter(per_split.values()))):
+        rows = {name: sweep[k] for name, sweep in per_split.items()}
+        if any(r["false_per_image"] > max_false_per_image for r in rows.values()):
             continue
-        right = sum(r["mean_right"] for r in rows) / len(rows)
+        right = sum(r["mean_right"] for r in rows.values()) / len(rows)
         key = (round(right, 6), row["min_seg_score"], row["min_confidence"])
         if best is None or key > best[0]:
             best = (key, {"min_seg_score": row["min_seg_score"], "min_confidence": row["min_confidence"],
-                          "mean_right": right, "per_split": {Path(d).name: p[k] for d, p in per.items()}})
+                          "mean_right": right, "per_split": rows})
     return best[1] if best else None

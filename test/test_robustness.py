@@ -351,13 +351,16 @@ def test_threshold_choice_keeps_every_split_under_the_false_detection_limit(tmp_
     assert (r["mean_recall"], r["mean_right"], r["false_per_image"]) == (0.75, 0.5, 0.2)
     (r,) = sweep_scores([a, b], (0.0,), (0.7,))  # pooled: 6 instances, 3 right, no false one left
     assert (r["mean_right"], r["false_per_image"]) == (0.5, 0.0)
-    got = choose_thresholds([a, b], max_false_per_image=0.05, seg_scores=(0.0, 0.5, 0.8), confidences=(0.0, 0.5, 0.7))
+    def per_split(dirs, seg_scores, confidences):
+        return {d.name: sweep_scores([d], seg_scores, confidences) for d in dirs}
+
+    got = choose_thresholds(per_split([a, b], (0.0, 0.5, 0.8), (0.0, 0.5, 0.7)), max_false_per_image=0.05)
     # (0.0 / 0.7) and (0.5 / 0.7) both find every right pose with no false one; ties go to the higher threshold
     assert (got["min_seg_score"], got["min_confidence"]) == (0.5, 0.7) and got["mean_right"] == pytest.approx(0.5)
     assert got["per_split"]["a"]["false_per_image"] == 0.0
-    loose = choose_thresholds([a, b], max_false_per_image=0.2, seg_scores=(0.0,), confidences=(0.0, 0.7))
+    loose = choose_thresholds(per_split([a, b], (0.0,), (0.0, 0.7)), max_false_per_image=0.2)
     assert loose["min_confidence"] == 0.7  # at 0.0, split a has 0.2 and b 0.1 false per image, but no more right
-    assert choose_thresholds([a], max_false_per_image=0.0, seg_scores=(0.0,), confidences=(0.0, 0.5)) is None
+    assert choose_thresholds(per_split([a], (0.0,), (0.0, 0.5)), max_false_per_image=0.0) is None
 
 
 def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
