@@ -140,8 +140,11 @@ def visible_boxes(ds, scene_id: int, im_id: int) -> list:
     boxes = []
     for k in range(len(ds.gt(scene_id, im_id))):
         m = ds.mask(scene_id, im_id, k, visible=True)
-        x0, y0, x1, y1 = mask_box(m) if m.any() else (-1, -1, -1, -1)
-        boxes.append([x0, y0, x1 - x0, y1 - y0] if m.any() else [-1, -1, -1, -1])
+        if m.any():
+            x0, y0, x1, y1 = mask_box(m)
+            boxes.append([x0, y0, x1 - x0, y1 - y0])
+        else:
+            boxes.append([-1, -1, -1, -1])
     return boxes
 
 
@@ -197,7 +200,7 @@ def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract:
     ``gt_boxes_xywh``: BOP ``bbox_visib`` of each ground-truth instance ([x, y, w, h]; w <= 0 = unseen).
     Returns {"gt": [(obj_id, found_as or None)] for scored instances, "false": [obj_id of each false
     detection], "label": ["true" | "false" | "ignored" per detection], "gt_index": [the index into gts of
-    the instance each detection overlaps best, or None]}; ``found_as`` is the class of the detection
+    the instance each detection was matched to, or None]}; ``found_as`` is the class of the detection
     matched to it.
     """
     boxes = []
