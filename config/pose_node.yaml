@@ -89,8 +89,14 @@
     free_space_margin_px: 4
     # ICP / fit: observed points farther than this from the model are ignored [m]
     refine_trunc: 0.02
-    # reject larger images (width x height) before decoding
+    # reject larger images (width x height) as they arrive, before they are queued or decoded
     max_image_pixels: 16777216
+    # larger frames are scaled down to this many pixels after decoding; the segmentation input is at most this
+    max_working_pixels: 1228800
+    # drop a frame whose header stamp is older than this by the node's clock [ms]; 0 = off (clocks not in step)
+    max_age_ms: 1000.0
+    # /diagnostics: WARN "no input", naming the silent topics, after this long without a synchronised frame [s]
+    stale_after_s: 2.0
     # publish ~/markers (MarkerArray of the meshes at their poses)
     publish_markers: false
     # publish ~/debug_image (projected model points and axes)

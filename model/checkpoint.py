@@ -11,6 +11,7 @@ state for resuming.
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -102,14 +103,34 @@ def save_seg_checkpoint(path, net: SegNet, obj_ids: list[int], train_state: dict
     tmp.replace(path)
 
 
+def _check_plain(x, where: str = "checkpoint") -> None:
+    """TypeError unless x is tensors, numbers, strings, None, and lists / tuples / dicts of them."""
+    if isinstance(x, dict):
+        for k, v in x.items():
+            _check_plain(v, f"{where}[{k!r}]")
+    elif isinstance(x, (list, tuple)):
+        for i, v in enumerate(x):
+            _check_plain(v, f"{where}[{i}]")
+    elif not isinstance(x, (torch.Tensor, int, float, str, bool, bytes, type(None))):
+        raise TypeError(f"{where} is a {type(x).__name__}, not plain data")
+
+
 def _load(path, fmt: str) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint file {path} does not exist")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # pickle with code in it, truncated file, ...
-        raise CheckpointError(f"{path}: not loadable as a safe (weights-only) checkpoint: {exc}") from exc
+    except pickle.UnpicklingError as exc:  # objects beyond tensors and plain data: code could run
+        raise CheckpointError(f"{path}: refused: not a safe (weights-only) checkpoint, it holds objects that "
+                              f"would run code when loaded ({str(exc).splitlines()[0][:200]})") from exc  # fmt: skip
+    except Exception as exc:  # truncated or overwritten file, not a torch file at all
+        raise CheckpointError(f"{path}: unreadable ({path.stat().st_size} bytes), truncated or corrupted? "
+                              f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc  # fmt: skip
+    try:
+        _check_plain(payload)
+    except TypeError as exc:
+        raise CheckpointError(f"{path}: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != fmt:
         got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"{path}: expected format {fmt!r}, found {got!r}")

@@ -122,12 +122,17 @@ class ConfidenceModel:
 
     @classmethod
     def load(cls, path) -> ConfidenceModel:
-        d = json.loads(Path(path).read_text())
         try:
-            return cls(tuple(d["features"]), tuple(d["mean"]), tuple(d["scale"]), tuple(d["weights"]),
-                       float(d["bias"]), d.get("fitted_on"))  # fmt: skip
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{path}: not a confidence model ({exc})") from exc
+            d = json.loads(Path(path).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{path}: not valid JSON, truncated or corrupted? ({exc}); refit it with "
+                             "rgbd-pose calibrate") from exc  # fmt: skip
+        try:
+            m = cls(tuple(d["features"]), tuple(d["mean"]), tuple(d["scale"]), tuple(d["weights"]),
+                    float(d["bias"]), d.get("fitted_on"))  # fmt: skip
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: not a confidence model ({type(exc).__name__}: {exc})") from exc
+        return m
 
 
 def load_confidence(directory) -> ConfidenceModel | None:

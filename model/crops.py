@@ -154,3 +154,53 @@ def collate(inputs: list[PoseInput], obj_idx: list[int], device=None) -> PoseBat
         to_device(torch.from_numpy(np.stack([p.choose for p in inputs])), device),
         to_device(torch.as_tensor(obj_idx, dtype=torch.int64), device),
     )
+
+
+class WorkingFrame(NamedTuple):
+    """A frame at the resolution the pipeline works at (:func:`working_frame`)."""
+
+    rgb: np.ndarray  # h x w x 3 uint8
+    depth_m: np.ndarray  # h x w float32 [m], 0 = invalid
+    K: np.ndarray  # 3 x 3 intrinsics of these pixels
+    scale: float  # w / W of the input (1.0: the input itself)
+
+
+def working_size(width: int, height: int, max_pixels: int) -> tuple[int, int]:
+    """(w, h) of the largest image with the aspect of width x height and at most ``max_pixels`` pixels."""
+    if width * height <= max_pixels:
+        return width, height
+    s = (max_pixels / float(width * height)) ** 0.5
+    return max(1, int(width * s)), max(1, int(height * s))
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K of an image resized by (sx, sy), pixel centres aligned (pixel i spans [i, i + 1) in both)."""
+    K2 = np.array(K, dtype=np.float64)
+    K2[0, 0], K2[0, 1], K2[0, 2] = K2[0, 0] * sx, K2[0, 1] * sx, (K2[0, 2] + 0.5) * sx - 0.5
+    K2[1, 1], K2[1, 2] = K2[1, 1] * sy, (K2[1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
+def working_frame(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, max_pixels: int) -> WorkingFrame:
+    """The frame scaled down to at most ``max_pixels`` pixels (unchanged when it is not larger).
+
+    Every stage after decoding (segmentation, crops, refinement, confidence) then costs what a
+    frame of that size costs, whatever the camera sends. Colour is area-averaged; depth takes the
+    nearest sample (averaging would invent depth across an object's silhouette); K is scaled with
+    it, so poses come out in the camera frame as before.
+    """
+    H, W = depth_m.shape
+    w, h = working_size(W, H, max_pixels)
+    if (w, h) == (W, H):
+        return WorkingFrame(rgb, depth_m, np.asarray(K), 1.0)
+    small_rgb = cv2.resize(np.ascontiguousarray(rgb), (w, h), interpolation=cv2.INTER_AREA)
+    small_depth = cv2.resize(np.ascontiguousarray(depth_m), (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+    return WorkingFrame(small_rgb, small_depth, scale_intrinsics(K, w / W, h / H), w / W)
+
+
+def resize_labels(labels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A label image at (width, height), nearest label (labels are ids, never averaged)."""
+    if labels.shape[:2] == (height, width):
+        return labels
+    src = labels.astype(np.uint16) if labels.dtype not in (np.uint8, np.uint16, np.int16, np.float32) else labels
+    return cv2.resize(np.ascontiguousarray(src), (width, height), interpolation=cv2.INTER_NEAREST_EXACT)

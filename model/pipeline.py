@@ -9,6 +9,7 @@ rigged to fail.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -51,6 +52,13 @@ class PipelineConfig:
     # to 95th percentile of x and of y, after the depth gate): a patch of floor or a larger distractor that
     # the segmentation named, which no pose of the object can explain (0 = off)
     size_gate: float = 0.0
+    # the segmentation network's input is at most this many pixels, whatever the image size and focal
+    # length ask for (SegNetConfig.input_focal): its time and memory have a ceiling
+    max_seg_pixels: int = 1280 * 960
+
+
+class Cancelled(Exception):
+    """Raised by an ``estimate(check=)`` callback to abandon the frame in progress (shutdown, deactivate)."""
 
 
 ICP_MODES = ("point", "plane")
@@ -238,30 +246,31 @@ class PosePipeline:
             raise ValueError(f"icp_mode must be one of {', '.join(ICP_MODES)}, got {cfg.icp_mode!r}")
         self._cfg = cfg
 
-    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int) -> np.ndarray:
+    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int, cfg: PipelineConfig) -> np.ndarray:
         valid = mask & (depth_m > 0)
-        if self.cfg.depth_gate <= 0 or not valid.any():
+        if cfg.depth_gate <= 0 or not valid.any():
             return mask
         z = depth_m[valid]  # the mask's pixels only: a full-image pass per instance costs ~1 ms
-        near = np.abs(z - np.median(z)) < self.cfg.depth_gate * self.diameters[row]
-        if near.sum() < self.cfg.min_points:
+        near = np.abs(z - np.median(z)) < cfg.depth_gate * self.diameters[row]
+        if near.sum() < cfg.min_points:
             return mask
         kept = np.zeros_like(valid)
         kept[valid] = near
         return kept
 
-    def _size_gate(self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int) -> None:
+    def _size_gate(self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int, cfg: PipelineConfig
+                   ) -> None:  # fmt: skip
         """ValueError (the instance is skipped, with this reason) when the region is wider than the object."""
-        if self.cfg.size_gate <= 0:
+        if cfg.size_gate <= 0:
             return
         v, u = np.nonzero(mask & (depth_m > 0))
-        if u.size < self.cfg.min_points:
+        if u.size < cfg.min_points:
             return  # make_pose_input says why
         z = depth_m[v, u]
         x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
         spread = max(np.subtract(*np.percentile(x, [95, 5])), np.subtract(*np.percentile(y, [95, 5])))
-        if spread > self.cfg.size_gate * self.diameters[row]:
-            raise ValueError(f"region spans {spread * 1000:.0f} mm, more than size_gate {self.cfg.size_gate} x the "
+        if spread > cfg.size_gate * self.diameters[row]:
+            raise ValueError(f"region spans {spread * 1000:.0f} mm, more than size_gate {cfg.size_gate} x the "
                              f"object's diameter ({self.diameters[row] * 1000:.0f} mm)")  # fmt: skip
 
     def _model_batch(self, rows: list[int], m: int, normals: bool = False
@@ -288,22 +297,33 @@ class PosePipeline:
         if self.seg_net is None:
             raise ValueError("PosePipeline has no segmentation network: pass instances explicitly")
         t0 = time.perf_counter()
+        cfg = self.cfg
         x = to_device(torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None], self.device)
+        # the focal length sets the scale (SegNetConfig.input_focal); max_seg_pixels bounds what it costs
+        H, W = rgb.shape[:2]
+        scale = min(self.seg_net.input_scale_for(K), (cfg.max_seg_pixels / float(H * W)) ** 0.5)
         with self._autocast():
-            logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=self.seg_net.input_scale_for(K))
-        out = extract_instances(logits[0], min_area=self.cfg.min_area, min_conf=self.cfg.seg_min_conf)
+            logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=scale)
+        out = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)
         self._lap("segmentation", t0)
         return out
 
     @torch.no_grad()
     def estimate(
-        self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, instances: list[Instance] | None = None
+        self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, instances: list[Instance] | None = None,
+        check: Callable[[], None] | None = None,
     ) -> tuple[list[Detection], list[Skipped]]:
-        """Poses of every instance in one frame; ``instances`` overrides the segmentation network."""
+        """Poses of every instance in one frame; ``instances`` overrides the segmentation network.
+
+        ``check`` is called between stages: it raises (e.g. :class:`Cancelled`) to abandon the frame.
+        """
         from voting_cuda import ransac_vote
 
+        check = check or (lambda: None)
         if instances is None:
             instances = self.segment(rgb, depth_m, K)
+            check()
+        cfg = self.cfg  # one frame, one configuration (the node may set another meanwhile)
         for stage in ("crops", "pose_net", "voting", "refine", "confidence"):
             self.last_timings.pop(stage, None)
         t0 = time.perf_counter()
@@ -315,10 +335,10 @@ class PosePipeline:
                 skipped.append(Skipped(obj_id, inst.box, f"class {inst.class_id} is not a known object"))
                 continue
             try:
-                mask = self._gate(inst.mask, depth_m, inst.class_id - 1)
-                self._size_gate(mask, depth_m, K, inst.class_id - 1)
+                mask = self._gate(inst.mask, depth_m, inst.class_id - 1, cfg)
+                self._size_gate(mask, depth_m, K, inst.class_id - 1, cfg)
                 inp = make_pose_input(rgb, depth_m, K, mask, n_points=c.n_points, crop_size=c.crop_size,
-                                      min_points=self.cfg.min_points)  # fmt: skip
+                                      min_points=cfg.min_points)  # fmt: skip
             except ValueError as exc:
                 skipped.append(Skipped(obj_id, inst.box, str(exc)))
                 continue
@@ -328,17 +348,19 @@ class PosePipeline:
             return [], skipped
         batch = collate(inputs, [i.class_id - 1 for i in kept], device=self.device)
         t0 = self._lap("crops", t0)
+        check()
         pred = self._predict(batch)
         t0 = self._lap("pose_net", t0)
-        gen = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
-        vote = ransac_vote(batch.points, pred.directions, hyps_per_round=self.cfg.hyps_per_round,
-                           max_rounds=self.cfg.max_rounds, inlier_threshold=self.cfg.inlier_threshold,
+        check()
+        gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        vote = ransac_vote(batch.points, pred.directions, hyps_per_round=cfg.hyps_per_round,
+                           max_rounds=cfg.max_rounds, inlier_threshold=cfg.inlier_threshold,
                            generator=gen)  # fmt: skip
         t0 = self._lap("voting", t0)
+        check()
         R, t, anchor = pred.R, vote.center, pred.anchor
         refine_info = {}
         residual = torch.full((len(kept),), float("nan"))
-        cfg = self.cfg
         if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
             from .refine import verify_and_refine
 
@@ -361,6 +383,7 @@ class PosePipeline:
                 info=refine_info, symmetry=sym, **fs)  # fmt: skip
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             t0 = self._lap("refine", t0)
+            check()
         out = []
         for i, (inst, inp) in enumerate(zip(kept, inputs, strict=True)):
             a = int(anchor[i])

@@ -9,6 +9,13 @@ Threads (docs/node.md):
   publishes;
 * a timer publishes /diagnostics every ``diagnostics_period`` seconds.
 
+Bounded and interruptible (docs/node.md, "Reliability"): an image larger than
+``max_image_pixels`` is rejected in its callback, before it is queued; a frame is
+scaled to ``max_working_pixels`` after decoding; a frame older than ``max_age_ms`` by
+its header stamp is dropped; the worker checks between pipeline stages whether the
+node is stopping or was deactivated and then abandons the frame, so shutdown takes
+one stage at most and nothing is published after deactivate.
+
 Bad input never stops the node: each problem is named (the adapter's exception
 type and message), logged at most every few seconds per cause, counted and
 reported as ERROR/WARN on /diagnostics; the frame yields no pose and the next
@@ -22,7 +29,7 @@ from __future__ import annotations
 import threading
 import time
 import traceback
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -35,6 +42,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import MarkerArray
 
+from model.pipeline import Cancelled
 from msg_adapters import (
     MessageAdapterError,
     OverlayPose,
@@ -53,6 +61,7 @@ from .sync import ApproximateTimeSync
 from .worker import LatestSlot, RollingStats
 
 _LOG_EVERY_S = 5.0  # throttle: one log line per problem cause per this many seconds
+_JOIN_S = 2.0  # how long stopping waits for the worker to reach a stage boundary
 _COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
 
 
@@ -62,7 +71,7 @@ class _Frame:
     depth: Image
     mask: Image | None
     info: CameraInfo | None
-    arrived: float  # monotonic time the set completed (latency origin)
+    arrived: float  # monotonic time the set completed
 
 
 @dataclass
@@ -75,6 +84,9 @@ class _ObjectReport:
 
 def _stamp_ns(msg) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+_INFOS_KEPT = 4  # CameraInfo per image size: a camera that changes resolution keeps frames of both sizes usable
 
 
 def _descriptor(p: Param) -> ParameterDescriptor:
@@ -102,10 +114,18 @@ class PoseNode(LifecycleNode):
         self._pubs: dict[str, tuple] = {}
         self._subs = []
         self._info: CameraInfo | None = None
+        self._infos: OrderedDict[tuple[int, int], CameraInfo] = OrderedDict()  # (width, height) -> latest
         self._slot = LatestSlot()
-        self._stats = RollingStats(self.p("latency_window"))
-        # per-stage times [s] of processed frames: "ros" = decode + publish (the node's own overhead)
-        self._stage = {k: RollingStats(self.p("latency_window")) for k in ("ros", "inference")}
+        self._stats = RollingStats(self.p("latency_window"))  # publish time minus the header stamp
+        # per-stage times [s] of processed frames: "ros" = decode + publish (the node's own overhead),
+        # "arrival" = from the synchronised set's arrival to publishing (without transport)
+        self._stage = {k: RollingStats(self.p("latency_window")) for k in ("ros", "inference", "arrival")}
+        self._active = threading.Event()  # set while active: the worker publishes only then
+        self._publish_lock = threading.Lock()  # deactivate waits for a publish in progress
+        self._last_input: dict[str, float] = {}  # topic -> monotonic time of its last message
+        self._last_synced: float | None = None  # monotonic time of the last synchronised set
+        self._activated_at: float | None = None
+        self._too_old = self._abandoned = self._too_large = 0
         self._sync: ApproximateTimeSync | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
@@ -201,6 +221,7 @@ class PoseNode(LifecycleNode):
         self._sync = ApproximateTimeSync(n_inputs, self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced)
         self._stop.clear()
         self._slot.reopen()
+        self._infos.clear()
         self._worker = threading.Thread(target=self._run_worker, name="pose_node_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(f"configured: {self._model_desc}; objects {[o['name'] for o in self._objects]}")
@@ -222,9 +243,14 @@ class PoseNode(LifecycleNode):
                                                        qos))  # fmt: skip
         self.get_logger().info(f"active: rgb {self.p('rgb_topic')}, depth {self.p('depth_topic')}, "
                                f"camera_info {self.p('camera_info_topic')}")  # fmt: skip
+        self._last_input.clear()
+        self._last_synced, self._activated_at = None, time.monotonic()
+        self._active.set()
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        with self._publish_lock:  # a frame being published finishes first; none is published after this
+            self._active.clear()
         self._destroy_subscriptions()
         self._slot.clear()
         if self._sync is not None:
@@ -244,13 +270,22 @@ class PoseNode(LifecycleNode):
             self.destroy_subscription(s)
         self._subs = []
 
-    def _teardown(self) -> None:
-        self._destroy_subscriptions()
+    def _stop_worker(self) -> None:
+        """Stop the worker: it abandons its frame at the next stage boundary (Cancelled)."""
+        with self._publish_lock:
+            self._active.clear()
         self._stop.set()
         self._slot.close()
-        if self._worker is not None and self._worker is not threading.current_thread():
-            self._worker.join(timeout=30.0)
+        worker = self._worker
+        if worker is not None and worker is not threading.current_thread():
+            worker.join(timeout=_JOIN_S)
+            if worker.is_alive():  # a daemon thread: it cannot keep the process alive
+                self.get_logger().warning(f"worker still busy {_JOIN_S} s after stop; abandoned")
         self._worker = None
+
+    def _teardown(self) -> None:
+        self._destroy_subscriptions()
+        self._stop_worker()
         for pose_pub, poses_pub in self._pubs.values():
             self.destroy_lifecycle_publisher(pose_pub)
             self.destroy_lifecycle_publisher(poses_pub)
@@ -269,10 +304,7 @@ class PoseNode(LifecycleNode):
         self._sync = None
 
     def destroy_node(self):
-        self._stop.set()
-        self._slot.close()
-        if self._worker is not None:
-            self._worker.join(timeout=30.0)
+        self._stop_worker()
         return super().destroy_node()
 
     def _load_model(self) -> None:
@@ -283,15 +315,33 @@ class PoseNode(LifecycleNode):
 
     # ------------------------------------------------------------------ callbacks (never block)
     def _on_info(self, msg: CameraInfo) -> None:
+        self._last_input[self.p("camera_info_topic")] = time.monotonic()
         self._info = msg
+        key = (int(msg.width), int(msg.height))
+        self._infos.pop(key, None)
+        self._infos[key] = msg
+        while len(self._infos) > _INFOS_KEPT:
+            self._infos.popitem(last=False)
 
     def _on_image(self, index: int, msg: Image) -> None:
+        self._last_input[self._input_topics()[index]] = time.monotonic()
+        limit = self.p("max_image_pixels")
+        if int(msg.width) * int(msg.height) > limit:  # never queued: a stream of them costs nothing
+            self._too_large += 1
+            self._problem("image_too_large", "ERROR", f"{('rgb', 'depth', 'mask')[index]} image {msg.width}x"
+                          f"{msg.height} exceeds max_image_pixels={limit}", frame=False)  # fmt: skip
+            return
         sync = self._sync
         if sync is not None:
             sync.add(index, _stamp_ns(msg), msg)
 
     def _on_synced(self, rgb: Image, depth: Image, mask: Image | None = None) -> None:
-        self._slot.put(_Frame(rgb, depth, mask, self._info, time.monotonic()))
+        self._last_synced = time.monotonic()
+        self._slot.put(_Frame(rgb, depth, mask, self._info_for(rgb), self._last_synced))
+
+    def _info_for(self, rgb: Image) -> CameraInfo | None:
+        """The latest CameraInfo of the image's size, else the latest one (decoding then names the mismatch)."""
+        return self._infos.get((int(rgb.width), int(rgb.height)), self._info)
 
     # ------------------------------------------------------------------ worker
     def _run_worker(self) -> None:
@@ -300,39 +350,72 @@ class PoseNode(LifecycleNode):
             if frame is None:
                 continue
             try:
-                self._process(frame)
-            except InputProblem as exc:
-                self._problem(exc.cause, exc.level, str(exc))
-            except MessageAdapterError as exc:
-                self._problem(type(exc).__name__, "ERROR", str(exc))
-            except Exception as exc:  # never let one frame kill the worker
-                self._problem("internal_error", "ERROR", f"{type(exc).__name__}: {exc}")
-                self.get_logger().debug(traceback.format_exc())
+                self._handle(frame)
+            except Exception:  # reporting itself failed: the worker must still take the next frame
+                traceback.print_exc()
 
-    def _problem(self, cause: str, level: str, message: str) -> None:
+    def _handle(self, frame: _Frame) -> None:
+        try:
+            self._process(frame)
+        except Cancelled:
+            with self._lock:
+                self._abandoned += 1
+        except InputProblem as exc:
+            self._problem(exc.cause, exc.level, str(exc))
+        except MessageAdapterError as exc:
+            self._problem(type(exc).__name__, "ERROR", str(exc))
+        except Exception as exc:  # never let one frame kill the worker
+            self._problem("internal_error", "ERROR", f"{type(exc).__name__}: {exc}")
+            self.get_logger().debug(traceback.format_exc())
+
+    def _problem(self, cause: str, level: str, message: str, frame: bool = True) -> None:
+        """Count and report a rejected input; ``frame``: a synchronised frame (else a single message)."""
         with self._lock:
             self._problems[cause] += 1
-            self._problem_total += 1
+            self._problem_total += frame
             self._problem_msgs[cause] = (level, message)
             now = time.monotonic()
             log = now - self._last_log.get(cause, -1e9) >= _LOG_EVERY_S
             if log:
                 self._last_log[cause] = now
-        if log:
-            (self.get_logger().error if level == "ERROR" else self.get_logger().warning)(
-                f"frame rejected ({cause}): {message}")  # fmt: skip
+        if not log:
+            return
+        # one call site per severity: rclpy refuses a second severity from the same line (ValueError)
+        if level == "ERROR":
+            self.get_logger().error(f"frame rejected ({cause}): {message}")
+        else:
+            self.get_logger().warning(f"frame rejected ({cause}): {message}")
+
+    def _check(self) -> None:
+        """Between pipeline stages: abandon the frame once the node stops or is deactivated."""
+        if self._stop.is_set() or not self._active.is_set():
+            raise Cancelled()
+
+    def _age_ms(self, stamp_ns: int) -> float:
+        return (self.get_clock().now().nanoseconds - stamp_ns) / 1e6
 
     def _process(self, f: _Frame) -> None:
         proc = self._proc
         if proc is None:
             return
-        out = proc(f.rgb, f.depth, f.info, f.mask)  # no CameraInfo yet: InputProblem("no_camera_info")
+        max_age = self.p("max_age_ms")
+        if max_age > 0:
+            age = self._age_ms(_stamp_ns(f.rgb))
+            if age > max_age:
+                with self._lock:
+                    self._too_old += 1
+                raise InputProblem("frame_too_old", f"frame stamped {age:.0f} ms ago, older than max_age_ms="
+                                   f"{max_age:g} (a camera clock out of step with this machine's needs "
+                                   "max_age_ms:=0 or time synchronisation)", level="WARN")  # fmt: skip
+        out = proc(f.rgb, f.depth, f.info, f.mask, check=self._check)  # no CameraInfo: InputProblem
         t1 = time.perf_counter()
-        self._publish(proc, out, f.arrived)
+        with self._publish_lock:
+            self._check()  # deactivated meanwhile: nothing is published
+            self._publish(proc, out, f)
         self._stage["inference"].add(out.inference_s)
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
 
-    def _publish(self, proc: FrameProcessor, out: Outcome, arrived: float) -> None:
+    def _publish(self, proc: FrameProcessor, out: Outcome, f: _Frame) -> None:
         warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
         reports, overlay, markers = [], [], []
         want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
@@ -376,8 +459,8 @@ class PoseNode(LifecycleNode):
             self._markers_pub.publish(marker_array(markers))
         if want_debug:
             self._debug_pub.publish(debug_image(frame.rgb, frame.camera.K, overlay, header))
-        latency = time.monotonic() - arrived
-        self._stats.add(latency)
+        self._stats.add(self._age_ms(_stamp_ns(f.rgb)) / 1e3)  # from the header stamp: transport included
+        self._stage["arrival"].add(time.monotonic() - f.arrived)
         with self._lock:
             self._processed += 1
             self._reports = reports
@@ -395,6 +478,7 @@ class PoseNode(LifecycleNode):
             reports = list(self._reports)
             processed, rejected = self._processed, self._problem_total
             detections = self._last_detections
+            too_old, abandoned, too_large = self._too_old, self._abandoned, self._too_large
         sync = self._sync
         stats = self._stats.summary()
         statuses = []
@@ -420,6 +504,13 @@ class PoseNode(LifecycleNode):
                 level = "WARN"
                 missing = [t for t, n in zip(self._input_topics(), st.received, strict=False) if n == 0]
                 notes.append(f"nothing received on {', '.join(missing)}")
+        silence = self._silence()
+        if silence is not None:
+            level, (note, silent_for) = "WARN", silence
+            notes.insert(0, note)
+            # the last frame's object statuses are not repeated as if they were current
+            reports = [_ObjectReport(r.name, "WARN", f"no input for {silent_for:.1f} s (last frame: {r.message})",
+                                     {}) for r in reports]  # fmt: skip
         if self._config_error_text():
             level, notes = "ERROR", [f"not configured: {self._config_error_text()}"]
         dropped = self._slot.dropped
@@ -427,15 +518,42 @@ class PoseNode(LifecycleNode):
             "state": self._state_label(), "rate_hz": stats["rate_hz"], "latency_p50_ms": stats["latency_p50_ms"],
             "latency_p95_ms": stats["latency_p95_ms"], "frames_processed": processed, "frames_dropped": dropped,
             "frames_rejected": rejected, "detections_last_frame": detections, "unsynced_dropped": unsynced,
-            "messages_received": received,
+            "messages_received": received, "frames_synchronised": self._slot.put_count,
+            "frames_too_old": too_old, "frames_abandoned": abandoned, "images_too_large": too_large,
+            "sync_resets": sync.stats.resets if sync is not None else 0,
+            "since_arrival_p50_ms": self._stage["arrival"].summary()["latency_p50_ms"],
             "inference_p50_ms": self._stage["inference"].summary()["latency_p50_ms"],
             "ros_overhead_p50_ms": self._stage["ros"].summary()["latency_p50_ms"],
             "device": self._device, "model": self._model_desc,
         }  # fmt: skip
+        if self._device == "cuda":
+            import torch
+
+            values["gpu_memory_allocated_mb"] = torch.cuda.memory_allocated() / 2**20
+            values["gpu_memory_reserved_mb"] = torch.cuda.memory_reserved() / 2**20
         statuses.append(diagnostic_status(f"{name}: node", level, "; ".join(notes) or "running", name, values))
         for r in reports:
             statuses.append(diagnostic_status(f"{name}: {r.name}", r.level, r.message, name, r.values))
         pub.publish(diagnostic_array(statuses, self.get_clock().now().to_msg()))
+
+    def _silence(self) -> tuple[str, float] | None:
+        """(note, seconds) while active and no synchronised frame arrived for ``stale_after_s``, else None."""
+        if not self._active.is_set() or self._activated_at is None:
+            return None
+        now, stale = time.monotonic(), self.p("stale_after_s")
+        since = now - (self._last_synced if self._last_synced is not None else self._activated_at)
+        if since < stale:
+            return None
+        topics = [*self._input_topics(), self.p("camera_info_topic")]
+        silent = []
+        for t in topics:
+            last = self._last_input.get(t)
+            if last is None:
+                silent.append(f"{t} (nothing since activation)")
+            elif now - last >= stale:
+                silent.append(f"{t} (silent for {now - last:.1f} s)")
+        what = f"silent topics: {', '.join(silent)}" if silent else "every topic publishes, but nothing synchronised"
+        return f"no input: no synchronised frame for {since:.1f} s; {what}", since
 
     def _input_topics(self) -> list[str]:
         topics = [self.p("rgb_topic"), self.p("depth_topic")]

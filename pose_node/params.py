@@ -107,8 +107,17 @@ PARAMS: tuple[Param, ...] = (
           "pose's rim, a few pixels off, does not see the background)", range=(0, 50)),
     Param("refine_trunc", 0.02, "ICP / fit: observed points farther than this from the model are ignored [m]",
           range=(0.001, 0.5)),
-    Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) before decoding",
-          range=(1, 1 << 30)),
+    Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) as they arrive, before they "
+          "are queued or decoded (docs/node.md, \"Bounded cost per frame\")", range=(1, 1 << 30)),
+    Param("max_working_pixels", 1280 * 960, "larger frames are scaled down to this many pixels after decoding "
+          "(colour area-averaged, depth nearest, K scaled), and the segmentation network's input is at most this "
+          "large: the time and memory of a frame have a ceiling whatever the camera sends", range=(4096, 1 << 26)),
+    Param("max_age_ms", 1000.0, "drop a synchronised frame whose header stamp is older than this by the node's "
+          "clock when the worker takes it, counted as frames_too_old; needs the camera's clock in step with the "
+          "node's (or use_sim_time); 0 = off", range=(0.0, 3_600_000.0)),
+    Param("stale_after_s", 2.0, "/diagnostics: WARN \"no input\", naming the silent topics, when no synchronised "
+          "frame arrived for this long while active; object statuses then stop repeating the last frame",
+          range=(0.1, 3600.0)),
     Param("publish_markers", False, "publish ~/markers (MarkerArray of the meshes at their poses)"),
     Param("publish_debug", False, "publish ~/debug_image (projected model points and axes)"),
     Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", range=(0.05, 60.0)),
@@ -179,7 +188,8 @@ def pipeline_config(get):
                           free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
                           free_space_margin_px=get("free_space_margin_px"),
                           polish_iters=get("polish_iters"), icp_mode=get("icp_mode"),
-                          twin_steps=get("twin_steps"), twin_keep=get("twin_keep"))  # fmt: skip
+                          twin_steps=get("twin_steps"), twin_keep=get("twin_keep"),
+                          max_seg_pixels=get("max_working_pixels"))  # fmt: skip
 
 
 def publish_thresholds(get):

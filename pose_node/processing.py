@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.crops import working_frame
 from model.pipeline import most_confident_first
 from msg_adapters import decode_rgbd_frame, image_to_numpy
 
@@ -64,8 +65,9 @@ class Outcome:
     objects: list[ObjectResult]
     skipped: list  # model.pipeline.Skipped
     n_detections: int
-    decode_s: float
+    decode_s: float  # decoding and scaling to the working size
     inference_s: float
+    working_scale: float = 1.0  # the working image's size over the input's (model.crops.working_frame)
 
 
 class FrameProcessor:
@@ -128,8 +130,12 @@ class FrameProcessor:
             raise InputProblem("image_too_large", f"{name} image {msg.width}x{msg.height} exceeds "
                                f"max_image_pixels={limit}")  # fmt: skip
 
-    def __call__(self, rgb, depth, info, mask=None) -> Outcome:
-        """Raises InputProblem or msg_adapters.MessageAdapterError for a frame that cannot be used."""
+    def __call__(self, rgb, depth, info, mask=None, check: Callable[[], None] = lambda: None) -> Outcome:
+        """Raises InputProblem or msg_adapters.MessageAdapterError for a frame that cannot be used.
+
+        ``check`` is called between stages; it raises to abandon the frame (the node's shutdown and
+        deactivate: model.pipeline.Cancelled).
+        """
         get = self.get
         if info is None:
             raise InputProblem("no_camera_info", f"no CameraInfo received on {get('camera_info_topic')} yet")
@@ -139,17 +145,22 @@ class FrameProcessor:
         frame = decode_rgbd_frame(rgb, depth, info, rectified=get("rectified"))
         if not np.any(frame.depth_m > 0):
             raise InputProblem("no_valid_depth", f"depth image ({depth.encoding}) has no valid value")
+        # every later stage at a bounded size: a large frame costs what one of max_working_pixels costs
+        work = working_frame(frame.rgb, frame.depth_m, frame.camera.K, get("max_working_pixels"))
         t_decode = time.perf_counter() - t0
+        check()
         instances = None
         if mask is not None:
             self.check_size("mask", mask)
-            instances = self._mask_instances(mask, frame.rgb.shape[:2])
+            instances = self._mask_instances(mask, frame.rgb.shape[:2], work.depth_m.shape)
         elif self.pipeline.seg_net is not None:
-            instances = self.pipeline.segment(frame.rgb, frame.depth_m, frame.camera.K)
+            instances = self.pipeline.segment(work.rgb, work.depth_m, work.K)
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
-        detections, skipped = self.pipeline.estimate(frame.rgb, frame.depth_m, frame.camera.K, instances=instances)
+        detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances,
+                                                     check=check)  # fmt: skip
         t1 = time.perf_counter()
-        return Outcome(frame, self.select(detections), skipped, len(detections), t_decode, t1 - t0 - t_decode)
+        return Outcome(frame, self.select(detections), skipped, len(detections), t_decode, t1 - t0 - t_decode,
+                       work.scale)  # fmt: skip
 
     def select(self, detections) -> list[ObjectResult]:
         """Per published object: its detections, most confident first (lowest sigma without a confidence
@@ -167,7 +178,8 @@ class FrameProcessor:
             out.append(ObjectResult(o, dets, ok, why[0] if dets and not ok else None))
         return out
 
-    def _mask_instances(self, msg, shape) -> list:
+    def _mask_instances(self, msg, shape, work_shape) -> list:
+        from model.crops import resize_labels
         from model.segnet import instances_from_labels
 
         labels = image_to_numpy(msg)
@@ -177,4 +189,5 @@ class FrameProcessor:
             raise InputProblem("bad_mask", f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image "
                                f"{shape[1]}x{shape[0]}")  # fmt: skip
         class_of_label = {int(o["obj_id"]): c for c, o in self.meta_of_class.items()}
+        labels = resize_labels(labels, work_shape[1], work_shape[0])
         return instances_from_labels(labels, class_of_label, min_area=self.get("min_area"))

@@ -10,6 +10,11 @@ with the semantics of Python ``message_filters.ApproximateTimeSynchronizer``:
   ``slop`` fires the callback and its messages leave their queues. Messages
   older than a match stay queued (as in message_filters) until evicted.
 
+* a stamp more than ``jump_back_s`` older than the newest one seen on its input (a
+  camera driver restarted, a bag looped) empties every queue and is counted in
+  ``resets``: the old, newer-stamped messages would otherwise stay queued and evict
+  every new message as the oldest, so nothing would ever match again.
+
 Stamps are integer nanoseconds, so equality is exact (no float rounding).
 Thread-safe: ``add`` may be called from several executor threads; the callback
 runs with the lock released.
@@ -30,14 +35,18 @@ class SyncStats:
     matched: int = 0
     last_match_ns: int | None = None  # stamp (ns) of the newest matched set
     duplicates: list[int] = field(default_factory=list)  # same stamp again on one input (replaces the old one)
+    resets: int = 0  # queues emptied because stamps jumped back (module docstring)
 
 
 class ApproximateTimeSync:
-    def __init__(self, n_inputs: int, queue_size: int, slop_s: float, callback: Callable[..., None]):
+    def __init__(self, n_inputs: int, queue_size: int, slop_s: float, callback: Callable[..., None],
+                 jump_back_s: float = 1.0):  # fmt: skip
         if n_inputs < 1:
             raise ValueError(f"ApproximateTimeSync needs at least one input, got {n_inputs}")
         self._n = n_inputs
         self._queues: list[dict[int, object]] = [{} for _ in range(n_inputs)]
+        self._newest: list[int | None] = [None] * n_inputs
+        self.jump_back_ns = round(float(jump_back_s) * 1e9)
         self._callback = callback
         self._lock = threading.Lock()
         self.configure(queue_size, slop_s)
@@ -54,8 +63,12 @@ class ApproximateTimeSync:
 
     def clear(self) -> None:
         with self._lock:
-            for q in self._queues:
-                q.clear()
+            self._clear()
+
+    def _clear(self) -> None:
+        for q in self._queues:
+            q.clear()
+        self._newest = [None] * self._n
 
     def pending(self) -> list[int]:
         with self._lock:
@@ -65,6 +78,12 @@ class ApproximateTimeSync:
         """Queue ``msg`` of input ``index``; returns True when it completed a set (callback called)."""
         stamp_ns = int(stamp_ns)
         with self._lock:
+            newest = self._newest[index]
+            if newest is not None and stamp_ns < newest - self.jump_back_ns:
+                self._clear()
+                self.stats.resets += 1
+            if self._newest[index] is None or stamp_ns > self._newest[index]:
+                self._newest[index] = stamp_ns
             queue = self._queues[index]
             self.stats.received[index] += 1
             if stamp_ns in queue:

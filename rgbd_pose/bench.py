@@ -370,6 +370,94 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
     return out
 
 
+FRAME_SIZES = ((640, 480), (1280, 720), (1920, 1080), (4000, 3000))
+_RSS_LIMIT_MB = 8192  # a child above this is killed: the figure is then "more than this"
+
+
+def frame_cost(width: int, height: int, repeats: int, params: dict | None = None) -> dict:
+    """One frame size through pose_node's FrameProcessor (decode -> working size -> pipeline), in this process.
+
+    The benchmark frame (8 demo objects) resized to width x height (colour linear, depth nearest, K
+    scaled with it), as rgb8 + 16UC1 + CameraInfo messages. Returns the time per frame and this
+    process's peak RSS (run it in a fresh process: ru_maxrss is a high-water mark).
+    """
+    import resource
+
+    import cv2
+    from std_msgs.msg import Header
+
+    from model.crops import scale_intrinsics
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor
+
+    f, _ = bench_frame()
+    H, W = f.depth_m.shape
+    rgb = cv2.resize(f.rgb, (width, height), interpolation=cv2.INTER_LINEAR)
+    depth = cv2.resize(f.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
+    K = scale_intrinsics(f.K, width / W, height / H)
+    h = Header(frame_id="camera_color_optical_frame")
+    msgs = (numpy_to_image(rgb, "rgb8", h), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", h),
+            intrinsics_to_camera_info(K, width, height, h))  # fmt: skip
+    del rgb, depth
+    proc = FrameProcessor(default_params({"torch_threads": os.cpu_count() or 1, **(params or {})}))
+    from .soak import proc_rss_mb
+
+    rss_loaded = proc_rss_mb(os.getpid())
+    times, out = [], None
+    for _ in range(repeats + 1):  # the first one warms up
+        t0 = time.perf_counter()
+        out = proc(*msgs)
+        times.append((time.perf_counter() - t0) * 1e3)
+    r = _summary(times[1:])
+    r.update(width=width, height=height, rss_after_load_mb=rss_loaded,
+             peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+             working_scale=out.working_scale, detections=out.n_detections)  # fmt: skip
+    return r
+
+
+def _frame_cost_child(width: int, height: int, repeats: int, params: dict) -> dict:
+    """frame_cost in a fresh process, killed above _RSS_LIMIT_MB (then peak_rss_mb is that limit, over=True)."""
+    import subprocess
+
+    from .soak import proc_rss_mb
+
+    code = ("import json, sys; from rgbd_pose.bench import frame_cost; "
+            f"print('RESULT' + json.dumps(frame_cost({width}, {height}, {repeats}, {params!r})))")  # fmt: skip
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak = 0.0
+    while child.poll() is None:
+        try:
+            peak = max(peak, proc_rss_mb(child.pid))
+        except (OSError, RuntimeError):
+            pass
+        if peak > _RSS_LIMIT_MB:
+            child.kill()
+            child.wait()
+            return {"width": width, "height": height, "peak_rss_mb": peak, "over": True, "p50_ms": float("nan"),
+                    "p95_ms": float("nan"), "min_ms": float("nan"), "n": 0}  # fmt: skip
+        time.sleep(0.05)
+    stdout, stderr = child.communicate()
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT")]
+    if child.returncode != 0 or not lines:
+        raise RuntimeError(f"frame cost {width}x{height} failed ({child.returncode}): {stderr[-2000:]}")
+    return {**json.loads(lines[-1][len("RESULT"):]), "over": False}
+
+
+def bench_frame_sizes(repeats: int = 200) -> dict[str, dict]:
+    """Time and peak RSS per frame for FRAME_SIZES, each in a fresh process, with the node's defaults
+    and without the working-size bound (``max_working_pixels`` at its maximum: every stage at full size)."""
+    from pose_node.params import BY_NAME
+
+    n = 3 if repeats < 100 else 5
+    unbounded = {"max_working_pixels": int(BY_NAME["max_working_pixels"].range[1])}
+    out = {}
+    for w, h in FRAME_SIZES:
+        out[f"{w}x{h}"] = _frame_cost_child(w, h, n, {})
+        out[f"{w}x{h}_unbounded"] = _frame_cost_child(w, h, n, unbounded)
+    return out
+
+
 def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, float]]:
     """Training throughput of the pose net (lite): forward, loss (L_rank on, half the batch symmetric), backward, Adam.
 
@@ -426,6 +514,7 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {
     "pipeline": bench_pipeline,
     "node": bench_node,
     "training": bench_training,
+    "frame_sizes": bench_frame_sizes,
 }
 MISSING: list[str] = []
 

@@ -181,11 +181,12 @@ def assert_same_poses(arrays, dets, meta):
             np.testing.assert_allclose(R, d.R_m2c, atol=1e-6)
 
 
-_stamp = [1_700_000_000 * 1_000_000_000]
+_stamp = [0]
 
 
 def next_stamp() -> int:
-    _stamp[0] += 100_000_000  # 10 Hz
+    """A fresh stamp by the wall clock (the node drops frames older than max_age_ms), after the last one."""
+    _stamp[0] = max(_stamp[0] + 1_000_000, time.time_ns())
     return _stamp[0]
 
 

@@ -1,0 +1,250 @@
+"""pose_node under the faults a robot's camera and operators bring (docs/node.md, "Reliability").
+
+Each case checks that the node stays alive and answers the next good frame, and that it
+reports what happened: frames older than ``max_age_ms``, a camera that stops (``stale_after_s``),
+a camera that restarts (topics gone and back, stamps jumping back), another resolution or other
+intrinsics mid-stream, parameters set at a high rate while it processes, an image over
+``max_image_pixels``, and a deactivate while a frame is in the pipeline. The process-level
+cases (SIGTERM mid-frame) are in test_node.py.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+from node_harness import frame_messages, wait_for
+
+rclpy = pytest.importorskip("rclpy")
+
+import test_node  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
+from test_node import _set, good_frame, next_stamp, values  # noqa: E402
+
+from model.crops import scale_intrinsics  # noqa: E402
+from msg_adapters import pose_to_matrix  # noqa: E402
+
+assets, rig = test_node.assets, test_node.rig  # test_node.py's fixtures: a node in this process, a client
+
+
+def _params(rig, **kv):
+    results = _set(rig.client.node, rig.node.get_name(), kv)
+    assert all(r.successful for r in results), [r.reason for r in results]
+
+
+def _resized(frame, width, height):
+    H, W = frame.depth_m.shape
+    return SimpleNamespace(rgb=cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA),
+                           depth_m=cv2.resize(frame.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT),
+                           K=scale_intrinsics(frame.K, width / W, height / H))  # fmt: skip
+
+
+def _translations(arrays) -> dict[str, np.ndarray]:
+    return {n: pose_to_matrix(m.poses[0])[1] for n, m in arrays.items() if m.poses}
+
+
+def test_a_frame_older_than_max_age_is_dropped_counted_and_reported(rig):
+    frame = good_frame(rig)
+    before = int(values(rig.client.status("node", lambda s: True))["frames_too_old"])
+    old = time.time_ns() - 5_000_000_000  # 5 s ago; max_age_ms is 1000 by default
+    rig.client.send(*frame_messages(frame, old), node=rig.node)
+    st = rig.client.status("input", lambda s: "frame_too_old" in s.message)
+    assert st.level == b"\x01" and "max_age_ms=1000" in st.message, st.message
+    node = rig.client.status("node", lambda s: int(values(s)["frames_too_old"]) == before + 1)
+    assert float(values(node)["frames_synchronised"]) >= before + 1
+    good = next_stamp()
+    rig.client.send(*frame_messages(frame, good), node=rig.node)
+    rig.client.arrays_at(good)
+    assert old not in rig.client.arrays and old not in rig.client.poses
+
+
+def test_a_silent_camera_is_reported_within_stale_after_s_and_objects_stop_saying_ok(rig):
+    _params(rig, stale_after_s=1.0)
+    try:
+        frame = good_frame(rig)
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(frame, stamp), node=rig.node)
+        rig.client.arrays_at(stamp)
+        sent = time.monotonic()
+        st = rig.client.status("node", lambda s: "no input" in s.message, timeout=10)
+        waited = time.monotonic() - sent
+        assert st.level == b"\x01"
+        assert "/camera/color/image_raw" in st.message and "/camera/aligned_depth_to_color/image_raw" in st.message
+        # WARN within stale_after_s + one diagnostics period (0.2 s), plus this machine's scheduling slack
+        assert waited < 1.0 + 0.2 + 1.0, waited
+        objects = [s for s in rig.client.diags[-1].status if not s.name.endswith((": node", ": input"))]
+        assert objects and all(s.level == b"\x01" and "no input" in s.message for s in objects)
+        again = next_stamp()
+        rig.client.send(*frame_messages(frame, again), node=rig.node)
+        rig.client.arrays_at(again)
+        st = rig.client.status("node", lambda s: "no input" not in s.message)
+        assert st.level == b"\x00", st.message
+    finally:
+        _params(rig, stale_after_s=2.0)
+
+
+def test_a_camera_restart_topics_gone_and_back_and_stamps_jumping_back(rig):
+    c = rig.client
+    frame = good_frame(rig)
+    ahead = time.time_ns() + 30_000_000_000  # the camera's clock was 30 s ahead before it restarted
+    for k in range(12):  # colour images whose depth never came: they stay queued until a reset
+        rgb, _, _ = frame_messages(frame, ahead + k * 33_000_000)
+        c.rgb.publish(rgb)
+    stamp = ahead + 12 * 33_000_000
+    c.send(*frame_messages(frame, stamp), node=rig.node)
+    c.arrays_at(stamp)
+    resets = int(values(c.status("node", lambda s: True))["sync_resets"])
+    # the driver goes away and comes back: publishers destroyed, new ones, stamps from the real clock
+    for pub in (c.rgb, c.depth, c.info):
+        c.node.destroy_publisher(pub)
+    assert wait_for(lambda: rig.node.count_publishers("/camera/color/image_raw") == 0, 5)
+    q = qos_profile_sensor_data
+    c.rgb = c.node.create_publisher(Image, "/camera/color/image_raw", q)
+    c.depth = c.node.create_publisher(Image, "/camera/aligned_depth_to_color/image_raw", q)
+    c.info = c.node.create_publisher(CameraInfo, "/camera/color/camera_info", q)
+    assert wait_for(lambda: c.rgb.get_subscription_count() and c.depth.get_subscription_count(), 10)
+    time.sleep(0.5)
+    after = next_stamp()
+    c.send(*frame_messages(frame, after), node=rig.node)
+    c.arrays_at(after)
+    assert int(values(c.status("node", lambda s: True))["sync_resets"]) == resets + 1
+
+
+def test_resolution_and_intrinsics_change_mid_stream(rig):
+    frame = good_frame(rig)
+    full = next_stamp()
+    rig.client.send(*frame_messages(frame, full), node=rig.node)
+    t_full = _translations(rig.client.arrays_at(full))
+    small = _resized(frame, 320, 240)
+    half = next_stamp()
+    rig.client.send(*frame_messages(small, half), node=rig.node)
+    t_half = _translations(rig.client.arrays_at(half))
+    common = sorted(set(t_full) & set(t_half))
+    assert len(common) >= 2, (sorted(t_full), sorted(t_half))
+    # the same scene through K scaled with the image: the same place, to the precision of the smaller image
+    assert np.median([np.linalg.norm(t_full[n] - t_half[n]) for n in common]) < 0.02
+    shifted = SimpleNamespace(rgb=frame.rgb, depth_m=frame.depth_m, K=frame.K.copy())
+    shifted.K[0, 0] *= 1.05  # other intrinsics at the same resolution: the newest CameraInfo applies
+    other = next_stamp()
+    rig.client.send(*frame_messages(shifted, other), node=rig.node)
+    rig.client.arrays_at(other)
+    back = next_stamp()
+    rig.client.send(*frame_messages(frame, back), node=rig.node)
+    rig.client.arrays_at(back)
+
+
+def test_parameters_set_at_a_high_rate_while_frames_are_processed(rig):
+    changes = [("max_sigma", 0.9), ("max_sigma", 1.0), ("icp_iters", 2), ("icp_iters", 5), ("sync_slop", 0.03),
+               ("sync_slop", 0.02), ("latency_window", 50), ("latency_window", 100), ("verify_top_k", 3),
+               ("verify_top_k", 10), ("max_working_pixels", 640 * 480), ("max_working_pixels", 1280 * 960),
+               ("min_seg_score", 0.1), ("min_seg_score", 0.0), ("diagnostics_period", 0.3),
+               ("diagnostics_period", 0.2)]  # fmt: skip
+    stop, done, errors = threading.Event(), [0], []
+
+    def hammer():
+        k = 0
+        while not stop.is_set():
+            name, value = changes[k % len(changes)]
+            try:
+                assert rig.node.set_parameters([rclpy.parameter.Parameter(name, value=value)])[0].successful
+            except Exception as exc:  # reported by the test below
+                errors.append(exc)
+            k += 1
+            done[0] = k
+            time.sleep(0.002)
+
+    thread = threading.Thread(target=hammer, daemon=True)
+    thread.start()
+    try:
+        frame = good_frame(rig)
+        for _ in range(3):
+            stamp = next_stamp()
+            rig.client.send(*frame_messages(frame, stamp), node=rig.node)
+            rig.client.arrays_at(stamp)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert not errors, errors[:3]
+    assert done[0] > 100  # hundreds of changes while three frames went through
+    assert not any("internal_error" in s.message for a in rig.client.diags for s in a.status)
+    for name, default in (("max_sigma", 1.0), ("icp_iters", 5), ("verify_top_k", 10), ("min_seg_score", 0.0),
+                          ("diagnostics_period", 0.2), ("max_working_pixels", 1280 * 960)):  # fmt: skip
+        _params(rig, **{name: default})
+
+
+def test_an_image_over_max_image_pixels_is_refused_on_arrival_and_the_next_frame_is_answered(rig):
+    frame = good_frame(rig)
+    big = _resized(frame, 1280, 960)
+    _params(rig, max_image_pixels=1280 * 960 - 1)
+    try:
+        before = int(values(rig.client.status("node", lambda s: True))["frames_synchronised"])
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(big, stamp), node=rig.node)
+        st = rig.client.status("input", lambda s: "image_too_large" in s.message)
+        assert st.level == b"\x02" and "1280x960 exceeds max_image_pixels=1228799" in st.message, st.message
+        good = next_stamp()
+        rig.client.send(*frame_messages(frame, good), node=rig.node)
+        rig.client.arrays_at(good)
+        node = values(rig.client.status("node", lambda s: True))
+        assert int(node["images_too_large"]) >= 2  # rgb and depth, each refused as it arrived
+        assert int(node["frames_synchronised"]) == before + 1  # never queued, never synchronised
+        assert stamp not in rig.client.arrays
+    finally:
+        _params(rig, max_image_pixels=4096 * 4096)
+
+
+def test_a_frame_at_the_size_limit_is_answered_and_so_is_the_next_one(rig):
+    frame = good_frame(rig)
+    ref = next_stamp()
+    rig.client.send(*frame_messages(frame, ref), node=rig.node)
+    t_ref = _translations(rig.client.arrays_at(ref))
+    big = _resized(frame, 4000, 3000)  # 12 Mpx, under max_image_pixels (4096 x 4096)
+    stamp = next_stamp()
+    rig.client.send(*frame_messages(big, stamp), node=rig.node)
+    t_big = _translations(rig.client.arrays_at(stamp, timeout=60))
+    common = sorted(set(t_ref) & set(t_big))
+    assert len(common) >= 2, (sorted(t_ref), sorted(t_big))
+    assert np.median([np.linalg.norm(t_ref[n] - t_big[n]) for n in common]) < 0.01
+    good = next_stamp()
+    rig.client.send(*frame_messages(frame, good), node=rig.node)
+    rig.client.arrays_at(good)
+
+
+def test_deactivate_mid_frame_abandons_it_and_nothing_is_published_after(rig):
+    node, c = rig.node, rig.client
+    pipeline = node._proc.pipeline
+    real, entered = pipeline.estimate, threading.Event()
+
+    def slow_estimate(*args, **kwargs):  # holds the frame in the pipeline while the test deactivates
+        entered.set()
+        time.sleep(1.0)
+        return real(*args, **kwargs)
+
+    abandoned = int(values(c.status("node", lambda s: True))["frames_abandoned"])
+    pipeline.estimate = slow_estimate
+    try:
+        frame = good_frame(rig)
+        stamp = next_stamp()
+        c.send(*frame_messages(frame, stamp), node=node)
+        assert entered.wait(30)
+        assert node.trigger_deactivate().name == "SUCCESS"
+        deactivated = time.monotonic()
+        time.sleep(2.0)
+        assert stamp not in c.arrays and stamp not in c.poses
+        c.status("node", lambda s: int(values(s)["frames_abandoned"]) == abandoned + 1)
+        assert time.monotonic() - deactivated < 10
+    finally:
+        pipeline.estimate = real
+        if node._state_machine.current_state[1] != "active":
+            assert node.trigger_activate().name == "SUCCESS"
+    assert wait_for(lambda: c.rgb.get_subscription_count() and c.depth.get_subscription_count(), 10)
+    time.sleep(0.5)
+    good = next_stamp()
+    c.send(*frame_messages(good_frame(rig), good), node=node)
+    c.arrays_at(good)
+
