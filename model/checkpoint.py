@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -121,12 +122,15 @@ def _load(path, fmt: str) -> dict:
         raise CheckpointError(f"checkpoint file {path} does not exist")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:  # objects beyond tensors and plain data: code could run
-        raise CheckpointError(f"{path}: refused: not a safe (weights-only) checkpoint, it holds objects that "
-                              f"would run code when loaded ({str(exc).splitlines()[0][:200]})") from exc  # fmt: skip
-    except Exception as exc:  # truncated or overwritten file, not a torch file at all
+    except Exception as exc:
+        text = str(exc)
+        detail = re.search(r"WeightsUnpickler error: \s*(.+?)(?: Please use|\n|$)", text)
+        detail = (detail.group(1) if detail else text.splitlines()[0] if text else "").strip()[:200]
+        if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in text:  # a reference to code
+            raise CheckpointError(f"{path}: refused: not a safe (weights-only) checkpoint, it names code that "
+                                  f"would run when loaded ({detail})") from exc  # fmt: skip
         raise CheckpointError(f"{path}: unreadable ({path.stat().st_size} bytes), truncated or corrupted? "
-                              f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc  # fmt: skip
+                              f"{type(exc).__name__}: {detail}") from exc  # fmt: skip
     try:
         _check_plain(payload)
     except TypeError as exc:

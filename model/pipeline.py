@@ -246,7 +246,9 @@ class PosePipeline:
             raise ValueError(f"icp_mode must be one of {', '.join(ICP_MODES)}, got {cfg.icp_mode!r}")
         self._cfg = cfg
 
-    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int, cfg: PipelineConfig) -> np.ndarray:
+    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int, cfg: PipelineConfig | None = None
+              ) -> np.ndarray:  # fmt: skip
+        cfg = cfg or self.cfg
         valid = mask & (depth_m > 0)
         if cfg.depth_gate <= 0 or not valid.any():
             return mask
@@ -258,9 +260,10 @@ class PosePipeline:
         kept[valid] = near
         return kept
 
-    def _size_gate(self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int, cfg: PipelineConfig
-                   ) -> None:  # fmt: skip
+    def _size_gate(self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int,
+                   cfg: PipelineConfig | None = None) -> None:  # fmt: skip
         """ValueError (the instance is skipped, with this reason) when the region is wider than the object."""
+        cfg = cfg or self.cfg
         if cfg.size_gate <= 0:
             return
         v, u = np.nonzero(mask & (depth_m > 0))

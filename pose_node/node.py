@@ -219,10 +219,11 @@ class PoseNode(LifecycleNode):
         self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
         n_inputs = 3 if self.p("use_external_mask") else 2
         self._sync = ApproximateTimeSync(n_inputs, self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced)
-        self._stop.clear()
+        self._stop = threading.Event()  # each worker its own: one abandoned by a stop never runs on
         self._slot.reopen()
         self._infos.clear()
-        self._worker = threading.Thread(target=self._run_worker, name="pose_node_worker", daemon=True)
+        self._worker = threading.Thread(target=self._run_worker, args=(self._stop,), name="pose_node_worker",
+                                        daemon=True)  # fmt: skip
         self._worker.start()
         self.get_logger().info(f"configured: {self._model_desc}; objects {[o['name'] for o in self._objects]}")
         return TransitionCallbackReturn.SUCCESS
@@ -344,19 +345,19 @@ class PoseNode(LifecycleNode):
         return self._infos.get((int(rgb.width), int(rgb.height)), self._info)
 
     # ------------------------------------------------------------------ worker
-    def _run_worker(self) -> None:
-        while not self._stop.is_set():
+    def _run_worker(self, stop: threading.Event) -> None:
+        while not stop.is_set():
             frame = self._slot.take(timeout=0.2)
             if frame is None:
                 continue
             try:
-                self._handle(frame)
+                self._handle(frame, stop)
             except Exception:  # reporting itself failed: the worker must still take the next frame
                 traceback.print_exc()
 
-    def _handle(self, frame: _Frame) -> None:
+    def _handle(self, frame: _Frame, stop: threading.Event) -> None:
         try:
-            self._process(frame)
+            self._process(frame, stop)
         except Cancelled:
             with self._lock:
                 self._abandoned += 1
@@ -386,15 +387,19 @@ class PoseNode(LifecycleNode):
         else:
             self.get_logger().warning(f"frame rejected ({cause}): {message}")
 
-    def _check(self) -> None:
-        """Between pipeline stages: abandon the frame once the node stops or is deactivated."""
-        if self._stop.is_set() or not self._active.is_set():
-            raise Cancelled()
+    def _checker(self, stop: threading.Event):
+        """The check between pipeline stages: abandon the frame once its worker stops or the node is deactivated."""
+
+        def check() -> None:
+            if stop.is_set() or not self._active.is_set():
+                raise Cancelled()
+
+        return check
 
     def _age_ms(self, stamp_ns: int) -> float:
         return (self.get_clock().now().nanoseconds - stamp_ns) / 1e6
 
-    def _process(self, f: _Frame) -> None:
+    def _process(self, f: _Frame, stop: threading.Event) -> None:
         proc = self._proc
         if proc is None:
             return
@@ -407,10 +412,11 @@ class PoseNode(LifecycleNode):
                 raise InputProblem("frame_too_old", f"frame stamped {age:.0f} ms ago, older than max_age_ms="
                                    f"{max_age:g} (a camera clock out of step with this machine's needs "
                                    "max_age_ms:=0 or time synchronisation)", level="WARN")  # fmt: skip
-        out = proc(f.rgb, f.depth, f.info, f.mask, check=self._check)  # no CameraInfo: InputProblem
+        check = self._checker(stop)
+        out = proc(f.rgb, f.depth, f.info, f.mask, check=check)  # no CameraInfo: InputProblem
         t1 = time.perf_counter()
         with self._publish_lock:
-            self._check()  # deactivated meanwhile: nothing is published
+            check()  # deactivated meanwhile: nothing is published
             self._publish(proc, out, f)
         self._stage["inference"].add(out.inference_s)
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)

@@ -370,16 +370,18 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
     return out
 
 
-FRAME_SIZES = ((640, 480), (1280, 720), (1920, 1080), (4000, 3000))
+FRAME_SIZES = ((640, 480), (1280, 720), (1920, 1080), (4000, 3000), (4096, 4096))  # the last: max_image_pixels
 _RSS_LIMIT_MB = 8192  # a child above this is killed: the figure is then "more than this"
 
 
-def frame_cost(width: int, height: int, repeats: int, params: dict | None = None) -> dict:
+def frame_cost(width: int, height: int, repeats: int, params: dict | None = None, keep_focal: bool = False) -> dict:
     """One frame size through pose_node's FrameProcessor (decode -> working size -> pipeline), in this process.
 
     The benchmark frame (8 demo objects) resized to width x height (colour linear, depth nearest, K
-    scaled with it), as rgb8 + 16UC1 + CameraInfo messages. Returns the time per frame and this
-    process's peak RSS (run it in a fresh process: ru_maxrss is a high-water mark).
+    scaled with it; ``keep_focal``: the 640 x 480 frame's focal length kept, a very wide lens, for which
+    the SegNet's focal normalisation asks for a large input), as rgb8 + 16UC1 + CameraInfo messages.
+    Returns the time per frame and this process's peak RSS (run it in a fresh process: ru_maxrss is a
+    high-water mark).
     """
     import resource
 
@@ -396,6 +398,8 @@ def frame_cost(width: int, height: int, repeats: int, params: dict | None = None
     rgb = cv2.resize(f.rgb, (width, height), interpolation=cv2.INTER_LINEAR)
     depth = cv2.resize(f.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
     K = scale_intrinsics(f.K, width / W, height / H)
+    if keep_focal:
+        K[0, 0], K[1, 1] = f.K[0, 0], f.K[1, 1]
     h = Header(frame_id="camera_color_optical_frame")
     msgs = (numpy_to_image(rgb, "rgb8", h), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", h),
             intrinsics_to_camera_info(K, width, height, h))  # fmt: skip
@@ -416,14 +420,14 @@ def frame_cost(width: int, height: int, repeats: int, params: dict | None = None
     return r
 
 
-def _frame_cost_child(width: int, height: int, repeats: int, params: dict) -> dict:
-    """frame_cost in a fresh process, killed above _RSS_LIMIT_MB (then peak_rss_mb is that limit, over=True)."""
+def _frame_cost_child(width: int, height: int, repeats: int, params: dict, keep_focal: bool = False) -> dict:
+    """frame_cost in a fresh process, killed above _RSS_LIMIT_MB (then peak_rss_mb is its RSS then, over=True)."""
     import subprocess
 
     from .soak import proc_rss_mb
 
-    code = ("import json, sys; from rgbd_pose.bench import frame_cost; "
-            f"print('RESULT' + json.dumps(frame_cost({width}, {height}, {repeats}, {params!r})))")  # fmt: skip
+    code = ("import json, sys; from rgbd_pose.bench import frame_cost; print('RESULT' + json.dumps(frame_cost("
+            f"{width}, {height}, {repeats}, {params!r}, {keep_focal!r})))")  # fmt: skip
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     peak = 0.0
     while child.poll() is None:
@@ -435,18 +439,19 @@ def _frame_cost_child(width: int, height: int, repeats: int, params: dict) -> di
             child.kill()
             child.wait()
             return {"width": width, "height": height, "peak_rss_mb": peak, "over": True, "p50_ms": float("nan"),
-                    "p95_ms": float("nan"), "min_ms": float("nan"), "n": 0}  # fmt: skip
+                    "p95_ms": float("nan"), "min_ms": float("nan"), "n": 0, "keep_focal": keep_focal}  # fmt: skip
         time.sleep(0.05)
     stdout, stderr = child.communicate()
     lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT")]
     if child.returncode != 0 or not lines:
         raise RuntimeError(f"frame cost {width}x{height} failed ({child.returncode}): {stderr[-2000:]}")
-    return {**json.loads(lines[-1][len("RESULT"):]), "over": False}
+    return {**json.loads(lines[-1][len("RESULT"):]), "over": False, "keep_focal": keep_focal}
 
 
 def bench_frame_sizes(repeats: int = 200) -> dict[str, dict]:
     """Time and peak RSS per frame for FRAME_SIZES, each in a fresh process, with the node's defaults
-    and without the working-size bound (``max_working_pixels`` at its maximum: every stage at full size)."""
+    and without the working-size bound (``max_working_pixels`` at its maximum: every stage at full size);
+    then the largest size with a very wide lens's focal length (frame_cost ``keep_focal``)."""
     from pose_node.params import BY_NAME
 
     n = 3 if repeats < 100 else 5
@@ -455,6 +460,128 @@ def bench_frame_sizes(repeats: int = 200) -> dict[str, dict]:
     for w, h in FRAME_SIZES:
         out[f"{w}x{h}"] = _frame_cost_child(w, h, n, {})
         out[f"{w}x{h}_unbounded"] = _frame_cost_child(w, h, n, unbounded)
+    w, h = FRAME_SIZES[-1]
+    out[f"{w}x{h}_wide_lens"] = _frame_cost_child(w, h, n, {}, keep_focal=True)
+    out[f"{w}x{h}_wide_lens_unbounded"] = _frame_cost_child(w, h, n, unbounded, keep_focal=True)
+    return out
+
+
+def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
+    """A large frame, then a good 640 x 480 one 50 ms later, through a pose_node in this process.
+
+    The node and a client node share one rclpy context (loopback DDS). Per case, the time from
+    publishing the good frame to receiving its PoseArray; cases: a frame at the working-size bound's
+    worst (4000 x 3000 and 4096 x 4096, at ``max_image_pixels``) and one over ``max_image_pixels``.
+    The large frame's own answer time is reported too (none for the refused one).
+    """
+    import threading
+
+    import cv2
+    import rclpy
+    from geometry_msgs.msg import PoseArray
+    from rclpy.context import Context
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image
+    from std_msgs.msg import Header
+
+    from model.crops import scale_intrinsics
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+    from pose_node.node import PoseNode
+
+    from .resources import apply_loopback_dds
+
+    apply_loopback_dds()
+    f, _ = bench_frame()
+    H, W = f.depth_m.shape
+
+    def messages(w, h, stamp_ns):
+        rgb = f.rgb if (w, h) == (W, H) else cv2.resize(f.rgb, (w, h), interpolation=cv2.INTER_LINEAR)
+        depth = f.depth_m if (w, h) == (W, H) else cv2.resize(f.depth_m, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+        hdr = Header(frame_id="camera_color_optical_frame")
+        hdr.stamp.sec, hdr.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        return (intrinsics_to_camera_info(scale_intrinsics(f.K, w / W, h / H), w, h, hdr),
+                numpy_to_image(rgb, "rgb8", hdr), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1",
+                                                                 hdr))  # fmt: skip
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = PoseNode(context=ctx, parameter_overrides=[Parameter("torch_threads", value=os.cpu_count() or 1),
+                                                      Parameter("max_age_ms", value=0.0)])  # fmt: skip
+    out: dict[str, dict] = {}
+    try:
+        if node.trigger_configure().name != "SUCCESS":
+            raise RuntimeError(f"pose_node configure failed: {node._config_error_text()}")
+        node.trigger_activate()
+        client = rclpy.create_node("bench_large_frame_client", context=ctx)
+        q = qos_profile_sensor_data
+        pubs = (client.create_publisher(CameraInfo, "/camera/color/camera_info", q),
+                client.create_publisher(Image, "/camera/color/image_raw", q),
+                client.create_publisher(Image, "/camera/aligned_depth_to_color/image_raw", q))  # fmt: skip
+        name = node._objects[0]["name"]
+        got: dict[int, float] = {}
+        lock = threading.Lock()
+
+        def on_array(msg):
+            with lock:
+                got.setdefault(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.monotonic())
+
+        client.create_subscription(PoseArray, f"/pose_node/{name}/poses", on_array, 10)
+        ex = MultiThreadedExecutor(num_threads=4, context=ctx)
+        ex.add_node(node)
+        ex.add_node(client)
+        spin = threading.Thread(target=lambda: ex.spin(), daemon=True)
+        spin.start()
+
+        def send(msgs, settle=0.05):
+            pubs[0].publish(msgs[0])
+            time.sleep(settle)  # CameraInfo is taken as the latest one
+            pubs[1].publish(msgs[1])
+            pubs[2].publish(msgs[2])
+            return time.monotonic()
+
+        def wait(stamp, timeout=60.0):
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                with lock:
+                    if stamp in got:
+                        return got[stamp]
+                time.sleep(0.005)
+            return None
+
+        deadline = time.monotonic() + 30
+        while pubs[1].get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        warm = time.time_ns()
+        send(messages(W, H, warm))
+        wait(warm)
+        n = 2 if repeats < 100 else 3
+        for w, h in ((4000, 3000), (4096, 4096), (4100, 4100)):
+            good_ms, large_ms = [], []
+            for _ in range(n):
+                s_large = time.time_ns()
+                t_large = send(messages(w, h, s_large))
+                time.sleep(0.05)
+                s_good = time.time_ns()
+                t_good = send(messages(W, H, s_good), settle=0.0)
+                r_good = wait(s_good)
+                if r_good is None:
+                    raise RuntimeError(f"no answer to the good frame after a {w}x{h} frame")
+                good_ms.append((r_good - t_good) * 1e3)
+                with lock:
+                    r_large = got.get(s_large)
+                if r_large is not None:
+                    large_ms.append((r_large - t_large) * 1e3)
+                time.sleep(0.5)
+            out[f"{w}x{h}_then_640x480"] = {**_summary(good_ms), "max_ms": max(good_ms),
+                                            "large_frame_answered": len(large_ms),
+                                            "large_frame_p50_ms": statistics.median(large_ms) if large_ms else None}
+        ex.shutdown(timeout_sec=2)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
     return out
 
 
@@ -515,6 +642,7 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {
     "node": bench_node,
     "training": bench_training,
     "frame_sizes": bench_frame_sizes,
+    "large_frame": bench_large_frame,
 }
 MISSING: list[str] = []
 
@@ -533,13 +661,24 @@ def machine_info() -> dict[str, object]:
     }
 
 
-def run(out: Path, quick: bool = False, only: list[str] | None = None) -> dict:
-    """Run the selected benchmarks, write OUT/bench.json and OUT/bench.md, return the results."""
+def bench_soak(minutes: float, out: Path) -> dict[str, dict]:
+    """pose_node against a 30 Hz stream for ``minutes`` after a 2-minute warm-up (rgbd_pose/soak.py)."""
+    from .soak import run_soak
+
+    return {f"{minutes:g}min_30hz": run_soak(minutes, out / "soak")}
+
+
+def run(out: Path, quick: bool = False, only: list[str] | None = None, soak_minutes: float = 0.0) -> dict:
+    """Run the selected benchmarks (and the soak when ``soak_minutes`` > 0; ``only=["soak"]``: the soak
+    alone, 30 minutes unless given), write OUT/bench.json and OUT/bench.md, return the results."""
     out.mkdir(parents=True, exist_ok=True)
-    names = only or list(BENCHMARKS)
+    names = list(only) if only else list(BENCHMARKS)
+    if "soak" in names:
+        names.remove("soak")
+        soak_minutes = soak_minutes or 30.0
     unknown = sorted(set(names) - set(BENCHMARKS))
     if unknown:
-        raise ValueError(f"unknown benchmark(s) {unknown}; available: {sorted(BENCHMARKS)}")
+        raise ValueError(f"unknown benchmark(s) {unknown}; available: {sorted(BENCHMARKS)} and soak")
     repeats = 50 if quick else 200
     results = {
         "machine": machine_info(),
@@ -547,6 +686,8 @@ def run(out: Path, quick: bool = False, only: list[str] | None = None) -> dict:
         "results": {name: BENCHMARKS[name](repeats=repeats) for name in names},
         "not_measured_yet": MISSING,
     }
+    if soak_minutes > 0:
+        results["results"]["soak"] = bench_soak(soak_minutes, out)
     (out / "bench.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "bench.md").write_text(to_markdown(results))
     return results
@@ -562,8 +703,33 @@ def to_markdown(results: dict) -> str:
         "|---|---|---|---|---|",
     ]
     for bench, cases in results["results"].items():
+        if bench == "soak":
+            continue
         for case, r in cases.items():
             lines.append(f"| {bench} | {case} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['n']} |")
+    sizes = results["results"].get("frame_sizes", {})
+    if sizes:
+        lines += ["", "| Frame | bound | p50 [ms] | peak RSS [MB] | RSS after load [MB] | working scale |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        for case, r in sizes.items():
+            peak = f"> {r['peak_rss_mb']:.0f} (stopped)" if r.get("over") else f"{r['peak_rss_mb']:.0f}"
+            lens = ", wide-lens K" if r.get("keep_focal") else ""
+            bound = "none" if case.endswith("unbounded") else "defaults"
+            lines.append(f"| {r['width']}x{r['height']}{lens} | {bound} | "
+                         f"{r['p50_ms']:.0f} | {peak} | {r.get('rss_after_load_mb', float('nan')):.0f} | "
+                         f"{r.get('working_scale', float('nan')):.2f} |")  # fmt: skip
+    large = results["results"].get("large_frame", {})
+    if large:
+        lines += ["", "| Large frame, then a good one 50 ms later | good frame answered p50 [ms] | max [ms] | "
+                  "large frame answered | its answer p50 [ms] |", "|---|---|---|---|---|"]  # fmt: skip
+        for case, r in large.items():
+            own = "-" if r["large_frame_p50_ms"] is None else f"{r['large_frame_p50_ms']:.0f}"
+            lines.append(f"| {case} | {r['p50_ms']:.0f} | {r['max_ms']:.0f} | {r['large_frame_answered']} of "
+                         f"{r['n']} | {own} |")  # fmt: skip
+    for r in results["results"].get("soak", {}).values():
+        from .soak import to_markdown as soak_markdown
+
+        lines += ["", soak_markdown(r).rstrip()]
     node = results["results"].get("node", {})
     if node:
         lines += ["", "| Node run | published | processed | processed rate [Hz] | poses / frame | "

@@ -17,7 +17,7 @@ from . import __version__
 def _cmd_bench(args: argparse.Namespace) -> int:
     from . import bench
 
-    results = bench.run(Path(args.out), quick=args.quick, only=args.only)
+    results = bench.run(Path(args.out), quick=args.quick, only=args.only, soak_minutes=args.soak_minutes)
     print(bench.to_markdown(results), end="")
     print(f"wrote {Path(args.out) / 'bench.json'}")
     return 0
@@ -249,7 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="run the benchmark suite; writes OUT/bench.json and OUT/bench.md")
     p.add_argument("--out", default="bench_out", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="fewer repeats")
-    p.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks ('soak': the soak alone)")
+    p.add_argument("--soak-minutes", type=float, default=0.0, metavar="N",
+                   help="also run the soak: pose_node against a 30 Hz stream for N minutes after a 2-minute "
+                   "warm-up, sampling RSS, CPU and the diagnostics counters (writes OUT/soak/)")  # fmt: skip
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("synth", help="render a synthetic BOP dataset of an object set with pybullet")

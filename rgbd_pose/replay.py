@@ -196,7 +196,10 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], param
 
     names = [o["name"] for o in objects]  # replay_eval passes the published subset
     id_of = {o["name"]: int(o["obj_id"]) for o in objects}
-    node_params = {"qos_reliability": "reliable", "qos_depth": 10, "diagnostics_period": 0.5, **params,
+    # lockstep: a frame waits for the previous answer, so its age says nothing about the node; a bag's
+    # stamps may also come from a camera clock other than the recorder's (max_age_ms, docs/replay.md)
+    lockstep = {} if realtime else {"max_age_ms": 0.0}
+    node_params = {"qos_reliability": "reliable", "qos_depth": 10, "diagnostics_period": 0.5, **lockstep, **params,
                    "checkpoint": str(checkpoint), "use_sim_time": True, "rgb_topic": topics.rgb,
                    "depth_topic": topics.depth, "camera_info_topic": topics.camera_info,
                    "mask_topic": topics.mask}  # fmt: skip

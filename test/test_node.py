@@ -582,6 +582,13 @@ def test_node_process_with_params_file_and_overrides(assets):
         arrays = client.arrays_at(stamp, timeout=60)
         assert all(m.header.frame_id == "xproc_optical" for m in arrays.values())
         assert_same_poses(arrays, offline(assets, frame), assets.meta)
+        # SIGTERM while the next frame is in the pipeline: the worker abandons it at a stage boundary
+        client.send(*frame_messages(frame, next_stamp(), frame_id="xproc_optical"))
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        proc.terminate()
+        proc.wait(timeout=30)
+        exit_s = time.monotonic() - t0
     finally:
         spinner.stop()
         client.node.destroy_node()
@@ -589,6 +596,8 @@ def test_node_process_with_params_file_and_overrides(assets):
         proc.terminate()
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode in (0, -15), out
+    print(f"pose_node exited {exit_s:.2f} s after SIGTERM")
+    assert exit_s < 2.0 + 1.0, f"{exit_s:.2f} s after SIGTERM (2 s required; 1 s for a loaded test machine)"
 
 
 def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):

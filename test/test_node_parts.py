@@ -1,9 +1,11 @@
-"""The node's ROS-free parts: approximate-time sync (message_filters semantics), the newest-frame
-slot, rolling statistics, and the parameter table against config/ and the README."""
+"""The node's ROS-free parts: approximate-time sync (message_filters semantics, and its reset when
+stamps jump back), the newest-frame slot, rolling statistics, the parameter table against config/ and
+the README, the working-size bound of a frame, and configure's errors for damaged checkpoints."""
 
 import itertools
 import threading
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -78,6 +80,20 @@ def test_three_inputs_need_all_three():
     assert not sync.add(1, 2 * MS, "depth")
     assert sync.add(2, 4 * MS, "mask")
     assert out.sets == [("rgb", "depth", "mask")]
+
+
+def test_stamps_jumping_back_empty_the_queues_so_the_restarted_stream_matches():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=3, slop_s=0.01, callback=out, jump_back_s=1.0)
+    ahead = 100_000 * MS
+    for k in range(5):  # colour images whose depth never came fill the colour queue
+        sync.add(0, ahead + k * 33 * MS, f"old{k}")
+    assert sync.pending() == [3, 0]
+    sync.add(0, 500 * MS, "rgb")  # the driver restarted: its clock starts over
+    assert sync.stats.resets == 1 and sync.pending() == [1, 0]
+    assert sync.add(1, 500 * MS, "depth") and out.sets == [("rgb", "depth")]
+    sync.add(0, 200 * MS, "late")  # 0.3 s back: out of order, not a restart
+    assert sync.stats.resets == 1
 
 
 def test_bad_settings_are_refused():
@@ -236,3 +252,106 @@ def test_configure_needs_a_confidence_model_when_min_confidence_is_set(tmp_path)
     proc = FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu", "min_confidence": 0.0}))
     assert proc.pipeline.confidence is None
     assert FrameProcessor(default_params({"checkpoint": str(shipped), "device": "cpu"})).pipeline.confidence
+
+
+def test_working_frame_keeps_every_point_where_the_scaled_intrinsics_project_it():
+    import numpy as np
+
+    from model.crops import working_frame, working_size
+
+    assert working_size(640, 480, 1280 * 960) == (640, 480)
+    assert working_size(4000, 3000, 1280 * 960) == (1280, 960)
+    w, h = working_size(1920, 1080, 1280 * 960)
+    assert w * h <= 1280 * 960 and abs(w / h - 1920 / 1080) < 0.01
+    rng = np.random.default_rng(0)
+    K = np.array([[3000.0, 0.0, 2010.0], [0.0, 2990.0, 1490.0], [0.0, 0.0, 1.0]])
+    depth = np.zeros((3000, 4000), np.float32)
+    gu, gv = np.meshgrid(np.arange(200.0, 3800.0, 400.0), np.arange(200.0, 2800.0, 400.0))
+    u, v = (gu + rng.uniform(-50, 50, gu.shape)).ravel(), (gv + rng.uniform(-50, 50, gv.shape)).ravel()
+    z = rng.uniform(0.5, 1.0, u.size)
+    P = np.c_[(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z]  # points seen at (u, v)
+    for ui, vi, z in zip(u, v, P[:, 2], strict=True):  # a 13 x 13 px patch of constant depth around each point
+        depth[int(vi) - 6:int(vi) + 7, int(ui) - 6:int(ui) + 7] = z
+    rgb = np.zeros((3000, 4000, 3), np.uint8)
+    small = working_frame(rgb, depth, K, 1280 * 960)
+    assert small.rgb.shape == (960, 1280, 3) and small.depth_m.shape == (960, 1280) and small.scale == 0.32
+    uv2 = (small.K @ P.T).T
+    u2, v2 = uv2[:, 0] / uv2[:, 2], uv2[:, 1] / uv2[:, 2]
+    np.testing.assert_allclose(u2, (u + 0.5) * 0.32 - 0.5, atol=1e-9)  # pixel centres aligned
+    np.testing.assert_allclose(v2, (v + 0.5) * 0.32 - 0.5, atol=1e-9)
+    np.testing.assert_array_equal(small.depth_m[np.round(v2).astype(int), np.round(u2).astype(int)],
+                                  P[:, 2].astype(np.float32))  # depth sampled, never averaged  # fmt: skip
+    same = working_frame(rgb[:480, :640], depth[:480, :640], K, 1280 * 960)
+    assert same.scale == 1.0 and same.depth_m is not None and same.depth_m.shape == (480, 640)
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))  # creates the marker file if it is ever unpickled
+
+
+@pytest.mark.parametrize("damage", ["truncated pose.pt", "garbage seg.pt", "pickled code in pose.pt",
+                                    "truncated confidence.json", "confidence.json of other features"])
+def test_configure_names_a_damaged_or_unsafe_checkpoint_file(tmp_path, damage):
+    import json
+
+    import torch
+
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor
+
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
+    for f in ("pose.pt", "seg.pt", "confidence.json"):
+        (tmp_path / f).write_bytes((shipped / f).read_bytes())
+    marker = tmp_path / "pwned"
+    if damage == "truncated pose.pt":
+        data = (tmp_path / "pose.pt").read_bytes()
+        (tmp_path / "pose.pt").write_bytes(data[: len(data) // 3])
+        want = r"pose\.pt: unreadable .*truncated or corrupted"
+    elif damage == "garbage seg.pt":
+        (tmp_path / "seg.pt").write_bytes(bytes(range(256)) * 64)
+        want = r"seg\.pt: unreadable .*truncated or corrupted"
+    elif damage == "pickled code in pose.pt":
+        torch.save({"format": "rgbd_pose/pose-net@1", "payload": _Exploit(str(marker))}, tmp_path / "pose.pt")
+        want = r"pose\.pt: refused: not a safe \(weights-only\) checkpoint"
+    elif damage == "truncated confidence.json":
+        text = (tmp_path / "confidence.json").read_text()
+        (tmp_path / "confidence.json").write_text(text[: len(text) // 2])
+        want = r"confidence\.json: not valid JSON, truncated or corrupted"
+    else:
+        d = json.loads((tmp_path / "confidence.json").read_text())
+        d["features"] = ["seg_score", "colour_of_the_sky"]
+        (tmp_path / "confidence.json").write_text(json.dumps(d))
+        want = r"confidence\.json: not a confidence model.*colour_of_the_sky"
+    with pytest.raises(Exception, match=want):
+        FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu"}))
+    assert not marker.exists()
+
+
+def test_a_large_frame_gives_the_poses_of_the_same_scene_at_camera_size():
+    import cv2
+    import numpy as np
+    from node_harness import frame_messages
+
+    from model.crops import scale_intrinsics
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor
+    from rgbd_pose.bench import bench_frame
+
+    f, _ = bench_frame()
+    proc = FrameProcessor(default_params({"device": "cpu"}))
+    small = proc(*frame_messages(f, 1))
+    H, W = f.depth_m.shape
+    big = SimpleNamespace(rgb=cv2.resize(f.rgb, (4 * W, 4 * H), interpolation=cv2.INTER_LINEAR),
+                          depth_m=cv2.resize(f.depth_m, (4 * W, 4 * H), interpolation=cv2.INTER_NEAREST_EXACT),
+                          K=scale_intrinsics(f.K, 4.0, 4.0))  # 2560 x 1920, scaled back to 1280 x 960
+    large = proc(*frame_messages(big, 1))
+    assert small.working_scale == 1.0 and large.working_scale == pytest.approx(1280 / 2560)
+    t_small = {r.name: r.selected[0].t_m2c for r in small.objects if r.selected}
+    t_large = {r.name: r.selected[0].t_m2c for r in large.objects if r.selected}
+    common = sorted(set(t_small) & set(t_large))
+    assert len(common) >= 5, (sorted(t_small), sorted(t_large))
+    assert np.median([np.linalg.norm(t_small[n] - t_large[n]) for n in common]) < 0.005
