@@ -611,3 +611,41 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode == 1 and "max_sigma" in res.stderr and "1.0" in res.stderr, res.stderr
 
+
+
+def test_node_process_stops_on_sigint_mid_frame(assets):
+    import signal
+
+    from rgbd_pose.resources import loopback_dds_env
+
+    domain = 1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + 52) % 100
+    env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", f"checkpoint:={assets.ckpt}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    client = Client(ctx, assets.names, tag="sigint_client")
+    spinner = Spinner(ctx, client.node)
+    exit_s = None
+    try:
+        assert wait_for(lambda: client.rgb.get_subscription_count() > 0 or proc.poll() is not None, 60)
+        assert proc.poll() is None, proc.stdout.read()
+        time.sleep(1.0)
+        frame = assets.ds.frame(*assets.ds.frames()[0])
+        stamp = next_stamp()
+        client.send(*frame_messages(frame, stamp))
+        client.arrays_at(stamp, timeout=60)  # up and answering
+        client.send(*frame_messages(frame, next_stamp()))
+        time.sleep(0.3)  # that frame is in the pipeline now
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        exit_s = time.monotonic() - t0
+    finally:
+        spinner.stop()
+        client.node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        proc.kill()
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode in (0, -2), out
+    assert exit_s < 2.0 + 1.0, f"{exit_s:.2f} s after SIGINT (2 s required; 1 s for a loaded test machine)"

@@ -248,3 +248,44 @@ def test_deactivate_mid_frame_abandons_it_and_nothing_is_published_after(rig):
     c.send(*frame_messages(good_frame(rig), good), node=node)
     c.arrays_at(good)
 
+
+
+def test_the_shutdown_transition_mid_frame_stops_the_worker_within_2_s(rig):
+    from rclpy.parameter import Parameter
+
+    from pose_node.node import PoseNode
+
+    node = PoseNode("pose_node_shutdown", context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("rgb_topic", value="/sd/camera/color/image_raw"),
+        Parameter("depth_topic", value="/sd/camera/aligned_depth_to_color/image_raw"),
+        Parameter("camera_info_topic", value="/sd/camera/color/camera_info")])  # fmt: skip
+    client = test_node.Client(rig.ctx, rig.names, prefix="/sd", node_name="pose_node_shutdown", tag="shutdown_client")
+    rig.spinner.add(node)
+    rig.spinner.add(client.node)
+    try:
+        assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
+        assert wait_for(lambda: client.rgb.get_subscription_count() and client.depth.get_subscription_count(), 10)
+        time.sleep(0.5)
+        real, entered = node._proc.pipeline.estimate, threading.Event()
+
+        def slow_estimate(*args, **kwargs):
+            entered.set()
+            time.sleep(0.5)
+            return real(*args, **kwargs)
+
+        node._proc.pipeline.estimate = slow_estimate
+        worker = node._worker
+        stamp = next_stamp()
+        client.send(*frame_messages(good_frame(rig), stamp), node=node)
+        assert entered.wait(30)
+        t0 = time.monotonic()
+        assert node.trigger_shutdown().name == "SUCCESS"
+        assert time.monotonic() - t0 < 2.0 + 0.5  # the join's limit, and the transition's own work
+        assert not worker.is_alive() and node._abandoned == 1
+        time.sleep(1.0)
+        assert stamp not in client.arrays and stamp not in client.poses
+    finally:
+        rig.spinner.executor.remove_node(node)
+        rig.spinner.executor.remove_node(client.node)
+        node.destroy_node()
+        client.node.destroy_node()
