@@ -44,7 +44,6 @@ from visualization_msgs.msg import MarkerArray
 
 from model.pipeline import Cancelled
 from msg_adapters import (
-    MessageAdapterError,
     OverlayPose,
     debug_image,
     diagnostic_array,
@@ -55,6 +54,7 @@ from msg_adapters import (
     pose_stamped,
 )
 
+from .health import Status, cause_of, input_status, object_reports, silence_note, stale_reports, sync_notes
 from .params import PARAMS, Param, check_value
 from .processing import FrameProcessor, InputProblem, Outcome
 from .sync import ApproximateTimeSync
@@ -72,14 +72,6 @@ class _Frame:
     mask: Image | None
     info: CameraInfo | None
     arrived: float  # monotonic time the set completed
-
-
-@dataclass
-class _ObjectReport:
-    name: str
-    level: str
-    message: str
-    values: dict
 
 
 def _stamp_ns(msg) -> int:
@@ -136,7 +128,7 @@ class PoseNode(LifecycleNode):
         self._problem_msgs: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
         self._problem_total = 0
         self._last_log: dict[str, float] = {}
-        self._reports: list[_ObjectReport] = []
+        self._reports: list[Status] = []
         self._processed = 0
         self._last_detections = 0
         self._config_error = ""
@@ -361,13 +353,11 @@ class PoseNode(LifecycleNode):
         except Cancelled:
             with self._lock:
                 self._abandoned += 1
-        except InputProblem as exc:
-            self._problem(exc.cause, exc.level, str(exc))
-        except MessageAdapterError as exc:
-            self._problem(type(exc).__name__, "ERROR", str(exc))
-        except Exception as exc:  # never let one frame kill the worker
-            self._problem("internal_error", "ERROR", f"{type(exc).__name__}: {exc}")
-            self.get_logger().debug(traceback.format_exc())
+        except Exception as exc:  # a bad frame (or a bug): named, counted, and the worker goes on
+            cause, level = cause_of(exc)
+            self._problem(cause, level, str(exc) if cause != "internal_error" else f"{type(exc).__name__}: {exc}")
+            if cause == "internal_error":
+                self.get_logger().debug(traceback.format_exc())
 
     def _problem(self, cause: str, level: str, message: str, frame: bool = True) -> None:
         """Count and report a rejected input; ``frame``: a synchronised frame (else a single message)."""
@@ -422,13 +412,12 @@ class PoseNode(LifecycleNode):
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
 
     def _publish(self, proc: FrameProcessor, out: Outcome, f: _Frame) -> None:
-        warn_sigma, warn_ratio = self.p("warn_sigma"), self.p("warn_inlier_ratio")
-        reports, overlay, markers = [], [], []
+        overlay, markers = [], []
         want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
         frame = out.frame
         header = frame.header
         for r in out.objects:
-            o, dets, ok = r.meta, r.detections, r.selected
+            o, ok = r.meta, r.selected
             c = proc.class_of_name[r.name]
             pose_pub, poses_pub = self._pubs[o["name"]]
             if ok:
@@ -441,26 +430,8 @@ class PoseNode(LifecycleNode):
                 if want_markers:
                     markers.append(mesh_marker(o["mesh_vertices"].numpy(), o["mesh_faces"].numpy(), d.R_m2c,
                                                d.t_m2c, header, ns=o["name"], marker_id=k))  # fmt: skip
-            if dets:
-                best = ok[0] if ok else dets[0]
-                values = {"sigma": best.sigma, "inlier_ratio": best.inlier_ratio, "inlier_count": best.inlier_count,
-                          "valid_points": best.valid_points, "anchor": best.anchor, "instances": len(dets),
-                          "published": len(ok), "segmentation_score": best.seg_score,
-                          "fit_residual_mm": best.fit_residual_m * 1000.0, "from_twin": best.from_twin,
-                          "confidence": best.confidence}  # fmt: skip
-                if not ok:
-                    reports.append(_ObjectReport(o["name"], "WARN", f"not published: {r.rejected}", values))
-                elif best.sigma > warn_sigma or best.inlier_ratio < warn_ratio:
-                    reports.append(_ObjectReport(o["name"], "WARN", f"published, low confidence (sigma "
-                                                 f"{best.sigma:.3f}, inlier ratio {best.inlier_ratio:.2f})", values))
-                else:
-                    reports.append(_ObjectReport(o["name"], "OK", f"published {len(ok)} of {len(dets)}", values))
-        wanted_ids = {o["obj_id"] for o in self._objects}
-        for s in out.skipped:
-            if s.obj_id in wanted_ids:
-                name = next(o["name"] for o in self._objects if o["obj_id"] == s.obj_id)
-                if not any(r.name == name for r in reports):
-                    reports.append(_ObjectReport(name, "WARN", f"skipped: {s.reason}", {"published": 0}))
+        reports = object_reports(out, {o["obj_id"]: o["name"] for o in self._objects}, self.p("warn_sigma"),
+                                 self.p("warn_inlier_ratio"))  # fmt: skip
         if want_markers:
             self._markers_pub.publish(marker_array(markers))
         if want_debug:
@@ -487,36 +458,23 @@ class PoseNode(LifecycleNode):
             too_old, abandoned, too_large = self._too_old, self._abandoned, self._too_large
         sync = self._sync
         stats = self._stats.summary()
-        statuses = []
-        # input status: ERROR/WARN while bad frames arrived in the last period, naming each cause
-        if problems:
-            worst = "ERROR" if any(messages[c][0] == "ERROR" for c in problems) else "WARN"
-            text = "; ".join(f"{c} x{n}: {messages[c][1]}" for c, n in problems.most_common())
-            values = {f"rejected_{c}": n for c, n in problems.items()}
-            statuses.append(diagnostic_status(f"{name}: input", worst, text, name, values))
-        else:
-            statuses.append(diagnostic_status(f"{name}: input", "OK", "no rejected frame in the last period", name))
-        level, notes = "OK", []
-        unsynced, received = 0, 0
+        statuses = [input_status(problems, messages)]
+        notes, unsynced, received = [], 0, 0
         if sync is not None:
             st = sync.stats
             unsynced, received = sum(st.evicted), sum(st.received)
-            matched_before, received_before = self._last_sync_seen
+            notes = sync_notes(st.received, st.matched, self._last_sync_seen, self._input_topics(),
+                               self.p("sync_slop"))  # fmt: skip
             self._last_sync_seen = (st.matched, received)
-            if received > received_before and st.matched == matched_before and min(st.received) > 0:
-                level = "WARN"
-                notes.append(f"rgb/depth stamps do not synchronise within sync_slop={self.p('sync_slop')} s")
-            elif received > received_before and min(st.received) == 0:
-                level = "WARN"
-                missing = [t for t, n in zip(self._input_topics(), st.received, strict=False) if n == 0]
-                notes.append(f"nothing received on {', '.join(missing)}")
-        silence = self._silence()
-        if silence is not None:
-            level, (note, silent_for) = "WARN", silence
-            notes.insert(0, note)
-            # the last frame's object statuses are not repeated as if they were current
-            reports = [_ObjectReport(r.name, "WARN", f"no input for {silent_for:.1f} s (last frame: {r.message})",
-                                     {}) for r in reports]  # fmt: skip
+        if self._active.is_set() and self._activated_at is not None:
+            now = time.monotonic()
+            since = now - (self._last_synced if self._last_synced is not None else self._activated_at)
+            silence = silence_note(now, since, self._last_input, [*self._input_topics(),
+                                   self.p("camera_info_topic")], self.p("stale_after_s"))  # fmt: skip
+            if silence is not None:
+                notes.insert(0, silence)
+                reports = stale_reports(reports, since)  # the last frame's statuses are not current
+        level = "WARN" if notes else "OK"
         if self._config_error_text():
             level, notes = "ERROR", [f"not configured: {self._config_error_text()}"]
         dropped = self._slot.dropped
@@ -537,29 +495,9 @@ class PoseNode(LifecycleNode):
 
             values["gpu_memory_allocated_mb"] = torch.cuda.memory_allocated() / 2**20
             values["gpu_memory_reserved_mb"] = torch.cuda.memory_reserved() / 2**20
-        statuses.append(diagnostic_status(f"{name}: node", level, "; ".join(notes) or "running", name, values))
-        for r in reports:
-            statuses.append(diagnostic_status(f"{name}: {r.name}", r.level, r.message, name, r.values))
-        pub.publish(diagnostic_array(statuses, self.get_clock().now().to_msg()))
-
-    def _silence(self) -> tuple[str, float] | None:
-        """(note, seconds) while active and no synchronised frame arrived for ``stale_after_s``, else None."""
-        if not self._active.is_set() or self._activated_at is None:
-            return None
-        now, stale = time.monotonic(), self.p("stale_after_s")
-        since = now - (self._last_synced if self._last_synced is not None else self._activated_at)
-        if since < stale:
-            return None
-        topics = [*self._input_topics(), self.p("camera_info_topic")]
-        silent = []
-        for t in topics:
-            last = self._last_input.get(t)
-            if last is None:
-                silent.append(f"{t} (nothing since activation)")
-            elif now - last >= stale:
-                silent.append(f"{t} (silent for {now - last:.1f} s)")
-        what = f"silent topics: {', '.join(silent)}" if silent else "every topic publishes, but nothing synchronised"
-        return f"no input: no synchronised frame for {since:.1f} s; {what}", since
+        statuses.append(Status("node", level, "; ".join(notes) or "running", values))
+        pub.publish(diagnostic_array([diagnostic_status(f"{name}: {s.name}", s.level, s.message, name, s.values)
+                                      for s in [*statuses, *reports]], self.get_clock().now().to_msg()))
 
     def _input_topics(self) -> list[str]:
         topics = [self.p("rgb_topic"), self.p("depth_topic")]

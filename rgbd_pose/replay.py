@@ -111,9 +111,9 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import CameraInfo, Image
 
-    from msg_adapters import MessageAdapterError
+    from pose_node.health import cause_of
     from pose_node.params import default_params
-    from pose_node.processing import FrameProcessor, InputProblem
+    from pose_node.processing import FrameProcessor
     from pose_node.sync import ApproximateTimeSync
     from pose_node.worker import LatestSlot
 
@@ -132,8 +132,7 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
                        None if info_m is None else deserialize_message(info_m.raw, CameraInfo),
                        None if mask_m is None else deserialize_message(mask_m.raw, Image))  # fmt: skip
         except Exception as exc:  # as in the node: a bad frame is counted by cause, the replay goes on
-            cause = exc.cause if isinstance(exc, InputProblem) else (
-                type(exc).__name__ if isinstance(exc, MessageAdapterError) else "internal_error")  # fmt: skip
+            cause = cause_of(exc)[0]
             rejected[cause] = rejected.get(cause, 0) + 1
             return
         poses = [Pose(r.obj_id, d.R_m2c, d.t_m2c, d.sigma, d.confidence, k)

@@ -633,7 +633,10 @@ def test_node_process_stops_on_sigint_mid_frame(assets):
         time.sleep(1.0)
         frame = assets.ds.frame(*assets.ds.frames()[0])
         stamp = next_stamp()
-        client.send(*frame_messages(frame, stamp))
+        rgb, depth, info = frame_messages(frame, stamp)
+        client.info.publish(info)  # CameraInfo is taken as the latest one: before the first images
+        time.sleep(0.3)
+        client.send(rgb, depth, info)
         client.arrays_at(stamp, timeout=60)  # up and answering
         client.send(*frame_messages(frame, next_stamp()))
         time.sleep(0.3)  # that frame is in the pipeline now

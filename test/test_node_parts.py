@@ -355,3 +355,60 @@ def test_a_large_frame_gives_the_poses_of_the_same_scene_at_camera_size():
     common = sorted(set(t_small) & set(t_large))
     assert len(common) >= 5, (sorted(t_small), sorted(t_large))
     assert np.median([np.linalg.norm(t_small[n] - t_large[n]) for n in common]) < 0.005
+
+
+def test_health_names_causes_levels_and_silent_topics():
+    from collections import Counter
+
+    from msg_adapters.errors import StepError
+    from pose_node.health import cause_of, input_status, silence_note, stale_reports, sync_notes
+    from pose_node.processing import InputProblem
+
+    assert cause_of(InputProblem("frame_too_old", "old", level="WARN")) == ("frame_too_old", "WARN")
+    assert cause_of(StepError("step")) == ("StepError", "ERROR")
+    assert cause_of(KeyError("x")) == ("internal_error", "ERROR")
+    assert input_status(Counter(), {}).level == "OK"
+    warn = input_status(Counter(frame_too_old=2), {"frame_too_old": ("WARN", "stamped 5000 ms ago")})
+    assert warn.level == "WARN" and warn.values == {"rejected_frame_too_old": 2} and "x2: stamped" in warn.message
+    both = input_status(Counter(frame_too_old=1, StepError=3), {"frame_too_old": ("WARN", "a"),
+                                                                 "StepError": ("ERROR", "b")})  # fmt: skip
+    assert both.level == "ERROR" and both.message.startswith("StepError x3")
+    topics = ["/rgb", "/depth"]
+    assert sync_notes([5, 5], 3, (3, 10), topics, 0.02) == []  # nothing new arrived
+    assert "do not synchronise within sync_slop=0.02" in sync_notes([7, 6], 3, (3, 10), topics, 0.02)[0]
+    assert sync_notes([7, 0], 0, (0, 5), topics, 0.02) == ["nothing received on /depth"]
+    assert sync_notes([7, 7], 5, (3, 10), topics, 0.02) == []  # matched meanwhile
+    assert silence_note(10.0, 1.9, {}, topics, 2.0) is None
+    note = silence_note(10.0, 3.0, {"/rgb": 9.5, "/depth": 6.0}, [*topics, "/info"], 2.0)
+    assert note.startswith("no input: no synchronised frame for 3.0 s")
+    assert "/depth (silent for 4.0 s)" in note and "/info (nothing since activation)" in note and "/rgb" not in note
+    assert "every topic publishes" in silence_note(10.0, 3.0, {"/rgb": 9.9, "/depth": 9.9}, topics, 2.0)
+    from pose_node.health import Status
+
+    (s,) = stale_reports([Status("duck", "OK", "published 1 of 1", {"sigma": 0.1})], 3.0)
+    assert s.level == "WARN" and s.message == "no input for 3.0 s (last frame: published 1 of 1)" and not s.values
+
+
+def test_object_reports_say_published_not_published_low_confidence_or_skipped():
+    from types import SimpleNamespace
+
+    from pose_node.health import object_reports
+    from pose_node.processing import ObjectResult
+
+    def det(sigma=0.05, ratio=0.9):
+        return SimpleNamespace(sigma=sigma, inlier_ratio=ratio, inlier_count=90, valid_points=400, anchor=3,
+                               seg_score=0.9, fit_residual_m=0.002, from_twin=False, confidence=0.8)  # fmt: skip
+
+    objects = [ObjectResult({"name": "duck", "obj_id": 1}, [det()], [det()]),
+               ObjectResult({"name": "mug", "obj_id": 2}, [det(sigma=0.7)], [], "sigma 0.700 > max_sigma 0.5"),
+               ObjectResult({"name": "lego", "obj_id": 3}, [det(sigma=0.3)], [det(sigma=0.3)]),
+               ObjectResult({"name": "torus", "obj_id": 4}, [], [])]  # fmt: skip
+    skipped = [SimpleNamespace(obj_id=4, reason="12 valid depth points, fewer than min_points 30"),
+               SimpleNamespace(obj_id=9, reason="not published by this node")]
+    out = SimpleNamespace(objects=objects, skipped=skipped)
+    r = {s.name: s for s in object_reports(out, {1: "duck", 2: "mug", 3: "lego", 4: "torus"}, 0.15, 0.5)}
+    assert r["duck"].level == "OK" and r["duck"].message == "published 1 of 1" and r["duck"].values["anchor"] == 3
+    assert r["mug"].level == "WARN" and r["mug"].message == "not published: sigma 0.700 > max_sigma 0.5"
+    assert r["lego"].level == "WARN" and "low confidence (sigma 0.300" in r["lego"].message
+    assert r["torus"].message.startswith("skipped: 12 valid depth points") and set(r) == {"duck", "mug", "lego",
+                                                                                            "torus"}  # fmt: skip
