@@ -121,8 +121,6 @@ class PoseNode(LifecycleNode):
         self._sync: ApproximateTimeSync | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
-        self._diag_pub = None
-        self._diag_timer = None
         self._markers_pub = self._debug_pub = None
         self._problems: Counter = Counter()  # cause -> frames since the last diagnostics message
         self._problem_msgs: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
@@ -135,6 +133,9 @@ class PoseNode(LifecycleNode):
         self._last_sync_seen = (0, 0)  # (matched, received total) at the last diagnostics message
         self._model_desc = ""
         self._device = "cpu"
+        # /diagnostics from the start, in every state: a failed configure is reported too
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
@@ -185,7 +186,7 @@ class PoseNode(LifecycleNode):
         if "latency_window" in new:
             self._stats = RollingStats(new["latency_window"])
             self._stage = {k: RollingStats(new["latency_window"]) for k in self._stage}
-        if "diagnostics_period" in new and self._diag_timer is not None:
+        if "diagnostics_period" in new:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(new["diagnostics_period"], self._publish_diagnostics)
         return SetParametersResult(successful=True)
@@ -207,8 +208,6 @@ class PoseNode(LifecycleNode):
             )
         self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1)
         self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1)
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
         n_inputs = 3 if self.p("use_external_mask") else 2
         self._sync = ApproximateTimeSync(n_inputs, self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced)
         self._stop = threading.Event()  # each worker its own: one abandoned by a stop never runs on
@@ -287,12 +286,6 @@ class PoseNode(LifecycleNode):
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
         self._markers_pub = self._debug_pub = None
-        if self._diag_timer is not None:
-            self.destroy_timer(self._diag_timer)
-            self._diag_timer = None
-        if self._diag_pub is not None:
-            self.destroy_publisher(self._diag_pub)
-            self._diag_pub = None
         self._proc = None
         self._sync = None
 

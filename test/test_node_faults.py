@@ -24,7 +24,7 @@ rclpy = pytest.importorskip("rclpy")
 import test_node  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
-from test_node import _set, good_frame, next_stamp, values  # noqa: E402
+from test_node import _set, good_frame, next_stamp, stamp_of, values  # noqa: E402
 
 from model.crops import scale_intrinsics  # noqa: E402
 from msg_adapters import pose_to_matrix  # noqa: E402
@@ -289,3 +289,72 @@ def test_the_shutdown_transition_mid_frame_stops_the_worker_within_2_s(rig):
         rig.spinner.executor.remove_node(client.node)
         node.destroy_node()
         client.node.destroy_node()
+
+
+def test_a_failed_configure_is_followed_by_a_good_one_once_the_checkpoint_is_there(rig, tmp_path):
+    from rclpy.parameter import Parameter
+
+    from pose_node.node import PoseNode
+
+    ckpt = tmp_path / "ckpt"
+    node = PoseNode("pose_node_retry", context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(ckpt)), Parameter("managed", value=True),
+        Parameter("rgb_topic", value="/rt/camera/color/image_raw"),
+        Parameter("depth_topic", value="/rt/camera/aligned_depth_to_color/image_raw"),
+        Parameter("camera_info_topic", value="/rt/camera/color/camera_info")])  # fmt: skip
+    client = test_node.Client(rig.ctx, rig.names, prefix="/rt", node_name="pose_node_retry", tag="retry_client")
+    rig.spinner.add(node)
+    rig.spinner.add(client.node)
+    try:
+        assert node.trigger_configure().name == "FAILURE" and "no pose.pt" in node._config_error_text()
+        mine = "pose_node_retry: node"
+        st = client.status("node", lambda s: s.name == mine and s.level == b"\x02")
+        assert "not configured" in st.message and "no pose.pt" in st.message
+        ckpt.mkdir()
+        for f in ("pose.pt", "seg.pt", "confidence.json"):
+            (ckpt / f).symlink_to(rig.ckpt / f)
+        assert node.trigger_configure().name == "SUCCESS" and node._config_error_text() == ""
+        assert node.trigger_activate().name == "SUCCESS"
+        assert wait_for(lambda: client.rgb.get_subscription_count() and client.depth.get_subscription_count(), 10)
+        time.sleep(0.5)
+        stamp = next_stamp()
+        client.send(*frame_messages(good_frame(rig), stamp), node=node)
+        client.arrays_at(stamp)
+        assert client.status("node", lambda s: s.name == mine).level == b"\x00"
+    finally:
+        rig.spinner.executor.remove_node(node)
+        rig.spinner.executor.remove_node(client.node)
+        node.destroy_node()
+        client.node.destroy_node()
+
+
+def test_run_time_sync_slop_diagnostics_period_and_latency_window_take_effect(rig):
+    c = rig.client
+    frame = good_frame(rig)
+    rgb, depth, info = frame_messages(frame, stamp := next_stamp())
+    depth.header.stamp = stamp_of(stamp + 30_000_000)  # 30 ms late; sync_slop 20 ms
+    c.send(rgb, depth, info, node=rig.node)
+    c.status("node", lambda s: "do not synchronise within sync_slop=0.02" in s.message)
+    assert stamp not in c.arrays
+    _params(rig, sync_slop=0.05)
+    try:
+        rgb, depth, info = frame_messages(frame, stamp := next_stamp())
+        depth.header.stamp = stamp_of(stamp + 30_000_000)
+        c.send(rgb, depth, info, node=rig.node)
+        c.arrays_at(stamp)  # inside the wider slop
+    finally:
+        _params(rig, sync_slop=0.02)
+    _params(rig, diagnostics_period=0.5, latency_window=2)
+    try:
+        start = len(c.diags)
+        time.sleep(3.0)
+        with c.lock:
+            n = sum(any(s.name.endswith(": node") for s in a.status) for a in c.diags[start:])
+        assert 4 <= n <= 8, n  # ~6 in 3 s at 0.5 s (0.2 s before)
+        for _ in range(3):
+            c.send(*frame_messages(frame, s := next_stamp()), node=rig.node)
+            c.arrays_at(s)
+        assert rig.node._stats._latency.maxlen == 2 and len(rig.node._stats._latency) == 2  # the last 2 frames
+        assert float(values(c.status("node", lambda s: True))["latency_p50_ms"]) > 0
+    finally:
+        _params(rig, diagnostics_period=0.2, latency_window=100)
