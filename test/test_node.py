@@ -2,9 +2,11 @@
 
 Checked: poses on /pose_node/<object>/pose(s) with the input's stamp and frame,
 equal to the offline pipeline's and scoring the offline evaluation's ADD(-S);
-every bad input of the Node issue reported on /diagnostics by cause while the
-next good frame still comes out; sync with skewed stamps; SetParameters from
-another node; external masks; lifecycle transitions.
+every bad input reported on /diagnostics by cause while the next good frame
+still comes out; sync with skewed stamps; SetParameters from another node;
+external masks; lifecycle transitions; a node process stopped by SIGTERM or
+SIGINT with a frame in the pipeline. The reliability faults are in
+test_node_faults.py.
 """
 
 from __future__ import annotations
@@ -610,7 +612,6 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
     res = subprocess.run([sys.executable, "-m", "pose_node.main", "--ros-args", "-p", "max_sigma:=5"], env=env,
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode == 1 and "max_sigma" in res.stderr and "1.0" in res.stderr, res.stderr
-
 
 
 def test_node_process_stops_on_sigint_mid_frame(assets):
