@@ -58,7 +58,7 @@ from .health import Status, cause_of, input_status, object_reports, silence_note
 from .params import PARAMS, Param, check_value
 from .processing import FrameProcessor, InputProblem, Outcome
 from .sync import ApproximateTimeSync
-from .worker import LatestSlot, RollingStats
+from .worker import LatestSlot, RollingStats, release_free_memory
 
 _LOG_EVERY_S = 5.0  # throttle: one log line per problem cause per this many seconds
 _JOIN_S = 2.0  # how long stopping waits for the worker to reach a stage boundary
@@ -339,6 +339,7 @@ class PoseNode(LifecycleNode):
                 self._handle(frame, stop)
             except Exception:  # reporting itself failed: the worker must still take the next frame
                 traceback.print_exc()
+            release_free_memory()  # the frame's buffers back to the system: RSS stays at the live set
 
     def _handle(self, frame: _Frame, stop: threading.Event) -> None:
         try:

@@ -8,6 +8,8 @@ not grow under load. No rclpy here.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import threading
 import time
 from collections import deque
@@ -82,3 +84,29 @@ class RollingStats:
             "latency_p95_ms": float(np.percentile(lat, 95) * 1e3) if lat.size else None,
             "rate_hz": rate,
         }
+
+
+def _libc_trim():
+    name = ctypes.util.find_library("c")
+    try:
+        fn = ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):  # not glibc: nothing to call
+        return None
+    if fn is not None:
+        fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
+
+
+_MALLOC_TRIM = _libc_trim()
+
+
+def release_free_memory() -> None:
+    """Give the C heap's free pages back to the system (glibc ``malloc_trim``; elsewhere nothing).
+
+    A frame's buffers (decoded images, masks, network activations) are freed when it is done, but
+    glibc keeps freed pages in its arenas, so without this RSS climbs in steps to the high-water mark
+    of the largest frames seen and stays there. After each frame it costs ~5 ms on this project's CPU
+    machine (docs/benchmarks.md, "Reliability").
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
