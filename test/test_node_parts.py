@@ -412,3 +412,23 @@ def test_object_reports_say_published_not_published_low_confidence_or_skipped():
     assert r["lego"].level == "WARN" and "low confidence (sigma 0.300" in r["lego"].message
     assert r["torus"].message.startswith("skipped: 12 valid depth points") and set(r) == {"duck", "mug", "lego",
                                                                                             "torus"}  # fmt: skip
+
+
+def test_release_free_memory_gives_freed_heap_pages_back():
+    import os
+    import sys
+
+    from pose_node.worker import _MALLOC_TRIM, release_free_memory
+    from rgbd_pose.soak import proc_rss_mb
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("malloc_trim is glibc's; elsewhere release_free_memory does nothing")
+    assert _MALLOC_TRIM is not None, "glibc's malloc_trim was not found"
+    blocks = [bytearray(100_000) for _ in range(3000)]  # 300 MB of heap chunks, below the mmap threshold
+    keep = blocks[::100]  # a few stay alive across the heap: freeing the rest cannot shrink its top
+    del blocks
+    before = proc_rss_mb(os.getpid())
+    release_free_memory()
+    after = proc_rss_mb(os.getpid())
+    assert before - after > 100, (before, after)
+    del keep
