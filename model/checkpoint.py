@@ -104,18 +104,6 @@ def save_seg_checkpoint(path, net: SegNet, obj_ids: list[int], train_state: dict
     tmp.replace(path)
 
 
-def _check_plain(x, where: str = "checkpoint") -> None:
-    """TypeError unless x is tensors, numbers, strings, None, and lists / tuples / dicts of them."""
-    if isinstance(x, dict):
-        for k, v in x.items():
-            _check_plain(v, f"{where}[{k!r}]")
-    elif isinstance(x, (list, tuple)):
-        for i, v in enumerate(x):
-            _check_plain(v, f"{where}[{i}]")
-    elif not isinstance(x, (torch.Tensor, int, float, str, bool, bytes, type(None))):
-        raise TypeError(f"{where} is a {type(x).__name__}, not plain data")
-
-
 def _load(path, fmt: str) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -131,10 +119,6 @@ def _load(path, fmt: str) -> dict:
                                   f"would run when loaded ({detail})") from exc  # fmt: skip
         raise CheckpointError(f"{path}: unreadable ({path.stat().st_size} bytes), truncated or corrupted? "
                               f"{type(exc).__name__}: {detail}") from exc  # fmt: skip
-    try:
-        _check_plain(payload)
-    except TypeError as exc:
-        raise CheckpointError(f"{path}: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != fmt:
         got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"{path}: expected format {fmt!r}, found {got!r}")

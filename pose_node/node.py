@@ -105,8 +105,8 @@ class PoseNode(LifecycleNode):
         self._objects: list[dict] = []  # checkpoint metadata of the published objects
         self._pubs: dict[str, tuple] = {}
         self._subs = []
-        self._info: CameraInfo | None = None
-        self._infos: OrderedDict[tuple[int, int], CameraInfo] = OrderedDict()  # (width, height) -> latest
+        self._infos: OrderedDict[tuple[int, int], CameraInfo] = OrderedDict()  # (width, height) -> latest, newest last
+        self._topics: list[str] = []  # rgb, depth[, mask]: the synchroniser's inputs, in its order
         self._slot = LatestSlot()
         self._stats = RollingStats(self.p("latency_window"))  # publish time minus the header stamp
         # per-stage times [s] of processed frames: "ros" = decode + publish (the node's own overhead),
@@ -115,8 +115,7 @@ class PoseNode(LifecycleNode):
         self._active = threading.Event()  # set while active: the worker publishes only then
         self._publish_lock = threading.Lock()  # deactivate waits for a publish in progress
         self._last_input: dict[str, float] = {}  # topic -> monotonic time of its last message
-        self._last_synced: float | None = None  # monotonic time of the last synchronised set
-        self._activated_at: float | None = None
+        self._last_synced = 0.0  # monotonic time of the last synchronised set (or of activation)
         self._too_old = self._abandoned = self._too_large = 0
         self._sync: ApproximateTimeSync | None = None
         self._worker: threading.Thread | None = None
@@ -208,8 +207,10 @@ class PoseNode(LifecycleNode):
             )
         self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1)
         self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1)
-        n_inputs = 3 if self.p("use_external_mask") else 2
-        self._sync = ApproximateTimeSync(n_inputs, self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced)
+        mask = [self.p("mask_topic")] if self.p("use_external_mask") else []
+        self._topics = [self.p("rgb_topic"), self.p("depth_topic"), *mask]
+        self._sync = ApproximateTimeSync(len(self._topics), self.p("sync_queue_size"), self.p("sync_slop"),
+                                         self._on_synced)  # fmt: skip
         self._stop = threading.Event()  # each worker its own: one abandoned by a stop never runs on
         self._slot.reopen()
         self._infos.clear()
@@ -236,7 +237,7 @@ class PoseNode(LifecycleNode):
         self.get_logger().info(f"active: rgb {self.p('rgb_topic')}, depth {self.p('depth_topic')}, "
                                f"camera_info {self.p('camera_info_topic')}")  # fmt: skip
         self._last_input.clear()
-        self._last_synced, self._activated_at = None, time.monotonic()
+        self._last_synced = time.monotonic()
         self._active.set()
         return super().on_activate(state)
 
@@ -300,9 +301,13 @@ class PoseNode(LifecycleNode):
         self._proc = proc
 
     # ------------------------------------------------------------------ callbacks (never block)
+    @property
+    def _info(self) -> CameraInfo | None:
+        """The latest CameraInfo of any size."""
+        return next(reversed(self._infos.values()), None)
+
     def _on_info(self, msg: CameraInfo) -> None:
         self._last_input[self.p("camera_info_topic")] = time.monotonic()
-        self._info = msg
         key = (int(msg.width), int(msg.height))
         self._infos.pop(key, None)
         self._infos[key] = msg
@@ -310,12 +315,15 @@ class PoseNode(LifecycleNode):
             self._infos.popitem(last=False)
 
     def _on_image(self, index: int, msg: Image) -> None:
-        self._last_input[self._input_topics()[index]] = time.monotonic()
-        limit = self.p("max_image_pixels")
-        if int(msg.width) * int(msg.height) > limit:  # never queued: a stream of them costs nothing
-            self._too_large += 1
-            self._problem("image_too_large", "ERROR", f"{('rgb', 'depth', 'mask')[index]} image {msg.width}x"
-                          f"{msg.height} exceeds max_image_pixels={limit}", frame=False)  # fmt: skip
+        self._last_input[self._topics[index]] = time.monotonic()
+        proc = self._proc
+        try:  # never queued: a stream of them costs nothing
+            if proc is not None:
+                proc.check_size(("rgb", "depth", "mask")[index], msg)
+        except InputProblem as exc:
+            with self._lock:
+                self._too_large += 1
+            self._problem(exc.cause, exc.level, str(exc), frame=False)
             return
         sync = self._sync
         if sync is not None:
@@ -457,14 +465,14 @@ class PoseNode(LifecycleNode):
         if sync is not None:
             st = sync.stats
             unsynced, received = sum(st.evicted), sum(st.received)
-            notes = sync_notes(st.received, st.matched, self._last_sync_seen, self._input_topics(),
+            notes = sync_notes(st.received, st.matched, self._last_sync_seen, self._topics,
                                self.p("sync_slop"))  # fmt: skip
             self._last_sync_seen = (st.matched, received)
-        if self._active.is_set() and self._activated_at is not None:
+        if self._active.is_set():
             now = time.monotonic()
-            since = now - (self._last_synced if self._last_synced is not None else self._activated_at)
-            silence = silence_note(now, since, self._last_input, [*self._input_topics(),
-                                   self.p("camera_info_topic")], self.p("stale_after_s"))  # fmt: skip
+            since = now - self._last_synced
+            silence = silence_note(now, since, self._last_input, [*self._topics, self.p("camera_info_topic")],
+                                   self.p("stale_after_s"))  # fmt: skip
             if silence is not None:
                 notes.insert(0, silence)
                 reports = stale_reports(reports, since)  # the last frame's statuses are not current
@@ -492,10 +500,6 @@ class PoseNode(LifecycleNode):
         statuses.append(Status("node", level, "; ".join(notes) or "running", values))
         pub.publish(diagnostic_array([diagnostic_status(f"{name}: {s.name}", s.level, s.message, name, s.values)
                                       for s in [*statuses, *reports]], self.get_clock().now().to_msg()))
-
-    def _input_topics(self) -> list[str]:
-        topics = [self.p("rgb_topic"), self.p("depth_topic")]
-        return topics + ([self.p("mask_topic")] if self.p("use_external_mask") else [])
 
     def _config_error_text(self) -> str:
         return self._config_error

@@ -258,6 +258,32 @@ def bench_frame():
     return ds.frame(scene_id, im_id), masks
 
 
+def bench_frame_messages(f, width: int | None = None, height: int | None = None, stamp_ns: int = 0,
+                         keep_focal: bool = False):  # fmt: skip
+    """(rgb8, 16UC1, CameraInfo) messages of a frame as a camera driver sends them, optionally resized to
+    width x height (colour linear, depth nearest, K scaled with it; ``keep_focal``: the focal length kept,
+    a much wider lens)."""
+    import cv2
+    from std_msgs.msg import Header
+
+    from model.crops import scale_intrinsics
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+
+    H, W = f.depth_m.shape
+    w, h = width or W, height or H
+    rgb, depth, K = f.rgb, f.depth_m, np.asarray(f.K, dtype=np.float64)
+    if (w, h) != (W, H):
+        rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR)
+        depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+        K = scale_intrinsics(K, w / W, h / H)
+        if keep_focal:
+            K[0, 0], K[1, 1] = f.K[0, 0], f.K[1, 1]
+    hdr = Header(frame_id="camera_color_optical_frame")
+    hdr.stamp.sec, hdr.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return (numpy_to_image(rgb, "rgb8", hdr), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", hdr),
+            intrinsics_to_camera_info(K, w, h, hdr))  # fmt: skip
+
+
 def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
     """Per-stage latency of one 640x480 frame through the node's code path, 1 / 5 / 10 instances.
 
@@ -279,20 +305,13 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
     from .demo import _checkpoint
 
     try:
-        from std_msgs.msg import Header
-
-        from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+        from std_msgs.msg import Header  # the ROS messages: absent on the GPU machine
     except ImportError:
         Header = None
     quick = repeats < 100  # --quick: the options for 5 instances only
     repeats = max(5, repeats // 10)
     f, masks = bench_frame()
-    msgs = None
-    if Header is not None:
-        h = Header(frame_id="camera_color_optical_frame")
-        msgs = (numpy_to_image(f.rgb, "rgb8", h),
-                numpy_to_image(np.round(f.depth_m * 1000).astype(np.uint16), "16UC1", h),
-                intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h))  # fmt: skip
+    msgs = bench_frame_messages(f) if Header is not None else None
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
@@ -385,25 +404,12 @@ def frame_cost(width: int, height: int, repeats: int, params: dict | None = None
     """
     import resource
 
-    import cv2
-    from std_msgs.msg import Header
-
-    from model.crops import scale_intrinsics
-    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
     from pose_node.params import default_params
     from pose_node.processing import FrameProcessor
 
     f, _ = bench_frame()
-    H, W = f.depth_m.shape
-    rgb = cv2.resize(f.rgb, (width, height), interpolation=cv2.INTER_LINEAR)
-    depth = cv2.resize(f.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
-    K = scale_intrinsics(f.K, width / W, height / H)
-    if keep_focal:
-        K[0, 0], K[1, 1] = f.K[0, 0], f.K[1, 1]
-    h = Header(frame_id="camera_color_optical_frame")
-    msgs = (numpy_to_image(rgb, "rgb8", h), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", h),
-            intrinsics_to_camera_info(K, width, height, h))  # fmt: skip
-    del rgb, depth
+    msgs = bench_frame_messages(f, width, height, keep_focal=keep_focal)
+    del f
     proc = FrameProcessor(default_params({"torch_threads": os.cpu_count() or 1, **(params or {})}))
     from .soak import proc_rss_mb
 
@@ -476,7 +482,6 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
     """
     import threading
 
-    import cv2
     import rclpy
     from geometry_msgs.msg import PoseArray
     from rclpy.context import Context
@@ -484,10 +489,7 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
     from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
-    from std_msgs.msg import Header
 
-    from model.crops import scale_intrinsics
-    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
     from pose_node.node import PoseNode
 
     from .resources import apply_loopback_dds
@@ -496,14 +498,9 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
     f, _ = bench_frame()
     H, W = f.depth_m.shape
 
-    def messages(w, h, stamp_ns):
-        rgb = f.rgb if (w, h) == (W, H) else cv2.resize(f.rgb, (w, h), interpolation=cv2.INTER_LINEAR)
-        depth = f.depth_m if (w, h) == (W, H) else cv2.resize(f.depth_m, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
-        hdr = Header(frame_id="camera_color_optical_frame")
-        hdr.stamp.sec, hdr.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-        return (intrinsics_to_camera_info(scale_intrinsics(f.K, w / W, h / H), w, h, hdr),
-                numpy_to_image(rgb, "rgb8", hdr), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1",
-                                                                 hdr))  # fmt: skip
+    def messages(w, h, stamp_ns):  # (CameraInfo, rgb, depth): the order send() publishes them in
+        rgb, depth, info = bench_frame_messages(f, w, h, stamp_ns)
+        return info, rgb, depth
 
     ctx = Context()
     rclpy.init(context=ctx)

@@ -11,7 +11,9 @@ test_node_faults.py.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -496,17 +498,30 @@ def _lifecycle(client_node, target, transition=None):
     return res.current_state.label if transition is None else res.success
 
 
-def test_lifecycle_transitions_in_managed_mode(rig):
-    node = PoseNode("pose_node_managed", context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("managed", value=True),
-        Parameter("rgb_topic", value="/l/camera/color/image_raw"),
-        Parameter("depth_topic", value="/l/camera/aligned_depth_to_color/image_raw"),
-        Parameter("camera_info_topic", value="/l/camera/color/camera_info"), *OPEN_THRESHOLDS])  # fmt: skip
-    client = Client(rig.ctx, rig.names, prefix="/l", node_name="pose_node_managed", tag="lifecycle_client")
+@contextlib.contextmanager
+def second_node(rig, name: str, prefix: str, *overrides):
+    """Another PoseNode in the rig's context, on camera topics under ``prefix``, and a client of its own;
+    both spun by the rig and destroyed afterwards. ``overrides``: more rclpy Parameters (checkpoint: the rig's)."""
+    node = PoseNode(name, context=rig.ctx, parameter_overrides=[
+        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("rgb_topic", value=f"{prefix}/camera/color/image_raw"),
+        Parameter("depth_topic", value=f"{prefix}/camera/aligned_depth_to_color/image_raw"),
+        Parameter("camera_info_topic", value=f"{prefix}/camera/color/camera_info"), *overrides])  # fmt: skip
+    client = Client(rig.ctx, rig.names, prefix=prefix, node_name=name, tag=f"{name}_client")
     rig.spinner.add(node)
     rig.spinner.add(client.node)
-    c = client.node
     try:
+        yield node, client
+    finally:
+        rig.spinner.executor.remove_node(node)
+        rig.spinner.executor.remove_node(client.node)
+        node.destroy_node()
+        client.node.destroy_node()
+
+
+def test_lifecycle_transitions_in_managed_mode(rig):
+    with second_node(rig, "pose_node_managed", "/l", Parameter("managed", value=True), *OPEN_THRESHOLDS) as (
+            node, client):  # fmt: skip
+        c = client.node
         assert _lifecycle(c, "pose_node_managed") == "unconfigured"
         assert client.rgb.get_subscription_count() == 0
         assert _lifecycle(c, "pose_node_managed", "configure")
@@ -527,11 +542,6 @@ def test_lifecycle_transitions_in_managed_mode(rig):
         assert _lifecycle(c, "pose_node_managed", "configure")  # and again, model reloaded
         assert _lifecycle(c, "pose_node_managed", "activate")
         assert _lifecycle(c, "pose_node_managed") == "active"
-    finally:
-        rig.spinner.executor.remove_node(node)
-        rig.spinner.executor.remove_node(client.node)
-        node.destroy_node()
-        client.node.destroy_node()
 
 
 def test_configure_fails_with_a_reason_for_a_missing_checkpoint_or_unknown_object(rig, tmp_path):
@@ -556,10 +566,12 @@ def test_configure_fails_with_a_reason_for_a_missing_checkpoint_or_unknown_objec
 # ---- a separate node process, as `ros2 run rgbd_pose pose_node` starts it ----
 
 
-def test_node_process_with_params_file_and_overrides(assets):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame(assets, sig):
     from rgbd_pose.resources import config_file, loopback_dds_env
 
-    domain = 1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + 50) % 100  # its own domain: no clash with the rig's pose_node
+    # its own domain: no clash with the rig's pose_node (nor with the other signal's run)
+    domain = 1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + (50 if sig == signal.SIGTERM else 52)) % 100
     env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml")),
            "-p", f"checkpoint:={assets.ckpt}", "-p", "max_sigma:=1", "-p", "min_inlier_ratio:=0.0",
@@ -584,11 +596,11 @@ def test_node_process_with_params_file_and_overrides(assets):
         arrays = client.arrays_at(stamp, timeout=60)
         assert all(m.header.frame_id == "xproc_optical" for m in arrays.values())
         assert_same_poses(arrays, offline(assets, frame), assets.meta)
-        # SIGTERM while the next frame is in the pipeline: the worker abandons it at a stage boundary
+        # the signal while the next frame is in the pipeline: the worker abandons it at a stage boundary
         client.send(*frame_messages(frame, next_stamp(), frame_id="xproc_optical"))
         time.sleep(0.3)
         t0 = time.monotonic()
-        proc.terminate()
+        proc.send_signal(sig)
         proc.wait(timeout=30)
         exit_s = time.monotonic() - t0
     finally:
@@ -597,9 +609,9 @@ def test_node_process_with_params_file_and_overrides(assets):
         rclpy.shutdown(context=ctx)
         proc.terminate()
         out, _ = proc.communicate(timeout=20)
-    assert proc.returncode in (0, -15), out
-    print(f"pose_node exited {exit_s:.2f} s after SIGTERM")
-    assert exit_s < 2.0 + 1.0, f"{exit_s:.2f} s after SIGTERM (2 s required; 1 s for a loaded test machine)"
+    assert proc.returncode in (0, -sig), out
+    print(f"pose_node exited {exit_s:.2f} s after {sig.name}")
+    assert exit_s < 2.0 + 1.0, f"{exit_s:.2f} s after {sig.name} (2 s required; 1 s for a loaded test machine)"
 
 
 def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
@@ -613,43 +625,3 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode == 1 and "max_sigma" in res.stderr and "1.0" in res.stderr, res.stderr
 
-
-def test_node_process_stops_on_sigint_mid_frame(assets):
-    import signal
-
-    from rgbd_pose.resources import loopback_dds_env
-
-    domain = 1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + 52) % 100
-    env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", f"checkpoint:={assets.ckpt}"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    client = Client(ctx, assets.names, tag="sigint_client")
-    spinner = Spinner(ctx, client.node)
-    exit_s = None
-    try:
-        assert wait_for(lambda: client.rgb.get_subscription_count() > 0 or proc.poll() is not None, 60)
-        assert proc.poll() is None, proc.stdout.read()
-        time.sleep(1.0)
-        frame = assets.ds.frame(*assets.ds.frames()[0])
-        stamp = next_stamp()
-        rgb, depth, info = frame_messages(frame, stamp)
-        client.info.publish(info)  # CameraInfo is taken as the latest one: before the first images
-        time.sleep(0.3)
-        client.send(rgb, depth, info)
-        client.arrays_at(stamp, timeout=60)  # up and answering
-        client.send(*frame_messages(frame, next_stamp()))
-        time.sleep(0.3)  # that frame is in the pipeline now
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
-        exit_s = time.monotonic() - t0
-    finally:
-        spinner.stop()
-        client.node.destroy_node()
-        rclpy.shutdown(context=ctx)
-        proc.kill()
-        out, _ = proc.communicate(timeout=20)
-    assert proc.returncode in (0, -2), out
-    assert exit_s < 2.0 + 1.0, f"{exit_s:.2f} s after SIGINT (2 s required; 1 s for a loaded test machine)"

@@ -10,6 +10,7 @@ cases (SIGTERM mid-frame) are in test_node.py.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from types import SimpleNamespace
@@ -107,8 +108,7 @@ def test_a_camera_restart_topics_gone_and_back_and_stamps_jumping_back(rig):
     c.rgb = c.node.create_publisher(Image, "/camera/color/image_raw", q)
     c.depth = c.node.create_publisher(Image, "/camera/aligned_depth_to_color/image_raw", q)
     c.info = c.node.create_publisher(CameraInfo, "/camera/color/camera_info", q)
-    assert wait_for(lambda: c.rgb.get_subscription_count() and c.depth.get_subscription_count(), 10)
-    time.sleep(0.5)
+    _answering(rig.node, c)
     after = next_stamp()
     c.send(*frame_messages(frame, after), node=rig.node)
     c.arrays_at(after)
@@ -215,97 +215,77 @@ def test_a_frame_at_the_size_limit_is_answered_and_so_is_the_next_one(rig):
     rig.client.arrays_at(good)
 
 
-def test_deactivate_mid_frame_abandons_it_and_nothing_is_published_after(rig):
-    node, c = rig.node, rig.client
+@contextlib.contextmanager
+def held_in_pipeline(node, seconds: float):
+    """Each frame of ``node`` waits ``seconds`` inside the pipeline (before the pose stage, after
+    segmentation); yields the event set when a frame gets there."""
     pipeline = node._proc.pipeline
     real, entered = pipeline.estimate, threading.Event()
 
-    def slow_estimate(*args, **kwargs):  # holds the frame in the pipeline while the test deactivates
+    def slow_estimate(*args, **kwargs):
         entered.set()
-        time.sleep(1.0)
+        time.sleep(seconds)
         return real(*args, **kwargs)
 
-    abandoned = int(values(c.status("node", lambda s: True))["frames_abandoned"])
     pipeline.estimate = slow_estimate
     try:
-        frame = good_frame(rig)
-        stamp = next_stamp()
-        c.send(*frame_messages(frame, stamp), node=node)
-        assert entered.wait(30)
-        assert node.trigger_deactivate().name == "SUCCESS"
-        deactivated = time.monotonic()
-        time.sleep(2.0)
-        assert stamp not in c.arrays and stamp not in c.poses
-        c.status("node", lambda s: int(values(s)["frames_abandoned"]) == abandoned + 1)
-        assert time.monotonic() - deactivated < 10
+        yield entered
     finally:
         pipeline.estimate = real
+
+
+def _answering(node, client) -> None:
+    """Wait until ``node`` subscribes to the client's camera topics (plus a settle for DDS matching)."""
+    assert wait_for(lambda: client.rgb.get_subscription_count() and client.depth.get_subscription_count(), 10)
+    time.sleep(0.5)
+
+
+def test_deactivate_mid_frame_abandons_it_and_nothing_is_published_after(rig):
+    node, c = rig.node, rig.client
+    abandoned = int(values(c.status("node", lambda s: True))["frames_abandoned"])
+    try:
+        with held_in_pipeline(node, 1.0) as entered:
+            stamp = next_stamp()
+            c.send(*frame_messages(good_frame(rig), stamp), node=node)
+            assert entered.wait(30)
+            assert node.trigger_deactivate().name == "SUCCESS"
+            deactivated = time.monotonic()
+            time.sleep(2.0)
+            assert stamp not in c.arrays and stamp not in c.poses
+            c.status("node", lambda s: int(values(s)["frames_abandoned"]) == abandoned + 1)
+            assert time.monotonic() - deactivated < 10
+    finally:
         if node._state_machine.current_state[1] != "active":
             assert node.trigger_activate().name == "SUCCESS"
-    assert wait_for(lambda: c.rgb.get_subscription_count() and c.depth.get_subscription_count(), 10)
-    time.sleep(0.5)
+    _answering(node, c)
     good = next_stamp()
     c.send(*frame_messages(good_frame(rig), good), node=node)
     c.arrays_at(good)
 
 
-
 def test_the_shutdown_transition_mid_frame_stops_the_worker_within_2_s(rig):
-    from rclpy.parameter import Parameter
-
-    from pose_node.node import PoseNode
-
-    node = PoseNode("pose_node_shutdown", context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("rgb_topic", value="/sd/camera/color/image_raw"),
-        Parameter("depth_topic", value="/sd/camera/aligned_depth_to_color/image_raw"),
-        Parameter("camera_info_topic", value="/sd/camera/color/camera_info")])  # fmt: skip
-    client = test_node.Client(rig.ctx, rig.names, prefix="/sd", node_name="pose_node_shutdown", tag="shutdown_client")
-    rig.spinner.add(node)
-    rig.spinner.add(client.node)
-    try:
+    with test_node.second_node(rig, "pose_node_shutdown", "/sd") as (node, client):
         assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
-        assert wait_for(lambda: client.rgb.get_subscription_count() and client.depth.get_subscription_count(), 10)
-        time.sleep(0.5)
-        real, entered = node._proc.pipeline.estimate, threading.Event()
-
-        def slow_estimate(*args, **kwargs):
-            entered.set()
-            time.sleep(0.5)
-            return real(*args, **kwargs)
-
-        node._proc.pipeline.estimate = slow_estimate
+        _answering(node, client)
         worker = node._worker
-        stamp = next_stamp()
-        client.send(*frame_messages(good_frame(rig), stamp), node=node)
-        assert entered.wait(30)
-        t0 = time.monotonic()
-        assert node.trigger_shutdown().name == "SUCCESS"
-        assert time.monotonic() - t0 < 2.0 + 0.5  # the join's limit, and the transition's own work
+        with held_in_pipeline(node, 0.5) as entered:
+            stamp = next_stamp()
+            client.send(*frame_messages(good_frame(rig), stamp), node=node)
+            assert entered.wait(30)
+            t0 = time.monotonic()
+            assert node.trigger_shutdown().name == "SUCCESS"
+            assert time.monotonic() - t0 < 2.0 + 0.5  # the join's limit, and the transition's own work
         assert not worker.is_alive() and node._abandoned == 1
         time.sleep(1.0)
         assert stamp not in client.arrays and stamp not in client.poses
-    finally:
-        rig.spinner.executor.remove_node(node)
-        rig.spinner.executor.remove_node(client.node)
-        node.destroy_node()
-        client.node.destroy_node()
 
 
 def test_a_failed_configure_is_followed_by_a_good_one_once_the_checkpoint_is_there(rig, tmp_path):
     from rclpy.parameter import Parameter
 
-    from pose_node.node import PoseNode
-
     ckpt = tmp_path / "ckpt"
-    node = PoseNode("pose_node_retry", context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(ckpt)), Parameter("managed", value=True),
-        Parameter("rgb_topic", value="/rt/camera/color/image_raw"),
-        Parameter("depth_topic", value="/rt/camera/aligned_depth_to_color/image_raw"),
-        Parameter("camera_info_topic", value="/rt/camera/color/camera_info")])  # fmt: skip
-    client = test_node.Client(rig.ctx, rig.names, prefix="/rt", node_name="pose_node_retry", tag="retry_client")
-    rig.spinner.add(node)
-    rig.spinner.add(client.node)
-    try:
+    with test_node.second_node(rig, "pose_node_retry", "/rt", Parameter("checkpoint", value=str(ckpt)),
+                               Parameter("managed", value=True)) as (node, client):  # fmt: skip
         assert node.trigger_configure().name == "FAILURE" and "no pose.pt" in node._config_error_text()
         mine = "pose_node_retry: node"
         st = client.status("node", lambda s: s.name == mine and s.level == b"\x02")
@@ -315,17 +295,11 @@ def test_a_failed_configure_is_followed_by_a_good_one_once_the_checkpoint_is_the
             (ckpt / f).symlink_to(rig.ckpt / f)
         assert node.trigger_configure().name == "SUCCESS" and node._config_error_text() == ""
         assert node.trigger_activate().name == "SUCCESS"
-        assert wait_for(lambda: client.rgb.get_subscription_count() and client.depth.get_subscription_count(), 10)
-        time.sleep(0.5)
+        _answering(node, client)
         stamp = next_stamp()
         client.send(*frame_messages(good_frame(rig), stamp), node=node)
         client.arrays_at(stamp)
         assert client.status("node", lambda s: s.name == mine).level == b"\x00"
-    finally:
-        rig.spinner.executor.remove_node(node)
-        rig.spinner.executor.remove_node(client.node)
-        node.destroy_node()
-        client.node.destroy_node()
 
 
 def test_run_time_sync_slop_diagnostics_period_and_latency_window_take_effect(rig):
