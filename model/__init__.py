@@ -1,14 +1,18 @@
-"""Networks, rotation anchors, losses, data, training and metrics.
+"""The pose estimator without ROS, in two layers.
 
-Never imports rclpy: everything here runs without ROS. Rotation math, anchors and
-metrics; the pose and segmentation networks and losses; object sets, BOP I/O,
-synthetic data and training samples; checkpoints, training, evaluation and the
-inference pipeline (see README, "Status").
+- ``model.inference``: what runs on every frame. Rotation math and anchors, the
+  segmentation and pose networks, crops, the pipeline (segmentation -> pose network ->
+  voting -> verification and ICP -> confidence), object sets and checkpoints.
+- ``model.offline``: what makes and scores a checkpoint. BOP I/O, synthetic data,
+  training samples and losses, training, metrics, evaluation and the ablation.
+
+``offline`` imports ``inference``, never the reverse (test/test_architecture.py), and
+neither imports rclpy. The names below are the inference layer's most used ones.
 """
 
-from .anchors import rotation_anchors
-from .posenet import PoseNetConfig, build_pose_net
-from .rotations import (
+from .inference.anchors import rotation_anchors
+from .inference.posenet import PoseNetConfig, build_pose_net
+from .inference.rotations import (
     geodesic_angle,
     matrix_to_quaternion,
     quaternion_angle,
@@ -17,7 +21,7 @@ from .rotations import (
     quaternion_to_matrix,
     standardize_quaternion,
 )
-from .segnet import SegNetConfig, build_seg_net, extract_instances
+from .inference.segnet import SegNetConfig, build_seg_net, extract_instances
 
 __all__ = [
     "PoseNetConfig",

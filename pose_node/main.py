@@ -17,10 +17,7 @@ usage: ros2 run rgbd_pose pose_node [--help] [--version] [--ros-args ...]
 rgbd_pose pose_node: 6D pose of known objects from RGB-D.
 
 Subscribes (RealSense names by default; set rgb_topic/depth_topic/camera_info_topic or remap):
-  rgb          sensor_msgs/Image        /camera/color/image_raw
-  depth        sensor_msgs/Image        /camera/aligned_depth_to_color/image_raw
-  camera_info  sensor_msgs/CameraInfo   /camera/color/camera_info
-  mask         sensor_msgs/Image        /segmentation/labels  (only with use_external_mask:=true)
+{inputs}
 Publishes:
   ~/<object>/pose   geometry_msgs/PoseStamped   (stamp and frame of the input image)
   ~/<object>/poses  geometry_msgs/PoseArray     (all instances of one class)
@@ -36,10 +33,16 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     own = args[: args.index("--ros-args")] if "--ros-args" in args else args
     if "-h" in own or "--help" in own:
-        print(USAGE, end="")
+        from .params import INPUTS, default_topics
+
+        topics = default_topics()
+        inputs = "\n".join(f"  {key:<12} {kind:<24} {topics[key]}" + ("  (only with use_external_mask:=true)"
+                                                                       if key == "mask" else "")
+                           for key, _, kind, _ in INPUTS)  # fmt: skip
+        print(USAGE.format(inputs=inputs), end="")
         return 0
     if "--version" in own:
-        from rgbd_pose import __version__
+        from model._version import __version__
 
         print(f"pose_node (rgbd_pose) {__version__}")
         return 0

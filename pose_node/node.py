@@ -5,7 +5,7 @@ Threads (docs/node.md):
   synchroniser; a completed set goes into a one-slot mailbox (newer replaces
   older, counted as dropped), so callbacks never wait for inference;
 * one worker thread takes the newest set, decodes it (msg_adapters), runs
-  model.pipeline.PosePipeline (segmentation -> one pose batch -> voting) and
+  model.inference.pipeline.PosePipeline (segmentation -> one pose batch -> voting) and
   publishes;
 * a timer publishes /diagnostics every ``diagnostics_period`` seconds.
 
@@ -42,7 +42,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import MarkerArray
 
-from model.pipeline import Cancelled
+from model.inference.checkpoint import CheckpointObject
+from model.inference.pipeline import Cancelled
 from msg_adapters import (
     OverlayPose,
     debug_image,
@@ -102,7 +103,7 @@ class PoseNode(LifecycleNode):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._lock = threading.Lock()  # guards the counters and reports below
         self._proc: FrameProcessor | None = None  # checkpoint, pipeline, object tables (processing.py)
-        self._objects: list[dict] = []  # checkpoint metadata of the published objects
+        self._objects: list[CheckpointObject] = []  # the published objects
         self._pubs: dict[str, tuple] = {}
         self._subs = []
         self._infos: OrderedDict[tuple[int, int], CameraInfo] = OrderedDict()  # (width, height) -> latest, newest last
@@ -201,9 +202,9 @@ class PoseNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self._config_error = ""
         for o in self._objects:
-            self._pubs[o["name"]] = (
-                self.create_lifecycle_publisher(PoseStamped, f"~/{o['name']}/pose", 10),
-                self.create_lifecycle_publisher(PoseArray, f"~/{o['name']}/poses", 10),
+            self._pubs[o.name] = (
+                self.create_lifecycle_publisher(PoseStamped, f"~/{o.name}/pose", 10),
+                self.create_lifecycle_publisher(PoseArray, f"~/{o.name}/poses", 10),
             )
         self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1)
         self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1)
@@ -217,7 +218,7 @@ class PoseNode(LifecycleNode):
         self._worker = threading.Thread(target=self._run_worker, args=(self._stop,), name="pose_node_worker",
                                         daemon=True)  # fmt: skip
         self._worker.start()
-        self.get_logger().info(f"configured: {self._model_desc}; objects {[o['name'] for o in self._objects]}")
+        self.get_logger().info(f"configured: {self._model_desc}; objects {[o.name for o in self._objects]}")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
@@ -419,20 +420,20 @@ class PoseNode(LifecycleNode):
         frame = out.frame
         header = frame.header
         for r in out.objects:
-            o, ok = r.meta, r.selected
+            o, ok = r.obj, r.selected
             c = proc.class_of_name[r.name]
-            pose_pub, poses_pub = self._pubs[o["name"]]
+            pose_pub, poses_pub = self._pubs[o.name]
             if ok:
                 pose_pub.publish(pose_stamped(ok[0].R_m2c, ok[0].t_m2c, header))
             poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
             for k, d in enumerate(ok):  # built only when enabled: a mesh marker costs ~10 ms per pose
                 if want_debug:
-                    overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o["model_points"].numpy(),
-                                               _COLORS[(c - 1) % len(_COLORS)], o["name"]))  # fmt: skip
+                    overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o.model_points.numpy(),
+                                               _COLORS[(c - 1) % len(_COLORS)], o.name))  # fmt: skip
                 if want_markers:
-                    markers.append(mesh_marker(o["mesh_vertices"].numpy(), o["mesh_faces"].numpy(), d.R_m2c,
-                                               d.t_m2c, header, ns=o["name"], marker_id=k))  # fmt: skip
-        reports = object_reports(out, {o["obj_id"]: o["name"] for o in self._objects}, self.p("warn_sigma"),
+                    markers.append(mesh_marker(o.mesh_vertices.numpy(), o.mesh_faces.numpy(), d.R_m2c,
+                                               d.t_m2c, header, ns=o.name, marker_id=k))  # fmt: skip
+        reports = object_reports(out, {o.obj_id: o.name for o in self._objects}, self.p("warn_sigma"),
                                  self.p("warn_inlier_ratio"))  # fmt: skip
         if want_markers:
             self._markers_pub.publish(marker_array(markers))

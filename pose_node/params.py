@@ -10,7 +10,16 @@ is checked against this one by test/test_node_params.py.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+
+from model.inference.pipeline import (
+    COMPILE_MODES,
+    ICP_MODES,
+    PRECISIONS,
+    InferenceOptions,
+    PipelineConfig,
+    PublishThresholds,
+)
 
 
 @dataclass(frozen=True)
@@ -21,6 +30,19 @@ class Param:
     range: tuple[float, float] | None = None  # inclusive, for int and double
     choices: tuple[str, ...] | None = None
     read_only: bool = False
+    # the dataclass field this parameter sets: "pipeline.<field>" (PipelineConfig), "publish.<field>"
+    # (PublishThresholds) or "inference.<field>" (InferenceOptions); its default is that field's default
+    sets: str | None = None
+
+
+_DATACLASSES = {"pipeline": PipelineConfig, "publish": PublishThresholds, "inference": InferenceOptions}
+
+
+def _from(target: str, name: str, description: str, **kw) -> Param:
+    """A parameter that sets dataclass field ``target`` ("pipeline.icp_iters"), with its default."""
+    group, field = target.split(".")
+    default = {f.name: f.default for f in fields(_DATACLASSES[group])}[field]
+    return Param(name, default, description, sets=target, **kw)
 
 
 PARAMS: tuple[Param, ...] = (
@@ -31,11 +53,11 @@ PARAMS: tuple[Param, ...] = (
           "checkpoints/demo", read_only=True),
     Param("device", "auto", "inference device", choices=("auto", "cpu", "cuda"), read_only=True),
     Param("torch_threads", 0, "CPU threads for torch; 0 = torch's default", range=(0, 256), read_only=True),
-    Param("precision", "fp32", "network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, "
-          "ICP and poses stay fp32", choices=("fp32", "bf16", "fp16"), read_only=True),
-    Param("channels_last", False, "run the networks' convolutions in NHWC layout", read_only=True),
-    Param("compile", "none", "torch.compile mode of the networks (reduce-overhead = CUDA graphs); the first "
-          "frames of each batch size compile", choices=("none", "default", "reduce-overhead", "max-autotune"),
+    _from("inference.precision", "precision", "network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, "
+          "ICP and poses stay fp32", choices=tuple(PRECISIONS), read_only=True),
+    _from("inference.channels_last", "channels_last", "run the networks' convolutions in NHWC layout", read_only=True),
+    _from("inference.compile", "compile", "torch.compile mode of the networks (reduce-overhead = CUDA graphs); the first "
+          "frames of each batch size compile", choices=COMPILE_MODES,
           read_only=True),
     Param("objects", "", "comma-separated object names to publish; empty = every object of the checkpoint",
           read_only=True),
@@ -56,60 +78,59 @@ PARAMS: tuple[Param, ...] = (
     Param("sync_slop", 0.02, "approximate-time sync: largest stamp difference within a set [s]",
           range=(0.0, 1.0)),
     Param("sync_queue_size", 10, "approximate-time sync: messages kept per input", range=(1, 1000)),
-    Param("max_sigma", 0.5, "publish a pose only when the chosen anchor's sigma is at most this",
+    _from("publish.max_sigma", "max_sigma", "publish a pose only when the chosen anchor's sigma is at most this",
           range=(0.0, 1.0)),
-    Param("min_inlier_ratio", 0.2, "publish a pose only when the voting inlier ratio is at least this",
+    _from("publish.min_inlier_ratio", "min_inlier_ratio", "publish a pose only when the voting inlier ratio is at least this",
           range=(0.0, 1.0)),
-    Param("min_seg_score", 0.6, "publish a pose only when its segmented region's score (the mean probability "
+    _from("publish.min_seg_score", "min_seg_score", "publish a pose only when its segmented region's score (the mean probability "
           "of its class over the mask) is at least this; external masks score 1 (docs/node.md)", range=(0.0, 1.0)),
-    Param("min_confidence", 0.5, "publish a pose only when its confidence (the probability that it is right, "
+    _from("publish.min_confidence", "min_confidence", "publish a pose only when its confidence (the probability that it is right, "
           "from how the posed model fits the depth and the mask: the checkpoint's confidence.json, "
-          "model/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0",
+          "model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0",
           range=(0.0, 1.0)),
     Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this",
           range=(0.0, 1.0)),
     Param("warn_inlier_ratio", 0.5, "diagnostics: WARN for a published object whose inlier ratio is below this",
           range=(0.0, 1.0)),
-    Param("min_points", 30, "skip instances with fewer mask pixels of valid depth", range=(4, 1_000_000)),
-    Param("min_area", 100, "drop segmented regions smaller than this [px]", range=(1, 10_000_000)),
-    Param("seg_min_conf", 0.35, "a class is an object of its segmented region when its pixels' mean probability "
+    _from("pipeline.min_points", "min_points", "skip instances with fewer mask pixels of valid depth", range=(4, 1_000_000)),
+    _from("pipeline.min_area", "min_area", "drop segmented regions smaller than this [px]", range=(1, 10_000_000)),
+    _from("pipeline.seg_min_conf", "seg_min_conf", "a class is an object of its segmented region when its pixels' mean probability "
           "reaches this; unsure patches join their neighbour (0 = every class is an object)", range=(0.0, 1.0)),
     Param("max_instances", 20, "most instances per frame (highest segmentation score first)", range=(1, 1000)),
-    Param("vote_hyps_per_round", 128, "RANSAC centre hypotheses per round", range=(1, 65536)),
-    Param("vote_max_rounds", 20, "RANSAC rounds at most (early stop on a stable centre)", range=(1, 1000)),
-    Param("vote_inlier_threshold", 0.99, "cosine between a point's vector and the direction to the centre "
+    _from("pipeline.hyps_per_round", "vote_hyps_per_round", "RANSAC centre hypotheses per round", range=(1, 65536)),
+    _from("pipeline.max_rounds", "vote_max_rounds", "RANSAC rounds at most (early stop on a stable centre)", range=(1, 1000)),
+    _from("pipeline.inlier_threshold", "vote_inlier_threshold", "cosine between a point's vector and the direction to the centre "
           "for it to count as an inlier", range=(0.0, 1.0)),
-    Param("verify_top_k", 10, "ICP from each of the k lowest-sigma anchors and keep the best depth fit "
-          "(docs/refine.md); 0 = the lowest sigma alone, as in the paper (with icp_iters 0 too, the demo "
-          "checkpoint on predicted masks drops from 88% to 69% mean ADD(-S): docs/training.md)", range=(0, 60)),
-    Param("depth_gate", 0.5, "drop mask pixels whose depth is farther than this many object diameters from the "
+    _from("pipeline.verify_top_k", "verify_top_k", "ICP from each of the k lowest-sigma anchors and keep the best depth fit "
+          "(docs/refine.md); 0 = the lowest sigma alone, as in the paper", range=(0, 60)),
+    _from("pipeline.depth_gate", "depth_gate", "drop mask pixels whose depth is farther than this many object diameters from the "
           "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
-    Param("size_gate", 1.5, "skip a segmented region whose points spread wider across the view than this many "
+    _from("pipeline.size_gate", "size_gate", "skip a segmented region whose points spread wider across the view than this many "
           "object diameters (a patch of floor or a larger distractor named as the object; docs/robustness.md); "
           "0 = off", range=(0.0, 100.0)),
-    Param("icp_iters", 5, "ICP steps per hypothesis (0 = none)", range=(0, 100)),
-    Param("icp_mode", "plane", "ICP and verification: point-to-plane on the model's surface normals, scored "
+    _from("pipeline.icp_iters", "icp_iters", "ICP steps per hypothesis (0 = none)", range=(0, 100)),
+    _from("pipeline.icp_mode", "icp_mode", "ICP and verification: point-to-plane on the model's surface normals, scored "
           "against the surface, or point-to-point, scored against the points (docs/refine.md)",
-          choices=("plane", "point")),
-    Param("twin_steps", 8, "verification: the kept pose turned by 360/n degree steps about each of the model's "
+          choices=ICP_MODES),
+    _from("pipeline.twin_steps", "twin_steps", "verification: the kept pose turned by 360/n degree steps about each of the model's "
           "principal axes makes 3 (n-1) twin hypotheses, which compete with it (docs/refine.md); 0 = off",
           range=(0, 36)),
-    Param("twin_keep", 4, "verification: only the k twins that fit best as they are get ICP (0 = all of them: "
+    _from("pipeline.twin_keep", "twin_keep", "verification: only the k twins that fit best as they are get ICP (0 = all of them: "
           "about 1.4x the refinement's CPU time at twin_steps 8)", range=(0, 105)),
-    Param("polish_iters", 10, "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
+    _from("pipeline.polish_iters", "polish_iters", "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
           range=(0, 100)),
-    Param("free_space_weight", 1.0, "verification: add this x refine_trunc x the fraction of model points a "
+    _from("pipeline.free_space_weight", "free_space_weight", "verification: add this x refine_trunc x the fraction of model points a "
           "hypothesis puts in front of the observed depth (surface where the camera saw through; "
           "docs/refine.md); 0 = the depth fit alone", range=(0.0, 100.0)),
-    Param("free_space_tol", 0.01, "free-space test: a model point counts when the observed depth is more than "
+    _from("pipeline.free_space_tol", "free_space_tol", "free-space test: a model point counts when the observed depth is more than "
           "this behind it [m]", range=(0.0, 0.5)),
-    Param("free_space_margin_px", 4, "free-space test: read the nearest depth within this many pixels (a right "
+    _from("pipeline.free_space_margin_px", "free_space_margin_px", "free-space test: read the nearest depth within this many pixels (a right "
           "pose's rim, a few pixels off, does not see the background)", range=(0, 50)),
-    Param("refine_trunc", 0.02, "ICP / fit: observed points farther than this from the model are ignored [m]",
+    _from("pipeline.refine_trunc", "refine_trunc", "ICP / fit: observed points farther than this from the model are ignored [m]",
           range=(0.001, 0.5)),
     Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) as they arrive, before they "
           "are queued or decoded (docs/node.md, \"Bounded cost per frame\")", range=(1, 1 << 30)),
-    Param("max_working_pixels", 1280 * 960, "larger frames are scaled down to this many pixels after decoding "
+    _from("pipeline.max_seg_pixels", "max_working_pixels", "larger frames are scaled down to this many pixels after decoding "
           "(colour area-averaged, depth nearest, K scaled), and the segmentation network's input is at most this "
           "large: the time and memory of a frame have a ceiling whatever the camera sends", range=(4096, 1 << 26)),
     Param("max_age_ms", 1000.0, "drop a synchronised frame whose header stamp is older than this by the node's "
@@ -125,6 +146,27 @@ PARAMS: tuple[Param, ...] = (
 )
 
 BY_NAME = {p.name: p for p in PARAMS}
+
+# the node's inputs: (key, parameter of its topic, message type, what it carries)
+INPUTS = (
+    ("rgb", "rgb_topic", "sensor_msgs/Image", "rgb8, bgr8, rgba8, bgra8, mono8"),
+    ("depth", "depth_topic", "sensor_msgs/Image", "16UC1 [mm] or 32FC1 [m], registered to rgb"),
+    ("camera_info", "camera_info_topic", "sensor_msgs/CameraInfo", "the latest one is used"),
+    ("mask", "mask_topic", "sensor_msgs/Image", "with use_external_mask: mono8/mono16/16UC1, pixel = BOP obj_id, "
+     "0 = background"),
+)
+
+
+def default_topics() -> dict[str, str]:
+    """The default input topics by key (rgb, depth, camera_info, mask): this table's, and nowhere else's."""
+    return {key: BY_NAME[param].default for key, param, _, _ in INPUTS}
+
+
+def topics_table() -> str:
+    """The README's table of inputs."""
+    rows = ["| Input | Parameter | Default topic | Type | Content |", "|---|---|---|---|---|"]
+    rows += [f"| {key} | `{param}` | `{BY_NAME[param].default}` | `{kind}` | {what} |" for key, param, kind, what in INPUTS]
+    return "\n".join(rows)
 
 
 def param_type_name(p: Param) -> str:
@@ -177,29 +219,19 @@ def default_params(overrides: dict | None = None) -> Callable[[str], object]:
     return values.__getitem__
 
 
-def pipeline_config(get):
-    from model.pipeline import PipelineConfig
-
-    return PipelineConfig(min_area=get("min_area"), min_points=get("min_points"),
-                          hyps_per_round=get("vote_hyps_per_round"), max_rounds=get("vote_max_rounds"),
-                          inlier_threshold=get("vote_inlier_threshold"), verify_top_k=get("verify_top_k"),
-                          icp_iters=get("icp_iters"), refine_trunc=get("refine_trunc"),
-                          depth_gate=get("depth_gate"), size_gate=get("size_gate"), seg_min_conf=get("seg_min_conf"),
-                          free_space_weight=get("free_space_weight"), free_space_tol=get("free_space_tol"),
-                          free_space_margin_px=get("free_space_margin_px"),
-                          polish_iters=get("polish_iters"), icp_mode=get("icp_mode"),
-                          twin_steps=get("twin_steps"), twin_keep=get("twin_keep"),
-                          max_seg_pixels=get("max_working_pixels"))  # fmt: skip
+def _dataclass_from(group: str, get):
+    cls = _DATACLASSES[group]
+    return cls(**{p.sets.split(".")[1]: get(p.name) for p in PARAMS if p.sets and p.sets.split(".")[0] == group})
 
 
-def publish_thresholds(get):
-    from model.pipeline import PublishThresholds
-
-    return PublishThresholds(max_sigma=get("max_sigma"), min_inlier_ratio=get("min_inlier_ratio"),
-                             min_seg_score=get("min_seg_score"), min_confidence=get("min_confidence"))  # fmt: skip
+def pipeline_config(get) -> PipelineConfig:
+    """The PipelineConfig of parameter getter ``get``: every parameter that sets one of its fields."""
+    return _dataclass_from("pipeline", get)
 
 
-def inference_options(get):
-    from model.pipeline import InferenceOptions
+def publish_thresholds(get) -> PublishThresholds:
+    return _dataclass_from("publish", get)
 
-    return InferenceOptions(precision=get("precision"), channels_last=get("channels_last"), compile=get("compile"))
+
+def inference_options(get) -> InferenceOptions:
+    return _dataclass_from("inference", get)

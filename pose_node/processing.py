@@ -19,8 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.crops import working_frame
-from model.pipeline import most_confident_first
+from model.inference.checkpoint import CheckpointObject
+from model.inference.crops import working_frame
+from model.inference.pipeline import PublishThresholds, most_confident_first
 from msg_adapters import decode_rgbd_frame, image_to_numpy
 
 from .params import inference_options, pipeline_config, publish_thresholds
@@ -45,29 +46,48 @@ def parse_object_names(spec: str) -> list[str]:
 class ObjectResult:
     """One object of the published set in one frame."""
 
-    meta: dict  # the checkpoint's object entry: name, obj_id, model points, mesh, ...
+    obj: CheckpointObject  # name, obj_id, model points, mesh, ...
     detections: list  # every instance estimated, most confident first (most_confident_first)
     selected: list  # those that pass the thresholds (what the node publishes), in that order
     rejected: str | None = None  # when none passes: why the first of them did not (for /diagnostics)
 
     @property
     def name(self) -> str:
-        return self.meta["name"]
+        return self.obj.name
 
     @property
     def obj_id(self) -> int:
-        return int(self.meta["obj_id"])
+        return self.obj.obj_id
+
+
+def select(detections, objects: list[CheckpointObject], class_of_name: dict[str, int],
+           limits: PublishThresholds) -> list[ObjectResult]:  # fmt: skip
+    """Per published object: its detections, most confident first (lowest sigma without a confidence
+    model), and those that pass ``limits`` (``PublishThresholds.reason``: thresholds and not degenerate).
+
+    ``class_of_name``: each object's segmentation class (pose-net row + 1).
+    """
+    by_class: dict[int, list] = {}
+    for d in detections:
+        by_class.setdefault(d.class_idx + 1, []).append(d)
+    out = []
+    for o in objects:
+        dets = most_confident_first(by_class.get(class_of_name[o.name], []))
+        why = [limits.reason(d) for d in dets]
+        ok = [d for d, w in zip(dets, why, strict=True) if w is None]
+        out.append(ObjectResult(o, dets, ok, why[0] if dets and not ok else None))
+    return out
 
 
 @dataclass
 class Outcome:
     frame: object  # msg_adapters.RGBDFrame
     objects: list[ObjectResult]
-    skipped: list  # model.pipeline.Skipped
+    skipped: list  # model.inference.pipeline.Skipped
     n_detections: int
     decode_s: float  # decoding and scaling to the working size
     inference_s: float
-    working_scale: float = 1.0  # the working image's size over the input's (model.crops.working_frame)
+    working_scale: float = 1.0  # the working image's size over the input's (model.inference.crops.working_frame)
 
 
 class FrameProcessor:
@@ -76,10 +96,9 @@ class FrameProcessor:
     def __init__(self, get: Callable[[str], object]):
         import torch
 
-        from model.checkpoint import load_checkpoint_dir
-        from model.confidence import CONFIDENCE_FILE, load_confidence
-        from model.pipeline import PosePipeline
-        from rgbd_pose.resources import resolve_checkpoint
+        from model.inference.checkpoint import resolve_checkpoint
+        from model.inference.confidence import CONFIDENCE_FILE
+        from model.inference.pipeline import PosePipeline
 
         self.get = get
         device = get("device")
@@ -90,35 +109,30 @@ class FrameProcessor:
         if get("torch_threads"):
             torch.set_num_threads(get("torch_threads"))
         ckpt = resolve_checkpoint(get("checkpoint"))
-        pose, pose_meta, seg, _ = load_checkpoint_dir(ckpt, device)
-        if seg is None and not get("use_external_mask"):
+        self.pipeline = PosePipeline.from_checkpoint(ckpt, pipeline_config(get), device, inference_options(get))
+        if self.pipeline.seg_net is None and not get("use_external_mask"):
             raise RuntimeError(f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
                                f"{get('mask_topic')}, or use a checkpoint with a segmentation network")  # fmt: skip
-        confidence = load_confidence(ckpt)
-        if confidence is None and get("min_confidence") > 0:
+        if self.pipeline.confidence is None and get("min_confidence") > 0:
             raise RuntimeError(f"min_confidence is {get('min_confidence')} but {ckpt} has no {CONFIDENCE_FILE}: "
                                "fit one with rgbd-pose calibrate, or set min_confidence:=0")  # fmt: skip
-        objects = pose_meta["objects"]
+        objects = self.pipeline.objects
         for o in objects:
-            if not _NAME_RE.match(o["name"]):
-                raise RuntimeError(f"object name {o['name']!r} of {ckpt} is not a valid ROS topic token")
+            if not _NAME_RE.match(o.name):
+                raise RuntimeError(f"object name {o.name!r} of {ckpt} is not a valid ROS topic token")
         wanted = parse_object_names(get("objects"))
-        unknown = sorted(set(wanted) - {o["name"] for o in objects})
+        unknown = sorted(set(wanted) - {o.name for o in objects})
         if unknown:
-            raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o['name'] for o in objects]}")
-        self.objects = [o for o in objects if not wanted or o["name"] in wanted]  # the published ones
-        self.class_of_name = {o["name"]: i + 1 for i, o in enumerate(objects)}
-        self.meta_of_class = {i + 1: o for i, o in enumerate(objects)}
-        self.wanted_classes = {self.class_of_name[o["name"]] for o in self.objects}
-        self.pipeline = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(get), device=device,
-                                     model_points=[o["model_points"] for o in objects],
-                                     options=inference_options(get), symmetries=objects,
-                                     confidence=confidence)  # fmt: skip
+            raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o.name for o in objects]}")
+        self.objects = [o for o in objects if not wanted or o.name in wanted]  # the published ones
+        self.class_of_name = {o.name: i + 1 for i, o in enumerate(objects)}
+        self.wanted_classes = {self.class_of_name[o.name] for o in self.objects}
         self.device = device
+        pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
-        self.description = (f"{ckpt} (trained by rgbd_pose {pose_meta.get('code_version', '?')}; pose net "
-                            f"{n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
-                            f"{'seg net' if seg is not None else 'external masks'})")  # fmt: skip
+        self.description = (f"{ckpt} (trained by rgbd_pose {self.pipeline.pose_meta.get('code_version', '?')}; "
+                            f"pose net {n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
+                            f"{'seg net' if self.pipeline.seg_net is not None else 'external masks'})")  # fmt: skip
 
     def reconfigure(self, get) -> None:
         """Pipeline settings from run-time parameters not yet visible through ``self.get`` (on-set callback)."""
@@ -134,7 +148,7 @@ class FrameProcessor:
         """Raises InputProblem or msg_adapters.MessageAdapterError for a frame that cannot be used.
 
         ``check`` is called between stages; it raises to abandon the frame (the node's shutdown and
-        deactivate: model.pipeline.Cancelled).
+        deactivate: model.inference.pipeline.Cancelled).
         """
         get = self.get
         if info is None:
@@ -159,28 +173,12 @@ class FrameProcessor:
         detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances,
                                                      check=check)  # fmt: skip
         t1 = time.perf_counter()
-        return Outcome(frame, self.select(detections), skipped, len(detections), t_decode, t1 - t0 - t_decode,
-                       work.scale)  # fmt: skip
-
-    def select(self, detections) -> list[ObjectResult]:
-        """Per published object: its detections, most confident first (lowest sigma without a confidence
-        model), and those passing max_sigma / min_inlier_ratio / min_seg_score / min_confidence / not
-        degenerate (the thresholds read once, so the reason matches the choice)."""
-        limits = publish_thresholds(self.get)
-        by_class: dict[int, list] = {}
-        for d in detections:
-            by_class.setdefault(d.class_idx + 1, []).append(d)
-        out = []
-        for o in self.objects:
-            dets = most_confident_first(by_class.get(self.class_of_name[o["name"]], []))
-            why = [limits.reason(d) for d in dets]
-            ok = [d for d, w in zip(dets, why, strict=True) if w is None]
-            out.append(ObjectResult(o, dets, ok, why[0] if dets and not ok else None))
-        return out
+        objects = select(detections, self.objects, self.class_of_name, publish_thresholds(get))
+        return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale)
 
     def _mask_instances(self, msg, shape, work_shape) -> list:
-        from model.crops import resize_labels
-        from model.segnet import instances_from_labels
+        from model.inference.crops import resize_labels
+        from model.inference.segnet import instances_from_labels
 
         labels = image_to_numpy(msg)
         if labels.ndim != 2:
@@ -188,6 +186,6 @@ class FrameProcessor:
         if labels.shape != tuple(shape):
             raise InputProblem("bad_mask", f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image "
                                f"{shape[1]}x{shape[0]}")  # fmt: skip
-        class_of_label = {int(o["obj_id"]): c for c, o in self.meta_of_class.items()}
+        class_of_label = {o.obj_id: i + 1 for i, o in enumerate(self.pipeline.objects)}
         labels = resize_labels(labels, work_shape[1], work_shape[0])
         return instances_from_labels(labels, class_of_label, min_area=self.get("min_area"))

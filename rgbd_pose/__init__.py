@@ -4,6 +4,6 @@ This top-level package holds what spans the others: the version, the
 ``rgbd-pose`` command line, config-file lookup and the loopback DDS settings.
 """
 
-from ._version import __version__
+from model._version import __version__
 
 __all__ = ["__version__"]

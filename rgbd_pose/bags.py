@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pose_node.params import default_topics
+
 FRAME_ID = "camera_color_optical_frame"
 IMAGE, CAMERA_INFO, POSE_ARRAY = "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "geometry_msgs/msg/PoseArray"
 START_NS = 1_700_000_000 * 1_000_000_000  # first stamp of a generated bag: a fixed, realistic epoch time
@@ -32,15 +34,18 @@ class BagError(ValueError):
     """A bag that cannot be used: missing topic, wrong type, nothing to replay. The message says which."""
 
 
+_NODE_TOPICS = default_topics()
+
+
 @dataclass(frozen=True)
 class BagTopics:
     """Topic names of the camera streams and the ground-truth prefix (defaults: pose_node's and RealSense's)."""
 
-    rgb: str = "/camera/color/image_raw"
-    depth: str = "/camera/aligned_depth_to_color/image_raw"
-    camera_info: str = "/camera/color/camera_info"
+    rgb: str = _NODE_TOPICS["rgb"]
+    depth: str = _NODE_TOPICS["depth"]
+    camera_info: str = _NODE_TOPICS["camera_info"]
     gt_prefix: str = "/ground_truth"
-    mask: str = "/segmentation/labels"  # label image (pixel = obj_id) for pose_node's use_external_mask
+    mask: str = _NODE_TOPICS["mask"]  # label image (pixel = obj_id) for pose_node's use_external_mask
 
     def gt(self, name: str) -> str:
         return f"{self.gt_prefix.rstrip('/')}/{name}/poses"
@@ -95,8 +100,8 @@ def bag_from_bop(data: str | Path, out: str | Path, split: str = "test", storage
     from std_msgs.msg import Header
     from tqdm import tqdm
 
-    from model.bop import BopDataset
-    from model.objects import load_object_set
+    from model.inference.objects import load_object_set
+    from model.offline.bop import BopDataset
     from msg_adapters import intrinsics_to_camera_info, ns_to_stamp, numpy_to_image, pose_array
 
     from .resources import config_file

@@ -201,7 +201,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     """
     import tempfile
 
-    from model.checkpoint import load_pose_checkpoint
+    from model.inference.checkpoint import checkpoint_objects
 
     from .demo import _checkpoint, _number
     from .stream import make_stream_data, run_stream
@@ -211,7 +211,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
-        names = [o["name"] for o in load_pose_checkpoint(ckpt / "pose.pt")[1]["objects"]]
+        names = [o.name for o in checkpoint_objects(ckpt)]
         for n_obj in (1, 5):
             data = make_stream_data(cache_dir() / f"bench_stream_{n_obj}obj", frames=10,
                                     objects_per_frame=(n_obj, n_obj), seed=900 + n_obj, distractors=(0, 0))  # fmt: skip
@@ -246,7 +246,7 @@ PIPELINE_VARIANTS = (
 
 def bench_frame():
     """The benchmark frame: 640x480, the 8 demo objects, no distractors (generated once, then cached)."""
-    from model.bop import BopDataset
+    from model.offline.bop import BopDataset
 
     from .stream import make_stream_data
 
@@ -266,7 +266,7 @@ def bench_frame_messages(f, width: int | None = None, height: int | None = None,
     import cv2
     from std_msgs.msg import Header
 
-    from model.crops import scale_intrinsics
+    from model.inference.crops import scale_intrinsics
     from msg_adapters import intrinsics_to_camera_info, numpy_to_image
 
     H, W = f.depth_m.shape
@@ -339,24 +339,17 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
     ``msgs`` (rgb, depth, CameraInfo messages) adds the decode and publish stages; None
     times the pipeline from arrays.
     """
-    from model.checkpoint import load_checkpoint_dir
-    from model.confidence import load_confidence
-    from model.crops import mask_box
-    from model.pipeline import InferenceOptions, PosePipeline
-    from model.segnet import Instance
+    from model.inference.crops import mask_box
+    from model.inference.pipeline import InferenceOptions, PosePipeline
+    from model.inference.segnet import Instance
     from pose_node.params import default_params, pipeline_config
 
     if msgs is not None:
         from rclpy.serialization import serialize_message
 
         from msg_adapters import decode_rgbd_frame, pose_array, pose_stamped
-    pose, meta, seg, _ = load_checkpoint_dir(ckpt, device)
-    objects = meta["objects"]
-    row = {o["obj_id"]: i for i, o in enumerate(objects)}
-    pipe = PosePipeline(seg, pose, [o["obj_id"] for o in objects], pipeline_config(default_params()), device,
-                        model_points=[o["model_points"] for o in objects],
-                        options=InferenceOptions(**options), symmetries=objects,
-                        confidence=load_confidence(ckpt))  # fmt: skip
+    pipe = PosePipeline.from_checkpoint(ckpt, pipeline_config(default_params()), device, InferenceOptions(**options))
+    row = {o.obj_id: i for i, o in enumerate(pipe.objects)}
     pipe.sync_timings = True
     base = [Instance(row[o] + 1, m, mask_box(m), 1.0, int(m.sum())) for o, m in masks if o in row]
     warmup = 2 if options.get("compile", "none") == "none" else 4  # compiling (and capturing) takes a few calls
@@ -491,6 +484,7 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
     from sensor_msgs.msg import CameraInfo, Image
 
     from pose_node.node import PoseNode
+    from pose_node.params import default_topics
 
     from .resources import apply_loopback_dds
 
@@ -513,10 +507,11 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
         node.trigger_activate()
         client = rclpy.create_node("bench_large_frame_client", context=ctx)
         q = qos_profile_sensor_data
-        pubs = (client.create_publisher(CameraInfo, "/camera/color/camera_info", q),
-                client.create_publisher(Image, "/camera/color/image_raw", q),
-                client.create_publisher(Image, "/camera/aligned_depth_to_color/image_raw", q))  # fmt: skip
-        name = node._objects[0]["name"]
+        topics = default_topics()
+        pubs = (client.create_publisher(CameraInfo, topics["camera_info"], q),
+                client.create_publisher(Image, topics["rgb"], q),
+                client.create_publisher(Image, topics["depth"], q))  # fmt: skip
+        name = node._objects[0].name
         got: dict[int, float] = {}
         lock = threading.Lock()
 
@@ -591,7 +586,7 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
     import torch
 
     from model import build_pose_net, quaternion_to_matrix
-    from model.losses import LossWeights, pose_loss
+    from model.offline.losses import LossWeights, pose_loss
 
     steps = max(3, repeats // 40)
     out = {}

@@ -1,4 +1,4 @@
-"""``rgbd-pose calibrate``: fit a checkpoint's detection confidence (model/confidence.py).
+"""``rgbd-pose calibrate``: fit a checkpoint's detection confidence (model/inference/confidence.py).
 
 The checkpoint runs with pose_node's defaults on the robustness suite's ``calib`` splits
 (rendered when missing: the training generators' settings with seeds of their own, so that
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.confidence import CONFIDENCE_FILE, FEATURES, ConfidenceModel, fit_confidence
+from model.inference.confidence import CONFIDENCE_FILE, FEATURES, ConfidenceModel, fit_confidence
 
 from . import robustness
 
@@ -33,7 +33,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, splits: list[robustness.
               objects_yaml: str | Path | None = None, workers: int | None = None) -> ConfidenceModel:  # fmt: skip
     """Fit and save (``out``, default the checkpoint's confidence.json) the confidence of ``checkpoint``'s
     detections on ``splits``; ``work`` gets one evaluation folder per split."""
-    from model.evaluate import evaluate
+    from model.offline.evaluate import evaluate
     from pose_node.params import default_params, pipeline_config
 
     if not splits:

@@ -32,7 +32,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     import yaml
 
-    from model.synth import SynthConfig, generate, synth_config
+    from model.offline.synth import SynthConfig, generate, synth_config
 
     from .resources import config_file
 
@@ -59,7 +59,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     robustness.render(args.data, splits, args.objects, args.workers)
     if args.render_only:
         return 0
-    from .resources import resolve_checkpoint
+    from model.inference.checkpoint import resolve_checkpoint
 
     params = dict(args.param or [])
     if args.sweep:
@@ -89,11 +89,11 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from model.confidence import CONFIDENCE_FILE
+    from model.inference.checkpoint import resolve_checkpoint
+    from model.inference.confidence import CONFIDENCE_FILE
 
     from . import robustness
     from .calibrate import calibrate
-    from .resources import resolve_checkpoint
 
     splits = robustness.select(robustness.load_suite(args.suite), args.splits, "calib")
     ckpt = resolve_checkpoint(args.checkpoint)
@@ -113,7 +113,7 @@ def _objects_arg(value: str | None) -> str:
 
 
 def _cmd_train_pose(args: argparse.Namespace) -> int:
-    from model.train import TrainPoseConfig, load_config, train_pose
+    from model.offline.train import TrainPoseConfig, load_config, train_pose
 
     cfg = load_config(TrainPoseConfig, args.config, {
         "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "net": args.net,
@@ -129,7 +129,7 @@ def _cmd_train_pose(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_seg(args: argparse.Namespace) -> int:
-    from model.train import TrainSegConfig, load_config, train_seg
+    from model.offline.train import TrainSegConfig, load_config, train_seg
 
     cfg = load_config(TrainSegConfig, args.config, {"epochs": args.epochs, "batch_size": args.batch_size,
                                                     "lr": args.lr, "net": args.net, "seed": args.seed,
@@ -146,13 +146,21 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from model.evaluate import evaluate
-    from pose_node.params import default_params, pipeline_config, publish_thresholds
+    from model.offline.evaluate import evaluate
+    from pose_node.params import BY_NAME, default_params, pipeline_config, publish_thresholds
 
-    get = default_params({"verify_top_k": args.verify_top_k, "icp_iters": args.icp_iters,
-                          "depth_gate": args.depth_gate, "polish_iters": args.polish_iters,
-                          "free_space_weight": args.free_space_weight, "icp_mode": args.icp_mode,
-                          "twin_steps": args.twin_steps, "twin_keep": args.twin_keep})  # fmt: skip
+    params = dict(args.param or [])
+    scored = ("pipeline.", "publish.")
+    unused = sorted(k for k in params if k in BY_NAME and not (BY_NAME[k].sets or "").startswith(scored))
+    if unused:
+        print(f"rgbd-pose evaluate: error: {', '.join(unused)} do not change what evaluate scores (it takes the "
+              "pipeline's parameters and the publish thresholds)", file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        get = default_params(params)
+    except ValueError as exc:
+        print(f"rgbd-pose evaluate: error: {exc}", file=sys.stderr)
+        return 2
     m = evaluate(args.checkpoint, args.data, args.split, args.out, gt_masks=args.gt_masks, device=args.device,
                  max_frames=args.max_frames, config=pipeline_config(get), min_visib_fract=args.min_visib_fract,
                  publish=publish_thresholds(get) if args.publish_thresholds else None)  # fmt: skip
@@ -162,7 +170,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_checkpoint(args: argparse.Namespace) -> int:
-    from model.checkpoint import export_checkpoint_dir
+    from model.inference.checkpoint import export_checkpoint_dir
 
     sizes = export_checkpoint_dir(args.src, args.dst, args.objects)
     print(", ".join(f"{args.dst}/{k}: {v / 1e6:.1f} MB" for k, v in sizes.items()))
@@ -170,8 +178,8 @@ def _cmd_export_checkpoint(args: argparse.Namespace) -> int:
 
 
 def _cmd_ablation(args: argparse.Namespace) -> int:
-    from model.ablation import markdown, run_ablation
-    from model.train import TrainPoseConfig, load_config
+    from model.offline.ablation import markdown, run_ablation
+    from model.offline.train import TrainPoseConfig, load_config
 
     base = load_config(TrainPoseConfig, args.config, {"epochs": args.epochs, "seed": args.seed,
                                                       "max_steps_per_epoch": args.max_steps_per_epoch})  # fmt: skip
@@ -265,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
     p.add_argument("--split", default="train", help="BOP split folder name (default: %(default)s)")
     p.add_argument("--config", default=None, help="SynthConfig YAML (e.g. config/synth_wide.yaml); flags win")
-    from model.synth import APPEARANCES, DEPTH_MODELS, DISTRACTOR_SETS, FLOORS, SynthConfig
+    from model.offline.synth import APPEARANCES, DEPTH_MODELS, DISTRACTOR_SETS, FLOORS, SynthConfig
 
     d = SynthConfig()
     for flag, kind, nargs, helptext in (
@@ -288,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, kinds in (("appearance", APPEARANCES), ("distractor_set", DISTRACTOR_SETS), ("floor", FLOORS),
                         ("depth_model", DEPTH_MODELS)):  # fmt: skip
         p.add_argument("--" + flag.replace("_", "-"), dest=flag, choices=(*kinds, "mixed"), default=None,
-                       help=f"model/synth.py SynthConfig.{flag} (default: {getattr(d, flag)})")
+                       help=f"model/offline/synth.py SynthConfig.{flag} (default: {getattr(d, flag)})")
     p.add_argument("--depth-noise", action="store_true", help="the same as --depth-model gaussian")
     p.set_defaults(func=_cmd_synth)
 
@@ -376,33 +384,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-masks", action="store_true", help="use ground-truth masks: scores the pose stage alone")
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-frames", type=int, default=None)
-    # the pipeline's defaults are pose_node's (pose_node/params.py), so evaluate scores what the node publishes
-    from pose_node.params import PARAMS as NODE_PARAMS  # rclpy-free
-
-    node = {q.name: q.default for q in NODE_PARAMS}
-    choices = {q.name: q.choices for q in NODE_PARAMS}
-    p.add_argument("--verify-top-k", type=int, default=node["verify_top_k"], help="ICP from each of the k "
-                   "lowest-sigma anchors, keep the best depth fit (docs/refine.md; default %(default)s, as "
-                   "pose_node); 0 = the paper's choice")  # fmt: skip
-    p.add_argument("--icp-iters", type=int, default=node["icp_iters"],
-                   help="ICP steps per hypothesis (default %(default)s; 0 = none)")
-    p.add_argument("--icp-mode", choices=choices["icp_mode"], default=node["icp_mode"],
-                   help="point-to-plane or point-to-point ICP (default %(default)s, as pose_node)")
-    p.add_argument("--twin-steps", type=int, default=node["twin_steps"], help="verification's twin hypotheses: "
-                   "turns in 360/n degree steps about the model's principal axes (default %(default)s, as pose_node; "
-                   "0 = off)")  # fmt: skip
-    p.add_argument("--twin-keep", type=int, default=node["twin_keep"], help="of the twins, only this many that fit "
-                   "best before ICP get it (default %(default)s, as pose_node; 0 = all)")  # fmt: skip
-    p.add_argument("--depth-gate", type=float, default=node["depth_gate"], help="drop mask pixels farther than "
-                   "this many diameters from the mask's median depth (default %(default)s, as pose_node; 0 = off)")
-    p.add_argument("--polish-iters", type=int, default=node["polish_iters"],
-                   help="ICP steps for the kept hypothesis only (default %(default)s; 0 = none)")
-    p.add_argument("--free-space-weight", type=float, default=node["free_space_weight"], help="verification's "
-                   "free-space penalty (docs/refine.md; default %(default)s, as pose_node; 0 = off)")
+    p.add_argument("--param", type=_node_param, action="append", metavar="NAME=VALUE",
+                   help="a pose_node parameter of the pipeline or the publish thresholds, e.g. --param "
+                   "verify_top_k=0 (repeatable); the defaults are pose_node's, so evaluate scores the node's "
+                   "pipeline")  # fmt: skip
     p.add_argument("--min-visib-fract", type=float, default=0.1, help="score only ground-truth instances at least "
                    "this visible (BOP's rule; default %(default)s; 0 = all, hidden ones count as failures)")
     p.add_argument("--publish-thresholds", action="store_true", help="count only the detections pose_node would "
-                   "publish (its max_sigma, min_inlier_ratio and min_seg_score defaults): what the node publishes")
+                   "publish (max_sigma, min_inlier_ratio, min_seg_score, min_confidence: the node's defaults or "
+                   "--param's): what the node publishes")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")
@@ -423,12 +413,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int)
     p.add_argument("--max-steps-per-epoch", type=int, help="the same budget for every variant")
     p.add_argument("--seed", type=int)
-    p.add_argument("--variants", nargs="+", metavar="NAME", help="a subset of model/ablation.py VARIANTS")
+    p.add_argument("--variants", nargs="+", metavar="NAME", help="a subset of model/offline/ablation.py VARIANTS")
     p.add_argument("--device", default="auto")
     p.set_defaults(func=_cmd_ablation)
 
-    topics_help = ("topics: KEY=/topic with KEY rgb, depth, camera_info or mask (defaults: /camera/color/image_raw, "
-                   "/camera/aligned_depth_to_color/image_raw, /camera/color/camera_info, /segmentation/labels)")
+    from pose_node.params import default_topics
+
+    topics_help = ("topics: KEY=/topic with KEY rgb, depth, camera_info or mask (defaults: "
+                   + ", ".join(default_topics().values()) + ")")  # fmt: skip
     p = sub.add_parser("bag-from-bop", help="write a BOP split as a rosbag2: rgb8, 16UC1 mm, camera_info, ground truth")
     p.add_argument("data", help="BOP dataset folder")
     p.add_argument("--out", required=True, help="bag folder to create")
@@ -439,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topics", nargs="+", metavar="KEY=TOPIC", help=topics_help)
     p.add_argument("--gt-topic-prefix", default="/ground_truth", help="ground truth on PREFIX/<object>/poses")
     p.add_argument("--max-frames", type=int, default=None)
-    p.add_argument("--masks", action="store_true", help="also write ground-truth label images on /segmentation/labels "
+    p.add_argument("--masks", action="store_true", help="also write ground-truth label images on the mask topic "
                    "(replay-eval --param use_external_mask=true then scores the pose stage alone)")  # fmt: skip
     p.set_defaults(func=_cmd_bag_from_bop)
 

@@ -18,7 +18,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .resources import apply_loopback_dds, cache_dir, resolve_checkpoint
+from model.inference.checkpoint import resolve_checkpoint
+
+from .resources import apply_loopback_dds, cache_dir
 
 STREAM_SEED = 20261212  # not a training seed (docs/training.md)
 
@@ -31,8 +33,8 @@ def _checkpoint(tmp: Path) -> tuple[Path, bool]:
         import torch
 
         from model import build_pose_net, build_seg_net
-        from model.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
-        from model.objects import load_object_set
+        from model.inference.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
+        from model.inference.objects import load_object_set
 
         from .resources import config_file
 
@@ -59,9 +61,9 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
           f"profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']})")  # fmt: skip
     import cv2
 
-    from model.bop import BopDataset
-    from model.checkpoint import load_pose_checkpoint
-    from model.evaluate import score_frame
+    from model.inference.checkpoint import checkpoint_objects
+    from model.offline.bop import BopDataset
+    from model.offline.evaluate import score_frame
     from msg_adapters import image_to_numpy, pose_to_matrix, ros_to_quaternion
 
     from .stream import make_stream_data, run_stream
@@ -75,9 +77,9 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
           f"published {frames} times at {rate_hz:g} Hz")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
-        _, meta = load_pose_checkpoint(ckpt / "pose.pt")
-        objects = {o["obj_id"]: o for o in meta["objects"]}
-        names = [o["name"] for o in meta["objects"]]
+        ckpt_objects = checkpoint_objects(ckpt)
+        objects = {o.obj_id: o for o in ckpt_objects}
+        names = [o.name for o in ckpt_objects]
         print(f"pose_node: checkpoint {ckpt}{'' if trained else ' (random weights)'}")
         rec = run_stream(data, ckpt, names, rate_hz=rate_hz, frames=frames, params={"publish_debug": True})
     frame_of = {r["stamp_ns"]: (r["scene_id"], r["im_id"]) for r in rec.index}
@@ -86,16 +88,16 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
         if stamp not in frame_of:
             continue
         scene_id, im_id = frame_of[stamp]
-        published = [SimpleNamespace(obj_id=o["obj_id"], R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
-                     for o in meta["objects"] for R, t in map(pose_to_matrix, per[o["name"]][1].poses)]  # fmt: skip
+        published = [SimpleNamespace(obj_id=o.obj_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
+                     for o in ckpt_objects for R, t in map(pose_to_matrix, per[o.name][1].poses)]  # fmt: skip
         records += score_frame(published, ds.gt(scene_id, im_id), objects, scene_id, im_id)
     print(f"\nprocessed {len(rec.arrays)} of {len(rec.index)} published frames "
           f"(the node always takes the newest frame; the rest are dropped and counted)\n")  # fmt: skip
     print("| object | sym | last pose t [m] | last pose q (x, y, z, w) | sigma | ADD(-S) < 0.1 d | mean ADD(-S) [mm] |")
     print("|---|---|---|---|---|---|---|")
     accs = []
-    for o in meta["objects"]:
-        name = o["name"]
+    for o in ckpt_objects:
+        name = o.name
         last = max((s for s in rec.poses if name in rec.poses[s]), default=None)
         t_txt = q_txt = "not published"
         if last is not None:
@@ -105,10 +107,10 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
             q_txt = ", ".join(f"{v:+.3f}" for v in (q[1], q[2], q[3], q[0]))
         st = rec.last_status(name)
         sigma = next((kv.value for kv in st.values if kv.key == "sigma"), "") if st else ""
-        rs = [r for r in records if r["obj_id"] == o["obj_id"]]
-        err = np.array([r["adds"] if o["symmetric"] else r["add"] for r in rs])
+        rs = [r for r in records if r["obj_id"] == o.obj_id]
+        err = np.array([r["adds"] if o.symmetric else r["add"] for r in rs])
         if err.size:
-            acc = float(np.mean(err < 0.1 * o["diameter"]))
+            acc = float(np.mean(err < 0.1 * o.diameter))
             accs.append(acc)
             finite = err[np.isfinite(err)]
             mean_mm = f"{1000 * finite.mean():.1f}" if finite.size else "-"

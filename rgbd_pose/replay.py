@@ -20,7 +20,7 @@ Outputs are matched to frames by the rgb header stamp (the node stamps everythin
 with it); frame ``i`` is the bag's ``i``-th rgb message (BOP results: scene_id 0,
 im_id i). Ground truth comes from ``/ground_truth/<object>/poses`` in the bag
 (``bag-from-bop`` writes it) or from the BOP split the bag was made from (``--gt``).
-Scoring is model/evaluate.py's: ADD(-S) at 0.1 d, AUCs, errors, over the frames the
+Scoring is model/offline/evaluate.py's: ADD(-S) at 0.1 d, AUCs, errors, over the frames the
 node answered; frames without an answer are counted separately.
 """
 
@@ -45,7 +45,7 @@ class Pose:
     R_m2c: np.ndarray
     t_m2c: np.ndarray
     sigma: float = float("nan")  # the node does not publish sigma per pose; in-process has it
-    confidence: float = float("nan")  # likewise (model/confidence.py)
+    confidence: float = float("nan")  # likewise (model/inference/confidence.py)
     rank: int = 0  # 0 = the object's most certain instance in that frame
     degenerate: bool = False
 
@@ -68,16 +68,9 @@ class RunResult:
     node_status: dict = field(default_factory=dict)  # the node's last "node" diagnostics values
 
 
-def _objects_of(checkpoint: Path) -> list[dict]:
-    from model.checkpoint import load_pose_checkpoint
-
-    _, meta = load_pose_checkpoint(checkpoint / "pose.pt")
-    return meta["objects"]
-
-
-def _ground_truth(contents: BagContents, objects: list[dict], gt_dir, gt_split: str, topics: BagTopics):
-    """Per frame index: list of model.bop.GtPose."""
-    from model.bop import BopDataset, GtPose
+def _ground_truth(contents: BagContents, objects: list, gt_dir, gt_split: str, topics: BagTopics):
+    """Per frame index: list of model.offline.bop.GtPose."""
+    from model.offline.bop import BopDataset, GtPose
 
     stamps = contents.rgb_stamps()
     if gt_dir is not None:
@@ -88,10 +81,10 @@ def _ground_truth(contents: BagContents, objects: list[dict], gt_dir, gt_split: 
                            f"images; --gt needs the split the bag was made from (bag-from-bop)")  # fmt: skip
         return [ds.gt(s, i) for s, i in frames]
     if not contents.ground_truth:
-        wanted = ", ".join(topics.gt(o["name"]) for o in objects)
+        wanted = ", ".join(topics.gt(o.name) for o in objects)
         raise BagError(f"{contents.path}: no ground truth topics ({wanted}) of type geometry_msgs/msg/PoseArray; "
                        f"pass --gt BOP_DIR, or --gt-topic-prefix if the bag names them differently")  # fmt: skip
-    id_of = {o["name"]: int(o["obj_id"]) for o in objects}
+    id_of = {o.name: o.obj_id for o in objects}
     return [[GtPose(id_of[name], R, t) for name, per in contents.ground_truth.items() for R, t in per.get(s, [])]
             for s in stamps]  # fmt: skip
 
@@ -188,13 +181,13 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
 # ---------------------------------------------------------------------- node process
 
 
-def run_node(contents: BagContents, checkpoint: Path, objects: list[dict], params: dict, realtime: bool,
+def run_node(contents: BagContents, checkpoint: Path, objects: list, params: dict, realtime: bool,
              topics: BagTopics, frame_timeout_s: float = 20.0, domain_id: int | None = None) -> RunResult:  # fmt: skip
     """A pose_node process with use_sim_time; this process plays /clock and the camera topics."""
     from .stream import NodeProcess
 
-    names = [o["name"] for o in objects]  # replay_eval passes the published subset
-    id_of = {o["name"]: int(o["obj_id"]) for o in objects}
+    names = [o.name for o in objects]  # replay_eval passes the published subset
+    id_of = {o.name: o.obj_id for o in objects}
     # lockstep: a frame waits for the previous answer, so its age says nothing about the node; a bag's
     # stamps may also come from a camera clock other than the recorder's (max_age_ms, docs/replay.md)
     lockstep = {} if realtime else {"max_age_ms": 0.0}
@@ -335,10 +328,9 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
                 gt_split: str = "test", mode: str = "node", realtime: bool = False, min_add: float | None = None,
                 params: dict | None = None, domain_id: int | None = None) -> dict:  # fmt: skip
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
-    from model.evaluate import bop_score, plot_curves, score_frame, summarise
-    from model.metrics import BopResult, save_bop_results
-
-    from .resources import resolve_checkpoint
+    from model.inference.checkpoint import checkpoint_objects, resolve_checkpoint
+    from model.offline.evaluate import bop_score, plot_curves, score_frame, summarise
+    from model.offline.metrics import BopResult, save_bop_results
 
     topics = topics or BagTopics()
     if mode not in ("node", "in-process"):
@@ -349,16 +341,16 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
     ckpt = resolve_checkpoint(checkpoint)
     params = dict(params or {})
     default_params({**params, "checkpoint": str(ckpt)})  # unknown names and bad values fail here, in both modes
-    objects = _objects_of(ckpt)
+    objects = checkpoint_objects(ckpt)
     wanted = parse_object_names(params.get("objects", ""))
-    objects = [o for o in objects if not wanted or o["name"] in wanted]  # score what the node publishes
-    contents = read_bag(bag, topics, gt_names=[o["name"] for o in objects], mask=bool(params.get("use_external_mask")))
+    objects = [o for o in objects if not wanted or o.name in wanted]  # score what the node publishes
+    contents = read_bag(bag, topics, gt_names=[o.name for o in objects], mask=bool(params.get("use_external_mask")))
     gts = _ground_truth(contents, objects, gt_dir, gt_split, topics)
     if mode == "in-process":
         run = run_in_process(contents, {**params, "checkpoint": str(ckpt)}, realtime)
     else:
         run = run_node(contents, ckpt, objects, params, realtime, topics, domain_id=domain_id)
-    by_id = {int(o["obj_id"]): o for o in objects}
+    by_id = {o.obj_id: o for o in objects}
     records, results = [], []
     for i in sorted(run.outputs):
         fo = run.outputs[i]
@@ -408,7 +400,7 @@ def _json_default(o):
 
 
 def replay_markdown(m: dict) -> str:
-    from model.evaluate import markdown_table
+    from model.offline.evaluate import markdown_table
 
     r = m["replay"]
     lat = r["latency_ms"]

@@ -63,10 +63,6 @@ def apply_loopback_dds(domain_id: int | None = None, env: MutableMapping[str, st
     return settings
 
 
-DEMO_CHECKPOINT = "demo"
-_SOURCE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-
-
 def cache_dir() -> Path:
     """Where generated benchmark / demo data is kept: $RGBD_POSE_CACHE, else $XDG_CACHE_HOME or ~/.cache, /rgbd_pose.
 
@@ -75,24 +71,3 @@ def cache_dir() -> Path:
     if os.environ.get("RGBD_POSE_CACHE"):
         return Path(os.environ["RGBD_POSE_CACHE"])
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rgbd_pose"
-
-
-def checkpoints_dir() -> Path:
-    """The shipped checkpoints/ folder: the source tree's or share/rgbd_pose/checkpoints."""
-    if _SOURCE_CHECKPOINTS.is_dir() or _SOURCE_CONFIG.is_dir():  # a source tree (editable install)
-        return _SOURCE_CHECKPOINTS
-    from ament_index_python.packages import get_package_share_directory
-
-    return Path(get_package_share_directory(PACKAGE)) / "checkpoints"
-
-
-def resolve_checkpoint(path: str | Path | None = None) -> Path:
-    """A checkpoint directory: ``path``, or the shipped checkpoints/demo when empty.
-
-    FileNotFoundError names the directory and what a checkpoint directory holds.
-    """
-    directory = Path(path) if path else checkpoints_dir() / DEMO_CHECKPOINT
-    if not (directory / "pose.pt").is_file():
-        hint = "" if path else " (the shipped demo checkpoint is missing: train one, docs/training.md)"
-        raise FileNotFoundError(f"checkpoint directory {directory} has no pose.pt{hint}")
-    return directory

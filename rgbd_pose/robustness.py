@@ -1,12 +1,12 @@
 """``rgbd-pose robustness``: the robustness suite, rendered and scored (docs/robustness.md).
 
 The suite (``config/robustness_suite.yaml``) is a list of synthetic splits of the object
-set, each a ``model/synth.py`` SynthConfig that moves one way a user's data differs from
+set, each a ``model/offline/synth.py`` SynthConfig that moves one way a user's data differs from
 the training data (camera, distance, appearance, distractors, floor, lighting, depth
 sensor, clutter) beyond the training range, one that moves all of them, and the
 in-distribution splits. Splits have a role: ``val`` ones are for choices, ``test`` ones
 are held out, ``calib`` ones (the training generators' settings, other seeds) are what
-``rgbd-pose calibrate`` fits the detection confidence on (model/confidence.py).
+``rgbd-pose calibrate`` fits the detection confidence on (model/inference/confidence.py).
 
 Per split, the checkpoint is scored end to end as pose_node publishes (its defaults and
 publish thresholds) and with ground-truth masks (the pose stage alone), on instances at
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from model.synth import SynthConfig, generate, synth_config
+from model.offline.synth import SynthConfig, generate, synth_config
 
 from .resources import config_file
 
@@ -91,7 +91,7 @@ def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out:
     """
     if masks not in MASKS:
         raise ValueError(f"masks must be one of {MASKS}, got {masks!r}")
-    from model.evaluate import evaluate
+    from model.offline.evaluate import evaluate
     from pose_node.params import default_params, pipeline_config, publish_thresholds
 
     get = default_params(params or {})
@@ -176,7 +176,7 @@ def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences
 
     import numpy as np
 
-    from model.pipeline import PublishThresholds
+    from model.inference.pipeline import PublishThresholds
 
     rows, gt_per_object, frames = [], {}, 0
     for d in eval_dirs:

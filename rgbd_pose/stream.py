@@ -35,7 +35,7 @@ FRAME_ID = "camera_color_optical_frame"
 def make_stream_data(out: Path, frames: int, objects_per_frame: tuple[int, int], seed: int,
                      distractors: tuple[int, int] = (0, 2)) -> Path:  # fmt: skip
     """A one-scene synthetic BOP dataset (split ``train``) of the demo objects; reused when present."""
-    from model.synth import SynthConfig, generate
+    from model.offline.synth import SynthConfig, generate
 
     out = Path(out)
     if (out / "synth_stats_train.json").exists():
@@ -64,7 +64,7 @@ def _publish_main(args) -> int:
     from sensor_msgs.msg import CameraInfo, Image
     from std_msgs.msg import Header
 
-    from model.bop import BopDataset
+    from model.offline.bop import BopDataset
     from msg_adapters import intrinsics_to_camera_info, numpy_to_image
 
     ds = BopDataset(args.data, args.split)
@@ -262,9 +262,12 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=30.0)
     p.add_argument("--frames", type=int, default=0, help="frames to publish (0: each once); loops over the split")
     p.add_argument("--index", required=True, help="JSON file for the stamp -> frame index")
-    p.add_argument("--rgb-topic", default="/camera/color/image_raw")
-    p.add_argument("--depth-topic", default="/camera/aligned_depth_to_color/image_raw")
-    p.add_argument("--info-topic", default="/camera/color/camera_info")
+    from pose_node.params import default_topics
+
+    topics = default_topics()
+    p.add_argument("--rgb-topic", default=topics["rgb"])
+    p.add_argument("--depth-topic", default=topics["depth"])
+    p.add_argument("--info-topic", default=topics["camera_info"])
     p.add_argument("--match-timeout", type=float, default=60.0)
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (loopback DDS is always applied)")
     args = ap.parse_args(argv)

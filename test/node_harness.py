@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rgbd_pose.resources import checkpoints_dir, config_file
+from model.inference.checkpoint import checkpoints_dir
+from rgbd_pose.resources import config_file
 
 DEMO_OBJECTS = config_file("objects/demo.yaml")
 
@@ -31,8 +32,8 @@ def demo_checkpoint() -> Path:
 
 def synthetic_scenes(out: Path, scenes: int = 1, images: int = 3, seed: int = 4242):
     """A small synthetic BOP split ``test`` of the demo objects (other seeds than any training)."""
-    from model.bop import BopDataset
-    from model.synth import SynthConfig, generate
+    from model.offline.bop import BopDataset
+    from model.offline.synth import SynthConfig, generate
 
     cfg = replace(SynthConfig(), objects_per_scene=(3, 4), distractors=(0, 1))
     generate(DEMO_OBJECTS, out, scenes=scenes, images_per_scene=images, seed=seed, workers=1, cfg=cfg,

@@ -14,8 +14,8 @@ from dataclasses import replace
 import pytest
 from node_harness import demo_checkpoint
 
-from model.evaluate import evaluate
-from model.synth import generate
+from model.offline.evaluate import evaluate
+from model.offline.synth import generate
 from pose_node.params import default_params, pipeline_config, publish_thresholds
 from rgbd_pose.resources import config_file
 from rgbd_pose.robustness import load_suite

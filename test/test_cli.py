@@ -101,7 +101,7 @@ def test_demo_runs_the_node_end_to_end(tmp_path):
 @pytest.mark.parametrize("cmd, train_fn", [("train-pose", "train_pose"), ("train-seg", "train_seg")])
 def test_train_commands_pass_the_lr_drop_to_the_config(cmd, train_fn, monkeypatch, tmp_path):
     """docs/training.md's fine-tuning commands: --lr-drop-epoch / --lr-drop-factor reach the config."""
-    import model.train
+    import model.offline.train
     from rgbd_pose.cli import main
 
     seen = {}
@@ -110,7 +110,7 @@ def test_train_commands_pass_the_lr_drop_to_the_config(cmd, train_fn, monkeypatc
         seen["cfg"] = cfg
         return {"history": [], "train_instances": 0, "frames": 0, "seconds": 0.0, "device": "cpu"}
 
-    monkeypatch.setattr(model.train, train_fn, fake)
+    monkeypatch.setattr(model.offline.train, train_fn, fake)
     extra = ["--mask-noise", "0.5"] if cmd == "train-pose" else []
     assert main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--epochs", "24",
                  "--lr-drop-epoch", "20", "--lr-drop-factor", "0.3", *extra]) == 0  # fmt: skip

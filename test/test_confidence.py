@@ -1,5 +1,5 @@
-"""Detection confidence (model/confidence.py): the pose features, the logistic model, its use in the
-pipeline and the publish thresholds, and the widened SegNet start (model/segnet.py widen_state)."""
+"""Detection confidence (model/inference/confidence.py): the pose features, the logistic model, its use in the
+pipeline and the publish thresholds, and the widened SegNet start (model/inference/segnet.py widen_state)."""
 
 import json
 from dataclasses import replace
@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from model.confidence import FEATURES, ConfidenceModel, fit_confidence, load_confidence, pose_features, project
-from model.pipeline import PublishThresholds
+from model.inference.confidence import (
+    FEATURES,
+    ConfidenceModel,
+    fit_confidence,
+    load_confidence,
+    pose_features,
+    project,
+)
+from model.inference.pipeline import PublishThresholds
 
 K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
 H, W = 240, 320
@@ -53,7 +60,7 @@ def test_a_right_pose_fits_the_mask_and_a_shifted_one_does_not():
     assert beside["silhouette"] < 0.2 and beside["coverage"] < 0.2
     nearer = _features(R, t - np.array([0.0, 0.0, 0.1]), pts, depth, mask)  # 10 cm in front of what was seen
     assert nearer["free_space"] > 0.9
-    from model.crops import mask_box
+    from model.inference.crops import mask_box
 
     t2 = t + np.array([0.07, 0.0, 0.0])
     boxed = pose_features(R, t2, mask, depth, K, pts, 0.104, 0.9, 0.1, 0.95, 0.004, 800, box=mask_box(mask))
@@ -113,8 +120,8 @@ def test_min_confidence_rejects_low_and_missing_confidence_and_says_so():
 
 
 def test_the_pipeline_gives_each_detection_its_confidence():
-    from model.pipeline import Detection, PosePipeline
-    from model.posenet import build_pose_net
+    from model.inference.pipeline import Detection, PosePipeline
+    from model.inference.posenet import build_pose_net
 
     net = build_pose_net("lite", n_objects=1)
     m = ConfidenceModel(("silhouette",), (0.5,), (0.25,), (4.0,), 0.0)
@@ -134,7 +141,7 @@ def test_the_pipeline_gives_each_detection_its_confidence():
 
 
 def test_a_widened_segnet_starts_as_the_narrow_one():
-    from model.segnet import LITE, MID, SegNet, widen_state
+    from model.inference.segnet import LITE, MID, SegNet, widen_state
 
     lite = SegNet(replace(LITE, n_classes=4, depth_input="normals")).eval()
     with torch.no_grad():  # non-trivial BN statistics, so that copying them matters

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from model.bop import BopDataset, BopFormatError, load_models_info
-from model.objects import ObjectSetError, load_object_set
-from model.synth import SynthConfig, generate
+from model.inference.objects import ObjectSetError, load_object_set
+from model.offline.bop import BopDataset, BopFormatError, load_models_info
+from model.offline.synth import SynthConfig, generate
 from rgbd_pose.resources import config_file
 
 DEMO = config_file("objects/demo.yaml")
@@ -197,7 +197,7 @@ def test_synthetic_gt_reprojects_into_the_rendered_mask(single_object_scenes):
     gets one pixel of tolerance; the silhouette IoU check below is what catches a one-row
     or one-column offset: shifting K by a pixel must make the agreement worse.
     """
-    from model.synth import rasterise_mask
+    from model.offline.synth import rasterise_mask
 
     root, _ = single_object_scenes
     ds = BopDataset(root, "train")

@@ -4,14 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from model.checkpoint import load_checkpoint_dir
-from model.crops import mask_box
-from model.pipeline import InferenceOptions, PipelineConfig, PosePipeline
-from model.segnet import Instance
+from model.inference.checkpoint import resolve_checkpoint
+from model.inference.crops import mask_box
+from model.inference.pipeline import InferenceOptions, PipelineConfig, PosePipeline
+from model.inference.segnet import Instance
 from rgbd_pose.bench import bench_frame
-from rgbd_pose.resources import resolve_checkpoint
 
-CFG = PipelineConfig(verify_top_k=10, icp_iters=5, depth_gate=0.5)
+CFG = PipelineConfig.paper(verify_top_k=10, icp_iters=5, depth_gate=0.5)
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
 
@@ -23,10 +22,8 @@ def frame():
 
 
 def pipeline(device="cpu", **options) -> PosePipeline:
-    pose, meta, seg, _ = load_checkpoint_dir(resolve_checkpoint(), device)
-    return PosePipeline(seg, pose, [o["obj_id"] for o in meta["objects"]], CFG, device,
-                        model_points=[o["model_points"] for o in meta["objects"]],
-                        options=InferenceOptions(**options), symmetries=meta["objects"])  # fmt: skip
+    return PosePipeline.from_checkpoint(resolve_checkpoint(), CFG, device, InferenceOptions(**options),
+                                        confidence=False)  # fmt: skip
 
 
 def run(pipe, frame):

@@ -7,7 +7,7 @@ import torch
 from synthetic_pose import rotation_error_deg, samples
 
 from model import build_pose_net, matrix_to_quaternion, quaternion_multiply, quaternion_to_matrix, rotation_anchors
-from model.losses import (
+from model.offline.losses import (
     LossWeights,
     anchor_regulariser,
     pose_loss,

@@ -1,4 +1,4 @@
-"""model.metrics: hand-computed values, batched vs looped, and the BOP CSV."""
+"""model.offline.metrics: hand-computed values, batched vs looped, and the BOP CSV."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.metrics import (
+from model.offline.metrics import (
     BopResult,
     accuracy,
     add,
@@ -180,8 +180,8 @@ def test_bop_csv_reader_errors(tmp_path):
 def test_scoring_leaves_out_hidden_instances_and_counts_them():
     from types import SimpleNamespace
 
-    from model.bop import GtPose
-    from model.evaluate import score_frame, summarise
+    from model.offline.bop import GtPose
+    from model.offline.evaluate import score_frame, summarise
 
     pts = torch.rand(50, 3) * 0.1
     objects = {1: {"name": "a", "symmetric": False, "diameter": 0.1, "model_points": pts}}

@@ -6,7 +6,7 @@ import torch
 from synthetic_pose import samples
 
 from model import build_pose_net, build_seg_net, extract_instances, quaternion_to_matrix, rotation_anchors
-from model.crops import collate, crop_square, make_pose_input, mask_box
+from model.inference.crops import collate, crop_square, make_pose_input, mask_box
 
 torch.manual_seed(0)
 
@@ -234,7 +234,7 @@ def test_extract_instances_joins_unsure_patches_and_splits_sure_neighbours():
 
 
 def test_depth_normals_of_a_tilted_plane():
-    from model.segnet import depth_normals
+    from model.inference.segnet import depth_normals
 
     K = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
     u = np.mgrid[0:48, 0:64][1].astype(np.float64)
@@ -260,8 +260,8 @@ def test_depth_normals_of_a_tilted_plane():
 def test_smoothed_normals_keep_a_plane_and_survive_sensor_noise():
     """window w: the same normal on a clean plane, holes filled from their neighbours, and against
     structured-light-like disparity noise an error of a few degrees where neighbours' differences give ~50."""
-    from model.segnet import depth_normals
-    from model.synth import _structured_light
+    from model.inference.segnet import depth_normals
+    from model.offline.synth import _structured_light
 
     K = np.array([[600.0, 0, 80], [0, 600.0, 60], [0, 0, 1]])
     u = np.mgrid[0:120, 0:160][1].astype(np.float64)
@@ -287,7 +287,7 @@ def test_smoothed_normals_keep_a_plane_and_survive_sensor_noise():
 
 
 def test_segnet_with_normals_takes_depth_and_says_so_without_it():
-    from model.segnet import seg_input
+    from model.inference.segnet import seg_input
 
     net = build_seg_net("lite", n_classes=3, depth_input="normals").eval()
     assert net.cfg.in_channels == 6
@@ -305,7 +305,7 @@ def test_segnet_with_normals_takes_depth_and_says_so_without_it():
 
 def test_knn_skips_copies_of_wrap_padded_points():
     """A 5-point cloud wrap-padded to 40: no point's neighbours are its own copies (zero edges)."""
-    from model.posenet import knn
+    from model.inference.posenet import knn
 
     base = torch.randn(1, 5, 3)
     cloud = base.repeat(1, 8, 1)

@@ -41,7 +41,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
-from model.pipeline import most_confident_first  # noqa: E402
+from model.inference.pipeline import most_confident_first  # noqa: E402
 from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
 from pose_node.node import PoseNode  # noqa: E402
 
@@ -129,11 +129,11 @@ def assets(tmp_path_factory):
     root = tmp_path_factory.mktemp("node")
     ckpt = demo_checkpoint()
     ds = synthetic_scenes(root / "data", scenes=1, images=3)
-    from model.checkpoint import load_checkpoint_dir
+    from model.inference.pipeline import PosePipeline
 
-    pose, meta, seg, _ = load_checkpoint_dir(ckpt)
-    names = [o["name"] for o in meta["objects"]]
-    return SimpleNamespace(root=root, ckpt=ckpt, ds=ds, meta=meta, names=names, pose=pose, seg=seg)
+    pipe = PosePipeline.from_checkpoint(ckpt, node_pipeline_config())  # what a node with default parameters runs
+    names = [o.name for o in pipe.objects]
+    return SimpleNamespace(root=root, ckpt=ckpt, ds=ds, objects=pipe.objects, names=names, pipe=pipe)
 
 
 @pytest.fixture(scope="module")
@@ -163,22 +163,15 @@ def node_pipeline_config():
 
 
 def offline(assets, frame, instances=None):
-    from model.confidence import load_confidence
-    from model.pipeline import PosePipeline
-
-    objects = assets.meta["objects"]
-    pipe = PosePipeline(assets.seg, assets.pose, [o["obj_id"] for o in objects], node_pipeline_config(),
-                        model_points=[o["model_points"] for o in objects], symmetries=objects,
-                        confidence=load_confidence(assets.ckpt))  # fmt: skip
-    dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
+    dets, _ = assets.pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
     return [d for d in dets if not d.degenerate]
 
 
-def assert_same_poses(arrays, dets, meta):
-    for o in meta["objects"]:
-        mine = most_confident_first([d for d in dets if d.obj_id == o["obj_id"]])  # the node's order
-        got = arrays[o["name"]].poses
-        assert len(got) == len(mine), o["name"]
+def assert_same_poses(arrays, dets, objects):
+    for o in objects:
+        mine = most_confident_first([d for d in dets if d.obj_id == o.obj_id])  # the node's order
+        got = arrays[o.name].poses
+        assert len(got) == len(mine), o.name
         for pose, d in zip(got, mine, strict=True):
             R, t = pose_to_matrix(pose)
             np.testing.assert_allclose(t, d.t_m2c, atol=1e-6)
@@ -195,9 +188,9 @@ def next_stamp() -> int:
 
 
 def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
-    from model.evaluate import evaluate, score_frame, visib_fractions
+    from model.offline.evaluate import evaluate, score_frame, visib_fractions
 
-    objects = {o["obj_id"]: o for o in rig.meta["objects"]}
+    objects = {o.obj_id: o for o in rig.objects}
     records = []
     for scene_id, im_id in rig.ds.frames():
         frame = rig.ds.frame(scene_id, im_id)
@@ -208,7 +201,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
         for name, msg in arrays.items():
             assert ns_of(msg.header.stamp) == stamp and msg.header.frame_id == "cam_optical", name
         dets = offline(rig, frame)
-        assert_same_poses(arrays, dets, rig.meta)
+        assert_same_poses(arrays, dets, rig.objects)
         n_classes = len({d.obj_id for d in dets})
         wait_for(lambda s=stamp, n=n_classes: len(rig.client.poses.get(s, {})) == n, 5)
         for name, msg in rig.client.poses.get(stamp, {}).items():  # PoseStamped = the most confident instance
@@ -220,7 +213,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
         records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id,
                                visib_fractions(rig.ds, scene_id, im_id), 0.1)  # evaluate's default
     metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False, config=node_pipeline_config())
-    from model.evaluate import summarise
+    from model.offline.evaluate import summarise
 
     mine = summarise(records, objects, False, len(rig.ds.frames()), 0.0)
     for obj_id, v in metrics["per_object"].items():
@@ -435,7 +428,7 @@ def _labels(rig, scene_id, im_id):
 
 
 def test_external_label_image_replaces_the_segmentation(rig, mask_rig):
-    from model.segnet import instances_from_labels
+    from model.inference.segnet import instances_from_labels
 
     scene_id, im_id = rig.ds.frames()[0]
     frame = rig.ds.frame(scene_id, im_id)
@@ -444,10 +437,10 @@ def test_external_label_image_replaces_the_segmentation(rig, mask_rig):
     rgb, depth, info = frame_messages(frame, stamp)
     mask_rig.client.send(rgb, depth, info, numpy_to_image(labels, "16UC1", rgb.header), node=mask_rig.node)
     arrays = mask_rig.client.arrays_at(stamp)
-    class_of = {o["obj_id"]: i + 1 for i, o in enumerate(rig.meta["objects"])}
+    class_of = {o.obj_id: i + 1 for i, o in enumerate(rig.objects)}
     dets = offline(rig, frame, instances_from_labels(labels, class_of, min_area=100))
     assert dets, "the ground-truth labels give detections"
-    assert_same_poses(arrays, dets, rig.meta)
+    assert_same_poses(arrays, dets, rig.objects)
 
 
 @pytest.mark.parametrize("kind", ["empty", "tiny", "no depth under it"])
@@ -456,11 +449,11 @@ def test_empty_and_tiny_masks_give_no_pose_and_keep_the_node_running(rig, mask_r
     stamp = next_stamp()
     rgb, depth, info = frame_messages(frame, stamp)
     labels = np.zeros(frame.depth_m.shape, np.uint16)
-    obj = rig.meta["objects"][0]
+    obj = rig.objects[0]
     if kind == "tiny":
-        labels[10:13, 10:13] = obj["obj_id"]  # 9 px < min_area
+        labels[10:13, 10:13] = obj.obj_id  # 9 px < min_area
     elif kind == "no depth under it":
-        labels[0:20, 0:20] = obj["obj_id"]
+        labels[0:20, 0:20] = obj.obj_id
         d = frame.depth_m.copy()
         d[0:20, 0:20] = 0.0
         depth = frame_messages(SimpleNamespace(rgb=frame.rgb, depth_m=d, K=frame.K), stamp)[1]
@@ -595,7 +588,7 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         client.send(rgb, depth, info)
         arrays = client.arrays_at(stamp, timeout=60)
         assert all(m.header.frame_id == "xproc_optical" for m in arrays.values())
-        assert_same_poses(arrays, offline(assets, frame), assets.meta)
+        assert_same_poses(arrays, offline(assets, frame), assets.objects)
         # the signal while the next frame is in the pipeline: the worker abandons it at a stage boundary
         client.send(*frame_messages(frame, next_stamp(), frame_id="xproc_optical"))
         time.sleep(0.3)

@@ -27,7 +27,7 @@ from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 from test_node import _set, good_frame, next_stamp, stamp_of, values  # noqa: E402
 
-from model.crops import scale_intrinsics  # noqa: E402
+from model.inference.crops import scale_intrinsics  # noqa: E402
 from msg_adapters import pose_to_matrix  # noqa: E402
 
 assets, rig = test_node.assets, test_node.rig  # test_node.py's fixtures: a node in this process, a client

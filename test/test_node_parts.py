@@ -12,7 +12,8 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pose_node.params import PARAMS, check_value, markdown_table
+from pose_node.params import PARAMS, check_value, markdown_table, topics_table
+from pose_node.processing import FrameProcessor, select
 from pose_node.sync import ApproximateTimeSync
 from pose_node.worker import LatestSlot, RollingStats
 from rgbd_pose.resources import config_file
@@ -209,40 +210,76 @@ def test_every_default_is_valid_and_the_yaml_matches_the_table():
         assert values[p.name] == p.default and check_value(p.name, values[p.name]) is None, p.name
 
 
+def test_the_node_defaults_are_the_dataclasses_and_every_pipeline_field_is_a_parameter():
+    """One source per setting: PipelineConfig / PublishThresholds / InferenceOptions hold the defaults."""
+    from dataclasses import fields
+
+    from model.inference.pipeline import ICP_MODES, InferenceOptions, PipelineConfig, PublishThresholds
+    from pose_node.params import BY_NAME, default_params, inference_options, pipeline_config, publish_thresholds
+
+    get = default_params()
+    assert pipeline_config(get) == PipelineConfig()
+    assert publish_thresholds(get) == PublishThresholds() and inference_options(get) == InferenceOptions()
+    internal = {"seed", "refine_model_points"}  # not node parameters: fixed for reproducible poses and cost
+    set_by = {p.sets.split(".")[1] for p in PARAMS if p.sets and p.sets.startswith("pipeline.")}
+    assert set_by | internal == {f.name for f in fields(PipelineConfig)}
+    assert BY_NAME["icp_mode"].choices == ICP_MODES
+    # a parameter reaches its field: every one, at a value other than its default
+    for p in PARAMS:
+        if p.sets and p.sets.startswith("pipeline.") and isinstance(p.default, (int, float)):
+            other = p.range[0] if p.default != p.range[0] else p.range[1]
+            cfg = pipeline_config(default_params({p.name: type(p.default)(other)}))
+            assert getattr(cfg, p.sets.split(".")[1]) == type(p.default)(other), p.name
+
+
+def test_the_paper_preset_is_the_papers_pose_stage():
+    from model.inference.pipeline import PipelineConfig
+
+    paper, shipped = PipelineConfig.paper(), PipelineConfig()
+    assert not paper.refines and paper.depth_gate == 0 and paper.size_gate == 0 and paper.twin_steps == 0
+    assert shipped.refines and shipped.icp_mode == "plane"
+    assert (paper.seg_min_conf, paper.hyps_per_round) == (shipped.seg_min_conf, shipped.hyps_per_round)
+    assert PipelineConfig.paper(icp_iters=3).icp_iters == 3
+
+
 def test_readme_documents_every_parameter():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert markdown_table() in readme, "README parameter table is stale: paste pose_node.params.markdown_table()"
+    assert topics_table() in readme, "README input table is stale: paste pose_node.params.topics_table()"
 
 
 def test_select_publishes_only_detections_passing_every_threshold():
     from types import SimpleNamespace
 
-    from pose_node.params import default_params
-    from pose_node.processing import FrameProcessor
+    from pose_node.params import default_params, publish_thresholds
 
     def det(sigma=0.1, ratio=0.9, score=0.95, degenerate=False, confidence=0.9):
         return SimpleNamespace(class_idx=0, sigma=sigma, inlier_ratio=ratio, seg_score=score, degenerate=degenerate,
                                confidence=confidence)  # fmt: skip
 
-    proc = SimpleNamespace(get=default_params(), objects=[{"name": "duck"}], class_of_name={"duck": 1})
+    duck = [SimpleNamespace(name="duck", obj_id=1)]
+    limits = publish_thresholds(default_params())
+
+    def pick(dets):
+        return select(dets, duck, {"duck": 1}, limits)
+
     good, unsure, doubtful = det(sigma=0.05, confidence=0.8), det(score=0.4), det(confidence=0.3)
     dets = [det(sigma=0.6), det(ratio=0.1), unsure, det(degenerate=True), doubtful, good]
-    (r,) = FrameProcessor.select(proc, dets)
+    (r,) = pick(dets)
     assert r.selected == [good] and len(r.detections) == 6 and r.rejected is None
-    (r,) = FrameProcessor.select(proc, [unsure])
+    (r,) = pick([unsure])
     assert r.selected == [] and r.rejected == "segmentation score 0.40 < min_seg_score 0.6"
-    (r,) = FrameProcessor.select(proc, [doubtful])
+    (r,) = pick([doubtful])
     assert r.selected == [] and r.rejected == "confidence 0.30 < min_confidence 0.5"
-    proc.get = default_params({"min_seg_score": 0.3, "min_confidence": 0.0})
-    assert FrameProcessor.select(proc, dets)[0].selected == [unsure, good, doubtful]  # most confident first
+    limits = publish_thresholds(default_params({"min_seg_score": 0.3, "min_confidence": 0.0}))
+    assert pick(dets)[0].selected == [unsure, good, doubtful]  # most confident first
     nan = float("nan")
     no_model = [det(sigma=0.2, confidence=nan), det(sigma=0.05, confidence=nan)]
-    assert FrameProcessor.select(proc, no_model)[0].selected == no_model[::-1]  # without one: lowest sigma first
+    assert pick(no_model)[0].selected == no_model[::-1]  # without one: lowest sigma first
 
 
 def test_configure_needs_a_confidence_model_when_min_confidence_is_set(tmp_path):
     from pose_node.params import default_params
-    from pose_node.processing import FrameProcessor
 
     shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
     for f in ("pose.pt", "seg.pt"):
@@ -257,7 +294,7 @@ def test_configure_needs_a_confidence_model_when_min_confidence_is_set(tmp_path)
 def test_working_frame_keeps_every_point_where_the_scaled_intrinsics_project_it():
     import numpy as np
 
-    from model.crops import working_frame, working_size
+    from model.inference.crops import working_frame, working_size
 
     assert working_size(640, 480, 1280 * 960) == (640, 480)
     assert working_size(4000, 3000, 1280 * 960) == (1280, 960)
@@ -301,7 +338,6 @@ def test_configure_names_a_damaged_or_unsafe_checkpoint_file(tmp_path, damage):
     import torch
 
     from pose_node.params import default_params
-    from pose_node.processing import FrameProcessor
 
     shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
     for f in ("pose.pt", "seg.pt", "confidence.json"):
@@ -336,9 +372,8 @@ def test_a_large_frame_gives_the_poses_of_the_same_scene_at_camera_size():
     import numpy as np
     from node_harness import frame_messages
 
-    from model.crops import scale_intrinsics
+    from model.inference.crops import scale_intrinsics
     from pose_node.params import default_params
-    from pose_node.processing import FrameProcessor
     from rgbd_pose.bench import bench_frame
 
     f, _ = bench_frame()
@@ -399,10 +434,10 @@ def test_object_reports_say_published_not_published_low_confidence_or_skipped():
         return SimpleNamespace(sigma=sigma, inlier_ratio=ratio, inlier_count=90, valid_points=400, anchor=3,
                                seg_score=0.9, fit_residual_m=0.002, from_twin=False, confidence=0.8)  # fmt: skip
 
-    objects = [ObjectResult({"name": "duck", "obj_id": 1}, [det()], [det()]),
-               ObjectResult({"name": "mug", "obj_id": 2}, [det(sigma=0.7)], [], "sigma 0.700 > max_sigma 0.5"),
-               ObjectResult({"name": "lego", "obj_id": 3}, [det(sigma=0.3)], [det(sigma=0.3)]),
-               ObjectResult({"name": "torus", "obj_id": 4}, [], [])]  # fmt: skip
+    objects = [ObjectResult(SimpleNamespace(name="duck", obj_id=1), [det()], [det()]),
+               ObjectResult(SimpleNamespace(name="mug", obj_id=2), [det(sigma=0.7)], [], "sigma 0.700 > max_sigma 0.5"),
+               ObjectResult(SimpleNamespace(name="lego", obj_id=3), [det(sigma=0.3)], [det(sigma=0.3)]),
+               ObjectResult(SimpleNamespace(name="torus", obj_id=4), [], [])]  # fmt: skip
     skipped = [SimpleNamespace(obj_id=4, reason="12 valid depth points, fewer than min_points 30"),
                SimpleNamespace(obj_id=9, reason="not published by this node")]
     out = SimpleNamespace(objects=objects, skipped=skipped)

@@ -1,4 +1,4 @@
-"""Depth-based verification of the top-k anchors and ICP (model/refine.py)."""
+"""Depth-based verification of the top-k anchors and ICP (model/inference/refine.py)."""
 
 import math
 
@@ -7,7 +7,7 @@ import torch
 from synthetic_pose import asymmetric_model, random_rotations
 
 from model import geodesic_angle, matrix_to_quaternion, quaternion_to_matrix
-from model.refine import icp, kabsch, verify_and_refine
+from model.inference.refine import RefineConfig, icp, kabsch, verify_and_refine
 
 
 def _axis_angle(axis, deg):
@@ -65,8 +65,8 @@ def test_verification_finds_the_right_anchor_that_sigma_ranked_low():
     sigma = torch.arange(A, dtype=torch.float32).expand(2, A).clone()  # the network ranks anchor 5 sixth
     valid = torch.ones(2, 256, dtype=torch.bool)
     mdl = model.expand(2, -1, -1)
-    R1, _, a1, _ = verify_and_refine(obs, valid, quats, sigma, t, mdl, top_k=1, icp_iters=5)
-    Rk, tk, ak, res = verify_and_refine(obs, valid, quats, sigma, t, mdl, top_k=8, icp_iters=5)
+    R1, _, a1, _ = verify_and_refine(obs, valid, quats, sigma, t, mdl, RefineConfig(top_k=1, icp_iters=5))
+    Rk, tk, ak, res = verify_and_refine(obs, valid, quats, sigma, t, mdl, RefineConfig(top_k=8, icp_iters=5))
     assert a1.tolist() == [0, 0] and ak.tolist() == [5, 5]
     assert (geodesic_angle(R1, R) > math.radians(30)).all()  # the lowest sigma alone: far off
     assert (geodesic_angle(Rk, R) < math.radians(2)).all()  # verified and refined: right
@@ -92,20 +92,20 @@ def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
     quats, t0 = torch.stack(quats), torch.stack(t0)
     args = (obs, torch.ones(2, 256, dtype=torch.bool), quats, torch.rand(2, 4), t0, model.expand(2, -1, -1))
     info0, info8 = {}, {}
-    R0, _, _, res0 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, info=info0)
-    R8, t8, _, res8 = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, info=info8)
+    R0, _, _, res0 = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5), info=info0)
+    R8, t8, _, res8 = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5, twin_steps=8), info=info8)
     assert info0["from_twin"].tolist() == [False, False] and info8["from_twin"].tolist() == [True, True]
     assert (geodesic_angle(R0, R) > math.radians(30)).all()  # ICP alone stays on the wrong side
     assert (geodesic_angle(R8, R) < math.radians(2)).all() and ((t8 - t).norm(dim=-1) < 0.003).all()
     assert (res8 < res0).all()
     # pruned: of the 21 twins only the 2 that fit best unrefined get ICP; the way back is one of them
-    R2, _, _, _ = verify_and_refine(*args, top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, twin_keep=2)
+    R2, _, _, _ = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, twin_keep=2))
     assert (geodesic_angle(R2, R) < math.radians(2)).all()
 
 
 def test_the_pipeline_needs_model_points_for_refinement():
     from model import build_pose_net
-    from model.pipeline import PipelineConfig, PosePipeline
+    from model.inference.pipeline import PipelineConfig, PosePipeline
 
     net = build_pose_net("lite", n_objects=1)
     with pytest.raises(ValueError, match="need the objects' model points"):
@@ -116,7 +116,7 @@ def test_the_pipeline_needs_model_points_for_refinement():
 
 
 def test_many_instances_are_refined_in_chunks_with_the_same_result():
-    from model import refine
+    from model.inference import refine
 
     model = asymmetric_model(200, seed=4)
     B = 5
@@ -127,11 +127,11 @@ def test_many_instances_are_refined_in_chunks_with_the_same_result():
     sigma = torch.rand(B, 4, generator=torch.Generator().manual_seed(0))
     args = (obs, torch.ones(B, 64, dtype=torch.bool), q, sigma, t, model.expand(B, -1, -1))
     info_w, info_c = {}, {}
-    whole = verify_and_refine(*args, top_k=4, icp_iters=2, twin_steps=2, info=info_w)  # + 3 half-turn twins
+    whole = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=2, twin_steps=2), info=info_w)  # + 3 half-turn twins
     old = refine._MAX_HYPOTHESES
     refine._MAX_HYPOTHESES = 8  # 2 instances x 4 hypotheses per call
     try:
-        chunked = verify_and_refine(*args, top_k=4, icp_iters=2, twin_steps=2, info=info_c)
+        chunked = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=2, twin_steps=2), info=info_c)
     finally:
         refine._MAX_HYPOTHESES = old
     for a, b in zip(whole, chunked, strict=True):
@@ -143,7 +143,7 @@ def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
     import numpy as np
 
     from model import build_pose_net
-    from model.pipeline import PipelineConfig, PosePipeline
+    from model.inference.pipeline import PipelineConfig, PosePipeline
 
     cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
     pipe = PosePipeline(None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(depth_gate=0.5),
@@ -168,8 +168,8 @@ def test_the_size_gate_skips_a_region_wider_than_the_object_and_says_so():
     import numpy as np
 
     from model import build_pose_net
-    from model.pipeline import PipelineConfig, PosePipeline
-    from model.segnet import Instance
+    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.segnet import Instance
 
     cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
     pipe = PosePipeline(None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(size_gate=1.5),
@@ -216,7 +216,7 @@ def _plate_scene():
 
 
 def test_free_space_tells_a_hidden_part_from_one_the_camera_would_see():
-    from model.refine import free_space_violation
+    from model.inference.refine import free_space_violation
 
     model, depth, K, _, R_true, R_flip, t = _plate_scene()
     posed = torch.stack([model @ R_true.T + t, model @ R_flip.T + t])
@@ -229,7 +229,7 @@ def test_free_space_tells_a_hidden_part_from_one_the_camera_would_see():
 
 
 def test_free_space_reads_the_nearest_depth_near_a_rim_and_holes_as_unknown():
-    from model.refine import free_space_violation, nearest_depth
+    from model.inference.refine import free_space_violation, nearest_depth
 
     depth = torch.full((20, 30), 0.8)
     depth[:, :10] = 0.5
@@ -259,13 +259,12 @@ def test_verification_with_free_space_rejects_the_pose_that_invents_a_visible_pa
     quats = matrix_to_quaternion(torch.stack([R_flip, R_true]))[None]  # B=1, A=2
     sigma = torch.tensor([[0.1, 0.2]])  # the flipped pose ranks first
     args = (obs[None], torch.ones(1, 81, dtype=torch.bool), quats, sigma, t[None], model[None])
-    _, _, anchor, res = verify_and_refine(*args, top_k=2, icp_iters=0, trunc=0.02)
+    _, _, anchor, res = verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, trunc=0.02))
     assert anchor.item() == 0 and res.item() < 1e-6  # both fit the plate perfectly: the depth fit cannot choose
-    _, _, anchor, res = verify_and_refine(*args, top_k=2, icp_iters=0, trunc=0.02, depth=depth, K=K,
-                                          free_space_weight=1.0)  # fmt: skip
+    _, _, anchor, res = verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, trunc=0.02, free_space_weight=1.0), depth=depth, K=K)  # fmt: skip
     assert anchor.item() == 1 and res.item() < 1e-6
     with pytest.raises(ValueError, match="depth image and K"):
-        verify_and_refine(*args, top_k=2, icp_iters=0, free_space_weight=1.0)
+        verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, free_space_weight=1.0))
 
 
 def test_polish_refines_the_kept_pose_and_reports_its_residual():
@@ -275,15 +274,15 @@ def test_polish_refines_the_kept_pose_and_reports_its_residual():
     obs = _observed(model, R, t)[None]
     q0 = matrix_to_quaternion(_axis_angle([1, 2, 0.5], 10) @ R)[None, None]  # one anchor, 10 degrees off
     args = (obs, torch.ones(1, 256, dtype=torch.bool), q0, torch.zeros(1, 1), t[None], model[None])
-    R0, _, _, res0 = verify_and_refine(*args, top_k=1, icp_iters=0, trunc=0.03)
-    R1, t1, _, res1 = verify_and_refine(*args, top_k=1, icp_iters=0, trunc=0.03, polish_iters=20)
+    R0, _, _, res0 = verify_and_refine(*args, RefineConfig(top_k=1, icp_iters=0, trunc=0.03))
+    R1, t1, _, res1 = verify_and_refine(*args, RefineConfig(top_k=1, icp_iters=0, trunc=0.03, polish_iters=20))
     assert math.degrees(geodesic_angle(R0, R[None]).item()) > 9
     assert math.degrees(geodesic_angle(R1, R[None]).item()) < 2.0 and (t1[0] - t).norm().item() < 0.002
     assert res1.item() < 0.5 * res0.item()
 
 
 def test_free_space_on_the_whole_frame_equals_the_boxes_and_survives_nan_poses():
-    from model.refine import free_space_violation
+    from model.inference.refine import free_space_violation
 
     model, depth, K, _, R_true, R_flip, t = _plate_scene()
     posed = torch.stack([model @ R_true.T + t, model @ R_flip.T + t, model @ R_flip.T + t + 0.03])
@@ -305,7 +304,7 @@ def _ellipsoid(n, seed, axes=(0.05, 0.03, 0.02)):
 
 
 def test_model_normals_are_the_surface_normals_up_to_sign():
-    from model.refine import model_normals
+    from model.inference.refine import model_normals
 
     pts, true = _ellipsoid(1000, seed=0)
     n = model_normals(pts)
@@ -321,7 +320,7 @@ def test_model_normals_are_the_surface_normals_up_to_sign():
 
 
 def test_surface_fit_measures_the_distance_to_the_surface_not_to_the_sparse_points():
-    from model.refine import fit_residual, model_normals, point_spacing, surface_fit
+    from model.inference.refine import fit_residual, model_normals, point_spacing, surface_fit
 
     g = torch.linspace(-0.05, 0.05, 11)  # a 10 cm plate sampled every 1 cm
     plate = torch.cat([torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), torch.zeros(121, 1)], 1)
@@ -344,7 +343,7 @@ def test_surface_fit_measures_the_distance_to_the_surface_not_to_the_sparse_poin
 def test_point_to_plane_icp_is_not_held_at_the_model_points_spacing():
     """The observed surface is sampled elsewhere than the model's few points: point-to-point pairs each observed
     point with a model point up to half a spacing away and stalls there; point-to-plane slides onto the surface."""
-    from model.refine import model_normals
+    from model.inference.refine import model_normals
 
     dense, _ = _ellipsoid(4000, seed=1)
     model = dense[:300]  # sparse: ~5 mm between points
@@ -364,7 +363,7 @@ def test_point_to_plane_icp_is_not_held_at_the_model_points_spacing():
 
 
 def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a_symmetric_object():
-    from model.refine import model_normals
+    from model.inference.refine import model_normals
 
     R = random_rotations(2, seed=9)
     t = torch.tensor([[0.0, 0.0, 0.6], [0.02, 0.0, 0.7]])
@@ -391,10 +390,10 @@ def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a
 
 def test_the_pipeline_rejects_an_unknown_icp_mode():
     from model import build_pose_net
-    from model.pipeline import PipelineConfig, PosePipeline
+    from model.inference.pipeline import PipelineConfig, PosePipeline
 
     net = build_pose_net("lite", n_objects=1)
-    with pytest.raises(ValueError, match="icp_mode must be one of point, plane, got 'planar'"):
+    with pytest.raises(ValueError, match="icp_mode must be one of plane, point, got 'planar'"):
         PosePipeline(None, net, [5], PipelineConfig(icp_mode="planar"), model_points=[torch.zeros(10, 3)])
     for bad in ({"twin_steps": -1}, {"twin_keep": -2}):
         with pytest.raises(ValueError, match="twin_steps and twin_keep must be >= 0"):

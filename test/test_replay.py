@@ -50,7 +50,7 @@ def test_round_trip_bop_to_bag_and_back(data, bags, storage):
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import CameraInfo, Image
 
-    from model.bop import BopDataset
+    from model.offline.bop import BopDataset
     from msg_adapters import camera_info_to_intrinsics, depth_to_metres, image_to_numpy, stamp_to_ns
 
     ds = BopDataset(data, "train")
@@ -65,7 +65,7 @@ def test_round_trip_bop_to_bag_and_back(data, bags, storage):
         by_kind.setdefault(m.kind, []).append(m)
         assert m.log_ns == m.stamp_ns  # generated bags: log time = header stamp
     assert {k: len(v) for k, v in by_kind.items()} == {k: len(frames) for k in ("rgb", "depth", "camera_info", "mask")}
-    from model.objects import load_object_set
+    from model.inference.objects import load_object_set
     from rgbd_pose.resources import config_file
 
     id_of = {o.name: o.obj_id for o in load_object_set(config_file("objects/demo.yaml"))}

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from model.bop import BopDataset, load_models_info
-from model.evaluate import match_detections, summarise_first_stage
-from model.objects import ObjectSetError, load_object_set
-from model.refine import symmetric_twins, symmetry_tensors
-from model.synth import (
+from model.inference.objects import ObjectSetError, load_object_set
+from model.inference.refine import symmetric_twins, symmetry_tensors
+from model.offline.bop import BopDataset, load_models_info
+from model.offline.evaluate import match_detections, summarise_first_stage
+from model.offline.synth import (
     APPEARANCES,
     DISTRACTOR_SETS,
     FLOORS,
@@ -194,7 +194,7 @@ def test_the_suite_has_a_held_out_split_per_axis_and_validation_splits_apart():
 
 
 # ---- the first-stage report ----
-OBJECTS = {1: {"name": "duck"}, 2: {"name": "mug"}, 3: {"name": "bunny"}}
+OBJECTS = {i: SimpleNamespace(name=n) for i, n in ((1, "duck"), (2, "mug"), (3, "bunny"))}
 
 
 def _det(obj_id, box):
@@ -267,11 +267,9 @@ def _rot(axis, deg):
 
 
 def test_twins_that_are_symmetries_of_their_object_are_recognised():
-    entries = [{"symmetries_discrete": [], "continuous_axis": None},  # asymmetric
-               {"symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]],
-                "continuous_axis": [0.0, 0.0, 1.0]},  # a cylinder along z
-               {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]],
-                "continuous_axis": None}]  # a half turn about z  # fmt: skip
+    entries = [([], None),  # asymmetric
+               ([[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]], [0.0, 0.0, 1.0]),  # a cylinder along z
+               ([[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]], None)]  # a half turn about z  # fmt: skip
     discrete, axis = symmetry_tensors(entries, [0, 1, 2])
     turns = [_rot([0, 0, 1], 45), _rot([0, 0, 1], 180), _rot([1, 0, 0], 180), _rot([1, 0, 0], 90),
              _rot([0, 1, 0], 180) @ _rot([0, 0, 1], 30)]  # fmt: skip
@@ -289,7 +287,7 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
     from synthetic_pose import asymmetric_model
 
     from model import matrix_to_quaternion
-    from model.refine import verify_and_refine
+    from model.inference.refine import RefineConfig, verify_and_refine
 
     g = torch.Generator().manual_seed(0)
     phi = torch.rand(600, generator=g) * 2 * math.pi
@@ -306,18 +304,16 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
     obs = torch.stack(obs)
     quats = matrix_to_quaternion(R)[None, None].expand(2, 4, 4).contiguous()
     args = (obs, torch.ones(2, 256, dtype=torch.bool), quats, torch.rand(2, 4, generator=g), t.expand(2, 3), models)
-    entries = [{"symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]],
-                "continuous_axis": [0.0, 0.0, 1.0]}, {"symmetries_discrete": [], "continuous_axis": None}]  # fmt: skip
+    entries = [([[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]], [0.0, 0.0, 1.0]), ([], None)]
     info = {}
-    R_out, t_out, _, _ = verify_and_refine(*args, top_k=1, icp_iters=3, twin_steps=8, twin_keep=4, info=info,
-                                           symmetry=symmetry_tensors(entries, [0, 1]))  # fmt: skip
+    R_out, t_out, _, _ = verify_and_refine(*args, RefineConfig(top_k=1, icp_iters=3, twin_steps=8, twin_keep=4), info=info, symmetry=symmetry_tensors(entries, [0, 1]))  # fmt: skip
     assert info["symmetric_twins"].tolist() == [9, 0]
     assert info["from_twin"].tolist() == [False, False]
     assert ((t_out - t).norm(dim=-1) < 0.003).all()
     z = torch.tensor([0.0, 0.0, 1.0])
     assert ((R_out[0] @ z) @ (R @ z)).abs() > math.cos(math.radians(2))  # the cylinder's axis where it was
     unsym = {}
-    verify_and_refine(*args, top_k=1, icp_iters=3, twin_steps=8, twin_keep=4, info=unsym)
+    verify_and_refine(*args, RefineConfig(top_k=1, icp_iters=3, twin_steps=8, twin_keep=4), info=unsym)
     assert unsym["symmetric_twins"].tolist() == [0, 0]
 
 
@@ -325,7 +321,7 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
 def _eval_dir(path, frames, instances, rows):
     """An evaluate output with ``instances`` of one object (duck) and detections.csv rows of
     (seg_score, confidence, first_stage, pose_right)."""
-    from model.evaluate import DETECTION_COLUMNS
+    from model.offline.evaluate import DETECTION_COLUMNS
 
     path.mkdir(parents=True)
     (path / "metrics.json").write_text(json.dumps({
@@ -371,7 +367,7 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     import sys
     from pathlib import Path
 
-    from model.confidence import FEATURES, load_confidence
+    from model.inference.confidence import FEATURES, load_confidence
     from rgbd_pose.robustness import sweep_scores
 
     suite = tmp_path / "suite.yaml"

@@ -1,4 +1,4 @@
-"""model.rotations and model.anchors, against scipy and known facts of the rotation groups."""
+"""model.inference.rotations and model.inference.anchors, against scipy and known facts of the rotation groups."""
 
 import math
 
@@ -124,7 +124,7 @@ def test_anchor_format(n):
     assert (a[:, 0] >= 0).all()
     torch.testing.assert_close(a.norm(dim=-1), torch.ones(n))
     torch.testing.assert_close(a[0], torch.tensor([1.0, 0, 0, 0]))
-    from model import anchors as anchors_module
+    from model.inference import anchors as anchors_module
 
     anchors_module._anchors_np.cache_clear()  # rebuild from scratch: the order must not depend on a cache
     assert torch.equal(a, rotation_anchors(n)), "order must be deterministic"
@@ -196,7 +196,7 @@ def test_covering_radius_of_60():
 
 
 def test_rotvec_to_matrix_matches_scipy_including_zero_and_half_turns():
-    from model.rotations import rotvec_to_matrix
+    from model.inference.rotations import rotvec_to_matrix
 
     g = torch.Generator().manual_seed(3)
     w = torch.randn(50, 3, generator=g, dtype=torch.float64)

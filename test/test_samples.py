@@ -8,13 +8,13 @@ import torch
 from scipy.spatial import cKDTree
 
 from model import build_pose_net
-from model.bop import BopDataset
-from model.crops import crop_square, mask_box
-from model.dataset import Augment, PoseSamples, make_loader
-from model.objects import load_object_set
-from model.pipeline import PosePipeline
-from model.segnet import Instance, SegNetConfig
-from model.synth import SynthConfig, generate
+from model.inference.crops import crop_square, mask_box
+from model.inference.objects import load_object_set
+from model.inference.pipeline import PipelineConfig, PosePipeline
+from model.inference.segnet import Instance, SegNetConfig
+from model.offline.bop import BopDataset
+from model.offline.dataset import Augment, PoseSamples, make_loader
+from model.offline.synth import SynthConfig, generate
 from rgbd_pose.resources import config_file
 
 DEMO = config_file("objects/demo.yaml")
@@ -117,9 +117,9 @@ def test_inference_never_touches_ground_truth(synth_root, monkeypatch):
     ds.gt = ds.gt_info = ds.mask = forbidden
     gt_masks = dict(enumerate(true_masks))
     net = build_pose_net("lite", n_objects=len(OBJ_IDS))
-    pipe = PosePipeline(FixedSegmenter(labels, len(OBJ_IDS) + 1), net, OBJ_IDS)
+    pipe = PosePipeline(FixedSegmenter(labels, len(OBJ_IDS) + 1), net, OBJ_IDS, PipelineConfig.paper())
     frame = ds.frame(scene_id, im_id)
-    import model.pipeline as pipeline_module
+    import model.inference.pipeline as pipeline_module
 
     used_masks = []
     real = pipeline_module.make_pose_input
@@ -147,7 +147,7 @@ def test_inference_never_touches_ground_truth(synth_root, monkeypatch):
 
 def test_pipeline_skips_instances_without_depth_and_names_why():
     net = build_pose_net("lite", n_objects=1)
-    pipe = PosePipeline(None, net, [5])
+    pipe = PosePipeline(None, net, [5], PipelineConfig.paper())
     mask = np.zeros((48, 64), bool)
     mask[10:20, 10:20] = True
     inst = Instance(1, mask, (10, 10, 20, 20), 0.9, 100)
@@ -166,7 +166,7 @@ def test_pipeline_does_not_import_dataset_or_ground_truth_code():
     import ast
     from pathlib import Path
 
-    import model.pipeline as pipeline_module
+    import model.inference.pipeline as pipeline_module
 
     tree = ast.parse(Path(pipeline_module.__file__).read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
@@ -177,7 +177,7 @@ def test_pipeline_does_not_import_dataset_or_ground_truth_code():
 def test_mask_noise_makes_segmenter_like_errors_on_valid_depth_only():
     import cv2
 
-    from model.dataset import _mask_error
+    from model.offline.dataset import _mask_error
 
     mask = np.zeros((120, 160), bool)
     mask[40:80, 60:100] = True

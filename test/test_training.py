@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model import build_pose_net, build_seg_net
-from model.checkpoint import (
+from model.inference.checkpoint import (
     CheckpointError,
     load_checkpoint_dir,
     load_pose_checkpoint,
@@ -18,10 +18,10 @@ from model.checkpoint import (
     save_pose_checkpoint,
     save_seg_checkpoint,
 )
-from model.metrics import load_bop_results
-from model.objects import load_object_set
-from model.synth import SynthConfig, generate
-from model.train import TrainPoseConfig, TrainSegConfig, paper_lr_decay, train_pose, train_seg
+from model.inference.objects import load_object_set
+from model.offline.metrics import load_bop_results
+from model.offline.synth import SynthConfig, generate
+from model.offline.train import TrainPoseConfig, TrainSegConfig, paper_lr_decay, train_pose, train_seg
 from rgbd_pose.resources import config_file
 
 DEMO = config_file("objects/demo.yaml")
@@ -35,7 +35,7 @@ def tiny_data(tmp_path_factory):
     return root
 
 
-def test_evaluate_cli_defaults_are_the_nodes_and_its_flags_reach_the_pipeline(tiny_data, tmp_path):
+def test_evaluate_cli_defaults_are_the_nodes_and_its_params_reach_the_pipeline(tiny_data, tmp_path):
     from pose_node.params import default_params, pipeline_config
     from rgbd_pose.cli import main
 
@@ -44,14 +44,19 @@ def test_evaluate_cli_defaults_are_the_nodes_and_its_flags_reach_the_pipeline(ti
     assert main([*base, "--out", str(tmp_path / "a")]) == 0
     m = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert m["pipeline"] == asdict(pipeline_config(default_params())) and m["min_visib_fract"] == 0.1
-    assert main([*base, "--out", str(tmp_path / "b"), "--polish-iters", "0", "--free-space-weight", "0",
-                 "--verify-top-k", "3", "--min-visib-fract", "0", "--icp-mode", "point",
-                 "--twin-steps", "0", "--twin-keep", "2"]) == 0  # fmt: skip
+    flags = ["--param", "polish_iters=0", "--param", "free_space_weight=0", "--param", "verify_top_k=3",
+             "--min-visib-fract", "0", "--param", "icp_mode=point", "--param", "twin_steps=0",
+             "--param", "twin_keep=2", "--publish-thresholds", "--param", "min_confidence=0.25"]  # fmt: skip
+    assert main([*base, "--out", str(tmp_path / "b"), *flags]) == 0
     m = json.loads((tmp_path / "b" / "metrics.json").read_text())
     got = m["pipeline"]
     keys = ("polish_iters", "free_space_weight", "verify_top_k", "icp_mode", "twin_steps", "twin_keep")
     assert tuple(got[k] for k in keys) == (0, 0, 3, "point", 0, 2)
     assert m["min_visib_fract"] == 0.0 and m["excluded_instances"] == 0
+    assert m["publish_thresholds"]["min_confidence"] == 0.25 and m["publish_thresholds"]["max_sigma"] == 0.5
+    # a node parameter that evaluate does not apply, and a bad value, are refused with the reason
+    assert main([*base, "--out", str(tmp_path / "c"), "--param", "sync_slop=0.1"]) == 2
+    assert main([*base, "--out", str(tmp_path / "c"), "--param", "icp_mode=planar"]) == 2
 
 
 def test_checkpoint_round_trip_keeps_everything_needed(tmp_path):
@@ -78,7 +83,7 @@ def test_checkpoint_round_trip_keeps_everything_needed(tmp_path):
 
 
 def test_export_drops_the_optimizer_and_keeps_the_rest(tmp_path):
-    from model.checkpoint import export_checkpoint_dir
+    from model.inference.checkpoint import export_checkpoint_dir
 
     objects = load_object_set(DEMO)
     pose = build_pose_net("lite", n_objects=len(objects))
@@ -132,7 +137,7 @@ def test_paper_lr_schedule():
 
 
 def test_lr_drop_is_set_by_the_epoch_so_a_resumed_run_enters_it():
-    from model.train import TrainPoseConfig, TrainSegConfig, dropped_lr, seg_lr
+    from model.offline.train import TrainPoseConfig, TrainSegConfig, dropped_lr, seg_lr
 
     pose = TrainPoseConfig(lr_drop_epoch=20, lr_drop_factor=0.3)  # on top of the paper schedule's rate
     assert dropped_lr(9e-5, pose, 19) == 9e-5 and dropped_lr(9e-5, pose, 20) == pytest.approx(2.7e-5)
@@ -163,7 +168,7 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     seg = train_seg(tiny_data, DEMO, out, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1), progress=False)
     assert seg["history"][0]["loss"] > 0 and (out / "seg.pt").is_file()
 
-    from model.evaluate import evaluate
+    from model.offline.evaluate import evaluate
 
     for gt_masks in (True, False):
         ev = tmp_path / f"eval_{gt_masks}"
@@ -204,7 +209,7 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
 
 
 def test_focal_normalised_seg_frames_are_scaled_crops_with_ignored_padding(tiny_data):
-    from model.train import SegFrames
+    from model.offline.train import SegFrames
 
     obj_ids = [o.obj_id for o in load_object_set(DEMO)]
     plain = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals")
@@ -225,7 +230,7 @@ def test_focal_normalised_seg_frames_are_scaled_crops_with_ignored_padding(tiny_
 
 
 def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
-    from model.ablation import VARIANTS, _slug, markdown, run_ablation
+    from model.offline.ablation import VARIANTS, _slug, markdown, run_ablation
 
     base = TrainPoseConfig(epochs=1, max_steps_per_epoch=2, batch_size=2, n_model_points=50)
     names = ["12 anchors", "regression (ShapeMatch, no anchors)"]
@@ -251,7 +256,7 @@ def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
 
 
 def test_the_object_set_symmetry_wins_over_the_datasets_models_info(tiny_data):
-    from model.dataset import PoseSamples
+    from model.offline.dataset import PoseSamples
 
     objects = load_object_set(DEMO)
     ids = [o.obj_id for o in objects]

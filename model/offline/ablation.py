@@ -3,7 +3,7 @@
 Every variant trains the pose network from the same seed on the same data with the
 same budget (``epochs`` x ``max_steps_per_epoch``), then is scored on a held-out split
 with ground-truth masks, so only the pose stage differs: first with the paper's
-choice (lowest sigma), then with verification + ICP (model/refine.py). The table splits the mean
+choice (lowest sigma), then with verification + ICP (model/inference/refine.py). The table splits the mean
 ADD(-S) accuracy into symmetric and asymmetric objects: the anchors are there for the
 symmetric ones (method.md), and the regression baseline is expected to fail there.
 """
@@ -37,8 +37,8 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
     """Train and score each variant; writes OUT/<variant>/, OUT/ablation.json and OUT/ablation.md."""
     import torch
 
+    from ..inference.pipeline import PipelineConfig
     from .evaluate import evaluate
-    from .pipeline import PipelineConfig
     from .train import train_pose
 
     out = Path(out)

@@ -1,6 +1,6 @@
 """The pose network: colour (PSPNet) + geometry (EdgeConv) fusion, anchor rotation head, vector field.
 
-Forward, per instance b of a batch (model/crops.py builds the inputs):
+Forward, per instance b of a batch (model/inference/crops.py builds the inputs):
     rgb B x 3 x S x S, points B x N x 3 [m], choose B x N, obj_idx B
     -> quats B x A x 4 (w first, anchor-composed), sigma B x A in (0, 1),
        directions B x N x 3 unit vectors from each point towards the centre.

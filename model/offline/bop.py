@@ -76,7 +76,7 @@ def load_models_info(path: str | Path) -> dict[int, ModelInfo]:
 
 
 def save_models_info(path: str | Path, objects) -> None:
-    """models_info.json from model.objects.ObjectModel entries (sizes in mm, as BOP)."""
+    """models_info.json from model.inference.objects.ObjectModel entries (sizes in mm, as BOP)."""
     data = {}
     for o in objects:
         v = np.asarray(o.vertices) / MM

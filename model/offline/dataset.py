@@ -5,7 +5,7 @@ cloud and ``choose``, normalised RGB, the object's model points, ground-truth R 
 t, and the unit vectors from each point to the object centre. Crops are a fixed
 size, so the default collate batches instances of any box size.
 
-This module is for training only. Inference (model/pipeline.py) takes masks from
+This module is for training only. Inference (model/inference/pipeline.py) takes masks from
 the segmentation network or the caller, never from here.
 """
 
@@ -19,8 +19,8 @@ import torch
 import trimesh
 from torch.utils.data import DataLoader, Dataset
 
+from ..inference.crops import make_pose_input
 from .bop import BopDataset, load_model_ply
-from .crops import make_pose_input
 
 
 @dataclass(frozen=True)

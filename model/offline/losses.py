@@ -25,7 +25,7 @@ from typing import NamedTuple
 import torch
 from torch.nn import functional as F
 
-from .rotations import quaternion_to_matrix
+from ..inference.rotations import quaternion_to_matrix
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ Batched over instances and hypotheses (in chunks, to bound memory), torch only.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -264,28 +265,43 @@ def symmetric_twins(P: torch.Tensor, discrete: torch.Tensor, axis: torch.Tensor,
     return (identity | (keeps_axis & has_axis[:, None, None])).any(-1)
 
 
-def symmetry_tensors(objects: list[dict], rows: list[int], device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(discrete B x G x 3 x 3 with identity first, axis B x 3) of ``rows`` of checkpoint object entries
-    (``symmetries_discrete``: row-major 4 x 4 lists, ``continuous_axis``: 3 numbers or None)."""
+def symmetry_tensors(symmetries: list[tuple], rows: list[int], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(discrete B x G x 3 x 3 with identity first, axis B x 3) of ``rows`` of per-object symmetries.
+
+    ``symmetries[r]`` is (discrete: row-major 4 x 4 transforms, continuous axis: 3 numbers or None), as
+    ``CheckpointObject.symmetry`` gives it.
+    """
     rots = [[torch.eye(3)] + [torch.tensor(T, dtype=torch.float32).reshape(4, 4)[:3, :3]
-                              for T in objects[r].get("symmetries_discrete") or []] for r in rows]  # fmt: skip
+                              for T in symmetries[r][0] or ()] for r in rows]  # fmt: skip
     G = max(len(x) for x in rots)
     discrete = torch.stack([torch.stack(x + [torch.eye(3)] * (G - len(x))) for x in rots])
-    axis = torch.stack([torch.tensor(objects[r].get("continuous_axis") or [0.0, 0.0, 0.0], dtype=torch.float32)
+    axis = torch.stack([torch.tensor(symmetries[r][1] or [0.0, 0.0, 0.0], dtype=torch.float32)
                         for r in rows])  # fmt: skip
     return discrete.to(device), axis.to(device)
 
 
+@dataclass(frozen=True)
+class RefineConfig:
+    """The settings of ``verify_and_refine`` (docs/refine.md); ``PipelineConfig.refine`` makes one."""
+
+    top_k: int = 10  # ICP from each of the k lowest-sigma anchors (1 = the lowest sigma alone)
+    icp_iters: int = 5  # ICP steps per hypothesis (0 = score them as they are)
+    trunc: float = 0.02  # [m] observed points farther than this from the model are ignored
+    polish_iters: int = 0  # more ICP steps for the kept pose only
+    twin_steps: int = 0  # the kept pose turned by 2 pi / n steps about the principal axes (0 = no twins)
+    twin_keep: int = 0  # only the twins that fit best unrefined get ICP (0 = all)
+    free_space_weight: float = 0.0  # + weight x trunc x the free-space violation (0 = fit alone)
+    free_space_tol: float = 0.01  # [m]
+    free_space_margin_px: int = 4
+
+
 @torch.no_grad()
 def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Tensor, sigma: torch.Tensor,
-                      t: torch.Tensor, model: torch.Tensor, top_k: int = 10, icp_iters: int = 5,
-                      trunc: float = 0.02, depth: torch.Tensor | None = None, K: torch.Tensor | None = None,
-                      free_space_weight: float = 0.0, free_space_tol: float = 0.01,
-                      free_space_margin_px: int = 4, polish_iters: int = 0,
-                      normals: torch.Tensor | None = None, twin_steps: int = 0, twin_keep: int = 0,
-                      info: dict | None = None, symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
-                      ) -> tuple[torch.Tensor, ...]:  # fmt: skip
-    """ICP from each of the ``top_k`` lowest-sigma anchors, keep the best fit.
+                      t: torch.Tensor, model: torch.Tensor, cfg: RefineConfig = RefineConfig(), *,
+                      normals: torch.Tensor | None = None, depth: torch.Tensor | None = None,
+                      K: torch.Tensor | None = None, symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
+                      info: dict | None = None) -> tuple[torch.Tensor, ...]:  # fmt: skip
+    """ICP from each of ``cfg.top_k`` lowest-sigma anchors, keep the best fit (``RefineConfig``'s fields below).
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
     of every anchor, sigma B x A, t B x 3 voted centre, model B x M x 3 model points [m].
@@ -309,17 +325,17 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
     B, A = sigma.shape
-    if free_space_weight > 0 and (depth is None or K is None):
+    if cfg.free_space_weight > 0 and (depth is None or K is None):
         raise ValueError("free_space_weight > 0 needs the depth image and K")
-    k = max(1, min(int(top_k), A))
+    k = max(1, min(int(cfg.top_k), A))
+    twin_steps, twin_keep, icp_iters, trunc = cfg.twin_steps, cfg.twin_keep, cfg.icp_iters, cfg.trunc
     chunk = max(1, _MAX_HYPOTHESES // max(k, 3 * (int(twin_steps) - 1)))
     if B > chunk:  # bound the B*k x N x M distance tensors
         infos = [{} for _ in range(0, B, chunk)]
-        parts = [verify_and_refine(points[i:i + chunk], valid[i:i + chunk], quats[i:i + chunk], sigma[i:i + chunk],
-                                   t[i:i + chunk], model[i:i + chunk], top_k, icp_iters, trunc, depth, K,
-                                   free_space_weight, free_space_tol, free_space_margin_px, polish_iters,
-                                   None if normals is None else normals[i:i + chunk], twin_steps, twin_keep,
-                                   infos[n], None if symmetry is None else tuple(x[i:i + chunk] for x in symmetry))
+        part = lambda x, i: None if x is None else x[i:i + chunk]  # noqa: E731
+        parts = [verify_and_refine(*(x[i:i + chunk] for x in (points, valid, quats, sigma, t, model)), cfg,
+                                   normals=part(normals, i), depth=depth, K=K, info=infos[n],
+                                   symmetry=None if symmetry is None else tuple(x[i:i + chunk] for x in symmetry))
                  for n, i in enumerate(range(0, B, chunk))]  # fmt: skip
         if info is not None:
             for key in infos[0]:
@@ -328,7 +344,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
     t_k = t[:, None].expand(B, k, 3).reshape(B * k, 3)
-    score_args = (depth, K, free_space_weight, free_space_tol, free_space_margin_px)
+    score_args = (depth, K, cfg.free_space_weight, cfg.free_space_tol, cfg.free_space_margin_px)
     geom = (points, valid, model, normals, None if normals is None else point_spacing(model))  # once per call
     R_k, t_k, fit, score = _refine_and_score(*geom, R_k, t_k, k, icp_iters, trunc, *score_args)
     best = score.argmin(dim=1)
@@ -367,7 +383,7 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         from_twin = win
     if info is not None:
         info["from_twin"], info["symmetric_twins"] = from_twin, n_same
-    if polish_iters > 0:
-        R, t = icp(points, valid, model, R, t, polish_iters, trunc, normals)
+    if cfg.polish_iters > 0:
+        R, t = icp(points, valid, model, R, t, cfg.polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)
     return R, t, anchor, residual

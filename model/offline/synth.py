@@ -39,6 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..inference.objects import ObjectModel, load_object_set
 from .bop import (
     Camera,
     GtPose,
@@ -49,7 +50,6 @@ from .bop import (
     save_scene_gt,
     save_scene_gt_info,
 )
-from .objects import ObjectModel, load_object_set
 
 APPEARANCES = ("random", "material", "flat", "texture", "grey")
 DISTRACTOR_SETS = ("random_urdfs", "primitives", "meshes")

@@ -18,50 +18,79 @@ import torch
 from .crops import collate, make_pose_input, to_device
 from .segnet import Instance, extract_instances, seg_input
 
+ICP_MODES = ("plane", "point")
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
+    """Every setting of the frame path; the defaults are what pose_node ships (pose_node/params.py reads them).
+
+    :meth:`paper` is the paper's pose stage: the lowest-sigma anchor, no verification, ICP or gates.
+    """
+
     min_area: int = 100  # segmentation regions below this are dropped [px]
-    seg_min_conf: float = 0.6  # a class is an object of its region when this sure (model/segnet.py)
+    seg_min_conf: float = 0.35  # a class is an object of its region when this sure (model/inference/segnet.py)
     min_points: int = 30  # instances with fewer mask & depth pixels are skipped
     hyps_per_round: int = 128
     max_rounds: int = 20
     inlier_threshold: float = 0.99
     seed: int = 0  # voting generator seed: the same frame gives the same poses
-    # depth-based verification of the top-k anchors and ICP (model/refine.py; 0 = the paper's choice)
-    verify_top_k: int = 0
-    icp_iters: int = 0
+    # depth-based verification of the top-k anchors and ICP (model/inference/refine.py; 0 = the paper's choice)
+    verify_top_k: int = 10
+    icp_iters: int = 5
     refine_trunc: float = 0.02  # [m] correspondences farther than this are ignored
     refine_model_points: int = 256
     # verification: + weight x refine_trunc x the fraction of model points the pose puts in front of the
     # observed depth (more than free_space_tol) — surface where the camera saw through (0 = off)
-    free_space_weight: float = 0.0
+    free_space_weight: float = 1.0
     free_space_tol: float = 0.01  # [m]
-    free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (model/refine.py)
-    polish_iters: int = 0  # more ICP steps for the kept hypothesis only
-    # ICP: "point" = point-to-point (Kabsch); "plane" = point-to-plane on the model's normals (model/refine.py)
-    icp_mode: str = "point"
+    free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (refine.py)
+    polish_iters: int = 10  # more ICP steps for the kept hypothesis only
+    # ICP: "plane" = point-to-plane on the model's normals; "point" = point-to-point (Kabsch) (refine.py)
+    icp_mode: str = "plane"
     # verification: also ICP from the kept pose turned by 2 pi i / twin_steps about each of the model's principal
-    # axes, and keep a twin that scores better (model/refine.py; 0 = off)
-    twin_steps: int = 0
-    twin_keep: int = 0  # of the twins, only these many that score best before ICP get it (0 = all)
+    # axes, and keep a twin that scores better (model/inference/refine.py; 0 = off)
+    twin_steps: int = 8
+    twin_keep: int = 4  # of the twins, only these many that score best before ICP get it (0 = all)
     # drop mask pixels whose depth is farther than depth_gate x diameter from the mask's median depth:
     # a predicted mask that bleeds onto the table or a neighbour would pull the cloud (0 = off)
-    depth_gate: float = 0.0
+    depth_gate: float = 0.5
     # skip a region whose points spread wider across the view than size_gate x the object's diameter (5th
     # to 95th percentile of x and of y, after the depth gate): a patch of floor or a larger distractor that
     # the segmentation named, which no pose of the object can explain (0 = off)
-    size_gate: float = 0.0
+    size_gate: float = 1.5
     # the segmentation network's input is at most this many pixels, whatever the image size and focal
     # length ask for (SegNetConfig.input_focal): its time and memory have a ceiling
     max_seg_pixels: int = 1280 * 960
 
+    @classmethod
+    def paper(cls, **overrides) -> PipelineConfig:
+        """The paper's pose stage: the lowest-sigma anchor's rotation and the voted centre, as they are.
+
+        Segmentation and voting keep the shipped settings; ``overrides`` change any field.
+        """
+        off = dict(verify_top_k=0, icp_iters=0, polish_iters=0, free_space_weight=0.0, icp_mode="point",
+                   twin_steps=0, twin_keep=0, depth_gate=0.0, size_gate=0.0)  # fmt: skip
+        return cls(**{**off, **overrides})
+
+    @property
+    def refine(self):
+        """The ``RefineConfig`` of verification and ICP (model/inference/refine.py)."""
+        from .refine import RefineConfig
+
+        return RefineConfig(top_k=max(1, self.verify_top_k), icp_iters=self.icp_iters, trunc=self.refine_trunc,
+                            polish_iters=self.polish_iters, twin_steps=self.twin_steps, twin_keep=self.twin_keep,
+                            free_space_weight=self.free_space_weight, free_space_tol=self.free_space_tol,
+                            free_space_margin_px=self.free_space_margin_px)
+
+    @property
+    def refines(self) -> bool:
+        """Verification or ICP runs (both need the objects' model points)."""
+        return self.verify_top_k > 0 or self.icp_iters > 0
+
 
 class Cancelled(Exception):
     """Raised by an ``estimate(check=)`` callback to abandon the frame in progress (shutdown, deactivate)."""
-
-
-ICP_MODES = ("point", "plane")
 
 
 @dataclass(frozen=True)
@@ -101,11 +130,11 @@ class Detection:
     box: tuple[int, int, int, int]
     seg_score: float
     fit_residual_m: float = float("nan")  # mean observed->model distance after refinement (when on)
-    # the pose is a twin's (model/refine.py): turned away from the anchor whose sigma is reported
+    # the pose is a twin's (model/inference/refine.py): turned away from the anchor whose sigma is reported
     from_twin: bool = False
-    # p(the pose is right) from the checkpoint's ConfidenceModel (model/confidence.py); NaN without one
+    # p(the pose is right) from the checkpoint's ConfidenceModel (model/inference/confidence.py); NaN without one
     confidence: float = float("nan")
-    features: np.ndarray | None = None  # model/confidence.py's FEATURES, when the pipeline computes them
+    features: np.ndarray | None = None  # model/inference/confidence.py's FEATURES, when the pipeline computes them
 
 
 def most_confident_first(detections: list) -> list:
@@ -115,12 +144,16 @@ def most_confident_first(detections: list) -> list:
 
 @dataclass(frozen=True)
 class PublishThresholds:
-    """pose_node's publish thresholds (its max_sigma, min_inlier_ratio, min_seg_score, min_confidence)."""
+    """pose_node's publish thresholds; the defaults are the node's (max_sigma, min_inlier_ratio, ...).
 
-    max_sigma: float
-    min_inlier_ratio: float
-    min_seg_score: float
-    min_confidence: float = 0.0
+    ``min_confidence`` > 0 needs the checkpoint's confidence model: a detection without a confidence
+    is then not published.
+    """
+
+    max_sigma: float = 0.5
+    min_inlier_ratio: float = 0.2
+    min_seg_score: float = 0.6
+    min_confidence: float = 0.5
 
     def reason(self, d: Detection) -> str | None:
         """Why detection ``d`` is not published, or None when it passes every threshold."""
@@ -152,14 +185,14 @@ class Skipped:
 class PosePipeline:
     def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu",
                  model_points: list | None = None, options: InferenceOptions = InferenceOptions(),
-                 symmetries: list[dict] | None = None, confidence=None):  # fmt: skip
+                 symmetries: list[tuple] | None = None, confidence=None):  # fmt: skip
         """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
 
         ``model_points[i]``: M x 3 model points [m] of row i, needed for verification / ICP.
-        ``symmetries[i]``: row i's declared symmetries as a checkpoint's object entry holds them
-        (``symmetries_discrete``, ``continuous_axis``; the entries themselves may be passed): twin
-        hypotheses that are symmetries of the object are skipped (model/refine.py).
-        ``confidence``: a ``ConfidenceModel`` (model/confidence.py; needs ``model_points``) that gives
+        ``symmetries[i]``: row i's declared symmetries, (discrete 4 x 4 transforms, continuous axis or
+        None) as ``CheckpointObject.symmetry`` gives them: twin hypotheses that are symmetries of the
+        object are skipped (model/inference/refine.py).
+        ``confidence``: a ``ConfidenceModel`` (model/inference/confidence.py; needs ``model_points``) that gives
         each detection its ``confidence``.
         """
         device = torch.device(device)
@@ -206,6 +239,33 @@ class PosePipeline:
         self.last_timings: dict[str, float] = {}
         self.sync_timings = False
 
+    @classmethod
+    def from_checkpoint(cls, directory, cfg: PipelineConfig = PipelineConfig(), device="cpu",
+                        options: InferenceOptions = InferenceOptions(), confidence: bool = True,
+                        segmentation: bool = True) -> PosePipeline:  # fmt: skip
+        """The pipeline of a checkpoint directory (model/inference/checkpoint.py), ready to run.
+
+        Loads pose.pt, seg.pt when present and ``segmentation`` is set, and confidence.json when present
+        and ``confidence`` is set; every object's model points and symmetries come from pose.pt. The
+        result also has ``objects`` (``CheckpointObject`` per pose-net row), ``checkpoint`` (the
+        directory) and ``pose_meta`` (pose.pt's plain-data header: code version, training state).
+        """
+        from pathlib import Path
+
+        from .checkpoint import CheckpointObject, load_checkpoint_dir
+        from .confidence import load_confidence
+
+        directory = Path(directory)
+        pose, pose_meta, seg, _ = load_checkpoint_dir(directory, device)
+        objects = [CheckpointObject.from_entry(e) for e in pose_meta["objects"]]
+        pipe = cls(seg if segmentation else None, pose, [o.obj_id for o in objects], cfg, device,
+                   model_points=[o.model_points for o in objects], options=options,
+                   symmetries=[o.symmetry for o in objects],
+                   confidence=load_confidence(directory) if confidence else None)  # fmt: skip
+        pipe.objects, pipe.checkpoint = objects, directory
+        pipe.pose_meta = {k: v for k, v in pose_meta.items() if k != "objects"}
+        return pipe
+
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=self._amp or torch.float32, enabled=self._amp is not None)
 
@@ -235,8 +295,7 @@ class PosePipeline:
     @cfg.setter
     def cfg(self, cfg: PipelineConfig) -> None:
         """Also at run time (the node's parameter updates): refinement needs model points."""
-        if (cfg.verify_top_k > 0 or cfg.icp_iters > 0 or cfg.depth_gate > 0 or cfg.size_gate > 0) \
-                and self.model_points is None:  # fmt: skip
+        if (cfg.refines or cfg.depth_gate > 0 or cfg.size_gate > 0) and self.model_points is None:
             raise ValueError("verify_top_k / icp_iters / depth_gate / size_gate need the objects' model points "
                              "(PosePipeline model_points=)")  # fmt: skip
         if cfg.twin_steps < 0 or cfg.twin_keep < 0:
@@ -364,7 +423,7 @@ class PosePipeline:
         R, t, anchor = pred.R, vote.center, pred.anchor
         refine_info = {}
         residual = torch.full((len(kept),), float("nan"))
-        if cfg.verify_top_k > 0 or cfg.icp_iters > 0:
+        if cfg.refines:
             from .refine import verify_and_refine
 
             rows = [i.class_id - 1 for i in kept]
@@ -375,15 +434,10 @@ class PosePipeline:
             if cfg.free_space_weight > 0:
                 depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))
                 fs = dict(depth=to_device(depth, self.device),
-                          K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device),
-                          free_space_weight=cfg.free_space_weight, free_space_tol=cfg.free_space_tol,
-                          free_space_margin_px=cfg.free_space_margin_px)  # fmt: skip
+                          K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device))
             R, t, anchor, residual = verify_and_refine(
                 batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
-                top_k=cfg.verify_top_k if cfg.verify_top_k > 0 else 1, icp_iters=cfg.icp_iters,
-                trunc=cfg.refine_trunc, polish_iters=cfg.polish_iters, normals=normals,
-                twin_steps=cfg.twin_steps, twin_keep=cfg.twin_keep,
-                info=refine_info, symmetry=sym, **fs)  # fmt: skip
+                cfg.refine, normals=normals, info=refine_info, symmetry=sym, **fs)
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             t0 = self._lap("refine", t0)
             check()

@@ -1,6 +1,6 @@
 """Training loops for the pose and segmentation networks (``rgbd-pose train-pose`` / ``train-seg``).
 
-Both write a checkpoint after every epoch (model/checkpoint.py, safe to load),
+Both write a checkpoint after every epoch (model/inference/checkpoint.py, safe to load),
 a CSV log of every step and a JSON summary, resume from their own checkpoint,
 use bf16 autocast on CUDA, and run multi-GPU under ``torchrun`` (DDP; rank 0
 logs and saves). The paper's learning-rate schedule is an option: x0.6 once the
@@ -22,18 +22,18 @@ import torch
 import yaml
 from torch.nn import functional as F
 
-from .checkpoint import (
+from ..inference.checkpoint import (
     load_pose_checkpoint,
     load_seg_checkpoint,
     object_meta,
     save_pose_checkpoint,
     save_seg_checkpoint,
 )
+from ..inference.objects import load_object_set
+from ..inference.posenet import build_pose_net
+from ..inference.segnet import SegNetConfig, build_seg_net, seg_input
 from .dataset import Augment, PoseSamples, color_jitter
 from .losses import LossWeights, pose_loss
-from .objects import load_object_set
-from .posenet import build_pose_net
-from .segnet import SegNetConfig, build_seg_net, seg_input
 
 
 @dataclass(frozen=True)
@@ -43,14 +43,14 @@ class TrainPoseConfig:
     rotation: str = "anchors"  # "regression": the ablation baseline
     shared_global: bool = False
     regulariser_weight: float = 2.0  # 0: the "without L_reg" ablation
-    ranking_weight: float = 0.0  # L_rank (model/losses.py), beyond the paper; 0 = the paper's loss
+    ranking_weight: float = 0.0  # L_rank (model/offline/losses.py), beyond the paper; 0 = the paper's loss
     epochs: int = 20
     batch_size: int = 8
     lr: float = 1e-4
     lr_schedule: str = "none"  # "paper": decay on validation ADD(-S), method.md
     n_model_points: int = 500
     augment: bool = True
-    mask_noise: float = 0.0  # probability of a segmenter-like mask error per sample (model/dataset.py Augment)
+    mask_noise: float = 0.0  # probability of a segmenter-like mask error per sample (model/offline/dataset.py Augment)
     min_visib_fract: float = 0.2
     val_fraction: float = 0.1  # held-out instances for validation (by scene) when no val split is given
     workers: int = 0
@@ -74,7 +74,7 @@ class TrainSegConfig:
     lr_drop_epoch: int = 0
     lr_drop_factor: float = 0.1
     background_weight: float = 0.3  # background outnumbers objects ~50:1
-    depth_input: str = "none"  # "normals": the SegNet also sees the depth's surface normals (model/segnet.py)
+    depth_input: str = "none"  # "normals": the SegNet also sees the depth's surface normals (model/inference/segnet.py)
     normal_window: int = 0  # those normals from the depth smoothed over +-w pixels (SegNetConfig.normal_window)
     # > 0: every frame is scaled so that its focal length is this many pixels (SegNetConfig.input_focal),
     # times exp(U(-j, j)) with j = focal_jitter (apparent distance), and trained on random crop_size crops
@@ -142,7 +142,7 @@ def _split_by_scene(items, fraction: float, seed: int):
 def _init_weights(load_fn, ckpt: Path, dev, net) -> None:
     """Start from another checkpoint's weights (fine-tuning): same architecture, fresh optimizer and epoch 0.
     A SegNet may start from a narrower one (``widen_state``: lite -> mid)."""
-    from .segnet import SegNet, widen_state
+    from ..inference.segnet import SegNet, widen_state
 
     loaded, _ = load_fn(ckpt, dev)
     try:

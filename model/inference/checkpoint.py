@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import pickle
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +32,9 @@ class CheckpointError(ValueError):
 
 
 def _version() -> str:
-    try:
-        from rgbd_pose import __version__
+    from .._version import __version__
 
-        return __version__
-    except ImportError:  # model/ works without the CLI package
-        return "unknown"
+    return __version__
 
 
 def _tuples(x):
@@ -46,6 +44,39 @@ def _tuples(x):
     return x
 
 
+@dataclass(frozen=True, eq=False)
+class CheckpointObject:
+    """One object of a pose checkpoint, as the pipeline, the node and evaluation read it.
+
+    Pose-net row i and segmentation class i + 1 are the checkpoint's i-th object.
+    """
+
+    obj_id: int  # BOP id
+    name: str  # a ROS topic token (the node's ~/<name>/pose)
+    diameter: float  # [m]
+    symmetric: bool  # scored with ADD-S, trained with the nearest-point loss
+    model_points: torch.Tensor  # M x 3 [m], model frame
+    symmetries_discrete: tuple[tuple[float, ...], ...] = ()  # row-major 4 x 4 model-frame transforms
+    continuous_axis: tuple[float, float, float] | None = None  # model-frame axis of a continuous symmetry
+    mesh_vertices: torch.Tensor | None = None  # V x 3 [m], for markers
+    mesh_faces: torch.Tensor | None = None  # F x 3 vertex indices
+
+    @classmethod
+    def from_entry(cls, e: dict) -> CheckpointObject:
+        """From a checkpoint's plain-data entry (``object_meta``)."""
+        axis = e.get("continuous_axis")
+        return cls(obj_id=int(e["obj_id"]), name=str(e["name"]), diameter=float(e["diameter"]),
+                   symmetric=bool(e.get("symmetric", False)), model_points=e["model_points"],
+                   symmetries_discrete=tuple(tuple(float(v) for v in T) for T in e.get("symmetries_discrete") or ()),
+                   continuous_axis=None if axis is None else tuple(float(v) for v in axis),
+                   mesh_vertices=e.get("mesh_vertices"), mesh_faces=e.get("mesh_faces"))  # fmt: skip
+
+    @property
+    def symmetry(self) -> tuple[tuple[tuple[float, ...], ...], tuple[float, float, float] | None]:
+        """(discrete symmetries, continuous axis): what ``refine.symmetry_tensors`` takes per object."""
+        return self.symmetries_discrete, self.continuous_axis
+
+
 def pose_config_from_dict(d: dict) -> PoseNetConfig:
     d = dict(d)
     color = ColorConfig(**{k: _tuples(v) for k, v in d.pop("color").items()})
@@ -53,7 +84,7 @@ def pose_config_from_dict(d: dict) -> PoseNetConfig:
 
 
 def object_meta(objects) -> list[dict]:
-    """Checkpoint metadata from model.objects.ObjectModel entries (model points sampled once)."""
+    """Checkpoint metadata from model.inference.objects.ObjectModel entries (model points sampled once)."""
     return [
         {
             "obj_id": int(o.obj_id),
@@ -156,6 +187,12 @@ def load_checkpoint_dir(directory, device="cpu"):
     return pose, pose_meta, seg, seg_meta
 
 
+def checkpoint_objects(directory) -> list[CheckpointObject]:
+    """The objects of a checkpoint directory's pose.pt, one per pose-net row."""
+    _, meta = load_pose_checkpoint(Path(directory) / "pose.pt")
+    return [CheckpointObject.from_entry(e) for e in meta["objects"]]
+
+
 def refresh_symmetries(objects: list[dict], objects_yaml) -> list[dict]:
     """``objects`` (a pose checkpoint's entries) with the symmetries ``objects_yaml`` declares now.
 
@@ -204,3 +241,29 @@ def export_checkpoint_dir(src, dst, objects_yaml=None) -> dict[str, int]:
         tmp.replace(dst / name)
         sizes[name] = (dst / name).stat().st_size
     return sizes
+
+
+DEMO_CHECKPOINT = "demo"
+_SOURCE_ROOT = Path(__file__).resolve().parents[2]  # the source tree, in an editable install
+_SOURCE_CHECKPOINTS = _SOURCE_ROOT / "checkpoints"
+
+
+def checkpoints_dir() -> Path:
+    """The shipped checkpoints/ folder: the source tree's or share/rgbd_pose/checkpoints."""
+    if _SOURCE_CHECKPOINTS.is_dir() or (_SOURCE_ROOT / "config").is_dir():  # a source tree (editable install)
+        return _SOURCE_CHECKPOINTS
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory("rgbd_pose")) / "checkpoints"
+
+
+def resolve_checkpoint(path: str | Path | None = None) -> Path:
+    """A checkpoint directory: ``path``, or the shipped checkpoints/demo when empty.
+
+    FileNotFoundError names the directory and what a checkpoint directory holds.
+    """
+    directory = Path(path) if path else checkpoints_dir() / DEMO_CHECKPOINT
+    if not (directory / "pose.pt").is_file():
+        hint = "" if path else " (the shipped demo checkpoint is missing: train one, docs/training.md)"
+        raise FileNotFoundError(f"checkpoint directory {directory} has no pose.pt{hint}")
+    return directory

@@ -4,7 +4,7 @@ Writes results.csv (BOP), detections.csv (each counted detection's scores, pose 
 label and whether its pose is right: ``DETECTION_COLUMNS``), metrics.json / metrics.md and
 accuracy_curves.png.
 
-Inference sees sensor data only (model/pipeline.py). Ground truth is read after a
+Inference sees sensor data only (model/inference/pipeline.py). Ground truth is read after a
 frame's poses are estimated, to match and score them; ``gt_masks=True`` hands the
 pipeline the ground-truth visible masks instead of the segmentation, to isolate the
 pose stage, and is reported as such.
@@ -35,16 +35,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ..inference.confidence import FEATURES
+from ..inference.crops import mask_box
+from ..inference.pipeline import PipelineConfig, PosePipeline, PublishThresholds
+from ..inference.segnet import Instance
 from .bop import BopDataset
-from .checkpoint import load_checkpoint_dir
-from .confidence import FEATURES, load_confidence
-from .crops import mask_box
 from .metrics import BopResult, add, add_s, adds, auc, re, save_bop_results, te
-from .pipeline import PipelineConfig, PosePipeline, PublishThresholds
-from .segnet import Instance
 
 DETECTION_IOU = 0.5  # box IoU for a detection to find its ground-truth instance (PASCAL VOC's rule)
-# detections.csv: every counted detection's scores and pose features (model/confidence.py), its
+# detections.csv: every counted detection's scores and pose features (model/inference/confidence.py), its
 # first-stage label (true / false / ignored) and whether its pose is right (ADD(-S) < 0.1 d)
 DETECTION_COLUMNS = ("scene_id", "im_id", "obj_id", "seg_score", "sigma", "inlier_ratio", "confidence",
                      *(f"f_{n}" for n in FEATURES), "first_stage", "pose_right")  # fmt: skip
@@ -58,16 +57,12 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    pose_net, pose_meta, seg_net, _ = load_checkpoint_dir(ckpt_dir, device)
-    confidence = load_confidence(ckpt_dir)
-    objects = {o["obj_id"]: o for o in pose_meta["objects"]}
-    obj_ids = [o["obj_id"] for o in pose_meta["objects"]]
-    if seg_net is None and not gt_masks:
-        raise ValueError(f"{ckpt_dir} has no seg.pt: pass --gt-masks to evaluate the pose stage alone")
     config = config or PipelineConfig()
-    pipe = PosePipeline(seg_net, pose_net, obj_ids, config, device,
-                        model_points=[o["model_points"] for o in pose_meta["objects"]],
-                        symmetries=pose_meta["objects"], confidence=confidence)  # fmt: skip
+    pipe = PosePipeline.from_checkpoint(ckpt_dir, config, device, segmentation=not gt_masks)
+    if pipe.seg_net is None and not gt_masks:
+        raise ValueError(f"{ckpt_dir} has no seg.pt: pass --gt-masks to evaluate the pose stage alone")
+    objects = {o.obj_id: o for o in pipe.objects}
+    obj_ids = [o.obj_id for o in pipe.objects]
     pipe.pose_features = True  # detections.csv carries them, for rgbd-pose calibrate
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
@@ -115,15 +110,15 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
 
 
 def bop_score(d) -> float:
-    """A detection's score in BOP results: its confidence (model/confidence.py), else 1 - sigma."""
+    """A detection's score in BOP results: its confidence (model/inference/confidence.py), else 1 - sigma."""
     return float(d.confidence) if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0, 1))
 
 
 def pose_right(d, g, objects: dict, threshold: float = 0.1) -> bool:
     """Detection ``d``'s pose has ADD(-S) below ``threshold`` x the diameter against ground truth ``g``."""
     o = objects[g.obj_id]
-    err = add_s(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o["model_points"].numpy(), bool(o.get("symmetric", False)))
-    return err < threshold * o["diameter"]
+    err = add_s(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o.model_points.numpy(), bool(o.symmetric))
+    return err < threshold * o.diameter
 
 
 def visib_fractions(ds, scene_id: int, im_id: int) -> list[float] | None:
@@ -173,7 +168,7 @@ def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int,
             best = min(cands, key=lambda i: np.linalg.norm(detections[i].t_m2c - g.t_m2c))
             used.add(best)
             d = detections[best]
-            pts = objects[g.obj_id]["model_points"].numpy()
+            pts = objects[g.obj_id].model_points.numpy()
             rec.update(add=add(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
                        adds=adds(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
                        re=re(d.R_m2c, g.R_m2c), te=te(d.t_m2c, g.t_m2c), sigma=d.sigma)  # fmt: skip
@@ -242,9 +237,9 @@ def summarise_first_stage(frames: list[dict], objects: dict) -> dict:
         conf = {}
         for f in found:
             if f is not None and f != obj_id:
-                conf[objects[f]["name"]] = conf.get(objects[f]["name"], 0) + 1
-        confusions[o["name"]] = conf
-        per[str(obj_id)] = {"name": o["name"], "instances": len(found), "found": tp,
+                conf[objects[f].name] = conf.get(objects[f].name, 0) + 1
+        confusions[o.name] = conf
+        per[str(obj_id)] = {"name": o.name, "instances": len(found), "found": tp,
                             "missed": sum(1 for f in found if f is None), "confused": sum(conf.values()),
                             "recall": tp / len(found) if found else float("nan"),
                             "false_detections": false,
@@ -268,19 +263,19 @@ def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int,
         rs = [r for r in records if r["obj_id"] == obj_id]
         if not rs:
             continue
-        sym = o["symmetric"]
+        sym = o.symmetric
         e_adds = np.array([r["adds"] for r in rs])
         e_mix = e_adds if sym else np.array([r["add"] for r in rs])
         finite = np.isfinite(e_mix)
         per[str(obj_id)] = {
-            "name": o["name"], "symmetric": sym, "instances": len(rs), "detected": int(finite.sum()),
-            "add_s_accuracy_0.1d": float(np.mean(e_mix < 0.1 * o["diameter"])),
+            "name": o.name, "symmetric": sym, "instances": len(rs), "detected": int(finite.sum()),
+            "add_s_accuracy_0.1d": float(np.mean(e_mix < 0.1 * o.diameter)),
             "adds_auc": auc(e_adds), "add_s_auc": auc(e_mix),
             "rotation_error_deg_median": float(np.median([r["re"] for r in rs])),
             "translation_error_mm_median": float(np.median([r["te"] for r in rs])),
         }  # fmt: skip
     all_adds = np.array([r["adds"] for r in records]) if records else np.array([np.inf])
-    all_mix = np.array([r["adds"] if objects[r["obj_id"]]["symmetric"] else r["add"] for r in records]) \
+    all_mix = np.array([r["adds"] if objects[r["obj_id"]].symmetric else r["add"] for r in records]) \
         if records else np.array([np.inf])  # fmt: skip
     mean = lambda key: float(np.mean([v[key] for v in per.values()])) if per else float("nan")  # noqa: E731
     return {
@@ -331,10 +326,10 @@ def plot_curves(records: list[dict], objects: dict, path: Path) -> None:
     thresholds = np.linspace(0, 0.1, 101)
     fig, ax = plt.subplots(figsize=(6, 4))
     for obj_id, o in objects.items():
-        e = np.array([r["adds"] if o["symmetric"] else r["add"] for r in records
+        e = np.array([r["adds"] if o.symmetric else r["add"] for r in records
                       if r["obj_id"] == obj_id and not r.get("excluded")])  # fmt: skip
         if e.size:
-            ax.plot(thresholds * 100, [(e < t).mean() for t in thresholds], label=o["name"])
+            ax.plot(thresholds * 100, [(e < t).mean() for t in thresholds], label=o.name)
     ax.set_xlabel("ADD(-S) threshold [cm]")
     ax.set_ylabel("accuracy")
     ax.set_ylim(0, 1)

@@ -105,7 +105,7 @@ def add_s_batch(R_est, t_est, R_gt, t_gt, pts, symmetric) -> torch.Tensor:
 
 def re_batch(R_est: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
     """B rotation errors [deg]."""
-    from .rotations import geodesic_angle
+    from ..inference.rotations import geodesic_angle
 
     return torch.rad2deg(geodesic_angle(R_est, R_gt))
 

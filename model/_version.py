@@ -1,4 +1,7 @@
-"""The package version, read from the installed metadata (source: package.xml)."""
+"""The package version, read from the installed metadata (source: package.xml).
+
+It lives at the bottom of the stack, beside the code that stamps it into checkpoints.
+"""
 
 import re
 from importlib import metadata
