@@ -114,3 +114,87 @@ def object_reports(out: Outcome, published_ids: dict[int, str], warn_sigma: floa
 def stale_reports(reports: list[Status], silent_for: float) -> list[Status]:
     """The last frame's object statuses while no frame comes: WARN, not repeated as if current."""
     return [Status(r.name, "WARN", f"no input for {silent_for:.1f} s (last frame: {r.message})") for r in reports]
+
+
+_LOG_EVERY_S = 5.0  # throttle: one log line per problem cause per this many seconds
+
+
+class NodeHealth:
+    """The node's counters and the last frame's object statuses, shared by its threads (one lock).
+
+    The node calls :meth:`problem`, :meth:`count` and :meth:`frame_done` as frames come and go, and
+    :meth:`take` once per diagnostics period.
+    """
+
+    COUNTERS = ("frames_too_old", "frames_abandoned", "images_too_large")
+
+    def __init__(self, log_every_s: float = _LOG_EVERY_S):
+        import threading
+
+        self._lock = threading.Lock()
+        self._log_every_s = log_every_s
+        self._problems: Counter = Counter()  # cause -> frames since the last take()
+        self._messages: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
+        self._last_log: dict[str, float] = {}
+        self._counts = dict.fromkeys(("frames_rejected", "frames_processed", *self.COUNTERS), 0)
+        self._reports: list[Status] = []
+        self._detections = 0
+
+    def problem(self, cause: str, level: str, message: str, now: float, frame: bool = True) -> bool:
+        """Count a rejected input (``frame``: a synchronised frame, else a single message); True when it
+        should be logged now (at most once per cause every ``log_every_s``)."""
+        with self._lock:
+            self._problems[cause] += 1
+            self._counts["frames_rejected"] += frame
+            self._messages[cause] = (level, message)
+            log = now - self._last_log.get(cause, -1e9) >= self._log_every_s
+            if log:
+                self._last_log[cause] = now
+        return log
+
+    def count(self, counter: str) -> None:
+        with self._lock:
+            self._counts[counter] += 1
+
+    def frame_done(self, reports: list[Status], n_detections: int) -> None:
+        with self._lock:
+            self._counts["frames_processed"] += 1
+            self._reports, self._detections = reports, n_detections
+
+    def counts(self) -> dict[str, int]:
+        """The counters since the node started (frames_processed, frames_rejected, frames_too_old, ...)."""
+        with self._lock:
+            return dict(self._counts)
+
+    def take(self) -> tuple[Status, list[Status], dict]:
+        """(the input status of the period now ending, the last frame's object statuses, the counters)."""
+        with self._lock:
+            problems, self._problems = self._problems, Counter()
+            counts = {**self._counts, "detections_last_frame": self._detections}
+            return input_status(problems, dict(self._messages)), list(self._reports), counts
+
+
+def node_status(notes: list[str], config_error: str, state: str, latency, stages: dict, counts: dict, slot, sync,
+                device: str, model: str) -> Status:  # fmt: skip
+    """The node's own status: WARN with ``notes`` (sync, silence), ERROR when not configured, else OK; its
+    values are the counters (``NodeHealth.take``), rate and latency (``latency``, ``stages``: RollingStats),
+    the mailbox's (``slot``: LatestSlot) and the synchroniser's (``sync``: ApproximateTimeSync or None)."""
+    level = "WARN" if notes else "OK"
+    if config_error:
+        level, notes = "ERROR", [f"not configured: {config_error}"]
+    stats, p50 = latency.summary(), {k: v.summary()["latency_p50_ms"] for k, v in stages.items()}
+    st = sync.stats if sync is not None else None
+    values = {
+        "state": state, "rate_hz": stats["rate_hz"], "latency_p50_ms": stats["latency_p50_ms"],
+        "latency_p95_ms": stats["latency_p95_ms"], **counts, "frames_dropped": slot.dropped,
+        "unsynced_dropped": sum(st.evicted) if st else 0, "messages_received": sum(st.received) if st else 0,
+        "frames_synchronised": slot.put_count, "sync_resets": st.resets if st else 0,
+        "since_arrival_p50_ms": p50["arrival"], "inference_p50_ms": p50["inference"],
+        "ros_overhead_p50_ms": p50["ros"], "device": device, "model": model,
+    }  # fmt: skip
+    if device == "cuda":
+        import torch
+
+        values["gpu_memory_allocated_mb"] = torch.cuda.memory_allocated() / 2**20
+        values["gpu_memory_reserved_mb"] = torch.cuda.memory_reserved() / 2**20
+    return Status("node", level, "; ".join(notes) or "running", values)

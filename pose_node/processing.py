@@ -37,6 +37,14 @@ class InputProblem(Exception):
         self.cause, self.level = cause, level
 
 
+def check_age(age_ms: float, max_age_ms: float) -> None:
+    """InputProblem ``frame_too_old`` (WARN) when a frame stamped ``age_ms`` ago is older than the limit (0 = off)."""
+    if max_age_ms > 0 and age_ms > max_age_ms:
+        raise InputProblem("frame_too_old", f"frame stamped {age_ms:.0f} ms ago, older than max_age_ms="
+                           f"{max_age_ms:g} (a camera clock out of step with this machine's needs "
+                           "max_age_ms:=0 or time synchronisation)", level="WARN")  # fmt: skip
+
+
 def parse_object_names(spec: str) -> list[str]:
     """The ``objects`` parameter ("mug, duck") as names; empty = every object of the checkpoint."""
     return [s.strip() for s in str(spec).split(",") if s.strip()]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -119,3 +120,31 @@ class ApproximateTimeSync:
         self._callback(*msgs)
         return True
 
+
+class LatestBySize:
+    """The latest message (CameraInfo) per image size, the ``kept`` most recent sizes.
+
+    A camera that changes resolution keeps frames of both sizes usable while they are in flight.
+    """
+
+    def __init__(self, kept: int = 4):
+        self._kept = kept
+        self._by_size: OrderedDict[tuple[int, int], object] = OrderedDict()  # newest last
+
+    def put(self, msg) -> None:
+        key = (int(msg.width), int(msg.height))
+        self._by_size.pop(key, None)
+        self._by_size[key] = msg
+        while len(self._by_size) > self._kept:
+            self._by_size.popitem(last=False)
+
+    def latest(self):
+        """The latest message of any size, or None."""
+        return next(reversed(self._by_size.values()), None)
+
+    def get(self, image):
+        """The latest message of ``image``'s size, else the latest one (decoding then names the mismatch)."""
+        return self._by_size.get((int(image.width), int(image.height)), self.latest())
+
+    def clear(self) -> None:
+        self._by_size.clear()

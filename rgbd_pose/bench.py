@@ -503,7 +503,7 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
     out: dict[str, dict] = {}
     try:
         if node.trigger_configure().name != "SUCCESS":
-            raise RuntimeError(f"pose_node configure failed: {node._config_error_text()}")
+            raise RuntimeError(f"pose_node configure failed: {node.config_error}")
         node.trigger_activate()
         client = rclpy.create_node("bench_large_frame_client", context=ctx)
         q = qos_profile_sensor_data
@@ -511,7 +511,7 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
         pubs = (client.create_publisher(CameraInfo, topics["camera_info"], q),
                 client.create_publisher(Image, topics["rgb"], q),
                 client.create_publisher(Image, topics["depth"], q))  # fmt: skip
-        name = node._objects[0].name
+        name = node.objects[0].name
         got: dict[int, float] = {}
         lock = threading.Lock()
 

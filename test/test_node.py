@@ -65,6 +65,7 @@ class Client:
 
     def __init__(self, context, names, prefix="", node_name="pose_node", tag="client"):
         self.node = rclpy.create_node(f"test_{tag}", context=context)
+        self.node_name = node_name  # statuses are this node's only: other nodes in the test share /diagnostics
         self.lock = threading.Lock()
         self.arrays, self.poses, self.diags = {}, {}, []
         for name in names:
@@ -91,7 +92,7 @@ class Client:
     def send(self, rgb, depth, info, mask=None, node=None):
         self.info.publish(info)
         if node is not None:  # camera_info is taken as the latest one: let it land first
-            wait_for(lambda: node._info is not None and ns_of(node._info.header.stamp) == ns_of(info.header.stamp), 5)
+            wait_for(lambda: node._infos.latest() is not None and ns_of(node._infos.latest().header.stamp) == ns_of(info.header.stamp), 5)
         if mask is not None:
             self.mask.publish(mask)
         self.rgb.publish(rgb)
@@ -103,7 +104,8 @@ class Client:
         return self.arrays[stamp_ns]
 
     def status(self, suffix, predicate, timeout=15.0):
-        """The first status named '<node>: <suffix>' (any name: None) satisfying ``predicate``, arriving from now."""
+        """The first status of this client's node named '<node>: <suffix>' (any name: None) satisfying
+        ``predicate``, arriving from now."""
         start = len(self.diags)
         found = []
 
@@ -111,7 +113,9 @@ class Client:
             with self.lock:
                 for arr in self.diags[start:]:
                     for s in arr.status:
-                        if (suffix is None or s.name.endswith(": " + suffix)) and predicate(s):
+                        mine = s.name == f"{self.node_name}: {suffix}" if suffix is not None else \
+                            s.name.startswith(f"{self.node_name}: ")  # fmt: skip
+                        if mine and predicate(s):
                             found.append(s)
                             return True
             return False
@@ -207,9 +211,9 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
         for name, msg in rig.client.poses.get(stamp, {}).items():  # PoseStamped = the most confident instance
             assert msg.header.frame_id == "cam_optical"
             np.testing.assert_allclose(pose_to_matrix(msg.pose)[1], pose_to_matrix(arrays[name].poses[0])[1])
-        assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id]["name"] for d in dets}
+        assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id].name for d in dets}
         published = [SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
-                     for objects_id, o in objects.items() for R, t in map(pose_to_matrix, arrays[o["name"]].poses)]
+                     for objects_id, o in objects.items() for R, t in map(pose_to_matrix, arrays[o.name].poses)]
         records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id,
                                visib_fractions(rig.ds, scene_id, im_id), 0.1)  # evaluate's default
     metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False, config=node_pipeline_config())
@@ -463,11 +467,11 @@ def test_empty_and_tiny_masks_give_no_pose_and_keep_the_node_running(rig, mask_r
     time.sleep(0.3)
     assert stamp not in mask_rig.client.poses
     if kind == "no depth under it":
-        st = mask_rig.client.status(obj["name"], lambda s: "skipped" in s.message)
+        st = mask_rig.client.status(obj.name, lambda s: "skipped" in s.message)
         assert st.level == b"\x01" and "valid depth" in st.message, st.message
     else:
         st = mask_rig.client.status("node", lambda s: values(s)["detections_last_frame"] == "0")
-        assert st.level == b"\x00"
+        assert st.level == b"\x00", st.message
 
 
 # ---- lifecycle ----
@@ -542,14 +546,14 @@ def test_configure_fails_with_a_reason_for_a_missing_checkpoint_or_unknown_objec
         Parameter("checkpoint", value=str(tmp_path / "nothing"))])  # fmt: skip
     try:
         assert node.trigger_configure().name == "FAILURE"
-        assert "no pose.pt" in node._config_error_text()
+        assert "no pose.pt" in node.config_error
     finally:
         node.destroy_node()
     node = PoseNode("pose_node_broken2", context=rig.ctx, parameter_overrides=[
         Parameter("checkpoint", value=str(rig.ckpt)), Parameter("objects", value="duck,unicorn")])  # fmt: skip
     try:
         assert node.trigger_configure().name == "FAILURE"
-        assert "unicorn" in node._config_error_text()
+        assert "unicorn" in node.config_error
     finally:
         node.destroy_node()
     with pytest.raises(ValueError, match="max_sigma"):

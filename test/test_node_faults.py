@@ -255,7 +255,7 @@ def test_deactivate_mid_frame_abandons_it_and_nothing_is_published_after(rig):
             c.status("node", lambda s: int(values(s)["frames_abandoned"]) == abandoned + 1)
             assert time.monotonic() - deactivated < 10
     finally:
-        if node._state_machine.current_state[1] != "active":
+        if node.state != "active":
             assert node.trigger_activate().name == "SUCCESS"
     _answering(node, c)
     good = next_stamp()
@@ -275,7 +275,7 @@ def test_the_shutdown_transition_mid_frame_stops_the_worker_within_2_s(rig):
             t0 = time.monotonic()
             assert node.trigger_shutdown().name == "SUCCESS"
             assert time.monotonic() - t0 < 2.0 + 0.5  # the join's limit, and the transition's own work
-        assert not worker.is_alive() and node._abandoned == 1
+        assert not worker.is_alive() and node.health.counts()["frames_abandoned"] == 1
         time.sleep(1.0)
         assert stamp not in client.arrays and stamp not in client.poses
 
@@ -286,14 +286,14 @@ def test_a_failed_configure_is_followed_by_a_good_one_once_the_checkpoint_is_the
     ckpt = tmp_path / "ckpt"
     with test_node.second_node(rig, "pose_node_retry", "/rt", Parameter("checkpoint", value=str(ckpt)),
                                Parameter("managed", value=True)) as (node, client):  # fmt: skip
-        assert node.trigger_configure().name == "FAILURE" and "no pose.pt" in node._config_error_text()
+        assert node.trigger_configure().name == "FAILURE" and "no pose.pt" in node.config_error
         mine = "pose_node_retry: node"
         st = client.status("node", lambda s: s.name == mine and s.level == b"\x02")
         assert "not configured" in st.message and "no pose.pt" in st.message
         ckpt.mkdir()
         for f in ("pose.pt", "seg.pt", "confidence.json"):
             (ckpt / f).symlink_to(rig.ckpt / f)
-        assert node.trigger_configure().name == "SUCCESS" and node._config_error_text() == ""
+        assert node.trigger_configure().name == "SUCCESS" and node.config_error == ""
         assert node.trigger_activate().name == "SUCCESS"
         _answering(node, client)
         stamp = next_stamp()
