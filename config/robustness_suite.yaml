@@ -1,5 +1,5 @@
 # The robustness suite: held-out splits of the demo object set whose images differ from the training
-# data the way a user's camera and scene do (docs/robustness.md). Each split is a model/synth.py
+# data the way a user's camera and scene do (docs/robustness.md). Each split is a model/offline/synth.py
 # SynthConfig on top of the defaults (the shipped checkpoint's training data), with its seed and size;
 # `rgbd-pose robustness --data DIR` renders the missing ones and scores a checkpoint on each.
 #
@@ -113,7 +113,7 @@ splits:
     scenes: 8
     images_per_scene: 5
     synth: *all
-  # fitting data of the detection confidence (rgbd-pose calibrate, model/confidence.py): the two
+  # fitting data of the detection confidence (rgbd-pose calibrate, model/inference/confidence.py): the two
   # training generators' settings with seeds no other split or training set uses
   calib_wide:
     role: calib

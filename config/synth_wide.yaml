@@ -1,4 +1,4 @@
-# rgbd-pose synth --config config/synth_wide.yaml: widely randomised training data (keys: model/synth.py
+# rgbd-pose synth --config config/synth_wide.yaml: widely randomised training data (keys: model/offline/synth.py
 # SynthConfig). Every axis of the robustness suite (config/robustness_suite.yaml) is randomised here,
 # inside ranges that the suite's test splits then leave: the camera (focal length, principal point),
 # distance and elevation, the objects' appearance (their own material, flat colours, textures, grey),

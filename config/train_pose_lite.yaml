@@ -1,11 +1,11 @@
-# rgbd-pose train-pose --config config/train_pose_lite.yaml (keys: model/train.py TrainPoseConfig)
+# rgbd-pose train-pose --config config/train_pose_lite.yaml (keys: model/offline/train.py TrainPoseConfig)
 net: lite
 n_anchors: 60
 epochs: 20
 batch_size: 8
 lr: 0.0003
 lr_schedule: paper
-# L_rank (model/losses.py): trains the lowest-sigma choice directly; beyond the paper.
+# L_rank (model/offline/losses.py): trains the lowest-sigma choice directly; beyond the paper.
 ranking_weight: 1.0
 augment: true
 min_visib_fract: 0.2

@@ -1,4 +1,4 @@
-# rgbd-pose train-seg --config config/train_seg_lite.yaml (keys: model/train.py TrainSegConfig)
+# rgbd-pose train-seg --config config/train_seg_lite.yaml (keys: model/offline/train.py TrainSegConfig)
 net: lite
 epochs: 20
 batch_size: 4

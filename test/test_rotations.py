@@ -203,3 +203,32 @@ def test_rotvec_to_matrix_matches_scipy_including_zero_and_half_turns():
     w = torch.cat([w, torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.0, math.pi, 0.0]], dtype=torch.float64)])
     torch.testing.assert_close(rotvec_to_matrix(w), torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix()),
                                atol=1e-12, rtol=0)  # fmt: skip
+
+
+# ---- the two implementations: numpy at the ROS boundary (msg_adapters), torch inside (model) ----
+def _hard_rotations(n: int = 400, seed: int = 3) -> np.ndarray:
+    """Random rotations plus the cases where the two conversions branch: near identity, half turns about
+    each axis and about diagonals (trace near -1), and angles just under pi."""
+    R = list(Rotation.random(n, random_state=seed).as_matrix())
+    axes = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, 0, 1], [0, 1, 1], [1, 1, 1], [1, -2, 0.5]]
+    for ax in axes:
+        ax = np.asarray(ax, float) / np.linalg.norm(ax)
+        for angle in (0.0, 1e-7, math.pi - 1e-6, math.pi, 2.0):
+            R.append(Rotation.from_rotvec(ax * angle).as_matrix())
+    return np.stack(R)
+
+
+def test_the_numpy_and_torch_rotation_conversions_agree():
+    from msg_adapters import rotation as np_rot
+
+    R = _hard_rotations()
+    q_np = np_rot.matrix_to_quaternion(R)
+    q_t = matrix_to_quaternion(torch.from_numpy(R)).numpy()
+    assert (q_np[:, 0] >= 0).all() and (q_t[:, 0] >= -1e-12).all()  # both standardised, w >= 0
+    dots = np.abs((q_np * q_t).sum(-1))
+    assert np.allclose(dots, 1.0, atol=1e-9)  # the same rotation; the sign may differ only at w = 0
+    np.testing.assert_allclose(q_np[q_np[:, 0] > 1e-6], q_t[q_np[:, 0] > 1e-6], atol=1e-9)  # else the same numbers
+    np.testing.assert_allclose(np_rot.quaternion_to_matrix(q_np), R, atol=1e-9)
+    np.testing.assert_allclose(quaternion_to_matrix(torch.from_numpy(q_np)).numpy(), R, atol=1e-9)
+    np.testing.assert_allclose(np_rot.standardize_quaternion(-q_np), standardize_quaternion(torch.from_numpy(-q_np)),
+                               atol=0)  # fmt: skip

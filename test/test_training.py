@@ -155,7 +155,7 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     assert first["history"][-1]["epoch"] == 1 and (out / "pose.pt").is_file()
     _, meta = load_pose_checkpoint(out / "pose.pt")
     assert meta["train"]["step"] == 2 and "optimizer" in meta["train"]
-    # resumed into a fine-tuning phase (docs/training.md, fourth session): the step drop applies from epoch 1
+    # resumed into a fine-tuning phase (docs/training.md): the step drop applies from epoch 1
     again = train_pose(tiny_data, DEMO, out, replace(cfg, epochs=2, lr_drop_epoch=1, lr_drop_factor=0.3),
                        resume=True, progress=False)  # fmt: skip
     assert [h["epoch"] for h in again["history"]] == [1, 2]

@@ -11,7 +11,7 @@ per-label components then cut the object into pieces and invent small objects. S
 are its objects; with one, the whole region is one instance; with several, each pixel
 goes to the most probable of them. Unsure patches join their neighbours.
 
-Tried and dropped (2026-12-16): letting the depth choose among each region's 2-3
+Rejected: letting the depth choose among each region's 2-3
 likeliest classes (ICP fit residual of each class's model, docs/refine.md). On the demo
 test split the segmentation's class was already right for 91% of well-masked regions,
 the fit picked right 83% alone and 92% combined with the class probability, and the

@@ -3,7 +3,8 @@
 Every variant trains the pose network from the same seed on the same data with the
 same budget (``epochs`` x ``max_steps_per_epoch``), then is scored on a held-out split
 with ground-truth masks, so only the pose stage differs: first with the paper's
-choice (lowest sigma), then with verification + ICP (model/inference/refine.py). The table splits the mean
+choice (``PipelineConfig.paper()``: lowest sigma), then with the shipped settings
+(``PipelineConfig()``: verification, ICP and twins, model/inference/refine.py). The table splits the mean
 ADD(-S) accuracy into symmetric and asymmetric objects: the anchors are there for the
 symmetric ones (method.md), and the regression baseline is expected to fail there.
 """
@@ -53,9 +54,10 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
         cfg = replace(base, **VARIANTS[name])
         d = out / _slug(name)
         summary = train_pose(data, objects_yaml, d, cfg, split=train_split, device=device, progress=progress)
-        m = evaluate(d, test_data, test_split, d / "eval", gt_masks=True, device=eval_device, progress=progress)
+        m = evaluate(d, test_data, test_split, d / "eval", gt_masks=True, device=eval_device, progress=progress,
+                     config=PipelineConfig.paper())  # fmt: skip
         refined = evaluate(d, test_data, test_split, d / "eval_refined", gt_masks=True, device=eval_device,
-                           progress=progress, config=PipelineConfig(verify_top_k=10, icp_iters=5))  # fmt: skip
+                           progress=progress, config=PipelineConfig())  # fmt: skip
         per = list(m["per_object"].values())
         sym = [v["add_s_accuracy_0.1d"] for v in per if v["symmetric"]]
         asym = [v["add_s_accuracy_0.1d"] for v in per if not v["symmetric"]]
@@ -77,7 +79,7 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
 def markdown(rows: list[dict]) -> str:
     pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}"  # noqa: E731
     lines = ["| Variant | ADD(-S) 0.1d symmetric | asymmetric | mean | ADD(-S) AUC | rot err med [deg] | "
-             "mean, verified + ICP | train [s] |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "mean, shipped refinement | train [s] |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['variant']} | {pct(r['add_s_accuracy_symmetric'])} | {pct(r['add_s_accuracy_asymmetric'])} "
                      f"| {pct(r['add_s_accuracy_mean'])} | {pct(r['add_s_auc_mean'])} | "
