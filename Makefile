@@ -22,6 +22,7 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml | $(PY)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test: lint
 	$(PY) -m pytest $(PYTEST_ARGS)

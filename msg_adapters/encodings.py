@@ -32,9 +32,7 @@ _TABLE = {
     "16UC1": (np.uint16, 1),
     "32FC1": (np.float32, 1),
 }
-ENCODINGS: dict[str, EncodingInfo] = {
-    name: EncodingInfo(name, np.dtype(dt), ch) for name, (dt, ch) in _TABLE.items()
-}
+ENCODINGS: dict[str, EncodingInfo] = {name: EncodingInfo(name, np.dtype(dt), ch) for name, (dt, ch) in _TABLE.items()}
 COLOR_ENCODINGS = frozenset({"rgb8", "bgr8", "rgba8", "bgra8"})
 DEPTH_ENCODINGS = frozenset({"16UC1", "32FC1"})
 

@@ -30,9 +30,7 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
         raise ValueError(f"Invalid rotation matrix shape {R.shape}.")
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     # 4*q_k^2 for k = w, x, y, z; clamped: rounding can make a tiny one negative.
-    sq = np.stack(
-        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
-    )
+    sq = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)
     sq = np.sqrt(np.maximum(sq, 0.0))  # 2*|q_k|
     # Each row of `cands` is 4*q_k*q expressed from one pivot component k.
     r = R

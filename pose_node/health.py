@@ -51,8 +51,9 @@ def input_status(problems: Counter, messages: dict[str, tuple[str, str]]) -> Sta
     return Status("input", worst, text, {f"rejected_{c}": n for c, n in problems.items()})
 
 
-def sync_notes(received: list[int], matched: int, seen_before: tuple[int, int], topics: list[str],
-               slop_s: float) -> list[str]:  # fmt: skip
+def sync_notes(
+    received: list[int], matched: int, seen_before: tuple[int, int], topics: list[str], slop_s: float
+) -> list[str]:
     """Notes on the synchroniser since the last period (``seen_before``: (matched, received total) then)."""
     matched_before, received_before = seen_before
     if sum(received) <= received_before:
@@ -65,9 +66,10 @@ def sync_notes(received: list[int], matched: int, seen_before: tuple[int, int], 
     return []
 
 
-def silence_note(now: float, since_frame: float, last_input: dict[str, float], topics: list[str],
-                 stale_after_s: float) -> str | None:  # fmt: skip
-    """"no input ..." when the last synchronised frame (or activation) is ``since_frame`` seconds ago,
+def silence_note(
+    now: float, since_frame: float, last_input: dict[str, float], topics: list[str], stale_after_s: float
+) -> str | None:
+    """ "no input ..." when the last synchronised frame (or activation) is ``since_frame`` seconds ago,
     at least ``stale_after_s``, naming each of ``topics`` with how long it has been silent; else None."""
     if since_frame < stale_after_s:
         return None
@@ -82,8 +84,7 @@ def silence_note(now: float, since_frame: float, last_input: dict[str, float], t
     return f"no input: no synchronised frame for {since_frame:.1f} s; {what}"
 
 
-def object_reports(out: Outcome, published_ids: dict[int, str], warn_sigma: float, warn_ratio: float
-                   ) -> list[Status]:  # fmt: skip
+def object_reports(out: Outcome, published_ids: dict[int, str], warn_sigma: float, warn_ratio: float) -> list[Status]:
     """One status per object of the frame that was detected or skipped (``published_ids``: obj_id -> name
     of the objects the node publishes)."""
     reports = []
@@ -92,16 +93,30 @@ def object_reports(out: Outcome, published_ids: dict[int, str], warn_sigma: floa
         if not dets:
             continue
         best = ok[0] if ok else dets[0]
-        values = {"sigma": best.sigma, "inlier_ratio": best.inlier_ratio, "inlier_count": best.inlier_count,
-                  "valid_points": best.valid_points, "anchor": best.anchor, "instances": len(dets),
-                  "published": len(ok), "segmentation_score": best.seg_score,
-                  "fit_residual_mm": best.fit_residual_m * 1000.0, "from_twin": best.from_twin,
-                  "confidence": best.confidence}  # fmt: skip
+        values = {
+            "sigma": best.sigma,
+            "inlier_ratio": best.inlier_ratio,
+            "inlier_count": best.inlier_count,
+            "valid_points": best.valid_points,
+            "anchor": best.anchor,
+            "instances": len(dets),
+            "published": len(ok),
+            "segmentation_score": best.seg_score,
+            "fit_residual_mm": best.fit_residual_m * 1000.0,
+            "from_twin": best.from_twin,
+            "confidence": best.confidence,
+        }
         if not ok:
             reports.append(Status(r.name, "WARN", f"not published: {r.rejected}", values))
         elif best.sigma > warn_sigma or best.inlier_ratio < warn_ratio:
-            reports.append(Status(r.name, "WARN", f"published, low confidence (sigma {best.sigma:.3f}, inlier "
-                                  f"ratio {best.inlier_ratio:.2f})", values))  # fmt: skip
+            reports.append(
+                Status(
+                    r.name,
+                    "WARN",
+                    f"published, low confidence (sigma {best.sigma:.3f}, inlier ratio {best.inlier_ratio:.2f})",
+                    values,
+                )
+            )
         else:
             reports.append(Status(r.name, "OK", f"published {len(ok)} of {len(dets)}", values))
     for s in out.skipped:
@@ -174,8 +189,18 @@ class NodeHealth:
             return input_status(problems, dict(self._messages)), list(self._reports), counts
 
 
-def node_status(notes: list[str], config_error: str, state: str, latency, stages: dict, counts: dict, slot, sync,
-                device: str, model: str) -> Status:  # fmt: skip
+def node_status(
+    notes: list[str],
+    config_error: str,
+    state: str,
+    latency,
+    stages: dict,
+    counts: dict,
+    slot,
+    sync,
+    device: str,
+    model: str,
+) -> Status:
     """The node's own status: WARN with ``notes`` (sync, silence), ERROR when not configured, else OK; its
     values are the counters (``NodeHealth.take``), rate and latency (``latency``, ``stages``: RollingStats),
     the mailbox's (``slot``: LatestSlot) and the synchroniser's (``sync``: ApproximateTimeSync or None)."""
@@ -185,13 +210,22 @@ def node_status(notes: list[str], config_error: str, state: str, latency, stages
     stats, p50 = latency.summary(), {k: v.summary()["latency_p50_ms"] for k, v in stages.items()}
     st = sync.stats if sync is not None else None
     values = {
-        "state": state, "rate_hz": stats["rate_hz"], "latency_p50_ms": stats["latency_p50_ms"],
-        "latency_p95_ms": stats["latency_p95_ms"], **counts, "frames_dropped": slot.dropped,
-        "unsynced_dropped": sum(st.evicted) if st else 0, "messages_received": sum(st.received) if st else 0,
-        "frames_synchronised": slot.put_count, "sync_resets": st.resets if st else 0,
-        "since_arrival_p50_ms": p50["arrival"], "inference_p50_ms": p50["inference"],
-        "ros_overhead_p50_ms": p50["ros"], "device": device, "model": model,
-    }  # fmt: skip
+        "state": state,
+        "rate_hz": stats["rate_hz"],
+        "latency_p50_ms": stats["latency_p50_ms"],
+        "latency_p95_ms": stats["latency_p95_ms"],
+        **counts,
+        "frames_dropped": slot.dropped,
+        "unsynced_dropped": sum(st.evicted) if st else 0,
+        "messages_received": sum(st.received) if st else 0,
+        "frames_synchronised": slot.put_count,
+        "sync_resets": st.resets if st else 0,
+        "since_arrival_p50_ms": p50["arrival"],
+        "inference_p50_ms": p50["inference"],
+        "ros_overhead_p50_ms": p50["ros"],
+        "device": device,
+        "model": model,
+    }
     if device == "cuda":
         import torch
 

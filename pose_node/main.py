@@ -36,9 +36,10 @@ def main(argv: list[str] | None = None) -> int:
         from .params import INPUTS, default_topics
 
         topics = default_topics()
-        inputs = "\n".join(f"  {key:<12} {kind:<24} {topics[key]}" + ("  (only with use_external_mask:=true)"
-                                                                       if key == "mask" else "")
-                           for key, _, kind, _ in INPUTS)  # fmt: skip
+        inputs = "\n".join(
+            f"  {key:<12} {kind:<24} {topics[key]}" + ("  (only with use_external_mask:=true)" if key == "mask" else "")
+            for key, _, kind, _ in INPUTS
+        )
         print(USAGE.format(inputs=inputs), end="")
         return 0
     if "--version" in own:

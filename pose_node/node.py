@@ -134,19 +134,23 @@ class PoseNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.config_error = ""
         for o in self.objects:
-            self._pubs[o.name] = (self.create_lifecycle_publisher(PoseStamped, f"~/{o.name}/pose", 10),
-                                  self.create_lifecycle_publisher(PoseArray, f"~/{o.name}/poses", 10))  # fmt: skip
+            self._pubs[o.name] = (
+                self.create_lifecycle_publisher(PoseStamped, f"~/{o.name}/pose", 10),
+                self.create_lifecycle_publisher(PoseArray, f"~/{o.name}/poses", 10),
+            )
         self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1)
         self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1)
         mask = [self.p("mask_topic")] if self.p("use_external_mask") else []
         self._topics = [self.p("rgb_topic"), self.p("depth_topic"), *mask]
-        self._sync = ApproximateTimeSync(len(self._topics), self.p("sync_queue_size"), self.p("sync_slop"),
-                                         self._on_synced)  # fmt: skip
+        self._sync = ApproximateTimeSync(
+            len(self._topics), self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced
+        )
         self._stop = threading.Event()  # each worker its own: one abandoned by a stop never runs on
         self._slot.reopen()
         self._infos.clear()
-        self._worker = threading.Thread(target=self._run_worker, args=(self._stop,), name="pose_node_worker",
-                                        daemon=True)  # fmt: skip
+        self._worker = threading.Thread(
+            target=self._run_worker, args=(self._stop,), name="pose_node_worker", daemon=True
+        )
         self._worker.start()
         self.get_logger().info(f"configured: {self._proc.description}; objects {[o.name for o in self.objects]}")
         self.state = "inactive"
@@ -154,8 +158,11 @@ class PoseNode(LifecycleNode):
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
         best_effort = self.p("qos_reliability") == "best_effort"
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.p("qos_depth"),
-                         reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self.p("qos_depth"),
+            reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+        )
         for i, topic in enumerate(self._topics):  # rgb, depth[, mask]
             self._subs.append(self.create_subscription(Image, topic, lambda m, i=i: self._on_image(i, m), qos))
         self._subs.append(self.create_subscription(CameraInfo, self.p("camera_info_topic"), self._on_info, qos))
@@ -309,8 +316,17 @@ class PoseNode(LifecycleNode):
                 if want_debug:
                     overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o.model_points.numpy(), colour, o.name))
                 if want_markers:
-                    markers.append(mesh_marker(o.mesh_vertices.numpy(), o.mesh_faces.numpy(), d.R_m2c, d.t_m2c,
-                                               header, ns=o.name, marker_id=k))  # fmt: skip
+                    markers.append(
+                        mesh_marker(
+                            o.mesh_vertices.numpy(),
+                            o.mesh_faces.numpy(),
+                            d.R_m2c,
+                            d.t_m2c,
+                            header,
+                            ns=o.name,
+                            marker_id=k,
+                        )
+                    )
         if want_markers:
             self._markers_pub.publish(marker_array(markers))
         if want_debug:
@@ -330,16 +346,30 @@ class PoseNode(LifecycleNode):
         if self._active.is_set():
             now = time.monotonic()
             since = now - self._last_synced
-            silence = silence_note(now, since, self._last_input, [*self._topics, self.p("camera_info_topic")],
-                                   self.p("stale_after_s"))  # fmt: skip
+            silence = silence_note(
+                now, since, self._last_input, [*self._topics, self.p("camera_info_topic")], self.p("stale_after_s")
+            )
             if silence is not None:
                 notes.insert(0, silence)
                 reports = stale_reports(reports, since)  # the last frame's statuses are not current
         proc = self._proc
-        node = node_status(notes, self.config_error, self.state, self._stats, self._stage, counts, self._slot, sync,
-                           proc.device if proc is not None else "cpu", proc.description if proc is not None else "")
+        node = node_status(
+            notes,
+            self.config_error,
+            self.state,
+            self._stats,
+            self._stage,
+            counts,
+            self._slot,
+            sync,
+            proc.device if proc is not None else "cpu",
+            proc.description if proc is not None else "",
+        )
         name = self.get_name()
         statuses = [inputs, node, *reports]
-        self._diag_pub.publish(diagnostic_array([diagnostic_status(f"{name}: {s.name}", s.level, s.message, name,
-                                                                   s.values) for s in statuses],
-                                                self.get_clock().now().to_msg()))  # fmt: skip
+        self._diag_pub.publish(
+            diagnostic_array(
+                [diagnostic_status(f"{name}: {s.name}", s.level, s.message, name, s.values) for s in statuses],
+                self.get_clock().now().to_msg(),
+            )
+        )

@@ -47,98 +47,243 @@ def _from(target: str, name: str, description: str, **kw) -> Param:
 
 PARAMS: tuple[Param, ...] = (
     # --- what the node is: read at configure
-    Param("managed", False, "lifecycle-managed mode: wait for configure/activate transitions instead of "
-          "starting active", read_only=True),
-    Param("checkpoint", "", "checkpoint directory with pose.pt (and seg.pt); empty = the shipped "
-          "checkpoints/demo", read_only=True),
+    Param(
+        "managed",
+        False,
+        "lifecycle-managed mode: wait for configure/activate transitions instead of starting active",
+        read_only=True,
+    ),
+    Param(
+        "checkpoint",
+        "",
+        "checkpoint directory with pose.pt (and seg.pt); empty = the shipped checkpoints/demo",
+        read_only=True,
+    ),
     Param("device", "auto", "inference device", choices=("auto", "cpu", "cuda"), read_only=True),
     Param("torch_threads", 0, "CPU threads for torch; 0 = torch's default", range=(0, 256), read_only=True),
-    _from("inference.precision", "precision", "network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, "
-          "ICP and poses stay fp32", choices=tuple(PRECISIONS), read_only=True),
+    _from(
+        "inference.precision",
+        "precision",
+        "network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, ICP and poses stay fp32",
+        choices=tuple(PRECISIONS),
+        read_only=True,
+    ),
     _from("inference.channels_last", "channels_last", "run the networks' convolutions in NHWC layout", read_only=True),
-    _from("inference.compile", "compile", "torch.compile mode of the networks (reduce-overhead = CUDA graphs); the first "
-          "frames of each batch size compile", choices=COMPILE_MODES,
-          read_only=True),
-    Param("objects", "", "comma-separated object names to publish; empty = every object of the checkpoint",
-          read_only=True),
+    _from(
+        "inference.compile",
+        "compile",
+        "torch.compile mode of the networks (reduce-overhead = CUDA graphs); the first "
+        "frames of each batch size compile",
+        choices=COMPILE_MODES,
+        read_only=True,
+    ),
+    Param(
+        "objects", "", "comma-separated object names to publish; empty = every object of the checkpoint", read_only=True
+    ),
     Param("rgb_topic", "/camera/color/image_raw", "colour image (sensor_msgs/Image)", read_only=True),
-    Param("depth_topic", "/camera/aligned_depth_to_color/image_raw",
-          "depth registered to the colour image: 16UC1 mm or 32FC1 m", read_only=True),
-    Param("camera_info_topic", "/camera/color/camera_info", "CameraInfo of the colour image; the latest "
-          "one is used", read_only=True),
-    Param("use_external_mask", False, "take instances from mask_topic instead of the segmentation network",
-          read_only=True),
-    Param("mask_topic", "/segmentation/labels", "label image (mono8/mono16/16UC1): pixel value = BOP obj_id, "
-          "0 = background; each connected region is one instance", read_only=True),
+    Param(
+        "depth_topic",
+        "/camera/aligned_depth_to_color/image_raw",
+        "depth registered to the colour image: 16UC1 mm or 32FC1 m",
+        read_only=True,
+    ),
+    Param(
+        "camera_info_topic",
+        "/camera/color/camera_info",
+        "CameraInfo of the colour image; the latest one is used",
+        read_only=True,
+    ),
+    Param(
+        "use_external_mask", False, "take instances from mask_topic instead of the segmentation network", read_only=True
+    ),
+    Param(
+        "mask_topic",
+        "/segmentation/labels",
+        "label image (mono8/mono16/16UC1): pixel value = BOP obj_id, "
+        "0 = background; each connected region is one instance",
+        read_only=True,
+    ),
     Param("rectified", False, "use CameraInfo.P (image_rect) instead of K", read_only=True),
-    Param("qos_reliability", "best_effort", "input QoS reliability (sensor data: best_effort)",
-          choices=("best_effort", "reliable"), read_only=True),
+    Param(
+        "qos_reliability",
+        "best_effort",
+        "input QoS reliability (sensor data: best_effort)",
+        choices=("best_effort", "reliable"),
+        read_only=True,
+    ),
     Param("qos_depth", 5, "input QoS history depth", range=(1, 1000), read_only=True),
     # --- run-time tunables
-    Param("sync_slop", 0.02, "approximate-time sync: largest stamp difference within a set [s]",
-          range=(0.0, 1.0)),
+    Param("sync_slop", 0.02, "approximate-time sync: largest stamp difference within a set [s]", range=(0.0, 1.0)),
     Param("sync_queue_size", 10, "approximate-time sync: messages kept per input", range=(1, 1000)),
-    _from("publish.max_sigma", "max_sigma", "publish a pose only when the chosen anchor's sigma is at most this",
-          range=(0.0, 1.0)),
-    _from("publish.min_inlier_ratio", "min_inlier_ratio", "publish a pose only when the voting inlier ratio is at least this",
-          range=(0.0, 1.0)),
-    _from("publish.min_seg_score", "min_seg_score", "publish a pose only when its segmented region's score (the mean probability "
-          "of its class over the mask) is at least this; external masks score 1 (docs/node.md)", range=(0.0, 1.0)),
-    _from("publish.min_confidence", "min_confidence", "publish a pose only when its confidence (the probability that it is right, "
-          "from how the posed model fits the depth and the mask: the checkpoint's confidence.json, "
-          "model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0",
-          range=(0.0, 1.0)),
-    Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this",
-          range=(0.0, 1.0)),
-    Param("warn_inlier_ratio", 0.5, "diagnostics: WARN for a published object whose inlier ratio is below this",
-          range=(0.0, 1.0)),
-    _from("pipeline.min_points", "min_points", "skip instances with fewer mask pixels of valid depth", range=(4, 1_000_000)),
+    _from(
+        "publish.max_sigma",
+        "max_sigma",
+        "publish a pose only when the chosen anchor's sigma is at most this",
+        range=(0.0, 1.0),
+    ),
+    _from(
+        "publish.min_inlier_ratio",
+        "min_inlier_ratio",
+        "publish a pose only when the voting inlier ratio is at least this",
+        range=(0.0, 1.0),
+    ),
+    _from(
+        "publish.min_seg_score",
+        "min_seg_score",
+        "publish a pose only when its segmented region's score (the mean probability "
+        "of its class over the mask) is at least this; external masks score 1 (docs/node.md)",
+        range=(0.0, 1.0),
+    ),
+    _from(
+        "publish.min_confidence",
+        "min_confidence",
+        "publish a pose only when its confidence (the probability that it is right, "
+        "from how the posed model fits the depth and the mask: the checkpoint's confidence.json, "
+        "model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0",
+        range=(0.0, 1.0),
+    ),
+    Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this", range=(0.0, 1.0)),
+    Param(
+        "warn_inlier_ratio",
+        0.5,
+        "diagnostics: WARN for a published object whose inlier ratio is below this",
+        range=(0.0, 1.0),
+    ),
+    _from(
+        "pipeline.min_points",
+        "min_points",
+        "skip instances with fewer mask pixels of valid depth",
+        range=(4, 1_000_000),
+    ),
     _from("pipeline.min_area", "min_area", "drop segmented regions smaller than this [px]", range=(1, 10_000_000)),
-    _from("pipeline.seg_min_conf", "seg_min_conf", "a class is an object of its segmented region when its pixels' mean probability "
-          "reaches this; unsure patches join their neighbour (0 = every class is an object)", range=(0.0, 1.0)),
+    _from(
+        "pipeline.seg_min_conf",
+        "seg_min_conf",
+        "a class is an object of its segmented region when its pixels' mean probability "
+        "reaches this; unsure patches join their neighbour (0 = every class is an object)",
+        range=(0.0, 1.0),
+    ),
     Param("max_instances", 20, "most instances per frame (highest segmentation score first)", range=(1, 1000)),
     _from("pipeline.hyps_per_round", "vote_hyps_per_round", "RANSAC centre hypotheses per round", range=(1, 65536)),
-    _from("pipeline.max_rounds", "vote_max_rounds", "RANSAC rounds at most (early stop on a stable centre)", range=(1, 1000)),
-    _from("pipeline.inlier_threshold", "vote_inlier_threshold", "cosine between a point's vector and the direction to the centre "
-          "for it to count as an inlier", range=(0.0, 1.0)),
-    _from("pipeline.verify_top_k", "verify_top_k", "ICP from each of the k lowest-sigma anchors and keep the best depth fit "
-          "(docs/refine.md); 0 = the lowest sigma alone, as in the paper", range=(0, 60)),
-    _from("pipeline.depth_gate", "depth_gate", "drop mask pixels whose depth is farther than this many object diameters from the "
-          "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off", range=(0.0, 10.0)),
-    _from("pipeline.size_gate", "size_gate", "skip a segmented region whose points spread wider across the view than this many "
-          "object diameters (a patch of floor or a larger distractor named as the object; docs/robustness.md); "
-          "0 = off", range=(0.0, 100.0)),
+    _from(
+        "pipeline.max_rounds",
+        "vote_max_rounds",
+        "RANSAC rounds at most (early stop on a stable centre)",
+        range=(1, 1000),
+    ),
+    _from(
+        "pipeline.inlier_threshold",
+        "vote_inlier_threshold",
+        "cosine between a point's vector and the direction to the centre for it to count as an inlier",
+        range=(0.0, 1.0),
+    ),
+    _from(
+        "pipeline.verify_top_k",
+        "verify_top_k",
+        "ICP from each of the k lowest-sigma anchors and keep the best depth fit "
+        "(docs/refine.md); 0 = the lowest sigma alone, as in the paper",
+        range=(0, 60),
+    ),
+    _from(
+        "pipeline.depth_gate",
+        "depth_gate",
+        "drop mask pixels whose depth is farther than this many object diameters from the "
+        "mask's median depth (a mask bleeding onto the table or a neighbour); 0 = off",
+        range=(0.0, 10.0),
+    ),
+    _from(
+        "pipeline.size_gate",
+        "size_gate",
+        "skip a segmented region whose points spread wider across the view than this many "
+        "object diameters (a patch of floor or a larger distractor named as the object; docs/robustness.md); "
+        "0 = off",
+        range=(0.0, 100.0),
+    ),
     _from("pipeline.icp_iters", "icp_iters", "ICP steps per hypothesis (0 = none)", range=(0, 100)),
-    _from("pipeline.icp_mode", "icp_mode", "ICP and verification: point-to-plane on the model's surface normals, scored "
-          "against the surface, or point-to-point, scored against the points (docs/refine.md)",
-          choices=ICP_MODES),
-    _from("pipeline.twin_steps", "twin_steps", "verification: the kept pose turned by 360/n degree steps about each of the model's "
-          "principal axes makes 3 (n-1) twin hypotheses, which compete with it (docs/refine.md); 0 = off",
-          range=(0, 36)),
-    _from("pipeline.twin_keep", "twin_keep", "verification: only the k twins that fit best as they are get ICP (0 = all of them: "
-          "about 1.4x the refinement's CPU time at twin_steps 8)", range=(0, 105)),
-    _from("pipeline.polish_iters", "polish_iters", "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
-          range=(0, 100)),
-    _from("pipeline.free_space_weight", "free_space_weight", "verification: add this x refine_trunc x the fraction of model points a "
-          "hypothesis puts in front of the observed depth (surface where the camera saw through; "
-          "docs/refine.md); 0 = the depth fit alone", range=(0.0, 100.0)),
-    _from("pipeline.free_space_tol", "free_space_tol", "free-space test: a model point counts when the observed depth is more than "
-          "this behind it [m]", range=(0.0, 0.5)),
-    _from("pipeline.free_space_margin_px", "free_space_margin_px", "free-space test: read the nearest depth within this many pixels (a right "
-          "pose's rim, a few pixels off, does not see the background)", range=(0, 50)),
-    _from("pipeline.refine_trunc", "refine_trunc", "ICP / fit: observed points farther than this from the model are ignored [m]",
-          range=(0.001, 0.5)),
-    Param("max_image_pixels", 4096 * 4096, "reject larger images (width x height) as they arrive, before they "
-          "are queued or decoded (docs/node.md, \"Bounded cost per frame\")", range=(1, 1 << 30)),
-    _from("pipeline.max_seg_pixels", "max_working_pixels", "larger frames are scaled down to this many pixels after decoding "
-          "(colour area-averaged, depth nearest, K scaled), and the segmentation network's input is at most this "
-          "large: the time and memory of a frame have a ceiling whatever the camera sends", range=(4096, 1 << 26)),
-    Param("max_age_ms", 1000.0, "drop a synchronised frame whose header stamp is older than this by the node's "
-          "clock when the worker takes it, counted as frames_too_old; needs the camera's clock in step with the "
-          "node's (or use_sim_time); 0 = off", range=(0.0, 3_600_000.0)),
-    Param("stale_after_s", 2.0, "/diagnostics: WARN \"no input\", naming the silent topics, when no synchronised "
-          "frame arrived for this long while active; object statuses then stop repeating the last frame",
-          range=(0.1, 3600.0)),
+    _from(
+        "pipeline.icp_mode",
+        "icp_mode",
+        "ICP and verification: point-to-plane on the model's surface normals, scored "
+        "against the surface, or point-to-point, scored against the points (docs/refine.md)",
+        choices=ICP_MODES,
+    ),
+    _from(
+        "pipeline.twin_steps",
+        "twin_steps",
+        "verification: the kept pose turned by 360/n degree steps about each of the model's "
+        "principal axes makes 3 (n-1) twin hypotheses, which compete with it (docs/refine.md); 0 = off",
+        range=(0, 36),
+    ),
+    _from(
+        "pipeline.twin_keep",
+        "twin_keep",
+        "verification: only the k twins that fit best as they are get ICP (0 = all of them: "
+        "about 1.4x the refinement's CPU time at twin_steps 8)",
+        range=(0, 105),
+    ),
+    _from(
+        "pipeline.polish_iters",
+        "polish_iters",
+        "more ICP steps for the kept hypothesis only (docs/refine.md; 0 = none)",
+        range=(0, 100),
+    ),
+    _from(
+        "pipeline.free_space_weight",
+        "free_space_weight",
+        "verification: add this x refine_trunc x the fraction of model points a "
+        "hypothesis puts in front of the observed depth (surface where the camera saw through; "
+        "docs/refine.md); 0 = the depth fit alone",
+        range=(0.0, 100.0),
+    ),
+    _from(
+        "pipeline.free_space_tol",
+        "free_space_tol",
+        "free-space test: a model point counts when the observed depth is more than this behind it [m]",
+        range=(0.0, 0.5),
+    ),
+    _from(
+        "pipeline.free_space_margin_px",
+        "free_space_margin_px",
+        "free-space test: read the nearest depth within this many pixels (a right "
+        "pose's rim, a few pixels off, does not see the background)",
+        range=(0, 50),
+    ),
+    _from(
+        "pipeline.refine_trunc",
+        "refine_trunc",
+        "ICP / fit: observed points farther than this from the model are ignored [m]",
+        range=(0.001, 0.5),
+    ),
+    Param(
+        "max_image_pixels",
+        4096 * 4096,
+        "reject larger images (width x height) as they arrive, before they "
+        'are queued or decoded (docs/node.md, "Bounded cost per frame")',
+        range=(1, 1 << 30),
+    ),
+    _from(
+        "pipeline.max_seg_pixels",
+        "max_working_pixels",
+        "larger frames are scaled down to this many pixels after decoding "
+        "(colour area-averaged, depth nearest, K scaled), and the segmentation network's input is at most this "
+        "large: the time and memory of a frame have a ceiling whatever the camera sends",
+        range=(4096, 1 << 26),
+    ),
+    Param(
+        "max_age_ms",
+        1000.0,
+        "drop a synchronised frame whose header stamp is older than this by the node's "
+        "clock when the worker takes it, counted as frames_too_old; needs the camera's clock in step with the "
+        "node's (or use_sim_time); 0 = off",
+        range=(0.0, 3_600_000.0),
+    ),
+    Param(
+        "stale_after_s",
+        2.0,
+        '/diagnostics: WARN "no input", naming the silent topics, when no synchronised '
+        "frame arrived for this long while active; object statuses then stop repeating the last frame",
+        range=(0.1, 3600.0),
+    ),
     Param("publish_markers", False, "publish ~/markers (MarkerArray of the meshes at their poses)"),
     Param("publish_debug", False, "publish ~/debug_image (projected model points and axes)"),
     Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", range=(0.05, 60.0)),
@@ -152,8 +297,12 @@ INPUTS = (
     ("rgb", "rgb_topic", "sensor_msgs/Image", "rgb8, bgr8, rgba8, bgra8, mono8"),
     ("depth", "depth_topic", "sensor_msgs/Image", "16UC1 [mm] or 32FC1 [m], registered to rgb"),
     ("camera_info", "camera_info_topic", "sensor_msgs/CameraInfo", "the latest one is used"),
-    ("mask", "mask_topic", "sensor_msgs/Image", "with use_external_mask: mono8/mono16/16UC1, pixel = BOP obj_id, "
-     "0 = background"),
+    (
+        "mask",
+        "mask_topic",
+        "sensor_msgs/Image",
+        "with use_external_mask: mono8/mono16/16UC1, pixel = BOP obj_id, 0 = background",
+    ),
 )
 
 
@@ -165,7 +314,9 @@ def default_topics() -> dict[str, str]:
 def topics_table() -> str:
     """The README's table of inputs."""
     rows = ["| Input | Parameter | Default topic | Type | Content |", "|---|---|---|---|---|"]
-    rows += [f"| {key} | `{param}` | `{BY_NAME[param].default}` | `{kind}` | {what} |" for key, param, kind, what in INPUTS]
+    rows += [
+        f"| {key} | `{param}` | `{BY_NAME[param].default}` | `{kind}` | {what} |" for key, param, kind, what in INPUTS
+    ]
     return "\n".join(rows)
 
 
@@ -195,10 +346,17 @@ def markdown_table() -> str:
     rows = ["| Parameter | Type | Default | Range / choices | Run time | Description |", "|---|---|---|---|---|---|"]
     for p in PARAMS:
         rng = ", ".join(p.choices) if p.choices else (f"{p.range[0]} .. {p.range[1]}" if p.range else "")
-        default = f'"{p.default}"' if isinstance(p.default, str) else str(p.default).lower() \
-            if isinstance(p.default, bool) else str(p.default)  # fmt: skip
-        rows.append(f"| `{p.name}` | {param_type_name(p)} | `{default}` | {rng} | "
-                    f"{'no' if p.read_only else 'yes'} | {p.description} |")  # fmt: skip
+        default = (
+            f'"{p.default}"'
+            if isinstance(p.default, str)
+            else str(p.default).lower()
+            if isinstance(p.default, bool)
+            else str(p.default)
+        )
+        rows.append(
+            f"| `{p.name}` | {param_type_name(p)} | `{default}` | {rng} | "
+            f"{'no' if p.read_only else 'yes'} | {p.description} |"
+        )
     return "\n".join(rows)
 
 

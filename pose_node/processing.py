@@ -40,9 +40,13 @@ class InputProblem(Exception):
 def check_age(age_ms: float, max_age_ms: float) -> None:
     """InputProblem ``frame_too_old`` (WARN) when a frame stamped ``age_ms`` ago is older than the limit (0 = off)."""
     if max_age_ms > 0 and age_ms > max_age_ms:
-        raise InputProblem("frame_too_old", f"frame stamped {age_ms:.0f} ms ago, older than max_age_ms="
-                           f"{max_age_ms:g} (a camera clock out of step with this machine's needs "
-                           "max_age_ms:=0 or time synchronisation)", level="WARN")  # fmt: skip
+        raise InputProblem(
+            "frame_too_old",
+            f"frame stamped {age_ms:.0f} ms ago, older than max_age_ms="
+            f"{max_age_ms:g} (a camera clock out of step with this machine's needs "
+            "max_age_ms:=0 or time synchronisation)",
+            level="WARN",
+        )
 
 
 def parse_object_names(spec: str) -> list[str]:
@@ -68,8 +72,9 @@ class ObjectResult:
         return self.obj.obj_id
 
 
-def select(detections, objects: list[CheckpointObject], class_of_name: dict[str, int],
-           limits: PublishThresholds) -> list[ObjectResult]:  # fmt: skip
+def select(
+    detections, objects: list[CheckpointObject], class_of_name: dict[str, int], limits: PublishThresholds
+) -> list[ObjectResult]:
     """Per published object: its detections, most confident first (lowest sigma without a confidence
     model), and those that pass ``limits`` (``PublishThresholds.reason``: thresholds and not degenerate).
 
@@ -119,11 +124,15 @@ class FrameProcessor:
         ckpt = resolve_checkpoint(get("checkpoint"))
         self.pipeline = PosePipeline.from_checkpoint(ckpt, pipeline_config(get), device, inference_options(get))
         if self.pipeline.seg_net is None and not get("use_external_mask"):
-            raise RuntimeError(f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
-                               f"{get('mask_topic')}, or use a checkpoint with a segmentation network")  # fmt: skip
+            raise RuntimeError(
+                f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
+                f"{get('mask_topic')}, or use a checkpoint with a segmentation network"
+            )
         if self.pipeline.confidence is None and get("min_confidence") > 0:
-            raise RuntimeError(f"min_confidence is {get('min_confidence')} but {ckpt} has no {CONFIDENCE_FILE}: "
-                               "fit one with rgbd-pose calibrate, or set min_confidence:=0")  # fmt: skip
+            raise RuntimeError(
+                f"min_confidence is {get('min_confidence')} but {ckpt} has no {CONFIDENCE_FILE}: "
+                "fit one with rgbd-pose calibrate, or set min_confidence:=0"
+            )
         objects = self.pipeline.objects
         for o in objects:
             if not _NAME_RE.match(o.name):
@@ -138,9 +147,11 @@ class FrameProcessor:
         self.device = device
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
-        self.description = (f"{ckpt} (trained by rgbd_pose {self.pipeline.pose_meta.get('code_version', '?')}; "
-                            f"pose net {n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
-                            f"{'seg net' if self.pipeline.seg_net is not None else 'external masks'})")  # fmt: skip
+        self.description = (
+            f"{ckpt} (trained by rgbd_pose {self.pipeline.pose_meta.get('code_version', '?')}; "
+            f"pose net {n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
+            f"{'seg net' if self.pipeline.seg_net is not None else 'external masks'})"
+        )
 
     def reconfigure(self, get) -> None:
         """Pipeline settings from run-time parameters not yet visible through ``self.get`` (on-set callback)."""
@@ -149,8 +160,9 @@ class FrameProcessor:
     def check_size(self, name: str, msg) -> None:
         limit = self.get("max_image_pixels")
         if int(msg.width) * int(msg.height) > limit:
-            raise InputProblem("image_too_large", f"{name} image {msg.width}x{msg.height} exceeds "
-                               f"max_image_pixels={limit}")  # fmt: skip
+            raise InputProblem(
+                "image_too_large", f"{name} image {msg.width}x{msg.height} exceeds max_image_pixels={limit}"
+            )
 
     def __call__(self, rgb, depth, info, mask=None, check: Callable[[], None] = lambda: None) -> Outcome:
         """Raises InputProblem or msg_adapters.MessageAdapterError for a frame that cannot be used.
@@ -178,8 +190,7 @@ class FrameProcessor:
         elif self.pipeline.seg_net is not None:
             instances = self.pipeline.segment(work.rgb, work.depth_m, work.K)
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
-        detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances,
-                                                     check=check)  # fmt: skip
+        detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances, check=check)
         t1 = time.perf_counter()
         objects = select(detections, self.objects, self.class_of_name, publish_thresholds(get))
         return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale)
@@ -192,8 +203,10 @@ class FrameProcessor:
         if labels.ndim != 2:
             raise InputProblem("bad_mask", f"mask must be a one-channel label image, got encoding {msg.encoding!r}")
         if labels.shape != tuple(shape):
-            raise InputProblem("bad_mask", f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image "
-                               f"{shape[1]}x{shape[0]}")  # fmt: skip
+            raise InputProblem(
+                "bad_mask",
+                f"mask {labels.shape[1]}x{labels.shape[0]} does not match the rgb image {shape[1]}x{shape[0]}",
+            )
         class_of_label = {o.obj_id: i + 1 for i, o in enumerate(self.pipeline.objects)}
         labels = resize_labels(labels, work_shape[1], work_shape[0])
         return instances_from_labels(labels, class_of_label, min_area=self.get("min_area"))

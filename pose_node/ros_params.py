@@ -11,13 +11,16 @@ from rclpy.parameter import Parameter
 
 from .params import BY_NAME, PARAMS, Param, check_value
 
-_TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}  # fmt: skip
+_TYPES = {
+    bool: ParameterType.PARAMETER_BOOL,
+    int: ParameterType.PARAMETER_INTEGER,
+    float: ParameterType.PARAMETER_DOUBLE,
+    str: ParameterType.PARAMETER_STRING,
+}
 
 
 def descriptor(p: Param) -> ParameterDescriptor:
-    d = ParameterDescriptor(name=p.name, type=_TYPES[type(p.default)], description=p.description,
-                            read_only=p.read_only)  # fmt: skip
+    d = ParameterDescriptor(name=p.name, type=_TYPES[type(p.default)], description=p.description, read_only=p.read_only)
     if p.choices:
         d.additional_constraints = "one of: " + ", ".join(p.choices)
     if p.range is not None and isinstance(p.default, float):

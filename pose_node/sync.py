@@ -40,8 +40,9 @@ class SyncStats:
 
 
 class ApproximateTimeSync:
-    def __init__(self, n_inputs: int, queue_size: int, slop_s: float, callback: Callable[..., None],
-                 jump_back_s: float = 1.0):  # fmt: skip
+    def __init__(
+        self, n_inputs: int, queue_size: int, slop_s: float, callback: Callable[..., None], jump_back_s: float = 1.0
+    ):
         if n_inputs < 1:
             raise ValueError(f"ApproximateTimeSync needs at least one input, got {n_inputs}")
         self._n = n_inputs

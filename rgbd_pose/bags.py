@@ -83,9 +83,18 @@ def _storage(name: str):
         raise BagError(f"storage must be mcap or sqlite3, got {name!r}") from None
 
 
-def bag_from_bop(data: str | Path, out: str | Path, split: str = "test", storage: str = "mcap",
-                 rate_hz: float = 10.0, objects_yaml: str | Path | None = None, topics: BagTopics = BagTopics(),
-                 max_frames: int | None = None, masks: bool = False, progress: bool = False) -> dict:  # fmt: skip
+def bag_from_bop(
+    data: str | Path,
+    out: str | Path,
+    split: str = "test",
+    storage: str = "mcap",
+    rate_hz: float = 10.0,
+    objects_yaml: str | Path | None = None,
+    topics: BagTopics = BagTopics(),
+    max_frames: int | None = None,
+    masks: bool = False,
+    progress: bool = False,
+) -> dict:
     """Write the frames of ``data/split`` (in BOP order) to the bag ``out``; returns a summary.
 
     ``masks``: also write the ground-truth visible masks as a mono16 label image
@@ -154,9 +163,15 @@ def bag_from_bop(data: str | Path, out: str | Path, split: str = "test", storage
                 mine = [g for g in gts if g.obj_id == o.obj_id]
                 write(o.name, t_ns, pose_array([g.R_m2c for g in mine], [g.t_m2c for g in mine], header))
     unknown = sorted({g.obj_id for s, i in frames for g in ds.gt(s, i)} - set(name_of))
-    return {"bag": str(out), "storage": storage, "frames": len(frames), "rate_hz": rate_hz,
-            "messages": counts, "objects": [o.name for o in objects],
-            "ground_truth_ids_not_in_object_set": unknown}  # fmt: skip
+    return {
+        "bag": str(out),
+        "storage": storage,
+        "frames": len(frames),
+        "rate_hz": rate_hz,
+        "messages": counts,
+        "objects": [o.name for o in objects],
+        "ground_truth_ids_not_in_object_set": unknown,
+    }
 
 
 @dataclass
@@ -193,8 +208,9 @@ def _header_stamp_ns(raw: bytes, msgtype: str) -> int:
     return int(sec) * 1_000_000_000 + int(nsec) % (1 << 32)
 
 
-def read_bag(path: str | Path, topics: BagTopics = BagTopics(), gt_names: list[str] | None = None,
-             mask: bool = False) -> BagContents:  # fmt: skip
+def read_bag(
+    path: str | Path, topics: BagTopics = BagTopics(), gt_names: list[str] | None = None, mask: bool = False
+) -> BagContents:
     """Camera messages (and ground truth of ``gt_names`` when the bag has it) of a rosbag2 folder.
 
     ``mask``: the label-image topic is required too (replay with use_external_mask).
@@ -210,8 +226,11 @@ def read_bag(path: str | Path, topics: BagTopics = BagTopics(), gt_names: list[s
     path = Path(path)
     if not (path / "metadata.yaml").exists():
         raise BagError(f"{path} is not a rosbag2 folder (no metadata.yaml)")
-    want = {"rgb": (topics.rgb, IMAGE), "depth": (topics.depth, IMAGE),
-            "camera_info": (topics.camera_info, CAMERA_INFO)}  # fmt: skip
+    want = {
+        "rgb": (topics.rgb, IMAGE),
+        "depth": (topics.depth, IMAGE),
+        "camera_info": (topics.camera_info, CAMERA_INFO),
+    }
     if mask:
         want["mask"] = (topics.mask, IMAGE)
     with Reader(path) as r:
@@ -219,8 +238,10 @@ def read_bag(path: str | Path, topics: BagTopics = BagTopics(), gt_names: list[s
         listing = ", ".join(f"{t} ({m})" for t, m in sorted(have.items())) or "no topics"
         for key, (topic, msgtype) in want.items():
             if topic not in have:
-                raise BagError(f"{path}: no {key} topic {topic!r} in the bag; it has {listing}. Pick the topic "
-                               f"with --topics {key}=/your/topic")  # fmt: skip
+                raise BagError(
+                    f"{path}: no {key} topic {topic!r} in the bag; it has {listing}. Pick the topic "
+                    f"with --topics {key}=/your/topic"
+                )
             if have[topic] != msgtype:
                 raise BagError(f"{path}: {key} topic {topic!r} is {have[topic]}, expected {msgtype}")
         kind_of = {topic: key for key, (topic, _) in want.items()}

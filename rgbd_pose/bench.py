@@ -104,8 +104,11 @@ def bench_voting(repeats: int = 200) -> dict[str, dict[str, float]]:
     for device in devices:
         backends = ["torch"] + (["cuda"] if device == "cuda" and cuda_backend.available() else [])
         for backend in backends:
-            for B, conf, outl, label in [(1, 1.0, 0.5, "B1_N1000_2560hyps"), (10, 1.0, 0.5, "B10_N1000_2560hyps"),
-                                         (10, 0.99, 0.5, "B10_N1000_early_stop")]:  # fmt: skip
+            for B, conf, outl, label in [
+                (1, 1.0, 0.5, "B1_N1000_2560hyps"),
+                (10, 1.0, 0.5, "B10_N1000_2560hyps"),
+                (10, 0.99, 0.5, "B10_N1000_early_stop"),
+            ]:
                 pts, dirs = _voting_inputs(B, 1000, outl, device)
 
                 def call(pts=pts, dirs=dirs, conf=conf, backend=backend, device=device):
@@ -213,10 +216,21 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         label = "demo" if trained else "random weights"
         names = [o.name for o in checkpoint_objects(ckpt)]
         for n_obj in (1, 5):
-            data = make_stream_data(cache_dir() / f"bench_stream_{n_obj}obj", frames=10,
-                                    objects_per_frame=(n_obj, n_obj), seed=900 + n_obj, distractors=(0, 0))  # fmt: skip
-            rec = run_stream(data, ckpt, names, rate_hz=rate_hz, frames=int(seconds * rate_hz),
-                             params={"torch_threads": os.cpu_count() or 1})  # fmt: skip
+            data = make_stream_data(
+                cache_dir() / f"bench_stream_{n_obj}obj",
+                frames=10,
+                objects_per_frame=(n_obj, n_obj),
+                seed=900 + n_obj,
+                distractors=(0, 0),
+            )
+            rec = run_stream(
+                data,
+                ckpt,
+                names,
+                rate_hz=rate_hz,
+                frames=int(seconds * rate_hz),
+                params={"torch_threads": os.cpu_count() or 1},
+            )
             lat = rec.latencies_ms().tolist()
             if not lat:
                 raise RuntimeError(f"node published nothing in the {n_obj}-object run:\n{rec.node_output[-2000:]}")
@@ -224,13 +238,16 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
             v = {kv.key: kv.value for kv in node.values} if node is not None else {}
             r = _summary(lat)
             r.update(
-                published_frames=len(rec.index), processed_frames=len(rec.arrays),
-                processed_rate_hz=rec.processed_rate_hz(), checkpoint=label,
-                poses_per_frame=float(np.mean([sum(len(m.poses) for _, m in per.values())
-                                               for per in rec.arrays.values()])),
+                published_frames=len(rec.index),
+                processed_frames=len(rec.arrays),
+                processed_rate_hz=rec.processed_rate_hz(),
+                checkpoint=label,
+                poses_per_frame=float(
+                    np.mean([sum(len(m.poses) for _, m in per.values()) for per in rec.arrays.values()])
+                ),
                 node_inference_p50_ms=_number(v.get("inference_p50_ms")),
                 node_ros_overhead_p50_ms=_number(v.get("ros_overhead_p50_ms")),
-            )  # fmt: skip
+            )
             out[f"e2e_{n_obj}obj_{rate_hz:g}hz"] = r
     return out
 
@@ -250,16 +267,18 @@ def bench_frame():
 
     from .stream import make_stream_data
 
-    data = make_stream_data(cache_dir() / "bench_stream_8obj", frames=2, objects_per_frame=(8, 8), seed=908,
-                            distractors=(0, 0))  # fmt: skip
+    data = make_stream_data(
+        cache_dir() / "bench_stream_8obj", frames=2, objects_per_frame=(8, 8), seed=908, distractors=(0, 0)
+    )
     ds = BopDataset(data, "train")
     scene_id, im_id = ds.frames()[0]
     masks = [(g.obj_id, ds.mask(scene_id, im_id, k, visible=True)) for k, g in enumerate(ds.gt(scene_id, im_id))]
     return ds.frame(scene_id, im_id), masks
 
 
-def bench_frame_messages(f, width: int | None = None, height: int | None = None, stamp_ns: int = 0,
-                         keep_focal: bool = False):  # fmt: skip
+def bench_frame_messages(
+    f, width: int | None = None, height: int | None = None, stamp_ns: int = 0, keep_focal: bool = False
+):
     """(rgb8, 16UC1, CameraInfo) messages of a frame as a camera driver sends them, optionally resized to
     width x height (colour linear, depth nearest, K scaled with it; ``keep_focal``: the focal length kept,
     a much wider lens)."""
@@ -280,8 +299,11 @@ def bench_frame_messages(f, width: int | None = None, height: int | None = None,
             K[0, 0], K[1, 1] = f.K[0, 0], f.K[1, 1]
     hdr = Header(frame_id="camera_color_optical_frame")
     hdr.stamp.sec, hdr.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    return (numpy_to_image(rgb, "rgb8", hdr), numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", hdr),
-            intrinsics_to_camera_info(K, w, h, hdr))  # fmt: skip
+    return (
+        numpy_to_image(rgb, "rgb8", hdr),
+        numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", hdr),
+        intrinsics_to_camera_info(K, w, h, hdr),
+    )
 
 
 def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
@@ -317,12 +339,14 @@ def bench_pipeline(repeats: int = 200) -> dict[str, dict[str, float]]:
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         for device in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
-            variants = [("", {}, (1, 5, 10))] + [(n, o, c if not quick else (5,))
-                                                 for n, kinds, o, c in PIPELINE_VARIANTS if device in kinds]
+            variants = [("", {}, (1, 5, 10))] + [
+                (n, o, c if not quick else (5,)) for n, kinds, o, c in PIPELINE_VARIANTS if device in kinds
+            ]
             for variant, options, counts in variants:
                 try:
-                    rows = _bench_frames(ckpt, device, options, counts, f, masks, msgs if not variant else None,
-                                         repeats)  # fmt: skip
+                    rows = _bench_frames(
+                        ckpt, device, options, counts, f, masks, msgs if not variant else None, repeats
+                    )
                 except Exception as exc:  # an option this machine cannot run (e.g. no compiler): say so, go on
                     if not variant:
                         raise
@@ -413,9 +437,14 @@ def frame_cost(width: int, height: int, repeats: int, params: dict | None = None
         out = proc(*msgs)
         times.append((time.perf_counter() - t0) * 1e3)
     r = _summary(times[1:])
-    r.update(width=width, height=height, rss_after_load_mb=rss_loaded,
-             peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-             working_scale=out.working_scale, detections=out.n_detections)  # fmt: skip
+    r.update(
+        width=width,
+        height=height,
+        rss_after_load_mb=rss_loaded,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        working_scale=out.working_scale,
+        detections=out.n_detections,
+    )
     return r
 
 
@@ -425,8 +454,10 @@ def _frame_cost_child(width: int, height: int, repeats: int, params: dict, keep_
 
     from .soak import proc_rss_mb
 
-    code = ("import json, sys; from rgbd_pose.bench import frame_cost; print('RESULT' + json.dumps(frame_cost("
-            f"{width}, {height}, {repeats}, {params!r}, {keep_focal!r})))")  # fmt: skip
+    code = (
+        "import json, sys; from rgbd_pose.bench import frame_cost; print('RESULT' + json.dumps(frame_cost("
+        f"{width}, {height}, {repeats}, {params!r}, {keep_focal!r})))"
+    )
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     peak = 0.0
     while child.poll() is None:
@@ -437,14 +468,23 @@ def _frame_cost_child(width: int, height: int, repeats: int, params: dict, keep_
         if peak > _RSS_LIMIT_MB:
             child.kill()
             child.wait()
-            return {"width": width, "height": height, "peak_rss_mb": peak, "over": True, "p50_ms": float("nan"),
-                    "p95_ms": float("nan"), "min_ms": float("nan"), "n": 0, "keep_focal": keep_focal}  # fmt: skip
+            return {
+                "width": width,
+                "height": height,
+                "peak_rss_mb": peak,
+                "over": True,
+                "p50_ms": float("nan"),
+                "p95_ms": float("nan"),
+                "min_ms": float("nan"),
+                "n": 0,
+                "keep_focal": keep_focal,
+            }
         time.sleep(0.05)
     stdout, stderr = child.communicate()
     lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT")]
     if child.returncode != 0 or not lines:
         raise RuntimeError(f"frame cost {width}x{height} failed ({child.returncode}): {stderr[-2000:]}")
-    return {**json.loads(lines[-1][len("RESULT"):]), "over": False, "keep_focal": keep_focal}
+    return {**json.loads(lines[-1][len("RESULT") :]), "over": False, "keep_focal": keep_focal}
 
 
 def bench_frame_sizes(repeats: int = 200) -> dict[str, dict]:
@@ -498,8 +538,10 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
 
     ctx = Context()
     rclpy.init(context=ctx)
-    node = PoseNode(context=ctx, parameter_overrides=[Parameter("torch_threads", value=os.cpu_count() or 1),
-                                                      Parameter("max_age_ms", value=0.0)])  # fmt: skip
+    node = PoseNode(
+        context=ctx,
+        parameter_overrides=[Parameter("torch_threads", value=os.cpu_count() or 1), Parameter("max_age_ms", value=0.0)],
+    )
     out: dict[str, dict] = {}
     try:
         if node.trigger_configure().name != "SUCCESS":
@@ -508,9 +550,11 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
         client = rclpy.create_node("bench_large_frame_client", context=ctx)
         q = qos_profile_sensor_data
         topics = default_topics()
-        pubs = (client.create_publisher(CameraInfo, topics["camera_info"], q),
-                client.create_publisher(Image, topics["rgb"], q),
-                client.create_publisher(Image, topics["depth"], q))  # fmt: skip
+        pubs = (
+            client.create_publisher(CameraInfo, topics["camera_info"], q),
+            client.create_publisher(Image, topics["rgb"], q),
+            client.create_publisher(Image, topics["depth"], q),
+        )
         name = node.objects[0].name
         got: dict[int, float] = {}
         lock = threading.Lock()
@@ -567,9 +611,12 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
                 if r_large is not None:
                     large_ms.append((r_large - t_large) * 1e3)
                 time.sleep(0.5)
-            out[f"{w}x{h}_then_640x480"] = {**_summary(good_ms), "max_ms": max(good_ms),
-                                            "large_frame_answered": len(large_ms),
-                                            "large_frame_p50_ms": statistics.median(large_ms) if large_ms else None}
+            out[f"{w}x{h}_then_640x480"] = {
+                **_summary(good_ms),
+                "max_ms": max(good_ms),
+                "large_frame_answered": len(large_ms),
+                "large_frame_p50_ms": statistics.median(large_ms) if large_ms else None,
+            }
         ex.shutdown(timeout_sec=2)
     finally:
         node.destroy_node()
@@ -586,7 +633,7 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
     import torch
 
     from model import build_pose_net, quaternion_to_matrix
-    from model.offline.losses import LossWeights, pose_loss
+    from model.offline.losses import LossWeights, batch_pose_loss
 
     steps = max(3, repeats // 40)
     out = {}
@@ -597,13 +644,17 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
         c = net.cfg
         opt = torch.optim.Adam(net.parameters(), lr=1e-4)
         q = torch.randn(batch, 4, generator=g)
-        b = {"rgb": torch.randn(batch, 3, c.crop_size, c.crop_size, generator=g),
-             "points": torch.randn(batch, c.n_points, 3, generator=g) * 0.03 + torch.tensor([0, 0, 0.6]),
-             "choose": torch.randint(0, c.crop_size**2, (batch, c.n_points), generator=g),
-             "obj_idx": torch.arange(batch) % 8, "R_gt": quaternion_to_matrix(q / q.norm(dim=-1, keepdim=True)),
-             "t_gt": torch.tensor([0, 0, 0.6]).expand(batch, 3).clone(),
-             "model_points": torch.randn(batch, 200, 3, generator=g) * 0.03,
-             "diameter": torch.full((batch,), 0.12), "symmetric": torch.arange(batch) % 2 == 0}  # fmt: skip
+        b = {
+            "rgb": torch.randn(batch, 3, c.crop_size, c.crop_size, generator=g),
+            "points": torch.randn(batch, c.n_points, 3, generator=g) * 0.03 + torch.tensor([0, 0, 0.6]),
+            "choose": torch.randint(0, c.crop_size**2, (batch, c.n_points), generator=g),
+            "obj_idx": torch.arange(batch) % 8,
+            "R_gt": quaternion_to_matrix(q / q.norm(dim=-1, keepdim=True)),
+            "t_gt": torch.tensor([0, 0, 0.6]).expand(batch, 3).clone(),
+            "model_points": torch.randn(batch, 200, 3, generator=g) * 0.03,
+            "diameter": torch.full((batch,), 0.12),
+            "symmetric": torch.arange(batch) % 2 == 0,
+        }
         b = {k: v.to(device) for k, v in b.items()}
         weights = LossWeights(ranking=1.0)
 
@@ -611,8 +662,7 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device == "cuda"):
                 o = net(b["rgb"], b["points"], b["choose"], b["obj_idx"])
             o = type(o)(*(x.float() for x in o))
-            L = pose_loss(o, net.anchors, b["R_gt"], b["t_gt"], b["points"], b["model_points"], b["diameter"],
-                          b["symmetric"], weights)  # fmt: skip
+            L = batch_pose_loss(o, net.anchors, b, weights)
             opt.zero_grad(set_to_none=True)
             L.total.backward()
             opt.step()
@@ -701,41 +751,58 @@ def to_markdown(results: dict) -> str:
             lines.append(f"| {bench} | {case} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['n']} |")
     sizes = results["results"].get("frame_sizes", {})
     if sizes:
-        lines += ["", "| Frame | bound | p50 [ms] | peak RSS [MB] | RSS after load [MB] | working scale |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "",
+            "| Frame | bound | p50 [ms] | peak RSS [MB] | RSS after load [MB] | working scale |",
+            "|---|---|---|---|---|---|",
+        ]
         for case, r in sizes.items():
             peak = f"> {r['peak_rss_mb']:.0f} (stopped)" if r.get("over") else f"{r['peak_rss_mb']:.0f}"
             lens = ", wide-lens K" if r.get("keep_focal") else ""
             bound = "none" if case.endswith("unbounded") else "defaults"
-            lines.append(f"| {r['width']}x{r['height']}{lens} | {bound} | "
-                         f"{r['p50_ms']:.0f} | {peak} | {r.get('rss_after_load_mb', float('nan')):.0f} | "
-                         f"{r.get('working_scale', float('nan')):.2f} |")  # fmt: skip
+            lines.append(
+                f"| {r['width']}x{r['height']}{lens} | {bound} | "
+                f"{r['p50_ms']:.0f} | {peak} | {r.get('rss_after_load_mb', float('nan')):.0f} | "
+                f"{r.get('working_scale', float('nan')):.2f} |"
+            )
     large = results["results"].get("large_frame", {})
     if large:
-        lines += ["", "| Large frame, then a good one 50 ms later | good frame answered p50 [ms] | max [ms] | "
-                  "large frame answered | its answer p50 [ms] |", "|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "",
+            "| Large frame, then a good one 50 ms later | good frame answered p50 [ms] | max [ms] | "
+            "large frame answered | its answer p50 [ms] |",
+            "|---|---|---|---|---|",
+        ]
         for case, r in large.items():
             own = "-" if r["large_frame_p50_ms"] is None else f"{r['large_frame_p50_ms']:.0f}"
-            lines.append(f"| {case} | {r['p50_ms']:.0f} | {r['max_ms']:.0f} | {r['large_frame_answered']} of "
-                         f"{r['n']} | {own} |")  # fmt: skip
+            lines.append(
+                f"| {case} | {r['p50_ms']:.0f} | {r['max_ms']:.0f} | {r['large_frame_answered']} of {r['n']} | {own} |"
+            )
     for r in results["results"].get("soak", {}).values():
         from .soak import to_markdown as soak_markdown
 
         lines += ["", soak_markdown(r).rstrip()]
     node = results["results"].get("node", {})
     if node:
-        lines += ["", "| Node run | published | processed | processed rate [Hz] | poses / frame | "
-                  "node inference p50 [ms] | node ROS overhead p50 [ms] | checkpoint |",
-                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "",
+            "| Node run | published | processed | processed rate [Hz] | poses / frame | "
+            "node inference p50 [ms] | node ROS overhead p50 [ms] | checkpoint |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for case, r in node.items():
             fmt = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
-            lines.append(f"| {case} | {r['published_frames']} | {r['processed_frames']} | "
-                         f"{fmt(r['processed_rate_hz'])} | {r['poses_per_frame']:.1f} | "
-                         f"{fmt(r['node_inference_p50_ms'])} | {fmt(r['node_ros_overhead_p50_ms'])} | "
-                         f"{r['checkpoint']} |")  # fmt: skip
+            lines.append(
+                f"| {case} | {r['published_frames']} | {r['processed_frames']} | "
+                f"{fmt(r['processed_rate_hz'])} | {r['poses_per_frame']:.1f} | "
+                f"{fmt(r['node_inference_p50_ms'])} | {fmt(r['node_ros_overhead_p50_ms'])} | "
+                f"{r['checkpoint']} |"
+            )
     for case, r in results["results"].get("training", {}).items():
-        lines += ["", f"Training throughput, {case}: {r['samples_per_s']:.1f} samples/s (compute only, "
-                  f"batch {r['batch']})"]
+        lines += [
+            "",
+            f"Training throughput, {case}: {r['samples_per_s']:.1f} samples/s (compute only, batch {r['batch']})",
+        ]
     if results.get("not_measured_yet"):
         lines += ["", "Not measured yet (the code does not exist):"] + [f"- {s}" for s in results["not_measured_yet"]]
     return "\n".join(lines) + "\n"

@@ -28,9 +28,17 @@ def detection_examples(eval_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return X, np.array([r["pose_right"] == "1" for r in rows], dtype=np.float64)
 
 
-def calibrate(checkpoint: str | Path, data: str | Path, splits: list[robustness.SuiteSplit], work: str | Path,
-              out: str | Path | None = None, device: str = "cpu", progress: bool = True,
-              objects_yaml: str | Path | None = None, workers: int | None = None) -> ConfidenceModel:  # fmt: skip
+def calibrate(
+    checkpoint: str | Path,
+    data: str | Path,
+    splits: list[robustness.SuiteSplit],
+    work: str | Path,
+    out: str | Path | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    objects_yaml: str | Path | None = None,
+    workers: int | None = None,
+) -> ConfidenceModel:
     """Fit and save (``out``, default the checkpoint's confidence.json) the confidence of ``checkpoint``'s
     detections on ``splits``; ``work`` gets one evaluation folder per split."""
     from model.offline.evaluate import evaluate
@@ -42,13 +50,22 @@ def calibrate(checkpoint: str | Path, data: str | Path, splits: list[robustness.
     get = default_params({})
     Xs, ys = [], []
     for s in splits:
-        evaluate(checkpoint, data, s.name, Path(work) / s.name, device=device, progress=progress,
-                 config=pipeline_config(get), min_visib_fract=0.3)  # fmt: skip
+        evaluate(
+            checkpoint,
+            data,
+            s.name,
+            Path(work) / s.name,
+            device=device,
+            progress=progress,
+            config=pipeline_config(get),
+            min_visib_fract=0.3,
+        )
         X, y = detection_examples(Path(work) / s.name)
         Xs.append(X)
         ys.append(y)
     X, y = np.concatenate(Xs), np.concatenate(ys)
-    model = fit_confidence(X, y, fitted_on={"splits": [s.name for s in splits], "detections": len(y),
-                                            "right": int(y.sum())})  # fmt: skip
+    model = fit_confidence(
+        X, y, fitted_on={"splits": [s.name for s in splits], "detections": len(y), "right": int(y.sum())}
+    )
     model.save(Path(out) if out else Path(checkpoint) / CONFIDENCE_FILE)
     return model

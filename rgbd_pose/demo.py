@@ -41,8 +41,9 @@ def _checkpoint(tmp: Path) -> tuple[Path, bool]:
         objects = load_object_set(config_file("objects/demo.yaml"))
         torch.manual_seed(0)
         save_pose_checkpoint(tmp / "pose.pt", build_pose_net("lite", n_objects=len(objects)), object_meta(objects))
-        save_seg_checkpoint(tmp / "seg.pt", build_seg_net("lite", n_classes=len(objects) + 1),
-                            [o.obj_id for o in objects])  # fmt: skip
+        save_seg_checkpoint(
+            tmp / "seg.pt", build_seg_net("lite", n_classes=len(objects) + 1), [o.obj_id for o in objects]
+        )
         return tmp, False
 
 
@@ -57,8 +58,10 @@ def _number(text) -> float | None:
 
 def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", images: int = 10) -> int:
     env = apply_loopback_dds()
-    print(f"rgbd_pose demo: DDS on loopback (domain {env['ROS_DOMAIN_ID']}, "
-          f"profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']})")  # fmt: skip
+    print(
+        f"rgbd_pose demo: DDS on loopback (domain {env['ROS_DOMAIN_ID']}, "
+        f"profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']})"
+    )
     import cv2
 
     from model.inference.checkpoint import checkpoint_objects
@@ -73,8 +76,10 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
     cache = cache_dir() / f"demo_stream_{STREAM_SEED}_{images}"
     data = make_stream_data(cache, frames=images, objects_per_frame=(3, 5), seed=STREAM_SEED)
     ds = BopDataset(data, "train")
-    print(f"stream: {images} synthetic 640x480 frames of the demo objects (seed {STREAM_SEED}), "
-          f"published {frames} times at {rate_hz:g} Hz")  # fmt: skip
+    print(
+        f"stream: {images} synthetic 640x480 frames of the demo objects (seed {STREAM_SEED}), "
+        f"published {frames} times at {rate_hz:g} Hz"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
         ckpt_objects = checkpoint_objects(ckpt)
@@ -88,11 +93,16 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
         if stamp not in frame_of:
             continue
         scene_id, im_id = frame_of[stamp]
-        published = [SimpleNamespace(obj_id=o.obj_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
-                     for o in ckpt_objects for R, t in map(pose_to_matrix, per[o.name][1].poses)]  # fmt: skip
+        published = [
+            SimpleNamespace(obj_id=o.obj_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
+            for o in ckpt_objects
+            for R, t in map(pose_to_matrix, per[o.name][1].poses)
+        ]
         records += score_frame(published, ds.gt(scene_id, im_id), objects, scene_id, im_id)
-    print(f"\nprocessed {len(rec.arrays)} of {len(rec.index)} published frames "
-          f"(the node always takes the newest frame; the rest are dropped and counted)\n")  # fmt: skip
+    print(
+        f"\nprocessed {len(rec.arrays)} of {len(rec.index)} published frames "
+        f"(the node always takes the newest frame; the rest are dropped and counted)\n"
+    )
     print("| object | sym | last pose t [m] | last pose q (x, y, z, w) | sigma | ADD(-S) < 0.1 d | mean ADD(-S) [mm] |")
     print("|---|---|---|---|---|---|---|")
     accs = []
@@ -119,25 +129,37 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
             acc_txt, mean_mm = "not in view", "-"
         print(f"| {name} | {'yes' if o['symmetric'] else 'no'} | {t_txt} | {q_txt} | {sigma} | {acc_txt} | {mean_mm} |")
     if accs:
-        print(f"\nmean ADD(-S) accuracy over objects in view: {100 * np.mean(accs):.1f}%"
-              + ("" if trained else " (random weights: meaningless)"))  # fmt: skip
+        print(
+            f"\nmean ADD(-S) accuracy over objects in view: {100 * np.mean(accs):.1f}%"
+            + ("" if trained else " (random weights: meaningless)")
+        )
     node = rec.last_status("node")
     if node is not None:
         v = {kv.key: kv.value for kv in node.values}
         # the last message comes after the stream ended, when the node rightly reports 0 Hz: quote the
         # highest rate it reported while frames were arriving
-        rates = [_number(kv.value) for a in rec.diagnostics for st in a.status if st.name.endswith(": node")
-                 for kv in st.values if kv.key == "rate_hz"]  # fmt: skip
+        rates = [
+            _number(kv.value)
+            for a in rec.diagnostics
+            for st in a.status
+            if st.name.endswith(": node")
+            for kv in st.values
+            if kv.key == "rate_hz"
+        ]
         rates = [r for r in rates if r is not None]
         v["rate_hz"] = f"{max(rates):.1f}" if rates else v.get("rate_hz")
-        print(f"node: rate {v.get('rate_hz')} Hz (while streaming), latency p50 {v.get('latency_p50_ms')} ms / p95 "
-              f"{v.get('latency_p95_ms')} ms (sync to published), inference p50 {v.get('inference_p50_ms')} ms, "
-              f"ROS overhead p50 {v.get('ros_overhead_p50_ms')} ms, dropped {v.get('frames_dropped')}, "
-              f"device {v.get('device')}")  # fmt: skip
+        print(
+            f"node: rate {v.get('rate_hz')} Hz (while streaming), latency p50 {v.get('latency_p50_ms')} ms / p95 "
+            f"{v.get('latency_p95_ms')} ms (sync to published), inference p50 {v.get('inference_p50_ms')} ms, "
+            f"ROS overhead p50 {v.get('ros_overhead_p50_ms')} ms, dropped {v.get('frames_dropped')}, "
+            f"device {v.get('device')}"
+        )
     lat = rec.latencies_ms()
     if lat.size:
-        print(f"end to end (publish -> pose received, across processes): p50 {np.percentile(lat, 50):.0f} ms, "
-              f"p95 {np.percentile(lat, 95):.0f} ms; processed rate {rec.processed_rate_hz() or 0:.1f} Hz")
+        print(
+            f"end to end (publish -> pose received, across processes): p50 {np.percentile(lat, 50):.0f} ms, "
+            f"p95 {np.percentile(lat, 95):.0f} ms; processed rate {rec.processed_rate_hz() or 0:.1f} Hz"
+        )
     if rec.debug_image is not None:
         png = out / "overlay.png"
         cv2.imwrite(str(png), cv2.cvtColor(np.ascontiguousarray(image_to_numpy(rec.debug_image)), cv2.COLOR_RGB2BGR))

@@ -77,16 +77,22 @@ def _ground_truth(contents: BagContents, objects: list, gt_dir, gt_split: str, t
         ds = BopDataset(gt_dir, gt_split)
         frames = ds.frames()
         if len(frames) != len(stamps):
-            raise BagError(f"--gt {gt_dir}/{gt_split} has {len(frames)} frames but the bag has {len(stamps)} rgb "
-                           f"images; --gt needs the split the bag was made from (bag-from-bop)")  # fmt: skip
+            raise BagError(
+                f"--gt {gt_dir}/{gt_split} has {len(frames)} frames but the bag has {len(stamps)} rgb "
+                f"images; --gt needs the split the bag was made from (bag-from-bop)"
+            )
         return [ds.gt(s, i) for s, i in frames]
     if not contents.ground_truth:
         wanted = ", ".join(topics.gt(o.name) for o in objects)
-        raise BagError(f"{contents.path}: no ground truth topics ({wanted}) of type geometry_msgs/msg/PoseArray; "
-                       f"pass --gt BOP_DIR, or --gt-topic-prefix if the bag names them differently")  # fmt: skip
+        raise BagError(
+            f"{contents.path}: no ground truth topics ({wanted}) of type geometry_msgs/msg/PoseArray; "
+            f"pass --gt BOP_DIR, or --gt-topic-prefix if the bag names them differently"
+        )
     id_of = {o.name: o.obj_id for o in objects}
-    return [[GtPose(id_of[name], R, t) for name, per in contents.ground_truth.items() for R, t in per.get(s, [])]
-            for s in stamps]  # fmt: skip
+    return [
+        [GtPose(id_of[name], R, t) for name, per in contents.ground_truth.items() for R, t in per.get(s, [])]
+        for s in stamps
+    ]
 
 
 def _index_of(contents: BagContents) -> dict[int, int]:
@@ -121,15 +127,21 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
 
     def process(rgb_m, depth_m, mask_m, info_m, arrived: float) -> None:
         try:
-            out = proc(deserialize_message(rgb_m.raw, Image), deserialize_message(depth_m.raw, Image),
-                       None if info_m is None else deserialize_message(info_m.raw, CameraInfo),
-                       None if mask_m is None else deserialize_message(mask_m.raw, Image))  # fmt: skip
+            out = proc(
+                deserialize_message(rgb_m.raw, Image),
+                deserialize_message(depth_m.raw, Image),
+                None if info_m is None else deserialize_message(info_m.raw, CameraInfo),
+                None if mask_m is None else deserialize_message(mask_m.raw, Image),
+            )
         except Exception as exc:  # as in the node: a bad frame is counted by cause, the replay goes on
             cause = cause_of(exc)[0]
             rejected[cause] = rejected.get(cause, 0) + 1
             return
-        poses = [Pose(r.obj_id, d.R_m2c, d.t_m2c, d.sigma, d.confidence, k)
-                 for r in out.objects for k, d in enumerate(r.selected)]  # fmt: skip
+        poses = [
+            Pose(r.obj_id, d.R_m2c, d.t_m2c, d.sigma, d.confidence, k)
+            for r in out.objects
+            for k, d in enumerate(r.selected)
+        ]
         i = index[rgb_m.stamp_ns]
         outputs[i] = FrameOutput(i, rgb_m.stamp_ns, poses, (time.perf_counter() - arrived) * 1e3)
 
@@ -181,8 +193,16 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
 # ---------------------------------------------------------------------- node process
 
 
-def run_node(contents: BagContents, checkpoint: Path, objects: list, params: dict, realtime: bool,
-             topics: BagTopics, frame_timeout_s: float = 20.0, domain_id: int | None = None) -> RunResult:  # fmt: skip
+def run_node(
+    contents: BagContents,
+    checkpoint: Path,
+    objects: list,
+    params: dict,
+    realtime: bool,
+    topics: BagTopics,
+    frame_timeout_s: float = 20.0,
+    domain_id: int | None = None,
+) -> RunResult:
     """A pose_node process with use_sim_time; this process plays /clock and the camera topics."""
     from .stream import NodeProcess
 
@@ -191,10 +211,19 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list, params: dic
     # lockstep: a frame waits for the previous answer, so its age says nothing about the node; a bag's
     # stamps may also come from a camera clock other than the recorder's (max_age_ms, docs/replay.md)
     lockstep = {} if realtime else {"max_age_ms": 0.0}
-    node_params = {"qos_reliability": "reliable", "qos_depth": 10, "diagnostics_period": 0.5, **lockstep, **params,
-                   "checkpoint": str(checkpoint), "use_sim_time": True, "rgb_topic": topics.rgb,
-                   "depth_topic": topics.depth, "camera_info_topic": topics.camera_info,
-                   "mask_topic": topics.mask}  # fmt: skip
+    node_params = {
+        "qos_reliability": "reliable",
+        "qos_depth": 10,
+        "diagnostics_period": 0.5,
+        **lockstep,
+        **params,
+        "checkpoint": str(checkpoint),
+        "use_sim_time": True,
+        "rgb_topic": topics.rgb,
+        "depth_topic": topics.depth,
+        "camera_info_topic": topics.camera_info,
+        "mask_topic": topics.mask,
+    }
     np_ = NodeProcess(node_params, domain_id, "rgbd_pose_replay")
     try:
         return _play(np_, contents, names, id_of, params, realtime, topics, frame_timeout_s)
@@ -202,8 +231,16 @@ def run_node(contents: BagContents, checkpoint: Path, objects: list, params: dic
         np_.close()
 
 
-def _play(np_, contents: BagContents, names: list[str], id_of: dict, params: dict, realtime: bool,
-          topics: BagTopics, frame_timeout_s: float) -> RunResult:  # fmt: skip
+def _play(
+    np_,
+    contents: BagContents,
+    names: list[str],
+    id_of: dict,
+    params: dict,
+    realtime: bool,
+    topics: BagTopics,
+    frame_timeout_s: float,
+) -> RunResult:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -216,9 +253,11 @@ def _play(np_, contents: BagContents, names: list[str], id_of: dict, params: dic
 
     player = np_.node
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    pubs = {"rgb": player.create_publisher(message_class(IMAGE), topics.rgb, qos),
-            "depth": player.create_publisher(message_class(IMAGE), topics.depth, qos),
-            "camera_info": player.create_publisher(message_class(CAMERA_INFO), topics.camera_info, qos)}  # fmt: skip
+    pubs = {
+        "rgb": player.create_publisher(message_class(IMAGE), topics.rgb, qos),
+        "depth": player.create_publisher(message_class(IMAGE), topics.depth, qos),
+        "camera_info": player.create_publisher(message_class(CAMERA_INFO), topics.camera_info, qos),
+    }
     if params.get("use_external_mask"):
         pubs["mask"] = player.create_publisher(message_class(IMAGE), topics.mask, qos)
     clock_pub = player.create_publisher(Clock, "/clock", QoSProfile(depth=1, durability=DurabilityPolicy.VOLATILE))
@@ -267,8 +306,11 @@ def _play(np_, contents: BagContents, names: list[str], id_of: dict, params: dic
         elif m.kind == "rgb" and prev_rgb is not None:  # lockstep: the previous frame is answered first
             # a frame the node rejects is never answered: after the first answers, wait a generous
             # multiple of the typical frame time, not the full timeout
-            limit = frame_timeout_s if not answered_ms else min(frame_timeout_s,
-                                                                max(3.0, 20e-3 * float(np.median(answered_ms))))
+            limit = (
+                frame_timeout_s
+                if not answered_ms
+                else min(frame_timeout_s, max(3.0, 20e-3 * float(np.median(answered_ms))))
+            )
             wait_until = time.monotonic() + limit
             while not done(prev_rgb) and time.monotonic() < wait_until and np_.alive():
                 time.sleep(0.002)
@@ -278,8 +320,9 @@ def _play(np_, contents: BagContents, names: list[str], id_of: dict, params: dic
             else:
                 misses += 1
             if misses >= 3 and not answered_ms:
-                raise RuntimeError(f"pose_node answered none of the first 3 frames within {frame_timeout_s} s "
-                                   "each:\n" + np_.log(40))  # fmt: skip
+                raise RuntimeError(
+                    f"pose_node answered none of the first 3 frames within {frame_timeout_s} s each:\n" + np_.log(40)
+                )
         if not np_.alive():
             raise RuntimeError(f"pose_node exited ({np_.proc.returncode}):\n" + np_.log(40))
         if m.log_ns > last_clock:
@@ -324,9 +367,19 @@ def _wait(predicate, timeout_s: float) -> bool:
 # ---------------------------------------------------------------------- scoring and reports
 
 
-def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None = None, gt_dir=None,
-                gt_split: str = "test", mode: str = "node", realtime: bool = False, min_add: float | None = None,
-                params: dict | None = None, domain_id: int | None = None) -> dict:  # fmt: skip
+def replay_eval(
+    bag,
+    checkpoint=None,
+    out="replay_out",
+    topics: BagTopics | None = None,
+    gt_dir=None,
+    gt_split: str = "test",
+    mode: str = "node",
+    realtime: bool = False,
+    min_add: float | None = None,
+    params: dict | None = None,
+    domain_id: int | None = None,
+) -> dict:
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
     from model.inference.checkpoint import checkpoint_objects, resolve_checkpoint
     from model.offline.evaluate import bop_score, plot_curves, score_frame, summarise
@@ -366,17 +419,28 @@ def replay_eval(bag, checkpoint=None, out="replay_out", topics: BagTopics | None
     mean_add = metrics["mean"]["add_s_accuracy_0.1d"]
     metrics["masks"] = "external label masks (bag)" if params.get("use_external_mask") else "predicted (full pipeline)"
     metrics["replay"] = {
-        "bag": str(contents.path), "storage": contents.storage, "mode": mode,
-        "pacing": "realtime" if realtime else "as fast as possible", "checkpoint": str(ckpt),
-        "frames_in_bag": n_frames, "frames_answered": len(run.outputs),
-        "frames_without_answer": n_frames - len(run.outputs), "frames_dropped": run.dropped,
+        "bag": str(contents.path),
+        "storage": contents.storage,
+        "mode": mode,
+        "pacing": "realtime" if realtime else "as fast as possible",
+        "checkpoint": str(ckpt),
+        "frames_in_bag": n_frames,
+        "frames_answered": len(run.outputs),
+        "frames_without_answer": n_frames - len(run.outputs),
+        "frames_dropped": run.dropped,
         "frames_rejected": run.rejected,
-        "latency_ms": {"p50": _pct(lat, 50), "p95": _pct(lat, 95), "max": _pct(lat, 100),
-                       "what": "node: rgb published -> last PoseArray received; in-process: synchronised -> done"},
-        "seconds": run.seconds, "node_status": run.node_status,
-        "min_add": min_add, "passed": None if min_add is None else bool(mean_add >= min_add),
+        "latency_ms": {
+            "p50": _pct(lat, 50),
+            "p95": _pct(lat, 95),
+            "max": _pct(lat, 100),
+            "what": "node: rgb published -> last PoseArray received; in-process: synchronised -> done",
+        },
+        "seconds": run.seconds,
+        "node_status": run.node_status,
+        "min_add": min_add,
+        "passed": None if min_add is None else bool(mean_add >= min_add),
         "scored_over": "frames the node answered; ground-truth instances in them without a pose count as failures",
-    }  # fmt: skip
+    }
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_bop_results(out / "results.csv", results)
@@ -405,12 +469,20 @@ def replay_markdown(m: dict) -> str:
     r = m["replay"]
     lat = r["latency_ms"]
     fmt = lambda v: "n/a" if v is None else f"{v:.0f}"  # noqa: E731
-    lines = [f"Replay of `{r['bag']}` ({r['storage']}), mode {r['mode']}, {r['pacing']}.", "",
-             f"Frames: {r['frames_in_bag']} in the bag, {r['frames_answered']} answered, "
-             f"{r['frames_without_answer']} without an answer ({r['frames_dropped']} dropped by the node as stale"
-             + (f", rejected: {r['frames_rejected']}" if r["frames_rejected"] else "") + ").",
-             f"Latency [ms]: p50 {fmt(lat['p50'])}, p95 {fmt(lat['p95'])}, max {fmt(lat['max'])} ({lat['what']}).", ""]
+    lines = [
+        f"Replay of `{r['bag']}` ({r['storage']}), mode {r['mode']}, {r['pacing']}.",
+        "",
+        f"Frames: {r['frames_in_bag']} in the bag, {r['frames_answered']} answered, "
+        f"{r['frames_without_answer']} without an answer ({r['frames_dropped']} dropped by the node as stale"
+        + (f", rejected: {r['frames_rejected']}" if r["frames_rejected"] else "")
+        + ").",
+        f"Latency [ms]: p50 {fmt(lat['p50'])}, p95 {fmt(lat['p95'])}, max {fmt(lat['max'])} ({lat['what']}).",
+        "",
+    ]
     if r["min_add"] is not None:
-        lines += [f"Gate: mean ADD(-S) {100 * m['mean']['add_s_accuracy_0.1d']:.1f}% vs --min-add "
-                  f"{100 * r['min_add']:.1f}%: {'PASS' if r['passed'] else 'FAIL'}.", ""]
+        lines += [
+            f"Gate: mean ADD(-S) {100 * m['mean']['add_s_accuracy_0.1d']:.1f}% vs --min-add "
+            f"{100 * r['min_add']:.1f}%: {'PASS' if r['passed'] else 'FAIL'}.",
+            "",
+        ]
     return "\n".join(lines) + "\n" + markdown_table(m)

@@ -52,8 +52,14 @@ def load_suite(path: str | Path | None = None) -> dict[str, SuiteSplit]:
         if spec.get("synth_config"):
             values.update(yaml.safe_load((path.parent / spec["synth_config"]).read_text()) or {})
         values.update(spec.get("synth") or {})
-        out[name] = SuiteSplit(name, spec["role"], int(spec["seed"]), int(spec["scenes"]),
-                               int(spec["images_per_scene"]), synth_config(split=name, **values))  # fmt: skip
+        out[name] = SuiteSplit(
+            name,
+            spec["role"],
+            int(spec["seed"]),
+            int(spec["scenes"]),
+            int(spec["images_per_scene"]),
+            synth_config(split=name, **values),
+        )
     return out
 
 
@@ -67,8 +73,13 @@ def select(suite: dict[str, SuiteSplit], names: list[str] | None = None, role: s
     return [s for s in suite.values() if s.role == role or (role == "all" and s.role != "calib")]
 
 
-def render(data: str | Path, splits: list[SuiteSplit], objects_yaml: str | Path | None = None,
-           workers: int | None = None, progress: bool = True) -> None:  # fmt: skip
+def render(
+    data: str | Path,
+    splits: list[SuiteSplit],
+    objects_yaml: str | Path | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> None:
     """Render each split that ``data`` does not hold yet (a split is done once its stats file exists)."""
     objects_yaml = objects_yaml or config_file("objects/demo.yaml")
     for s in splits:
@@ -77,13 +88,22 @@ def render(data: str | Path, splits: list[SuiteSplit], objects_yaml: str | Path 
         t0 = time.perf_counter()
         generate(objects_yaml, data, s.scenes, s.images_per_scene, s.seed, workers, s.synth, progress)
         if progress:
-            print(f"robustness: rendered {s.name} ({s.scenes} x {s.images_per_scene}) in "
-                  f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
+            print(
+                f"robustness: rendered {s.name} ({s.scenes} x {s.images_per_scene}) in {time.perf_counter() - t0:.0f} s"
+            )
 
 
-def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out: str | Path,
-        min_visib_fract: float = 0.3, masks: str = "both", device: str = "cpu", progress: bool = True,
-        params: dict | None = None) -> dict:  # fmt: skip
+def run(
+    checkpoint: str | Path,
+    data: str | Path,
+    splits: list[SuiteSplit],
+    out: str | Path,
+    min_visib_fract: float = 0.3,
+    masks: str = "both",
+    device: str = "cpu",
+    progress: bool = True,
+    params: dict | None = None,
+) -> dict:
     """Score ``checkpoint`` on each split with pose_node's defaults (plus ``params``); writes the tables.
 
     ``masks``: "both", "predicted" (end to end only) or "true" (the pose stage only: it does not
@@ -100,30 +120,63 @@ def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out:
     for s in splits:
         row = {"role": s.role, "seed": s.seed, "frames": s.scenes * s.images_per_scene}
         if masks != "true":
-            m = evaluate(checkpoint, data, s.name, out / s.name, device=device, progress=progress,
-                         config=pipeline_config(get), min_visib_fract=min_visib_fract,
-                         publish=publish_thresholds(get))  # fmt: skip
+            m = evaluate(
+                checkpoint,
+                data,
+                s.name,
+                out / s.name,
+                device=device,
+                progress=progress,
+                config=pipeline_config(get),
+                min_visib_fract=min_visib_fract,
+                publish=publish_thresholds(get),
+            )
             fs = m["first_stage"]
-            row.update(instances=m["instances"], add_s=m["mean"]["add_s_accuracy_0.1d"],
-                       add_s_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
-                       recall_min=fs["min_recall"], recall_mean=fs["mean_recall"],
-                       recall_per_object={v["name"]: v["recall"] for v in fs["per_object"].values()},
-                       false_per_image=fs["false_detections_per_image"],
-                       seconds_per_frame=m["seconds_per_frame"])  # fmt: skip
+            row.update(
+                instances=m["instances"],
+                add_s=m["mean"]["add_s_accuracy_0.1d"],
+                add_s_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
+                recall_min=fs["min_recall"],
+                recall_mean=fs["mean_recall"],
+                recall_per_object={v["name"]: v["recall"] for v in fs["per_object"].values()},
+                false_per_image=fs["false_detections_per_image"],
+                seconds_per_frame=m["seconds_per_frame"],
+            )
         if masks != "predicted":
-            g = evaluate(checkpoint, data, s.name, out / f"{s.name}_gt", gt_masks=True, device=device,
-                         progress=progress, config=pipeline_config(get), min_visib_fract=min_visib_fract)  # fmt: skip
+            g = evaluate(
+                checkpoint,
+                data,
+                s.name,
+                out / f"{s.name}_gt",
+                gt_masks=True,
+                device=device,
+                progress=progress,
+                config=pipeline_config(get),
+                min_visib_fract=min_visib_fract,
+            )
             row.setdefault("instances", g["instances"])
-            row.update(add_s_gt=g["mean"]["add_s_accuracy_0.1d"],
-                       add_s_gt_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in g["per_object"].values()})
+            row.update(
+                add_s_gt=g["mean"]["add_s_accuracy_0.1d"],
+                add_s_gt_per_object={v["name"]: v["add_s_accuracy_0.1d"] for v in g["per_object"].values()},
+            )
         rows[s.name] = row
         if progress:
-            print(f"robustness: {s.name}: " + ", ".join(
-                ([f"end to end {100 * row['add_s']:.1f}%", f"min recall {100 * row['recall_min']:.1f}%",
-                  f"{row['false_per_image']:.2f} false / image"] if "add_s" in row else [])
-                + ([f"true masks {100 * row['add_s_gt']:.1f}%"] if "add_s_gt" in row else [])))  # fmt: skip
-    result = {"checkpoint": str(checkpoint), "min_visib_fract": min_visib_fract, "params": params or {},
-              "splits": rows}  # fmt: skip
+            print(
+                f"robustness: {s.name}: "
+                + ", ".join(
+                    (
+                        [
+                            f"end to end {100 * row['add_s']:.1f}%",
+                            f"min recall {100 * row['recall_min']:.1f}%",
+                            f"{row['false_per_image']:.2f} false / image",
+                        ]
+                        if "add_s" in row
+                        else []
+                    )
+                    + ([f"true masks {100 * row['add_s_gt']:.1f}%"] if "add_s_gt" in row else [])
+                )
+            )
+    result = {"checkpoint": str(checkpoint), "min_visib_fract": min_visib_fract, "params": params or {}, "splits": rows}
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(result, indent=1) + "\n")
     (out / "robustness.md").write_text(markdown(result))
@@ -133,26 +186,34 @@ def run(checkpoint: str | Path, data: str | Path, splits: list[SuiteSplit], out:
 def markdown(result: dict) -> str:
     rows = result["splits"]
     names = sorted({n for r in rows.values() for n in r.get("add_s_per_object", {})})
-    lines = [f"Checkpoint `{result['checkpoint']}`, pose_node's defaults and publish thresholds, instances at least "
-             f"{100 * result['min_visib_fract']:.0f}% visible. ADD(-S) at 0.1 d, mean over objects; recall of the "
-             "first stage (box IoU >= 0.5, right class).", "",
-             "| Split | role | frames | instances | end to end | true masks | min recall | mean recall | "
-             "false / image |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        f"Checkpoint `{result['checkpoint']}`, pose_node's defaults and publish thresholds, instances at least "
+        f"{100 * result['min_visib_fract']:.0f}% visible. ADD(-S) at 0.1 d, mean over objects; recall of the "
+        "first stage (box IoU >= 0.5, right class).",
+        "",
+        "| Split | role | frames | instances | end to end | true masks | min recall | mean recall | false / image |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     pct = lambda v: f"{100 * v:.1f}" if v == v else "-"  # noqa: E731  (NaN -> "-")
     for name, r in rows.items():
         nan = float("nan")
-        lines.append(f"| {name} | {r['role']} | {r['frames']} | {r['instances']} | {pct(r.get('add_s', nan))} | "
-                     f"{pct(r.get('add_s_gt', nan))} | {pct(r.get('recall_min', nan))} | "
-                     f"{pct(r.get('recall_mean', nan))} | {r.get('false_per_image', nan):.2f} |")  # fmt: skip
-    lines += ["", "Per object, end to end ADD(-S) / recall:", "",
-              "| Split | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]  # fmt: skip
+        lines.append(
+            f"| {name} | {r['role']} | {r['frames']} | {r['instances']} | {pct(r.get('add_s', nan))} | "
+            f"{pct(r.get('add_s_gt', nan))} | {pct(r.get('recall_min', nan))} | "
+            f"{pct(r.get('recall_mean', nan))} | {r.get('false_per_image', nan):.2f} |"
+        )
+    lines += [
+        "",
+        "Per object, end to end ADD(-S) / recall:",
+        "",
+        "| Split | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     for name, r in rows.items():
         if "add_s_per_object" not in r:
             continue
         nan = float("nan")
-        cells = [f"{pct(r['add_s_per_object'].get(n, nan))} / {pct(r['recall_per_object'].get(n, nan))}"
-                 for n in names]  # fmt: skip
+        cells = [f"{pct(r['add_s_per_object'].get(n, nan))} / {pct(r['recall_per_object'].get(n, nan))}" for n in names]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -186,25 +247,48 @@ def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences
             gt_per_object[v["name"]] = gt_per_object.get(v["name"], 0) + v["instances"]
         names = {int(k): v["name"] for k, v in m["per_object"].items()}
         with open(Path(d) / "detections.csv") as fh:
-            rows += [(names.get(int(r["obj_id"]), r["obj_id"]),
-                      SimpleNamespace(degenerate=False, sigma=float(r["sigma"]), inlier_ratio=float(r["inlier_ratio"]),
-                                      seg_score=float(r["seg_score"]), confidence=float(r["confidence"])),
-                      r["first_stage"], r["pose_right"] == "1") for r in csv.DictReader(fh)]  # fmt: skip
+            rows += [
+                (
+                    names.get(int(r["obj_id"]), r["obj_id"]),
+                    SimpleNamespace(
+                        degenerate=False,
+                        sigma=float(r["sigma"]),
+                        inlier_ratio=float(r["inlier_ratio"]),
+                        seg_score=float(r["seg_score"]),
+                        confidence=float(r["confidence"]),
+                    ),
+                    r["first_stage"],
+                    r["pose_right"] == "1",
+                )
+                for r in csv.DictReader(fh)
+            ]
     out = []
     for tau in seg_scores:
         for conf in confidences:
-            gate = PublishThresholds(max_sigma=float("inf"), min_inlier_ratio=0.0, min_seg_score=tau,
-                                     min_confidence=conf)  # the node's rule (NaN confidence: only at 0)
+            gate = PublishThresholds(
+                max_sigma=float("inf"), min_inlier_ratio=0.0, min_seg_score=tau, min_confidence=conf
+            )  # the node's rule (NaN confidence: only at 0)
             kept = [(n, label, ok) for n, d, label, ok in rows if gate.accepts(d)]
-            recall = {n: sum(1 for k, label, _ in kept if k == n and label == "true") / g
-                      for n, g in gt_per_object.items() if g}  # fmt: skip
-            right = {n: sum(1 for k, label, ok in kept if k == n and label == "true" and ok) / g
-                     for n, g in gt_per_object.items() if g}  # fmt: skip
-            out.append({"min_seg_score": tau, "min_confidence": conf,
-                        "min_recall": float(min(recall.values())) if recall else float("nan"),
-                        "mean_recall": float(np.mean(list(recall.values()))) if recall else float("nan"),
-                        "mean_right": float(np.mean(list(right.values()))) if right else float("nan"),
-                        "false_per_image": sum(1 for _, label, _ in kept if label == "false") / max(frames, 1)})
+            recall = {
+                n: sum(1 for k, label, _ in kept if k == n and label == "true") / g
+                for n, g in gt_per_object.items()
+                if g
+            }
+            right = {
+                n: sum(1 for k, label, ok in kept if k == n and label == "true" and ok) / g
+                for n, g in gt_per_object.items()
+                if g
+            }
+            out.append(
+                {
+                    "min_seg_score": tau,
+                    "min_confidence": conf,
+                    "min_recall": float(min(recall.values())) if recall else float("nan"),
+                    "mean_recall": float(np.mean(list(recall.values()))) if recall else float("nan"),
+                    "mean_right": float(np.mean(list(right.values()))) if right else float("nan"),
+                    "false_per_image": sum(1 for _, label, _ in kept if label == "false") / max(frames, 1),
+                }
+            )
     return out
 
 
@@ -222,6 +306,13 @@ def choose_thresholds(per_split: dict[str, list[dict]], max_false_per_image: flo
         right = sum(r["mean_right"] for r in rows.values()) / len(rows)
         key = (round(right, 6), row["min_seg_score"], row["min_confidence"])
         if best is None or key > best[0]:
-            best = (key, {"min_seg_score": row["min_seg_score"], "min_confidence": row["min_confidence"],
-                          "mean_right": right, "per_split": rows})
+            best = (
+                key,
+                {
+                    "min_seg_score": row["min_seg_score"],
+                    "min_confidence": row["min_confidence"],
+                    "mean_right": right,
+                    "per_split": rows,
+                },
+            )
     return best[1] if best else None

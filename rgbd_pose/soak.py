@@ -29,8 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-COUNTERS = ("frames_processed", "frames_dropped", "frames_rejected", "frames_abandoned", "frames_too_old",
-            "frames_synchronised")  # fmt: skip
+COUNTERS = (
+    "frames_processed",
+    "frames_dropped",
+    "frames_rejected",
+    "frames_abandoned",
+    "frames_too_old",
+    "frames_synchronised",
+)
 HANDLED = ("frames_processed", "frames_dropped", "frames_rejected", "frames_abandoned")  # frames_too_old: rejected
 
 
@@ -116,13 +122,21 @@ def _numbers(status) -> dict:
     return out
 
 
-def run_soak(minutes: float, out: Path, warmup_min: float = 2.0, rate_hz: float = 30.0, sample_s: float = 5.0,
-             params: dict | None = None, checkpoint: Path | None = None, frames: int = 20) -> dict:  # fmt: skip
+def run_soak(
+    minutes: float,
+    out: Path,
+    warmup_min: float = 2.0,
+    rate_hz: float = 30.0,
+    sample_s: float = 5.0,
+    params: dict | None = None,
+    checkpoint: Path | None = None,
+    frames: int = 20,
+) -> dict:
     """Run the soak; writes OUT/soak.json (samples + summary) and OUT/soak.md; returns the summary."""
     from diagnostic_msgs.msg import DiagnosticArray
 
     from .resources import cache_dir
-    from .stream import NodeProcess, make_stream_data
+    from .stream import NodeProcess, make_stream_data, publisher_command
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -152,17 +166,26 @@ def run_soak(minutes: float, out: Path, warmup_min: float = 2.0, rate_hz: float 
             if not np_.alive() or time.monotonic() > deadline:
                 raise RuntimeError("pose_node did not start:\n" + np_.log(40))
             time.sleep(0.2)
-        pub = subprocess.Popen([sys.executable, "-m", "rgbd_pose.stream", "publish", "--data", str(data),
-                                "--rate", str(rate_hz), "--frames", str(int(total_s * rate_hz)),
-                                "--index", str(index)], env=np_.env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True)  # fmt: skip
+        pub = subprocess.Popen(
+            publisher_command(data, rate_hz, int(total_s * rate_hz), index),
+            env=np_.env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         t0 = time.monotonic()
         while time.monotonic() - t0 < total_s and pub.poll() is None and np_.alive():
             with lock:
                 counters = dict(latest)
-            samples.append(Sample(time.monotonic() - t0, proc_rss_mb(np_.proc.pid), proc_cpu_s(np_.proc.pid),
-                                  {k: int(v) for k, v in counters.items() if k in COUNTERS},
-                                  counters.get("gpu_memory_allocated_mb")))  # fmt: skip
+            samples.append(
+                Sample(
+                    time.monotonic() - t0,
+                    proc_rss_mb(np_.proc.pid),
+                    proc_cpu_s(np_.proc.pid),
+                    {k: int(v) for k, v in counters.items() if k in COUNTERS},
+                    counters.get("gpu_memory_allocated_mb"),
+                )
+            )
             time.sleep(sample_s)
         alive = np_.alive()
     finally:
@@ -173,22 +196,26 @@ def run_soak(minutes: float, out: Path, warmup_min: float = 2.0, rate_hz: float 
         index.unlink(missing_ok=True)
     summary = summarise(samples, warmup_min * 60.0, os.cpu_count())
     summary.update(node_alive_at_end=alive, rate_hz=rate_hz, warmup_min=warmup_min, params=node_args)
-    (out / "soak.json").write_text(json.dumps({"summary": summary, "samples": [asdict(s) for s in samples]},
-                                              indent=1) + "\n")  # fmt: skip
+    (out / "soak.json").write_text(
+        json.dumps({"summary": summary, "samples": [asdict(s) for s in samples]}, indent=1) + "\n"
+    )
     (out / "soak.md").write_text(to_markdown(summary))
     return summary
 
 
 def to_markdown(s: dict) -> str:
-    return (f"Soak: {s['duration_min']:.1f} min at {s['rate_hz']:g} Hz after a {s['warmup_min']:g} min warm-up, "
-            f"node alive at the end: {s['node_alive_at_end']}\n\n"
-            "| RSS start [MB] | first quarter | last quarter | end | growth [%] | slope [MB/min] | peak | "
-            "CPU cores busy | processed [Hz] | counters consistent |\n|---|---|---|---|---|---|---|---|---|---|\n"
-            f"| {s['rss_start_mb']:.0f} | {s['rss_first_quarter_mb']:.0f} | {s['rss_last_quarter_mb']:.0f} | "
-            f"{s['rss_end_mb']:.0f} | {s['rss_growth_pct']:.2f} | {s['rss_slope_mb_per_min']:.2f} | "
-            f"{s['rss_peak_mb']:.0f} | {s['cpu_cores_busy']:.2f} | {s['processed_rate_hz']:.2f} | "
-            f"{s['counters_consistent']} |\n\nCounters at the end: "
-            + ", ".join(f"{k} {v}" for k, v in s["counters_end"].items()) + "\n")  # fmt: skip
+    return (
+        f"Soak: {s['duration_min']:.1f} min at {s['rate_hz']:g} Hz after a {s['warmup_min']:g} min warm-up, "
+        f"node alive at the end: {s['node_alive_at_end']}\n\n"
+        "| RSS start [MB] | first quarter | last quarter | end | growth [%] | slope [MB/min] | peak | "
+        "CPU cores busy | processed [Hz] | counters consistent |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        f"| {s['rss_start_mb']:.0f} | {s['rss_first_quarter_mb']:.0f} | {s['rss_last_quarter_mb']:.0f} | "
+        f"{s['rss_end_mb']:.0f} | {s['rss_growth_pct']:.2f} | {s['rss_slope_mb_per_min']:.2f} | "
+        f"{s['rss_peak_mb']:.0f} | {s['cpu_cores_busy']:.2f} | {s['processed_rate_hz']:.2f} | "
+        f"{s['counters_consistent']} |\n\nCounters at the end: "
+        + ", ".join(f"{k} {v}" for k, v in s["counters_end"].items())
+        + "\n"
+    )
 
 
 def main(argv=None) -> int:
@@ -198,12 +225,19 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=30.0)
     ap.add_argument("--out", default="bench_out/soak")
     ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
-                    help="a pose_node parameter (repeatable)")
+    ap.add_argument(
+        "-p", "--param", action="append", default=[], metavar="NAME=VALUE", help="a pose_node parameter (repeatable)"
+    )
     args = ap.parse_args(argv)
     params = dict(kv.split("=", 1) for kv in args.param)
-    s = run_soak(args.minutes, Path(args.out), args.warmup_minutes, args.rate, params=params,
-                 checkpoint=Path(args.checkpoint) if args.checkpoint else None)  # fmt: skip
+    s = run_soak(
+        args.minutes,
+        Path(args.out),
+        args.warmup_minutes,
+        args.rate,
+        params=params,
+        checkpoint=Path(args.checkpoint) if args.checkpoint else None,
+    )
     print(to_markdown(s), end="")
     return 0
 

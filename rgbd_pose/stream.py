@@ -32,8 +32,9 @@ from .resources import apply_loopback_dds, config_file, loopback_dds_env, pick_d
 FRAME_ID = "camera_color_optical_frame"
 
 
-def make_stream_data(out: Path, frames: int, objects_per_frame: tuple[int, int], seed: int,
-                     distractors: tuple[int, int] = (0, 2)) -> Path:  # fmt: skip
+def make_stream_data(
+    out: Path, frames: int, objects_per_frame: tuple[int, int], seed: int, distractors: tuple[int, int] = (0, 2)
+) -> Path:
     """A one-scene synthetic BOP dataset (split ``train``) of the demo objects; reused when present."""
     from model.offline.synth import SynthConfig, generate
 
@@ -41,8 +42,16 @@ def make_stream_data(out: Path, frames: int, objects_per_frame: tuple[int, int],
     if (out / "synth_stats_train.json").exists():
         return out
     cfg = replace(SynthConfig(), objects_per_scene=objects_per_frame, distractors=distractors)
-    generate(config_file("objects/demo.yaml"), out, scenes=1, images_per_scene=frames, seed=seed, workers=1,
-             cfg=cfg, progress=False)  # fmt: skip
+    generate(
+        config_file("objects/demo.yaml"),
+        out,
+        scenes=1,
+        images_per_scene=frames,
+        seed=seed,
+        workers=1,
+        cfg=cfg,
+        progress=False,
+    )
     return out
 
 
@@ -73,14 +82,22 @@ def _publish_main(args) -> int:
     for scene_id, im_id in frames:  # build every message first: publishing must keep the rate
         f = ds.frame(scene_id, im_id)
         h = Header(frame_id=FRAME_ID)
-        msgs.append(((scene_id, im_id), numpy_to_image(f.rgb, "rgb8", h),
-                     numpy_to_image(np.asarray(f.depth_m, np.float32), "32FC1", h),
-                     intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h)))  # fmt: skip
+        msgs.append(
+            (
+                (scene_id, im_id),
+                numpy_to_image(f.rgb, "rgb8", h),
+                numpy_to_image(np.asarray(f.depth_m, np.float32), "32FC1", h),
+                intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h),
+            )
+        )
     rclpy.init()
     node = rclpy.create_node("rgbd_pose_stream")
     q = qos_profile_sensor_data
-    pubs = [node.create_publisher(Image, args.rgb_topic, q), node.create_publisher(Image, args.depth_topic, q),
-            node.create_publisher(CameraInfo, args.info_topic, q)]  # fmt: skip
+    pubs = [
+        node.create_publisher(Image, args.rgb_topic, q),
+        node.create_publisher(Image, args.depth_topic, q),
+        node.create_publisher(CameraInfo, args.info_topic, q),
+    ]
     if not wait_matched(pubs, args.match_timeout):
         print("stream: no subscriber matched", file=sys.stderr)
         return 3
@@ -119,8 +136,14 @@ class NodeProcess:
         self.domain = pick_domain_id() if domain_id is None else domain_id
         self.env = {**os.environ, **loopback_dds_env(self.domain), "PYTHONUNBUFFERED": "1"}
         apply_loopback_dds(self.domain)
-        cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file",
-               str(config_file("pose_node.yaml"))]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "pose_node.main",
+            "--ros-args",
+            "--params-file",
+            str(config_file("pose_node.yaml")),
+        ]
         for k, v in params.items():
             cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
         self.proc = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -200,9 +223,17 @@ class Recording:
         return None
 
 
-def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rate_hz: float, frames: int,
-               params: dict | None = None, domain_id: int | None = None, timeout_s: float = 600.0,
-               settle_s: float = 3.0) -> Recording:  # fmt: skip
+def run_stream(
+    data: Path,
+    checkpoint: Path | None,
+    object_names: list[str],
+    rate_hz: float,
+    frames: int,
+    params: dict | None = None,
+    domain_id: int | None = None,
+    timeout_s: float = 600.0,
+    settle_s: float = 3.0,
+) -> Recording:
     """Start pose_node and the stream publisher as processes, record what the node publishes."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray, PoseStamped
@@ -239,8 +270,7 @@ def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rat
             if not np_.alive() or time.monotonic() > deadline:
                 raise RuntimeError("pose_node did not start:\n" + np_.log())
             time.sleep(0.1)
-        pub_cmd = [sys.executable, "-m", "rgbd_pose.stream", "publish", "--data", str(data), "--rate", str(rate_hz),
-                   "--frames", str(frames), "--index", str(index_file)]  # fmt: skip
+        pub_cmd = publisher_command(data, rate_hz, frames, index_file)
         pub_proc = subprocess.run(pub_cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
         if pub_proc.returncode != 0:
             raise RuntimeError(f"stream publisher failed ({pub_proc.returncode}): {pub_proc.stderr[-2000:]}")
@@ -251,6 +281,24 @@ def run_stream(data: Path, checkpoint: Path | None, object_names: list[str], rat
         index_file.unlink(missing_ok=True)
         rec.node_output = np_.log()
     return rec
+
+
+def publisher_command(data, rate_hz: float, frames: int, index_file) -> list[str]:
+    """The command of a stream publisher process (``main``'s ``publish``): ``data``'s train split at ``rate_hz``."""
+    return [
+        sys.executable,
+        "-m",
+        "rgbd_pose.stream",
+        "publish",
+        "--data",
+        str(data),
+        "--rate",
+        str(rate_hz),
+        "--frames",
+        str(frames),
+        "--index",
+        str(index_file),
+    ]
 
 
 def main(argv=None) -> int:

@@ -331,9 +331,14 @@ def ransac_vote(
     if points.shape[0] == 0 or points.shape[1] == 0:  # no instances, or nothing to vote with
         B, dev = points.shape[0], points.device
         zeros = torch.zeros(B, dtype=torch.int64, device=dev)
-        return VoteResult(torch.zeros((B, 3), dtype=points.dtype, device=dev), zeros,
-                          torch.zeros(B, dtype=points.dtype, device=dev), zeros.clone(),
-                          torch.ones(B, dtype=torch.bool, device=dev), "torch")  # fmt: skip
+        return VoteResult(
+            torch.zeros((B, 3), dtype=points.dtype, device=dev),
+            zeros,
+            torch.zeros(B, dtype=points.dtype, device=dev),
+            zeros.clone(),
+            torch.ones(B, dtype=torch.bool, device=dev),
+            "torch",
+        )
     with torch.no_grad():
         prep = prepare(points, directions, mask, R * H, generator)
         if use_cuda:

@@ -25,12 +25,8 @@ _PHI = (1.0 + math.sqrt(5.0)) / 2.0
 # Generators of the icosahedral group (../shared/docs/method.md): closing {I}
 # under right-multiplication by these two gives all 60 rotations.
 _ICO_GENERATORS = (
-    np.array(
-        [[-_PHI / 2, 1 / (2 * _PHI), -0.5], [-1 / (2 * _PHI), 0.5, _PHI / 2], [0.5, _PHI / 2, -1 / (2 * _PHI)]]
-    ),
-    np.array(
-        [[_PHI / 2, 1 / (2 * _PHI), -0.5], [1 / (2 * _PHI), 0.5, _PHI / 2], [0.5, -_PHI / 2, 1 / (2 * _PHI)]]
-    ),
+    np.array([[-_PHI / 2, 1 / (2 * _PHI), -0.5], [-1 / (2 * _PHI), 0.5, _PHI / 2], [0.5, _PHI / 2, -1 / (2 * _PHI)]]),
+    np.array([[_PHI / 2, 1 / (2 * _PHI), -0.5], [1 / (2 * _PHI), 0.5, _PHI / 2], [0.5, -_PHI / 2, 1 / (2 * _PHI)]]),
 )
 
 
@@ -70,10 +66,7 @@ def _octahedral() -> list[np.ndarray]:
 
 def _tetrahedral() -> list[np.ndarray]:
     """The 12 rotations of a regular tetrahedron: cyclic permutations with an even number of sign flips."""
-    return [
-        m for m in _octahedral()
-        if np.isclose(np.trace(np.abs(m)), 3.0) or np.isclose(np.trace(np.abs(m)), 0.0)
-    ]  # fmt: skip
+    return [m for m in _octahedral() if np.isclose(np.trace(np.abs(m)), 3.0) or np.isclose(np.trace(np.abs(m)), 0.0)]
 
 
 def _matrix_to_quat_np(R: np.ndarray) -> np.ndarray:

@@ -65,11 +65,17 @@ class CheckpointObject:
     def from_entry(cls, e: dict) -> CheckpointObject:
         """From a checkpoint's plain-data entry (``object_meta``)."""
         axis = e.get("continuous_axis")
-        return cls(obj_id=int(e["obj_id"]), name=str(e["name"]), diameter=float(e["diameter"]),
-                   symmetric=bool(e.get("symmetric", False)), model_points=e["model_points"],
-                   symmetries_discrete=tuple(tuple(float(v) for v in T) for T in e.get("symmetries_discrete") or ()),
-                   continuous_axis=None if axis is None else tuple(float(v) for v in axis),
-                   mesh_vertices=e.get("mesh_vertices"), mesh_faces=e.get("mesh_faces"))  # fmt: skip
+        return cls(
+            obj_id=int(e["obj_id"]),
+            name=str(e["name"]),
+            diameter=float(e["diameter"]),
+            symmetric=bool(e.get("symmetric", False)),
+            model_points=e["model_points"],
+            symmetries_discrete=tuple(tuple(float(v) for v in T) for T in e.get("symmetries_discrete") or ()),
+            continuous_axis=None if axis is None else tuple(float(v) for v in axis),
+            mesh_vertices=e.get("mesh_vertices"),
+            mesh_faces=e.get("mesh_faces"),
+        )
 
     @property
     def symmetry(self) -> tuple[tuple[tuple[float, ...], ...], tuple[float, float, float] | None]:
@@ -91,8 +97,9 @@ def object_meta(objects) -> list[dict]:
             "name": o.name,
             "diameter": float(o.diameter),
             "symmetric": bool(o.symmetric),
-            "symmetries_discrete": [np.asarray(T, dtype=np.float64).reshape(-1).tolist()
-                                    for T in o.symmetries_discrete],
+            "symmetries_discrete": [
+                np.asarray(T, dtype=np.float64).reshape(-1).tolist() for T in o.symmetries_discrete
+            ],
             "continuous_axis": None if o.continuous_axis is None else np.asarray(o.continuous_axis).tolist(),
             "model_points": torch.from_numpy(o.sample_points(1000, seed=o.obj_id)),
             "mesh_vertices": torch.as_tensor(o.vertices, dtype=torch.float32),
@@ -146,10 +153,13 @@ def _load(path, fmt: str) -> dict:
         detail = re.search(r"WeightsUnpickler error: \s*(.+?)(?: Please use|\n|$)", text)
         detail = (detail.group(1) if detail else text.splitlines()[0] if text else "").strip()[:200]
         if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in text:  # a reference to code
-            raise CheckpointError(f"{path}: refused: not a safe (weights-only) checkpoint, it names code that "
-                                  f"would run when loaded ({detail})") from exc  # fmt: skip
-        raise CheckpointError(f"{path}: unreadable ({path.stat().st_size} bytes), truncated or corrupted? "
-                              f"{type(exc).__name__}: {detail}") from exc  # fmt: skip
+            raise CheckpointError(
+                f"{path}: refused: not a safe (weights-only) checkpoint, it names code that "
+                f"would run when loaded ({detail})"
+            ) from exc
+        raise CheckpointError(
+            f"{path}: unreadable ({path.stat().st_size} bytes), truncated or corrupted? {type(exc).__name__}: {detail}"
+        ) from exc
     if not isinstance(payload, dict) or payload.get("format") != fmt:
         got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"{path}: expected format {fmt!r}, found {got!r}")
@@ -209,8 +219,10 @@ def refresh_symmetries(objects: list[dict], objects_yaml) -> list[dict]:
         if o is None or o.name != e["name"]:
             raise CheckpointError(f"{objects_yaml} has no object {e['obj_id']} named {e['name']!r}")
         if bool(o.symmetric) != bool(e["symmetric"]):
-            raise CheckpointError(f"{e['name']}: {objects_yaml} declares it {'' if o.symmetric else 'a'}symmetric, "
-                                  "the pose net was trained otherwise: retrain it")  # fmt: skip
+            raise CheckpointError(
+                f"{e['name']}: {objects_yaml} declares it {'' if o.symmetric else 'a'}symmetric, "
+                "the pose net was trained otherwise: retrain it"
+            )
         new = object_meta([o])[0]
         out.append({**e, "symmetries_discrete": new["symmetries_discrete"], "continuous_axis": new["continuous_axis"]})
     return out

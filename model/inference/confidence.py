@@ -34,8 +34,7 @@ import cv2
 import numpy as np
 import torch
 
-FEATURES = ("seg_score", "sigma", "inlier_ratio", "fit_residual", "log_points", "silhouette", "coverage",
-            "free_space")  # fmt: skip
+FEATURES = ("seg_score", "sigma", "inlier_ratio", "fit_residual", "log_points", "silhouette", "coverage", "free_space")
 CONFIDENCE_FILE = "confidence.json"
 OCCLUSION_TOL = 0.01  # [m] an observed reading this much nearer than a model point hides it
 FREE_SPACE_TOL = 0.015  # [m] a model point this much nearer than the observed reading is in free space
@@ -47,10 +46,21 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return points_cam[:, :2] / z * np.array([K[0][0], K[1][1]]) + np.array([K[0][2], K[1][2]])
 
 
-def pose_features(R: np.ndarray, t: np.ndarray, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray,
-                  model_points: np.ndarray, diameter: float, seg_score: float, sigma: float,
-                  inlier_ratio: float, fit_residual_m: float, valid_points: int,
-                  box: tuple[int, int, int, int] | None = None) -> np.ndarray:  # fmt: skip
+def pose_features(
+    R: np.ndarray,
+    t: np.ndarray,
+    mask: np.ndarray,
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    model_points: np.ndarray,
+    diameter: float,
+    seg_score: float,
+    sigma: float,
+    inlier_ratio: float,
+    fit_residual_m: float,
+    valid_points: int,
+    box: tuple[int, int, int, int] | None = None,
+) -> np.ndarray:
     """The ``FEATURES`` of one detection (module docstring): pose R (3 x 3), t (3,) [m] of the model
     points (M x 3 [m], model frame), its segmented region ``mask`` (H x W bool) and that region's box
     (x0, y0, x1, y1, exclusive; default: found from the mask), the frame's depth."""
@@ -82,11 +92,19 @@ def pose_features(R: np.ndarray, t: np.ndarray, mask: np.ndarray, depth_m: np.nd
             footprint = cv2.dilate(footprint, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
             coverage = float(footprint[mv - v0, mu - u0].mean())
     depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))
-    free = float(free_space_violation(torch.from_numpy(posed.astype(np.float32)), depth,
-                                      torch.as_tensor(np.asarray(K, dtype=np.float32)), FREE_SPACE_TOL))
+    free = float(
+        free_space_violation(
+            torch.from_numpy(posed.astype(np.float32)),
+            depth,
+            torch.as_tensor(np.asarray(K, dtype=np.float32)),
+            FREE_SPACE_TOL,
+        )
+    )
     fit = fit_residual_m / diameter if np.isfinite(fit_residual_m) else 0.0
-    return np.array([seg_score, sigma, inlier_ratio, fit, np.log(max(valid_points, 1)), silhouette, coverage, free],
-                    dtype=np.float64)  # fmt: skip
+    return np.array(
+        [seg_score, sigma, inlier_ratio, fit, np.log(max(valid_points, 1)), silhouette, coverage, free],
+        dtype=np.float64,
+    )
 
 
 @dataclass(frozen=True)
@@ -125,11 +143,18 @@ class ConfidenceModel:
         try:
             d = json.loads(Path(path).read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{path}: not valid JSON, truncated or corrupted? ({exc}); refit it with "
-                             "rgbd-pose calibrate") from exc  # fmt: skip
+            raise ValueError(
+                f"{path}: not valid JSON, truncated or corrupted? ({exc}); refit it with rgbd-pose calibrate"
+            ) from exc
         try:
-            m = cls(tuple(d["features"]), tuple(d["mean"]), tuple(d["scale"]), tuple(d["weights"]),
-                    float(d["bias"]), d.get("fitted_on"))  # fmt: skip
+            m = cls(
+                tuple(d["features"]),
+                tuple(d["mean"]),
+                tuple(d["scale"]),
+                tuple(d["weights"]),
+                float(d["bias"]),
+                d.get("fitted_on"),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: not a confidence model ({type(exc).__name__}: {exc})") from exc
         return m
@@ -141,8 +166,9 @@ def load_confidence(directory) -> ConfidenceModel | None:
     return ConfidenceModel.load(path) if path.is_file() else None
 
 
-def fit_confidence(X: np.ndarray, y: np.ndarray, features: tuple[str, ...] = FEATURES, l2: float = 1e-3,
-                   fitted_on: dict | None = None) -> ConfidenceModel:  # fmt: skip
+def fit_confidence(
+    X: np.ndarray, y: np.ndarray, features: tuple[str, ...] = FEATURES, l2: float = 1e-3, fitted_on: dict | None = None
+) -> ConfidenceModel:
     """Logistic regression of labels y (N, 1 = right) on ``FEATURES`` rows X (N x len(FEATURES)),
     standardised, L2-penalised (``l2`` x |w|^2), by L-BFGS."""
     y = np.asarray(y, dtype=np.float64)
@@ -165,5 +191,11 @@ def fit_confidence(X: np.ndarray, y: np.ndarray, features: tuple[str, ...] = FEA
         return loss
 
     opt.step(closure)
-    return ConfidenceModel(tuple(features), tuple(mean.tolist()), tuple(scale.tolist()),
-                           tuple(w.detach().tolist()), float(b.detach()), fitted_on)  # fmt: skip
+    return ConfidenceModel(
+        tuple(features),
+        tuple(mean.tolist()),
+        tuple(scale.tolist()),
+        tuple(w.detach().tolist()),
+        float(b.detach()),
+        fitted_on,
+    )

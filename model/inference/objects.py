@@ -108,8 +108,10 @@ def _symmetry(value, where: str) -> tuple[tuple[np.ndarray, ...], np.ndarray | N
             raise ObjectSetError(f"{where}: discrete[{k}] needs 16 numbers (row-major 4x4), got {T.size}")
         T = T.reshape(4, 4)
         R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(
-            T[3], [0, 0, 0, 1]
+        if (
+            not np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+            or np.linalg.det(R) < 0
+            or not np.allclose(T[3], [0, 0, 0, 1])
         ):
             raise ObjectSetError(f"{where}: discrete[{k}] is not a rigid transform: {T.tolist()}")
         if not np.allclose(T, np.eye(4)):

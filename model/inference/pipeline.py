@@ -69,8 +69,17 @@ class PipelineConfig:
 
         Segmentation and voting keep the shipped settings; ``overrides`` change any field.
         """
-        off = dict(verify_top_k=0, icp_iters=0, polish_iters=0, free_space_weight=0.0, icp_mode="point",
-                   twin_steps=0, twin_keep=0, depth_gate=0.0, size_gate=0.0)  # fmt: skip
+        off = dict(
+            verify_top_k=0,
+            icp_iters=0,
+            polish_iters=0,
+            free_space_weight=0.0,
+            icp_mode="point",
+            twin_steps=0,
+            twin_keep=0,
+            depth_gate=0.0,
+            size_gate=0.0,
+        )
         return cls(**{**off, **overrides})
 
     @property
@@ -78,10 +87,17 @@ class PipelineConfig:
         """The ``RefineConfig`` of verification and ICP (model/inference/refine.py)."""
         from .refine import RefineConfig
 
-        return RefineConfig(top_k=max(1, self.verify_top_k), icp_iters=self.icp_iters, trunc=self.refine_trunc,
-                            polish_iters=self.polish_iters, twin_steps=self.twin_steps, twin_keep=self.twin_keep,
-                            free_space_weight=self.free_space_weight, free_space_tol=self.free_space_tol,
-                            free_space_margin_px=self.free_space_margin_px)
+        return RefineConfig(
+            top_k=max(1, self.verify_top_k),
+            icp_iters=self.icp_iters,
+            trunc=self.refine_trunc,
+            polish_iters=self.polish_iters,
+            twin_steps=self.twin_steps,
+            twin_keep=self.twin_keep,
+            free_space_weight=self.free_space_weight,
+            free_space_tol=self.free_space_tol,
+            free_space_margin_px=self.free_space_margin_px,
+        )
 
     @property
     def refines(self) -> bool:
@@ -183,9 +199,18 @@ class Skipped:
 
 
 class PosePipeline:
-    def __init__(self, seg_net, pose_net, obj_ids: list[int], cfg: PipelineConfig = PipelineConfig(), device="cpu",
-                 model_points: list | None = None, options: InferenceOptions = InferenceOptions(),
-                 symmetries: list[tuple] | None = None, confidence=None):  # fmt: skip
+    def __init__(
+        self,
+        seg_net,
+        pose_net,
+        obj_ids: list[int],
+        cfg: PipelineConfig = PipelineConfig(),
+        device="cpu",
+        model_points: list | None = None,
+        options: InferenceOptions = InferenceOptions(),
+        symmetries: list[tuple] | None = None,
+        confidence=None,
+    ):
         """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
 
         ``model_points[i]``: M x 3 model points [m] of row i, needed for verification / ICP.
@@ -240,9 +265,15 @@ class PosePipeline:
         self.sync_timings = False
 
     @classmethod
-    def from_checkpoint(cls, directory, cfg: PipelineConfig = PipelineConfig(), device="cpu",
-                        options: InferenceOptions = InferenceOptions(), confidence: bool = True,
-                        segmentation: bool = True) -> PosePipeline:  # fmt: skip
+    def from_checkpoint(
+        cls,
+        directory,
+        cfg: PipelineConfig = PipelineConfig(),
+        device="cpu",
+        options: InferenceOptions = InferenceOptions(),
+        confidence: bool = True,
+        segmentation: bool = True,
+    ) -> PosePipeline:
         """The pipeline of a checkpoint directory (model/inference/checkpoint.py), ready to run.
 
         Loads pose.pt, seg.pt when present and ``segmentation`` is set, and confidence.json when present
@@ -258,10 +289,17 @@ class PosePipeline:
         directory = Path(directory)
         pose, pose_meta, seg, _ = load_checkpoint_dir(directory, device)
         objects = [CheckpointObject.from_entry(e) for e in pose_meta["objects"]]
-        pipe = cls(seg if segmentation else None, pose, [o.obj_id for o in objects], cfg, device,
-                   model_points=[o.model_points for o in objects], options=options,
-                   symmetries=[o.symmetry for o in objects],
-                   confidence=load_confidence(directory) if confidence else None)  # fmt: skip
+        pipe = cls(
+            seg if segmentation else None,
+            pose,
+            [o.obj_id for o in objects],
+            cfg,
+            device,
+            model_points=[o.model_points for o in objects],
+            options=options,
+            symmetries=[o.symmetry for o in objects],
+            confidence=load_confidence(directory) if confidence else None,
+        )
         pipe.objects, pipe.checkpoint = objects, directory
         pipe.pose_meta = {k: v for k, v in pose_meta.items() if k != "objects"}
         return pipe
@@ -296,17 +334,19 @@ class PosePipeline:
     def cfg(self, cfg: PipelineConfig) -> None:
         """Also at run time (the node's parameter updates): refinement needs model points."""
         if (cfg.refines or cfg.depth_gate > 0 or cfg.size_gate > 0) and self.model_points is None:
-            raise ValueError("verify_top_k / icp_iters / depth_gate / size_gate need the objects' model points "
-                             "(PosePipeline model_points=)")  # fmt: skip
+            raise ValueError(
+                "verify_top_k / icp_iters / depth_gate / size_gate need the objects' model points "
+                "(PosePipeline model_points=)"
+            )
         if cfg.twin_steps < 0 or cfg.twin_keep < 0:
-            raise ValueError(f"twin_steps and twin_keep must be >= 0 (0 = off / all), got {cfg.twin_steps} and "
-                             f"{cfg.twin_keep}")  # fmt: skip
+            raise ValueError(
+                f"twin_steps and twin_keep must be >= 0 (0 = off / all), got {cfg.twin_steps} and {cfg.twin_keep}"
+            )
         if cfg.icp_mode not in ICP_MODES:
             raise ValueError(f"icp_mode must be one of {', '.join(ICP_MODES)}, got {cfg.icp_mode!r}")
         self._cfg = cfg
 
-    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int, cfg: PipelineConfig | None = None
-              ) -> np.ndarray:  # fmt: skip
+    def _gate(self, mask: np.ndarray, depth_m: np.ndarray, row: int, cfg: PipelineConfig | None = None) -> np.ndarray:
         cfg = cfg or self.cfg
         valid = mask & (depth_m > 0)
         if cfg.depth_gate <= 0 or not valid.any():
@@ -319,8 +359,9 @@ class PosePipeline:
         kept[valid] = near
         return kept
 
-    def _size_gate(self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int,
-                   cfg: PipelineConfig | None = None) -> None:  # fmt: skip
+    def _size_gate(
+        self, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, row: int, cfg: PipelineConfig | None = None
+    ) -> None:
         """ValueError (the instance is skipped, with this reason) when the region is wider than the object."""
         cfg = cfg or self.cfg
         if cfg.size_gate <= 0:
@@ -332,11 +373,12 @@ class PosePipeline:
         x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
         spread = max(np.subtract(*np.percentile(x, [95, 5])), np.subtract(*np.percentile(y, [95, 5])))
         if spread > cfg.size_gate * self.diameters[row]:
-            raise ValueError(f"region spans {spread * 1000:.0f} mm, more than size_gate {cfg.size_gate} x the "
-                             f"object's diameter ({self.diameters[row] * 1000:.0f} mm)")  # fmt: skip
+            raise ValueError(
+                f"region spans {spread * 1000:.0f} mm, more than size_gate {cfg.size_gate} x the "
+                f"object's diameter ({self.diameters[row] * 1000:.0f} mm)"
+            )
 
-    def _model_batch(self, rows: list[int], m: int, normals: bool = False
-                     ) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+    def _model_batch(self, rows: list[int], m: int, normals: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The rows' m model points (B x m x 3) and, with ``normals``, their surface normals (B x m x 3)."""
         from .refine import model_normals
 
@@ -353,8 +395,9 @@ class PosePipeline:
         return pts, torch.stack([self._normal_cache[r, m] for r in rows]) if normals else None
 
     @torch.no_grad()
-    def segment(self, rgb: np.ndarray, depth_m: np.ndarray | None = None, K: np.ndarray | None = None
-                ) -> list[Instance]:  # fmt: skip
+    def segment(
+        self, rgb: np.ndarray, depth_m: np.ndarray | None = None, K: np.ndarray | None = None
+    ) -> list[Instance]:
         """Instances of one frame; depth and K are needed when the network takes depth (SegNetConfig)."""
         if self.seg_net is None:
             raise ValueError("PosePipeline has no segmentation network: pass instances explicitly")
@@ -372,7 +415,11 @@ class PosePipeline:
 
     @torch.no_grad()
     def estimate(
-        self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, instances: list[Instance] | None = None,
+        self,
+        rgb: np.ndarray,
+        depth_m: np.ndarray,
+        K: np.ndarray,
+        instances: list[Instance] | None = None,
         check: Callable[[], None] | None = None,
     ) -> tuple[list[Detection], list[Skipped]]:
         """Poses of every instance in one frame; ``instances`` overrides the segmentation network.
@@ -399,8 +446,9 @@ class PosePipeline:
             try:
                 mask = self._gate(inst.mask, depth_m, inst.class_id - 1, cfg)
                 self._size_gate(mask, depth_m, K, inst.class_id - 1, cfg)
-                inp = make_pose_input(rgb, depth_m, K, mask, n_points=c.n_points, crop_size=c.crop_size,
-                                      min_points=cfg.min_points)  # fmt: skip
+                inp = make_pose_input(
+                    rgb, depth_m, K, mask, n_points=c.n_points, crop_size=c.crop_size, min_points=cfg.min_points
+                )
             except ValueError as exc:
                 skipped.append(Skipped(obj_id, inst.box, str(exc)))
                 continue
@@ -415,9 +463,14 @@ class PosePipeline:
         t0 = self._lap("pose_net", t0)
         check()
         gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        vote = ransac_vote(batch.points, pred.directions, hyps_per_round=cfg.hyps_per_round,
-                           max_rounds=cfg.max_rounds, inlier_threshold=cfg.inlier_threshold,
-                           generator=gen)  # fmt: skip
+        vote = ransac_vote(
+            batch.points,
+            pred.directions,
+            hyps_per_round=cfg.hyps_per_round,
+            max_rounds=cfg.max_rounds,
+            inlier_threshold=cfg.inlier_threshold,
+            generator=gen,
+        )
         t0 = self._lap("voting", t0)
         check()
         R, t, anchor = pred.R, vote.center, pred.anchor
@@ -433,26 +486,48 @@ class PosePipeline:
             fs = {}
             if cfg.free_space_weight > 0:
                 depth = torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))
-                fs = dict(depth=to_device(depth, self.device),
-                          K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device))
+                fs = dict(
+                    depth=to_device(depth, self.device),
+                    K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device),
+                )
             R, t, anchor, residual = verify_and_refine(
-                batch.points.float(), valid, pred.quats.float(), pred.sigma.float(), vote.center.float(), model,
-                cfg.refine, normals=normals, info=refine_info, symmetry=sym, **fs)
+                batch.points.float(),
+                valid,
+                pred.quats.float(),
+                pred.sigma.float(),
+                vote.center.float(),
+                model,
+                cfg.refine,
+                normals=normals,
+                info=refine_info,
+                symmetry=sym,
+                **fs,
+            )
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
             t0 = self._lap("refine", t0)
             check()
         out = []
         for i, (inst, inp) in enumerate(zip(kept, inputs, strict=True)):
             a = int(anchor[i])
-            out.append(Detection(
-                obj_id=self.obj_ids[inst.class_id - 1], class_idx=inst.class_id - 1,
-                R_m2c=R[i].double().cpu().numpy(), t_m2c=t[i].double().cpu().numpy(),
-                sigma=float(pred.sigma[i, a]), sigma_all=pred.sigma[i].cpu().numpy(), anchor=a,
-                inlier_ratio=float(vote.inlier_ratio[i]), inlier_count=int(vote.inlier_count[i]),
-                valid_points=inp.n_valid, degenerate=bool(vote.degenerate[i]), box=inst.box, seg_score=inst.score,
-                fit_residual_m=float(residual[i]),
-                from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
-            ))  # fmt: skip
+            out.append(
+                Detection(
+                    obj_id=self.obj_ids[inst.class_id - 1],
+                    class_idx=inst.class_id - 1,
+                    R_m2c=R[i].double().cpu().numpy(),
+                    t_m2c=t[i].double().cpu().numpy(),
+                    sigma=float(pred.sigma[i, a]),
+                    sigma_all=pred.sigma[i].cpu().numpy(),
+                    anchor=a,
+                    inlier_ratio=float(vote.inlier_ratio[i]),
+                    inlier_count=int(vote.inlier_count[i]),
+                    valid_points=inp.n_valid,
+                    degenerate=bool(vote.degenerate[i]),
+                    box=inst.box,
+                    seg_score=inst.score,
+                    fit_residual_m=float(residual[i]),
+                    from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
+                )
+            )
         if self.confidence is not None or self.pose_features:
             out = [self._with_confidence(d, inst.mask, depth_m, K) for d, inst in zip(out, kept, strict=True)]
             self._lap("confidence", t0)
@@ -462,8 +537,20 @@ class PosePipeline:
         from .confidence import pose_features
 
         r = d.class_idx
-        feats = pose_features(d.R_m2c, d.t_m2c, mask, depth_m, K, self.model_points[r].double().numpy(),
-                              self.diameters[r], d.seg_score, d.sigma, d.inlier_ratio, d.fit_residual_m,
-                              d.valid_points, box=d.box)  # fmt: skip
+        feats = pose_features(
+            d.R_m2c,
+            d.t_m2c,
+            mask,
+            depth_m,
+            K,
+            self.model_points[r].double().numpy(),
+            self.diameters[r],
+            d.seg_score,
+            d.sigma,
+            d.inlier_ratio,
+            d.fit_residual_m,
+            d.valid_points,
+            box=d.box,
+        )
         conf = self.confidence(feats) if self.confidence is not None else float("nan")
         return replace(d, confidence=conf, features=feats)

@@ -114,6 +114,15 @@ def _mlp(widths: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _linear_mlp(widths: list[int]) -> nn.Sequential:
+    """Linear layers with ReLU between them (a global feature's head)."""
+    layers: list[nn.Module] = []
+    for cin, cout in itertools.pairwise(widths[:-1]):
+        layers += [nn.Linear(cin, cout), nn.ReLU(True)]
+    layers.append(nn.Linear(widths[-2], widths[-1]))
+    return nn.Sequential(*layers)
+
+
 class PoseNet(nn.Module):
     def __init__(self, cfg: PoseNetConfig):
         super().__init__()
@@ -148,10 +157,8 @@ class PoseNet(nn.Module):
         h1, h2, h3 = cfg.head
         n = cfg.n_objects
         self.t_head = _mlp([point_ch + t2, h1, h2, h3, 3 * n])
-        self.q_head = nn.Sequential(nn.Linear(t2, h1), nn.ReLU(True), nn.Linear(h1, h2), nn.ReLU(True),
-                                    nn.Linear(h2, h3), nn.ReLU(True), nn.Linear(h3, self.n_rot * 4 * n))  # fmt: skip
-        self.s_head = nn.Sequential(nn.Linear(t2, h1), nn.ReLU(True), nn.Linear(h1, h2), nn.ReLU(True),
-                                    nn.Linear(h2, h3), nn.ReLU(True), nn.Linear(h3, self.n_rot * n))  # fmt: skip
+        self.q_head = _linear_mlp([t2, h1, h2, h3, self.n_rot * 4 * n])
+        self.s_head = _linear_mlp([t2, h1, h2, h3, self.n_rot * n])
 
     def forward(self, rgb: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor):
         B, N, _ = points.shape

@@ -56,8 +56,14 @@ def fit_residual(obs: torch.Tensor, valid: torch.Tensor, model_posed: torch.Tens
     return (d * w).sum(-1) / w.sum(-1).clamp(min=1.0)
 
 
-def surface_fit(obs: torch.Tensor, valid: torch.Tensor, model_posed: torch.Tensor, normals_posed: torch.Tensor,
-                trunc: float, spacing: torch.Tensor) -> torch.Tensor:  # fmt: skip
+def surface_fit(
+    obs: torch.Tensor,
+    valid: torch.Tensor,
+    model_posed: torch.Tensor,
+    normals_posed: torch.Tensor,
+    trunc: float,
+    spacing: torch.Tensor,
+) -> torch.Tensor:
     """``fit_residual`` against the model's surface rather than its points: each observed point's distance to
     the tangent plane of its nearest model point, or its distance to that point less the model's point
     ``spacing`` (... [m]) where that is larger (a point off the surface's edge). Truncated, averaged.
@@ -96,8 +102,14 @@ def nearest_depth(depth: torch.Tensor, radius: int) -> torch.Tensor:
     return -x[0, 0]
 
 
-def free_space_violation(model_posed: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, tol: float,
-                         margin_px: int = 0, box: bool | None = None) -> torch.Tensor:  # fmt: skip
+def free_space_violation(
+    model_posed: torch.Tensor,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    tol: float,
+    margin_px: int = 0,
+    box: bool | None = None,
+) -> torch.Tensor:
     """Fraction of posed model points in front of the observed depth; model_posed ... x M x 3 [m] (camera frame),
     depth H x W [m] (0 = no reading), K 3 x 3 -> ...
 
@@ -149,16 +161,28 @@ def model_normals(model: torch.Tensor, k: int = 10) -> torch.Tensor:
         return model.clone()
     k = min(max(3, int(k)), len(model))  # fewer than 3 points: some unit vector, there is no plane to find
     # in blocks of rows: a checkpoint with many model points must not need an M x M matrix at once
-    idx = torch.cat([torch.cdist(model[i:i + 2048], model).topk(k, dim=1, largest=False).indices
-                     for i in range(0, len(model), 2048)])  # fmt: skip
+    idx = torch.cat(
+        [
+            torch.cdist(model[i : i + 2048], model).topk(k, dim=1, largest=False).indices
+            for i in range(0, len(model), 2048)
+        ]
+    )
     nb = model[idx]  # M x k x 3
     nb = nb - nb.mean(1, keepdim=True)
     _, vecs = torch.linalg.eigh(nb.transpose(1, 2) @ nb)
     return vecs[..., 0]
 
 
-def icp(points: torch.Tensor, valid: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-        iters: int, trunc: float, normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def icp(
+    points: torch.Tensor,
+    valid: torch.Tensor,
+    model: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    iters: int,
+    trunc: float,
+    normals: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """ICP of B poses: each observed point pairs with its nearest posed model point.
 
     Point-to-point (weighted Kabsch) without ``normals``; with them (B x M x 3, model frame),
@@ -212,8 +236,23 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
     return R, t
 
 
-def _refine_and_score(points, valid, model, normals, spacing, R, t, k, icp_iters, trunc, depth, K, free_space_weight,
-                      free_space_tol, free_space_margin_px):  # fmt: skip
+def _refine_and_score(
+    points,
+    valid,
+    model,
+    normals,
+    spacing,
+    R,
+    t,
+    k,
+    icp_iters,
+    trunc,
+    depth,
+    K,
+    free_space_weight,
+    free_space_tol,
+    free_space_margin_px,
+):
     """ICP from B*k starting poses (k per instance), then each one's verification score: B x k fit, B x k score.
     ``spacing``: B, the models' ``point_spacing`` (with ``normals``)."""
     B, N, M = points.shape[0], points.shape[1], model.shape[1]
@@ -231,8 +270,12 @@ def _refine_and_score(points, valid, model, normals, spacing, R, t, k, icp_iters
     if free_space_weight > 0:
         posed_b = posed.reshape(B, k, M, 3)
         if depth.device.type == "cpu":  # per instance: its own box in the image
-            fs = torch.stack([free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px, box=True)
-                              for b in range(B)])  # fmt: skip
+            fs = torch.stack(
+                [
+                    free_space_violation(posed_b[b], depth, K, free_space_tol, free_space_margin_px, box=True)
+                    for b in range(B)
+                ]
+            )
         else:  # all at once on the whole frame: no host sync
             fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px, box=False)
         score = score + free_space_weight * trunc * fs
@@ -271,12 +314,13 @@ def symmetry_tensors(symmetries: list[tuple], rows: list[int], device=None) -> t
     ``symmetries[r]`` is (discrete: row-major 4 x 4 transforms, continuous axis: 3 numbers or None), as
     ``CheckpointObject.symmetry`` gives it.
     """
-    rots = [[torch.eye(3)] + [torch.tensor(T, dtype=torch.float32).reshape(4, 4)[:3, :3]
-                              for T in symmetries[r][0] or ()] for r in rows]  # fmt: skip
+    rots = [
+        [torch.eye(3)] + [torch.tensor(T, dtype=torch.float32).reshape(4, 4)[:3, :3] for T in symmetries[r][0] or ()]
+        for r in rows
+    ]
     G = max(len(x) for x in rots)
     discrete = torch.stack([torch.stack(x + [torch.eye(3)] * (G - len(x))) for x in rots])
-    axis = torch.stack([torch.tensor(symmetries[r][1] or [0.0, 0.0, 0.0], dtype=torch.float32)
-                        for r in rows])  # fmt: skip
+    axis = torch.stack([torch.tensor(symmetries[r][1] or [0.0, 0.0, 0.0], dtype=torch.float32) for r in rows])
     return discrete.to(device), axis.to(device)
 
 
@@ -296,11 +340,21 @@ class RefineConfig:
 
 
 @torch.no_grad()
-def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Tensor, sigma: torch.Tensor,
-                      t: torch.Tensor, model: torch.Tensor, cfg: RefineConfig = RefineConfig(), *,
-                      normals: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-                      K: torch.Tensor | None = None, symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
-                      info: dict | None = None) -> tuple[torch.Tensor, ...]:  # fmt: skip
+def verify_and_refine(
+    points: torch.Tensor,
+    valid: torch.Tensor,
+    quats: torch.Tensor,
+    sigma: torch.Tensor,
+    t: torch.Tensor,
+    model: torch.Tensor,
+    cfg: RefineConfig = RefineConfig(),
+    *,
+    normals: torch.Tensor | None = None,
+    depth: torch.Tensor | None = None,
+    K: torch.Tensor | None = None,
+    symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
+    info: dict | None = None,
+) -> tuple[torch.Tensor, ...]:
     """ICP from each of ``cfg.top_k`` lowest-sigma anchors, keep the best fit (``RefineConfig``'s fields below).
 
     points B x N x 3 observed [m] (camera frame), valid B x N, quats B x A x 4 (w, x, y, z)
@@ -332,11 +386,19 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
     chunk = max(1, _MAX_HYPOTHESES // max(k, 3 * (int(twin_steps) - 1)))
     if B > chunk:  # bound the B*k x N x M distance tensors
         infos = [{} for _ in range(0, B, chunk)]
-        part = lambda x, i: None if x is None else x[i:i + chunk]  # noqa: E731
-        parts = [verify_and_refine(*(x[i:i + chunk] for x in (points, valid, quats, sigma, t, model)), cfg,
-                                   normals=part(normals, i), depth=depth, K=K, info=infos[n],
-                                   symmetry=None if symmetry is None else tuple(x[i:i + chunk] for x in symmetry))
-                 for n, i in enumerate(range(0, B, chunk))]  # fmt: skip
+        part = lambda x, i: None if x is None else x[i : i + chunk]  # noqa: E731
+        parts = [
+            verify_and_refine(
+                *(x[i : i + chunk] for x in (points, valid, quats, sigma, t, model)),
+                cfg,
+                normals=part(normals, i),
+                depth=depth,
+                K=K,
+                info=infos[n],
+                symmetry=None if symmetry is None else tuple(x[i : i + chunk] for x in symmetry),
+            )
+            for n, i in enumerate(range(0, B, chunk))
+        ]
         if info is not None:
             for key in infos[0]:
                 info[key] = torch.cat([x[key] for x in infos])
@@ -364,8 +426,11 @@ def verify_and_refine(points: torch.Tensor, valid: torch.Tensor, quats: torch.Te
         Rc = (R @ c[..., None])[..., 0]
         R_e = (R[:, None] @ P).reshape(B * E, 3, 3)
         t_e = ((Rc + t)[:, None] - (R_e.reshape(B, E, 3, 3) @ c[:, None, :, None])[..., 0]).reshape(B * E, 3)
-        same = symmetric_twins(P, *symmetry) if symmetry is not None else torch.zeros(B, E, dtype=torch.bool,
-                                                                                     device=R.device)  # fmt: skip
+        same = (
+            symmetric_twins(P, *symmetry)
+            if symmetry is not None
+            else torch.zeros(B, E, dtype=torch.bool, device=R.device)
+        )
         n_same = same.sum(1)
         if 0 < twin_keep < E:  # only the twins that score best as they are get ICP: about half the cost
             _, _, _, raw = _refine_and_score(*geom, R_e, t_e, E, 0, trunc, *score_args)

@@ -61,12 +61,18 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = torch.nn.functional.normalize(q, dim=-1).unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
-    ).reshape((*q.shape[:-1], 3, 3))  # fmt: skip
+    ).reshape((*q.shape[:-1], 3, 3))
 
 
 def _sqrt_positive_part(x: torch.Tensor) -> torch.Tensor:
@@ -87,9 +93,7 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     m = R.reshape((*R.shape[:-2], 9))
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = m.unbind(-1)
     q_abs = _sqrt_positive_part(
-        torch.stack(
-            [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], dim=-1
-        )
+        torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], dim=-1)
     )  # 2|q_k|
     # Row k: 4 * q_k * q, written from pivot component k.
     cands = torch.stack(

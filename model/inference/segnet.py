@@ -66,8 +66,11 @@ DEPTH_INPUTS = ("none", "normals")
 def _block(cin: int, cout: int, n: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(n):
-        layers += [nn.Conv2d(cin if i == 0 else cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
-                   nn.ReLU(inplace=True)]  # fmt: skip
+        layers += [
+            nn.Conv2d(cin if i == 0 else cout, cout, 3, padding=1, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.ReLU(inplace=True),
+        ]
     return nn.Sequential(*layers)
 
 
@@ -103,8 +106,7 @@ class SegNet(nn.Module):
         H, W = x.shape[-2:]
         scale = self.cfg.input_scale if scale is None else float(scale)
         if scale != 1.0:
-            x = F.interpolate(x, scale_factor=scale, mode="bilinear", align_corners=False,
-                              recompute_scale_factor=False)  # fmt: skip
+            x = F.interpolate(x, scale_factor=scale, mode="bilinear", align_corners=False, recompute_scale_factor=False)
         h, w = x.shape[-2:]
         m = 2 ** len(self.enc)
         pad_h, pad_w = (-h) % m, (-w) % m
@@ -139,14 +141,19 @@ def widen_state(src: dict[str, torch.Tensor], dst: nn.Module) -> dict[str, torch
             raise ValueError(f"widen_state: {name} {tuple(s.shape)} does not fit into {tuple(t.shape)}")
         w = t.clone()
         if w.dim() == 4:  # conv weight out x in x kh x kw: a new input channel must not change old outputs
-            w[:, s.shape[1]:] = 0
+            w[:, s.shape[1] :] = 0
         w[tuple(slice(0, n) for n in s.shape)] = s
         out[name] = w
     return out
 
 
-def build_seg_net(config: str | SegNetConfig = "paper", n_classes: int = 2, depth_input: str | None = None,
-                  normal_window: int | None = None, input_focal: float | None = None) -> SegNet:  # fmt: skip
+def build_seg_net(
+    config: str | SegNetConfig = "paper",
+    n_classes: int = 2,
+    depth_input: str | None = None,
+    normal_window: int | None = None,
+    input_focal: float | None = None,
+) -> SegNet:
     """SegNet of ``config`` ("paper" = SegNet-VGG16 widths, "lite") with background + objects classes."""
     if isinstance(config, str):
         if config not in CONFIGS:
@@ -192,8 +199,8 @@ def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02, wi
     step = max(s, 1)
     pad = np.pad(z, step, mode="edge")
     H, W = z.shape
-    right, left = pad[step:step + H, 2 * step:], pad[step:step + H, :W]
-    down, up = pad[2 * step:, step:step + W], pad[:H, step:step + W]
+    right, left = pad[step : step + H, 2 * step :], pad[step : step + H, :W]
+    down, up = pad[2 * step :, step : step + W], pad[:H, step : step + W]
     dzdu = (right - left) * np.float32(0.5 / step)
     dzdv = (down - up) * np.float32(0.5 / step)
     ok = measured & (z > 0) & (right > 0) & (left > 0) & (down > 0) & (up > 0)
@@ -207,8 +214,9 @@ def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02, wi
     return n
 
 
-def seg_input(cfg: SegNetConfig, rgb: np.ndarray, depth_m: np.ndarray | None = None,
-              K: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+def seg_input(
+    cfg: SegNetConfig, rgb: np.ndarray, depth_m: np.ndarray | None = None, K: np.ndarray | None = None
+) -> np.ndarray:
     """The network input of one frame: C x H x W float32 (normalised RGB, plus normals if the net takes them)."""
     from .crops import normalise_rgb
 
@@ -248,9 +256,9 @@ def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None, m
         if area < min_area:
             continue
         # work inside the region's box only: full-image passes per region cost ~1 ms each
-        region = comp[y:y + h, x:x + w] == i
-        lab = labels[y:y + h, x:x + w][region]
-        p = probs[:, y:y + h, x:x + w][:, region]  # C x area
+        region = comp[y : y + h, x : x + w] == i
+        lab = labels[y : y + h, x : x + w][region]
+        p = probs[:, y : y + h, x : x + w][:, region]  # C x area
         counts = np.bincount(lab, minlength=C)
         objects = [c for c in range(1, C) if counts[c] >= min_area and p[c, lab == c].mean() >= min_conf]
         if not objects:
@@ -268,10 +276,10 @@ def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None, m
         for c, part in parts:
             if classes is not None and c not in classes:
                 continue
-            score = float(probs[c, y:y + h, x:x + w][part].mean())
+            score = float(probs[c, y : y + h, x : x + w][part].mean())
             ys, xs = np.nonzero(part)
             mask = np.zeros(labels.shape, dtype=bool)
-            mask[y:y + h, x:x + w] = part
+            mask[y : y + h, x : x + w] = part
             box = (x + int(xs.min()), y + int(ys.min()), x + int(xs.max()) + 1, y + int(ys.max()) + 1)
             out.append(Instance(int(c), mask, box, score, int(part.sum())))
     return sorted(out, key=lambda inst: -inst.score)

@@ -33,8 +33,18 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
-def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "test", variants=None,
-                 train_split: str = "train", device: str = "auto", progress: bool = True) -> list[dict]:  # fmt: skip
+def run_ablation(
+    data,
+    objects_yaml,
+    out,
+    base,
+    test_data,
+    test_split: str = "test",
+    variants=None,
+    train_split: str = "train",
+    device: str = "auto",
+    progress: bool = True,
+) -> list[dict]:
     """Train and score each variant; writes OUT/<variant>/, OUT/ablation.json and OUT/ablation.md."""
     import torch
 
@@ -54,23 +64,48 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
         cfg = replace(base, **VARIANTS[name])
         d = out / _slug(name)
         summary = train_pose(data, objects_yaml, d, cfg, split=train_split, device=device, progress=progress)
-        m = evaluate(d, test_data, test_split, d / "eval", gt_masks=True, device=eval_device, progress=progress,
-                     config=PipelineConfig.paper())  # fmt: skip
-        refined = evaluate(d, test_data, test_split, d / "eval_refined", gt_masks=True, device=eval_device,
-                           progress=progress, config=PipelineConfig())  # fmt: skip
+        m = evaluate(
+            d,
+            test_data,
+            test_split,
+            d / "eval",
+            gt_masks=True,
+            device=eval_device,
+            progress=progress,
+            config=PipelineConfig.paper(),
+        )
+        refined = evaluate(
+            d,
+            test_data,
+            test_split,
+            d / "eval_refined",
+            gt_masks=True,
+            device=eval_device,
+            progress=progress,
+            config=PipelineConfig(),
+        )
         per = list(m["per_object"].values())
         sym = [v["add_s_accuracy_0.1d"] for v in per if v["symmetric"]]
         asym = [v["add_s_accuracy_0.1d"] for v in per if not v["symmetric"]]
-        rows.append({
-            "variant": name, "overrides": VARIANTS[name], "n_anchors": cfg.n_anchors, "rotation": cfg.rotation,
-            "add_s_accuracy_symmetric": float(np.mean(sym)) if sym else None,
-            "add_s_accuracy_asymmetric": float(np.mean(asym)) if asym else None,
-            "add_s_accuracy_mean": m["mean"]["add_s_accuracy_0.1d"], "add_s_auc_mean": m["mean"]["add_s_auc"],
-            "add_s_accuracy_mean_refined": refined["mean"]["add_s_accuracy_0.1d"],
-            "rotation_error_deg_median": m["mean"]["rotation_error_deg_median"],
-            "train_seconds": summary["seconds"], "train_instances": summary["train_instances"],
-            "epochs": cfg.epochs, "max_steps_per_epoch": cfg.max_steps_per_epoch, "test_instances": m["instances"],
-        })  # fmt: skip
+        rows.append(
+            {
+                "variant": name,
+                "overrides": VARIANTS[name],
+                "n_anchors": cfg.n_anchors,
+                "rotation": cfg.rotation,
+                "add_s_accuracy_symmetric": float(np.mean(sym)) if sym else None,
+                "add_s_accuracy_asymmetric": float(np.mean(asym)) if asym else None,
+                "add_s_accuracy_mean": m["mean"]["add_s_accuracy_0.1d"],
+                "add_s_auc_mean": m["mean"]["add_s_auc"],
+                "add_s_accuracy_mean_refined": refined["mean"]["add_s_accuracy_0.1d"],
+                "rotation_error_deg_median": m["mean"]["rotation_error_deg_median"],
+                "train_seconds": summary["seconds"],
+                "train_instances": summary["train_instances"],
+                "epochs": cfg.epochs,
+                "max_steps_per_epoch": cfg.max_steps_per_epoch,
+                "test_instances": m["instances"],
+            }
+        )
         (out / "ablation.json").write_text(json.dumps(rows, indent=1) + "\n")  # after each: a long run keeps its rows
     (out / "ablation.md").write_text(markdown(rows))
     return rows
@@ -78,11 +113,16 @@ def run_ablation(data, objects_yaml, out, base, test_data, test_split: str = "te
 
 def markdown(rows: list[dict]) -> str:
     pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}"  # noqa: E731
-    lines = ["| Variant | ADD(-S) 0.1d symmetric | asymmetric | mean | ADD(-S) AUC | rot err med [deg] | "
-             "mean, shipped refinement | train [s] |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| Variant | ADD(-S) 0.1d symmetric | asymmetric | mean | ADD(-S) AUC | rot err med [deg] | "
+        "mean, shipped refinement | train [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['variant']} | {pct(r['add_s_accuracy_symmetric'])} | {pct(r['add_s_accuracy_asymmetric'])} "
-                     f"| {pct(r['add_s_accuracy_mean'])} | {pct(r['add_s_auc_mean'])} | "
-                     f"{r['rotation_error_deg_median']:.1f} | {pct(r['add_s_accuracy_mean_refined'])} | "
-                     f"{r['train_seconds']:.0f} |")  # fmt: skip
+        lines.append(
+            f"| {r['variant']} | {pct(r['add_s_accuracy_symmetric'])} | {pct(r['add_s_accuracy_asymmetric'])} "
+            f"| {pct(r['add_s_accuracy_mean'])} | {pct(r['add_s_auc_mean'])} | "
+            f"{r['rotation_error_deg_median']:.1f} | {pct(r['add_s_accuracy_mean_refined'])} | "
+            f"{r['train_seconds']:.0f} |"
+        )
     return "\n".join(lines) + "\n"

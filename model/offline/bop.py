@@ -83,9 +83,13 @@ def save_models_info(path: str | Path, objects) -> None:
         lo, hi = v.min(0), v.max(0)
         entry = {
             "diameter": float(o.diameter / MM),
-            "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
-            "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2]),
-        }  # fmt: skip
+            "min_x": float(lo[0]),
+            "min_y": float(lo[1]),
+            "min_z": float(lo[2]),
+            "size_x": float(hi[0] - lo[0]),
+            "size_y": float(hi[1] - lo[1]),
+            "size_z": float(hi[2] - lo[2]),
+        }
         if o.symmetries_discrete:
             mats = []
             for T in o.symmetries_discrete:
@@ -156,8 +160,11 @@ def save_scene_camera(path: str | Path, cameras: dict[int, Camera]) -> None:
 def load_scene_gt(path: str | Path) -> dict[int, list[GtPose]]:
     return {
         int(im): [
-            GtPose(int(g["obj_id"]), np.asarray(g["cam_R_m2c"], dtype=np.float64).reshape(3, 3),
-                   np.asarray(g["cam_t_m2c"], dtype=np.float64).reshape(3) * MM)
+            GtPose(
+                int(g["obj_id"]),
+                np.asarray(g["cam_R_m2c"], dtype=np.float64).reshape(3, 3),
+                np.asarray(g["cam_t_m2c"], dtype=np.float64).reshape(3) * MM,
+            )
             for g in gts
         ]
         for im, gts in _read_json(Path(path)).items()
@@ -167,8 +174,11 @@ def load_scene_gt(path: str | Path) -> dict[int, list[GtPose]]:
 def save_scene_gt(path: str | Path, gts: dict[int, list[GtPose]]) -> None:
     data = {
         str(im): [
-            {"cam_R_m2c": np.asarray(g.R_m2c).reshape(-1).tolist(),
-             "cam_t_m2c": (np.asarray(g.t_m2c) / MM).reshape(-1).tolist(), "obj_id": int(g.obj_id)}
+            {
+                "cam_R_m2c": np.asarray(g.R_m2c).reshape(-1).tolist(),
+                "cam_t_m2c": (np.asarray(g.t_m2c) / MM).reshape(-1).tolist(),
+                "obj_id": int(g.obj_id),
+            }
             for g in poses
         ]
         for im, poses in sorted(gts.items())

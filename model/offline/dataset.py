@@ -68,8 +68,9 @@ def _mask_error(mask: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -
     i = rng.integers(len(ys))
     r = max(3, int(np.sqrt(mask.sum()) * rng.uniform(0.15, 0.4)))
     blob = np.zeros(mask.shape, np.uint8)
-    cv2.ellipse(blob, (int(xs[i]), int(ys[i])), (r, int(r * rng.uniform(0.5, 1.5))), float(rng.uniform(0, 180)),
-                0, 360, 1, -1)  # fmt: skip
+    cv2.ellipse(
+        blob, (int(xs[i]), int(ys[i])), (r, int(r * rng.uniform(0.5, 1.5))), float(rng.uniform(0, 180)), 0, 360, 1, -1
+    )
     return mask | (blob.astype(bool) & valid)
 
 
@@ -117,8 +118,9 @@ class PoseSamples(Dataset):
             raise ValueError(f"objects {missing} are not in {self.ds.models_dir / 'models_info.json'}")
         self.class_of = {o: i for i, o in enumerate(self.obj_ids)}
         self.symmetric = {o: bool(self.ds.models_info[o].symmetric) for o in self.obj_ids}
-        self.symmetry_overrides = sorted(o for o in self.obj_ids
-                                         if symmetric and o in symmetric and symmetric[o] != self.symmetric[o])
+        self.symmetry_overrides = sorted(
+            o for o in self.obj_ids if symmetric and o in symmetric and symmetric[o] != self.symmetric[o]
+        )
         for o in self.symmetry_overrides:
             self.symmetric[o] = bool(symmetric[o])
         self.n_points, self.crop_size, self.augment, self.seed = n_points, crop_size, augment, seed
@@ -126,8 +128,9 @@ class PoseSamples(Dataset):
         rng = np.random.default_rng(seed)
         for o in self.obj_ids:
             v, f = load_model_ply(self.ds.models_dir / f"obj_{o:06d}.ply")
-            pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), n_model_points,
-                                                   seed=int(rng.integers(1 << 31)))  # fmt: skip
+            pts, _ = trimesh.sample.sample_surface(
+                trimesh.Trimesh(v, f, process=False), n_model_points, seed=int(rng.integers(1 << 31))
+            )
             self.model_points[o] = torch.as_tensor(np.asarray(pts), dtype=torch.float32)
         self.items = []
         for scene_id, im_id in self.ds.frames():
@@ -180,8 +183,15 @@ class PoseSamples(Dataset):
                 mask = _mask_error(mask, depth > 0, rng)
             if aug.color_jitter:
                 rgb = color_jitter(rgb, aug.color_jitter, rng)
-        inp = make_pose_input(rgb, depth, frame.K, mask, n_points=self.n_points, crop_size=self.crop_size,
-                              rng=rng if aug is not None else None)  # fmt: skip
+        inp = make_pose_input(
+            rgb,
+            depth,
+            frame.K,
+            mask,
+            n_points=self.n_points,
+            crop_size=self.crop_size,
+            rng=rng if aug is not None else None,
+        )
         points = inp.points
         if aug is not None:
             shift = rng.uniform(-aug.shift_m, aug.shift_m, 3).astype(np.float32)
@@ -211,5 +221,12 @@ def make_loader(dataset: PoseSamples, batch_size: int, shuffle: bool = True, wor
     """Batches of instances; drop_last keeps every training batch >= 2 for the BatchNorm layer."""
     g = torch.Generator().manual_seed(seed)
     # Not persistent: workers get a fresh copy of the dataset each epoch, so set_epoch reaches them.
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=workers, generator=g,
-                      drop_last=shuffle and len(dataset) > batch_size, persistent_workers=False)  # fmt: skip
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=workers,
+        generator=g,
+        drop_last=shuffle and len(dataset) > batch_size,
+        persistent_workers=False,
+    )

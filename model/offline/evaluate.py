@@ -45,14 +45,33 @@ from .metrics import BopResult, add, add_s, adds, auc, re, save_bop_results, te
 DETECTION_IOU = 0.5  # box IoU for a detection to find its ground-truth instance (PASCAL VOC's rule)
 # detections.csv: every counted detection's scores and pose features (model/inference/confidence.py), its
 # first-stage label (true / false / ignored) and whether its pose is right (ADD(-S) < 0.1 d)
-DETECTION_COLUMNS = ("scene_id", "im_id", "obj_id", "seg_score", "sigma", "inlier_ratio", "confidence",
-                     *(f"f_{n}" for n in FEATURES), "first_stage", "pose_right")  # fmt: skip
+DETECTION_COLUMNS = (
+    "scene_id",
+    "im_id",
+    "obj_id",
+    "seg_score",
+    "sigma",
+    "inlier_ratio",
+    "confidence",
+    *(f"f_{n}" for n in FEATURES),
+    "first_stage",
+    "pose_right",
+)
 
 
-def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: str = "cpu",
-             max_frames: int | None = None, progress: bool = True,
-             config: PipelineConfig | None = None, min_visib_fract: float = 0.1,
-             publish: PublishThresholds | None = None) -> dict:  # fmt: skip
+def evaluate(
+    ckpt_dir,
+    data,
+    split: str,
+    out,
+    gt_masks: bool = False,
+    device: str = "cpu",
+    max_frames: int | None = None,
+    progress: bool = True,
+    config: PipelineConfig | None = None,
+    min_visib_fract: float = 0.1,
+    publish: PublishThresholds | None = None,
+) -> dict:
     from tqdm import tqdm
 
     out = Path(out)
@@ -88,12 +107,25 @@ def evaluate(ckpt_dir, data, split: str, out, gt_masks: bool = False, device: st
         visib = visib_fractions(ds, scene_id, im_id)
         gts = ds.gt(scene_id, im_id)  # after inference
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
-        stage.append(match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib,
-                                      min_visib_fract))  # fmt: skip
+        stage.append(
+            match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib, min_visib_fract)
+        )
         labels = zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
-        scores.extend([scene_id, im_id, d.obj_id, d.seg_score, d.sigma, d.inlier_ratio, d.confidence,
-                       *(d.features if d.features is not None else [float("nan")] * len(FEATURES)), label,
-                       int(label == "true" and pose_right(d, gts[k], objects))] for d, label, k in labels)
+        scores.extend(
+            [
+                scene_id,
+                im_id,
+                d.obj_id,
+                d.seg_score,
+                d.sigma,
+                d.inlier_ratio,
+                d.confidence,
+                *(d.features if d.features is not None else [float("nan")] * len(FEATURES)),
+                label,
+                int(label == "true" and pose_right(d, gts[k], objects)),
+            ]
+            for d, label, k in labels
+        )
     save_bop_results(out / "results.csv", results)
     with open(out / "detections.csv", "w") as fh:  # every counted detection, for threshold sweeps
         fh.write(",".join(DETECTION_COLUMNS) + "\n")
@@ -143,8 +175,15 @@ def visible_boxes(ds, scene_id: int, im_id: int) -> list:
     return boxes
 
 
-def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int,
-                visib_fract: list[float] | None = None, min_visib_fract: float = 0.0) -> list[dict]:  # fmt: skip
+def score_frame(
+    detections,
+    gts,
+    objects: dict,
+    scene_id: int,
+    im_id: int,
+    visib_fract: list[float] | None = None,
+    min_visib_fract: float = 0.0,
+) -> list[dict]:
     """One record per ground-truth instance of a known object: errors of its matched detection.
 
     ``detections``: anything with obj_id, R_m2c, t_m2c, sigma and degenerate (a
@@ -169,9 +208,13 @@ def score_frame(detections, gts, objects: dict, scene_id: int, im_id: int,
             used.add(best)
             d = detections[best]
             pts = objects[g.obj_id].model_points.numpy()
-            rec.update(add=add(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
-                       adds=adds(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
-                       re=re(d.R_m2c, g.R_m2c), te=te(d.t_m2c, g.t_m2c), sigma=d.sigma)  # fmt: skip
+            rec.update(
+                add=add(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
+                adds=adds(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, pts),
+                re=re(d.R_m2c, g.R_m2c),
+                te=te(d.t_m2c, g.t_m2c),
+                sigma=d.sigma,
+            )
         else:
             rec.update(add=float("inf"), adds=float("inf"), re=float("inf"), te=float("inf"), sigma=None)
         records.append(rec)
@@ -188,8 +231,9 @@ def box_iou(a, b) -> float:
     return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
 
-def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract: list[float] | None = None,
-                     min_visib_fract: float = 0.0) -> dict:  # fmt: skip
+def match_detections(
+    detections, gts, gt_boxes_xywh, objects: dict, visib_fract: list[float] | None = None, min_visib_fract: float = 0.0
+) -> dict:
     """One frame of the first stage: which ground-truth instance each detection found (module docstring).
 
     ``gt_boxes_xywh``: BOP ``bbox_visib`` of each ground-truth instance ([x, y, w, h]; w <= 0 = unseen).
@@ -202,8 +246,15 @@ def match_detections(detections, gts, gt_boxes_xywh, objects: dict, visib_fract:
     for k, b in enumerate(gt_boxes_xywh):
         ok = b is not None and b[2] > 0 and b[3] > 0 and gts[k].obj_id in objects
         boxes.append((b[0], b[1], b[0] + b[2], b[1] + b[3]) if ok else None)
-    pairs = sorted(((box_iou(d.box, boxes[k]), i, k) for i, d in enumerate(detections)
-                    for k in range(len(gts)) if boxes[k] is not None), reverse=True)  # fmt: skip
+    pairs = sorted(
+        (
+            (box_iou(d.box, boxes[k]), i, k)
+            for i, d in enumerate(detections)
+            for k in range(len(gts))
+            if boxes[k] is not None
+        ),
+        reverse=True,
+    )
     det_of, gt_of = {}, {}
     for iou, i, k in pairs:
         if iou < DETECTION_IOU:
@@ -239,20 +290,27 @@ def summarise_first_stage(frames: list[dict], objects: dict) -> dict:
             if f is not None and f != obj_id:
                 conf[objects[f].name] = conf.get(objects[f].name, 0) + 1
         confusions[o.name] = conf
-        per[str(obj_id)] = {"name": o.name, "instances": len(found), "found": tp,
-                            "missed": sum(1 for f in found if f is None), "confused": sum(conf.values()),
-                            "recall": tp / len(found) if found else float("nan"),
-                            "false_detections": false,
-                            "precision": tp / (tp + false) if tp + false else float("nan")}  # fmt: skip
+        per[str(obj_id)] = {
+            "name": o.name,
+            "instances": len(found),
+            "found": tp,
+            "missed": sum(1 for f in found if f is None),
+            "confused": sum(conf.values()),
+            "recall": tp / len(found) if found else float("nan"),
+            "false_detections": false,
+            "precision": tp / (tp + false) if tp + false else float("nan"),
+        }
     n = max(len(frames), 1)
     n_false = sum(len(fr["false"]) for fr in frames)
     recalls = [v["recall"] for v in per.values() if v["instances"]]
     return {
-        "iou": DETECTION_IOU, "per_object": per, "confusions": confusions,
+        "iou": DETECTION_IOU,
+        "per_object": per,
+        "confusions": confusions,
         "false_detections_per_image": n_false / n,
         "min_recall": float(min(recalls)) if recalls else float("nan"),
         "mean_recall": float(np.mean(recalls)) if recalls else float("nan"),
-    }  # fmt: skip
+    }
 
 
 def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int, seconds: float) -> dict:
@@ -268,52 +326,79 @@ def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int,
         e_mix = e_adds if sym else np.array([r["add"] for r in rs])
         finite = np.isfinite(e_mix)
         per[str(obj_id)] = {
-            "name": o.name, "symmetric": sym, "instances": len(rs), "detected": int(finite.sum()),
+            "name": o.name,
+            "symmetric": sym,
+            "instances": len(rs),
+            "detected": int(finite.sum()),
             "add_s_accuracy_0.1d": float(np.mean(e_mix < 0.1 * o.diameter)),
-            "adds_auc": auc(e_adds), "add_s_auc": auc(e_mix),
+            "adds_auc": auc(e_adds),
+            "add_s_auc": auc(e_mix),
             "rotation_error_deg_median": float(np.median([r["re"] for r in rs])),
             "translation_error_mm_median": float(np.median([r["te"] for r in rs])),
-        }  # fmt: skip
+        }
     all_adds = np.array([r["adds"] for r in records]) if records else np.array([np.inf])
-    all_mix = np.array([r["adds"] if objects[r["obj_id"]].symmetric else r["add"] for r in records]) \
-        if records else np.array([np.inf])  # fmt: skip
+    all_mix = (
+        np.array([r["adds"] if objects[r["obj_id"]].symmetric else r["add"] for r in records])
+        if records
+        else np.array([np.inf])
+    )
     mean = lambda key: float(np.mean([v[key] for v in per.values()])) if per else float("nan")  # noqa: E731
     return {
         "masks": "ground truth (pose stage only)" if gt_masks else "predicted (full pipeline)",
-        "frames": n_frames, "instances": len(records), "excluded_instances": excluded,
+        "frames": n_frames,
+        "instances": len(records),
+        "excluded_instances": excluded,
         "seconds_per_frame": seconds / max(n_frames, 1),
         "per_object": per,
-        "mean": {"add_s_accuracy_0.1d": mean("add_s_accuracy_0.1d"), "adds_auc": mean("adds_auc"),
-                 "add_s_auc": mean("add_s_auc"), "rotation_error_deg_median": mean("rotation_error_deg_median"),
-                 "translation_error_mm_median": mean("translation_error_mm_median")},
+        "mean": {
+            "add_s_accuracy_0.1d": mean("add_s_accuracy_0.1d"),
+            "adds_auc": mean("adds_auc"),
+            "add_s_auc": mean("add_s_auc"),
+            "rotation_error_deg_median": mean("rotation_error_deg_median"),
+            "translation_error_mm_median": mean("translation_error_mm_median"),
+        },
         "pooled": {"adds_auc": auc(all_adds), "add_s_auc": auc(all_mix)},
         "auc_note": "VOCap AUC up to 0.1 m (YCB-V toolbox); 'mean' averages per-object values, 'pooled' all instances",
-    }  # fmt: skip
+    }
 
 
 def markdown_table(m: dict) -> str:
-    lines = [f"Masks: {m['masks']}. Frames: {m['frames']}, instances: {m['instances']}, "
-             f"{m['seconds_per_frame'] * 1000:.0f} ms per frame.", "",
-             "| Object | sym | n | detected | ADD(-S) 0.1d | ADD-S AUC | ADD(-S) AUC | rot err med [deg] | "
-             "trans err med [mm] |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        f"Masks: {m['masks']}. Frames: {m['frames']}, instances: {m['instances']}, "
+        f"{m['seconds_per_frame'] * 1000:.0f} ms per frame.",
+        "",
+        "| Object | sym | n | detected | ADD(-S) 0.1d | ADD-S AUC | ADD(-S) AUC | rot err med [deg] | "
+        "trans err med [mm] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for v in m["per_object"].values():
-        lines.append(f"| {v['name']} | {'yes' if v['symmetric'] else 'no'} | {v['instances']} | {v['detected']} | "
-                     f"{100 * v['add_s_accuracy_0.1d']:.1f} | {100 * v['adds_auc']:.1f} | {100 * v['add_s_auc']:.1f} | "
-                     f"{v['rotation_error_deg_median']:.1f} | {v['translation_error_mm_median']:.1f} |")  # fmt: skip
+        lines.append(
+            f"| {v['name']} | {'yes' if v['symmetric'] else 'no'} | {v['instances']} | {v['detected']} | "
+            f"{100 * v['add_s_accuracy_0.1d']:.1f} | {100 * v['adds_auc']:.1f} | {100 * v['add_s_auc']:.1f} | "
+            f"{v['rotation_error_deg_median']:.1f} | {v['translation_error_mm_median']:.1f} |"
+        )
     mm = m["mean"]
-    lines.append(f"| **mean** | | {m['instances']} | | {100 * mm['add_s_accuracy_0.1d']:.1f} | "
-                 f"{100 * mm['adds_auc']:.1f} | {100 * mm['add_s_auc']:.1f} | {mm['rotation_error_deg_median']:.1f} | "
-                 f"{mm['translation_error_mm_median']:.1f} |")  # fmt: skip
+    lines.append(
+        f"| **mean** | | {m['instances']} | | {100 * mm['add_s_accuracy_0.1d']:.1f} | "
+        f"{100 * mm['adds_auc']:.1f} | {100 * mm['add_s_auc']:.1f} | {mm['rotation_error_deg_median']:.1f} | "
+        f"{mm['translation_error_mm_median']:.1f} |"
+    )
     fs = m.get("first_stage")
     if fs:
-        lines += ["", f"First stage (box IoU >= {fs['iou']}): {fs['false_detections_per_image']:.2f} false "
-                  "detections per image.", "", "| Object | n | found | missed | confused | recall | false det. | "
-                  "precision | confused with |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "",
+            f"First stage (box IoU >= {fs['iou']}): {fs['false_detections_per_image']:.2f} false detections per image.",
+            "",
+            "| Object | n | found | missed | confused | recall | false det. | precision | confused with |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for v in fs["per_object"].values():
             conf = ", ".join(f"{k} {c}" for k, c in sorted(fs["confusions"][v["name"]].items(), key=lambda x: -x[1]))
-            lines.append(f"| {v['name']} | {v['instances']} | {v['found']} | {v['missed']} | {v['confused']} | "
-                         f"{100 * v['recall']:.1f} | {v['false_detections']} | {100 * v['precision']:.1f} | "
-                         f"{conf} |")  # fmt: skip
+            lines.append(
+                f"| {v['name']} | {v['instances']} | {v['found']} | {v['missed']} | {v['confused']} | "
+                f"{100 * v['recall']:.1f} | {v['false_detections']} | {100 * v['precision']:.1f} | "
+                f"{conf} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -326,8 +411,9 @@ def plot_curves(records: list[dict], objects: dict, path: Path) -> None:
     thresholds = np.linspace(0, 0.1, 101)
     fig, ax = plt.subplots(figsize=(6, 4))
     for obj_id, o in objects.items():
-        e = np.array([r["adds"] if o.symmetric else r["add"] for r in records
-                      if r["obj_id"] == obj_id and not r.get("excluded")])  # fmt: skip
+        e = np.array(
+            [r["adds"] if o.symmetric else r["add"] for r in records if r["obj_id"] == obj_id and not r.get("excluded")]
+        )
         if e.size:
             ax.plot(thresholds * 100, [(e < t).mean() for t in thresholds], label=o.name)
     ax.set_xlabel("ADD(-S) threshold [cm]")

@@ -69,9 +69,14 @@ def shape_match(
         idx = sym.nonzero()[:, 0]
         p, g = pred[idx], gt[idx]
         nn = torch.cat(
-            [torch.cdist(p[:, a : a + anchor_chunk], g.expand(-1, p[:, a : a + anchor_chunk].shape[1], -1, -1))
-             .min(-1).values.mean(-1) for a in range(0, p.shape[1], anchor_chunk)], dim=1
-        )  # fmt: skip
+            [
+                torch.cdist(p[:, a : a + anchor_chunk], g.expand(-1, p[:, a : a + anchor_chunk].shape[1], -1, -1))
+                .min(-1)
+                .values.mean(-1)
+                for a in range(0, p.shape[1], anchor_chunk)
+            ],
+            dim=1,
+        )
         out = out.index_put((idx,), nn)
     return out
 
@@ -141,6 +146,25 @@ def pose_loss(
         l_reg = anchor_regulariser(out.quats, anchors) if weights.regulariser else zero
         if weights.ranking:
             l_rank = ranking_loss(d, out.sigma_logits, weights.ranking_tau)
-    total = (weights.rotation * l_rot + weights.regulariser * l_reg + weights.translation * l_t
-             + weights.ranking * l_rank)  # fmt: skip
+    total = (
+        weights.rotation * l_rot + weights.regulariser * l_reg + weights.translation * l_t + weights.ranking * l_rank
+    )
     return LossTerms(total, l_rot, l_reg, l_t, l_rank, d.detach())
+
+
+def batch_pose_loss(
+    out, anchors: torch.Tensor, batch: dict, weights: LossWeights = LossWeights(), regression: bool = False
+) -> LossTerms:
+    """``pose_loss`` of a training batch (``model.offline.dataset``'s keys: R_gt, t_gt, points, ...)."""
+    return pose_loss(
+        out,
+        anchors,
+        batch["R_gt"],
+        batch["t_gt"],
+        batch["points"],
+        batch["model_points"],
+        batch["diameter"],
+        batch["symmetric"],
+        weights,
+        regression=regression,
+    )

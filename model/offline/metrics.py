@@ -191,9 +191,16 @@ def save_bop_results(path: str | Path, results: Iterable[BopResult | Mapping]) -
         R = _np(r.R_m2c).reshape(9)
         t_mm = _np(r.t_m2c).reshape(3) * 1000.0
         rows.append(
-            [int(r.scene_id), int(r.im_id), int(r.obj_id), f"{float(r.score):.6f}",
-             " ".join(f"{v:.9f}" for v in R), " ".join(f"{v:.6f}" for v in t_mm), f"{float(r.time):.6f}"]
-        )  # fmt: skip
+            [
+                int(r.scene_id),
+                int(r.im_id),
+                int(r.obj_id),
+                f"{float(r.score):.6f}",
+                " ".join(f"{v:.9f}" for v in R),
+                " ".join(f"{v:.6f}" for v in t_mm),
+                f"{float(r.time):.6f}",
+            ]
+        )
     with open(path, "w", newline="") as f:
         writer = csv.writer(f, lineterminator="\n")
         writer.writerow(BOP_CSV_HEADER)
@@ -214,7 +221,14 @@ def load_bop_results(path: str | Path) -> list[BopResult]:
             if R.size != 9 or t.size != 3:
                 raise ValueError(f"{path}:{line_no}: R needs 9 values and t 3, got {R.size} and {t.size}")
             out.append(
-                BopResult(int(row["scene_id"]), int(row["im_id"]), int(row["obj_id"]), float(row["score"]),
-                          R.reshape(3, 3), t / 1000.0, float(row["time"]))
-            )  # fmt: skip
+                BopResult(
+                    int(row["scene_id"]),
+                    int(row["im_id"]),
+                    int(row["obj_id"]),
+                    float(row["score"]),
+                    R.reshape(3, 3),
+                    t / 1000.0,
+                    float(row["time"]),
+                )
+            )
     return out

@@ -69,14 +69,38 @@ MIXED = {
 def _kind(field: str, value: str, rng: np.random.Generator) -> str:
     """``value``, or for "mixed" one of MIXED[field] drawn from ``rng``."""
     return MIXED[field][rng.integers(len(MIXED[field]))] if value == "mixed" else value
+
+
 # pybullet_data models used as the "meshes" distractors, scaled to 4-14 cm (none is a demo object)
-DISTRACTOR_MESHES = ("soccerball.urdf", "cube.urdf", "block.urdf", "domino/domino.urdf", "sphere2red.urdf",
-                     "tray/traybox.urdf", "r2d2.urdf", "cube_small.urdf", "sphere_small.urdf", "table/table.urdf",
-                     "samurai.urdf", "racecar/racecar.urdf")  # fmt: skip
+DISTRACTOR_MESHES = (
+    "soccerball.urdf",
+    "cube.urdf",
+    "block.urdf",
+    "domino/domino.urdf",
+    "sphere2red.urdf",
+    "tray/traybox.urdf",
+    "r2d2.urdf",
+    "cube_small.urdf",
+    "sphere_small.urdf",
+    "table/table.urdf",
+    "samurai.urdf",
+    "racecar/racecar.urdf",
+)
 # pybullet_data images used by floor "images"
-FLOOR_IMAGES = ("table/table.png", "tray/tray.jpg", "domino/domino.jpg", "checker_grid.jpg", "laikago/laikago_tex.jpg",
-                "roboschool/models_outdoor/stadium/stadium_grass.jpg", "racecar/meshes/wheel.jpg", "uvmap.png",
-                "colors16.png", "tex256.png", "jenga/jenga.png", "duckCM.png")  # fmt: skip
+FLOOR_IMAGES = (
+    "table/table.png",
+    "tray/tray.jpg",
+    "domino/domino.jpg",
+    "checker_grid.jpg",
+    "laikago/laikago_tex.jpg",
+    "roboschool/models_outdoor/stadium/stadium_grass.jpg",
+    "racecar/meshes/wheel.jpg",
+    "uvmap.png",
+    "colors16.png",
+    "tex256.png",
+    "jenga/jenga.png",
+    "duckCM.png",
+)
 
 
 @dataclass(frozen=True)
@@ -120,8 +144,12 @@ class SynthConfig:
     split: str = "train"
 
     def __post_init__(self):
-        for name, kinds in (("appearance", APPEARANCES), ("distractor_set", DISTRACTOR_SETS), ("floor", FLOORS),
-                            ("depth_model", DEPTH_MODELS)):  # fmt: skip
+        for name, kinds in (
+            ("appearance", APPEARANCES),
+            ("distractor_set", DISTRACTOR_SETS),
+            ("floor", FLOORS),
+            ("depth_model", DEPTH_MODELS),
+        ):
             value = getattr(self, name)
             if value not in (*kinds, "mixed"):
                 raise ValueError(f"SynthConfig.{name} must be one of {(*kinds, 'mixed')}, got {value!r}")
@@ -160,12 +188,14 @@ def projection_matrix(cfg: SynthConfig, K: np.ndarray | None = None) -> list[flo
     K = cfg.K if K is None else K
     W, H, n, f = cfg.width, cfg.height, cfg.near, cfg.far
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2] + 1.0
-    P = np.array([
-        [2 * fx / W, 0.0, 1 - 2 * cx / W, 0.0],
-        [0.0, 2 * fy / H, 2 * cy / H - 1, 0.0],
-        [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
-        [0.0, 0.0, -1.0, 0.0],
-    ])  # fmt: skip
+    P = np.array(
+        [
+            [2 * fx / W, 0.0, 1 - 2 * cx / W, 0.0],
+            [0.0, 2 * fy / H, 2 * cy / H - 1, 0.0],
+            [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
     return P.T.reshape(-1).tolist()  # column-major
 
 
@@ -236,8 +266,9 @@ def _random_quat_xyzw(rng: np.random.Generator) -> list[float]:
     return (q / np.linalg.norm(q)).tolist()
 
 
-def _noisy_depth(depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator, rng2: np.random.Generator,
-                 rgb: np.ndarray, fx: float) -> np.ndarray:  # fmt: skip
+def _noisy_depth(
+    depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator, rng2: np.random.Generator, rgb: np.ndarray, fx: float
+) -> np.ndarray:
     """The sensor's depth: ``rng`` draws what the original generator drew (gaussian, holes), ``rng2`` the rest."""
     out = depth.copy()
     model = _kind("depth_model", cfg.depth_model, rng2)
@@ -256,8 +287,9 @@ def _noisy_depth(depth: np.ndarray, cfg: SynthConfig, rng: np.random.Generator, 
     return out
 
 
-def _structured_light(depth: np.ndarray, rng: np.random.Generator, fx: float, k: float,
-                      baseline: float = 0.05) -> np.ndarray:  # fmt: skip
+def _structured_light(
+    depth: np.ndarray, rng: np.random.Generator, fx: float, k: float, baseline: float = 0.05
+) -> np.ndarray:
     """A stereo / projector sensor: disparity noise and 1/8 px quantisation, the projector's shadow missing.
 
     Depth z <-> disparity d = fx * b / z. Noise of 0.08 px (x k) on d gives ~1 mm at 0.5 m with
@@ -306,8 +338,9 @@ def _white_texture(p, cid: int, tmp: Path) -> int:
     return p.loadTexture(str(path), physicsClientId=cid)
 
 
-def _set_floor(p, cid: int, plane: int, kind: str, rng: np.random.Generator, rng2: np.random.Generator,
-               tmp: Path) -> None:  # fmt: skip
+def _set_floor(
+    p, cid: int, plane: int, kind: str, rng: np.random.Generator, rng2: np.random.Generator, tmp: Path
+) -> None:
     kind = _kind("floor", kind, rng2)
     tex_path = tmp / "plane.png"
     _procedural_texture(rng, tex_path)  # always drawn, so the other draws keep their order
@@ -327,15 +360,25 @@ def _set_floor(p, cid: int, plane: int, kind: str, rng: np.random.Generator, rng
     p.changeVisualShape(plane, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
 
 
-def _set_appearance(p, cid: int, body: int, obj: ObjectModel, kind: str, rng: np.random.Generator,
-                    rng2: np.random.Generator, tmp: Path, white: int) -> None:  # fmt: skip
+def _set_appearance(
+    p,
+    cid: int,
+    body: int,
+    obj: ObjectModel,
+    kind: str,
+    rng: np.random.Generator,
+    rng2: np.random.Generator,
+    tmp: Path,
+    white: int,
+) -> None:
     kind = _kind("appearance", kind, rng2)
     if kind == "random":
         if not _has_texture(obj.mesh_path):
             p.changeVisualShape(body, -1, rgbaColor=[*(0.2 + 0.8 * rng.random(3)), 1.0], physicsClientId=cid)
     elif kind == "flat":
-        p.changeVisualShape(body, -1, textureUniqueId=white, rgbaColor=[*(0.15 + 0.85 * rng2.random(3)), 1.0],
-                            physicsClientId=cid)  # fmt: skip
+        p.changeVisualShape(
+            body, -1, textureUniqueId=white, rgbaColor=[*(0.15 + 0.85 * rng2.random(3)), 1.0], physicsClientId=cid
+        )
     elif kind == "grey":
         g = float(rng2.uniform(0.3, 0.95))
         p.changeVisualShape(body, -1, textureUniqueId=white, rgbaColor=[g, g, g, 1.0], physicsClientId=cid)
@@ -347,8 +390,9 @@ def _set_appearance(p, cid: int, body: int, obj: ObjectModel, kind: str, rng: np
     # "material": the mesh as its files describe it
 
 
-def _add_distractor(p, cid: int, kind: str, pos_z: float, cfg: SynthConfig, rng: np.random.Generator,
-                    rng2: np.random.Generator) -> None:  # fmt: skip
+def _add_distractor(
+    p, cid: int, kind: str, pos_z: float, cfg: SynthConfig, rng: np.random.Generator, rng2: np.random.Generator
+) -> None:
     """One distractor dropped from height ``pos_z``; ``rng`` draws as the original generator did."""
     kind = _kind("distractor_set", kind, rng2)
     n = int(rng.integers(0, 1000))
@@ -447,15 +491,20 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
             light = rng.normal(size=3)
             light[2] = abs(light[2]) + 0.5
             img = p.getCameraImage(
-                cfg.width, cfg.height, view_matrix(R_w2c, t_w2c), proj, renderer=p.ER_TINY_RENDERER,
+                cfg.width,
+                cfg.height,
+                view_matrix(R_w2c, t_w2c),
+                proj,
+                renderer=p.ER_TINY_RENDERER,
                 lightDirection=(light / np.linalg.norm(light)).tolist(),
                 lightColor=(cfg.light_colour_min + (1 - cfg.light_colour_min) * rng.random(3)).tolist(),
-                lightDistance=2.0, lightAmbientCoeff=float(rng.uniform(*cfg.ambient)),
+                lightDistance=2.0,
+                lightAmbientCoeff=float(rng.uniform(*cfg.ambient)),
                 lightDiffuseCoeff=float(rng.uniform(*cfg.diffuse)),
                 lightSpecularCoeff=float(rng.uniform(*cfg.specular)),
                 shadow=int(rng.integers(cfg.shadow[0], cfg.shadow[1] + 1)),
                 physicsClientId=cid,
-            )  # fmt: skip
+            )
             rgb = np.reshape(np.asarray(img[2], dtype=np.uint8), (cfg.height, cfg.width, 4))[..., :3]
             depth = depth_from_buffer(np.reshape(np.asarray(img[3], dtype=np.float32), (cfg.height, cfg.width)), cfg)
             seg = np.reshape(np.asarray(img[4], dtype=np.int64), (cfg.height, cfg.width))
@@ -475,8 +524,9 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
                 raster = rasterise_mask(obj.vertices @ R_m2c.T + t_m2c, obj.faces, K, cfg.width, cfg.height)
                 full = cv2.erode(raster.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) | visib
                 cv2.imwrite(str(scene_dir / "mask" / f"{im_id:06d}_{gt_idx:06d}.png"), full.astype(np.uint8) * 255)
-                cv2.imwrite(str(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png"),
-                            visib.astype(np.uint8) * 255)  # fmt: skip
+                cv2.imwrite(
+                    str(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png"), visib.astype(np.uint8) * 255
+                )
                 infos[im_id].append(_gt_info(full, visib, depth_out > 0))
         save_scene_camera(scene_dir / "scene_camera.json", cameras)
         save_scene_gt(scene_dir / "scene_gt.json", gts)
@@ -531,11 +581,24 @@ def generate(
     for o in objects:
         save_model_ply(out / "models" / f"obj_{o.obj_id:06d}.ply", o.vertices, o.faces)
     save_models_info(out / "models" / "models_info.json", objects)
-    (out / "camera.json").write_text(json.dumps(  # nominal; scene_camera.json has each image's K
-        {"cx": cfg.cx, "cy": cfg.cy, "fx": cfg.fx, "fy": cfg.fy, "width": cfg.width, "height": cfg.height,
-         "depth_scale": cfg.depth_scale}, indent=1) + "\n")  # fmt: skip
-    jobs = [(s, images_per_scene, cfg, str(objects_yaml), seed, str(out))
-            for s in range(first_scene, first_scene + scenes)]  # fmt: skip
+    (out / "camera.json").write_text(
+        json.dumps(  # nominal; scene_camera.json has each image's K
+            {
+                "cx": cfg.cx,
+                "cy": cfg.cy,
+                "fx": cfg.fx,
+                "fy": cfg.fy,
+                "width": cfg.width,
+                "height": cfg.height,
+                "depth_scale": cfg.depth_scale,
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+    jobs = [
+        (s, images_per_scene, cfg, str(objects_yaml), seed, str(out)) for s in range(first_scene, first_scene + scenes)
+    ]
     workers = max(1, min(workers or os.cpu_count() or 1, scenes))
     t0 = time.perf_counter()
     from tqdm import tqdm
@@ -554,9 +617,14 @@ def generate(
     bar.close()
     seconds = time.perf_counter() - t0
     stats = {
-        "scenes": scenes, "images": scenes * images_per_scene, "workers": workers, "seconds": seconds,
-        "fps": scenes * images_per_scene / seconds if seconds > 0 else None, "seed": seed, "config": asdict(cfg),
+        "scenes": scenes,
+        "images": scenes * images_per_scene,
+        "workers": workers,
+        "seconds": seconds,
+        "fps": scenes * images_per_scene / seconds if seconds > 0 else None,
+        "seed": seed,
+        "config": asdict(cfg),
         "first_scene": first_scene,
-    }  # fmt: skip
+    }
     (out / f"synth_stats_{cfg.split}.json").write_text(json.dumps(stats, indent=1) + "\n")
     return stats

@@ -33,7 +33,7 @@ from ..inference.objects import load_object_set
 from ..inference.posenet import build_pose_net
 from ..inference.segnet import SegNetConfig, build_seg_net, seg_input
 from .dataset import Augment, PoseSamples, color_jitter
-from .losses import LossWeights, pose_loss
+from .losses import LossWeights, batch_pose_loss
 
 
 @dataclass(frozen=True)
@@ -192,9 +192,33 @@ def validate_pose(net, dataset, indices, device, batch_size: int = 16) -> dict:
     return {"mean_add_s_m": float(e.mean()), "accuracy_0.1d": float((e < 0.1 * d).float().mean()), "n": len(e)}
 
 
-def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg: TrainPoseConfig,
-               split: str = "train", val_split: str | None = None, resume: bool = False, device: str = "auto",
-               progress: bool = True, init: str | Path | None = None) -> dict:  # fmt: skip
+def _loader(ds, cfg, world: int):
+    """(sampler, DataLoader) over ``ds``: shuffled from ``cfg.seed``, split across ``world`` processes (DDP)."""
+    sampler = torch.utils.data.distributed.DistributedSampler(ds, seed=cfg.seed) if world > 1 else None
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=cfg.batch_size,
+        shuffle=sampler is None,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        drop_last=len(ds) > cfg.batch_size,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+    return sampler, loader
+
+
+def train_pose(
+    data: str | Path,
+    objects_yaml: str | Path,
+    out: str | Path,
+    cfg: TrainPoseConfig,
+    split: str = "train",
+    val_split: str | None = None,
+    resume: bool = False,
+    device: str = "auto",
+    progress: bool = True,
+    init: str | Path | None = None,
+) -> dict:
     """Train the pose network on a BOP dataset of ``objects_yaml``'s objects; returns the summary.
 
     ``init``: a checkpoint directory whose pose.pt weights start the run (fine-tuning); ignored
@@ -208,36 +232,46 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
     torch.manual_seed(cfg.seed + rank)
     objects = load_object_set(objects_yaml)
     obj_ids = [o.obj_id for o in objects]
-    net = build_pose_net(cfg.net, n_objects=len(objects), n_anchors=cfg.n_anchors, rotation=cfg.rotation,
-                         shared_global=cfg.shared_global).to(dev)  # fmt: skip
+    net = build_pose_net(
+        cfg.net, n_objects=len(objects), n_anchors=cfg.n_anchors, rotation=cfg.rotation, shared_global=cfg.shared_global
+    ).to(dev)
     c = net.cfg
     aug = Augment(mask_noise=cfg.mask_noise) if cfg.augment else None
     declared = {o.obj_id: o.symmetric for o in objects}  # the object set wins over the data's models_info
-    train_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
-                           n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract, augment=aug,
-                           seed=cfg.seed, symmetric=declared)  # fmt: skip
+    sample_args = dict(
+        n_points=c.n_points,
+        crop_size=c.crop_size,
+        n_model_points=cfg.n_model_points,
+        min_visib_fract=cfg.min_visib_fract,
+        symmetric=declared,
+    )
+    train_ds = PoseSamples(data, split, obj_ids, augment=aug, seed=cfg.seed, **sample_args)
     if train_ds.symmetry_overrides and rank == 0:
         names = [o.name for o in objects if o.obj_id in train_ds.symmetry_overrides]
-        print(f"train-pose: {names}: symmetry as declared in {objects_yaml}, not as in {data}/models/models_info.json "
-              "(the dataset was made from another object set)", file=sys.stderr)  # fmt: skip
+        print(
+            f"train-pose: {names}: symmetry as declared in {objects_yaml}, not as in {data}/models/models_info.json "
+            "(the dataset was made from another object set)",
+            file=sys.stderr,
+        )
     if val_split:
-        val_ds = PoseSamples(data, val_split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
-                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract,
-                             symmetric=declared)  # fmt: skip
+        val_ds = PoseSamples(data, val_split, obj_ids, **sample_args)
         train_idx, val_idx = list(range(len(train_ds))), list(range(len(val_ds)))
     else:
-        val_ds = PoseSamples(data, split, obj_ids, n_points=c.n_points, crop_size=c.crop_size,
-                             n_model_points=cfg.n_model_points, min_visib_fract=cfg.min_visib_fract,
-                             symmetric=declared)  # fmt: skip
+        val_ds = PoseSamples(
+            data,
+            split,
+            obj_ids,
+            n_points=c.n_points,
+            crop_size=c.crop_size,
+            n_model_points=cfg.n_model_points,
+            min_visib_fract=cfg.min_visib_fract,
+            symmetric=declared,
+        )
         train_idx, val_idx = _split_by_scene(train_ds.items, cfg.val_fraction, cfg.seed)
     if len(train_idx) < 2:
         raise ValueError(f"{data}/{split}: only {len(train_idx)} training instances of objects {obj_ids}")
     subset = torch.utils.data.Subset(train_ds, train_idx)
-    sampler = torch.utils.data.distributed.DistributedSampler(subset, seed=cfg.seed) if world > 1 else None
-    loader = torch.utils.data.DataLoader(
-        subset, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler, num_workers=cfg.workers,
-        drop_last=len(subset) > cfg.batch_size, generator=torch.Generator().manual_seed(cfg.seed),
-    )  # fmt: skip
+    sampler, loader = _loader(subset, cfg, world)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     state = {"epoch": 0, "step": 0, "lr": cfg.lr, "decays": 0, "history": []}
     ckpt = out / "pose.pt"
@@ -253,8 +287,9 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
     log = open(log_path, "a", newline="") if rank == 0 else None
     writer = csv.writer(log) if log else None
     if writer and log.tell() == 0:
-        writer.writerow(["epoch", "step", "total", "rotation", "regulariser", "translation", "ranking", "lr",
-                         "seconds"])  # fmt: skip
+        writer.writerow(
+            ["epoch", "step", "total", "rotation", "regulariser", "translation", "ranking", "lr", "seconds"]
+        )
     t0 = time.perf_counter()
     try:
         for epoch in range(state["epoch"], cfg.epochs):
@@ -273,15 +308,21 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
                 with _autocast(dev, cfg.amp):
                     o = model(b["rgb"], b["points"], b["choose"], b["obj_idx"])
                 o = type(o)(*(x.float() for x in o))
-                terms = pose_loss(o, net.anchors, b["R_gt"], b["t_gt"], b["points"], b["model_points"],
-                                  b["diameter"], b["symmetric"], weights, regression=cfg.rotation == "regression")
+                terms = batch_pose_loss(o, net.anchors, b, weights, regression=cfg.rotation == "regression")
                 opt.zero_grad(set_to_none=True)
                 terms.total.backward()
                 opt.step()
                 state["step"] += 1
                 if writer:
-                    writer.writerow([epoch, state["step"], *(f"{float(x.detach()):.6f}" for x in terms[:5]),
-                                     lr, f"{time.perf_counter() - t0:.1f}"])  # fmt: skip
+                    writer.writerow(
+                        [
+                            epoch,
+                            state["step"],
+                            *(f"{float(x.detach()):.6f}" for x in terms[:5]),
+                            lr,
+                            f"{time.perf_counter() - t0:.1f}",
+                        ]
+                    )
                 bar.set_postfix(loss=f"{float(terms.total.detach()):.3f}")
             val = validate_pose(net, val_ds, val_idx, dev) if val_idx else {}
             if cfg.lr_schedule == "paper" and val:
@@ -289,15 +330,23 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
             state["epoch"] = epoch + 1
             state["history"].append({"epoch": epoch + 1, "seconds": time.perf_counter() - t0, **val})
             if rank == 0:
-                save_pose_checkpoint(ckpt, net, meta_objects, {**state, "optimizer": opt.state_dict(),
-                                                               "config": asdict(cfg)})  # fmt: skip
+                save_pose_checkpoint(
+                    ckpt, net, meta_objects, {**state, "optimizer": opt.state_dict(), "config": asdict(cfg)}
+                )
                 log.flush()
     finally:
         if log:
             log.close()
-    summary = {"config": asdict(cfg), "objects": obj_ids, "train_instances": len(train_idx),
-               "val_instances": len(val_idx), "device": str(dev), "world_size": world,
-               "seconds": time.perf_counter() - t0, "history": state["history"]}  # fmt: skip
+    summary = {
+        "config": asdict(cfg),
+        "objects": obj_ids,
+        "train_instances": len(train_idx),
+        "val_instances": len(val_idx),
+        "device": str(dev),
+        "world_size": world,
+        "seconds": time.perf_counter() - t0,
+        "history": state["history"],
+    }
     if rank == 0:
         (out / "train_pose_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
@@ -306,9 +355,19 @@ def train_pose(data: str | Path, objects_yaml: str | Path, out: str | Path, cfg:
 class SegFrames(torch.utils.data.Dataset):
     """Whole frames with label images: 0 background, k + 1 for obj_ids[k] (visible masks)."""
 
-    def __init__(self, data, split: str, obj_ids: list[int], augment: bool, seed: int = 0, depth_input: str = "none",
-                 normal_window: int = 0, input_focal: float = 0.0, focal_jitter: float = 0.0,
-                 crop_size: tuple[int, int] = (320, 240)):  # fmt: skip
+    def __init__(
+        self,
+        data,
+        split: str,
+        obj_ids: list[int],
+        augment: bool,
+        seed: int = 0,
+        depth_input: str = "none",
+        normal_window: int = 0,
+        input_focal: float = 0.0,
+        focal_jitter: float = 0.0,
+        crop_size: tuple[int, int] = (320, 240),
+    ):
         """``input_focal`` > 0: frames come scaled to that focal length (x exp(U(-focal_jitter, focal_jitter))
         when augmenting) and cropped to ``crop_size`` (padding labelled -100, ignored by the loss), to be
         run at scale 1; otherwise whole frames, run at the network's input_scale."""
@@ -364,8 +423,8 @@ class SegFrames(torch.utils.data.Dataset):
         x0 = int(rng.integers(0, w - cw + 1)) if w > cw else 0
         y0 = int(rng.integers(0, h - ch + 1)) if h > ch else 0
         cx, cy = min(cw, w), min(ch, h)
-        out_x[:, :cy, :cx] = xs[:, y0:y0 + cy, x0:x0 + cx]
-        out_l[:cy, :cx] = ls[y0:y0 + cy, x0:x0 + cx]
+        out_x[:, :cy, :cx] = xs[:, y0 : y0 + cy, x0 : x0 + cx]
+        out_l[:cy, :cx] = ls[y0 : y0 + cy, x0 : x0 + cx]
         return out_x, out_l
 
 
@@ -381,8 +440,17 @@ def seg_lr(cfg: TrainSegConfig, epoch: int) -> float:
     return dropped_lr(cfg.lr, cfg, epoch)
 
 
-def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train", resume: bool = False,
-              device: str = "auto", progress: bool = True, init: str | Path | None = None) -> dict:  # fmt: skip
+def train_seg(
+    data,
+    objects_yaml,
+    out,
+    cfg: TrainSegConfig,
+    split: str = "train",
+    resume: bool = False,
+    device: str = "auto",
+    progress: bool = True,
+    init: str | Path | None = None,
+) -> dict:
     """Train the SegNet; ``init`` as train_pose's (seg.pt of that directory)."""
     from tqdm import tqdm
 
@@ -391,14 +459,26 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
     out = Path(out)
     torch.manual_seed(cfg.seed + rank)
     obj_ids = [o.obj_id for o in load_object_set(objects_yaml)]
-    net = build_seg_net(cfg.net, n_classes=len(obj_ids) + 1, depth_input=cfg.depth_input,
-                        normal_window=cfg.normal_window, input_focal=cfg.input_focal).to(dev)  # fmt: skip
-    ds = SegFrames(data, split, obj_ids, cfg.augment, cfg.seed, cfg.depth_input, cfg.normal_window, cfg.input_focal,
-                   cfg.focal_jitter, tuple(cfg.crop_size))  # fmt: skip
-    sampler = torch.utils.data.distributed.DistributedSampler(ds, seed=cfg.seed) if world > 1 else None
-    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
-                                         num_workers=cfg.workers, drop_last=len(ds) > cfg.batch_size,
-                                         generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+    net = build_seg_net(
+        cfg.net,
+        n_classes=len(obj_ids) + 1,
+        depth_input=cfg.depth_input,
+        normal_window=cfg.normal_window,
+        input_focal=cfg.input_focal,
+    ).to(dev)
+    ds = SegFrames(
+        data,
+        split,
+        obj_ids,
+        cfg.augment,
+        cfg.seed,
+        cfg.depth_input,
+        cfg.normal_window,
+        cfg.input_focal,
+        cfg.focal_jitter,
+        tuple(cfg.crop_size),
+    )
+    sampler, loader = _loader(ds, cfg, world)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     state = {"epoch": 0, "step": 0, "history": []}
     ckpt = out / "seg.pt"
@@ -419,8 +499,9 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
             group["lr"] = seg_lr(cfg, epoch)
         net.train()
         losses = []
-        for i, (x, y) in enumerate(tqdm(loader, desc=f"seg epoch {epoch + 1}/{cfg.epochs}",
-                                        disable=not progress or rank != 0)):  # fmt: skip
+        for i, (x, y) in enumerate(
+            tqdm(loader, desc=f"seg epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)
+        ):
             if cfg.max_steps_per_epoch and i >= cfg.max_steps_per_epoch:
                 break
             x, y = x.to(dev), y.to(dev)
@@ -433,12 +514,24 @@ def train_seg(data, objects_yaml, out, cfg: TrainSegConfig, split: str = "train"
             state["step"] += 1
             losses.append(float(loss.detach()))
         state["epoch"] = epoch + 1
-        state["history"].append({"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None,
-                                 "lr": seg_lr(cfg, epoch), "seconds": time.perf_counter() - t0})  # fmt: skip
+        state["history"].append(
+            {
+                "epoch": epoch + 1,
+                "loss": float(np.mean(losses)) if losses else None,
+                "lr": seg_lr(cfg, epoch),
+                "seconds": time.perf_counter() - t0,
+            }
+        )
         if rank == 0:
             save_seg_checkpoint(ckpt, net, obj_ids, {**state, "optimizer": opt.state_dict(), "config": asdict(cfg)})
-    summary = {"config": asdict(cfg), "objects": obj_ids, "frames": len(ds), "device": str(dev),
-               "seconds": time.perf_counter() - t0, "history": state["history"]}  # fmt: skip
+    summary = {
+        "config": asdict(cfg),
+        "objects": obj_ids,
+        "frames": len(ds),
+        "device": str(dev),
+        "seconds": time.perf_counter() - t0,
+        "history": state["history"],
+    }
     if rank == 0:
         (out / "train_seg_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
