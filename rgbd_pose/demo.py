@@ -127,7 +127,7 @@ def run(frames: int = 40, rate_hz: float = 10.0, out: str | Path = "demo_out", i
             acc_txt = f"{100 * acc:.0f}% of {err.size}"
         else:
             acc_txt, mean_mm = "not in view", "-"
-        print(f"| {name} | {'yes' if o['symmetric'] else 'no'} | {t_txt} | {q_txt} | {sigma} | {acc_txt} | {mean_mm} |")
+        print(f"| {name} | {'yes' if o.symmetric else 'no'} | {t_txt} | {q_txt} | {sigma} | {acc_txt} | {mean_mm} |")
     if accs:
         print(
             f"\nmean ADD(-S) accuracy over objects in view: {100 * np.mean(accs):.1f}%"

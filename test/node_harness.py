@@ -25,8 +25,10 @@ def demo_checkpoint() -> Path:
 
     d = checkpoints_dir() / "demo"
     if not ((d / "pose.pt").is_file() and (d / "seg.pt").is_file()):
-        pytest.fail(f"the shipped checkpoint {d} (pose.pt and seg.pt) is missing: restore it (git checkout) or "
-                    "train one (docs/training.md)")  # fmt: skip
+        pytest.fail(
+            f"the shipped checkpoint {d} (pose.pt and seg.pt) is missing: restore it (git checkout) or "
+            "train one (docs/training.md)"
+        )
     return d
 
 
@@ -36,8 +38,7 @@ def synthetic_scenes(out: Path, scenes: int = 1, images: int = 3, seed: int = 42
     from model.offline.synth import SynthConfig, generate
 
     cfg = replace(SynthConfig(), objects_per_scene=(3, 4), distractors=(0, 1))
-    generate(DEMO_OBJECTS, out, scenes=scenes, images_per_scene=images, seed=seed, workers=1, cfg=cfg,
-             progress=False)  # fmt: skip
+    generate(DEMO_OBJECTS, out, scenes=scenes, images_per_scene=images, seed=seed, workers=1, cfg=cfg, progress=False)
     # the generator writes split "train"; expose it as the test split of a separate root
     return BopDataset(out, split="train")
 

@@ -53,8 +53,16 @@ def samples(n=4, n_points=256, crop=64, n_objects=1, seed=0):
     choose = torch.stack([crops[i][1][idx[i]] for i in range(n)])
     diam = torch.cdist(model, model).max().expand(n).clone()
     obj = torch.arange(n) % n_objects
-    return dict(rgb=rgb, points=pts, choose=choose, obj_idx=obj, R_gt=R, t_gt=t,
-                model_points=model.expand(n, -1, -1).contiguous(), diameters=diam)
+    return dict(
+        rgb=rgb,
+        points=pts,
+        choose=choose,
+        obj_idx=obj,
+        R_gt=R,
+        t_gt=t,
+        model_points=model.expand(n, -1, -1).contiguous(),
+        diameters=diam,
+    )
 
 
 def rotation_error_deg(R_pred, R_gt):

@@ -50,12 +50,22 @@ def _pooled(metrics) -> float:
 
 def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     get = default_params()
-    m = evaluate(demo_checkpoint(), shifted, "ci_shifted", tmp_path / "e2e", progress=False,
-                 config=pipeline_config(get), min_visib_fract=MIN_VISIB, publish=publish_thresholds(get))  # fmt: skip
+    m = evaluate(
+        demo_checkpoint(),
+        shifted,
+        "ci_shifted",
+        tmp_path / "e2e",
+        progress=False,
+        config=pipeline_config(get),
+        min_visib_fract=MIN_VISIB,
+        publish=publish_thresholds(get),
+    )
     assert m["instances"] >= 25
     fs = m["first_stage"]
-    print(f"shifted split: mean ADD(-S) {m['mean']['add_s_accuracy_0.1d']:.3f}, pooled {_pooled(m):.3f}, "
-          f"mean recall {fs['mean_recall']:.3f}, false/image {fs['false_detections_per_image']:.2f}")
+    print(
+        f"shifted split: mean ADD(-S) {m['mean']['add_s_accuracy_0.1d']:.3f}, pooled {_pooled(m):.3f}, "
+        f"mean recall {fs['mean_recall']:.3f}, false/image {fs['false_detections_per_image']:.2f}"
+    )
     with open(tmp_path / "e2e" / "detections.csv") as fh:
         published = [r["pose_right"] == "1" for r in csv.DictReader(fh) if r["first_stage"] != "ignored"]
     right = sum(published) / max(len(published), 1)
@@ -67,7 +77,15 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
 
 
 def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
-    m = evaluate(demo_checkpoint(), shifted, "ci_shifted", tmp_path / "gt", gt_masks=True, progress=False,
-                 config=pipeline_config(default_params()), min_visib_fract=MIN_VISIB)  # fmt: skip
+    m = evaluate(
+        demo_checkpoint(),
+        shifted,
+        "ci_shifted",
+        tmp_path / "gt",
+        gt_masks=True,
+        progress=False,
+        config=pipeline_config(default_params()),
+        min_visib_fract=MIN_VISIB,
+    )
     print(f"shifted split, true masks: pooled ADD(-S) {_pooled(m):.3f}")
     assert _pooled(m) >= FLOOR_TRUE_MASKS

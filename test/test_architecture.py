@@ -15,8 +15,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("rgbd_pose", "pose_node", "msg_adapters", "model", "voting_cuda")
-ROS_MODULES = ("rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "diagnostic_msgs", "visualization_msgs",
-               "builtin_interfaces", "msg_adapters", "pose_node")  # fmt: skip
+ROS_MODULES = (
+    "rclpy",
+    "sensor_msgs",
+    "geometry_msgs",
+    "std_msgs",
+    "diagnostic_msgs",
+    "visualization_msgs",
+    "builtin_interfaces",
+    "msg_adapters",
+    "pose_node",
+)
 
 
 # layer -> the layers it may import (besides itself); model._version is the bottom of all
@@ -69,8 +78,11 @@ def internal_imports(source: str, module: str, is_package: bool) -> set[str]:
 def upward_imports(source: str, module: str, is_package: bool = False) -> list[str]:
     """The imports of ``source`` that point up (or across) the stack: layers its own may not import."""
     own = layer_of(module)
-    return sorted(n for n in internal_imports(source, module, is_package)
-                  if layer_of(n) != own and layer_of(n) not in ALLOWED[own])  # fmt: skip
+    return sorted(
+        n
+        for n in internal_imports(source, module, is_package)
+        if layer_of(n) != own and layer_of(n) not in ALLOWED[own]
+    )
 
 
 def test_imports_point_down_the_stack():
@@ -85,15 +97,18 @@ def test_imports_point_down_the_stack():
     assert not bad, "imports that point up the stack:\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("module, source", [
-    ("model.inference.pipeline", "from ..offline.evaluate import evaluate"),
-    ("model.inference.pipeline", "import model.offline.train"),
-    ("model.inference.checkpoint", "from rgbd_pose.resources import cache_dir"),
-    ("pose_node.processing", "from model.offline.bop import BopDataset"),
-    ("pose_node.main", "from rgbd_pose import __version__"),
-    ("msg_adapters.poses", "from model.inference.rotations import quaternion_to_matrix"),
-    ("voting_cuda.ransac", "from model import geodesic_angle"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "module, source",
+    [
+        ("model.inference.pipeline", "from ..offline.evaluate import evaluate"),
+        ("model.inference.pipeline", "import model.offline.train"),
+        ("model.inference.checkpoint", "from rgbd_pose.resources import cache_dir"),
+        ("pose_node.processing", "from model.offline.bop import BopDataset"),
+        ("pose_node.main", "from rgbd_pose import __version__"),
+        ("msg_adapters.poses", "from model.inference.rotations import quaternion_to_matrix"),
+        ("voting_cuda.ransac", "from model import geodesic_angle"),
+    ],
+)
 def test_the_layer_check_catches_an_upward_import(module, source):
     assert upward_imports(source, module), f"{source!r} in {module} was not caught"
 
@@ -124,8 +139,10 @@ def test_no_ros_imports(package):
 
 
 def test_the_frame_path_loads_no_offline_code():
-    code = ("import sys, model.inference.pipeline, model.inference.checkpoint, pose_node.processing; "
-            "print(sorted(m for m in sys.modules if m.startswith('model.offline')))")  # fmt: skip
+    code = (
+        "import sys, model.inference.pipeline, model.inference.checkpoint, pose_node.processing; "
+        "print(sorted(m for m in sys.modules if m.startswith('model.offline')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]"
 

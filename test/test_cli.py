@@ -42,8 +42,18 @@ def test_pose_node_help_ignores_ros_args_and_a_missing_checkpoint_is_a_clear_exi
 
 
 def test_bench_quick_writes_measured_figures(tmp_path):
-    out = run(BIN / "rgbd-pose", "bench", "--quick", "--only", "adapters", "training", "pipeline", "--out", tmp_path,
-              timeout=300)  # fmt: skip
+    out = run(
+        BIN / "rgbd-pose",
+        "bench",
+        "--quick",
+        "--only",
+        "adapters",
+        "training",
+        "pipeline",
+        "--out",
+        tmp_path,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads((tmp_path / "bench.json").read_text())
     pair = data["results"]["adapters"]["decode_rgb8_depth16_pair"]
@@ -55,8 +65,10 @@ def test_bench_quick_writes_measured_figures(tmp_path):
     assert "samples/s" in (tmp_path / "bench.md").read_text() and data["not_measured_yet"] == []
     stages = data["results"]["pipeline"]
     for n in (1, 5, 10):  # every stage of the frame path, per instance count
-        parts = [stages[f"cpu_{n}inst_{k}"]["p50_ms"] for k in ("decode", "segmentation", "crops", "pose_net",
-                                                                 "voting", "refine", "publish")]  # fmt: skip
+        parts = [
+            stages[f"cpu_{n}inst_{k}"]["p50_ms"]
+            for k in ("decode", "segmentation", "crops", "pose_net", "voting", "refine", "publish")
+        ]
         assert all(p > 0 for p in parts) and stages[f"cpu_{n}inst_total"]["n"] == 5
     # the same frame with bf16 autocast + channels_last, from arrays (no decode / publish rows); --quick: 5 only
     assert stages["cpu_bf16_cl_5inst_pose_net"]["p50_ms"] > 0 and "cpu_bf16_cl_5inst_decode" not in stages
@@ -65,9 +77,11 @@ def test_bench_quick_writes_measured_figures(tmp_path):
 
 def test_pipeline_bench_runs_without_ros(tmp_path, monkeypatch):
     """The GPU machine has no rclpy or pybullet: the frame path bench must run from arrays and the cache."""
-    code = ("import sys; sys.modules.update(dict.fromkeys(['rclpy', 'std_msgs', 'sensor_msgs', 'geometry_msgs', "
-            "'pybullet'])); from rgbd_pose import bench; r = bench.bench_pipeline(repeats=50); "
-            "print(sorted(k for k in r if k.startswith('cpu_1inst')))")  # fmt: skip
+    code = (
+        "import sys; sys.modules.update(dict.fromkeys(['rclpy', 'std_msgs', 'sensor_msgs', 'geometry_msgs', "
+        "'pybullet'])); from rgbd_pose import bench; r = bench.bench_pipeline(repeats=50); "
+        "print(sorted(k for k in r if k.startswith('cpu_1inst')))"
+    )
     import os
 
     from rgbd_pose.bench import bench_frame
@@ -112,8 +126,25 @@ def test_train_commands_pass_the_lr_drop_to_the_config(cmd, train_fn, monkeypatc
 
     monkeypatch.setattr(model.offline.train, train_fn, fake)
     extra = ["--mask-noise", "0.5"] if cmd == "train-pose" else []
-    assert main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--epochs", "24",
-                 "--lr-drop-epoch", "20", "--lr-drop-factor", "0.3", *extra]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                cmd,
+                "--data",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "o"),
+                "--epochs",
+                "24",
+                "--lr-drop-epoch",
+                "20",
+                "--lr-drop-factor",
+                "0.3",
+                *extra,
+            ]
+        )
+        == 0
+    )
     cfg = seen["cfg"]
     assert (cfg.epochs, cfg.lr_drop_epoch, cfg.lr_drop_factor) == (24, 20, 0.3)
     assert cmd != "train-pose" or cfg.mask_noise == 0.5

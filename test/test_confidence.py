@@ -45,8 +45,9 @@ def _scene(R, t, pts):
 
 
 def _features(R, t, pts, depth, mask, seg_score=0.9):
-    return dict(zip(FEATURES, pose_features(R, t, mask, depth, K, pts, 0.104, seg_score, 0.1, 0.95, 0.004, 800),
-                    strict=True))  # fmt: skip
+    return dict(
+        zip(FEATURES, pose_features(R, t, mask, depth, K, pts, 0.104, seg_score, 0.1, 0.95, 0.004, 800), strict=True)
+    )
 
 
 def test_a_right_pose_fits_the_mask_and_a_shifted_one_does_not():
@@ -131,9 +132,22 @@ def test_the_pipeline_gives_each_detection_its_confidence():
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
     depth, mask = _scene(R, t, pts)
     pipe = PosePipeline(None, net, [5], model_points=[torch.from_numpy(pts).float()], confidence=m)
-    det = Detection(obj_id=5, class_idx=0, R_m2c=R, t_m2c=t, sigma=0.1, sigma_all=np.zeros(60), anchor=0,
-                    inlier_ratio=0.9, inlier_count=450, valid_points=500, degenerate=False, box=(0, 0, 1, 1),
-                    seg_score=0.9, fit_residual_m=0.003)  # fmt: skip
+    det = Detection(
+        obj_id=5,
+        class_idx=0,
+        R_m2c=R,
+        t_m2c=t,
+        sigma=0.1,
+        sigma_all=np.zeros(60),
+        anchor=0,
+        inlier_ratio=0.9,
+        inlier_count=450,
+        valid_points=500,
+        degenerate=False,
+        box=(0, 0, 1, 1),
+        seg_score=0.9,
+        fit_residual_m=0.003,
+    )
     right = pipe._with_confidence(det, mask, depth, K)
     wrong = pipe._with_confidence(replace(det, t_m2c=t + np.array([0.07, 0, 0])), mask, depth, K)
     assert right.confidence > 0.85 > 0.15 > wrong.confidence

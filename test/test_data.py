@@ -39,7 +39,9 @@ def test_declared_symmetries_map_the_mesh_onto_itself(name):
     obj = next(o for o in load_object_set(DEMO) if o.name == name)
     pts = obj.sample_points(2000, seed=1)
     tree = cKDTree(obj.sample_points(20000, seed=2))
-    for T in obj.symmetry_transforms(step_deg=45):
+    transforms = obj.symmetry_transforms(step_deg=45)
+    assert len(transforms) > 1, f"{name}: no symmetry besides the identity to check"
+    for T in transforms:
         moved = pts @ T[:3, :3].T + T[:3, 3]
         assert np.median(tree.query(moved)[0]) < 0.002, f"{name}: symmetry {T.round(3).tolist()}"
 
@@ -70,10 +72,10 @@ def test_object_set_errors_name_the_problem(tmp_path):
         "objects: [{id: 1, name: duck, mesh: nope.obj}]": "mesh 'nope.obj' not found",
         "objects: [{id: 1, name: duck, mesh: 'pybullet_data:duck.obj', scale: -1}]": "scale must be",
         "objects: [{id: 1, name: duck, mesh: 'pybullet_data:duck.obj', symmetry: {discrete: [[1, 2]]}}]": "16 numbers",
-        "objects: [{id: 1, name: a, mesh: 'pybullet_data:duck.obj'}, {id: 1, name: b, mesh: 'pybullet_data:duck.obj'}]":
-            "duplicate id",
+        "objects: [{id: 1, name: a, mesh: 'pybullet_data:duck.obj'}, "
+        "{id: 1, name: b, mesh: 'pybullet_data:duck.obj'}]": "duplicate id",
         "objects: [{name: duck, mesh: 'pybullet_data:duck.obj'}]": "missing key(s) ['id']",
-    }  # fmt: skip
+    }
     for text, fragment in cases.items():
         bad.write_text(text)
         with pytest.raises(ObjectSetError) as e:
@@ -92,8 +94,17 @@ def write_fixture(root: Path, style: str):
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (scene / sub).mkdir(parents=True)
     (root / "models").mkdir()
-    info = {"1": {"diameter": 102.099, "min_x": -37.9, "min_y": -38.7, "min_z": -45.9, "size_x": 75.9,
-                  "size_y": 77.4, "size_z": 91.8}}  # fmt: skip
+    info = {
+        "1": {
+            "diameter": 102.099,
+            "min_x": -37.9,
+            "min_y": -38.7,
+            "min_z": -45.9,
+            "size_x": 75.9,
+            "size_y": 77.4,
+            "size_z": 91.8,
+        }
+    }
     if style == "ycbv":
         info["1"]["symmetries_discrete"] = [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 10.5, 0, 0, 0, 1]]
         info["1"]["symmetries_continuous"] = [{"axis": [0, 0, 2], "offset": [0, 0, 0]}]
@@ -103,8 +114,15 @@ def write_fixture(root: Path, style: str):
     if style != "lm":
         cam["0"].update({"cam_R_w2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_w2c": [0, 0, 0]})
     (scene / "scene_camera.json").write_text(json.dumps(cam))
-    gt = {"0": [{"cam_R_m2c": [0.0963, 0.9940, 0.0510, 0.5772, -0.0135, -0.8164, -0.8109, 0.1084, -0.5750],
-                 "cam_t_m2c": [-105.3577515, -117.52119774, 1014.8770132], "obj_id": 1}]}  # fmt: skip
+    gt = {
+        "0": [
+            {
+                "cam_R_m2c": [0.0963, 0.9940, 0.0510, 0.5772, -0.0135, -0.8164, -0.8109, 0.1084, -0.5750],
+                "cam_t_m2c": [-105.3577515, -117.52119774, 1014.8770132],
+                "obj_id": 1,
+            }
+        ]
+    }
     (scene / "scene_gt.json").write_text(json.dumps(gt))
     if style != "lm":  # older lm test splits come without scene_gt_info
         (scene / "scene_gt_info.json").write_text(json.dumps({"0": [{"bbox_obj": [1, 2, 3, 4], "visib_fract": 0.8}]}))
@@ -245,8 +263,7 @@ def test_synthetic_depth_matches_the_gt_mesh(single_object_scenes):
         tris = (obj.vertices @ g.R_m2c.T + g.t_m2c)[obj.faces]
         ys, xs = np.nonzero(ds.mask(scene_id, im_id, 0) & (f.depth_m > 0))
         pick = rng.choice(len(xs), min(150, len(xs)), replace=False)
-        rays = np.stack([(xs[pick] - f.K[0, 2]) / f.K[0, 0], (ys[pick] - f.K[1, 2]) / f.K[1, 1],
-                         np.ones(len(pick))], 1)  # fmt: skip
+        rays = np.stack([(xs[pick] - f.K[0, 2]) / f.K[0, 0], (ys[pick] - f.K[1, 2]) / f.K[1, 1], np.ones(len(pick))], 1)
         truth = _ray_mesh_depth(rays, tris)
         found = np.isfinite(truth)
         object_errors.append(np.abs(f.depth_m[ys[pick], xs[pick]][found] - truth[found]))
@@ -256,8 +273,10 @@ def test_synthetic_depth_matches_the_gt_mesh(single_object_scenes):
         plane = (f.depth_m > 0) & ~ds.mask(scene_id, im_id, 0, visible=False)
         ys, xs = np.nonzero(plane)
         pick = rng.choice(len(xs), 500, replace=False)
-        rays_w = np.stack([(xs[pick] - f.K[0, 2]) / f.K[0, 0], (ys[pick] - f.K[1, 2]) / f.K[1, 1],
-                           np.ones(500)], 1) @ R_c2w.T  # fmt: skip
+        rays_w = (
+            np.stack([(xs[pick] - f.K[0, 2]) / f.K[0, 0], (ys[pick] - f.K[1, 2]) / f.K[1, 1], np.ones(500)], 1)
+            @ R_c2w.T
+        )
         z_plane = -eye[2] / rays_w[:, 2]
         far_from_object = np.abs(f.depth_m[ys[pick], xs[pick]] - z_plane) < 0.05  # object shadows excluded
         errors.append(np.abs(f.depth_m[ys[pick], xs[pick]] - z_plane)[far_from_object])
@@ -286,6 +305,7 @@ def test_reader_reads_the_generator_output(single_object_scenes):
     ds = BopDataset(root, "train")
     assert len(ds.frames()) == 8 and stats["images"] == 8 and stats["fps"] > 0
     objs = {o.obj_id: o for o in load_object_set(DEMO)}
+    assert set(ds.models_info) == set(objs), "models_info lists every object of the set"
     for obj_id, info in ds.models_info.items():
         assert info.diameter == pytest.approx(objs[obj_id].diameter, rel=1e-6)
         assert info.symmetric == objs[obj_id].symmetric

@@ -22,8 +22,9 @@ def frame():
 
 
 def pipeline(device="cpu", **options) -> PosePipeline:
-    return PosePipeline.from_checkpoint(resolve_checkpoint(), CFG, device, InferenceOptions(**options),
-                                        confidence=False)  # fmt: skip
+    return PosePipeline.from_checkpoint(
+        resolve_checkpoint(), CFG, device, InferenceOptions(**options), confidence=False
+    )
 
 
 def run(pipe, frame):
@@ -78,8 +79,9 @@ def test_compile_pads_the_batch_to_a_power_of_two_and_returns_only_the_real_rows
 
 
 @cuda
-@pytest.mark.parametrize("options", [{}, {"precision": "fp16", "channels_last": True},
-                                     {"precision": "bf16", "channels_last": True}])  # fmt: skip
+@pytest.mark.parametrize(
+    "options", [{}, {"precision": "fp16", "channels_last": True}, {"precision": "bf16", "channels_last": True}]
+)
 def test_cuda_pipeline_matches_cpu(frame, options):
     ref, _ = run(pipeline(), frame)
     got, seg = run(pipeline("cuda", **options), frame)

@@ -128,11 +128,31 @@ def test_gradients_reach_every_head():
     net = build_pose_net("lite", n_objects=2)
     s = samples(3, net.cfg.n_points, net.cfg.crop_size, n_objects=2)
     out = net(s["rgb"], s["points"], s["choose"], s["obj_idx"])
-    L = pose_loss(out, net.anchors, s["R_gt"], s["t_gt"], s["points"], s["model_points"], s["diameters"],
-                  torch.tensor([False, True, False]))  # fmt: skip
+    L = pose_loss(
+        out,
+        net.anchors,
+        s["R_gt"],
+        s["t_gt"],
+        s["points"],
+        s["model_points"],
+        s["diameters"],
+        torch.tensor([False, True, False]),
+    )
     L.total.backward()
-    for name in ("color", "edge1", "edge2", "edge3", "col1", "col2", "t_trunk", "r_trunk", "r_norm", "t_head",
-                 "q_head", "s_head"):  # fmt: skip
+    for name in (
+        "color",
+        "edge1",
+        "edge2",
+        "edge3",
+        "col1",
+        "col2",
+        "t_trunk",
+        "r_trunk",
+        "r_norm",
+        "t_head",
+        "q_head",
+        "s_head",
+    ):
         grads = [p.grad for p in getattr(net, name).parameters()]
         assert all(g is not None and torch.isfinite(g).all() for g in grads), name
         assert sum(g.abs().sum() for g in grads) > 0, f"no gradient reaches {name}"

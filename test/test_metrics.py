@@ -135,8 +135,9 @@ def test_batched_matches_looped_reference():
     looped_add = [add(Re[i], te_[i], Rg[i], tg[i], pts) for i in range(B)]
     looped_adds = [adds(Re[i], te_[i], Rg[i], tg[i], pts) for i in range(B)]
     np.testing.assert_allclose(add_batch(T(Re), T(te_), T(Rg), T(tg), T(pts)).numpy(), looped_add, atol=1e-6)
-    np.testing.assert_allclose(adds_batch(T(Re), T(te_), T(Rg), T(tg), T(pts), chunk=64).numpy(), looped_adds,
-                               atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        adds_batch(T(Re), T(te_), T(Rg), T(tg), T(pts), chunk=64).numpy(), looped_adds, atol=1e-6
+    )
     mixed = add_s_batch(T(Re), T(te_), T(Rg), T(tg), T(pts), torch.from_numpy(sym)).numpy()
     np.testing.assert_allclose(mixed, np.where(sym, looped_adds, looped_add), atol=1e-6)
     np.testing.assert_allclose(re_batch(T(Re), T(Rg)).numpy(), [re(Re[i], Rg[i]) for i in range(B)], atol=1e-6)
@@ -180,11 +181,12 @@ def test_bop_csv_reader_errors(tmp_path):
 def test_scoring_leaves_out_hidden_instances_and_counts_them():
     from types import SimpleNamespace
 
+    from model.inference.checkpoint import CheckpointObject
     from model.offline.bop import GtPose
     from model.offline.evaluate import score_frame, summarise
 
     pts = torch.rand(50, 3) * 0.1
-    objects = {1: {"name": "a", "symmetric": False, "diameter": 0.1, "model_points": pts}}
+    objects = {1: CheckpointObject(obj_id=1, name="a", diameter=0.1, symmetric=False, model_points=pts)}
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
     gts = [GtPose(1, R, t), GtPose(1, R, t + 0.3)]  # the second is 2% visible and has no detection
     dets = [SimpleNamespace(obj_id=1, R_m2c=R, t_m2c=t + 0.001, sigma=0.1, degenerate=False)]

@@ -196,7 +196,10 @@ def test_extract_instances_splits_components_and_filters_small_ones():
     logits[2, 55:58, 0:3], logits[0, 55:58, 0:3] = 5.0, -5.0  # class 2 speck (9 px) -> filtered
     inst = extract_instances(logits, min_area=50)
     assert sorted((i.class_id, i.box, i.area) for i in inst) == [
-        (1, (5, 5, 25, 25), 400), (1, (40, 30, 70, 50), 600), (2, (50, 5, 60, 15), 100)]  # fmt: skip
+        (1, (5, 5, 25, 25), 400),
+        (1, (40, 30, 70, 50), 600),
+        (2, (50, 5, 60, 15), 100),
+    ]
     p_a = torch.softmax(logits[:, 10, 10], 0)[1].item()
     by_box = {i.box: i for i in inst}
     assert by_box[(5, 5, 25, 25)].score == pytest.approx(p_a, rel=1e-5)

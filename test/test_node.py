@@ -46,10 +46,13 @@ from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
 from pose_node.node import PoseNode  # noqa: E402
 
 OPEN_THRESHOLDS = [  # publish everything the pipeline computed: the tests compare against it
-    Parameter("max_sigma", value=1.0), Parameter("min_inlier_ratio", value=0.0), Parameter("min_seg_score", value=0.0),
-    Parameter("min_confidence", value=0.0), Parameter("max_instances", value=1000),
+    Parameter("max_sigma", value=1.0),
+    Parameter("min_inlier_ratio", value=0.0),
+    Parameter("min_seg_score", value=0.0),
+    Parameter("min_confidence", value=0.0),
+    Parameter("max_instances", value=1000),
     Parameter("diagnostics_period", value=0.2),
-]  # fmt: skip
+]
 
 
 def stamp_of(ns: int) -> Time:
@@ -69,10 +72,12 @@ class Client:
         self.lock = threading.Lock()
         self.arrays, self.poses, self.diags = {}, {}, []
         for name in names:
-            self.node.create_subscription(PoseArray, f"/{node_name}/{name}/poses",
-                                          lambda m, n=name: self._add(self.arrays, n, m), 10)  # fmt: skip
-            self.node.create_subscription(PoseStamped, f"/{node_name}/{name}/pose",
-                                          lambda m, n=name: self._add(self.poses, n, m), 10)  # fmt: skip
+            self.node.create_subscription(
+                PoseArray, f"/{node_name}/{name}/poses", lambda m, n=name: self._add(self.arrays, n, m), 10
+            )
+            self.node.create_subscription(
+                PoseStamped, f"/{node_name}/{name}/pose", lambda m, n=name: self._add(self.poses, n, m), 10
+            )
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diag, 50)
         q = qos_profile_sensor_data
         self.rgb = self.node.create_publisher(Image, f"{prefix}/camera/color/image_raw", q)
@@ -92,7 +97,13 @@ class Client:
     def send(self, rgb, depth, info, mask=None, node=None):
         self.info.publish(info)
         if node is not None:  # camera_info is taken as the latest one: let it land first
-            wait_for(lambda: node._infos.latest() is not None and ns_of(node._infos.latest().header.stamp) == ns_of(info.header.stamp), 5)
+            wait_for(
+                lambda: (
+                    node._infos.latest() is not None
+                    and ns_of(node._infos.latest().header.stamp) == ns_of(info.header.stamp)
+                ),
+                5,
+            )
         if mask is not None:
             self.mask.publish(mask)
         self.rgb.publish(rgb)
@@ -113,8 +124,11 @@ class Client:
             with self.lock:
                 for arr in self.diags[start:]:
                     for s in arr.status:
-                        mine = s.name == f"{self.node_name}: {suffix}" if suffix is not None else \
-                            s.name.startswith(f"{self.node_name}: ")  # fmt: skip
+                        mine = (
+                            s.name == f"{self.node_name}: {suffix}"
+                            if suffix is not None
+                            else s.name.startswith(f"{self.node_name}: ")
+                        )
                         if mine and predicate(s):
                             found.append(s)
                             return True
@@ -144,8 +158,9 @@ def assets(tmp_path_factory):
 def rig(assets):
     ctx = Context()
     rclpy.init(context=ctx)
-    node = PoseNode(context=ctx, parameter_overrides=[Parameter("checkpoint", value=str(assets.ckpt)),
-                                                      *OPEN_THRESHOLDS])  # fmt: skip
+    node = PoseNode(
+        context=ctx, parameter_overrides=[Parameter("checkpoint", value=str(assets.ckpt)), *OPEN_THRESHOLDS]
+    )
     assert node.trigger_configure().name == "SUCCESS"
     assert node.trigger_activate().name == "SUCCESS"
     client = Client(ctx, assets.names)
@@ -195,7 +210,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
     from model.offline.evaluate import evaluate, score_frame, visib_fractions
 
     objects = {o.obj_id: o for o in rig.objects}
-    records = []
+    records, compared = [], 0
     for scene_id, im_id in rig.ds.frames():
         frame = rig.ds.frame(scene_id, im_id)
         stamp = next_stamp()
@@ -206,20 +221,33 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
             assert ns_of(msg.header.stamp) == stamp and msg.header.frame_id == "cam_optical", name
         dets = offline(rig, frame)
         assert_same_poses(arrays, dets, rig.objects)
+        compared += len(dets)
         n_classes = len({d.obj_id for d in dets})
         wait_for(lambda s=stamp, n=n_classes: len(rig.client.poses.get(s, {})) == n, 5)
         for name, msg in rig.client.poses.get(stamp, {}).items():  # PoseStamped = the most confident instance
             assert msg.header.frame_id == "cam_optical"
             np.testing.assert_allclose(pose_to_matrix(msg.pose)[1], pose_to_matrix(arrays[name].poses[0])[1])
         assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id].name for d in dets}
-        published = [SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
-                     for objects_id, o in objects.items() for R, t in map(pose_to_matrix, arrays[o.name].poses)]
-        records += score_frame(published, rig.ds.gt(scene_id, im_id), objects, scene_id, im_id,
-                               visib_fractions(rig.ds, scene_id, im_id), 0.1)  # evaluate's default
+        published = [
+            SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
+            for objects_id, o in objects.items()
+            for R, t in map(pose_to_matrix, arrays[o.name].poses)
+        ]
+        records += score_frame(
+            published,
+            rig.ds.gt(scene_id, im_id),
+            objects,
+            scene_id,
+            im_id,
+            visib_fractions(rig.ds, scene_id, im_id),
+            0.1,
+        )  # evaluate's default
     metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False, config=node_pipeline_config())
     from model.offline.evaluate import summarise
 
+    assert compared > 0, "the frames gave detections to compare"
     mine = summarise(records, objects, False, len(rig.ds.frames()), 0.0)
+    assert metrics["per_object"] and set(metrics["per_object"]) == set(mine["per_object"])
     for obj_id, v in metrics["per_object"].items():
         assert mine["per_object"][obj_id]["add_s_accuracy_0.1d"] == pytest.approx(v["add_s_accuracy_0.1d"])
         assert mine["per_object"][obj_id]["add_s_auc"] == pytest.approx(v["add_s_auc"], abs=1e-6)  # via quaternions
@@ -330,8 +358,9 @@ def _set(client_node, target, params, timeout=5.0):
 
     cli = client_node.create_client(SetParameters, f"/{target}/set_parameters")
     assert cli.wait_for_service(5.0)
-    fut = cli.call_async(SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
-                                                           for k, v in params.items()]))  # fmt: skip
+    fut = cli.call_async(
+        SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in params.items()])
+    )
     assert wait_for(fut.done, timeout)
     client_node.destroy_client(cli)
     return fut.result().results
@@ -358,11 +387,11 @@ def test_thresholds_change_at_run_time_through_set_parameters(rig):
         assert all(len(m.poses) == 0 for m in arrays.values())  # nothing passes sigma <= 0
         time.sleep(0.3)
         assert stamp not in rig.client.poses
-        if offline(rig, frame):
-            st = rig.client.status(None, lambda s: "not published" in s.message and "max_sigma" in s.message)
-            assert st.level == b"\x01"
-            v = values(st)  # the per-object values, among them whether the pose is a twin's (docs/refine.md)
-            assert {"sigma", "anchor", "fit_residual_mm"} <= set(v) and v["from_twin"] in ("true", "false")
+        assert offline(rig, frame), "the frame has detections: each is refused by max_sigma 0"
+        st = rig.client.status(None, lambda s: "not published" in s.message and "max_sigma" in s.message)
+        assert st.level == b"\x01"
+        v = values(st)  # the per-object values, among them whether the pose is a twin's (docs/refine.md)
+        assert {"sigma", "anchor", "fit_residual_mm"} <= set(v) and v["from_twin"] in ("true", "false")
     finally:
         _set(rig.client.node, node_name, {"max_sigma": 1.0, "warn_sigma": 0.15})
 
@@ -373,10 +402,14 @@ def test_markers_and_debug_image_when_enabled_at_run_time(rig):
     from msg_adapters import image_to_numpy
 
     got = {}
-    subs = [rig.client.node.create_subscription(MarkerArray, "/pose_node/markers", lambda m: got.setdefault("m", m), 5),
-            rig.client.node.create_subscription(Image, "/pose_node/debug_image", lambda m: got.setdefault("d", m), 5)]
-    assert all(r.successful for r in _set(rig.client.node, rig.node.get_name(),
-                                          {"publish_markers": True, "publish_debug": True}))  # fmt: skip
+    subs = [
+        rig.client.node.create_subscription(MarkerArray, "/pose_node/markers", lambda m: got.setdefault("m", m), 5),
+        rig.client.node.create_subscription(Image, "/pose_node/debug_image", lambda m: got.setdefault("d", m), 5),
+    ]
+    assert all(
+        r.successful
+        for r in _set(rig.client.node, rig.node.get_name(), {"publish_markers": True, "publish_debug": True})
+    )
     try:
         frame = good_frame(rig)
         stamp = next_stamp()
@@ -391,9 +424,14 @@ def test_markers_and_debug_image_when_enabled_at_run_time(rig):
         assert len(meshes) == n_poses and all(mk.header.frame_id == "dbg_optical" for mk in meshes)
         # the overlay draws each published pose that lies in front of the camera and inside the image
         K = frame.K
-        visible = [p for m in arrays.values() for p in m.poses if p.position.z > 0.05
-                   and 0 <= K[0, 0] * p.position.x / p.position.z + K[0, 2] < img.shape[1]
-                   and 0 <= K[1, 1] * p.position.y / p.position.z + K[1, 2] < img.shape[0]]  # fmt: skip
+        visible = [
+            p
+            for m in arrays.values()
+            for p in m.poses
+            if p.position.z > 0.05
+            and 0 <= K[0, 0] * p.position.x / p.position.z + K[0, 2] < img.shape[1]
+            and 0 <= K[1, 1] * p.position.y / p.position.z + K[1, 2] < img.shape[0]
+        ]
         assert visible, "the shipped checkpoint published no pose inside the image for this frame"
         assert not np.array_equal(img, frame.rgb)
     finally:
@@ -407,12 +445,19 @@ def test_markers_and_debug_image_when_enabled_at_run_time(rig):
 
 @pytest.fixture(scope="module")
 def mask_rig(rig):
-    node = PoseNode("pose_node_mask", context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("use_external_mask", value=True),
-        Parameter("rgb_topic", value="/m/camera/color/image_raw"),
-        Parameter("depth_topic", value="/m/camera/aligned_depth_to_color/image_raw"),
-        Parameter("camera_info_topic", value="/m/camera/color/camera_info"), Parameter("mask_topic", value="/m/labels"),
-        *OPEN_THRESHOLDS])  # fmt: skip
+    node = PoseNode(
+        "pose_node_mask",
+        context=rig.ctx,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(rig.ckpt)),
+            Parameter("use_external_mask", value=True),
+            Parameter("rgb_topic", value="/m/camera/color/image_raw"),
+            Parameter("depth_topic", value="/m/camera/aligned_depth_to_color/image_raw"),
+            Parameter("camera_info_topic", value="/m/camera/color/camera_info"),
+            Parameter("mask_topic", value="/m/labels"),
+            *OPEN_THRESHOLDS,
+        ],
+    )
     assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
     client = Client(rig.ctx, rig.names, prefix="/m", node_name="pose_node_mask", tag="mask_client")
     rig.spinner.add(node)
@@ -499,10 +544,17 @@ def _lifecycle(client_node, target, transition=None):
 def second_node(rig, name: str, prefix: str, *overrides):
     """Another PoseNode in the rig's context, on camera topics under ``prefix``, and a client of its own;
     both spun by the rig and destroyed afterwards. ``overrides``: more rclpy Parameters (checkpoint: the rig's)."""
-    node = PoseNode(name, context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("rgb_topic", value=f"{prefix}/camera/color/image_raw"),
-        Parameter("depth_topic", value=f"{prefix}/camera/aligned_depth_to_color/image_raw"),
-        Parameter("camera_info_topic", value=f"{prefix}/camera/color/camera_info"), *overrides])  # fmt: skip
+    node = PoseNode(
+        name,
+        context=rig.ctx,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(rig.ckpt)),
+            Parameter("rgb_topic", value=f"{prefix}/camera/color/image_raw"),
+            Parameter("depth_topic", value=f"{prefix}/camera/aligned_depth_to_color/image_raw"),
+            Parameter("camera_info_topic", value=f"{prefix}/camera/color/camera_info"),
+            *overrides,
+        ],
+    )
     client = Client(rig.ctx, rig.names, prefix=prefix, node_name=name, tag=f"{name}_client")
     rig.spinner.add(node)
     rig.spinner.add(client.node)
@@ -517,7 +569,9 @@ def second_node(rig, name: str, prefix: str, *overrides):
 
 def test_lifecycle_transitions_in_managed_mode(rig):
     with second_node(rig, "pose_node_managed", "/l", Parameter("managed", value=True), *OPEN_THRESHOLDS) as (
-            node, client):  # fmt: skip
+        node,
+        client,
+    ):
         c = client.node
         assert _lifecycle(c, "pose_node_managed") == "unconfigured"
         assert client.rgb.get_subscription_count() == 0
@@ -542,15 +596,21 @@ def test_lifecycle_transitions_in_managed_mode(rig):
 
 
 def test_configure_fails_with_a_reason_for_a_missing_checkpoint_or_unknown_object(rig, tmp_path):
-    node = PoseNode("pose_node_broken", context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(tmp_path / "nothing"))])  # fmt: skip
+    node = PoseNode(
+        "pose_node_broken",
+        context=rig.ctx,
+        parameter_overrides=[Parameter("checkpoint", value=str(tmp_path / "nothing"))],
+    )
     try:
         assert node.trigger_configure().name == "FAILURE"
         assert "no pose.pt" in node.config_error
     finally:
         node.destroy_node()
-    node = PoseNode("pose_node_broken2", context=rig.ctx, parameter_overrides=[
-        Parameter("checkpoint", value=str(rig.ckpt)), Parameter("objects", value="duck,unicorn")])  # fmt: skip
+    node = PoseNode(
+        "pose_node_broken2",
+        context=rig.ctx,
+        parameter_overrides=[Parameter("checkpoint", value=str(rig.ckpt)), Parameter("objects", value="duck,unicorn")],
+    )
     try:
         assert node.trigger_configure().name == "FAILURE"
         assert "unicorn" in node.config_error
@@ -570,10 +630,28 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
     # its own domain: no clash with the rig's pose_node (nor with the other signal's run)
     domain = 1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + (50 if sig == signal.SIGTERM else 52)) % 100
     env = {**os.environ, **loopback_dds_env(domain), "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(config_file("pose_node.yaml")),
-           "-p", f"checkpoint:={assets.ckpt}", "-p", "max_sigma:=1", "-p", "min_inlier_ratio:=0.0",
-           "-p", "min_seg_score:=0.0", "-p", "min_confidence:=0.0", "-p", "max_instances:=1000",
-           "-p", "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "pose_node.main",
+        "--ros-args",
+        "--params-file",
+        str(config_file("pose_node.yaml")),
+        "-p",
+        f"checkpoint:={assets.ckpt}",
+        "-p",
+        "max_sigma:=1",
+        "-p",
+        "min_inlier_ratio:=0.0",
+        "-p",
+        "min_seg_score:=0.0",
+        "-p",
+        "min_confidence:=0.0",
+        "-p",
+        "max_instances:=1000",
+        "-p",
+        "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder",
+    ]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)
@@ -592,7 +670,9 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         client.send(rgb, depth, info)
         arrays = client.arrays_at(stamp, timeout=60)
         assert all(m.header.frame_id == "xproc_optical" for m in arrays.values())
-        assert_same_poses(arrays, offline(assets, frame), assets.objects)
+        dets = offline(assets, frame)
+        assert dets, "the frame gives detections to compare"
+        assert_same_poses(arrays, dets, assets.objects)
         # the signal while the next frame is in the pipeline: the worker abandons it at a stage boundary
         client.send(*frame_messages(frame, next_stamp(), frame_id="xproc_optical"))
         time.sleep(0.3)
@@ -618,7 +698,11 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
     cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", f"checkpoint:={tmp_path / 'missing'}"]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 1 and "no pose.pt" in res.stderr + res.stdout
-    res = subprocess.run([sys.executable, "-m", "pose_node.main", "--ros-args", "-p", "max_sigma:=5"], env=env,
-                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", "max_sigma:=5"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 1 and "max_sigma" in res.stderr and "1.0" in res.stderr, res.stderr
-

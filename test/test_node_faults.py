@@ -40,9 +40,11 @@ def _params(rig, **kv):
 
 def _resized(frame, width, height):
     H, W = frame.depth_m.shape
-    return SimpleNamespace(rgb=cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA),
-                           depth_m=cv2.resize(frame.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT),
-                           K=scale_intrinsics(frame.K, width / W, height / H))  # fmt: skip
+    return SimpleNamespace(
+        rgb=cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA),
+        depth_m=cv2.resize(frame.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT),
+        K=scale_intrinsics(frame.K, width / W, height / H),
+    )
 
 
 def _translations(arrays) -> dict[str, np.ndarray]:
@@ -139,11 +141,24 @@ def test_resolution_and_intrinsics_change_mid_stream(rig):
 
 
 def test_parameters_set_at_a_high_rate_while_frames_are_processed(rig):
-    changes = [("max_sigma", 0.9), ("max_sigma", 1.0), ("icp_iters", 2), ("icp_iters", 5), ("sync_slop", 0.03),
-               ("sync_slop", 0.02), ("latency_window", 50), ("latency_window", 100), ("verify_top_k", 3),
-               ("verify_top_k", 10), ("max_working_pixels", 640 * 480), ("max_working_pixels", 1280 * 960),
-               ("min_seg_score", 0.1), ("min_seg_score", 0.0), ("diagnostics_period", 0.3),
-               ("diagnostics_period", 0.2)]  # fmt: skip
+    changes = [
+        ("max_sigma", 0.9),
+        ("max_sigma", 1.0),
+        ("icp_iters", 2),
+        ("icp_iters", 5),
+        ("sync_slop", 0.03),
+        ("sync_slop", 0.02),
+        ("latency_window", 50),
+        ("latency_window", 100),
+        ("verify_top_k", 3),
+        ("verify_top_k", 10),
+        ("max_working_pixels", 640 * 480),
+        ("max_working_pixels", 1280 * 960),
+        ("min_seg_score", 0.1),
+        ("min_seg_score", 0.0),
+        ("diagnostics_period", 0.3),
+        ("diagnostics_period", 0.2),
+    ]
     stop, done, errors = threading.Event(), [0], []
 
     def hammer():
@@ -172,8 +187,14 @@ def test_parameters_set_at_a_high_rate_while_frames_are_processed(rig):
     assert not errors, errors[:3]
     assert done[0] > 100  # hundreds of changes while three frames went through
     assert not any("internal_error" in s.message for a in rig.client.diags for s in a.status)
-    for name, default in (("max_sigma", 1.0), ("icp_iters", 5), ("verify_top_k", 10), ("min_seg_score", 0.0),
-                          ("diagnostics_period", 0.2), ("max_working_pixels", 1280 * 960)):  # fmt: skip
+    for name, default in (
+        ("max_sigma", 1.0),
+        ("icp_iters", 5),
+        ("verify_top_k", 10),
+        ("min_seg_score", 0.0),
+        ("diagnostics_period", 0.2),
+        ("max_working_pixels", 1280 * 960),
+    ):
         _params(rig, **{name: default})
 
 
@@ -284,8 +305,9 @@ def test_a_failed_configure_is_followed_by_a_good_one_once_the_checkpoint_is_the
     from rclpy.parameter import Parameter
 
     ckpt = tmp_path / "ckpt"
-    with test_node.second_node(rig, "pose_node_retry", "/rt", Parameter("checkpoint", value=str(ckpt)),
-                               Parameter("managed", value=True)) as (node, client):  # fmt: skip
+    with test_node.second_node(
+        rig, "pose_node_retry", "/rt", Parameter("checkpoint", value=str(ckpt)), Parameter("managed", value=True)
+    ) as (node, client):
         assert node.trigger_configure().name == "FAILURE" and "no pose.pt" in node.config_error
         mine = "pose_node_retry: node"
         st = client.status("node", lambda s: s.name == mine and s.level == b"\x02")

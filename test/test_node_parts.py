@@ -224,12 +224,13 @@ def test_the_node_defaults_are_the_dataclasses_and_every_pipeline_field_is_a_par
     set_by = {p.sets.split(".")[1] for p in PARAMS if p.sets and p.sets.startswith("pipeline.")}
     assert set_by | internal == {f.name for f in fields(PipelineConfig)}
     assert BY_NAME["icp_mode"].choices == ICP_MODES
-    # a parameter reaches its field: every one, at a value other than its default
-    for p in PARAMS:
-        if p.sets and p.sets.startswith("pipeline.") and isinstance(p.default, (int, float)):
-            other = p.range[0] if p.default != p.range[0] else p.range[1]
-            cfg = pipeline_config(default_params({p.name: type(p.default)(other)}))
-            assert getattr(cfg, p.sets.split(".")[1]) == type(p.default)(other), p.name
+    # a parameter reaches its field: every numeric one, at a value other than its default
+    numeric = [p for p in PARAMS if p.sets and p.sets.startswith("pipeline.") and isinstance(p.default, (int, float))]
+    assert len(numeric) == len(set_by) - 1  # all but icp_mode (a string, checked by its choices)
+    for p in numeric:
+        other = p.range[0] if p.default != p.range[0] else p.range[1]
+        cfg = pipeline_config(default_params({p.name: type(p.default)(other)}))
+        assert getattr(cfg, p.sets.split(".")[1]) == type(p.default)(other), p.name
 
 
 def test_the_paper_preset_is_the_papers_pose_stage():
@@ -254,8 +255,9 @@ def test_select_publishes_only_detections_passing_every_threshold():
     from pose_node.params import default_params, publish_thresholds
 
     def det(sigma=0.1, ratio=0.9, score=0.95, degenerate=False, confidence=0.9):
-        return SimpleNamespace(class_idx=0, sigma=sigma, inlier_ratio=ratio, seg_score=score, degenerate=degenerate,
-                               confidence=confidence)  # fmt: skip
+        return SimpleNamespace(
+            class_idx=0, sigma=sigma, inlier_ratio=ratio, seg_score=score, degenerate=degenerate, confidence=confidence
+        )
 
     duck = [SimpleNamespace(name="duck", obj_id=1)]
     limits = publish_thresholds(default_params())
@@ -308,7 +310,7 @@ def test_working_frame_keeps_every_point_where_the_scaled_intrinsics_project_it(
     z = rng.uniform(0.5, 1.0, u.size)
     P = np.c_[(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z]  # points seen at (u, v)
     for ui, vi, z in zip(u, v, P[:, 2], strict=True):  # a 13 x 13 px patch of constant depth around each point
-        depth[int(vi) - 6:int(vi) + 7, int(ui) - 6:int(ui) + 7] = z
+        depth[int(vi) - 6 : int(vi) + 7, int(ui) - 6 : int(ui) + 7] = z
     rgb = np.zeros((3000, 4000, 3), np.uint8)
     small = working_frame(rgb, depth, K, 1280 * 960)
     assert small.rgb.shape == (960, 1280, 3) and small.depth_m.shape == (960, 1280) and small.scale == 0.32
@@ -316,8 +318,9 @@ def test_working_frame_keeps_every_point_where_the_scaled_intrinsics_project_it(
     u2, v2 = uv2[:, 0] / uv2[:, 2], uv2[:, 1] / uv2[:, 2]
     np.testing.assert_allclose(u2, (u + 0.5) * 0.32 - 0.5, atol=1e-9)  # pixel centres aligned
     np.testing.assert_allclose(v2, (v + 0.5) * 0.32 - 0.5, atol=1e-9)
-    np.testing.assert_array_equal(small.depth_m[np.round(v2).astype(int), np.round(u2).astype(int)],
-                                  P[:, 2].astype(np.float32))  # depth sampled, never averaged  # fmt: skip
+    np.testing.assert_array_equal(
+        small.depth_m[np.round(v2).astype(int), np.round(u2).astype(int)], P[:, 2].astype(np.float32)
+    )  # depth sampled, never averaged
     same = working_frame(rgb[:480, :640], depth[:480, :640], K, 1280 * 960)
     assert same.scale == 1.0 and same.depth_m is not None and same.depth_m.shape == (480, 640)
 
@@ -330,8 +333,16 @@ class _Exploit:
         return (open, (self.marker, "w"))  # creates the marker file if it is ever unpickled
 
 
-@pytest.mark.parametrize("damage", ["truncated pose.pt", "garbage seg.pt", "pickled code in pose.pt",
-                                    "truncated confidence.json", "confidence.json of other features"])
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "truncated pose.pt",
+        "garbage seg.pt",
+        "pickled code in pose.pt",
+        "truncated confidence.json",
+        "confidence.json of other features",
+    ],
+)
 def test_configure_names_a_damaged_or_unsafe_checkpoint_file(tmp_path, damage):
     import json
 
@@ -380,9 +391,11 @@ def test_a_large_frame_gives_the_poses_of_the_same_scene_at_camera_size():
     proc = FrameProcessor(default_params({"device": "cpu"}))
     small = proc(*frame_messages(f, 1))
     H, W = f.depth_m.shape
-    big = SimpleNamespace(rgb=cv2.resize(f.rgb, (4 * W, 4 * H), interpolation=cv2.INTER_LINEAR),
-                          depth_m=cv2.resize(f.depth_m, (4 * W, 4 * H), interpolation=cv2.INTER_NEAREST_EXACT),
-                          K=scale_intrinsics(f.K, 4.0, 4.0))  # 2560 x 1920, scaled back to 1280 x 960
+    big = SimpleNamespace(
+        rgb=cv2.resize(f.rgb, (4 * W, 4 * H), interpolation=cv2.INTER_LINEAR),
+        depth_m=cv2.resize(f.depth_m, (4 * W, 4 * H), interpolation=cv2.INTER_NEAREST_EXACT),
+        K=scale_intrinsics(f.K, 4.0, 4.0),
+    )  # 2560 x 1920, scaled back to 1280 x 960
     large = proc(*frame_messages(big, 1))
     assert small.working_scale == 1.0 and large.working_scale == pytest.approx(1280 / 2560)
     t_small = {r.name: r.selected[0].t_m2c for r in small.objects if r.selected}
@@ -405,8 +418,9 @@ def test_health_names_causes_levels_and_silent_topics():
     assert input_status(Counter(), {}).level == "OK"
     warn = input_status(Counter(frame_too_old=2), {"frame_too_old": ("WARN", "stamped 5000 ms ago")})
     assert warn.level == "WARN" and warn.values == {"rejected_frame_too_old": 2} and "x2: stamped" in warn.message
-    both = input_status(Counter(frame_too_old=1, StepError=3), {"frame_too_old": ("WARN", "a"),
-                                                                 "StepError": ("ERROR", "b")})  # fmt: skip
+    both = input_status(
+        Counter(frame_too_old=1, StepError=3), {"frame_too_old": ("WARN", "a"), "StepError": ("ERROR", "b")}
+    )
     assert both.level == "ERROR" and both.message.startswith("StepError x3")
     topics = ["/rgb", "/depth"]
     assert sync_notes([5, 5], 3, (3, 10), topics, 0.02) == []  # nothing new arrived
@@ -431,22 +445,39 @@ def test_object_reports_say_published_not_published_low_confidence_or_skipped():
     from pose_node.processing import ObjectResult
 
     def det(sigma=0.05, ratio=0.9):
-        return SimpleNamespace(sigma=sigma, inlier_ratio=ratio, inlier_count=90, valid_points=400, anchor=3,
-                               seg_score=0.9, fit_residual_m=0.002, from_twin=False, confidence=0.8)  # fmt: skip
+        return SimpleNamespace(
+            sigma=sigma,
+            inlier_ratio=ratio,
+            inlier_count=90,
+            valid_points=400,
+            anchor=3,
+            seg_score=0.9,
+            fit_residual_m=0.002,
+            from_twin=False,
+            confidence=0.8,
+        )
 
-    objects = [ObjectResult(SimpleNamespace(name="duck", obj_id=1), [det()], [det()]),
-               ObjectResult(SimpleNamespace(name="mug", obj_id=2), [det(sigma=0.7)], [], "sigma 0.700 > max_sigma 0.5"),
-               ObjectResult(SimpleNamespace(name="lego", obj_id=3), [det(sigma=0.3)], [det(sigma=0.3)]),
-               ObjectResult(SimpleNamespace(name="torus", obj_id=4), [], [])]  # fmt: skip
-    skipped = [SimpleNamespace(obj_id=4, reason="12 valid depth points, fewer than min_points 30"),
-               SimpleNamespace(obj_id=9, reason="not published by this node")]
+    objects = [
+        ObjectResult(SimpleNamespace(name="duck", obj_id=1), [det()], [det()]),
+        ObjectResult(SimpleNamespace(name="mug", obj_id=2), [det(sigma=0.7)], [], "sigma 0.700 > max_sigma 0.5"),
+        ObjectResult(SimpleNamespace(name="lego", obj_id=3), [det(sigma=0.3)], [det(sigma=0.3)]),
+        ObjectResult(SimpleNamespace(name="torus", obj_id=4), [], []),
+    ]
+    skipped = [
+        SimpleNamespace(obj_id=4, reason="12 valid depth points, fewer than min_points 30"),
+        SimpleNamespace(obj_id=9, reason="not published by this node"),
+    ]
     out = SimpleNamespace(objects=objects, skipped=skipped)
     r = {s.name: s for s in object_reports(out, {1: "duck", 2: "mug", 3: "lego", 4: "torus"}, 0.15, 0.5)}
     assert r["duck"].level == "OK" and r["duck"].message == "published 1 of 1" and r["duck"].values["anchor"] == 3
     assert r["mug"].level == "WARN" and r["mug"].message == "not published: sigma 0.700 > max_sigma 0.5"
     assert r["lego"].level == "WARN" and "low confidence (sigma 0.300" in r["lego"].message
-    assert r["torus"].message.startswith("skipped: 12 valid depth points") and set(r) == {"duck", "mug", "lego",
-                                                                                            "torus"}  # fmt: skip
+    assert r["torus"].message.startswith("skipped: 12 valid depth points") and set(r) == {
+        "duck",
+        "mug",
+        "lego",
+        "torus",
+    }
 
 
 def test_release_free_memory_gives_freed_heap_pages_back():

@@ -13,8 +13,20 @@ ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 VERSION = re.search(r"<version>([^<]+)</version>", (ROOT / "package.xml").read_text()).group(1)
 
-SKIP = (".venv", ".git", "build", "install", "log", "*.egg-info", "__pycache__",
-        ".pytest_cache", ".ruff_cache", ".hypothesis", "bench_out", "demo_out")  # fmt: skip
+SKIP = (
+    ".venv",
+    ".git",
+    "build",
+    "install",
+    "log",
+    "*.egg-info",
+    "__pycache__",
+    ".pytest_cache",
+    ".ruff_cache",
+    ".hypothesis",
+    "bench_out",
+    "demo_out",
+)
 
 # Resolve like ros2run does (ros2pkg.api.get_executable_paths): package prefix from the
 # ament index, then the executables in <prefix>/lib/<package>.
@@ -80,8 +92,9 @@ def test_ros2_run_resolution(colcon_install):
     helped = subprocess.run([str(pose_node), "--help"], env=env, capture_output=True, text=True, timeout=60)
     assert helped.returncode == 0, helped.stderr
     assert "ros2 run rgbd_pose pose_node" in helped.stdout and "/camera/color/image_raw" in helped.stdout
-    version = subprocess.run([str(Path(found["lib"], "rgbd-pose")), "--version"], env=env,
-                             capture_output=True, text=True, timeout=60)  # fmt: skip
+    version = subprocess.run(
+        [str(Path(found["lib"], "rgbd-pose")), "--version"], env=env, capture_output=True, text=True, timeout=60
+    )
     assert version.returncode == 0 and version.stdout.strip() == f"rgbd-pose {VERSION}"
 
 
@@ -91,7 +104,9 @@ def test_installed_executable_runs_the_installed_code(colcon_install):
     code = "import pose_node.main, msg_adapters; print(pose_node.main.__file__); print(msg_adapters.__file__)"
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=colcon_install, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    for line in out.stdout.split():
+    lines = out.stdout.split()
+    assert len(lines) == 2, out.stdout  # the two modules' files
+    for line in lines:
         assert line.startswith(str(colcon_install)), line
 
 

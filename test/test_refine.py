@@ -59,8 +59,12 @@ def test_verification_finds_the_right_anchor_that_sigma_ranked_low():
     obs = torch.stack([_observed(model, R[i], t[i], seed=i) for i in range(2)])
     A = 8
     # anchors: the truth perturbed by 10 degrees at index 5, far-off rotations elsewhere
-    quats = torch.stack([matrix_to_quaternion(torch.stack([_axis_angle([1, 0, 0], 60 + 30 * a) @ R[i]
-                                                          for a in range(A)])) for i in range(2)])  # fmt: skip
+    quats = torch.stack(
+        [
+            matrix_to_quaternion(torch.stack([_axis_angle([1, 0, 0], 60 + 30 * a) @ R[i] for a in range(A)]))
+            for i in range(2)
+        ]
+    )
     quats[:, 5] = matrix_to_quaternion(torch.stack([_axis_angle([0, 1, 1], 10) @ R[i] for i in range(2)]))
     sigma = torch.arange(A, dtype=torch.float32).expand(2, A).clone()  # the network ranks anchor 5 sixth
     valid = torch.ones(2, 256, dtype=torch.bool)
@@ -93,13 +97,17 @@ def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
     args = (obs, torch.ones(2, 256, dtype=torch.bool), quats, torch.rand(2, 4), t0, model.expand(2, -1, -1))
     info0, info8 = {}, {}
     R0, _, _, res0 = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5), info=info0)
-    R8, t8, _, res8 = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5, twin_steps=8), info=info8)
+    R8, t8, _, res8 = verify_and_refine(
+        *args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5, twin_steps=8), info=info8
+    )
     assert info0["from_twin"].tolist() == [False, False] and info8["from_twin"].tolist() == [True, True]
     assert (geodesic_angle(R0, R) > math.radians(30)).all()  # ICP alone stays on the wrong side
     assert (geodesic_angle(R8, R) < math.radians(2)).all() and ((t8 - t).norm(dim=-1) < 0.003).all()
     assert (res8 < res0).all()
     # pruned: of the 21 twins only the 2 that fit best unrefined get ICP; the way back is one of them
-    R2, _, _, _ = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, twin_keep=2))
+    R2, _, _, _ = verify_and_refine(
+        *args, RefineConfig(top_k=4, icp_iters=5, polish_iters=5, twin_steps=8, twin_keep=2)
+    )
     assert (geodesic_angle(R2, R) < math.radians(2)).all()
 
 
@@ -127,7 +135,9 @@ def test_many_instances_are_refined_in_chunks_with_the_same_result():
     sigma = torch.rand(B, 4, generator=torch.Generator().manual_seed(0))
     args = (obs, torch.ones(B, 64, dtype=torch.bool), q, sigma, t, model.expand(B, -1, -1))
     info_w, info_c = {}, {}
-    whole = verify_and_refine(*args, RefineConfig(top_k=4, icp_iters=2, twin_steps=2), info=info_w)  # + 3 half-turn twins
+    whole = verify_and_refine(
+        *args, RefineConfig(top_k=4, icp_iters=2, twin_steps=2), info=info_w
+    )  # + 3 half-turn twins
     old = refine._MAX_HYPOTHESES
     refine._MAX_HYPOTHESES = 8  # 2 instances x 4 hypotheses per call
     try:
@@ -146,8 +156,9 @@ def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
     from model.inference.pipeline import PipelineConfig, PosePipeline
 
     cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
-    pipe = PosePipeline(None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(depth_gate=0.5),
-                        model_points=[cube])  # fmt: skip
+    pipe = PosePipeline(
+        None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(depth_gate=0.5), model_points=[cube]
+    )
     assert pipe.diameters[0] == pytest.approx(0.1 * math.sqrt(3))
     depth = np.zeros((20, 20), np.float32)
     depth[:, :12] = 0.60  # the object: most of the mask, so the median is its depth
@@ -172,8 +183,9 @@ def test_the_size_gate_skips_a_region_wider_than_the_object_and_says_so():
     from model.inference.segnet import Instance
 
     cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
-    pipe = PosePipeline(None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(size_gate=1.5),
-                        model_points=[cube])  # fmt: skip
+    pipe = PosePipeline(
+        None, build_pose_net("lite", n_objects=1), [5], PipelineConfig(size_gate=1.5), model_points=[cube]
+    )
     K = np.array([[500.0, 0, 200], [0, 500.0, 150], [0, 0, 1]])
     depth = np.full((300, 400), 1.2, np.float32)
     depth[100:200, 150:250] = 0.6  # the cube: 100 px = 12 cm at 0.6 m
@@ -211,7 +223,7 @@ def _plate_scene():
     t = torch.tensor([0.0, 0.0, 0.5])
     R_true = torch.eye(3)
     R_flip = _axis_angle([1, 0, 0], 180)  # the plate onto itself, the stalk towards the camera
-    obs = model[: 81] + t  # the camera sees the plate only
+    obs = model[:81] + t  # the camera sees the plate only
     return model, depth, K, obs, R_true, R_flip, t
 
 
@@ -261,7 +273,9 @@ def test_verification_with_free_space_rejects_the_pose_that_invents_a_visible_pa
     args = (obs[None], torch.ones(1, 81, dtype=torch.bool), quats, sigma, t[None], model[None])
     _, _, anchor, res = verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, trunc=0.02))
     assert anchor.item() == 0 and res.item() < 1e-6  # both fit the plate perfectly: the depth fit cannot choose
-    _, _, anchor, res = verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, trunc=0.02, free_space_weight=1.0), depth=depth, K=K)  # fmt: skip
+    _, _, anchor, res = verify_and_refine(
+        *args, RefineConfig(top_k=2, icp_iters=0, trunc=0.02, free_space_weight=1.0), depth=depth, K=K
+    )
     assert anchor.item() == 1 and res.item() < 1e-6
     with pytest.raises(ValueError, match="depth image and K"):
         verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, free_space_weight=1.0))
@@ -327,8 +341,7 @@ def test_surface_fit_measures_the_distance_to_the_surface_not_to_the_sparse_poin
     torch.testing.assert_close(point_spacing(plate), torch.tensor(0.01))
     nrm = model_normals(plate)
     fine = torch.linspace(-0.045, 0.045, 31)  # observed on the plate between the model points
-    obs = torch.cat([torch.stack(torch.meshgrid(fine, fine, indexing="ij"), -1).reshape(-1, 2),
-                     torch.zeros(961, 1)], 1)  # fmt: skip
+    obs = torch.cat([torch.stack(torch.meshgrid(fine, fine, indexing="ij"), -1).reshape(-1, 2), torch.zeros(961, 1)], 1)
     ok = torch.ones(961, dtype=torch.bool)
     sp = point_spacing(plate)
     assert fit_residual(obs, ok, plate, 0.02) > 0.003  # the point distance: held up by the spacing
@@ -375,8 +388,9 @@ def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a
     obs = torch.stack([_observed(cyl, R[i], t[i], seed=i) for i in range(2)])
     valid = torch.ones(2, 256, dtype=torch.bool)
     valid[1] = False  # no observed point: the pose stays as it is
-    R1, t1 = icp(obs, valid, cyl[None].expand(2, -1, -1), R, t + 0.003, iters=10, trunc=0.02,
-                 normals=nrm[None].expand(2, -1, -1))  # fmt: skip
+    R1, t1 = icp(
+        obs, valid, cyl[None].expand(2, -1, -1), R, t + 0.003, iters=10, trunc=0.02, normals=nrm[None].expand(2, -1, -1)
+    )
     assert torch.isfinite(R1).all() and torch.isfinite(t1).all()
     torch.testing.assert_close(R1 @ R1.transpose(1, 2), torch.eye(3).expand(2, 3, 3), atol=1e-5, rtol=0)
     # on the true surface: the refined model, seen in the true model frame, lies on the 3 cm cylinder (the turn

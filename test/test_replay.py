@@ -69,6 +69,7 @@ def test_round_trip_bop_to_bag_and_back(data, bags, storage):
     from rgbd_pose.resources import config_file
 
     id_of = {o.name: o.obj_id for o in load_object_set(config_file("objects/demo.yaml"))}
+    compared = 0
     for i, (scene_id, im_id) in enumerate(frames):
         f = ds.frame(scene_id, im_id)
         rgb = deserialize_message(by_kind["rgb"][i].raw, Image)
@@ -88,6 +89,8 @@ def test_round_trip_bop_to_bag_and_back(data, bags, storage):
             assert len(got) == len(want)
             for (R, t), g in zip(got, want, strict=True):
                 assert np.allclose(R, g.R_m2c, atol=1e-9) and np.allclose(t, g.t_m2c, atol=1e-12)
+                compared += 1
+    assert compared == sum(len(ds.gt(*f)) for f in frames) > 0, "every ground-truth pose came back from the bag"
     meta = yaml.safe_load((bags[storage] / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["version"] == 9 and meta["storage_identifier"] == storage
     assert meta["message_count"] == sum(len(v) for v in by_kind.values()) + len(names) * len(frames)
@@ -100,8 +103,11 @@ def test_round_trip_bop_to_bag_and_back(data, bags, storage):
 def test_missing_or_mistyped_topics_and_bad_arguments_are_clear_errors(data, bags, ckpt, tmp_path):
     with pytest.raises(BagError, match=r"no depth topic '/nope'.*it has .*/camera/color/image_raw \(sensor_msgs"):
         read_bag(bags["mcap"], BagTopics(depth="/nope"))
-    with pytest.raises(BagError, match=r"rgb topic '/camera/color/camera_info' is sensor_msgs/msg/CameraInfo, "
-                                       r"expected sensor_msgs/msg/Image"):  # fmt: skip
+    with pytest.raises(
+        BagError,
+        match=r"rgb topic '/camera/color/camera_info' is sensor_msgs/msg/CameraInfo, "
+        r"expected sensor_msgs/msg/Image",
+    ):
         read_bag(bags["mcap"], BagTopics(rgb="/camera/color/camera_info"))
     with pytest.raises(BagError, match="not a rosbag2 folder"):
         read_bag(tmp_path)
@@ -110,13 +116,37 @@ def test_missing_or_mistyped_topics_and_bad_arguments_are_clear_errors(data, bag
     with pytest.raises(BagError, match="KEY=/topic"):
         BagTopics().with_overrides(["colour=/x"])
     # no ground truth in the bag under that prefix: named, with the way out
-    out = cli("replay-eval", bags["mcap"], "--checkpoint", ckpt, "--out", tmp_path / "o", "--mode", "in-process",
-              "--gt-topic-prefix", "/elsewhere")  # fmt: skip
+    out = cli(
+        "replay-eval",
+        bags["mcap"],
+        "--checkpoint",
+        ckpt,
+        "--out",
+        tmp_path / "o",
+        "--mode",
+        "in-process",
+        "--gt-topic-prefix",
+        "/elsewhere",
+    )
     assert out.returncode == 2 and "no ground truth topics" in out.stderr and "--gt BOP_DIR" in out.stderr
     out = cli("replay-eval", bags["mcap"], "--checkpoint", ckpt, "--out", tmp_path / "o", "--topics", "rgb=/cam/x")
     assert out.returncode == 2 and "no rgb topic '/cam/x'" in out.stderr
-    out = cli("replay-eval", bags["mcap"], "--checkpoint", ckpt, "--out", tmp_path / "o", "--mode", "in-process",
-              "--gt", data, "--gt-split", "train", "--param", "no_such_param=1")  # fmt: skip
+    out = cli(
+        "replay-eval",
+        bags["mcap"],
+        "--checkpoint",
+        ckpt,
+        "--out",
+        tmp_path / "o",
+        "--mode",
+        "in-process",
+        "--gt",
+        data,
+        "--gt-split",
+        "train",
+        "--param",
+        "no_such_param=1",
+    )
     assert out.returncode == 2 and "unknown pose_node parameter 'no_such_param'" in out.stderr
 
 
@@ -134,7 +164,8 @@ def test_replay_eval_in_process_writes_the_reports_and_gates(bags, ckpt, data, t
     assert m["instances"] > 0 and m["per_object"]
     lines = (tmp_path / "a" / "results.csv").read_text().splitlines()
     assert lines[0].startswith("scene_id,im_id,obj_id,score,R,t,time")
-    assert {int(x.split(",")[1]) for x in lines[1:]} <= {0, 1, 2, 3} and all(x.startswith("0,") for x in lines[1:])
+    assert len(lines) > 1 and {int(x.split(",")[1]) for x in lines[1:]} <= {0, 1, 2, 3}
+    assert all(x.startswith("0,") for x in lines[1:])
     assert (tmp_path / "a" / "accuracy_curves.png").stat().st_size > 0
     assert "| **mean** |" in (tmp_path / "a" / "metrics.md").read_text()
     # ground truth from the BOP split instead of the bag's topics: the same scores
@@ -145,10 +176,10 @@ def test_replay_eval_in_process_writes_the_reports_and_gates(bags, ckpt, data, t
     # the CI gate: at the measured accuracy it passes, just above it fails with exit 1
     acc = m["mean"]["add_s_accuracy_0.1d"]
     assert cli(*args, "--out", tmp_path / "c", "--min-add", acc).returncode == 0
-    if acc < 1.0:
-        gated = cli(*args, "--out", tmp_path / "d", "--min-add", acc + 0.01)
-        assert gated.returncode == 1 and "below --min-add" in gated.stderr
-        assert json.loads((tmp_path / "d" / "metrics.json").read_text())["replay"]["passed"] is False
+    # (--min-add takes any number: above an accuracy of 1.0 too, the gate fails)
+    gated = cli(*args, "--out", tmp_path / "d", "--min-add", acc + 0.01)
+    assert gated.returncode == 1 and "below --min-add" in gated.stderr
+    assert json.loads((tmp_path / "d" / "metrics.json").read_text())["replay"]["passed"] is False
 
 
 def _poses_by_frame(out_dir: Path) -> dict:
@@ -161,11 +192,35 @@ def _poses_by_frame(out_dir: Path) -> dict:
 
 
 def _same_poses(a: list, b: list) -> bool:
-    return len(a) == len(b) and all(oa == ob and np.allclose(Ra, Rb, atol=1e-5) and np.allclose(ta, tb, atol=1e-3)
-                                    for (oa, Ra, ta), (ob, Rb, tb) in zip(a, b, strict=True))  # fmt: skip
+    return len(a) == len(b) and all(
+        oa == ob and np.allclose(Ra, Rb, atol=1e-5) and np.allclose(ta, tb, atol=1e-3)
+        for (oa, Ra, ta), (ob, Rb, tb) in zip(a, b, strict=True)
+    )
 
 
-def test_node_and_in_process_realtime_and_fast_agree(bags, ckpt, tmp_path):
+def _mean_over(data: Path, ckpt, out_dir: Path, frames) -> dict:
+    """The "mean" metrics of OUT_DIR/results.csv scored over bag frames FRAMES only, as replay_eval scores them
+    (over the frames answered), against the BOP ground truth the bags were made from."""
+    from types import SimpleNamespace
+
+    from model.inference.checkpoint import checkpoint_objects
+    from model.offline.bop import BopDataset
+    from model.offline.evaluate import score_frame, summarise
+
+    ds = BopDataset(data, "train")
+    by_id = {o.obj_id: o for o in checkpoint_objects(ckpt)}
+    poses = _poses_by_frame(out_dir)
+    records = []
+    for i in frames:
+        dets = [
+            SimpleNamespace(obj_id=obj, R_m2c=R.reshape(3, 3), t_m2c=t / 1000, sigma=None, degenerate=False)
+            for obj, R, t in poses.get(i, [])
+        ]
+        records += score_frame(dets, ds.gt(*ds.frames()[i]), by_id, 0, i)
+    return summarise(records, by_id, False, len(frames), 0.0)["mean"]
+
+
+def test_node_and_in_process_realtime_and_fast_agree(data, bags, ckpt, tmp_path):
     from rgbd_pose.replay import replay_eval
 
     ref = replay_eval(bags["mcap"], ckpt, tmp_path / "ip_fast", mode="in-process", params=MASKED)
@@ -175,26 +230,37 @@ def test_node_and_in_process_realtime_and_fast_agree(bags, ckpt, tmp_path):
     # lockstep loses nothing; the node computes exactly what the in-process path computes
     assert node_fast["replay"]["frames_answered"] == 4 and node_fast["replay"]["frames_dropped"] == 0
     assert node_fast["mean"] == pytest.approx(ref["mean"], rel=1e-6, abs=1e-6)
-    # realtime (2 Hz bag): the node keeps up on most frames; whatever it answered is identical
     ref_poses = _poses_by_frame(tmp_path / "ip_fast")
+    assert sorted(ref_poses) == [0, 1, 2, 3], "with the external masks every frame gives poses"
+    # rescoring the reference's results.csv reproduces its metrics (to the CSV's rounding)
+    assert _mean_over(data, ckpt, tmp_path / "ip_fast", range(4)) == pytest.approx(ref["mean"], rel=1e-6, abs=1e-6)
+    # realtime (2 Hz bag): the node keeps up on most frames; whatever it answered is identical, and so are its
+    # metrics, which score the frames it answered (each answered frame has poses, as in the reference)
     for name, m in (("node_rt", node_rt), ("ip_rt", ip_rt)):
         r = m["replay"]
         assert r["frames_answered"] >= 2 and r["frames_answered"] + r["frames_without_answer"] == 4, r
         got = _poses_by_frame(tmp_path / name)
+        assert len(got) == r["frames_answered"], (name, sorted(got))
         assert all(_same_poses(got[i], ref_poses.get(i, [])) for i in got), name
-        if r["frames_answered"] == 4:
-            assert m["mean"] == pytest.approx(ref["mean"], rel=1e-6, abs=1e-6)
+        expected = _mean_over(data, ckpt, tmp_path / "ip_fast", sorted(got))
+        assert m["mean"] == pytest.approx(expected, rel=1e-6, abs=1e-6), name
     node_poses = _poses_by_frame(tmp_path / "node_fast")
     assert sorted(node_poses) == sorted(ref_poses) and all(_same_poses(node_poses[i], ref_poses[i]) for i in ref_poses)
     assert node_fast["replay"]["latency_ms"]["p50"] > 0 and "pose_node.log" in {
-        p.name for p in (tmp_path / "node_fast").iterdir()}  # fmt: skip
+        p.name for p in (tmp_path / "node_fast").iterdir()
+    }
 
 
 def test_custom_topic_names_as_recorded_by_ros2_bag_record(data, ckpt, tmp_path):
     from rgbd_pose.replay import replay_eval
 
-    topics = BagTopics(rgb="/rs/color/image_raw", depth="/rs/depth/image_rect_raw", camera_info="/rs/color/info",
-                       gt_prefix="/truth", mask="/seg/labels")  # fmt: skip
+    topics = BagTopics(
+        rgb="/rs/color/image_raw",
+        depth="/rs/depth/image_rect_raw",
+        camera_info="/rs/color/info",
+        gt_prefix="/truth",
+        mask="/seg/labels",
+    )
     bag = tmp_path / "custom"
     bag_from_bop(data, bag, split="train", topics=topics, max_frames=2, masks=True)
     m = replay_eval(bag, ckpt, tmp_path / "o", topics=topics, mode="in-process", params=MASKED)
@@ -202,8 +268,9 @@ def test_custom_topic_names_as_recorded_by_ros2_bag_record(data, ckpt, tmp_path)
     with pytest.raises(BagError, match="no rgb topic '/camera/color/image_raw'"):
         replay_eval(bag, ckpt, tmp_path / "o2", mode="in-process", params=MASKED)
     # an object subset: only those are published, so only those are scored
-    some = replay_eval(bag, ckpt, tmp_path / "o3", topics=topics, mode="in-process",
-                       params={**MASKED, "objects": "duck,torus,lego"})  # fmt: skip
+    some = replay_eval(
+        bag, ckpt, tmp_path / "o3", topics=topics, mode="in-process", params={**MASKED, "objects": "duck,torus,lego"}
+    )
     assert {v["name"] for v in some["per_object"].values()} <= {"duck", "torus", "lego"}
     with pytest.raises(ValueError, match="unknown pose_node parameter 'max_sigmaa'"):
         replay_eval(bag, ckpt, tmp_path / "o4", topics=topics, mode="node", params={"max_sigmaa": 0.4})
@@ -222,13 +289,19 @@ def _rerecord(src: Path, dst: Path, storage: str) -> None:
 
     ts = get_typestore(Stores.ROS2_JAZZY)
     rng = np.random.default_rng(5)
-    with Reader(src) as r, Writer(dst, version=9, storage_plugin={"mcap": StoragePlugin.MCAP,
-                                                                  "sqlite3": StoragePlugin.SQLITE3}[storage]) as w:
+    with (
+        Reader(src) as r,
+        Writer(
+            dst, version=9, storage_plugin={"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+        ) as w,
+    ):
         conns = {c.topic: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in r.connections}
         rows = []
         for c, t, raw in r.messages():
-            shift, cls = {"/camera/aligned_depth_to_color/image_raw": (3_000_000, Image),
-                          "/camera/color/camera_info": (1_000_000, CameraInfo)}.get(c.topic, (0, None))  # fmt: skip
+            shift, cls = {
+                "/camera/aligned_depth_to_color/image_raw": (3_000_000, Image),
+                "/camera/color/camera_info": (1_000_000, CameraInfo),
+            }.get(c.topic, (0, None))
             if cls is not None:
                 msg = deserialize_message(bytes(raw), cls)
                 msg.header.stamp = ns_to_stamp(stamp_to_ns(msg.header.stamp) + shift)
@@ -250,6 +323,7 @@ def test_a_bag_as_ros2_bag_record_leaves_it_replays_with_the_same_poses(bags, ck
     got = replay_eval(rec, ckpt, tmp_path / "rec", mode="in-process", params={**MASKED, "sync_slop": 0.01})
     assert got["replay"]["frames_answered"] == 4
     ref_poses, rec_poses = _poses_by_frame(tmp_path / "ref"), _poses_by_frame(tmp_path / "rec")
+    assert sorted(ref_poses) == [0, 1, 2, 3], "with the external masks every frame gives poses"
     assert sorted(ref_poses) == sorted(rec_poses) and all(_same_poses(rec_poses[i], ref_poses[i]) for i in ref_poses)
     # with exact-stamp sync (slop 0) the 3 ms skew pairs nothing: every frame is unanswered, none is invented
     none = replay_eval(rec, ckpt, tmp_path / "exact", mode="in-process", params={**MASKED, "sync_slop": 0.0})

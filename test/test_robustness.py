@@ -30,8 +30,7 @@ from rgbd_pose.resources import config_file
 from rgbd_pose.robustness import load_suite, select
 
 DEMO = config_file("objects/demo.yaml")
-SMALL = dict(width=160, height=120, cx=79.5, cy=59.5, fx=150.0, fy=150.0, objects_per_scene=(2, 3),
-             distractors=(1, 2))  # fmt: skip
+SMALL = dict(width=160, height=120, cx=79.5, cy=59.5, fx=150.0, fy=150.0, objects_per_scene=(2, 3), distractors=(1, 2))
 
 
 # ---- the generator's options ----
@@ -93,10 +92,12 @@ def kinds(tmp_path_factory):
     """One small scene of each appearance, distractor set and floor (and every depth model)."""
     root = tmp_path_factory.mktemp("synth_kinds")
     splits = {}
-    for name, kw in ([(f"app_{a}", {"appearance": a}) for a in (*APPEARANCES, "mixed")]
-                     + [(f"dis_{d}", {"distractor_set": d, "distractors": (3, 3)}) for d in DISTRACTOR_SETS]
-                     + [(f"floor_{f}", {"floor": f}) for f in FLOORS]
-                     + [("depth_mixed", {"depth_model": "mixed", "depth_holes": 0.01})]):  # fmt: skip
+    for name, kw in (
+        [(f"app_{a}", {"appearance": a}) for a in (*APPEARANCES, "mixed")]
+        + [(f"dis_{d}", {"distractor_set": d, "distractors": (3, 3)}) for d in DISTRACTOR_SETS]
+        + [(f"floor_{f}", {"floor": f}) for f in FLOORS]
+        + [("depth_mixed", {"depth_model": "mixed", "depth_holes": 0.01})]
+    ):
         generate(DEMO, root, 1, 1, seed=11, workers=1, cfg=SynthConfig(split=name, **{**SMALL, **kw}), progress=False)
         splits[name] = root
     return root
@@ -107,7 +108,16 @@ def _rgb(root, split):
 
 
 def test_every_kind_renders_a_scene_with_its_ground_truth(kinds):
-    for split in [p.name for p in kinds.iterdir() if p.is_dir() and p.name != "models"]:
+    splits = sorted(p.name for p in kinds.iterdir() if p.is_dir() and p.name != "models")
+    assert splits == sorted(
+        [
+            *(f"app_{a}" for a in (*APPEARANCES, "mixed")),
+            *(f"dis_{d}" for d in DISTRACTOR_SETS),
+            *(f"floor_{f}" for f in FLOORS),
+            "depth_mixed",
+        ]
+    )
+    for split in splits:
         ds = BopDataset(kinds, split)
         frame = ds.frame(0, 0)
         assert frame.rgb.shape == (120, 160, 3) and (frame.depth_m > 0).mean() > 0.5, split
@@ -168,8 +178,19 @@ def test_the_suite_has_a_held_out_split_per_axis_and_validation_splits_apart():
     tests = select(suite, role="test")
     vals = select(suite, role="val")
     names = {s.name for s in tests}
-    assert {"test_camera", "test_distance", "test_appearance", "test_distractors", "test_floor", "test_lighting",
-            "test_depth_structured_light", "test_depth_tof", "test_clutter", "test_all", "test20"} <= names
+    assert {
+        "test_camera",
+        "test_distance",
+        "test_appearance",
+        "test_distractors",
+        "test_floor",
+        "test_lighting",
+        "test_depth_structured_light",
+        "test_depth_tof",
+        "test_clutter",
+        "test_all",
+        "test20",
+    } <= names
     assert {"val_all", "val20", "val_wide"} <= {s.name for s in vals}
     seeds = [s.seed for s in suite.values()]
     assert len(set(seeds)) == len(seeds)  # no two splits share scenes
@@ -205,10 +226,12 @@ def test_first_stage_counts_found_confused_missed_and_false_detections():
     gts = [SimpleNamespace(obj_id=o) for o in (1, 2, 3, 1)]
     boxes = [[0, 0, 10, 10], [20, 0, 10, 10], [40, 0, 10, 10], [60, 0, 10, 10]]  # x, y, w, h
     visib = [1.0, 1.0, 1.0, 0.05]  # the second duck is too hidden to score
-    dets = [_det(1, (1, 0, 11, 10)),  # the duck, found
-            _det(3, (20, 1, 30, 10)),  # the mug, named bunny: confusion
-            _det(2, (80, 80, 90, 90)),  # nothing there: false
-            _det(1, (60, 0, 70, 10))]  # the hidden duck: ignored  # fmt: skip
+    dets = [
+        _det(1, (1, 0, 11, 10)),  # the duck, found
+        _det(3, (20, 1, 30, 10)),  # the mug, named bunny: confusion
+        _det(2, (80, 80, 90, 90)),  # nothing there: false
+        _det(1, (60, 0, 70, 10)),
+    ]  # the hidden duck: ignored
     fr = match_detections(dets, gts, boxes, OBJECTS, visib, 0.1)
     assert fr["gt"] == [(1, 1), (2, 3), (3, None)]
     assert sorted(fr["false"]) == [2, 3]
@@ -249,8 +272,10 @@ def test_both_symmetry_kinds_reach_models_info(tmp_path):
 
 def test_object_set_takes_both_symmetry_keys_and_names_a_wrong_one(tmp_path):
     f = tmp_path / "s.yaml"
-    f.write_text("objects: [{id: 1, name: duck, mesh: 'pybullet_data:duck.obj', "
-                 "symmetry: {continuous_axis: [0, 0, 2], discrete: [[1,0,0,0, 0,-1,0,0, 0,0,-1,0, 0,0,0,1]]}}]")
+    f.write_text(
+        "objects: [{id: 1, name: duck, mesh: 'pybullet_data:duck.obj', "
+        "symmetry: {continuous_axis: [0, 0, 2], discrete: [[1,0,0,0, 0,-1,0,0, 0,0,-1,0, 0,0,0,1]]}}]"
+    )
     o = load_object_set(f)[0]
     np.testing.assert_allclose(o.continuous_axis, [0, 0, 1])
     assert len(o.symmetries_discrete) == 1
@@ -262,17 +287,25 @@ def test_object_set_takes_both_symmetry_keys_and_names_a_wrong_one(tmp_path):
 def _rot(axis, deg):
     from scipy.spatial.transform import Rotation
 
-    return torch.tensor(Rotation.from_rotvec(np.asarray(axis, float) * math.radians(deg)).as_matrix(),
-                        dtype=torch.float32)  # fmt: skip
+    return torch.tensor(
+        Rotation.from_rotvec(np.asarray(axis, float) * math.radians(deg)).as_matrix(), dtype=torch.float32
+    )
 
 
 def test_twins_that_are_symmetries_of_their_object_are_recognised():
-    entries = [([], None),  # asymmetric
-               ([[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]], [0.0, 0.0, 1.0]),  # a cylinder along z
-               ([[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]], None)]  # a half turn about z  # fmt: skip
+    entries = [
+        ([], None),  # asymmetric
+        ([[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]], [0.0, 0.0, 1.0]),  # a cylinder along z
+        ([[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]], None),
+    ]  # a half turn about z
     discrete, axis = symmetry_tensors(entries, [0, 1, 2])
-    turns = [_rot([0, 0, 1], 45), _rot([0, 0, 1], 180), _rot([1, 0, 0], 180), _rot([1, 0, 0], 90),
-             _rot([0, 1, 0], 180) @ _rot([0, 0, 1], 30)]  # fmt: skip
+    turns = [
+        _rot([0, 0, 1], 45),
+        _rot([0, 0, 1], 180),
+        _rot([1, 0, 0], 180),
+        _rot([1, 0, 0], 90),
+        _rot([0, 1, 0], 180) @ _rot([0, 0, 1], 30),
+    ]
     P = torch.stack(turns)[None].expand(3, -1, -1, -1)
     same = symmetric_twins(P, discrete, axis)
     assert same[0].tolist() == [False] * 5
@@ -306,7 +339,12 @@ def test_verification_never_spends_a_twin_on_a_symmetry_of_a_cylinder():
     args = (obs, torch.ones(2, 256, dtype=torch.bool), quats, torch.rand(2, 4, generator=g), t.expand(2, 3), models)
     entries = [([[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]], [0.0, 0.0, 1.0]), ([], None)]
     info = {}
-    R_out, t_out, _, _ = verify_and_refine(*args, RefineConfig(top_k=1, icp_iters=3, twin_steps=8, twin_keep=4), info=info, symmetry=symmetry_tensors(entries, [0, 1]))  # fmt: skip
+    R_out, t_out, _, _ = verify_and_refine(
+        *args,
+        RefineConfig(top_k=1, icp_iters=3, twin_steps=8, twin_keep=4),
+        info=info,
+        symmetry=symmetry_tensors(entries, [0, 1]),
+    )
     assert info["symmetric_twins"].tolist() == [9, 0]
     assert info["from_twin"].tolist() == [False, False]
     assert ((t_out - t).norm(dim=-1) < 0.003).all()
@@ -324,9 +362,15 @@ def _eval_dir(path, frames, instances, rows):
     from model.offline.evaluate import DETECTION_COLUMNS
 
     path.mkdir(parents=True)
-    (path / "metrics.json").write_text(json.dumps({
-        "frames": frames, "per_object": {"1": {"name": "duck"}},
-        "first_stage": {"per_object": {"1": {"name": "duck", "instances": instances}}}}))  # fmt: skip
+    (path / "metrics.json").write_text(
+        json.dumps(
+            {
+                "frames": frames,
+                "per_object": {"1": {"name": "duck"}},
+                "first_stage": {"per_object": {"1": {"name": "duck", "instances": instances}}},
+            }
+        )
+    )
     lines = [",".join(DETECTION_COLUMNS)]
     for seg, conf, label, right in rows:
         values = dict.fromkeys(DETECTION_COLUMNS, "0")
@@ -340,13 +384,24 @@ def test_threshold_choice_keeps_every_split_under_the_false_detection_limit(tmp_
     from rgbd_pose.robustness import choose_thresholds, sweep_scores
 
     # split a: 4 instances; two right detections (confident), one true but wrong, two false (one confident)
-    a = _eval_dir(tmp_path / "a", 10, 4, [(0.9, 0.9, "true", 1), (0.9, 0.8, "true", 1), (0.9, 0.3, "true", 0),
-                                          (0.9, 0.6, "false", 0), (0.4, 0.2, "false", 0)])  # fmt: skip
+    a = _eval_dir(
+        tmp_path / "a",
+        10,
+        4,
+        [
+            (0.9, 0.9, "true", 1),
+            (0.9, 0.8, "true", 1),
+            (0.9, 0.3, "true", 0),
+            (0.9, 0.6, "false", 0),
+            (0.4, 0.2, "false", 0),
+        ],
+    )
     b = _eval_dir(tmp_path / "b", 10, 2, [(0.7, 0.7, "true", 1), (0.5, 0.1, "false", 0)])
     (r,) = sweep_scores([a], (0.0,), (0.0,))
     assert (r["mean_recall"], r["mean_right"], r["false_per_image"]) == (0.75, 0.5, 0.2)
     (r,) = sweep_scores([a, b], (0.0,), (0.7,))  # pooled: 6 instances, 3 right, no false one left
     assert (r["mean_right"], r["false_per_image"]) == (0.5, 0.0)
+
     def per_split(dirs, seg_scores, confidences):
         return {d.name: sweep_scores([d], seg_scores, confidences) for d in dirs}
 
@@ -379,8 +434,20 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
   mine_calib: {role: calib, seed: 9003, scenes: 2, images_per_scene: 3,
                synth: {width: 320, height: 240, cx: 159.5, cy: 119.5, fx: 300, fy: 300, objects_per_scene: [6, 6]}}
 """)
-    cli = [str(Path(sys.executable).parent / "rgbd-pose"), "robustness", "--data", str(tmp_path / "data"),
-           "--suite", str(suite), "--out", str(tmp_path / "out"), "--workers", "1", "--param", "min_seg_score=0"]
+    cli = [
+        str(Path(sys.executable).parent / "rgbd-pose"),
+        "robustness",
+        "--data",
+        str(tmp_path / "data"),
+        "--suite",
+        str(suite),
+        "--out",
+        str(tmp_path / "out"),
+        "--workers",
+        "1",
+        "--param",
+        "min_seg_score=0",
+    ]
     run = subprocess.run(cli, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     result = json.loads((tmp_path / "out" / "robustness.json").read_text())
@@ -389,10 +456,10 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     assert row["role"] == "val" and row["instances"] >= 2 and 0 <= row["add_s"] <= 1 and 0 <= row["add_s_gt"] <= 1
     assert "| mine_test | test |" in (tmp_path / "out" / "robustness.md").read_text()
     assert not (tmp_path / "data" / "mine_calib").exists()  # calib splits are not part of "all"
-    sweep = sweep_scores([tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"], (0.0, 0.5, 1.01),
-                         (0.0, 0.9))  # fmt: skip
-    assert [(s["min_seg_score"], s["min_confidence"]) for s in sweep] == [(a, b) for a in (0.0, 0.5, 1.01)
-                                                                          for b in (0.0, 0.9)]  # fmt: skip
+    sweep = sweep_scores([tmp_path / "out" / "mine_val", tmp_path / "out" / "mine_test"], (0.0, 0.5, 1.01), (0.0, 0.9))
+    assert [(s["min_seg_score"], s["min_confidence"]) for s in sweep] == [
+        (a, b) for a in (0.0, 0.5, 1.01) for b in (0.0, 0.9)
+    ]
     assert sweep[0]["mean_recall"] >= sweep[2]["mean_recall"] >= sweep[4]["mean_recall"] == 0.0
     assert sweep[0]["mean_recall"] >= sweep[0]["mean_right"]
     assert sweep[0]["false_per_image"] >= sweep[4]["false_per_image"] == 0.0
@@ -400,9 +467,25 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     ckpt.mkdir()
     for f in ("pose.pt", "seg.pt"):
         (ckpt / f).symlink_to(Path(__file__).resolve().parents[1] / "checkpoints" / "demo" / f)
-    calib = subprocess.run([str(Path(sys.executable).parent / "rgbd-pose"), "calibrate", "--data",
-                            str(tmp_path / "data"), "--suite", str(suite), "--checkpoint", str(ckpt), "--work",
-                            str(tmp_path / "calib"), "--workers", "1"], capture_output=True, text=True, timeout=600)
+    calib = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "rgbd-pose"),
+            "calibrate",
+            "--data",
+            str(tmp_path / "data"),
+            "--suite",
+            str(suite),
+            "--checkpoint",
+            str(ckpt),
+            "--work",
+            str(tmp_path / "calib"),
+            "--workers",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert calib.returncode == 0, calib.stderr[-2000:]
     model = load_confidence(ckpt)
     assert model.features == FEATURES and model.fitted_on["splits"] == ["mine_calib"]

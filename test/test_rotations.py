@@ -58,25 +58,29 @@ def test_90_degrees_about_z():
     q = matrix_to_quaternion(RZ90)
     s = math.sqrt(0.5)
     torch.testing.assert_close(q, torch.tensor([s, 0.0, 0.0, s], dtype=torch.float64))
-    torch.testing.assert_close(quaternion_to_matrix(q) @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
-                               torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), atol=1e-15, rtol=0)  # fmt: skip
+    torch.testing.assert_close(
+        quaternion_to_matrix(q) @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
+        torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64),
+        atol=1e-15,
+        rtol=0,
+    )
 
 
 def test_product_is_composition():
     """R(a * b) = R(a) R(b): apply b first."""
     a, b = random_quats(100, 2), random_quats(100, 3)
     torch.testing.assert_close(
-        quaternion_to_matrix(quaternion_multiply(a, b)), quaternion_to_matrix(a) @ quaternion_to_matrix(b),
-        atol=1e-12, rtol=0,
-    )  # fmt: skip
+        quaternion_to_matrix(quaternion_multiply(a, b)),
+        quaternion_to_matrix(a) @ quaternion_to_matrix(b),
+        atol=1e-12,
+        rtol=0,
+    )
 
 
 def test_geodesic_angle_matches_scipy_everywhere():
     a, b = random_quats(300, 4), random_quats(300, 5)
     Ra, Rb = quaternion_to_matrix(a), quaternion_to_matrix(b)
-    expected = torch.from_numpy(
-        (Rotation.from_matrix(Ra.numpy()).inv() * Rotation.from_matrix(Rb.numpy())).magnitude()
-    )
+    expected = torch.from_numpy((Rotation.from_matrix(Ra.numpy()).inv() * Rotation.from_matrix(Rb.numpy())).magnitude())
     torch.testing.assert_close(geodesic_angle(Ra, Rb), expected, atol=1e-10, rtol=0)
     torch.testing.assert_close(quaternion_angle(a, b), expected, atol=1e-10, rtol=0)
     tiny = torch.from_numpy(Rotation.from_rotvec([1e-9, 0, 0]).as_matrix())
@@ -190,8 +194,12 @@ def test_covering_radius_of_60():
         q = torch.from_numpy(x / np.linalg.norm(x))
         return -quaternion_angle(q[None], a).min().item()
 
-    refined = max(-minimize(neg_nearest, w.numpy(), method="Nelder-Mead",
-                            options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 3000}).fun for w in worst)  # fmt: skip
+    refined = max(
+        -minimize(
+            neg_nearest, w.numpy(), method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 3000}
+        ).fun
+        for w in worst
+    )
     assert 44.2 <= math.degrees(refined) <= 44.6
 
 
@@ -201,8 +209,9 @@ def test_rotvec_to_matrix_matches_scipy_including_zero_and_half_turns():
     g = torch.Generator().manual_seed(3)
     w = torch.randn(50, 3, generator=g, dtype=torch.float64)
     w = torch.cat([w, torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.0, math.pi, 0.0]], dtype=torch.float64)])
-    torch.testing.assert_close(rotvec_to_matrix(w), torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix()),
-                               atol=1e-12, rtol=0)  # fmt: skip
+    torch.testing.assert_close(
+        rotvec_to_matrix(w), torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix()), atol=1e-12, rtol=0
+    )
 
 
 # ---- the two implementations: numpy at the ROS boundary (msg_adapters), torch inside (model) ----
@@ -230,5 +239,6 @@ def test_the_numpy_and_torch_rotation_conversions_agree():
     np.testing.assert_allclose(q_np[q_np[:, 0] > 1e-6], q_t[q_np[:, 0] > 1e-6], atol=1e-9)  # else the same numbers
     np.testing.assert_allclose(np_rot.quaternion_to_matrix(q_np), R, atol=1e-9)
     np.testing.assert_allclose(quaternion_to_matrix(torch.from_numpy(q_np)).numpy(), R, atol=1e-9)
-    np.testing.assert_allclose(np_rot.standardize_quaternion(-q_np), standardize_quaternion(torch.from_numpy(-q_np)),
-                               atol=0)  # fmt: skip
+    np.testing.assert_allclose(
+        np_rot.standardize_quaternion(-q_np), standardize_quaternion(torch.from_numpy(-q_np)), atol=0
+    )

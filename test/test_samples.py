@@ -64,9 +64,12 @@ def test_augmentation_keeps_geometry_consistent_and_is_reproducible(synth_root):
         posed = aug_item["model_points"] @ aug_item["R_gt"].T + aug_item["t_gt"]
         dist, _ = cKDTree(posed.numpy()).query(aug_item["points"].numpy())
         assert np.median(dist) < 0.006, f"median {np.median(dist) * 1000:.1f} mm"
+        # seed 3 shifts the centre by 4.6 mm (epoch 0) and 13.3 mm (epoch 1): both far enough that the model
+        # left at the unshifted centre fits the cloud worse
+        moved = (aug_item["t_gt"] - plain[0]["t_gt"]).norm()
+        assert moved > 0.004, f"the fixture's shift is only {moved * 1000:.1f} mm"
         unshifted = aug_item["model_points"] @ aug_item["R_gt"].T + plain[0]["t_gt"]
-        if (aug_item["t_gt"] - plain[0]["t_gt"]).norm() > 0.005:
-            assert np.median(cKDTree(unshifted.numpy()).query(aug_item["points"].numpy())[0]) > np.median(dist)
+        assert np.median(cKDTree(unshifted.numpy()).query(aug_item["points"].numpy())[0]) > np.median(dist)
     cos = (torch.nn.functional.normalize(a["t_gt"] - a["points"], dim=-1) * a["target_dirs"]).sum(-1)
     assert (cos > 0.9999).all(), "targets follow the shifted cloud and centre"
 
@@ -199,8 +202,9 @@ def test_mask_noise_makes_segmenter_like_errors_on_valid_depth_only():
 def test_mask_noise_reaches_the_training_samples(synth_root):
     still = dict(shift_m=0.0, point_noise_m=0.0)
     clean = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64, augment=Augment(**still))
-    noisy = PoseSamples(synth_root, "train", OBJ_IDS, n_points=128, crop_size=64,
-                        augment=Augment(mask_noise=1.0, **still))  # fmt: skip
+    noisy = PoseSamples(
+        synth_root, "train", OBJ_IDS, n_points=128, crop_size=64, augment=Augment(mask_noise=1.0, **still)
+    )
 
     def foreign(ds, i):  # fraction of points off the object's posed surface: from outside the true mask
         s = ds[i]

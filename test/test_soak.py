@@ -15,8 +15,9 @@ from rgbd_pose.soak import Sample, proc_cpu_s, proc_rss_mb, summarise
 
 
 def _samples(rss, counters=None):
-    return [Sample(10.0 * k, r, 2.0 * k, (counters or {}).get(k, {"frames_processed": 3 * k})) for k, r in
-            enumerate(rss)]  # fmt: skip
+    return [
+        Sample(10.0 * k, r, 2.0 * k, (counters or {}).get(k, {"frames_processed": 3 * k})) for k, r in enumerate(rss)
+    ]
 
 
 def test_summary_finds_the_slope_and_the_growth_after_the_warm_up():

@@ -39,14 +39,40 @@ def test_evaluate_cli_defaults_are_the_nodes_and_its_params_reach_the_pipeline(t
     from pose_node.params import default_params, pipeline_config
     from rgbd_pose.cli import main
 
-    base = ["evaluate", "--checkpoint", "checkpoints/demo", "--data", str(tiny_data), "--split", "train",
-            "--max-frames", "1", "--gt-masks"]  # fmt: skip
+    base = [
+        "evaluate",
+        "--checkpoint",
+        "checkpoints/demo",
+        "--data",
+        str(tiny_data),
+        "--split",
+        "train",
+        "--max-frames",
+        "1",
+        "--gt-masks",
+    ]
     assert main([*base, "--out", str(tmp_path / "a")]) == 0
     m = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert m["pipeline"] == asdict(pipeline_config(default_params())) and m["min_visib_fract"] == 0.1
-    flags = ["--param", "polish_iters=0", "--param", "free_space_weight=0", "--param", "verify_top_k=3",
-             "--min-visib-fract", "0", "--param", "icp_mode=point", "--param", "twin_steps=0",
-             "--param", "twin_keep=2", "--publish-thresholds", "--param", "min_confidence=0.25"]  # fmt: skip
+    flags = [
+        "--param",
+        "polish_iters=0",
+        "--param",
+        "free_space_weight=0",
+        "--param",
+        "verify_top_k=3",
+        "--min-visib-fract",
+        "0",
+        "--param",
+        "icp_mode=point",
+        "--param",
+        "twin_steps=0",
+        "--param",
+        "twin_keep=2",
+        "--publish-thresholds",
+        "--param",
+        "min_confidence=0.25",
+    ]
     assert main([*base, "--out", str(tmp_path / "b"), *flags]) == 0
     m = json.loads((tmp_path / "b" / "metrics.json").read_text())
     got = m["pipeline"]
@@ -74,8 +100,12 @@ def test_checkpoint_round_trip_keeps_everything_needed(tmp_path):
     assert by_name["duck"]["diameter"] == pytest.approx(objects[0].diameter)
     assert by_name["duck"]["model_points"].shape == (1000, 3)
     c = pose.cfg
-    args = (torch.randn(2, 3, c.crop_size, c.crop_size), torch.randn(2, c.n_points, 3),
-            torch.randint(0, 64, (2, c.n_points)), torch.tensor([0, 5]))  # fmt: skip
+    args = (
+        torch.randn(2, 3, c.crop_size, c.crop_size),
+        torch.randn(2, c.n_points, 3),
+        torch.randint(0, 64, (2, c.n_points)),
+        torch.tensor([0, 5]),
+    )
     torch.testing.assert_close(pose2(*args).quats, pose(*args).quats)
     x = torch.randn(1, 3, 64, 64)
     torch.testing.assert_close(seg2(x), seg(x))
@@ -88,14 +118,26 @@ def test_export_drops_the_optimizer_and_keeps_the_rest(tmp_path):
     objects = load_object_set(DEMO)
     pose = build_pose_net("lite", n_objects=len(objects))
     opt = torch.optim.Adam(pose.parameters())
-    pose(torch.randn(2, 3, pose.cfg.crop_size, pose.cfg.crop_size), torch.randn(2, pose.cfg.n_points, 3),
-         torch.zeros(2, pose.cfg.n_points, dtype=torch.int64), torch.tensor([0, 1]))[0].sum().backward()
+    pose(
+        torch.randn(2, 3, pose.cfg.crop_size, pose.cfg.crop_size),
+        torch.randn(2, pose.cfg.n_points, 3),
+        torch.zeros(2, pose.cfg.n_points, dtype=torch.int64),
+        torch.tensor([0, 1]),
+    )[0].sum().backward()
     opt.step()
     src = tmp_path / "src"
-    save_pose_checkpoint(src / "pose.pt", pose, object_meta(objects),
-                         {"epoch": 4, "history": [{"epoch": 4}], "optimizer": opt.state_dict()})  # fmt: skip
-    save_seg_checkpoint(src / "seg.pt", build_seg_net("lite", n_classes=len(objects) + 1), [o.obj_id for o in objects],
-                        {"epoch": 2, "optimizer": {"state": {}}})  # fmt: skip
+    save_pose_checkpoint(
+        src / "pose.pt",
+        pose,
+        object_meta(objects),
+        {"epoch": 4, "history": [{"epoch": 4}], "optimizer": opt.state_dict()},
+    )
+    save_seg_checkpoint(
+        src / "seg.pt",
+        build_seg_net("lite", n_classes=len(objects) + 1),
+        [o.obj_id for o in objects],
+        {"epoch": 2, "optimizer": {"state": {}}},
+    )
     sizes = export_checkpoint_dir(src, tmp_path / "dst")
     assert set(sizes) == {"pose.pt", "seg.pt"} and sizes["pose.pt"] < (src / "pose.pt").stat().st_size
     pose2, meta, _, seg_meta = load_checkpoint_dir(tmp_path / "dst")
@@ -156,8 +198,9 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     _, meta = load_pose_checkpoint(out / "pose.pt")
     assert meta["train"]["step"] == 2 and "optimizer" in meta["train"]
     # resumed into a fine-tuning phase (docs/training.md): the step drop applies from epoch 1
-    again = train_pose(tiny_data, DEMO, out, replace(cfg, epochs=2, lr_drop_epoch=1, lr_drop_factor=0.3),
-                       resume=True, progress=False)  # fmt: skip
+    again = train_pose(
+        tiny_data, DEMO, out, replace(cfg, epochs=2, lr_drop_epoch=1, lr_drop_factor=0.3), resume=True, progress=False
+    )
     assert [h["epoch"] for h in again["history"]] == [1, 2]
     _, meta = load_pose_checkpoint(out / "pose.pt")
     assert meta["train"]["step"] == 4, "resume continues the step count"
@@ -181,8 +224,13 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
         if gt_masks:
             assert len(results) == m["instances"], "with GT masks every instance gets an estimate"
     # a SegNet that also sees the depth's normals: trained, saved, loaded and run by evaluate alike
-    train_seg(tiny_data, DEMO, out, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1,
-                                                   depth_input="normals"), progress=False)  # fmt: skip
+    train_seg(
+        tiny_data,
+        DEMO,
+        out,
+        TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1, depth_input="normals"),
+        progress=False,
+    )
     seg_net, _ = load_seg_checkpoint(out / "seg.pt")
     assert seg_net.cfg.depth_input == "normals" and seg_net.enc[0][0].in_channels == 6
     m = evaluate(out, tiny_data, "train", tmp_path / "eval_normals", progress=False)
@@ -191,9 +239,22 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     # checkpoint's, the config is the new one, and inference scales each image by its own focal length
     before, _ = load_seg_checkpoint(out / "seg.pt")
     tuned = tmp_path / "tuned"
-    train_seg(tiny_data, DEMO, tuned, TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1, lr=1e-9,
-                                                     depth_input="normals", normal_window=3, input_focal=300.0),
-              progress=False, init=out)  # fmt: skip
+    train_seg(
+        tiny_data,
+        DEMO,
+        tuned,
+        TrainSegConfig(
+            epochs=1,
+            batch_size=2,
+            max_steps_per_epoch=1,
+            lr=1e-9,
+            depth_input="normals",
+            normal_window=3,
+            input_focal=300.0,
+        ),
+        progress=False,
+        init=out,
+    )
     after, _ = load_seg_checkpoint(tuned / "seg.pt")
     assert after.cfg.normal_window == 3 and after.cfg.input_focal == 300.0
     w0, w1 = before.enc[0][0].weight, after.enc[0][0].weight
@@ -203,9 +264,14 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
     m = evaluate(tuned, tiny_data, "train", tmp_path / "eval_tuned", progress=False)
     assert m["instances"] > 0
     with pytest.raises(ValueError, match="does not match"):
-        train_seg(tiny_data, DEMO, tmp_path / "bad", TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1,
-                                                                    net="paper", depth_input="normals"),
-                  progress=False, init=out)  # fmt: skip
+        train_seg(
+            tiny_data,
+            DEMO,
+            tmp_path / "bad",
+            TrainSegConfig(epochs=1, batch_size=2, max_steps_per_epoch=1, net="paper", depth_input="normals"),
+            progress=False,
+            init=out,
+        )
 
 
 def test_focal_normalised_seg_frames_are_scaled_crops_with_ignored_padding(tiny_data):
@@ -215,12 +281,26 @@ def test_focal_normalised_seg_frames_are_scaled_crops_with_ignored_padding(tiny_
     plain = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals")
     x0, y0 = plain[0]
     K = plain.ds.frame(*plain.frames[0]).K
-    big = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals",
-                    input_focal=float(K[0, 0]) * 2, crop_size=(64, 48))  # fmt: skip
+    big = SegFrames(
+        tiny_data,
+        "train",
+        obj_ids,
+        augment=False,
+        depth_input="normals",
+        input_focal=float(K[0, 0]) * 2,
+        crop_size=(64, 48),
+    )
     x, y = big[0]
     assert x.shape == (6, 48, 64) and y.shape == (48, 64) and (y >= 0).all()  # a crop of the 2x image
-    small = SegFrames(tiny_data, "train", obj_ids, augment=False, depth_input="normals",
-                      input_focal=float(K[0, 0]) * 0.25, crop_size=(x0.shape[2], x0.shape[1]))  # fmt: skip
+    small = SegFrames(
+        tiny_data,
+        "train",
+        obj_ids,
+        augment=False,
+        depth_input="normals",
+        input_focal=float(K[0, 0]) * 0.25,
+        crop_size=(x0.shape[2], x0.shape[1]),
+    )
     x, y = small[0]
     h, w = round(y0.shape[0] * 0.25), round(y0.shape[1] * 0.25)
     assert (y[:h, :w] >= 0).all() and (y[h:, :] == -100).all() and (y[:, w:] == -100).all()
@@ -234,14 +314,16 @@ def test_ablation_trains_and_scores_each_variant_alike(tiny_data, tmp_path):
 
     base = TrainPoseConfig(epochs=1, max_steps_per_epoch=2, batch_size=2, n_model_points=50)
     names = ["12 anchors", "regression (ShapeMatch, no anchors)"]
-    rows = run_ablation(tiny_data, DEMO, tmp_path, base, tiny_data, test_split="train", variants=names,
-                        device="cpu", progress=False)  # fmt: skip
+    rows = run_ablation(
+        tiny_data, DEMO, tmp_path, base, tiny_data, test_split="train", variants=names, device="cpu", progress=False
+    )
     assert [r["variant"] for r in rows] == names
     assert rows[0]["n_anchors"] == 12 and rows[1]["rotation"] == "regression"
     for r in rows:
         assert r["test_instances"] > 0 and r["epochs"] == 1 and r["max_steps_per_epoch"] == 2
+        # the fixture (seed 21) holds symmetric and asymmetric instances: no accuracy is None
         for key in ("add_s_accuracy_symmetric", "add_s_accuracy_asymmetric", "add_s_accuracy_mean"):
-            assert r[key] is None or 0.0 <= r[key] <= 1.0
+            assert r[key] is not None and 0.0 <= r[key] <= 1.0, (key, r[key])
     net, _ = load_pose_checkpoint(tmp_path / _slug(names[0]) / "pose.pt")
     assert net.cfg.n_anchors == 12  # each variant trained its own network
     assert (tmp_path / _slug(names[1]) / "eval" / "metrics.json").exists()
