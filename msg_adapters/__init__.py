@@ -7,7 +7,7 @@ with 0.0 for invalid; quaternions (w, x, y, z) inside, ROS (x, y, z, w) only in
 
 from .camera import CameraIntrinsics, camera_info_to_intrinsics, intrinsics_to_camera_info
 from .diagnostics import LEVELS, diagnostic_array, diagnostic_status, format_value, status_level, status_values
-from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, ENCODINGS, EncodingInfo, encoding_info
+from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, ENCODINGS, GREY_ENCODINGS, EncodingInfo, encoding_info
 from .errors import (
     ArrayFormatError,
     DataLengthError,
@@ -38,6 +38,7 @@ __all__ = [
     "ArrayFormatError",
     "CameraIntrinsics",
     "COLOR_ENCODINGS",
+    "GREY_ENCODINGS",
     "DEPTH_ENCODINGS",
     "DataLengthError",
     "ENCODINGS",

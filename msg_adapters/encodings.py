@@ -34,6 +34,7 @@ _TABLE = {
 }
 ENCODINGS: dict[str, EncodingInfo] = {name: EncodingInfo(name, np.dtype(dt), ch) for name, (dt, ch) in _TABLE.items()}
 COLOR_ENCODINGS = frozenset({"rgb8", "bgr8", "rgba8", "bgra8"})
+GREY_ENCODINGS = frozenset({"mono8", "mono16"})  # accepted as colour: grey RGB (image.rgbd_to_numpy)
 DEPTH_ENCODINGS = frozenset({"16UC1", "32FC1"})
 
 

@@ -4,7 +4,9 @@ Conventions (the one way images come out of this module):
 
 * Colour encodings (rgb8, bgr8, rgba8, bgra8) come out as **RGB uint8, H x W x 3**.
   Channel order is normalised and alpha is dropped. bgr8/bgra8 come out as
-  negative-stride views, so no copy is taken for them either.
+  negative-stride views, so no copy is taken for them either. As the colour image of
+  an RGB-D pair (:func:`rgbd_to_numpy`), mono8 and mono16 are taken too, as grey RGB
+  (mono16's high byte).
 * mono8 -> H x W uint8; mono16 and 16UC1 -> H x W uint16; 32FC1 -> H x W float32.
 * Arrays returned by :func:`image_to_numpy` share memory with ``msg.data`` when the
   layout allows (native byte order, aligned rows) and are always **read-only**, so a
@@ -24,7 +26,7 @@ import numpy as np
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, encoding_info
+from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, GREY_ENCODINGS, encoding_info
 from .errors import ArrayFormatError, DataLengthError, ImageSizeMismatchError, StepError, UnsupportedEncodingError
 from .header import copy_header
 
@@ -127,7 +129,7 @@ def rgbd_to_numpy(rgb_msg: Image, depth_msg: Image) -> RGBD:
 
     Raises:
         ImageSizeMismatchError: the two images differ in width or height.
-        UnsupportedEncodingError: rgb_msg is not a colour encoding, or depth not a depth one.
+        UnsupportedEncodingError: rgb_msg is not a colour (or mono8 / mono16) encoding, or depth not a depth one.
         StepError, DataLengthError: as :func:`image_to_numpy`.
     """
     if (rgb_msg.height, rgb_msg.width) != (depth_msg.height, depth_msg.width):
@@ -135,12 +137,16 @@ def rgbd_to_numpy(rgb_msg: Image, depth_msg: Image) -> RGBD:
             f"rgb Image is {rgb_msg.width}x{rgb_msg.height} but depth Image is "
             f"{depth_msg.width}x{depth_msg.height} (width x height); depth must be registered to colour"
         )
-    if rgb_msg.encoding not in COLOR_ENCODINGS:
+    if rgb_msg.encoding not in COLOR_ENCODINGS | GREY_ENCODINGS:
         raise UnsupportedEncodingError(
             f"rgb Image.encoding {rgb_msg.encoding!r} is not a colour encoding; "
-            f"expected one of {', '.join(sorted(COLOR_ENCODINGS))}"
+            f"expected one of {', '.join(sorted(COLOR_ENCODINGS | GREY_ENCODINGS))}"
         )
-    return RGBD(image_to_numpy(rgb_msg), depth_to_metres(depth_msg))
+    rgb = image_to_numpy(rgb_msg)
+    if rgb_msg.encoding in GREY_ENCODINGS:  # grey RGB, a read-only view for mono8
+        grey = rgb if rgb.dtype == np.uint8 else (rgb >> 8).astype(np.uint8)
+        rgb = np.broadcast_to(grey[..., None], (*grey.shape, 3))
+    return RGBD(rgb, depth_to_metres(depth_msg))
 
 
 def numpy_to_image(

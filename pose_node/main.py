@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         if not node.p("managed"):
             if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                print(f"pose_node: configure failed: {node._config_error_text()}", file=sys.stderr)
+                print(f"pose_node: configure failed: {node.config_error}", file=sys.stderr)
                 return 1
             node.trigger_activate()
         executor = SingleThreadedExecutor()

@@ -294,7 +294,7 @@ BY_NAME = {p.name: p for p in PARAMS}
 
 # the node's inputs: (key, parameter of its topic, message type, what it carries)
 INPUTS = (
-    ("rgb", "rgb_topic", "sensor_msgs/Image", "rgb8, bgr8, rgba8, bgra8, mono8"),
+    ("rgb", "rgb_topic", "sensor_msgs/Image", "rgb8, bgr8, rgba8, bgra8; mono8, mono16 as grey"),
     ("depth", "depth_topic", "sensor_msgs/Image", "16UC1 [mm] or 32FC1 [m], registered to rgb"),
     ("camera_info", "camera_info_topic", "sensor_msgs/CameraInfo", "the latest one is used"),
     (

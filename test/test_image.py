@@ -176,6 +176,17 @@ def test_rgbd_pair_and_header_copy():
     assert frame.rgb.shape == (6, 8, 3) and frame.depth_m.shape == (6, 8)
 
 
+@pytest.mark.parametrize("encoding", ["mono8", "mono16"])
+def test_a_grey_colour_image_comes_out_as_grey_rgb(encoding):
+    grey = random_array(encoding, 6, 8, 4)
+    depth = numpy_to_image(random_array("16UC1", 6, 8, 3), "16UC1")
+    frame = rgbd_to_numpy(numpy_to_image(grey, encoding), depth)
+    want = grey if encoding == "mono8" else (grey >> 8).astype(np.uint8)
+    assert frame.rgb.shape == (6, 8, 3) and frame.rgb.dtype == np.uint8 and not frame.rgb.flags.writeable
+    for c in range(3):
+        np.testing.assert_array_equal(frame.rgb[..., c], want)
+
+
 def test_decode_rgbd_frame_checks_camera_info_against_the_image():
     from msg_adapters import InvalidCameraInfoError, decode_rgbd_frame, intrinsics_to_camera_info
 

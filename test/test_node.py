@@ -697,7 +697,8 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
     env = {**os.environ, **loopback_dds_env(1 + (int(DDS_ENV["ROS_DOMAIN_ID"]) + 51) % 100)}
     cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", f"checkpoint:={tmp_path / 'missing'}"]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 1 and "no pose.pt" in res.stderr + res.stdout
+    assert res.returncode == 1 and "pose_node: configure failed:" in res.stderr and "no pose.pt" in res.stderr
+    assert "Traceback" not in res.stderr + res.stdout, res.stderr  # a reason, not a crash
     res = subprocess.run(
         [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", "max_sigma:=5"],
         env=env,
