@@ -97,6 +97,10 @@
     max_age_ms: 1000.0
     # /diagnostics: WARN "no input", naming the silent topics, after this long without a synchronised frame [s]
     stale_after_s: 2.0
+    # on demand: process only the frames ~/estimate (std_srvs/Trigger) calls ask for
+    trigger_mode: false
+    # how long an ~/estimate call waits for the next synchronised frame to be processed [s]
+    trigger_timeout_s: 5.0
     # publish ~/markers (MarkerArray of the meshes at their poses)
     publish_markers: false
     # publish ~/debug_image (projected model points and axes)

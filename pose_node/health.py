@@ -232,3 +232,21 @@ def node_status(
         values["gpu_memory_allocated_mb"] = torch.cuda.memory_allocated() / 2**20
         values["gpu_memory_reserved_mb"] = torch.cuda.memory_reserved() / 2**20
     return Status("node", level, "; ".join(notes) or "running", values)
+
+
+def estimate_summary(out: Outcome, stamp_ns: int) -> str:
+    """The answer of an ~/estimate call: the frame's stamp, and per object with detections what was
+    published (with its confidence, or sigma without a confidence model) or why not."""
+    parts = []
+    for r in out.objects:
+        if r.selected:
+            best = r.selected[0]
+            how = (
+                f"confidence {best.confidence:.2f}" if best.confidence == best.confidence else f"sigma {best.sigma:.3f}"
+            )
+            parts.append(f"{r.name}: {len(r.selected)} published ({how})")
+        elif r.detections:
+            parts.append(f"{r.name}: not published ({r.rejected})")
+    published = sum(len(r.selected) for r in out.objects)
+    found = "; ".join(parts) if parts else "no object found"
+    return f"frame {stamp_ns / 1e9:.6f}: {published} pose(s) published; {found}"

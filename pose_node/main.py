@@ -23,6 +23,8 @@ Publishes:
   ~/<object>/poses  geometry_msgs/PoseArray     (all instances of one class)
   /diagnostics      diagnostic_msgs/DiagnosticArray
   ~/markers, ~/debug_image  (publish_markers / publish_debug)
+Services:
+  ~/estimate        std_srvs/Trigger   answers with the next synchronised frame (trigger_mode: only those run)
 
 Parameters: --ros-args --params-file <share>/rgbd_pose/config/pose_node.yaml, or -p name:=value
 (README, "Node interface", lists every parameter with its default and range).
@@ -49,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     from rclpy.lifecycle import TransitionCallbackReturn
 
     from .node import PoseNode
@@ -67,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"pose_node: configure failed: {node.config_error}", file=sys.stderr)
                 return 1
             node.trigger_activate()
-        executor = SingleThreadedExecutor()
+        # two threads: an ~/estimate call waits in its own callback group while the node's callbacks go on
+        executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

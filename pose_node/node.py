@@ -7,7 +7,9 @@ This module only wires ROS to the parts below it (docs/node.md):
 * one worker thread takes the newest set, runs ``FrameProcessor`` (processing.py: decode,
   segmentation, pose network, voting, refinement, thresholds) and publishes; between stages it
   abandons the frame when the node stops or is deactivated, so nothing is published after that;
-* a timer publishes /diagnostics from ``NodeHealth`` and the statuses of health.py.
+* a timer publishes /diagnostics from ``NodeHealth`` and the statuses of health.py;
+* ``~/estimate`` (std_srvs/Trigger, its own callback group) answers with the next synchronised
+  frame after the call; with ``trigger_mode`` only such frames are processed (look-then-grasp).
 
 Bad input never stops the node: each problem is named, logged at most every few seconds per
 cause, counted and reported on /diagnostics; the frame yields no pose and the next good frame
@@ -24,10 +26,12 @@ from dataclasses import dataclass
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from model.inference.checkpoint import CheckpointObject
@@ -44,7 +48,16 @@ from msg_adapters import (
     stamp_to_ns,
 )
 
-from .health import NodeHealth, cause_of, node_status, object_reports, silence_note, stale_reports, sync_notes
+from .health import (
+    NodeHealth,
+    cause_of,
+    estimate_summary,
+    node_status,
+    object_reports,
+    silence_note,
+    stale_reports,
+    sync_notes,
+)
 from .params import check_value
 from .processing import FrameProcessor, InputProblem, Outcome, check_age
 from .ros_params import as_double, declare_all
@@ -62,6 +75,16 @@ class _Frame:
     mask: Image | None
     info: CameraInfo | None
     arrived: float  # monotonic time the set completed
+
+
+@dataclass
+class _Request:
+    """An ~/estimate call waiting for the first frame synchronised after ``since`` (monotonic)."""
+
+    since: float
+    done: threading.Event
+    success: bool = False
+    message: str = ""
 
 
 class PoseNode(LifecycleNode):
@@ -89,9 +112,13 @@ class PoseNode(LifecycleNode):
         self._last_sync_seen = (0, 0)  # (matched, received total) at the last diagnostics message
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
+        self._requests: list[_Request] = []  # ~/estimate calls in waiting, oldest first
+        self._requests_lock = threading.Lock()
         # /diagnostics from the start, in every state: a failed configure is reported too
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
+        # its own group: a call waits for the worker while the other callbacks go on (multi-threaded executor)
+        self.create_service(Trigger, "~/estimate", self._on_estimate, callback_group=MutuallyExclusiveCallbackGroup())
 
     def p(self, name: str):
         return self.get_parameter(name).value
@@ -245,7 +272,42 @@ class PoseNode(LifecycleNode):
 
     def _on_synced(self, rgb: Image, depth: Image, mask: Image | None = None) -> None:
         self._last_synced = time.monotonic()
+        if self.p("trigger_mode") and not self._waiting(self._last_synced):
+            return  # on demand: nobody asked for this frame
         self._slot.put(_Frame(rgb, depth, mask, self._infos.get(rgb), self._last_synced))
+
+    # ------------------------------------------------------------------ ~/estimate
+    def _on_estimate(self, request, response):
+        if not self._active.is_set():
+            response.success, response.message = False, f"not active (state {self.state})"
+            return response
+        req = _Request(time.monotonic(), threading.Event())
+        with self._requests_lock:
+            self._requests.append(req)
+        timeout = self.p("trigger_timeout_s")
+        if not req.done.wait(timeout):
+            with self._requests_lock:
+                if req in self._requests:
+                    self._requests.remove(req)
+            if not req.done.is_set():
+                response.success = False
+                response.message = f"no synchronised frame was processed within trigger_timeout_s={timeout:g} s"
+                return response
+        response.success, response.message = req.success, req.message
+        return response
+
+    def _waiting(self, arrived: float) -> bool:
+        with self._requests_lock:
+            return any(r.since <= arrived for r in self._requests)
+
+    def _answer(self, arrived: float, success: bool, message: str) -> None:
+        """Answer the calls made before the frame that arrived at ``arrived`` was synchronised."""
+        with self._requests_lock:
+            answered = [r for r in self._requests if r.since <= arrived]
+            self._requests = [r for r in self._requests if r.since > arrived]
+        for r in answered:
+            r.success, r.message = success, message
+            r.done.set()
 
     # ------------------------------------------------------------------ worker
     def _run_worker(self, stop: threading.Event) -> None:
@@ -258,9 +320,12 @@ class PoseNode(LifecycleNode):
             if frame is None:
                 continue
             try:
-                self._process(frame, check)
+                out = self._process(frame, check)
+                if out is not None:
+                    self._answer(frame.arrived, True, estimate_summary(out, stamp_to_ns(frame.rgb.header.stamp)))
             except Cancelled:
                 self.health.count("frames_abandoned")
+                self._answer(frame.arrived, False, "the frame was abandoned: the node is stopping or was deactivated")
             except Exception as exc:  # a bad frame (or a bug): named, counted, and the worker goes on
                 try:
                     cause, level = cause_of(exc)
@@ -268,6 +333,7 @@ class PoseNode(LifecycleNode):
                         self.health.count("frames_too_old")
                     text = str(exc) if cause != "internal_error" else f"{type(exc).__name__}: {exc}"
                     self._problem(cause, level, text)
+                    self._answer(frame.arrived, False, f"frame rejected ({cause}): {text}")
                     if cause == "internal_error":
                         self.get_logger().debug(traceback.format_exc())
                 except Exception:  # reporting itself failed: the worker must still take the next frame
@@ -286,10 +352,10 @@ class PoseNode(LifecycleNode):
     def _age_ms(self, stamp) -> float:
         return (self.get_clock().now().nanoseconds - stamp_to_ns(stamp)) / 1e6
 
-    def _process(self, f: _Frame, check) -> None:
+    def _process(self, f: _Frame, check) -> Outcome | None:
         proc = self._proc
         if proc is None:
-            return
+            return None
         check_age(self._age_ms(f.rgb.header.stamp), self.p("max_age_ms"))
         out = proc(f.rgb, f.depth, f.info, f.mask, check=check)  # no CameraInfo: InputProblem
         t1 = time.perf_counter()
@@ -300,6 +366,7 @@ class PoseNode(LifecycleNode):
         self._stage["arrival"].add(time.monotonic() - f.arrived)
         self._stage["inference"].add(out.inference_s)
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
+        return out
 
     def _publish(self, proc: FrameProcessor, out: Outcome) -> None:
         overlay, markers = [], []

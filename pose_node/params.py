@@ -284,6 +284,18 @@ PARAMS: tuple[Param, ...] = (
         "frame arrived for this long while active; object statuses then stop repeating the last frame",
         range=(0.1, 3600.0),
     ),
+    Param(
+        "trigger_mode",
+        False,
+        "on demand: process only the frames that ~/estimate (std_srvs/Trigger) calls ask for, the next "
+        "synchronised one after each call; false = every frame, and a call answers with the next one",
+    ),
+    Param(
+        "trigger_timeout_s",
+        5.0,
+        "how long an ~/estimate call waits for the next synchronised frame to be processed",
+        range=(0.1, 600.0),
+    ),
     Param("publish_markers", False, "publish ~/markers (MarkerArray of the meshes at their poses)"),
     Param("publish_debug", False, "publish ~/debug_image (projected model points and axes)"),
     Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", range=(0.05, 60.0)),

@@ -673,6 +673,17 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         dets = offline(assets, frame)
         assert dets, "the frame gives detections to compare"
         assert_same_poses(arrays, dets, assets.objects)
+        # ~/estimate across processes: the call waits in its own callback group while frames come in
+        from std_srvs.srv import Trigger
+
+        cli = client.node.create_client(Trigger, "/pose_node/estimate")
+        assert cli.wait_for_service(10.0)
+        fut = cli.call_async(Trigger.Request())
+        time.sleep(0.3)
+        asked = next_stamp()
+        client.send(*frame_messages(frame, asked, frame_id="xproc_optical"))
+        assert wait_for(fut.done, 60) and fut.result().success, fut.result()
+        assert f"frame {asked / 1e9:.6f}" in fut.result().message
         # the signal while the next frame is in the pipeline: the worker abandons it at a stage boundary
         client.send(*frame_messages(frame, next_stamp(), frame_id="xproc_optical"))
         time.sleep(0.3)

@@ -354,3 +354,55 @@ def test_run_time_sync_slop_diagnostics_period_and_latency_window_take_effect(ri
         assert float(values(c.status("node", lambda s: True))["latency_p50_ms"]) > 0
     finally:
         _params(rig, diagnostics_period=0.2, latency_window=100)
+
+
+# ---- on demand: ~/estimate (std_srvs/Trigger) and trigger_mode ----
+def _estimate(rig, node_name=None):
+    """Call ~/estimate without waiting: the future of its response."""
+    from std_srvs.srv import Trigger
+
+    cli = rig.client.node.create_client(Trigger, f"/{node_name or rig.node.get_name()}/estimate")
+    assert cli.wait_for_service(5.0)
+    return cli.call_async(Trigger.Request())
+
+
+def test_estimate_answers_with_the_next_frame_and_trigger_mode_runs_only_asked_frames(rig):
+    frame = good_frame(rig)
+    # every frame runs; a call is answered by the next one, with what it published
+    fut = _estimate(rig)
+    time.sleep(0.3)
+    stamp = next_stamp()
+    rig.client.send(*frame_messages(frame, stamp), node=rig.node)
+    assert wait_for(fut.done, 20)
+    r = fut.result()
+    assert r.success and f"frame {stamp / 1e9:.6f}" in r.message and "pose(s) published" in r.message, r.message
+    published = sum(len(m.poses) for m in rig.client.arrays_at(stamp).values())
+    assert published > 0 and r.message.split(":")[1].strip().startswith(f"{published} pose(s)"), r.message
+    _params(rig, trigger_mode=True)
+    try:
+        idle = next_stamp()  # nobody asked: not processed, nothing published
+        rig.client.send(*frame_messages(frame, idle), node=rig.node)
+        time.sleep(2.0)
+        assert idle not in rig.client.arrays and idle not in rig.client.poses
+        fut = _estimate(rig)
+        time.sleep(0.3)
+        asked = next_stamp()
+        rig.client.send(*frame_messages(frame, asked), node=rig.node)
+        assert wait_for(fut.done, 20) and fut.result().success, fut.result()
+        assert f"frame {asked / 1e9:.6f}" in fut.result().message
+        assert rig.client.arrays_at(asked)  # published as usual
+        # no frame comes: the call fails after trigger_timeout_s, naming it
+        _params(rig, trigger_timeout_s=0.5)
+        fut = _estimate(rig)
+        assert wait_for(fut.done, 10)
+        assert not fut.result().success and "trigger_timeout_s=0.5" in fut.result().message
+    finally:
+        _params(rig, trigger_mode=False, trigger_timeout_s=5.0)
+
+
+def test_estimate_on_a_node_that_is_not_active_says_so(rig):
+    with test_node.second_node(rig, "pose_node_idle", "/idle") as (node, _client):
+        assert node.state == "unconfigured"
+        fut = _estimate(rig, "pose_node_idle")
+        assert wait_for(fut.done, 10)
+        assert not fut.result().success and "not active (state unconfigured)" in fut.result().message
