@@ -203,6 +203,7 @@ class PoseNode(LifecycleNode):
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         with self._publish_lock:  # a frame being published finishes first; none is published after this
             self._active.clear()
+        self._answer(float("inf"), False, "the node was deactivated")  # every call still waiting
         self._destroy_subscriptions()
         self._slot.clear()
         if self._sync is not None:
@@ -231,6 +232,7 @@ class PoseNode(LifecycleNode):
             self._active.clear()
         self._stop.set()
         self._slot.close()
+        self._answer(float("inf"), False, "the node is stopping")
         worker, self._worker = self._worker, None
         if worker is not None and worker is not threading.current_thread():
             worker.join(timeout=_JOIN_S)

@@ -400,9 +400,17 @@ def test_estimate_answers_with_the_next_frame_and_trigger_mode_runs_only_asked_f
         _params(rig, trigger_mode=False, trigger_timeout_s=5.0)
 
 
-def test_estimate_on_a_node_that_is_not_active_says_so(rig):
+def test_estimate_on_a_node_that_is_not_active_or_is_deactivated_says_so(rig):
     with test_node.second_node(rig, "pose_node_idle", "/idle") as (node, _client):
         assert node.state == "unconfigured"
         fut = _estimate(rig, "pose_node_idle")
         assert wait_for(fut.done, 10)
         assert not fut.result().success and "not active (state unconfigured)" in fut.result().message
+        # a call waiting when the node is deactivated is answered then, not at its timeout
+        assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
+        fut = _estimate(rig, "pose_node_idle")
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        assert node.trigger_deactivate().name == "SUCCESS"
+        assert wait_for(fut.done, 3) and time.monotonic() - t0 < 3 < node.p("trigger_timeout_s")
+        assert not fut.result().success and "deactivated" in fut.result().message
