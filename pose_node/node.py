@@ -62,7 +62,7 @@ from .params import check_value
 from .processing import FrameProcessor, InputProblem, Outcome, check_age
 from .ros_params import as_double, declare_all
 from .sync import ApproximateTimeSync, LatestBySize
-from .worker import LatestSlot, RollingStats, release_free_memory
+from .worker import FrameRequests, LatestSlot, RollingStats, release_free_memory
 
 _JOIN_S = 2.0  # how long stopping waits for the worker to reach a stage boundary
 _COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
@@ -75,16 +75,6 @@ class _Frame:
     mask: Image | None
     info: CameraInfo | None
     arrived: float  # monotonic time the set completed
-
-
-@dataclass
-class _Request:
-    """An ~/estimate call waiting for the first frame synchronised after ``since`` (monotonic)."""
-
-    since: float
-    done: threading.Event
-    success: bool = False
-    message: str = ""
 
 
 class PoseNode(LifecycleNode):
@@ -112,8 +102,7 @@ class PoseNode(LifecycleNode):
         self._last_sync_seen = (0, 0)  # (matched, received total) at the last diagnostics message
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
-        self._requests: list[_Request] = []  # ~/estimate calls in waiting, oldest first
-        self._requests_lock = threading.Lock()
+        self._requests = FrameRequests()  # ~/estimate calls in waiting
         # /diagnostics from the start, in every state: a failed configure is reported too
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
@@ -203,7 +192,7 @@ class PoseNode(LifecycleNode):
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         with self._publish_lock:  # a frame being published finishes first; none is published after this
             self._active.clear()
-        self._answer(float("inf"), False, "the node was deactivated")  # every call still waiting
+        self._requests.answer(float("inf"), False, "the node was deactivated")  # every call still waiting
         self._destroy_subscriptions()
         self._slot.clear()
         if self._sync is not None:
@@ -232,7 +221,7 @@ class PoseNode(LifecycleNode):
             self._active.clear()
         self._stop.set()
         self._slot.close()
-        self._answer(float("inf"), False, "the node is stopping")
+        self._requests.answer(float("inf"), False, "the node is stopping")
         worker, self._worker = self._worker, None
         if worker is not None and worker is not threading.current_thread():
             worker.join(timeout=_JOIN_S)
@@ -274,7 +263,7 @@ class PoseNode(LifecycleNode):
 
     def _on_synced(self, rgb: Image, depth: Image, mask: Image | None = None) -> None:
         self._last_synced = time.monotonic()
-        if self.p("trigger_mode") and not self._waiting(self._last_synced):
+        if self.p("trigger_mode") and not self._requests.wanted(self._last_synced):
             return  # on demand: nobody asked for this frame
         self._slot.put(_Frame(rgb, depth, mask, self._infos.get(rgb), self._last_synced))
 
@@ -283,33 +272,12 @@ class PoseNode(LifecycleNode):
         if not self._active.is_set():
             response.success, response.message = False, f"not active (state {self.state})"
             return response
-        req = _Request(time.monotonic(), threading.Event())
-        with self._requests_lock:
-            self._requests.append(req)
         timeout = self.p("trigger_timeout_s")
-        if not req.done.wait(timeout):
-            with self._requests_lock:
-                if req in self._requests:
-                    self._requests.remove(req)
-            if not req.done.is_set():
-                response.success = False
-                response.message = f"no synchronised frame was processed within trigger_timeout_s={timeout:g} s"
-                return response
-        response.success, response.message = req.success, req.message
+        answer = self._requests.wait(timeout)
+        if answer is None:
+            answer = False, f"no synchronised frame was processed within trigger_timeout_s={timeout:g} s"
+        response.success, response.message = answer
         return response
-
-    def _waiting(self, arrived: float) -> bool:
-        with self._requests_lock:
-            return any(r.since <= arrived for r in self._requests)
-
-    def _answer(self, arrived: float, success: bool, message: str) -> None:
-        """Answer the calls made before the frame that arrived at ``arrived`` was synchronised."""
-        with self._requests_lock:
-            answered = [r for r in self._requests if r.since <= arrived]
-            self._requests = [r for r in self._requests if r.since > arrived]
-        for r in answered:
-            r.success, r.message = success, message
-            r.done.set()
 
     # ------------------------------------------------------------------ worker
     def _run_worker(self, stop: threading.Event) -> None:
@@ -324,10 +292,14 @@ class PoseNode(LifecycleNode):
             try:
                 out = self._process(frame, check)
                 if out is not None:
-                    self._answer(frame.arrived, True, estimate_summary(out, stamp_to_ns(frame.rgb.header.stamp)))
+                    self._requests.answer(
+                        frame.arrived, True, estimate_summary(out, stamp_to_ns(frame.rgb.header.stamp))
+                    )
             except Cancelled:
                 self.health.count("frames_abandoned")
-                self._answer(frame.arrived, False, "the frame was abandoned: the node is stopping or was deactivated")
+                self._requests.answer(
+                    frame.arrived, False, "the frame was abandoned: the node is stopping or was deactivated"
+                )
             except Exception as exc:  # a bad frame (or a bug): named, counted, and the worker goes on
                 try:
                     cause, level = cause_of(exc)
@@ -335,7 +307,7 @@ class PoseNode(LifecycleNode):
                         self.health.count("frames_too_old")
                     text = str(exc) if cause != "internal_error" else f"{type(exc).__name__}: {exc}"
                     self._problem(cause, level, text)
-                    self._answer(frame.arrived, False, f"frame rejected ({cause}): {text}")
+                    self._requests.answer(frame.arrived, False, f"frame rejected ({cause}): {text}")
                     if cause == "internal_error":
                         self.get_logger().debug(traceback.format_exc())
                 except Exception:  # reporting itself failed: the worker must still take the next frame

@@ -110,3 +110,40 @@ def release_free_memory() -> None:
     """
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
+
+
+class FrameRequests:
+    """Calls that wait for the first frame synchronised after them (the node's ~/estimate), thread-safe.
+
+    A caller :meth:`wait` s; the worker :meth:`answer` s with each frame it finished, by the frame's
+    synchronisation time, so a frame that was already on its way when a call came does not answer it.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._waiting: list[list] = []  # [since, done Event, answer], oldest first
+
+    def wait(self, timeout: float, now: float | None = None) -> tuple[bool, str] | None:
+        """(success, message) of the first frame synchronised from ``now`` on; None after ``timeout`` s."""
+        entry = [time.monotonic() if now is None else now, threading.Event(), None]
+        with self._lock:
+            self._waiting.append(entry)
+        entry[1].wait(timeout)
+        with self._lock:
+            if entry in self._waiting:
+                self._waiting.remove(entry)
+        return entry[2]
+
+    def wanted(self, synchronised: float) -> bool:
+        """Whether a call waits for a frame synchronised at ``synchronised`` (monotonic)."""
+        with self._lock:
+            return any(e[0] <= synchronised for e in self._waiting)
+
+    def answer(self, synchronised: float, success: bool, message: str) -> None:
+        """Answer every call made before ``synchronised`` (``inf``: all of them)."""
+        with self._lock:
+            answered = [e for e in self._waiting if e[0] <= synchronised]
+            self._waiting = [e for e in self._waiting if e[0] > synchronised]
+        for e in answered:
+            e[2] = (success, message)
+            e[1].set()

@@ -4,6 +4,7 @@ the README, the working-size bound of a frame, and configure's errors for damage
 
 import itertools
 import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -498,3 +499,35 @@ def test_release_free_memory_gives_freed_heap_pages_back():
     after = proc_rss_mb(os.getpid())
     assert before - after > 100, (before, after)
     del keep
+
+
+def test_frame_requests_answer_only_calls_made_before_the_frame_was_synchronised():
+    from pose_node.worker import FrameRequests
+
+    reqs = FrameRequests()
+    got = {}
+    t = threading.Thread(target=lambda: got.setdefault("a", reqs.wait(5.0, now=10.0)))
+    t.start()
+    assert wait_until(lambda: reqs.wanted(10.0))
+    assert not reqs.wanted(9.9)  # a frame synchronised before the call is not the one it waits for
+    reqs.answer(9.9, True, "too early")
+    assert t.is_alive()
+    reqs.answer(10.5, True, "frame 10.5")
+    t.join(2.0)
+    assert got["a"] == (True, "frame 10.5") and not reqs.wanted(100.0)
+    assert reqs.wait(0.05, now=20.0) is None and not reqs.wanted(100.0)  # timed out, and forgotten
+    t = threading.Thread(target=lambda: got.setdefault("b", reqs.wait(5.0, now=30.0)))
+    t.start()
+    assert wait_until(lambda: reqs.wanted(30.0))
+    reqs.answer(float("inf"), False, "the node was deactivated")
+    t.join(2.0)
+    assert got["b"] == (False, "the node was deactivated")
+
+
+def wait_until(cond, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
