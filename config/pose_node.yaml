@@ -97,6 +97,10 @@
     max_age_ms: 1000.0
     # /diagnostics: WARN "no input", naming the silent topics, after this long without a synchronised frame [s]
     stale_after_s: 2.0
+    # instance ids: a published instance continues the last frames' instance within this many diameters
+    id_gate: 0.5
+    # instance ids: an instance unseen for longer than this [s] is forgotten
+    id_grace_s: 1.0
     # on demand: process only the frames ~/estimate (std_srvs/Trigger) calls ask for
     trigger_mode: false
     # how long an ~/estimate call waits for the next synchronised frame to be processed [s]

@@ -92,7 +92,7 @@ def object_reports(out: Outcome, published_ids: dict[int, str], warn_sigma: floa
         dets, ok = r.detections, r.selected
         if not dets:
             continue
-        best = ok[0] if ok else dets[0]
+        best = (r.pose or ok[0]) if ok else dets[0]
         values = {
             "sigma": best.sigma,
             "inlier_ratio": best.inlier_ratio,
@@ -105,6 +105,7 @@ def object_reports(out: Outcome, published_ids: dict[int, str], warn_sigma: floa
             "fit_residual_mm": best.fit_residual_m * 1000.0,
             "from_twin": best.from_twin,
             "confidence": best.confidence,
+            "instance_id": r.ids[r.followed] if ok and r.followed is not None else -1,  # what ~/<object>/pose follows
         }
         if not ok:
             reports.append(Status(r.name, "WARN", f"not published: {r.rejected}", values))

@@ -349,8 +349,8 @@ class PoseNode(LifecycleNode):
         for r in out.objects:
             o, ok = r.obj, r.selected
             pose_pub, poses_pub = self._pubs[o.name]
-            if ok:
-                pose_pub.publish(pose_stamped(ok[0].R_m2c, ok[0].t_m2c, header))
+            if r.pose is not None:  # the instance it followed, while published (tracking.py)
+                pose_pub.publish(pose_stamped(r.pose.R_m2c, r.pose.t_m2c, header))
             poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
             colour = _COLORS[(proc.class_of_name[o.name] - 1) % len(_COLORS)]
             for k, d in enumerate(ok):  # built only when enabled: a mesh marker costs ~10 ms per pose

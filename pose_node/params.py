@@ -285,6 +285,19 @@ PARAMS: tuple[Param, ...] = (
         range=(0.1, 3600.0),
     ),
     Param(
+        "id_gate",
+        0.5,
+        "instance ids: a published instance continues the last frames' instance of its object whose centre is "
+        "within this many object diameters; ~/<object>/pose follows one id while it is published",
+        range=(0.0, 10.0),
+    ),
+    Param(
+        "id_grace_s",
+        1.0,
+        "instance ids: an instance unseen for longer than this [s] is forgotten (it comes back with a new id)",
+        range=(0.0, 3600.0),
+    ),
+    Param(
         "trigger_mode",
         False,
         "on demand: process only the frames that ~/estimate (std_srvs/Trigger) calls ask for, the next "

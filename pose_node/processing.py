@@ -15,16 +15,17 @@ from __future__ import annotations
 import re
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from model.inference.checkpoint import CheckpointObject
 from model.inference.crops import working_frame
 from model.inference.pipeline import PublishThresholds, most_confident_first
-from msg_adapters import decode_rgbd_frame, image_to_numpy
+from msg_adapters import decode_rgbd_frame, image_to_numpy, stamp_to_ns
 
 from .params import inference_options, pipeline_config, publish_thresholds
+from .tracking import InstanceIds
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -62,6 +63,15 @@ class ObjectResult:
     detections: list  # every instance estimated, most confident first (most_confident_first)
     selected: list  # those that pass the thresholds (what the node publishes), in that order
     rejected: str | None = None  # when none passes: why the first of them did not (for /diagnostics)
+    ids: list[int] = field(default_factory=list)  # the selected instances' ids (tracking.InstanceIds)
+    followed: int | None = None  # index in ``selected`` of the instance ~/<object>/pose publishes
+
+    @property
+    def pose(self):
+        """The detection ~/<object>/pose publishes: the followed instance, else the most confident; or None."""
+        if not self.selected:
+            return None
+        return self.selected[self.followed if self.followed is not None else 0]
 
     @property
     def name(self) -> str:
@@ -144,6 +154,7 @@ class FrameProcessor:
         self.objects = [o for o in objects if not wanted or o.name in wanted]  # the published ones
         self.class_of_name = {o.name: i + 1 for i, o in enumerate(objects)}
         self.wanted_classes = {self.class_of_name[o.name] for o in self.objects}
+        self.ids = InstanceIds()
         self.device = device
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
@@ -193,6 +204,11 @@ class FrameProcessor:
         detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances, check=check)
         t1 = time.perf_counter()
         objects = select(detections, self.objects, self.class_of_name, publish_thresholds(get))
+        stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
+        for r in objects:
+            gate = get("id_gate") * r.obj.diameter
+            r.ids = self.ids.assign(r.name, [d.t_m2c for d in r.selected], stamp_s, gate, get("id_grace_s"))
+            r.followed = self.ids.follow(r.name, r.ids)
         return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale)
 
     def _mask_instances(self, msg, shape, work_shape) -> list:

@@ -414,3 +414,29 @@ def test_estimate_on_a_node_that_is_not_active_or_is_deactivated_says_so(rig):
         assert node.trigger_deactivate().name == "SUCCESS"
         assert wait_for(fut.done, 3) and time.monotonic() - t0 < 3 < node.p("trigger_timeout_s")
         assert not fut.result().success and "deactivated" in fut.result().message
+
+
+def test_instance_ids_stay_put_over_a_static_scene_with_fresh_sensor_noise(rig):
+    frame = good_frame(rig)
+    rng = np.random.default_rng(7)
+    seen: dict[str, set[str]] = {}
+    _params(rig, id_grace_s=30.0)  # frames here come seconds apart (each waits for its statuses), not at 30 Hz
+    try:
+        _noisy_stream(rig, frame, rng, seen)
+    finally:
+        _params(rig, id_grace_s=1.0)
+    assert seen and all(len(ids) == 1 and "-1" not in ids for ids in seen.values()), seen
+
+
+def _noisy_stream(rig, frame, rng, seen):
+    for _ in range(4):
+        noisy = SimpleNamespace(rgb=frame.rgb, K=frame.K, depth_m=frame.depth_m.copy())
+        valid = noisy.depth_m > 0
+        noisy.depth_m[valid] += rng.normal(0, 0.001, int(valid.sum())).astype(np.float32)  # 1 mm sensor noise
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(noisy, stamp), node=rig.node)
+        published = [n for n, m in rig.client.arrays_at(stamp).items() if m.poses]
+        assert published, "the scene's objects are published"
+        for name in published[:3]:
+            st = rig.client.status(name, lambda s: "instance_id" in values(s))  # a frame's report, not "no input"
+            seen.setdefault(name, set()).add(values(st)["instance_id"])
