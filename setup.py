@@ -20,6 +20,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         (f"share/{PACKAGE}/config/objects", sorted(glob("config/objects/*.yaml"))),
         (f"share/{PACKAGE}/config/objects/meshes", sorted(glob("config/objects/meshes/*"))),
         # the default checkpoint of pose_node, evaluate and the demo (model.inference.checkpoint.resolve_checkpoint)

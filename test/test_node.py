@@ -71,6 +71,7 @@ class Client:
         self.node_name = node_name  # statuses are this node's only: other nodes in the test share /diagnostics
         self.lock = threading.Lock()
         self.arrays, self.poses, self.diags = {}, {}, []
+        self.sent = 0  # len(self.diags) when the last send() began
         for name in names:
             self.node.create_subscription(
                 PoseArray, f"/{node_name}/{name}/poses", lambda m, n=name: self._add(self.arrays, n, m), 10
@@ -95,6 +96,8 @@ class Client:
             self.diags.append(msg)
 
     def send(self, rgb, depth, info, mask=None, node=None):
+        with self.lock:
+            self.sent = len(self.diags)  # status(since=sent): a one-period status may come before send returns
         self.info.publish(info)
         if node is not None:  # camera_info is taken as the latest one: let it land first
             wait_for(
@@ -114,10 +117,10 @@ class Client:
         assert ok, f"no PoseArray for every object at stamp {stamp_ns}: got {sorted(self.arrays.get(stamp_ns, {}))}"
         return self.arrays[stamp_ns]
 
-    def status(self, suffix, predicate, timeout=15.0):
+    def status(self, suffix, predicate, timeout=15.0, since=None):
         """The first status of this client's node named '<node>: <suffix>' (any name: None) satisfying
         ``predicate``, arriving from now."""
-        start = len(self.diags)
+        start = len(self.diags) if since is None else since  # since: an earlier len(self.diags)
         found = []
 
         def look():
@@ -320,7 +323,7 @@ def test_bad_input_is_named_on_diagnostics_and_the_next_good_frame_is_processed(
     frame = good_frame(rig)
     bad_stamp = next_stamp()
     rig.client.send(*spoil(*frame_messages(frame, bad_stamp)), node=rig.node)
-    st = rig.client.status("input", lambda s: cause in s.message)
+    st = rig.client.status("input", lambda s: cause in s.message, since=rig.client.sent)
     assert st.level in (b"\x01", b"\x02") and detail in st.message, st.message
     assert values(st)[f"rejected_{cause}"] == "1"
     good_stamp = next_stamp()
@@ -335,7 +338,7 @@ def test_stamps_that_never_sync_are_reported(rig):
     rgb, depth, info = frame_messages(frame, stamp)
     depth.header.stamp = stamp_of(stamp + 500_000_000)  # half a second apart, slop 20 ms
     rig.client.send(rgb, depth, info, node=rig.node)
-    st = rig.client.status("node", lambda s: "do not synchronise" in s.message)
+    st = rig.client.status("node", lambda s: "do not synchronise" in s.message, since=rig.client.sent)
     assert st.level == b"\x01"
     assert stamp not in rig.client.arrays
     good = next_stamp()

@@ -56,7 +56,7 @@ def test_a_frame_older_than_max_age_is_dropped_counted_and_reported(rig):
     before = int(values(rig.client.status("node", lambda s: True))["frames_too_old"])
     old = time.time_ns() - 5_000_000_000  # 5 s ago; max_age_ms is 1000 by default
     rig.client.send(*frame_messages(frame, old), node=rig.node)
-    st = rig.client.status("input", lambda s: "frame_too_old" in s.message)
+    st = rig.client.status("input", lambda s: "frame_too_old" in s.message, since=rig.client.sent)
     assert st.level == b"\x01" and "max_age_ms=1000" in st.message, st.message
     node = rig.client.status("node", lambda s: int(values(s)["frames_too_old"]) == before + 1)
     assert float(values(node)["frames_synchronised"]) >= before + 1
@@ -206,7 +206,7 @@ def test_an_image_over_max_image_pixels_is_refused_on_arrival_and_the_next_frame
         before = int(values(rig.client.status("node", lambda s: True))["frames_synchronised"])
         stamp = next_stamp()
         rig.client.send(*frame_messages(big, stamp), node=rig.node)
-        st = rig.client.status("input", lambda s: "image_too_large" in s.message)
+        st = rig.client.status("input", lambda s: "image_too_large" in s.message, since=rig.client.sent)
         assert st.level == b"\x02" and "1280x960 exceeds max_image_pixels=1228799" in st.message, st.message
         good = next_stamp()
         rig.client.send(*frame_messages(frame, good), node=rig.node)
@@ -330,7 +330,7 @@ def test_run_time_sync_slop_diagnostics_period_and_latency_window_take_effect(ri
     rgb, depth, info = frame_messages(frame, stamp := next_stamp())
     depth.header.stamp = stamp_of(stamp + 30_000_000)  # 30 ms late; sync_slop 20 ms
     c.send(rgb, depth, info, node=rig.node)
-    c.status("node", lambda s: "do not synchronise within sync_slop=0.02" in s.message)
+    c.status("node", lambda s: "do not synchronise within sync_slop=0.02" in s.message, since=c.sent)
     assert stamp not in c.arrays
     _params(rig, sync_slop=0.05)
     try:
