@@ -31,10 +31,6 @@
     mask_topic: "/segmentation/labels"
     # use CameraInfo.P (image_rect) instead of K (read at configure)
     rectified: false
-    # input QoS reliability (sensor data: best_effort) (read at configure)
-    qos_reliability: "best_effort"
-    # input QoS history depth (read at configure)
-    qos_depth: 5
     # approximate-time sync: largest stamp difference within a set [s]
     sync_slop: 0.02
     # approximate-time sync: messages kept per input
@@ -113,3 +109,10 @@
     diagnostics_period: 1.0
     # frames in the rate / latency window of the diagnostics
     latency_window: 100
+    # QoS of any input or output (rclpy's QoSOverridingOptions: history, depth, reliability; read when
+    # created). Inputs default to sensor data (best effort, keep last 5), outputs to reliable, keep last 10:
+    # qos_overrides:
+    #   /camera/color/image_raw:
+    #     subscription:
+    #       reliability: reliable
+    #       depth: 10

@@ -30,6 +30,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -65,6 +66,15 @@ from .sync import ApproximateTimeSync, LatestBySize
 from .worker import FrameRequests, LatestSlot, RollingStats, release_free_memory
 
 _JOIN_S = 2.0  # how long stopping waits for the worker to reach a stage boundary
+# every input and output takes qos_overrides.<topic>.<subscription|publisher>.<history|depth|reliability>
+_QOS_OVERRIDES = {"qos_overriding_options": QoSOverridingOptions.with_default_policies()}
+
+
+def _sensor_qos() -> QoSProfile:
+    """The inputs' default QoS (sensor data: best effort, keep last 5); a new one each, as overrides change it."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
 _COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
 
 
@@ -151,11 +161,11 @@ class PoseNode(LifecycleNode):
         self.config_error = ""
         for o in self.objects:
             self._pubs[o.name] = (
-                self.create_lifecycle_publisher(PoseStamped, f"~/{o.name}/pose", 10),
-                self.create_lifecycle_publisher(PoseArray, f"~/{o.name}/poses", 10),
+                self.create_lifecycle_publisher(PoseStamped, f"~/{o.name}/pose", 10, **_QOS_OVERRIDES),
+                self.create_lifecycle_publisher(PoseArray, f"~/{o.name}/poses", 10, **_QOS_OVERRIDES),
             )
-        self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1)
-        self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1)
+        self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1, **_QOS_OVERRIDES)
+        self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1, **_QOS_OVERRIDES)
         mask = [self.p("mask_topic")] if self.p("use_external_mask") else []
         self._topics = [self.p("rgb_topic"), self.p("depth_topic"), *mask]
         self._sync = ApproximateTimeSync(
@@ -173,15 +183,17 @@ class PoseNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
-        best_effort = self.p("qos_reliability") == "best_effort"
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=self.p("qos_depth"),
-            reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
-        )
         for i, topic in enumerate(self._topics):  # rgb, depth[, mask]
-            self._subs.append(self.create_subscription(Image, topic, lambda m, i=i: self._on_image(i, m), qos))
-        self._subs.append(self.create_subscription(CameraInfo, self.p("camera_info_topic"), self._on_info, qos))
+            self._subs.append(
+                self.create_subscription(
+                    Image, topic, lambda m, i=i: self._on_image(i, m), _sensor_qos(), **_QOS_OVERRIDES
+                )
+            )
+        self._subs.append(
+            self.create_subscription(
+                CameraInfo, self.p("camera_info_topic"), self._on_info, _sensor_qos(), **_QOS_OVERRIDES
+            )
+        )
         self.get_logger().info(f"active: {', '.join(self._topics)}, camera_info {self.p('camera_info_topic')}")
         self._last_input.clear()
         self._last_synced = time.monotonic()

@@ -104,14 +104,6 @@ PARAMS: tuple[Param, ...] = (
         read_only=True,
     ),
     Param("rectified", False, "use CameraInfo.P (image_rect) instead of K", read_only=True),
-    Param(
-        "qos_reliability",
-        "best_effort",
-        "input QoS reliability (sensor data: best_effort)",
-        choices=("best_effort", "reliable"),
-        read_only=True,
-    ),
-    Param("qos_depth", 5, "input QoS history depth", range=(1, 1000), read_only=True),
     # --- run-time tunables
     Param("sync_slop", 0.02, "approximate-time sync: largest stamp difference within a set [s]", range=(0.0, 1.0)),
     Param("sync_queue_size", 10, "approximate-time sync: messages kept per input", range=(1, 1000)),

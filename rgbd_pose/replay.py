@@ -212,8 +212,6 @@ def run_node(
     # stamps may also come from a camera clock other than the recorder's (max_age_ms, docs/replay.md)
     lockstep = {} if realtime else {"max_age_ms": 0.0}
     node_params = {
-        "qos_reliability": "reliable",
-        "qos_depth": 10,
         "diagnostics_period": 0.5,
         **lockstep,
         **params,
@@ -224,7 +222,10 @@ def run_node(
         "camera_info_topic": topics.camera_info,
         "mask_topic": topics.mask,
     }
-    np_ = NodeProcess(node_params, domain_id, "rgbd_pose_replay")
+    # a bag is played reliably, and a frame waits in the node's queue rather than being lost
+    reliable = {"subscription": {"reliability": "reliable", "depth": 10}}
+    qos = {t: reliable for t in (topics.rgb, topics.depth, topics.camera_info, topics.mask)}
+    np_ = NodeProcess(node_params, domain_id, "rgbd_pose_replay", qos=qos)
     try:
         return _play(np_, contents, names, id_of, params, realtime, topics, frame_timeout_s)
     finally:

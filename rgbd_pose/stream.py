@@ -128,7 +128,15 @@ class NodeProcess:
     """A ``pose_node`` process (the shipped YAML, ``params`` as ``-p``) and, in this process, an rclpy
     context spun in the background for the node that talks to it. Used by run_stream and replay."""
 
-    def __init__(self, params: dict, domain_id: int | None = None, client_name: str = "rgbd_pose_client"):
+    def __init__(
+        self,
+        params: dict,
+        domain_id: int | None = None,
+        client_name: str = "rgbd_pose_client",
+        qos: dict[str, dict[str, object]] | None = None,
+    ):
+        """``qos``: topic -> {"subscription" or "publisher": {policy: value}}, the node's qos_overrides
+        (given in a params file: their names hold the topic's slashes)."""
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
@@ -144,6 +152,16 @@ class NodeProcess:
             "--params-file",
             str(config_file("pose_node.yaml")),
         ]
+        self._qos_file = None
+        if qos:
+            import yaml
+
+            fd, name = tempfile.mkstemp(prefix="rgbd_pose_qos_", suffix=".yaml")
+            with os.fdopen(fd, "w") as fh:
+                plain = json.loads(json.dumps(qos))  # no shared objects: rcl's parser refuses YAML aliases
+                yaml.safe_dump({"/**": {"ros__parameters": {"qos_overrides": plain}}}, fh)
+            self._qos_file = Path(name)
+            cmd += ["--params-file", name]
         for k, v in params.items():
             cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
         self.proc = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -173,6 +191,8 @@ class NodeProcess:
                 traceback.print_exc()  # a failing callback: say so, keep receiving
 
     def _stop_process(self) -> None:
+        if self._qos_file is not None:
+            self._qos_file.unlink(missing_ok=True)
         self.proc.terminate()
         try:
             self.proc.wait(timeout=20)

@@ -440,3 +440,32 @@ def _noisy_stream(rig, frame, rng, seen):
         for name in published[:3]:
             st = rig.client.status(name, lambda s: "instance_id" in values(s))  # a frame's report, not "no input"
             seen.setdefault(name, set()).add(values(st)["instance_id"])
+
+
+def test_qos_overrides_set_the_inputs_and_outputs_qos(rig):
+    from rclpy.parameter import Parameter
+    from rclpy.qos import ReliabilityPolicy
+
+    rgb, depth = "/qos/camera/color/image_raw", "/qos/camera/aligned_depth_to_color/image_raw"
+    overrides = [
+        Parameter(f"qos_overrides.{rgb}.subscription.reliability", value="reliable"),
+        Parameter(f"qos_overrides.{rgb}.subscription.depth", value=3),
+        Parameter("qos_overrides./pose_node_qos/duck/poses.publisher.depth", value=2),
+    ]
+    with test_node.second_node(rig, "pose_node_qos", "/qos", *overrides) as (node, client):
+        assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
+
+        def qos_of(topic, kind):
+            infos = getattr(client.node, f"get_{kind}_info_by_topic")(topic)
+            mine = [i for i in infos if i.node_name == "pose_node_qos"]
+            assert len(mine) == 1, infos
+            return mine[0].qos_profile
+
+        # reliability as the graph sees it; the history depth is the endpoint's own (not discovered)
+        assert wait_for(lambda: client.node.get_subscriptions_info_by_topic(rgb), 5)
+        assert qos_of(rgb, "subscriptions").reliability == ReliabilityPolicy.RELIABLE
+        assert qos_of(depth, "subscriptions").reliability == ReliabilityPolicy.BEST_EFFORT  # sensor data
+        subs = {s.topic_name: s.qos_profile for s in node._subs}
+        assert subs[rgb].depth == 3 and subs[depth].depth == 5
+        assert node._pubs["duck"][1].qos_profile.depth == 2 and node._pubs["mug"][1].qos_profile.depth == 10
+        assert node.get_parameter(f"qos_overrides.{rgb}.subscription.reliability").value == "reliable"
