@@ -20,11 +20,11 @@
     # comma-separated object names to publish; empty = every object of the checkpoint (read at configure)
     objects: ""
     # colour image (sensor_msgs/Image) (read at configure)
-    rgb_topic: "/camera/color/image_raw"
+    rgb_topic: "rgb/image_rect_color"
     # depth registered to the colour image: 16UC1 mm or 32FC1 m (read at configure)
-    depth_topic: "/camera/aligned_depth_to_color/image_raw"
+    depth_topic: "depth_registered/image_rect"
     # CameraInfo of the colour image; the latest one is used (read at configure)
-    camera_info_topic: "/camera/color/camera_info"
+    camera_info_topic: "rgb/camera_info"
     # take instances from mask_topic instead of the segmentation network (read at configure)
     use_external_mask: false
     # label image (mono8/mono16/16UC1): pixel value = BOP obj_id, 0 = background; each connected region is one instance (read at configure)
@@ -110,7 +110,8 @@
     # frames in the rate / latency window of the diagnostics
     latency_window: 100
     # QoS of any input or output (rclpy's QoSOverridingOptions: history, depth, reliability; read when
-    # created). Inputs default to sensor data (best effort, keep last 5), outputs to reliable, keep last 10:
+    # created; by the topic's resolved name). Inputs default to sensor data (best effort, keep last 5), outputs
+    # to reliable, keep last 10:
     # qos_overrides:
     #   /camera/color/image_raw:
     #     subscription:

@@ -5,8 +5,9 @@
         rgb_topic:=/left/color/image_raw depth_topic:=/left/aligned_depth_to_color/image_raw \
         camera_info_topic:=/left/color/camera_info params_file:=/path/to/my_params.yaml
 
-The topic arguments set the node's ``*_topic`` parameters; their defaults are the node's own
-(pose_node/params.py). Remapping (``-r``) of those names works as well.
+The topic arguments set the node's ``*_topic`` parameters. They default to a RealSense driver's
+names (pose_node.params.REALSENSE_TOPICS); the node's own defaults are depth_image_proc's relative
+names (rgb/image_rect_color, ...), which ``ros2 run`` moves with ``__ns`` or ``-r``.
 """
 
 from launch import LaunchDescription
@@ -16,7 +17,7 @@ from launch_ros.actions import LifecycleNode
 from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
 
-# (name, default, description); the topics' defaults are pose_node's (a test keeps them equal)
+# (name, default, description); the topics' defaults are pose_node.params.REALSENSE_TOPICS (a test keeps them equal)
 ARGUMENTS = (
     ("params_file", None, "parameters file (default: the installed config/pose_node.yaml)"),
     ("namespace", "", "namespace of the node (its outputs: <namespace>/pose_node/<object>/pose)"),

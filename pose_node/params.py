@@ -80,16 +80,21 @@ PARAMS: tuple[Param, ...] = (
     Param(
         "objects", "", "comma-separated object names to publish; empty = every object of the checkpoint", read_only=True
     ),
-    Param("rgb_topic", "/camera/color/image_raw", "colour image (sensor_msgs/Image)", read_only=True),
+    Param(
+        "rgb_topic",
+        "rgb/image_rect_color",
+        "colour image (sensor_msgs/Image); relative names resolve in the node's namespace (depth_image_proc's names)",
+        read_only=True,
+    ),
     Param(
         "depth_topic",
-        "/camera/aligned_depth_to_color/image_raw",
+        "depth_registered/image_rect",
         "depth registered to the colour image: 16UC1 mm or 32FC1 m",
         read_only=True,
     ),
     Param(
         "camera_info_topic",
-        "/camera/color/camera_info",
+        "rgb/camera_info",
         "CameraInfo of the colour image; the latest one is used",
         read_only=True,
     ),
@@ -321,6 +326,16 @@ INPUTS = (
         "with use_external_mask: mono8/mono16/16UC1, pixel = BOP obj_id, 0 = background",
     ),
 )
+
+
+# a RealSense driver's names (realsense2_camera, align_depth.enable:=true): the launch file's topic defaults
+# (test/test_launch.py keeps them equal) and what the bag tools write and read
+REALSENSE_TOPICS = {
+    "rgb": "/camera/color/image_raw",
+    "depth": "/camera/aligned_depth_to_color/image_raw",
+    "camera_info": "/camera/color/camera_info",
+    "mask": "/segmentation/labels",
+}
 
 
 def default_topics() -> dict[str, str]:

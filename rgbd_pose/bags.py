@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pose_node.params import default_topics
+from pose_node.params import REALSENSE_TOPICS
 
 FRAME_ID = "camera_color_optical_frame"
 IMAGE, CAMERA_INFO, POSE_ARRAY = "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "geometry_msgs/msg/PoseArray"
@@ -34,18 +34,18 @@ class BagError(ValueError):
     """A bag that cannot be used: missing topic, wrong type, nothing to replay. The message says which."""
 
 
-_NODE_TOPICS = default_topics()
+_CAMERA_TOPICS = REALSENSE_TOPICS  # a bag's camera topics: a driver's absolute names
 
 
 @dataclass(frozen=True)
 class BagTopics:
-    """Topic names of the camera streams and the ground-truth prefix (defaults: pose_node's and RealSense's)."""
+    """Topic names of the camera streams and the ground-truth prefix (defaults: a RealSense driver's)."""
 
-    rgb: str = _NODE_TOPICS["rgb"]
-    depth: str = _NODE_TOPICS["depth"]
-    camera_info: str = _NODE_TOPICS["camera_info"]
+    rgb: str = _CAMERA_TOPICS["rgb"]
+    depth: str = _CAMERA_TOPICS["depth"]
+    camera_info: str = _CAMERA_TOPICS["camera_info"]
     gt_prefix: str = "/ground_truth"
-    mask: str = _NODE_TOPICS["mask"]  # label image (pixel = obj_id) for pose_node's use_external_mask
+    mask: str = _CAMERA_TOPICS["mask"]  # label image (pixel = obj_id) for pose_node's use_external_mask
 
     def gt(self, name: str) -> str:
         return f"{self.gt_prefix.rstrip('/')}/{name}/poses"

@@ -629,11 +629,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.set_defaults(func=_cmd_ablation)
 
-    from pose_node.params import default_topics
+    from pose_node.params import REALSENSE_TOPICS
 
     topics_help = (
-        "topics: KEY=/topic with KEY rgb, depth, camera_info or mask (defaults: "
-        + ", ".join(default_topics().values())
+        "topics: KEY=/topic with KEY rgb, depth, camera_info or mask (defaults, a RealSense driver's: "
+        + ", ".join(REALSENSE_TOPICS.values())
         + ")"
     )
     p = sub.add_parser("bag-from-bop", help="write a BOP split as a rosbag2: rgb8, 16UC1 mm, camera_info, ground truth")

@@ -1,4 +1,4 @@
-"""launch/pose_node.launch.py: it parses, declares its arguments, and its topic defaults are the node's.
+"""launch/pose_node.launch.py: it parses, declares its arguments, and its topics default to a RealSense's.
 
 The launch packages have no wheels, so the file is read as source here; with a ROS install the
 last test builds the launch description.
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pose_node.params import default_topics
+from pose_node.params import REALSENSE_TOPICS
 
 LAUNCH = Path(__file__).resolve().parents[1] / "launch" / "pose_node.launch.py"
 
@@ -27,7 +27,7 @@ def test_the_launch_file_parses_and_declares_its_arguments():
     want = {"params_file", "namespace", "node_name", "managed", "checkpoint", "use_sim_time"}
     assert want | {"rgb_topic", "depth_topic", "camera_info_topic"} == set(args)
     assert args["managed"] == "false" and args["node_name"] == "pose_node"
-    topics = default_topics()
+    topics = REALSENSE_TOPICS  # the node's own defaults are relative; the launch file's a driver's
     assert (args["rgb_topic"], args["depth_topic"], args["camera_info_topic"]) == (
         topics["rgb"],
         topics["depth"],

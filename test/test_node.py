@@ -63,6 +63,13 @@ def ns_of(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+def camera_topics(prefix: str = "") -> dict[str, str]:
+    """The node's default input topics (relative: they resolve in its namespace, here the root), under ``prefix``."""
+    from pose_node.params import default_topics
+
+    return {k: f"{prefix}/{v.lstrip('/')}" for k, v in default_topics().items() if k != "mask"}
+
+
 class Client:
     """The test's side: publishers of camera topics, recorders of everything the nodes publish."""
 
@@ -81,9 +88,10 @@ class Client:
             )
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diag, 50)
         q = qos_profile_sensor_data
-        self.rgb = self.node.create_publisher(Image, f"{prefix}/camera/color/image_raw", q)
-        self.depth = self.node.create_publisher(Image, f"{prefix}/camera/aligned_depth_to_color/image_raw", q)
-        self.info = self.node.create_publisher(CameraInfo, f"{prefix}/camera/color/camera_info", q)
+        self.topics = camera_topics(prefix)  # where the node under test listens (its defaults, under prefix)
+        self.rgb = self.node.create_publisher(Image, self.topics["rgb"], q)
+        self.depth = self.node.create_publisher(Image, self.topics["depth"], q)
+        self.info = self.node.create_publisher(CameraInfo, self.topics["camera_info"], q)
         self.mask = self.node.create_publisher(Image, f"{prefix}/labels", q)
         self.names = list(names)
 
@@ -454,9 +462,7 @@ def mask_rig(rig):
         parameter_overrides=[
             Parameter("checkpoint", value=str(rig.ckpt)),
             Parameter("use_external_mask", value=True),
-            Parameter("rgb_topic", value="/m/camera/color/image_raw"),
-            Parameter("depth_topic", value="/m/camera/aligned_depth_to_color/image_raw"),
-            Parameter("camera_info_topic", value="/m/camera/color/camera_info"),
+            *(Parameter(f"{k}_topic", value=v) for k, v in camera_topics("/m").items()),
             Parameter("mask_topic", value="/m/labels"),
             *OPEN_THRESHOLDS,
         ],
@@ -552,9 +558,7 @@ def second_node(rig, name: str, prefix: str, *overrides):
         context=rig.ctx,
         parameter_overrides=[
             Parameter("checkpoint", value=str(rig.ckpt)),
-            Parameter("rgb_topic", value=f"{prefix}/camera/color/image_raw"),
-            Parameter("depth_topic", value=f"{prefix}/camera/aligned_depth_to_color/image_raw"),
-            Parameter("camera_info_topic", value=f"{prefix}/camera/color/camera_info"),
+            *(Parameter(f"{k}_topic", value=v) for k, v in camera_topics(prefix).items()),
             *overrides,
         ],
     )

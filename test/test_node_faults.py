@@ -77,7 +77,8 @@ def test_a_silent_camera_is_reported_within_stale_after_s_and_objects_stop_sayin
         st = rig.client.status("node", lambda s: "no input" in s.message, timeout=10)
         waited = time.monotonic() - sent
         assert st.level == b"\x01"
-        assert "/camera/color/image_raw" in st.message and "/camera/aligned_depth_to_color/image_raw" in st.message
+        topics = rig.node.p("rgb_topic"), rig.node.p("depth_topic")  # as the node names them (relative)
+        assert all(f"{t} (silent" in st.message for t in topics), st.message
         # WARN within stale_after_s + one diagnostics period (0.2 s), plus this machine's scheduling slack
         assert waited < 1.0 + 0.2 + 1.0, waited
         objects = [s for s in rig.client.diags[-1].status if not s.name.endswith((": node", ": input"))]
@@ -105,11 +106,11 @@ def test_a_camera_restart_topics_gone_and_back_and_stamps_jumping_back(rig):
     # the driver goes away and comes back: publishers destroyed, new ones, stamps from the real clock
     for pub in (c.rgb, c.depth, c.info):
         c.node.destroy_publisher(pub)
-    assert wait_for(lambda: rig.node.count_publishers("/camera/color/image_raw") == 0, 5)
+    assert wait_for(lambda: rig.node.count_publishers(c.topics["rgb"]) == 0, 5)
     q = qos_profile_sensor_data
-    c.rgb = c.node.create_publisher(Image, "/camera/color/image_raw", q)
-    c.depth = c.node.create_publisher(Image, "/camera/aligned_depth_to_color/image_raw", q)
-    c.info = c.node.create_publisher(CameraInfo, "/camera/color/camera_info", q)
+    c.rgb = c.node.create_publisher(Image, c.topics["rgb"], q)
+    c.depth = c.node.create_publisher(Image, c.topics["depth"], q)
+    c.info = c.node.create_publisher(CameraInfo, c.topics["camera_info"], q)
     _answering(rig.node, c)
     after = next_stamp()
     c.send(*frame_messages(frame, after), node=rig.node)
@@ -446,7 +447,7 @@ def test_qos_overrides_set_the_inputs_and_outputs_qos(rig):
     from rclpy.parameter import Parameter
     from rclpy.qos import ReliabilityPolicy
 
-    rgb, depth = "/qos/camera/color/image_raw", "/qos/camera/aligned_depth_to_color/image_raw"
+    rgb, depth = test_node.camera_topics("/qos")["rgb"], test_node.camera_topics("/qos")["depth"]
     overrides = [
         Parameter(f"qos_overrides.{rgb}.subscription.reliability", value="reliable"),
         Parameter(f"qos_overrides.{rgb}.subscription.depth", value=3),
@@ -469,3 +470,26 @@ def test_qos_overrides_set_the_inputs_and_outputs_qos(rig):
         assert subs[rgb].depth == 3 and subs[depth].depth == 5
         assert node._pubs["duck"][1].qos_profile.depth == 2 and node._pubs["mug"][1].qos_profile.depth == 10
         assert node.get_parameter(f"qos_overrides.{rgb}.subscription.reliability").value == "reliable"
+
+
+def test_the_relative_input_names_move_with_the_namespace_and_with_remapping(rig):
+    """depth_image_proc's names: ``__ns`` and ``-r`` place the inputs, as for any ROS node."""
+    from rclpy.parameter import Parameter
+
+    from pose_node.node import PoseNode
+
+    node = PoseNode(
+        "pose_node_ns",
+        namespace="/cam7",
+        context=rig.ctx,
+        cli_args=["--ros-args", "-r", "rgb/camera_info:=/elsewhere/info"],
+        parameter_overrides=[Parameter("checkpoint", value=str(rig.ckpt))],
+    )
+    try:
+        assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
+        mine = {s.topic_name for s in node._subs}
+        assert mine == {"/cam7/rgb/image_rect_color", "/cam7/depth_registered/image_rect", "/elsewhere/info"}, mine
+        graph = lambda: {n for n, _ in node.get_topic_names_and_types() if node.count_subscribers(n)}  # noqa: E731
+        assert wait_for(lambda: mine <= graph(), 5)  # the graph sees them there too
+    finally:
+        node.destroy_node()

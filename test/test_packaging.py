@@ -91,7 +91,7 @@ def test_ros2_run_resolution(colcon_install):
     assert shebang.startswith("#!") and "python" in shebang
     helped = subprocess.run([str(pose_node), "--help"], env=env, capture_output=True, text=True, timeout=60)
     assert helped.returncode == 0, helped.stderr
-    assert "ros2 run rgbd_pose pose_node" in helped.stdout and "/camera/color/image_raw" in helped.stdout
+    assert "ros2 run rgbd_pose pose_node" in helped.stdout and "rgb/image_rect_color" in helped.stdout
     version = subprocess.run(
         [str(Path(found["lib"], "rgbd-pose")), "--version"], env=env, capture_output=True, text=True, timeout=60
     )
