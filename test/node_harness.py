@@ -83,9 +83,11 @@ class Spinner:
         while not self._stop:
             try:
                 self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # shutdown races
+            except Exception as exc:  # shutdown races
                 if self._stop:
                     return
+                if "destruction was requested" in str(exc):
+                    continue  # a node removed and destroyed while this spin held its entities: the rest go on
                 raise
 
     def add(self, node):
