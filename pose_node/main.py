@@ -56,7 +56,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from .node import PoseNode
 
-    rclpy.init(args=[sys.argv[0], *args])
+    try:
+        rclpy.init(args=[sys.argv[0], *args])
+    except Exception as exc:  # rcl's own parsing: a params file it cannot read, a malformed --ros-args
+        print(f"pose_node: cannot start: {exc}", file=sys.stderr)
+        return 1
     node = None
     try:
         try:

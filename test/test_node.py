@@ -717,6 +717,12 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 1 and "pose_node: configure failed:" in res.stderr and "no pose.pt" in res.stderr
     assert "Traceback" not in res.stderr + res.stdout, res.stderr  # a reason, not a crash
+    bad = tmp_path / "aliases.yaml"  # rcl's parser refuses YAML aliases
+    bad.write_text("/**:\n  ros__parameters:\n    a: &x 1\n    b: *x\n")
+    cmd = [sys.executable, "-m", "pose_node.main", "--ros-args", "--params-file", str(bad)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and "pose_node: cannot start:" in res.stderr and str(bad) in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
     res = subprocess.run(
         [sys.executable, "-m", "pose_node.main", "--ros-args", "-p", "max_sigma:=5"],
         env=env,
