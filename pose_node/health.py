@@ -15,6 +15,8 @@ uses :func:`cause_of` to count a rejected frame the way the node does.
 
 from __future__ import annotations
 
+import math
+import threading
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -138,21 +140,22 @@ _LOG_EVERY_S = 5.0  # throttle: one log line per problem cause per this many sec
 class NodeHealth:
     """The node's counters and the last frame's object statuses, shared by its threads (one lock).
 
-    The node calls :meth:`problem`, :meth:`count` and :meth:`frame_done` as frames come and go, and
+    The node calls :meth:`problem`, :meth:`count` (frames_abandoned) and :meth:`frame_done` as frames
+    come and go, and
     :meth:`take` once per diagnostics period.
     """
 
-    COUNTERS = ("frames_too_old", "frames_abandoned", "images_too_large")
+    # counters that are the running total of one problem cause: (counter, cause)
+    BY_CAUSE = (("frames_too_old", "frame_too_old"), ("images_too_large", "image_too_large"))
 
     def __init__(self, log_every_s: float = _LOG_EVERY_S):
-        import threading
-
         self._lock = threading.Lock()
         self._log_every_s = log_every_s
         self._problems: Counter = Counter()  # cause -> frames since the last take()
+        self._totals: Counter = Counter()  # cause -> since the node started
         self._messages: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
         self._last_log: dict[str, float] = {}
-        self._counts = dict.fromkeys(("frames_rejected", "frames_processed", *self.COUNTERS), 0)
+        self._counts = dict.fromkeys(("frames_rejected", "frames_processed", "frames_abandoned"), 0)
         self._reports: list[Status] = []
         self._detections = 0
 
@@ -161,6 +164,7 @@ class NodeHealth:
         should be logged now (at most once per cause every ``log_every_s``)."""
         with self._lock:
             self._problems[cause] += 1
+            self._totals[cause] += 1
             self._counts["frames_rejected"] += frame
             self._messages[cause] = (level, message)
             log = now - self._last_log.get(cause, -1e9) >= self._log_every_s
@@ -180,13 +184,16 @@ class NodeHealth:
     def counts(self) -> dict[str, int]:
         """The counters since the node started (frames_processed, frames_rejected, frames_too_old, ...)."""
         with self._lock:
-            return dict(self._counts)
+            return self._counters()
+
+    def _counters(self) -> dict[str, int]:
+        return {**self._counts, **{name: self._totals[cause] for name, cause in self.BY_CAUSE}}
 
     def take(self) -> tuple[Status, list[Status], dict]:
         """(the input status of the period now ending, the last frame's object statuses, the counters)."""
         with self._lock:
             problems, self._problems = self._problems, Counter()
-            counts = {**self._counts, "detections_last_frame": self._detections}
+            counts = {**self._counters(), "detections_last_frame": self._detections}
             return input_status(problems, dict(self._messages)), list(self._reports), counts
 
 
@@ -242,9 +249,7 @@ def estimate_summary(out: Outcome, stamp_ns: int) -> str:
     for r in out.objects:
         if r.selected:
             best = r.selected[0]
-            how = (
-                f"confidence {best.confidence:.2f}" if best.confidence == best.confidence else f"sigma {best.sigma:.3f}"
-            )
+            how = f"confidence {best.confidence:.2f}" if math.isfinite(best.confidence) else f"sigma {best.sigma:.3f}"
             parts.append(f"{r.name}: {len(r.selected)} published ({how})")
         elif r.detections:
             parts.append(f"{r.name}: not published ({r.rejected})")

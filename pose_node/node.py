@@ -266,8 +266,7 @@ class PoseNode(LifecycleNode):
         try:  # never queued: a stream of them costs nothing
             if proc is not None:
                 proc.check_size(("rgb", "depth", "mask")[index], msg)
-        except InputProblem as exc:
-            self.health.count("images_too_large")
+        except InputProblem as exc:  # counted by its cause (images_too_large)
             self._problem(exc.cause, exc.level, str(exc), frame=False)
             return
         if sync is not None:
@@ -315,8 +314,6 @@ class PoseNode(LifecycleNode):
             except Exception as exc:  # a bad frame (or a bug): named, counted, and the worker goes on
                 try:
                     cause, level = cause_of(exc)
-                    if cause == "frame_too_old":
-                        self.health.count("frames_too_old")
                     text = str(exc) if cause != "internal_error" else f"{type(exc).__name__}: {exc}"
                     self._problem(cause, level, text)
                     self._requests.answer(frame.arrived, False, f"frame rejected ({cause}): {text}")
