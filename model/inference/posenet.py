@@ -106,20 +106,14 @@ class EdgeConv(nn.Module):
         return F.relu(self.conv(edge_features(x, idx))).max(dim=-1).values
 
 
-def _mlp(widths: list[int]) -> nn.Sequential:
+def _mlp(widths: list[int], per_point: bool = True) -> nn.Sequential:
+    """Layers of ``widths`` with ReLU between them: 1x1 convolutions over the points (``per_point``), or
+    linear layers on a global feature."""
+    layer = (lambda cin, cout: nn.Conv1d(cin, cout, 1)) if per_point else nn.Linear
     layers: list[nn.Module] = []
     for cin, cout in itertools.pairwise(widths[:-1]):
-        layers += [nn.Conv1d(cin, cout, 1), nn.ReLU(inplace=True)]
-    layers.append(nn.Conv1d(widths[-2], widths[-1], 1))
-    return nn.Sequential(*layers)
-
-
-def _linear_mlp(widths: list[int]) -> nn.Sequential:
-    """Linear layers with ReLU between them (a global feature's head)."""
-    layers: list[nn.Module] = []
-    for cin, cout in itertools.pairwise(widths[:-1]):
-        layers += [nn.Linear(cin, cout), nn.ReLU(True)]
-    layers.append(nn.Linear(widths[-2], widths[-1]))
+        layers += [layer(cin, cout), nn.ReLU(inplace=True)]
+    layers.append(layer(widths[-2], widths[-1]))
     return nn.Sequential(*layers)
 
 
@@ -157,8 +151,8 @@ class PoseNet(nn.Module):
         h1, h2, h3 = cfg.head
         n = cfg.n_objects
         self.t_head = _mlp([point_ch + t2, h1, h2, h3, 3 * n])
-        self.q_head = _linear_mlp([t2, h1, h2, h3, self.n_rot * 4 * n])
-        self.s_head = _linear_mlp([t2, h1, h2, h3, self.n_rot * n])
+        self.q_head = _mlp([t2, h1, h2, h3, self.n_rot * 4 * n], per_point=False)
+        self.s_head = _mlp([t2, h1, h2, h3, self.n_rot * n], per_point=False)
 
     def forward(self, rgb: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor):
         B, N, _ = points.shape
