@@ -145,7 +145,10 @@ class Client:
                             return True
             return False
 
-        assert wait_for(look, timeout), f"no '{suffix}' diagnostic status matching in {timeout} s"
+        if not wait_for(look, timeout):
+            with self.lock:
+                seen = [(s.name, s.message) for a in self.diags[start:] for s in a.status if s.name.endswith(": node")]
+            raise AssertionError(f"no '{suffix}' diagnostic status matching in {timeout} s; node statuses: {seen[-3:]}")
         return found[0]
 
 

@@ -142,7 +142,7 @@ def test_resolution_and_intrinsics_change_mid_stream(rig):
 
 
 def test_parameters_set_at_a_high_rate_while_frames_are_processed(rig):
-    changes = [
+    changes = [  # (name, another value), (name, the rig's value)
         ("max_sigma", 0.9),
         ("max_sigma", 1.0),
         ("icp_iters", 2),
@@ -188,15 +188,7 @@ def test_parameters_set_at_a_high_rate_while_frames_are_processed(rig):
     assert not errors, errors[:3]
     assert done[0] > 100  # hundreds of changes while three frames went through
     assert not any("internal_error" in s.message for a in rig.client.diags for s in a.status)
-    for name, default in (
-        ("max_sigma", 1.0),
-        ("icp_iters", 5),
-        ("verify_top_k", 10),
-        ("min_seg_score", 0.0),
-        ("diagnostics_period", 0.2),
-        ("max_working_pixels", 1280 * 960),
-    ):
-        _params(rig, **{name: default})
+    _params(rig, **dict(changes[1::2]))  # each pair's second value is the rig's own: the hammer stopped anywhere
 
 
 def test_an_image_over_max_image_pixels_is_refused_on_arrival_and_the_next_frame_is_answered(rig):
@@ -227,8 +219,12 @@ def test_a_frame_at_the_size_limit_is_answered_and_so_is_the_next_one(rig):
     t_ref = _translations(rig.client.arrays_at(ref))
     big = _resized(frame, 4000, 3000)  # 12 Mpx, under max_image_pixels (4096 x 4096)
     stamp = next_stamp()
-    rig.client.send(*frame_messages(big, stamp), node=rig.node)
-    t_big = _translations(rig.client.arrays_at(stamp, timeout=60))
+    _params(rig, max_age_ms=0.0)  # its ~60 MB can take over a second to arrive on a loaded 2-core machine
+    try:
+        rig.client.send(*frame_messages(big, stamp), node=rig.node)
+        t_big = _translations(rig.client.arrays_at(stamp, timeout=60))
+    finally:
+        _params(rig, max_age_ms=1000.0)
     common = sorted(set(t_ref) & set(t_big))
     assert len(common) >= 2, (sorted(t_ref), sorted(t_big))
     assert np.median([np.linalg.norm(t_ref[n] - t_big[n]) for n in common]) < 0.01

@@ -150,17 +150,12 @@ class Voter:
 
 @pytest.fixture(params=BACKENDS)
 def vote(request):
-    """One backend of ransac_vote (see Voter); the CUDA ones skip without a GPU, the kernel ones without nvcc
-    or when the kernel does not build or load (test_nvcc_builds_and_caches_the_kernel then fails loudly)."""
+    """One backend of ransac_vote (see Voter); the CUDA ones skip without a GPU, the kernel ones without nvcc.
+    Where nvcc (and a GPU) are there, a kernel that does not build, load or see the GPU fails the test."""
     name = request.param
-    lib = None
-    if name in ("kernel-host", "cuda-kernel"):
-        try:
-            lib = request.getfixturevalue("kernel_lib")
-        except (cb.KernelBuildError, OSError) as exc:
-            pytest.skip(f"the CUDA voting kernel cannot be built or loaded: {exc}")
-    if name == "cuda-kernel" and not cb.available():
-        pytest.skip(f"the CUDA voting kernel is unavailable: {cb.unavailable_reason()}")
+    lib = request.getfixturevalue("kernel_lib") if name in ("kernel-host", "cuda-kernel") else None
+    if name == "cuda-kernel":
+        assert cb.available(), f"the CUDA voting kernel is unavailable on a CUDA machine: {cb.unavailable_reason()}"
     return Voter(name, lib)
 
 
