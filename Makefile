@@ -15,9 +15,14 @@ venv: $(STAMP)
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): requirements.txt setup.py setup.cfg package.xml | $(PY)
+# vision_msgs and tf2_msgs come from no wheel: build_interfaces.py compiles interfaces/ into the venv once (and
+# again when those files change), unless the venv's Python can already import them (a sourced ROS install).
+INTERFACE_FILES := $(wildcard interfaces/*/* interfaces/*/msg/*) scripts/build_interfaces.py
+
+$(STAMP): requirements.txt setup.py setup.cfg package.xml $(INTERFACE_FILES) | $(PY)
 	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
 	$(PY) -m pip install --disable-pip-version-check -q --no-deps -e .
+	$(PY) scripts/build_interfaces.py --prefix $(VENV)
 	@touch $(STAMP)
 
 lint: $(STAMP)

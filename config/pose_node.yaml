@@ -93,6 +93,8 @@
     max_age_ms: 1000.0
     # /diagnostics: WARN "no input", naming the silent topics, after this long without a synchronised frame [s]
     stale_after_s: 2.0
+    # poses per instance in ~/detections: the kept one, then distinct next-best ones with their confidence
+    hypotheses_per_detection: 1
     # instance ids: a published instance continues the last frames' instance within this many diameters
     id_gate: 0.5
     # instance ids: an instance unseen for longer than this [s] is forgotten
@@ -101,6 +103,10 @@
     trigger_mode: false
     # how long an ~/estimate call waits for the next synchronised frame to be processed [s]
     trigger_timeout_s: 5.0
+    # broadcast each published instance on /tf (child frame <tf_prefix><object>_<instance id>)
+    publish_tf: false
+    # the /tf child frames' prefix
+    tf_prefix: rgbd_pose/
     # publish ~/markers (MarkerArray of the meshes at their poses)
     publish_markers: false
     # publish ~/debug_image (projected model points and axes)

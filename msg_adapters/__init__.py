@@ -25,11 +25,15 @@ from .image import INVALID_DEPTH, RGBD, depth_to_metres, image_to_numpy, numpy_t
 from .markers import marker_array, mesh_marker
 from .overlay import OverlayPose, debug_image, draw_overlay
 from .poses import (
+    UNKNOWN_COVARIANCE,
+    covariance_msg,
     pose_array,
     pose_array_to_matrices,
     pose_msg,
     pose_stamped,
     pose_to_matrix,
+    pose_with_covariance,
+    pose_with_covariance_stamped,
     quaternion_to_ros,
     ros_to_quaternion,
 )
@@ -73,11 +77,15 @@ __all__ = [
     "mesh_marker",
     "numpy_to_image",
     "ns_to_stamp",
+    "UNKNOWN_COVARIANCE",
+    "covariance_msg",
     "pose_array",
     "pose_array_to_matrices",
     "pose_msg",
     "pose_stamped",
     "pose_to_matrix",
+    "pose_with_covariance",
+    "pose_with_covariance_stamped",
     "quaternion_to_ros",
     "rgbd_to_numpy",
     "stamp_to_ns",

@@ -1,9 +1,11 @@
-"""(R, t) <-> geometry_msgs Pose, PoseStamped and PoseArray.
+"""(R, t) <-> geometry_msgs Pose, PoseStamped, PoseArray and PoseWithCovariance(Stamped).
 
 This module is the one place where the internal (w, x, y, z) quaternion order
 meets ROS's (x, y, z, w): :func:`quaternion_to_ros` and :func:`ros_to_quaternion`.
 Poses are model-to-camera (``R_m2c``, ``t_m2c`` [m]) in the optical frame of the
 image they were computed from; the header (stamp and frame_id) is that image's.
+A covariance is 6 x 6 in ROS's order (x, y, z, rotation about X, Y, Z) in m^2 and rad^2, in that
+frame; an unknown one goes out as ``UNKNOWN_COVARIANCE`` (element 0 is -1, sensor_msgs' convention).
 """
 
 from __future__ import annotations
@@ -11,7 +13,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Quaternion
+from geometry_msgs.msg import (
+    Point,
+    Pose,
+    PoseArray,
+    PoseStamped,
+    PoseWithCovariance,
+    PoseWithCovarianceStamped,
+    Quaternion,
+)
 from std_msgs.msg import Header
 
 from .errors import InvalidPoseError
@@ -63,6 +73,37 @@ def pose_array(R_m2c: Sequence[np.ndarray], t_m2c: Sequence[np.ndarray], header:
     if len(R_m2c) != len(t_m2c):
         raise InvalidPoseError(f"got {len(R_m2c)} rotations but {len(t_m2c)} translations")
     return PoseArray(header=copy_header(header), poses=[pose_msg(R, t) for R, t in zip(R_m2c, t_m2c, strict=True)])
+
+
+UNKNOWN_COVARIANCE = np.concatenate([[-1.0], np.zeros(35)])
+
+
+def covariance_msg(covariance: np.ndarray | None) -> np.ndarray:
+    """A 6 x 6 covariance -> the message's 36 row-major float64 values; None -> ``UNKNOWN_COVARIANCE``.
+
+    Raises:
+        InvalidPoseError: not a finite, symmetric, positive semi-definite 6 x 6 matrix.
+    """
+    if covariance is None:
+        return UNKNOWN_COVARIANCE.copy()
+    C = np.asarray(covariance, dtype=np.float64)
+    if C.shape != (6, 6) or not np.isfinite(C).all():
+        raise InvalidPoseError(f"covariance must be a finite 6x6 matrix, got shape {C.shape}")
+    if not np.allclose(C, C.T, rtol=1e-9, atol=1e-12) or np.linalg.eigvalsh(C).min() < -1e-12:
+        raise InvalidPoseError("covariance must be symmetric positive semi-definite")
+    return C.reshape(36).copy()
+
+
+def pose_with_covariance(R_m2c: np.ndarray, t_m2c: np.ndarray, covariance: np.ndarray | None) -> PoseWithCovariance:
+    """geometry_msgs/PoseWithCovariance of a pose and its 6 x 6 covariance (None: unknown)."""
+    return PoseWithCovariance(pose=pose_msg(R_m2c, t_m2c), covariance=covariance_msg(covariance))
+
+
+def pose_with_covariance_stamped(
+    R_m2c: np.ndarray, t_m2c: np.ndarray, covariance: np.ndarray | None, header: Header
+) -> PoseWithCovarianceStamped:
+    """PoseWithCovarianceStamped carrying the input image's header."""
+    return PoseWithCovarianceStamped(header=copy_header(header), pose=pose_with_covariance(R_m2c, t_m2c, covariance))
 
 
 def pose_to_matrix(pose: Pose) -> tuple[np.ndarray, np.ndarray]:

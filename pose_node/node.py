@@ -1,11 +1,11 @@
-"""The rclpy lifecycle node: RGB-D + CameraInfo in, a PoseStamped per object and diagnostics out.
+"""The rclpy lifecycle node: RGB-D + CameraInfo in; poses, detections and diagnostics out.
 
 This module only wires ROS to the parts below it (docs/node.md):
 * subscription callbacks refuse oversized images (``FrameProcessor.check_size``) and hand the
   rest to the approximate-time synchroniser (sync.py); a completed set goes into a one-slot
   mailbox (worker.py: newer replaces older, counted as dropped), so callbacks never wait;
 * one worker thread takes the newest set, runs ``FrameProcessor`` (processing.py: decode,
-  segmentation, pose network, voting, refinement, thresholds) and publishes; between stages it
+  segmentation, pose network, voting, refinement, thresholds) and publishes (outputs.py); between stages it
   abandons the frame when the node stops or is deactivated, so nothing is published after that;
 * a timer publishes /diagnostics from ``NodeHealth`` and the statuses of health.py;
 * ``~/estimate`` (std_srvs/Trigger, its own callback group) answers with the next synchronised
@@ -24,7 +24,6 @@ import traceback
 from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import Node as LifecycleNode
@@ -33,19 +32,12 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
-from visualization_msgs.msg import MarkerArray
 
 from model.inference.checkpoint import CheckpointObject
 from model.inference.pipeline import Cancelled
 from msg_adapters import (
-    OverlayPose,
-    debug_image,
     diagnostic_array,
     diagnostic_status,
-    marker_array,
-    mesh_marker,
-    pose_array,
-    pose_stamped,
     stamp_to_ns,
 )
 
@@ -59,6 +51,7 @@ from .health import (
     stale_reports,
     sync_notes,
 )
+from .outputs import Outputs
 from .params import check_value
 from .processing import FrameProcessor, InputProblem, Outcome, check_age
 from .ros_params import as_double, declare_all
@@ -73,9 +66,6 @@ _QOS_OVERRIDES = {"qos_overriding_options": QoSOverridingOptions.with_default_po
 def _sensor_qos() -> QoSProfile:
     """The inputs' default QoS (sensor data: best effort, keep last 5); a new one each, as overrides change it."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
-
-
-_COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
 
 
 @dataclass
@@ -97,8 +87,8 @@ class PoseNode(LifecycleNode):
         self.state = "unconfigured"  # the lifecycle state, as the transitions below leave it
         self.config_error = ""  # why the last configure failed
         self._proc: FrameProcessor | None = None  # checkpoint, pipeline, object tables
-        self._pubs: dict[str, tuple] = {}  # object name -> (pose, poses)
-        self._markers_pub = self._debug_pub = None
+        self._outputs: Outputs | None = None  # the publishers, while configured (outputs.py)
+        self._object_info = None  # the VisionInfo ~/object_info latches on activation
         self._subs = []
         self._infos = LatestBySize()  # CameraInfo per image size: a resolution change keeps both usable
         self._topics: list[str] = []  # rgb, depth[, mask]: the synchroniser's inputs, in its order
@@ -159,13 +149,14 @@ class PoseNode(LifecycleNode):
             self._proc, self.config_error = None, str(exc)
             return TransitionCallbackReturn.FAILURE
         self.config_error = ""
-        for o in self.objects:
-            self._pubs[o.name] = (
-                self.create_lifecycle_publisher(PoseStamped, f"~/{o.name}/pose", 10, **_QOS_OVERRIDES),
-                self.create_lifecycle_publisher(PoseArray, f"~/{o.name}/poses", 10, **_QOS_OVERRIDES),
+        self._outputs = Outputs(self, self.objects, self._proc.class_of_name, self.p, _QOS_OVERRIDES)
+        try:
+            self._object_info = self._outputs.write_object_info(
+                str(self._proc.pipeline.checkpoint), self._proc.description
             )
-        self._markers_pub = self.create_lifecycle_publisher(MarkerArray, "~/markers", 1, **_QOS_OVERRIDES)
-        self._debug_pub = self.create_lifecycle_publisher(Image, "~/debug_image", 1, **_QOS_OVERRIDES)
+        except OSError as exc:  # ~/object_info then points nowhere; the poses do not depend on it
+            self.get_logger().warning(f"cannot write the object info file: {exc}")
+            self._object_info = None
         mask = [self.p("mask_topic")] if self.p("use_external_mask") else []
         self._topics = [self.p("rgb_topic"), self.p("depth_topic"), *mask]
         self._sync = ApproximateTimeSync(
@@ -199,7 +190,10 @@ class PoseNode(LifecycleNode):
         self._last_synced = time.monotonic()
         self._active.set()
         self.state = "active"
-        return super().on_activate(state)
+        result = super().on_activate(state)
+        if self._object_info is not None:  # latched: late subscribers get it too
+            self._outputs.object_info.publish(self._object_info)
+        return result
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         with self._publish_lock:  # a frame being published finishes first; none is published after this
@@ -243,11 +237,10 @@ class PoseNode(LifecycleNode):
     def _teardown(self) -> None:
         self._destroy_subscriptions()
         self._stop_worker()
-        pubs = [p for pair in self._pubs.values() for p in pair] + [self._markers_pub, self._debug_pub]
-        for pub in pubs:
+        for pub in self._outputs.all() if self._outputs is not None else []:
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
-        self._pubs, self._markers_pub, self._debug_pub = {}, None, None
+        self._outputs = self._object_info = None
         self._proc = self._sync = None
 
     def destroy_node(self):
@@ -352,35 +345,7 @@ class PoseNode(LifecycleNode):
         return out
 
     def _publish(self, proc: FrameProcessor, out: Outcome) -> None:
-        overlay, markers = [], []
-        want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
-        header = out.frame.header
-        for r in out.objects:
-            o, ok = r.obj, r.selected
-            pose_pub, poses_pub = self._pubs[o.name]
-            if r.pose is not None:  # the instance it followed, while published (tracking.py)
-                pose_pub.publish(pose_stamped(r.pose.R_m2c, r.pose.t_m2c, header))
-            poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
-            colour = _COLORS[(proc.class_of_name[o.name] - 1) % len(_COLORS)]
-            for k, d in enumerate(ok):  # built only when enabled: a mesh marker costs ~10 ms per pose
-                if want_debug:
-                    overlay.append(OverlayPose(d.R_m2c, d.t_m2c, o.model_points.numpy(), colour, o.name))
-                if want_markers:
-                    markers.append(
-                        mesh_marker(
-                            o.mesh_vertices.numpy(),
-                            o.mesh_faces.numpy(),
-                            d.R_m2c,
-                            d.t_m2c,
-                            header,
-                            ns=o.name,
-                            marker_id=k,
-                        )
-                    )
-        if want_markers:
-            self._markers_pub.publish(marker_array(markers))
-        if want_debug:
-            self._debug_pub.publish(debug_image(out.frame.rgb, out.frame.camera.K, overlay, header))
+        self._outputs.publish(out)
         published = {o.obj_id: o.name for o in self.objects}
         reports = object_reports(out, published, self.p("warn_sigma"), self.p("warn_inlier_ratio"))
         self.health.frame_done(reports, out.n_detections)

@@ -9,6 +9,7 @@ is checked against this one by test/test_node_params.py.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -281,6 +282,14 @@ PARAMS: tuple[Param, ...] = (
         "frame arrived for this long while active; object statuses then stop repeating the last frame",
         range=(0.1, 3600.0),
     ),
+    _from(
+        "pipeline.hypotheses_per_detection",
+        "hypotheses_per_detection",
+        "poses per instance in ~/detections: the kept one, then the next-best verified ones (other anchors and "
+        "twins) that turn at least 20 degrees from each kept one and are no symmetry of it, each scored by its "
+        "confidence; for a planner's second try when the first pose is ambiguous",
+        range=(1, 20),
+    ),
     Param(
         "id_gate",
         0.5,
@@ -306,6 +315,19 @@ PARAMS: tuple[Param, ...] = (
         "how long an ~/estimate call waits for the next synchronised frame to be processed",
         range=(0.1, 600.0),
     ),
+    Param(
+        "publish_tf",
+        False,
+        "broadcast each published instance on /tf: parent = the image's optical frame, child = "
+        "<tf_prefix><object>_<instance id>",
+        read_only=True,
+    ),
+    Param(
+        "tf_prefix",
+        "rgbd_pose/",
+        "the /tf child frames' prefix (letters, digits, _ and /, not starting with /)",
+        read_only=True,
+    ),
     Param("publish_markers", False, "publish ~/markers (MarkerArray of the meshes at their poses)"),
     Param("publish_debug", False, "publish ~/debug_image (projected model points and axes)"),
     Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", range=(0.05, 60.0)),
@@ -313,6 +335,7 @@ PARAMS: tuple[Param, ...] = (
 )
 
 BY_NAME = {p.name: p for p in PARAMS}
+_FRAME_PREFIX = re.compile(r"([A-Za-z0-9_][A-Za-z0-9_/]*)?")
 
 # the node's inputs: (key, parameter of its topic, message type, what it carries)
 INPUTS = (
@@ -370,6 +393,8 @@ def check_value(name: str, value) -> str | None:
         return f"{name}={value!r} is outside [{p.range[0]}, {p.range[1]}]"
     if p.choices is not None and value not in p.choices:
         return f"{name}={value!r} is not one of {', '.join(p.choices)}"
+    if name == "tf_prefix" and not _FRAME_PREFIX.fullmatch(value):
+        return f"tf_prefix={value!r}: a frame id prefix takes letters, digits, _ and /, and does not start with /"
     return None
 
 

@@ -1,4 +1,5 @@
-"""``rgbd-pose calibrate``: fit a checkpoint's detection confidence (model/inference/confidence.py).
+"""``rgbd-pose calibrate``: fit a checkpoint's detection confidence (model/inference/confidence.py) and
+pose covariance (model/inference/uncertainty.py).
 
 The checkpoint runs with pose_node's defaults on the robustness suite's ``calib`` splits
 (rendered when missing: the training generators' settings with seeds of their own, so that
@@ -6,6 +7,10 @@ nothing held out or used for choices is fitted on). Every non-degenerate detecti
 does not overlap a too-hidden instance is an example, labelled right when it names the
 instance's object, overlaps its visible box by IoU >= 0.5 and has ADD(-S) < 0.1 diameter
 (evaluate's detections.csv). The logistic fit goes to the checkpoint's ``confidence.json``.
+
+The covariance is fitted on the same runs, on the detections pose_node would publish (its default
+thresholds, with the confidence just fitted) that found an instance of their object: their error
+vectors against it, from evaluate's detections.csv. It goes to the checkpoint's ``covariance.json``.
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from model.inference.confidence import CONFIDENCE_FILE, FEATURES, ConfidenceModel, fit_confidence
+from model.inference.pipeline import PublishThresholds
+from model.inference.uncertainty import COVARIANCE_FILE, CovarianceModel, error_components, fit_covariance
+from model.inference.uncertainty import FEATURES as COV_FEATURES
 
 from . import robustness
 
@@ -28,6 +36,38 @@ def detection_examples(eval_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return X, np.array([r["pose_right"] == "1" for r in rows], dtype=np.float64)
 
 
+def covariance_examples(
+    eval_dir: str | Path, confidence: ConfidenceModel, publish: PublishThresholds | None = None
+) -> tuple[np.ndarray, list[dict]]:
+    """(covariance features N x len(COV_FEATURES), error_components per detection) of an evaluate output's
+    true detections that ``publish`` accepts, their confidence recomputed by ``confidence``."""
+    publish = publish or PublishThresholds()
+    with open(Path(eval_dir) / "detections.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["first_stage"] == "true"]
+    feats, samples = [], []
+    for r in rows:
+        conf = confidence(np.array([float(r[f"f_{n}"]) for n in FEATURES]))
+        if not (
+            float(r["sigma"]) <= publish.max_sigma
+            and float(r["inlier_ratio"]) >= publish.min_inlier_ratio
+            and float(r["seg_score"]) >= publish.min_seg_score
+            and conf >= publish.min_confidence
+        ):
+            continue
+        v = {k: float(r[k]) for k in r if k.startswith(("t_", "err_", "axis_"))}
+        axis = np.array([v["axis_x"], v["axis_y"], v["axis_z"]])
+        feats.append([float(r[f"c_{n}"]) for n in COV_FEATURES])
+        samples.append(
+            error_components(
+                np.array([v["err_tx"], v["err_ty"], v["err_tz"]]),
+                np.array([v["err_rx"], v["err_ry"], v["err_rz"]]),
+                np.array([v["t_x"], v["t_y"], v["t_z"]]),
+                axis if np.linalg.norm(axis) > 0 else None,
+            )
+        )
+    return np.array(feats, dtype=np.float64).reshape(-1, len(COV_FEATURES)), samples
+
+
 def calibrate(
     checkpoint: str | Path,
     data: str | Path,
@@ -38,9 +78,10 @@ def calibrate(
     progress: bool = True,
     objects_yaml: str | Path | None = None,
     workers: int | None = None,
-) -> ConfidenceModel:
-    """Fit and save (``out``, default the checkpoint's confidence.json) the confidence of ``checkpoint``'s
-    detections on ``splits``; ``work`` gets one evaluation folder per split."""
+) -> tuple[ConfidenceModel, CovarianceModel]:
+    """Fit and save the confidence and the covariance of ``checkpoint``'s detections on ``splits``
+    (``out``: a folder for confidence.json and covariance.json, default the checkpoint); ``work`` gets
+    one evaluation folder per split."""
     from model.offline.evaluate import evaluate
     from pose_node.params import default_params, pipeline_config
 
@@ -67,5 +108,12 @@ def calibrate(
     model = fit_confidence(
         X, y, fitted_on={"splits": [s.name for s in splits], "detections": len(y), "right": int(y.sum())}
     )
-    model.save(Path(out) if out else Path(checkpoint) / CONFIDENCE_FILE)
-    return model
+    out = Path(out) if out else Path(checkpoint)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / CONFIDENCE_FILE)
+    parts = [covariance_examples(Path(work) / s.name, model) for s in splits]
+    F = np.concatenate([p[0] for p in parts])
+    samples = [x for p in parts for x in p[1]]
+    cov = fit_covariance(F, samples, fitted_on={"splits": [s.name for s in splits], "detections": len(samples)})
+    cov.save(out / COVARIANCE_FILE)
+    return model, cov

@@ -118,13 +118,14 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from model.inference.checkpoint import resolve_checkpoint
     from model.inference.confidence import CONFIDENCE_FILE
+    from model.inference.uncertainty import COVARIANCE_FILE
 
     from . import robustness
     from .calibrate import calibrate
 
     splits = robustness.select(robustness.load_suite(args.suite), args.splits, "calib")
     ckpt = resolve_checkpoint(args.checkpoint)
-    model = calibrate(
+    model, cov = calibrate(
         ckpt,
         args.data,
         splits,
@@ -139,7 +140,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         f"fitted on {fit.get('detections')} detections ({fit.get('right')} right) of {fit.get('splits')}: "
         + ", ".join(f"{n} {w:+.2f}" for n, w in zip(model.features, model.weights, strict=True))
     )
-    print(f"wrote {args.out or Path(ckpt) / CONFIDENCE_FILE}")
+    for name, v in (cov.fitted_on or {}).get("components", {}).items():
+        print(f"covariance {name}: {v['samples']} error samples, likelihood fit scaled by {v['scale']:.2f}")
+    out = Path(args.out or ckpt)
+    print(f"wrote {out / CONFIDENCE_FILE} and {out / COVARIANCE_FILE}")
     return 0
 
 
@@ -490,11 +494,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "calibrate",
-        help="fit a checkpoint's detection confidence (confidence.json) on the robustness suite's calib splits",
+        help="fit a checkpoint's detection confidence (confidence.json) and pose covariance (covariance.json) on "
+        "the robustness suite's calib splits",
     )
     p.add_argument("--data", required=True, help="dataset folder of the suite's splits (rendered when missing)")
     p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped checkpoints/demo)")
-    p.add_argument("--out", default=None, help="confidence file to write (default: the checkpoint's confidence.json)")
+    p.add_argument(
+        "--out", default=None, help="folder for confidence.json and covariance.json (default: the checkpoint)"
+    )
     p.add_argument("--work", default="eval/calibrate", help="evaluation folders (default: %(default)s)")
     p.add_argument("--suite", default=None, help="suite YAML (default: config/robustness_suite.yaml)")
     p.add_argument("--splits", nargs="+", metavar="NAME", help="only these calib splits (default: every one)")

@@ -8,6 +8,7 @@ package's loopback Fast DDS profile, and a ROS_DOMAIN_ID of this run's own
 
 import os
 import random
+import tempfile
 
 import pytest
 import torch
@@ -16,6 +17,8 @@ from rgbd_pose.resources import apply_loopback_dds, pick_domain_id
 
 _seed = os.environ.get("RGBD_POSE_TEST_DOMAIN_SEED")
 DDS_ENV = apply_loopback_dds(pick_domain_id(int(_seed) if _seed else None))
+# what nodes write under $ROS_HOME (logs, pose_node's object info) stays out of the user's ~/.ros
+os.environ["ROS_HOME"] = tempfile.mkdtemp(prefix="rgbd_pose_test_ros_home_")
 
 
 @pytest.fixture(autouse=True)

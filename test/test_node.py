@@ -35,11 +35,13 @@ rclpy = pytest.importorskip("rclpy")
 
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from geometry_msgs.msg import PoseArray, PoseStamped  # noqa: E402
+from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
+from tf2_msgs.msg import TFMessage  # noqa: E402
+from vision_msgs.msg import Detection3DArray, VisionInfo  # noqa: E402
 
 from model.inference.pipeline import most_confident_first  # noqa: E402
 from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
@@ -77,7 +79,8 @@ class Client:
         self.node = rclpy.create_node(f"test_{tag}", context=context)
         self.node_name = node_name  # statuses are this node's only: other nodes in the test share /diagnostics
         self.lock = threading.Lock()
-        self.arrays, self.poses, self.diags = {}, {}, []
+        self.arrays, self.poses, self.covs, self.diags = {}, {}, {}, []
+        self.detections, self.tf = {}, {}  # stamp -> Detection3DArray / the TFMessages' transforms
         self.sent = 0  # len(self.diags) when the last send() began
         for name in names:
             self.node.create_subscription(
@@ -86,7 +89,15 @@ class Client:
             self.node.create_subscription(
                 PoseStamped, f"/{node_name}/{name}/pose", lambda m, n=name: self._add(self.poses, n, m), 10
             )
+            self.node.create_subscription(
+                PoseWithCovarianceStamped,
+                f"/{node_name}/{name}/pose_with_covariance",
+                lambda m, n=name: self._add(self.covs, n, m),
+                10,
+            )
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diag, 50)
+        self.node.create_subscription(Detection3DArray, f"/{node_name}/detections", self._detections, 10)
+        self.node.create_subscription(TFMessage, "/tf", self._tf, 100)
         q = qos_profile_sensor_data
         self.topics = camera_topics(prefix)  # where the node under test listens (its defaults, under prefix)
         self.rgb = self.node.create_publisher(Image, self.topics["rgb"], q)
@@ -98,6 +109,15 @@ class Client:
     def _add(self, store, name, msg):
         with self.lock:
             store.setdefault(ns_of(msg.header.stamp), {})[name] = msg
+
+    def _detections(self, msg):
+        with self.lock:
+            self.detections[ns_of(msg.header.stamp)] = msg
+
+    def _tf(self, msg):
+        with self.lock:
+            for tr in msg.transforms:
+                self.tf.setdefault(ns_of(tr.header.stamp), []).append(tr)
 
     def _diag(self, msg):
         with self.lock:
@@ -173,7 +193,12 @@ def rig(assets):
     ctx = Context()
     rclpy.init(context=ctx)
     node = PoseNode(
-        context=ctx, parameter_overrides=[Parameter("checkpoint", value=str(assets.ckpt)), *OPEN_THRESHOLDS]
+        context=ctx,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(assets.ckpt)),
+            Parameter("publish_tf", value=True),
+            *OPEN_THRESHOLDS,
+        ],
     )
     assert node.trigger_configure().name == "SUCCESS"
     assert node.trigger_activate().name == "SUCCESS"
@@ -242,6 +267,19 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
             assert msg.header.frame_id == "cam_optical"
             np.testing.assert_allclose(pose_to_matrix(msg.pose)[1], pose_to_matrix(arrays[name].poses[0])[1])
         assert set(rig.client.poses.get(stamp, {})) == {objects[d.obj_id].name for d in dets}
+        # with each PoseStamped, the same pose with the offline pipeline's calibrated covariance
+        wait_for(lambda s=stamp, n=n_classes: len(rig.client.covs.get(s, {})) == n, 5)
+        assert set(rig.client.covs.get(stamp, {})) == set(rig.client.poses[stamp])
+        for name, msg in rig.client.covs[stamp].items():
+            assert msg.header.frame_id == "cam_optical" and ns_of(msg.header.stamp) == stamp
+            R, t = pose_to_matrix(msg.pose.pose)
+            R0, t0 = pose_to_matrix(rig.client.poses[stamp][name].pose)
+            np.testing.assert_allclose(t, t0)
+            np.testing.assert_allclose(R, R0, atol=1e-9)
+            d = min((d for d in dets if objects[d.obj_id].name == name), key=lambda d: np.linalg.norm(d.t_m2c - t))
+            assert d.covariance is not None, "the shipped checkpoint carries covariance.json"
+            np.testing.assert_allclose(np.asarray(msg.pose.covariance).reshape(6, 6), d.covariance, rtol=1e-6)
+        assert_detections_match(rig, stamp, arrays, dets, "cam_optical")
         published = [
             SimpleNamespace(obj_id=objects_id, R_m2c=R, t_m2c=t, sigma=None, degenerate=False)
             for objects_id, o in objects.items()
@@ -269,6 +307,129 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
     node_status = rig.client.status("node", lambda s: int(values(s)["frames_processed"]) >= 3)
     v = values(node_status)
     assert float(v["latency_p50_ms"]) > 0 and v["device"] == "cpu" and str(rig.ckpt) in v["model"]
+
+
+def assert_detections_match(rig, stamp, arrays, dets, frame_id):
+    """~/detections holds every published instance (the PoseArrays' poses), with its object's name, its
+    confidence, the offline covariance, the model's box and an id; /tf has one frame per instance at its pose."""
+    from pose_node.outputs import extents
+
+    assert wait_for(lambda: stamp in rig.client.detections, 10), "no ~/detections for the frame"
+    msg = rig.client.detections[stamp]
+    assert msg.header.frame_id == frame_id and ns_of(msg.header.stamp) == stamp
+    by_name = {}
+    for det in msg.detections:
+        assert det.header.frame_id == frame_id and ns_of(det.header.stamp) == stamp
+        by_name.setdefault(det.results[0].hypothesis.class_id, []).append(det)
+    objects = {o.name: o for o in rig.objects}
+    assert {n: len(v) for n, v in by_name.items()} == {n: len(a.poses) for n, a in arrays.items() if a.poses}
+    for name, got in by_name.items():
+        for det, pose in zip(got, arrays[name].poses, strict=True):  # the same order: most confident first
+            R, t = pose_to_matrix(det.results[0].pose.pose)
+            R0, t0 = pose_to_matrix(pose)
+            np.testing.assert_allclose(t, t0)
+            np.testing.assert_allclose(R, R0, atol=1e-9)
+            d = min((d for d in dets if objects[name].obj_id == d.obj_id), key=lambda d: np.linalg.norm(d.t_m2c - t))
+            assert det.results[0].hypothesis.score == pytest.approx(d.confidence)
+            np.testing.assert_allclose(np.asarray(det.results[0].pose.covariance).reshape(6, 6), d.covariance)
+            size = det.bbox.size
+            np.testing.assert_allclose([size.x, size.y, size.z], extents(objects[name]))
+            np.testing.assert_allclose(pose_to_matrix(det.bbox.center)[1], t)
+            assert det.id.startswith(f"{name}_") and det.id[len(name) + 1 :].isdigit()
+    ids = [det.id for det in msg.detections]
+    assert len(set(ids)) == len(ids)
+    assert wait_for(lambda: len(rig.client.tf.get(stamp, [])) == len(ids), 10), "no /tf frame per instance"
+    tfs = {tr.child_frame_id: tr for tr in rig.client.tf[stamp]}
+    assert set(tfs) == {f"rgbd_pose/{i}" for i in ids}
+    for det in msg.detections:
+        tr = tfs[f"rgbd_pose/{det.id}"]
+        assert tr.header.frame_id == frame_id
+        p = det.results[0].pose.pose
+        got = [tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z]
+        np.testing.assert_allclose(got, [p.position.x, p.position.y, p.position.z])
+        q = tr.transform.rotation
+        np.testing.assert_allclose(
+            [q.x, q.y, q.z, q.w], [p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+        )
+    return msg
+
+
+def test_ids_stay_put_on_a_static_scene_with_fresh_noise_over_detections_and_tf(rig):
+    """With the node's own publish thresholds (what a user gets): the same ids frame after frame."""
+    from pose_node.params import BY_NAME
+
+    thresholds = ("max_sigma", "min_inlier_ratio", "min_seg_score", "min_confidence")
+    assert all(
+        r.successful for r in _set(rig.client.node, rig.node.get_name(), {n: BY_NAME[n].default for n in thresholds})
+    )
+    frame = good_frame(rig)
+    rng = np.random.default_rng(11)
+    labels = []
+    try:
+        for _ in range(6):
+            noisy = SimpleNamespace(**vars(frame))
+            depth = frame.depth_m + rng.normal(0, 0.001, frame.depth_m.shape)
+            noisy.depth_m = np.where(frame.depth_m > 0, depth, 0).astype(np.float32)
+            noisy.rgb = np.clip(frame.rgb + rng.normal(0, 3, frame.rgb.shape), 0, 255).astype(np.uint8)
+            stamp = next_stamp()
+            rig.client.send(*frame_messages(noisy, stamp, frame_id="cam_optical"), node=rig.node)
+            rig.client.arrays_at(stamp)
+            assert wait_for(lambda s=stamp: s in rig.client.detections, 10)
+            labels.append(sorted(d.id for d in rig.client.detections[stamp].detections))
+            assert len(labels[-1]) >= 2, f"the scene's instances are published in every frame: {labels}"
+            assert wait_for(lambda s=stamp: s in rig.client.tf, 10)
+            frames = sorted(t.child_frame_id for t in rig.client.tf[stamp])
+            assert frames == sorted(f"rgbd_pose/{i}" for i in labels[-1])
+    finally:
+        _set(rig.client.node, rig.node.get_name(), {p.name: p.value for p in OPEN_THRESHOLDS if p.name in thresholds})
+    seen = set().union(*map(set, labels))
+    # zero id changes: no instance got a second id (an instance that drops out and back keeps its id)
+    assert len(seen) == max(map(len, labels)), labels
+
+
+def test_object_info_is_latched_and_points_to_the_object_set(rig):
+    import yaml
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    got = []
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    sub = rig.client.node.create_subscription(VisionInfo, "/pose_node/object_info", got.append, qos)  # joins late
+    try:
+        assert wait_for(lambda: got, 10), "a late subscriber gets the latched VisionInfo"
+        info = got[0]
+        assert "rgbd_pose" in info.method and os.path.isfile(info.database_location)
+        doc = yaml.safe_load(open(info.database_location).read())
+        assert [o["class_id"] for o in doc["objects"]] == [o.name for o in rig.objects]
+        for entry, o in zip(doc["objects"], rig.objects, strict=True):
+            assert entry["obj_id"] == o.obj_id and entry["diameter_m"] == pytest.approx(o.diameter, abs=1e-6)
+            assert (entry["continuous_axis"] is None) == (o.continuous_axis is None)
+            assert len(entry["symmetries_discrete"]) == len(o.symmetries_discrete)
+        assert "optical frame" in doc["model_frame"]
+        import zlib
+
+        assert info.database_version == zlib.crc32(open(info.database_location, "rb").read()) & 0x7FFFFFFF
+    finally:
+        rig.client.node.destroy_subscription(sub)
+
+
+def test_next_best_hypotheses_reach_detections_when_asked_for_at_run_time(rig):
+    frame = good_frame(rig)
+    assert _set(rig.client.node, rig.node.get_name(), {"hypotheses_per_detection": 3})[0].successful
+    try:
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(frame, stamp, frame_id="cam_optical"), node=rig.node)
+        rig.client.arrays_at(stamp)
+        assert wait_for(lambda: stamp in rig.client.detections, 10)
+        dets = rig.client.detections[stamp].detections
+        assert dets and all(1 <= len(d.results) <= 3 for d in dets)
+        assert any(len(d.results) > 1 for d in dets), "some instance has a distinct next-best pose"
+        for d in dets:
+            assert len({r.hypothesis.class_id for r in d.results}) == 1
+            assert all(0.0 <= r.hypothesis.score <= 1.0 for r in d.results)
+            assert all(r.pose.covariance[0] == -1.0 for r in d.results[1:])  # unknown for the next-best
+            assert d.results[0].pose.covariance[0] > 0
+    finally:
+        assert _set(rig.client.node, rig.node.get_name(), {"hypotheses_per_detection": 1})[0].successful
 
 
 def good_frame(rig, k=0):
@@ -661,6 +822,8 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         "max_instances:=1000",
         "-p",
         "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder",
+        "-p",
+        "publish_tf:=true",
     ]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = Context()
@@ -683,6 +846,10 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         dets = offline(assets, frame)
         assert dets, "the frame gives detections to compare"
         assert_same_poses(arrays, dets, assets.objects)
+        # vision_msgs and tf2_msgs across processes: the detections and their frames, as in-process
+        assert_detections_match(
+            SimpleNamespace(client=client, objects=assets.objects), stamp, arrays, dets, "xproc_optical"
+        )
         # ~/estimate across processes: the call waits in its own callback group while frames come in
         from std_srvs.srv import Trigger
 

@@ -62,6 +62,9 @@ class PipelineConfig:
     # the segmentation network's input is at most this many pixels, whatever the image size and focal
     # length ask for (SegNetConfig.input_focal): its time and memory have a ceiling
     max_seg_pixels: int = 1280 * 960
+    # poses per detection: the kept one, then the next-best verified hypotheses (other anchors, twins) that are
+    # not within ALTERNATIVE_MIN_ANGLE_DEG of a kept one or a symmetry of it, each with its confidence
+    hypotheses_per_detection: int = 1
 
     @classmethod
     def paper(cls, **overrides) -> PipelineConfig:
@@ -103,6 +106,18 @@ class PipelineConfig:
     def refines(self) -> bool:
         """Verification or ICP runs (both need the objects' model points)."""
         return self.verify_top_k > 0 or self.icp_iters > 0
+
+
+ALTERNATIVE_MIN_ANGLE_DEG = 20.0  # a next-best pose must turn at least this far from every kept one
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """A next-best pose of a detection (``Detection.alternatives``)."""
+
+    R_m2c: np.ndarray  # 3 x 3
+    t_m2c: np.ndarray  # (3,) [m]
+    confidence: float  # the ConfidenceModel's p(right) of this pose; NaN without one
 
 
 class Cancelled(Exception):
@@ -151,6 +166,14 @@ class Detection:
     # p(the pose is right) from the checkpoint's ConfidenceModel (model/inference/confidence.py); NaN without one
     confidence: float = float("nan")
     features: np.ndarray | None = None  # model/inference/confidence.py's FEATURES, when the pipeline computes them
+    # the spread [m] of the voting inliers' lines about the voted centre (model/inference/uncertainty.py)
+    vote_spread_m: float = float("nan")
+    # model/inference/uncertainty.py's FEATURES, and the 6 x 6 pose covariance [m^2, rad^2; x y z, rotation
+    # about X Y Z, camera frame] from the checkpoint's CovarianceModel (None without one)
+    covariance_features: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    # the next-best distinct poses, best first (PipelineConfig.hypotheses_per_detection - 1 at most)
+    alternatives: tuple[Hypothesis, ...] = ()
 
 
 def most_confident_first(detections: list) -> list:
@@ -210,6 +233,7 @@ class PosePipeline:
         options: InferenceOptions = InferenceOptions(),
         symmetries: list[tuple] | None = None,
         confidence=None,
+        covariance=None,
     ):
         """``obj_ids[i]`` is the BOP id of pose-net row i and of segmentation class i + 1.
 
@@ -219,6 +243,8 @@ class PosePipeline:
         object are skipped (model/inference/refine.py).
         ``confidence``: a ``ConfidenceModel`` (model/inference/confidence.py; needs ``model_points``) that gives
         each detection its ``confidence``.
+        ``covariance``: a ``CovarianceModel`` (model/inference/uncertainty.py; needs ``model_points``) that gives
+        each detection its ``covariance``.
         """
         device = torch.device(device)
         if options.precision not in PRECISIONS:
@@ -232,6 +258,7 @@ class PosePipeline:
         if symmetries is not None and len(symmetries) != len(obj_ids):
             raise ValueError(f"{len(symmetries)} symmetry entries for {len(obj_ids)} objects")
         self._symmetry = None  # every row's (discrete rotations, continuous axis), built once
+        self._axes = [None if s[1] is None else np.asarray(s[1], dtype=np.float64) for s in symmetries or ()]
         if symmetries is not None:
             from .refine import symmetry_tensors
 
@@ -244,7 +271,10 @@ class PosePipeline:
             self.diameters = [float(torch.cdist(m, m).max()) for m in self.model_points]
         if confidence is not None and model_points is None:
             raise ValueError("a confidence model reads the posed model points: pass model_points")
+        if covariance is not None and model_points is None:
+            raise ValueError("a covariance model reads the objects' diameters: pass model_points")
         self.confidence = confidence
+        self.covariance = covariance
         self.pose_features = False  # each Detection's features even without a confidence model (evaluate)
         fmt = torch.channels_last if options.channels_last else torch.contiguous_format
         self.seg_net = seg_net.to(device, memory_format=fmt).eval() if seg_net is not None else None
@@ -276,15 +306,16 @@ class PosePipeline:
     ) -> PosePipeline:
         """The pipeline of a checkpoint directory (model/inference/checkpoint.py), ready to run.
 
-        Loads pose.pt, seg.pt when present and ``segmentation`` is set, and confidence.json when present
-        and ``confidence`` is set; every object's model points and symmetries come from pose.pt. The
-        result also has ``objects`` (``CheckpointObject`` per pose-net row), ``checkpoint`` (the
+        Loads pose.pt, seg.pt when present and ``segmentation`` is set, and confidence.json and
+        covariance.json when present and ``confidence`` is set; every object's model points and symmetries
+        come from pose.pt. The result also has ``objects`` (``CheckpointObject`` per pose-net row), ``checkpoint`` (the
         directory) and ``pose_meta`` (pose.pt's plain-data header: code version, training state).
         """
         from pathlib import Path
 
         from .checkpoint import CheckpointObject, load_checkpoint_dir
         from .confidence import load_confidence
+        from .uncertainty import load_covariance
 
         directory = Path(directory)
         pose, pose_meta, seg, _ = load_checkpoint_dir(directory, device)
@@ -299,6 +330,7 @@ class PosePipeline:
             options=options,
             symmetries=[o.symmetry for o in objects],
             confidence=load_confidence(directory) if confidence else None,
+            covariance=load_covariance(directory) if confidence else None,
         )
         pipe.objects, pipe.checkpoint = objects, directory
         pipe.pose_meta = {k: v for k, v in pose_meta.items() if k != "objects"}
@@ -428,6 +460,8 @@ class PosePipeline:
         """
         from voting_cuda import ransac_vote
 
+        from .uncertainty import vote_spread
+
         check = check or (lambda: None)
         if instances is None:
             instances = self.segment(rgb, depth_m, K)
@@ -471,6 +505,7 @@ class PosePipeline:
             inlier_threshold=cfg.inlier_threshold,
             generator=gen,
         )
+        spread = vote_spread(batch.points.float(), pred.directions.float(), vote.center.float(), cfg.inlier_threshold)
         t0 = self._lap("voting", t0)
         check()
         R, t, anchor = pred.R, vote.center, pred.anchor
@@ -526,12 +561,75 @@ class PosePipeline:
                     seg_score=inst.score,
                     fit_residual_m=float(residual[i]),
                     from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
+                    vote_spread_m=float(spread[i]),
                 )
             )
+        if self.model_points is not None:
+            out = [self._with_covariance(d) for d in out]
         if self.confidence is not None or self.pose_features:
             out = [self._with_confidence(d, inst.mask, depth_m, K) for d, inst in zip(out, kept, strict=True)]
+        if cfg.hypotheses_per_detection > 1 and "candidates" in refine_info:
+            cands = [x.cpu() for x in refine_info["candidates"]]
+            out = [
+                self._with_alternatives(d, i, cands, inst.mask, depth_m, K, cfg.hypotheses_per_detection - 1)
+                for i, (d, inst) in enumerate(zip(out, kept, strict=True))
+            ]
+        if self.confidence is not None or self.pose_features or cfg.hypotheses_per_detection > 1:
             self._lap("confidence", t0)
         return out, skipped
+
+    def _equivalent_angle(self, row: int, Ra: np.ndarray, Rb: np.ndarray) -> float:
+        """The angle [deg] between two rotations of object ``row``, the nearest of its symmetries taken
+        (about a continuous axis: the angle between the posed axes)."""
+        disc, axis = np.eye(3)[None], None
+        if self._symmetry is not None:
+            disc = torch.cat([torch.eye(3)[None], self._symmetry[0][row].cpu()]).double().numpy()
+            a = self._symmetry[1][row].cpu().double().numpy()
+            axis = a if np.linalg.norm(a) > 0 else None
+        best = 180.0
+        for S in disc:
+            if axis is not None:
+                c = float(np.clip((Ra @ axis) @ (Rb @ S @ axis), -1.0, 1.0))
+            else:
+                c = float(np.clip((np.trace(Ra.T @ Rb @ S) - 1) / 2, -1.0, 1.0))
+            best = min(best, float(np.degrees(np.arccos(c))))
+        return best
+
+    def _with_alternatives(self, d: Detection, i: int, cands, mask, depth_m, K, n: int) -> Detection:
+        R_c, t_c, score, _, fit = (x[i] for x in cands)
+        kept, alts = [d.R_m2c], []
+        for j in torch.argsort(score).tolist():
+            if len(alts) == n or not torch.isfinite(score[j]):
+                break
+            R = R_c[j].double().numpy()
+            if min(self._equivalent_angle(d.class_idx, K0, R) for K0 in kept) < ALTERNATIVE_MIN_ANGLE_DEG:
+                continue
+            t = t_c[j].double().numpy()
+            conf = float("nan")
+            if self.confidence is not None:
+                alt = replace(d, R_m2c=R, t_m2c=t, fit_residual_m=float(fit[j]))
+                conf = self._with_confidence(alt, mask, depth_m, K).confidence
+            kept.append(R)
+            alts.append(Hypothesis(R, t, conf))
+        alts.sort(key=lambda h: -h.confidence if np.isfinite(h.confidence) else 0.0)
+        return replace(d, alternatives=tuple(alts))
+
+    def _with_covariance(self, d: Detection) -> Detection:
+        from .uncertainty import covariance_features
+
+        r = d.class_idx
+        feats = covariance_features(
+            d.sigma,
+            d.fit_residual_m,
+            d.valid_points,
+            d.vote_spread_m,
+            float(np.linalg.norm(d.t_m2c)),
+            self.diameters[r],
+        )
+        cov = None
+        if self.covariance is not None and not d.degenerate:
+            cov = self.covariance.covariance(feats, d.t_m2c, d.R_m2c, self._axes[r] if self._axes else None)
+        return replace(d, covariance_features=feats, covariance=cov)
 
     def _with_confidence(self, d: Detection, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Detection:
         from .confidence import pose_features

@@ -374,7 +374,10 @@ def verify_and_refine(
     when given, gets ``"from_twin"``: B bool, which poses came from a twin. ``symmetry`` (``symmetry_tensors``:
     discrete B x G x 3 x 3, axis B x 3): twins that are symmetries of their object are the kept pose
     itself, so they never compete and ``twin_keep`` picks among the others; ``info["symmetric_twins"]``
-    (B int) counts them.
+    (B int) counts them. ``info["candidates"]`` = (R B x C x 3 x 3, t B x C x 3, score B x C, anchor B x C,
+    fit B x C [m]): every refined hypothesis and twin with its verification score (lower is better; inf
+    for a twin that is a symmetry), unpolished, for the next-best distinct poses
+    (``PipelineConfig.hypotheses_per_detection``).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -400,8 +403,11 @@ def verify_and_refine(
             for n, i in enumerate(range(0, B, chunk))
         ]
         if info is not None:
-            for key in infos[0]:
-                info[key] = torch.cat([x[key] for x in infos])
+            for key, v in infos[0].items():
+                if isinstance(v, tuple):  # "candidates"
+                    info[key] = tuple(torch.cat(x) for x in zip(*(i[key] for i in infos), strict=True))
+                else:
+                    info[key] = torch.cat([x[key] for x in infos])
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
     idx = sigma.topk(k, dim=1, largest=False).indices  # B x k
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
@@ -414,6 +420,7 @@ def verify_and_refine(
     sel = ar * k + best
     R, t, residual, best_score = R_k[sel], t_k[sel], fit[ar, best], score[ar, best]
     anchor = idx[ar, best]
+    cands = [(R_k.reshape(B, k, 3, 3), t_k.reshape(B, k, 3), score, idx, fit)]
     from_twin = torch.zeros(B, dtype=torch.bool, device=R.device)
     n_same = torch.zeros(B, dtype=torch.int64, device=R.device)
     if twin_steps > 1:
@@ -440,6 +447,7 @@ def verify_and_refine(
             R_e, t_e, E = R_e[keep], t_e[keep], int(twin_keep)
         R_e, t_e, fit_e, score_e = _refine_and_score(*geom, R_e, t_e, E, icp_iters, trunc, *score_args)
         score_e = score_e.masked_fill(same, float("inf"))  # a symmetry of the object is the kept pose itself
+        cands.append((R_e.reshape(B, E, 3, 3), t_e.reshape(B, E, 3), score_e, anchor[:, None].expand(B, E), fit_e))
         be = score_e.argmin(dim=1)
         win = score_e[ar, be] < best_score
         R = torch.where(win[:, None, None], R_e[ar * E + be], R)
@@ -448,6 +456,7 @@ def verify_and_refine(
         from_twin = win
     if info is not None:
         info["from_twin"], info["symmetric_twins"] = from_twin, n_same
+        info["candidates"] = tuple(torch.cat(x, 1) for x in zip(*cands, strict=True))
     if cfg.polish_iters > 0:
         R, t = icp(points, valid, model, R, t, cfg.polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)

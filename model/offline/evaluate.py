@@ -39,12 +39,30 @@ from ..inference.confidence import FEATURES
 from ..inference.crops import mask_box
 from ..inference.pipeline import PipelineConfig, PosePipeline, PublishThresholds
 from ..inference.segnet import Instance
+from ..inference.uncertainty import FEATURES as COV_FEATURES
 from .bop import BopDataset
-from .metrics import BopResult, add, add_s, adds, auc, re, save_bop_results, te
+from .metrics import BopResult, add, add_s, adds, auc, pose_error_vectors, re, save_bop_results, te
 
 DETECTION_IOU = 0.5  # box IoU for a detection to find its ground-truth instance (PASCAL VOC's rule)
 # detections.csv: every counted detection's scores and pose features (model/inference/confidence.py), its
-# first-stage label (true / false / ignored) and whether its pose is right (ADD(-S) < 0.1 d)
+# first-stage label (true / false / ignored) and whether its pose is right (ADD(-S) < 0.1 d); its covariance
+# features (model/inference/uncertainty.py), its translation [m] and, for a true detection, its error vectors
+# against the matched instance (metrics.pose_error_vectors: camera frame, m and rad) and the continuous
+# symmetry axis in the camera frame (0 0 0 without one)
+ERROR_COLUMNS = (
+    "t_x",
+    "t_y",
+    "t_z",
+    "err_tx",
+    "err_ty",
+    "err_tz",
+    "err_rx",
+    "err_ry",
+    "err_rz",
+    "axis_x",
+    "axis_y",
+    "axis_z",
+)
 DETECTION_COLUMNS = (
     "scene_id",
     "im_id",
@@ -56,6 +74,8 @@ DETECTION_COLUMNS = (
     *(f"f_{n}" for n in FEATURES),
     "first_stage",
     "pose_right",
+    *(f"c_{n}" for n in COV_FEATURES),
+    *ERROR_COLUMNS,
 )
 
 
@@ -85,7 +105,7 @@ def evaluate(
     pipe.pose_features = True  # detections.csv carries them, for rgbd-pose calibrate
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
-    records, results, stage, scores = [], [], [], []
+    records, results, stage, scores, errors = [], [], [], [], []
     t_total = 0.0
     for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
         frame = ds.frame(scene_id, im_id)
@@ -123,22 +143,72 @@ def evaluate(
                 *(d.features if d.features is not None else [float("nan")] * len(FEATURES)),
                 label,
                 int(label == "true" and pose_right(d, gts[k], objects)),
+                *(d.covariance_features if d.covariance_features is not None else [float("nan")] * len(COV_FEATURES)),
+                *error_row(d, gts[k] if label == "true" else None, objects),
             ]
             for d, label, k in labels
+        )
+        errors.extend(
+            (d, gts[k])
+            for d, label, k in zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
+            if label == "true" and d.covariance is not None
         )
     save_bop_results(out / "results.csv", results)
     with open(out / "detections.csv", "w") as fh:  # every counted detection, for threshold sweeps
         fh.write(",".join(DETECTION_COLUMNS) + "\n")
-        fh.writelines(",".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row) + "\n" for row in scores)
+        fh.writelines(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n" for row in scores)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     metrics["first_stage"] = summarise_first_stage(stage, objects)
     metrics["publish_thresholds"] = asdict(publish) if publish is not None else None
     metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = asdict(config)  # every setting the poses were made with
+    metrics["covariance"] = covariance_summary(pipe.covariance, errors, objects) if pipe.covariance else None
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")
     return metrics
+
+
+def covariance_summary(model, pairs: list, objects: dict) -> dict:
+    """How often the counted true detections' errors fall inside their covariance (uncertainty.coverage per
+    component, and ``ellipsoid_coverage``): ``pairs`` of (detection, its ground-truth instance)."""
+    from ..inference.uncertainty import coverage, ellipsoid_coverage, error_components
+
+    feats, samples, covs, ets, ers, axes = [], [], [], [], [], []
+    for d, g in pairs:
+        o = objects[g.obj_id]
+        et, er, axis = pose_error_vectors(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o.symmetries_discrete, o.continuous_axis)
+        feats.append(d.covariance_features)
+        samples.append(error_components(et, er, d.t_m2c, axis))
+        covs.append(d.covariance)
+        ets.append(et)
+        ers.append(er)
+        axes.append(axis)
+    if not pairs:
+        return {"samples": 0}
+    return {
+        "components": coverage(model, np.array(feats), samples),
+        "ellipsoid": ellipsoid_coverage(covs, np.array(ets), np.array(ers), axes),
+        "median_std": dict(
+            zip(
+                ("lateral_m", "depth_m", "rotation_rad"),
+                np.median(model.stds(np.array(feats)), 0).tolist(),
+                strict=True,
+            )
+        ),
+    }
+
+
+def error_row(d, g, objects: dict) -> list[float]:
+    """``ERROR_COLUMNS`` of detection ``d`` against ground-truth instance ``g`` (None: errors NaN)."""
+    if g is None:
+        return [*map(float, d.t_m2c), *[float("nan")] * 9]
+    o = objects[g.obj_id]
+    err_t, err_r, axis = pose_error_vectors(
+        d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o.symmetries_discrete, o.continuous_axis
+    )
+    axis = np.zeros(3) if axis is None else axis
+    return [float(v) for v in (*d.t_m2c, *err_t, *err_r, *axis)]
 
 
 def bop_score(d) -> float:
@@ -398,6 +468,23 @@ def markdown_table(m: dict) -> str:
                 f"| {v['name']} | {v['instances']} | {v['found']} | {v['missed']} | {v['confused']} | "
                 f"{100 * v['recall']:.1f} | {v['false_detections']} | {100 * v['precision']:.1f} | "
                 f"{conf} |"
+            )
+    cv = m.get("covariance")
+    if cv and "components" in cv:
+        el = cv["ellipsoid"]
+        lines += [
+            "",
+            f"Covariance ({el['samples']} true detections): the errors within 1 sigma and 2 sigma per axis "
+            "(a Gaussian: 68.3%, 95.4%) and the median |error| / sigma (0.674); inside the 68.3% ellipsoid: "
+            f"translation {100 * el['translation_within_68']:.1f}%, rotation {100 * el['rotation_within_68']:.1f}%.",
+            "",
+            "| Component | samples | within 1 sigma | within 2 sigma | median z |",
+            "|---|---|---|---|---|",
+        ]
+        for name, v in cv["components"].items():
+            lines.append(
+                f"| {name} | {v['samples']} | {100 * v['within_1sigma']:.1f} | {100 * v['within_2sigma']:.1f} | "
+                f"{v['median_z']:.2f} |"
             )
     return "\n".join(lines) + "\n"
 

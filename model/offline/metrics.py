@@ -68,6 +68,36 @@ def te(t_est, t_gt) -> float:
     return float(np.linalg.norm(_np(t_est).reshape(3) - _np(t_gt).reshape(3)) * 1000.0)
 
 
+def pose_error_vectors(R_est, t_est, R_gt, t_gt, symmetries_discrete=(), continuous_axis=None):
+    """(translation error t_est - t (3,) [m], rotation error w (3,) [rad] with R_est = Exp(w) R, the
+    continuous symmetry axis in the camera frame (3,) or None), both in the camera frame, against the
+    symmetric equivalent (R, t) of the ground truth nearest in rotation.
+
+    ``symmetries_discrete``: the object's model-frame 4 x 4 transforms (row-major 16 numbers or 4 x 4),
+    identity excluded; ``continuous_axis``: its model-frame axis. About a continuous axis the best angle
+    is found in closed form (it maximises trace(R_est^T R_gt S Rot(a, phi))), so w has no part along it.
+    """
+    from scipy.spatial.transform import Rotation
+
+    Re, te_, Rg, tg = _np(R_est), _np(t_est).reshape(3), _np(R_gt), _np(t_gt).reshape(3)
+    cands = [np.eye(4)] + [np.asarray(S, dtype=np.float64).reshape(4, 4) for S in symmetries_discrete]
+    best = None
+    for S in cands:
+        R, t = Rg @ S[:3, :3], tg + Rg @ S[:3, 3]
+        if continuous_axis is not None:
+            a = np.asarray(continuous_axis, dtype=np.float64)
+            a = a / np.linalg.norm(a)
+            M = Re.T @ R
+            ax = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+            phi = math.atan2(np.trace(M @ ax), np.trace(M) - a @ M @ a)
+            R = R @ Rotation.from_rotvec(phi * a).as_matrix()
+        w = Rotation.from_matrix(Re @ R.T).as_rotvec()
+        if best is None or np.linalg.norm(w) < np.linalg.norm(best[1]):
+            best = (te_ - t, w)
+    axis_cam = None if continuous_axis is None else Re @ (np.asarray(continuous_axis) / np.linalg.norm(continuous_axis))
+    return best[0], best[1], axis_cam
+
+
 # ---- batched torch variants, for evaluation over many instances ----
 
 
