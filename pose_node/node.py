@@ -337,14 +337,14 @@ class PoseNode(LifecycleNode):
         t1 = time.perf_counter()
         with self._publish_lock:
             check()  # deactivated meanwhile: nothing is published
-            self._publish(proc, out)
+            self._publish(out)
         self._stats.add(self._age_ms(f.rgb.header.stamp) / 1e3)  # from the header stamp: transport included
         self._stage["arrival"].add(time.monotonic() - f.arrived)
         self._stage["inference"].add(out.inference_s)
         self._stage["ros"].add(out.decode_s + time.perf_counter() - t1)
         return out
 
-    def _publish(self, proc: FrameProcessor, out: Outcome) -> None:
+    def _publish(self, out: Outcome) -> None:
         self._outputs.publish(out)
         published = {o.obj_id: o.name for o in self.objects}
         reports = object_reports(out, published, self.p("warn_sigma"), self.p("warn_inlier_ratio"))

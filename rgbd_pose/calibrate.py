@@ -10,7 +10,9 @@ instance's object, overlaps its visible box by IoU >= 0.5 and has ADD(-S) < 0.1 
 
 The covariance is fitted on the same runs, on the detections pose_node would publish (its default
 thresholds, with the confidence just fitted) that found an instance of their object: their error
-vectors against it, from evaluate's detections.csv. It goes to the checkpoint's ``covariance.json``.
+vectors against it, from evaluate's detections.csv. It goes to the checkpoint's ``covariance.json``;
+with fewer detections than the fit needs (``uncertainty.MIN_DETECTIONS``) it is not fitted, and an
+existing covariance.json is left as it is.
 """
 
 from __future__ import annotations
@@ -22,7 +24,13 @@ import numpy as np
 
 from model.inference.confidence import CONFIDENCE_FILE, FEATURES, ConfidenceModel, fit_confidence
 from model.inference.pipeline import PublishThresholds
-from model.inference.uncertainty import COVARIANCE_FILE, CovarianceModel, error_components, fit_covariance
+from model.inference.uncertainty import (
+    COVARIANCE_FILE,
+    MIN_DETECTIONS,
+    CovarianceModel,
+    error_components,
+    fit_covariance,
+)
 from model.inference.uncertainty import FEATURES as COV_FEATURES
 
 from . import robustness
@@ -78,10 +86,10 @@ def calibrate(
     progress: bool = True,
     objects_yaml: str | Path | None = None,
     workers: int | None = None,
-) -> tuple[ConfidenceModel, CovarianceModel]:
+) -> tuple[ConfidenceModel, CovarianceModel | None]:
     """Fit and save the confidence and the covariance of ``checkpoint``'s detections on ``splits``
     (``out``: a folder for confidence.json and covariance.json, default the checkpoint); ``work`` gets
-    one evaluation folder per split."""
+    one evaluation folder per split. The covariance is None when too few detections were published."""
     from model.offline.evaluate import evaluate
     from pose_node.params import default_params, pipeline_config
 
@@ -114,6 +122,8 @@ def calibrate(
     parts = [covariance_examples(Path(work) / s.name, model) for s in splits]
     F = np.concatenate([p[0] for p in parts])
     samples = [x for p in parts for x in p[1]]
+    if len(samples) < MIN_DETECTIONS:
+        return model, None
     cov = fit_covariance(F, samples, fitted_on={"splits": [s.name for s in splits], "detections": len(samples)})
     cov.save(out / COVARIANCE_FILE)
     return model, cov

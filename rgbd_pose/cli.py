@@ -118,7 +118,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from model.inference.checkpoint import resolve_checkpoint
     from model.inference.confidence import CONFIDENCE_FILE
-    from model.inference.uncertainty import COVARIANCE_FILE
+    from model.inference.uncertainty import COVARIANCE_FILE, MIN_DETECTIONS
 
     from . import robustness
     from .calibrate import calibrate
@@ -140,9 +140,16 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         f"fitted on {fit.get('detections')} detections ({fit.get('right')} right) of {fit.get('splits')}: "
         + ", ".join(f"{n} {w:+.2f}" for n, w in zip(model.features, model.weights, strict=True))
     )
+    out = Path(args.out or ckpt)
+    if cov is None:
+        print(
+            f"covariance not fitted: fewer than {MIN_DETECTIONS} published true detections on these splits; "
+            f"{out / COVARIANCE_FILE} left as it was"
+        )
+        print(f"wrote {out / CONFIDENCE_FILE}")
+        return 0
     for name, v in (cov.fitted_on or {}).get("components", {}).items():
         print(f"covariance {name}: {v['samples']} error samples, likelihood fit scaled by {v['scale']:.2f}")
-    out = Path(args.out or ckpt)
     print(f"wrote {out / CONFIDENCE_FILE} and {out / COVARIANCE_FILE}")
     return 0
 

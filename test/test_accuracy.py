@@ -33,6 +33,10 @@ FLOOR_TRUE_MASKS = 0.75
 FLOOR_RECALL = 0.33
 CEILING_FALSE_PER_IMAGE = 1.5
 FLOOR_PUBLISHED_RIGHT = 0.5  # of the published poses, the fraction with ADD(-S) < 0.1 d
+# the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma per
+# axis. A Gaussian gives 68%; on held-out splits of the calibration generator it is 68-73%, and 47-70% under
+# shift (docs/robustness.md). The band allows for ~25 detections here; random weights publish too few.
+COVERAGE_BAND = (0.35, 0.95)
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +78,11 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     assert fs["mean_recall"] >= FLOOR_RECALL
     assert fs["false_detections_per_image"] <= CEILING_FALSE_PER_IMAGE
     assert len(published) >= 10 and right >= FLOOR_PUBLISHED_RIGHT
+    cov = m["covariance"]
+    print(f"shifted split: covariance {cov}")
+    assert cov["ellipsoid"]["samples"] >= 10
+    for name, c in cov["components"].items():
+        assert COVERAGE_BAND[0] <= c["within_1sigma"] <= COVERAGE_BAND[1], name
 
 
 def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
@@ -87,5 +96,7 @@ def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
         config=pipeline_config(default_params()),
         min_visib_fract=MIN_VISIB,
     )
-    print(f"shifted split, true masks: pooled ADD(-S) {_pooled(m):.3f}")
+    print(f"shifted split, true masks: pooled ADD(-S) {_pooled(m):.3f}; covariance {m['covariance']}")
     assert _pooled(m) >= FLOOR_TRUE_MASKS
+    for name, c in m["covariance"]["components"].items():  # every instance: most of them shifted, some hard
+        assert c["samples"] >= 25 and COVERAGE_BAND[0] <= c["within_1sigma"] <= COVERAGE_BAND[1], name

@@ -107,3 +107,24 @@ def test_the_shipped_pipeline_adds_alternatives_and_keeps_its_poses(tmp_path):
             assert 0.0 <= h.confidence <= 1.0
             for other in kept[: i + 1]:
                 assert three._equivalent_angle(db.class_idx, other, h.R_m2c) >= ALTERNATIVE_MIN_ANGLE_DEG
+
+
+def test_evaluate_counts_wrong_kept_poses_that_a_next_best_one_rescues():
+    from types import SimpleNamespace
+
+    from model.offline.evaluate import hypotheses_summary, right_rank
+
+    o = SimpleNamespace(
+        model_points=torch.tensor([[0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.05]]), symmetric=False, diameter=0.1
+    )
+    g = SimpleNamespace(obj_id=1, R_m2c=np.eye(3), t_m2c=np.array([0, 0, 0.5]))
+    turned = _rot(90)
+    rescued = SimpleNamespace(
+        R_m2c=turned, t_m2c=g.t_m2c, alternatives=(SimpleNamespace(R_m2c=np.eye(3), t_m2c=g.t_m2c),)
+    )
+    lost = SimpleNamespace(R_m2c=turned, t_m2c=g.t_m2c, alternatives=())
+    right = SimpleNamespace(R_m2c=np.eye(3), t_m2c=g.t_m2c, alternatives=())
+    ranks = [right_rank(d, g, {1: o}) for d in (right, rescued, lost)]
+    assert ranks == [0, 1, -1]
+    s = hypotheses_summary(ranks, 2)
+    assert (s["kept_wrong"], s["rescued_by_next_best"], s["rescued_fraction"]) == (2, 1, 0.5)

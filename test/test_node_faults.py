@@ -464,7 +464,8 @@ def test_qos_overrides_set_the_inputs_and_outputs_qos(rig):
         assert qos_of(depth, "subscriptions").reliability == ReliabilityPolicy.BEST_EFFORT  # sensor data
         subs = {s.topic_name: s.qos_profile for s in node._subs}
         assert subs[rgb].depth == 3 and subs[depth].depth == 5
-        assert node._pubs["duck"][1].qos_profile.depth == 2 and node._pubs["mug"][1].qos_profile.depth == 10
+        poses = {name: pubs[1] for name, pubs in node._outputs.per_object.items()}
+        assert poses["duck"].qos_profile.depth == 2 and poses["mug"].qos_profile.depth == 10
         assert node.get_parameter(f"qos_overrides.{rgb}.subscription.reliability").value == "reliable"
 
 

@@ -487,6 +487,8 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
         timeout=600,
     )
     assert calib.returncode == 0, calib.stderr[-2000:]
+    # six frames publish too few true detections for a covariance: it says so and writes none
+    assert "covariance not fitted" in calib.stdout and not (ckpt / "covariance.json").exists()
     model = load_confidence(ckpt)
     assert model.features == FEATURES and model.fitted_on["splits"] == ["mine_calib"]
     assert 0 < model.fitted_on["right"] < model.fitted_on["detections"]

@@ -42,6 +42,7 @@ COMPONENTS = ("lateral", "depth", "rotation")  # the standard deviations the mod
 GAUSS_1SIGMA = math.erf(1 / math.sqrt(2))  # 0.6827: the mass of a Gaussian within 1 sigma
 UNIFORM_ANGLE_VAR = math.pi**2 / 3  # variance of an angle uniform on (-pi, pi]
 _FLOOR = 1e-6  # logs of features are taken of at least this
+MIN_DETECTIONS = 10 * (len(FEATURES) + 1)  # the fewest detections fit_covariance fits on
 
 
 def vote_spread(points: torch.Tensor, directions: torch.Tensor, center: torch.Tensor, theta: float) -> torch.Tensor:
@@ -194,10 +195,8 @@ def fit_covariance(
     """Fit a ``CovarianceModel`` on detections: ``feats`` (N x len(FEATURES)) and, per detection, its
     ``error_components``. Features are standardised inside the fit; the result is in raw units."""
     F = np.asarray(feats, dtype=np.float64).reshape(-1, len(FEATURES))
-    if len(F) != len(samples) or len(F) < 10 * (len(FEATURES) + 1):
-        raise ValueError(
-            f"fit_covariance: {len(F)} detections and {len(samples)} error samples; need {10 * (len(FEATURES) + 1)}"
-        )
+    if len(F) != len(samples) or len(F) < MIN_DETECTIONS:
+        raise ValueError(f"fit_covariance: {len(F)} detections and {len(samples)} error samples; need {MIN_DETECTIONS}")
     fill = np.nanmedian(F, 0)
     fill = np.where(np.isfinite(fill), fill, 0.0)
     F = np.where(np.isfinite(F), F, fill)

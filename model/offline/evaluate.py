@@ -2,7 +2,9 @@
 
 Writes results.csv (BOP), detections.csv (each counted detection's scores, pose features, first-stage
 label and whether its pose is right: ``DETECTION_COLUMNS``), metrics.json / metrics.md and
-accuracy_curves.png.
+accuracy_curves.png. metrics.json also says how well the checkpoint's covariance covers the true
+detections' errors (``covariance_summary``), and, with ``hypotheses_per_detection`` > 1, how often a
+wrong kept pose has a right next-best one (``hypotheses_summary``).
 
 Inference sees sensor data only (model/inference/pipeline.py). Ground truth is read after a
 frame's poses are estimated, to match and score them; ``gt_masks=True`` hands the
@@ -32,6 +34,7 @@ import json
 import time
 from dataclasses import asdict
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -105,7 +108,7 @@ def evaluate(
     pipe.pose_features = True  # detections.csv carries them, for rgbd-pose calibrate
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
-    records, results, stage, scores, errors = [], [], [], [], []
+    records, results, stage, scores, errors, ranks = [], [], [], [], [], []
     t_total = 0.0
     for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
         frame = ds.frame(scene_id, im_id)
@@ -148,11 +151,13 @@ def evaluate(
             ]
             for d, label, k in labels
         )
-        errors.extend(
+        true = [
             (d, gts[k])
-            for d, label, k in zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
-            if label == "true" and d.covariance is not None
-        )
+            for d, lb, k in zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
+            if lb == "true"
+        ]
+        errors.extend((d, g) for d, g in true if d.covariance is not None)
+        ranks.extend(right_rank(d, g, objects) for d, g in true)
     save_bop_results(out / "results.csv", results)
     with open(out / "detections.csv", "w") as fh:  # every counted detection, for threshold sweeps
         fh.write(",".join(DETECTION_COLUMNS) + "\n")
@@ -163,10 +168,34 @@ def evaluate(
     metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = asdict(config)  # every setting the poses were made with
     metrics["covariance"] = covariance_summary(pipe.covariance, errors, objects) if pipe.covariance else None
+    metrics["hypotheses"] = hypotheses_summary(ranks, config.hypotheses_per_detection)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
     plot_curves(records, objects, out / "accuracy_curves.png")
     return metrics
+
+
+def right_rank(d, g, objects: dict) -> int:
+    """0 when detection ``d``'s kept pose is right against ``g``, k when its k-th next-best pose is the first
+    right one, -1 when none is."""
+    for k, (R, t) in enumerate([(d.R_m2c, d.t_m2c), *((h.R_m2c, h.t_m2c) for h in d.alternatives)]):
+        if pose_right(SimpleNamespace(R_m2c=R, t_m2c=t), g, objects):
+            return k
+    return -1
+
+
+def hypotheses_summary(ranks: list[int], n: int) -> dict:
+    """Of the true detections: how many kept poses are wrong, and how many of those have a right next-best pose
+    (``PipelineConfig.hypotheses_per_detection`` = n)."""
+    wrong = [r for r in ranks if r != 0]
+    rescued = sum(r > 0 for r in wrong)
+    return {
+        "per_detection": n,
+        "true_detections": len(ranks),
+        "kept_wrong": len(wrong),
+        "rescued_by_next_best": rescued,
+        "rescued_fraction": rescued / len(wrong) if wrong else float("nan"),
+    }
 
 
 def covariance_summary(model, pairs: list, objects: dict) -> dict:
@@ -469,6 +498,13 @@ def markdown_table(m: dict) -> str:
                 f"{100 * v['recall']:.1f} | {v['false_detections']} | {100 * v['precision']:.1f} | "
                 f"{conf} |"
             )
+    hy = m.get("hypotheses")
+    if hy and hy["per_detection"] > 1:
+        lines += [
+            "",
+            f"Next-best poses ({hy['per_detection']} per detection): of {hy['true_detections']} true detections, "
+            f"{hy['kept_wrong']} kept a wrong pose; {hy['rescued_by_next_best']} of those have a right next-best one.",
+        ]
     cv = m.get("covariance")
     if cv and "components" in cv:
         el = cv["ellipsoid"]
