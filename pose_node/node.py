@@ -33,6 +33,7 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 
+from model._version import __version__
 from model.inference.checkpoint import CheckpointObject
 from model.inference.pipeline import Cancelled
 from msg_adapters import (
@@ -151,9 +152,8 @@ class PoseNode(LifecycleNode):
         self.config_error = ""
         self._outputs = Outputs(self, self.objects, self._proc.class_of_name, self.p, _QOS_OVERRIDES)
         try:
-            self._object_info = self._outputs.write_object_info(
-                str(self._proc.pipeline.checkpoint), self._proc.description
-            )
+            method = f"rgbd_pose {__version__}: 6D poses from RGB-D (Tian et al., ICRA 2020); {self._proc.description}"
+            self._object_info = self._outputs.write_object_info(str(self._proc.pipeline.checkpoint), method)
         except OSError as exc:  # ~/object_info then points nowhere; the poses do not depend on it
             self.get_logger().warning(f"cannot write the object info file: {exc}")
             self._object_info = None

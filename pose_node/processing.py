@@ -207,7 +207,8 @@ class FrameProcessor:
         stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
         for r in objects:
             gate = get("id_gate") * r.obj.diameter
-            r.ids = self.ids.assign(r.name, [d.t_m2c for d in r.selected], stamp_s, gate, get("id_grace_s"))
+            centres, boxes = [d.t_m2c for d in r.selected], [d.box for d in r.selected]
+            r.ids = self.ids.assign(r.name, centres, stamp_s, gate, get("id_grace_s"), boxes)
             r.followed = self.ids.follow(r.name, r.ids)
         return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale)
 

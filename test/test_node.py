@@ -393,23 +393,22 @@ def test_object_info_is_latched_and_points_to_the_object_set(rig):
 
     got = []
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    sub = rig.client.node.create_subscription(VisionInfo, "/pose_node/object_info", got.append, qos)  # joins late
-    try:
-        assert wait_for(lambda: got, 10), "a late subscriber gets the latched VisionInfo"
-        info = got[0]
-        assert "rgbd_pose" in info.method and os.path.isfile(info.database_location)
-        doc = yaml.safe_load(open(info.database_location).read())
-        assert [o["class_id"] for o in doc["objects"]] == [o.name for o in rig.objects]
-        for entry, o in zip(doc["objects"], rig.objects, strict=True):
-            assert entry["obj_id"] == o.obj_id and entry["diameter_m"] == pytest.approx(o.diameter, abs=1e-6)
-            assert (entry["continuous_axis"] is None) == (o.continuous_axis is None)
-            assert len(entry["symmetries_discrete"]) == len(o.symmetries_discrete)
-        assert "optical frame" in doc["model_frame"]
-        import zlib
+    # joins late; left in place (destroying it under the spinning executor races the executor)
+    rig.client.node.create_subscription(VisionInfo, "/pose_node/object_info", got.append, qos)
+    assert wait_for(lambda: got, 10), "a late subscriber gets the latched VisionInfo"
+    info = got[0]
+    assert info.method.startswith("rgbd_pose ") and "Tian et al." in info.method and str(rig.ckpt) in info.method
+    assert os.path.isfile(info.database_location)
+    doc = yaml.safe_load(open(info.database_location).read())
+    assert [o["class_id"] for o in doc["objects"]] == [o.name for o in rig.objects]
+    for entry, o in zip(doc["objects"], rig.objects, strict=True):
+        assert entry["obj_id"] == o.obj_id and entry["diameter_m"] == pytest.approx(o.diameter, abs=1e-6)
+        assert (entry["continuous_axis"] is None) == (o.continuous_axis is None)
+        assert len(entry["symmetries_discrete"]) == len(o.symmetries_discrete)
+    assert "optical frame" in doc["model_frame"]
+    import zlib
 
-        assert info.database_version == zlib.crc32(open(info.database_location, "rb").read()) & 0x7FFFFFFF
-    finally:
-        rig.client.node.destroy_subscription(sub)
+    assert info.database_version == zlib.crc32(open(info.database_location, "rb").read()) & 0x7FFFFFFF
 
 
 def test_next_best_hypotheses_reach_detections_when_asked_for_at_run_time(rig):
@@ -901,3 +900,35 @@ def test_node_process_exits_with_a_reason_on_a_bad_checkpoint(tmp_path):
         timeout=120,
     )
     assert res.returncode == 1 and "max_sigma" in res.stderr and "1.0" in res.stderr, res.stderr
+
+
+def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offers(rig):
+    """The graph's view of the configured node (publish_tf on) against the README's output table and service."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = readme.split("**Outputs**", 1)[1].split("**Service**", 1)[0]
+    documented = set(re.findall(r"^\| `([^`]+)` \|", table, flags=re.M))
+    names = {o.name for o in rig.objects}
+
+    def as_documented(topic: str) -> str:
+        parts = topic.split("/")
+        if topic.startswith("/pose_node/") and len(parts) == 4 and parts[2] in names:
+            return f"~/<object>/{parts[3]}"
+        return topic.replace("/pose_node/", "~/", 1)
+
+    internal = {"/rosout", "/parameter_events", "~/transition_event"}  # every (lifecycle) node's
+    node_name, ns = rig.node.get_name(), rig.node.get_namespace()
+    published = {as_documented(t) for t, _ in rig.client.node.get_publisher_names_and_types_by_node(node_name, ns)}
+    assert "~/detections" in published and "/tf" in published and "~/<object>/pose_with_covariance" in published
+    assert published - internal == documented, (published - internal) ^ documented
+    services = {s for s, _ in rig.client.node.get_service_names_and_types_by_node(node_name, ns)}
+    ours = {
+        s
+        for s in services
+        if not re.search(
+            r"/(\w*parameter\w*|\w+_state|get_available_\w+|get_transition_graph|get_type_description)$", s
+        )
+    }
+    assert ours == {"/pose_node/estimate"} and "**Service** `~/estimate`" in readme

@@ -52,3 +52,21 @@ def test_the_followed_id_switches_only_when_it_is_no_longer_published():
     assert ids.follow("torus", [9, 4]) == 1  # 4 again after a frame without it
     assert ids.follow("torus", [9]) == 0  # 4 is gone: the most confident
     assert ids.follow("torus", [4, 9]) == 1
+
+
+def test_between_instances_at_a_similar_distance_the_overlapping_box_wins():
+    ids = InstanceIds()
+    c = np.array([0.0, 0.0, 0.8])
+    left, right = (100, 100, 140, 140), (150, 100, 190, 140)
+    a, b = ids.assign("mug", [c, c + np.array([0.04, 0, 0])], 0.0, GATE, GRACE, [left, right])
+    # the new detection's centre lies between the two (voted 2 cm off), nearer a; its box is b's
+    got = ids.assign("mug", [c + np.array([0.018, 0, 0])], 0.1, GATE, GRACE, [(152, 101, 191, 141)])
+    assert got == [b]
+    # without boxes the nearer centre wins, as before
+    assert InstanceIds().assign("mug", [c], 0.0, GATE, GRACE) == [0]
+    ids2 = InstanceIds()
+    a2, _ = ids2.assign("mug", [c, c + np.array([0.04, 0, 0])], 0.0, GATE, GRACE)
+    assert ids2.assign("mug", [c + np.array([0.018, 0, 0])], 0.1, GATE, GRACE) == [a2]
+    # the gate still holds: far away, a full overlap is another instance
+    far = ids.assign("mug", [c + np.array([0.3, 0, 0])], 0.2, GATE, GRACE, [(152, 101, 191, 141)])
+    assert far not in ([a], [b])
