@@ -69,3 +69,28 @@ def rotation_error_deg(R_pred, R_gt):
     from model import geodesic_angle
 
     return geodesic_angle(R_pred, R_gt) * 180.0 / math.pi
+
+
+def detection(**overrides):
+    """A pipeline Detection of object 1 at 0.5 m straight ahead, identity rotation, plausible scores."""
+    import numpy as np
+
+    from model.inference.pipeline import Detection
+
+    d = dict(
+        obj_id=1,
+        class_idx=0,
+        R_m2c=np.eye(3),
+        t_m2c=np.array([0.0, 0.0, 0.5]),
+        sigma=0.1,
+        sigma_all=np.zeros(60),
+        anchor=0,
+        inlier_ratio=0.9,
+        inlier_count=450,
+        valid_points=500,
+        degenerate=False,
+        box=(0, 0, 320, 240),
+        seg_score=0.9,
+        fit_residual_m=0.003,
+    )
+    return Detection(**{**d, **overrides})

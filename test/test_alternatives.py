@@ -6,9 +6,10 @@ import pytest
 import torch
 from node_harness import demo_checkpoint, synthetic_scenes
 from scipy.spatial.transform import Rotation
+from synthetic_pose import detection
 
 from model.inference.confidence import ConfidenceModel
-from model.inference.pipeline import ALTERNATIVE_MIN_ANGLE_DEG, Detection, PipelineConfig, PosePipeline
+from model.inference.pipeline import ALTERNATIVE_MIN_ANGLE_DEG, PipelineConfig, PosePipeline
 from model.inference.posenet import build_pose_net
 from pose_node.params import default_params, pipeline_config
 
@@ -28,22 +29,7 @@ def _pipe(symmetries=None):
 
 
 def _det():
-    return Detection(
-        obj_id=1,
-        class_idx=0,
-        R_m2c=np.eye(3),
-        t_m2c=np.array([0.0, 0.0, 0.5]),
-        sigma=0.1,
-        sigma_all=np.zeros(60),
-        anchor=0,
-        inlier_ratio=0.9,
-        inlier_count=450,
-        valid_points=500,
-        degenerate=False,
-        box=(0, 0, 320, 240),
-        seg_score=0.9,
-        fit_residual_m=0.003,
-    )
+    return detection()
 
 
 def _cands(rotations, scores):

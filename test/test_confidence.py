@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from synthetic_pose import detection
 
 from model.inference.confidence import (
     FEATURES,
@@ -121,7 +122,7 @@ def test_min_confidence_rejects_low_and_missing_confidence_and_says_so():
 
 
 def test_the_pipeline_gives_each_detection_its_confidence():
-    from model.inference.pipeline import Detection, PosePipeline
+    from model.inference.pipeline import PosePipeline
     from model.inference.posenet import build_pose_net
 
     net = build_pose_net("lite", n_objects=1)
@@ -132,22 +133,7 @@ def test_the_pipeline_gives_each_detection_its_confidence():
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
     depth, mask = _scene(R, t, pts)
     pipe = PosePipeline(None, net, [5], model_points=[torch.from_numpy(pts).float()], confidence=m)
-    det = Detection(
-        obj_id=5,
-        class_idx=0,
-        R_m2c=R,
-        t_m2c=t,
-        sigma=0.1,
-        sigma_all=np.zeros(60),
-        anchor=0,
-        inlier_ratio=0.9,
-        inlier_count=450,
-        valid_points=500,
-        degenerate=False,
-        box=(0, 0, 1, 1),
-        seg_score=0.9,
-        fit_residual_m=0.003,
-    )
+    det = detection(obj_id=5, box=(0, 0, 1, 1))
     right = pipe._with_confidence(det, mask, depth, K)
     wrong = pipe._with_confidence(replace(det, t_m2c=t + np.array([0.07, 0, 0])), mask, depth, K)
     assert right.confidence > 0.85 > 0.15 > wrong.confidence

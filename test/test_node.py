@@ -309,7 +309,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
     assert float(v["latency_p50_ms"]) > 0 and v["device"] == "cpu" and str(rig.ckpt) in v["model"]
 
 
-def assert_detections_match(rig, stamp, arrays, dets, frame_id):
+def assert_detections_match(rig, stamp, arrays, dets, frame_id, tf_prefix="rgbd_pose/"):
     """~/detections holds every published instance (the PoseArrays' poses), with its object's name, its
     confidence, the offline covariance, the model's box and an id; /tf has one frame per instance at its pose."""
     from pose_node.outputs import extents
@@ -340,9 +340,9 @@ def assert_detections_match(rig, stamp, arrays, dets, frame_id):
     assert len(set(ids)) == len(ids)
     assert wait_for(lambda: len(rig.client.tf.get(stamp, [])) == len(ids), 10), "no /tf frame per instance"
     tfs = {tr.child_frame_id: tr for tr in rig.client.tf[stamp]}
-    assert set(tfs) == {f"rgbd_pose/{i}" for i in ids}
+    assert set(tfs) == {f"{tf_prefix}{i}" for i in ids}
     for det in msg.detections:
-        tr = tfs[f"rgbd_pose/{det.id}"]
+        tr = tfs[f"{tf_prefix}{det.id}"]
         assert tr.header.frame_id == frame_id
         p = det.results[0].pose.pose
         got = [tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z]
@@ -823,6 +823,8 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder",
         "-p",
         "publish_tf:=true",
+        "-p",
+        "tf_prefix:=xproc/",
     ]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = Context()
@@ -847,8 +849,19 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         assert_same_poses(arrays, dets, assets.objects)
         # vision_msgs and tf2_msgs across processes: the detections and their frames, as in-process
         assert_detections_match(
-            SimpleNamespace(client=client, objects=assets.objects), stamp, arrays, dets, "xproc_optical"
+            SimpleNamespace(client=client, objects=assets.objects), stamp, arrays, dets, "xproc_optical", "xproc/"
         )
+        n_objects = len({d.obj_id for d in dets})
+        assert wait_for(lambda: len(client.covs.get(stamp, {})) == n_objects, 10), "pose_with_covariance per object"
+        assert all(np.asarray(m.pose.covariance)[0] > 0 for m in client.covs[stamp].values())
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        infos = []  # latched across processes: this subscription comes long after the node's activation
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
+        client.node.create_subscription(VisionInfo, "/pose_node/object_info", infos.append, latched)
+        assert wait_for(lambda: infos, 10) and os.path.isfile(infos[0].database_location)
         # ~/estimate across processes: the call waits in its own callback group while frames come in
         from std_srvs.srv import Trigger
 

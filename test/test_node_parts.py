@@ -198,6 +198,9 @@ def test_parameter_values_are_checked_with_reasons():
     assert "one of" in check_value("device", "tpu")
     assert "must be a int" in check_value("min_points", 3.0) or "must be" in check_value("min_points", 3.0)
     assert check_value("use_sim_time", True) is None  # not ours
+    assert check_value("tf_prefix", "robot1/rgbd_pose/") is None and check_value("tf_prefix", "") is None
+    assert "does not start with /" in check_value("tf_prefix", "/rgbd_pose/")
+    assert "letters, digits" in check_value("tf_prefix", "my frame ")
 
 
 def test_every_default_is_valid_and_the_yaml_matches_the_table():
