@@ -93,6 +93,16 @@
     max_age_ms: 1000.0
     # /diagnostics: WARN "no input", naming the silent topics, after this long without a synchronised frame [s]
     stale_after_s: 2.0
+    # track: follow published instances by ICP between detections; detect: the whole pipeline every frame
+    mode: track
+    # mode track: detect again after this long [s], to find objects that came into view
+    redetect_period_s: 2.0
+    # mode track: ICP steps per tracked instance and frame
+    track_icp_iters: 5
+    # mode track: lost when the depth points lie farther than this from the model [diameters]
+    track_max_residual: 0.03
+    # mode track: lost when the model explains less of the depth points around it
+    track_min_inlier_fraction: 0.6
     # poses per instance in ~/detections: the kept one, then distinct next-best ones with their confidence
     hypotheses_per_detection: 1
     # instance ids: a published instance continues the last frames' instance within this many diameters

@@ -155,7 +155,9 @@ class NodeHealth:
         self._totals: Counter = Counter()  # cause -> since the node started
         self._messages: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
         self._last_log: dict[str, float] = {}
-        self._counts = dict.fromkeys(("frames_rejected", "frames_processed", "frames_abandoned"), 0)
+        self._counts = dict.fromkeys(
+            ("frames_rejected", "frames_processed", "frames_abandoned", "frames_tracked", "tracks_lost"), 0
+        )
         self._reports: list[Status] = []
         self._detections = 0
 

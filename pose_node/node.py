@@ -8,6 +8,7 @@ This module only wires ROS to the parts below it (docs/node.md):
   segmentation, pose network, voting, refinement, thresholds) and publishes (outputs.py); between stages it
   abandons the frame when the node stops or is deactivated, so nothing is published after that;
 * a timer publishes /diagnostics from ``NodeHealth`` and the statuses of health.py;
+* ``~/reset`` (std_srvs/Trigger) drops the tracks of mode track: the next frame is detected;
 * ``~/estimate`` (std_srvs/Trigger, its own callback group) answers with the next synchronised
   frame after the call; with ``trigger_mode`` only such frames are processed (look-then-grasp).
 
@@ -109,6 +110,7 @@ class PoseNode(LifecycleNode):
         self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
         # its own group: a call waits for the worker while the other callbacks go on (multi-threaded executor)
         self.create_service(Trigger, "~/estimate", self._on_estimate, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_service(Trigger, "~/reset", self._on_reset)
 
     def p(self, name: str):
         return self.get_parameter(name).value
@@ -134,6 +136,8 @@ class PoseNode(LifecycleNode):
             self._sync.configure(get("sync_queue_size"), get("sync_slop"))
         if self._proc is not None:
             self._proc.reconfigure(get)
+            if "mode" in new and new["mode"] != self.p("mode"):
+                self._proc.request_reset()
         if "latency_window" in new:
             self._new_windows(new["latency_window"])
         if "diagnostics_period" in new:
@@ -271,6 +275,15 @@ class PoseNode(LifecycleNode):
             return  # on demand: nobody asked for this frame
         self._slot.put(_Frame(rgb, depth, mask, self._infos.get(rgb), self._last_synced))
 
+    # ------------------------------------------------------------------ ~/reset
+    def _on_reset(self, request, response):
+        if self._proc is None:
+            response.success, response.message = False, f"not configured (state {self.state})"
+            return response
+        n = self._proc.request_reset()
+        response.success, response.message = True, f"{n} track(s) dropped; the next frame is detected"
+        return response
+
     # ------------------------------------------------------------------ ~/estimate
     def _on_estimate(self, request, response):
         if not self._active.is_set():
@@ -346,6 +359,10 @@ class PoseNode(LifecycleNode):
 
     def _publish(self, out: Outcome) -> None:
         self._outputs.publish(out)
+        if out.tracked:
+            self.health.count("frames_tracked")
+        for _ in out.lost:
+            self.health.count("tracks_lost")
         published = {o.obj_id: o.name for o in self.objects}
         reports = object_reports(out, published, self.p("warn_sigma"), self.p("warn_inlier_ratio"))
         self.health.frame_done(reports, out.n_detections)

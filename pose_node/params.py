@@ -21,6 +21,7 @@ from model.inference.pipeline import (
     PipelineConfig,
     PublishThresholds,
 )
+from model.inference.tracker import TrackConfig
 
 
 @dataclass(frozen=True)
@@ -32,11 +33,17 @@ class Param:
     choices: tuple[str, ...] | None = None
     read_only: bool = False
     # the dataclass field this parameter sets: "pipeline.<field>" (PipelineConfig), "publish.<field>"
-    # (PublishThresholds) or "inference.<field>" (InferenceOptions); its default is that field's default
+    # (PublishThresholds), "inference.<field>" (InferenceOptions) or "track.<field>" (TrackConfig); its default is
+    # that field's default
     sets: str | None = None
 
 
-_DATACLASSES = {"pipeline": PipelineConfig, "publish": PublishThresholds, "inference": InferenceOptions}
+_DATACLASSES = {
+    "pipeline": PipelineConfig,
+    "publish": PublishThresholds,
+    "inference": InferenceOptions,
+    "track": TrackConfig,
+}
 
 
 def _from(target: str, name: str, description: str, **kw) -> Param:
@@ -282,6 +289,35 @@ PARAMS: tuple[Param, ...] = (
         "frame arrived for this long while active; object statuses then stop repeating the last frame",
         range=(0.1, 3600.0),
     ),
+    Param(
+        "mode",
+        "track",
+        "track: after a detection, follow the published instances on each new frame by ICP from their last poses "
+        "(no networks; the whole pipeline again when a track is lost, on ~/reset and every redetect_period_s); "
+        "detect: the whole pipeline on every frame",
+        choices=("track", "detect"),
+    ),
+    Param(
+        "redetect_period_s",
+        2.0,
+        "mode track: detect again after this long [s] (by the frames' stamps), to find objects that came into view",
+        range=(0.05, 3600.0),
+    ),
+    _from("track.icp_iters", "track_icp_iters", "mode track: ICP steps per tracked instance and frame", range=(1, 50)),
+    _from(
+        "track.max_residual",
+        "track_max_residual",
+        "mode track: a track is lost when its depth points lie farther than this from the posed model, on average "
+        "[object diameters]",
+        range=(0.001, 1.0),
+    ),
+    _from(
+        "track.min_inlier_fraction",
+        "track_min_inlier_fraction",
+        "mode track: a track is lost when the posed model explains less than this fraction of the depth points "
+        "around it",
+        range=(0.0, 1.0),
+    ),
     _from(
         "pipeline.hypotheses_per_detection",
         "hypotheses_per_detection",
@@ -437,6 +473,11 @@ def default_params(overrides: dict | None = None) -> Callable[[str], object]:
 def _dataclass_from(group: str, get):
     cls = _DATACLASSES[group]
     return cls(**{p.sets.split(".")[1]: get(p.name) for p in PARAMS if p.sets and p.sets.split(".")[0] == group})
+
+
+def track_config(get) -> TrackConfig:
+    """The TrackConfig of parameter getter ``get``."""
+    return _dataclass_from("track", get)
 
 
 def pipeline_config(get) -> PipelineConfig:

@@ -6,6 +6,13 @@ node's thresholds. The node publishes its result; ``rgbd-pose replay-eval`` in i
 in-process mode calls it directly on messages read from a bag, so both paths run the
 same code and (voting is seeded per frame) give the same poses for the same frame.
 
+With ``mode`` track, a frame after a detection follows the published instances on the new depth
+(``PosePipeline.track``: ICP from their last poses, no networks) instead of detecting again. The
+whole pipeline runs on the first frame, when a track is lost (on that same frame, so none is
+skipped), after ``reset``, and when ``redetect_period_s`` has passed since the last detection (to
+find new objects). Detections that continue a track keep the symmetric equivalent nearest its pose;
+a new one starts from the canonical equivalent (model/inference/tracker.py).
+
 No rclpy here: parameters come through a getter (the node's ``get_parameter``, or the
 defaults of pose_node/params.py with overrides).
 """
@@ -24,7 +31,7 @@ from model.inference.crops import working_frame
 from model.inference.pipeline import PublishThresholds, most_confident_first
 from msg_adapters import decode_rgbd_frame, image_to_numpy, stamp_to_ns
 
-from .params import inference_options, pipeline_config, publish_thresholds
+from .params import inference_options, pipeline_config, publish_thresholds, track_config
 from .tracking import InstanceIds
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
@@ -111,6 +118,8 @@ class Outcome:
     decode_s: float  # decoding and scaling to the working size
     inference_s: float
     working_scale: float = 1.0  # the working image's size over the input's (model.inference.crops.working_frame)
+    tracked: bool = False  # the poses were followed from the last frame's (mode track), not detected
+    lost: list[str] = field(default_factory=list)  # why tracks were lost on this frame (it was then detected)
 
 
 class FrameProcessor:
@@ -155,6 +164,9 @@ class FrameProcessor:
         self.class_of_name = {o.name: i + 1 for i, o in enumerate(objects)}
         self.wanted_classes = {self.class_of_name[o.name] for o in self.objects}
         self.ids = InstanceIds()
+        self.tracks: list = []  # mode track: the last frame's published detections, followed on the next
+        self._detected_s: float | None = None  # stamp of the last full detection
+        self._reset_pending = False  # request_reset() from another thread; the next frame resets
         self.device = device
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
@@ -194,6 +206,22 @@ class FrameProcessor:
         work = working_frame(frame.rgb, frame.depth_m, frame.camera.K, get("max_working_pixels"))
         t_decode = time.perf_counter() - t0
         check()
+        stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
+        lost: list[str] = []
+        if self._reset_pending:
+            self._reset_pending, self.tracks, self._detected_s = False, [], None
+        if self._tracking_due(stamp_s, mask is not None):
+            followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get))
+            lost = [
+                f"{self.pipeline.objects[d.class_idx].name}: {x}"
+                for d, x in zip(self.tracks, followed, strict=True)
+                if isinstance(x, str)
+            ]
+            if not lost:
+                t1 = time.perf_counter()
+                objects = self._finish(followed, frame, stamp_s)
+                return Outcome(frame, objects, [], len(followed), t_decode, t1 - t0 - t_decode, work.scale, True)
+            check()
         instances = None
         if mask is not None:
             self.check_size("mask", mask)
@@ -202,15 +230,55 @@ class FrameProcessor:
             instances = self.pipeline.segment(work.rgb, work.depth_m, work.K)
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
         detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances, check=check)
+        if get("mode") == "track":
+            detections = [self._symmetry_choice(d) for d in detections]
+            self._detected_s = stamp_s
         t1 = time.perf_counter()
+        objects = self._finish(detections, frame, stamp_s)
+        return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale, False, lost)
+
+    def request_reset(self) -> int:
+        """Forget every track before the next frame, which is then detected (``~/reset``, or a change of
+        ``mode``); safe from any thread. Returns how many tracks there were."""
+        self._reset_pending = True
+        return len(self.tracks)
+
+    def _tracking_due(self, stamp_s: float, external_mask: bool) -> bool:
+        """Whether this frame follows the tracks instead of detecting (module docstring)."""
+        get = self.get
+        if get("mode") != "track" or external_mask or not self.tracks or self._detected_s is None:
+            return False
+        since = stamp_s - self._detected_s
+        return 0.0 <= since < get("redetect_period_s")  # stamps that go back (a replay, a restart): detect
+
+    def _symmetry_choice(self, d):
+        """A detection's pose as tracking wants it: the equivalent nearest the track it continues (its object's
+        nearest track within id_gate), else the canonical one (model/inference/tracker.py)."""
+        from dataclasses import replace
+
+        from model.inference.tracker import canonical, nearest_equivalent
+
+        disc, axis = self.pipeline._symmetry_of(d.class_idx)
+        if not disc and axis is None:
+            return d
+        gate = self.get("id_gate") * self.pipeline.diameters[d.class_idx]
+        near = [p for p in self.tracks if p.class_idx == d.class_idx and np.linalg.norm(p.t_m2c - d.t_m2c) <= gate]
+        if near:
+            prev = min(near, key=lambda p: np.linalg.norm(p.t_m2c - d.t_m2c))
+            return replace(d, R_m2c=nearest_equivalent(d.R_m2c, prev.R_m2c, disc, axis))
+        return replace(d, R_m2c=canonical(d.R_m2c, disc, axis))
+
+    def _finish(self, detections, frame, stamp_s: float) -> list:
+        """Thresholds, instance ids and (mode track) the tracks of the next frame."""
+        get = self.get
         objects = select(detections, self.objects, self.class_of_name, publish_thresholds(get))
-        stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
         for r in objects:
             gate = get("id_gate") * r.obj.diameter
             centres, boxes = [d.t_m2c for d in r.selected], [d.box for d in r.selected]
             r.ids = self.ids.assign(r.name, centres, stamp_s, gate, get("id_grace_s"), boxes)
             r.followed = self.ids.follow(r.name, r.ids)
-        return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale)
+        self.tracks = [d for r in objects for d in r.selected] if get("mode") == "track" else []
+        return objects
 
     def _mask_instances(self, msg, shape, work_shape) -> list:
         from model.inference.crops import resize_labels

@@ -54,6 +54,7 @@ OPEN_THRESHOLDS = [  # publish everything the pipeline computed: the tests compa
     Parameter("min_confidence", value=0.0),
     Parameter("max_instances", value=1000),
     Parameter("diagnostics_period", value=0.2),
+    Parameter("mode", value="detect"),  # every frame detected, as the offline pipeline does (test_node_track.py tracks)
 ]
 
 
@@ -822,6 +823,8 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         "-p",
         "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder",
         "-p",
+        "mode:=detect",
+        "-p",
         "publish_tf:=true",
         "-p",
         "tf_prefix:=xproc/",
@@ -944,4 +947,5 @@ def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offer
             r"/(\w*parameter\w*|\w+_state|get_available_\w+|get_transition_graph|get_type_description)$", s
         )
     }
-    assert ours == {"/pose_node/estimate"} and "**Service** `~/estimate`" in readme
+    assert ours == {"/pose_node/estimate", "/pose_node/reset"}
+    assert "**Service** `~/estimate`" in readme and "**Service** `~/reset`" in readme

@@ -578,6 +578,56 @@ class PosePipeline:
             self._lap("confidence", t0)
         return out, skipped
 
+    def track(self, depth_m: np.ndarray, K: np.ndarray, tracks: list[Detection], cfg=None) -> list[Detection | str]:
+        """Each of ``tracks`` (detections of an earlier frame) followed on this frame's depth without the
+        networks (model/inference/tracker.py): its updated Detection (new pose, residual and covariance;
+        the detection's scores carried over), or why it is lost (a str). Symmetric objects keep the
+        equivalent nearest their last pose."""
+        from .tracker import TrackConfig, nearest_equivalent, track_step
+
+        cfg = cfg or TrackConfig()
+        if not tracks:
+            return []
+        t0 = time.perf_counter()
+        rows = [d.class_idx for d in tracks]
+        model, normals = self._model_batch(rows, cfg.model_points, normals=True)
+        depth = to_device(torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)), self.device)
+        Kt = torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device)
+        steps = track_step(
+            depth,
+            Kt,
+            list(model),
+            list(normals),
+            [self.diameters[r] for r in rows],
+            [(d.R_m2c, d.t_m2c) for d in tracks],
+            cfg,
+        )
+        out = []
+        for d, s in zip(tracks, steps, strict=True):
+            if s.lost is not None:
+                out.append(s.lost)
+                continue
+            disc, axis = self._symmetry_of(d.class_idx)
+            R = nearest_equivalent(s.R_m2c, d.R_m2c, disc, axis)
+            moved = replace(
+                d,
+                R_m2c=R,
+                t_m2c=s.t_m2c,
+                fit_residual_m=s.residual * self.diameters[d.class_idx],
+                valid_points=s.points,
+            )
+            out.append(self._with_covariance(moved) if self.model_points is not None else moved)
+        self.last_timings = {"track": time.perf_counter() - t0}
+        return out
+
+    def _symmetry_of(self, row: int) -> tuple[list[np.ndarray], np.ndarray | None]:
+        """Object ``row``'s discrete symmetry rotations (3 x 3, identity left out) and continuous axis (or None)."""
+        if self._symmetry is None:
+            return [], None
+        disc = [S for S in self._symmetry[0][row].cpu().double().numpy() if not np.allclose(S, np.eye(3))]
+        a = self._symmetry[1][row].cpu().double().numpy()
+        return disc, (a if np.linalg.norm(a) > 0 else None)
+
     def _equivalent_angle(self, row: int, Ra: np.ndarray, Rb: np.ndarray) -> float:
         """The angle [deg] between two rotations of object ``row``, the nearest of its symmetries taken
         (about a continuous axis: the angle between the posed axes)."""

@@ -1,0 +1,141 @@
+"""model/inference/tracker.py: a track follows its object on new depth, is lost when the object is not there,
+and keeps one of the symmetric equivalents."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from model.inference.refine import model_normals
+from model.inference.tracker import canonical, nearest_equivalent, track_step
+
+K = np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]])
+H, W = 240, 320
+HALF = np.array([0.04, 0.025, 0.015])  # an 8 x 5 x 3 cm box
+
+
+def _surface(n, seed):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-1, 1, (n, 3)) * HALF
+    face = rng.integers(0, 3, n)
+    p[np.arange(n), face] = np.where(rng.random(n) < 0.5, -1, 1) * HALF[face]
+    return p
+
+
+MODEL = torch.tensor(_surface(512, 0), dtype=torch.float32)
+NORMALS = model_normals(MODEL)
+DIAMETER = float(2 * np.linalg.norm(HALF))
+
+
+def _depth(R, t, noise=0.0, seed=1, floor=0.7):
+    """The box at (R, t) in front of a floor at ``floor`` m: each pixel's ray cast onto the box exactly."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)  # z = 1
+    o = -R.T @ t  # the camera centre in the box frame
+    d = rays @ R  # the rays in the box frame (R^T r for each)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-HALF - o) / d, (HALF - o) / d
+    near = np.minimum(t1, t2).max(-1)
+    far = np.maximum(t1, t2).min(-1)
+    depth = np.where((near <= far) & (near > 0), near, floor)  # the ray parameter is the depth, as z = 1
+    depth = depth + np.random.default_rng(seed).normal(0, noise, depth.shape)
+    return torch.tensor(depth, dtype=torch.float32)
+
+
+def _step(depth, R, t, cfg=None):
+    kw = {} if cfg is None else {"cfg": cfg}
+    (r,) = track_step(depth, torch.tensor(K, dtype=torch.float32), [MODEL], [NORMALS], [DIAMETER], [(R, t)], **kw)
+    return r
+
+
+def _angle(Ra, Rb):
+    return np.degrees(Rotation.from_matrix(Ra.T @ Rb).magnitude())
+
+
+R_TRUE = Rotation.from_euler("xyz", [25, -35, 40], degrees=True).as_matrix()
+T_TRUE = np.array([0.02, -0.01, 0.5])
+
+
+def test_a_track_follows_its_object_from_a_nearby_pose():
+    depth = _depth(R_TRUE, T_TRUE)
+    R0 = Rotation.from_euler("xyz", [3, -2, 2], degrees=True).as_matrix() @ R_TRUE
+    r = _step(depth, R0, T_TRUE + np.array([0.006, -0.004, 0.005]))
+    assert r.lost is None, r
+    assert np.linalg.norm(r.t_m2c - T_TRUE) < 0.0015 and _angle(r.R_m2c, R_TRUE) < 1.0
+    assert r.points >= 200 and r.residual < 0.01 and r.inlier_fraction > 0.9 and r.free_space < 0.05
+
+
+def test_a_track_is_lost_when_its_object_is_gone_or_the_pose_is_far_off():
+    gone = _step(_depth(R_TRUE, T_TRUE + np.array([0.3, 0, 0])), R_TRUE, T_TRUE)  # it moved out of its region
+    assert gone.lost is not None and "depth points" in gone.lost
+    off = _step(_depth(R_TRUE, T_TRUE), R_TRUE, T_TRUE + np.array([0.0, 0.0, -0.08]))  # 8 cm in front of it
+    assert off.lost is not None
+
+
+def test_a_static_object_under_fresh_noise_keeps_a_steady_pose():
+    R, t = R_TRUE, T_TRUE
+    poses = []
+    for k in range(30):
+        r = _step(_depth(R_TRUE, T_TRUE, noise=0.001, seed=k), R, t)
+        assert r.lost is None, (k, r.lost)
+        R, t = r.R_m2c, r.t_m2c
+        poses.append((R, t))
+    jitter_mm = [1000 * np.linalg.norm(b[1] - a[1]) for a, b in itertools.pairwise(poses)]
+    jitter_deg = [_angle(a[0], b[0]) for a, b in itertools.pairwise(poses)]
+    assert np.median(jitter_mm) <= 1.0 and np.median(jitter_deg) <= 0.5, (np.median(jitter_mm), np.median(jitter_deg))
+    assert np.linalg.norm(t - T_TRUE) < 0.003  # no drift either
+
+
+HALF_TURN_X = np.diag([1.0, -1.0, -1.0, 1.0]).reshape(-1)
+QUARTER_Y = np.array([0, 0, 1, 0, 0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 0, 1.0])
+
+
+@pytest.mark.parametrize(
+    "discrete, axis",
+    [
+        ((HALF_TURN_X,), None),  # a box's half turn
+        (
+            (
+                QUARTER_Y,
+                np.diag([-1.0, 1.0, -1.0, 1.0]).reshape(-1),
+                np.array([0, 0, -1, 0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 0, 0, 1.0]),
+            ),
+            None,
+        ),  # a lego brick's quarter turns
+        ((), np.array([0.0, 0.0, 1.0])),  # a continuous axis alone
+        ((HALF_TURN_X,), np.array([0.0, 0.0, 1.0])),  # a cylinder: the axis and the flip
+    ],
+    ids=["half turn", "quarter turns", "continuous axis", "axis and flip"],
+)
+def test_the_symmetric_equivalent_nearest_the_last_pose_is_kept(discrete, axis):
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        prev = Rotation.random(random_state=rng.integers(1 << 30)).as_matrix()
+        small = Rotation.from_rotvec(rng.normal(0, 0.02, 3)).as_matrix()
+        # the new estimate is the previous pose moved a little, then turned by a symmetry of the object
+        S = np.asarray(discrete[rng.integers(len(discrete))]).reshape(4, 4)[:3, :3] if discrete else np.eye(3)
+        turn = Rotation.from_rotvec(rng.uniform(-np.pi, np.pi) * axis).as_matrix() if axis is not None else np.eye(3)
+        new = small @ prev @ S @ turn
+        got = nearest_equivalent(new, prev, discrete, axis)
+        assert _angle(got, prev) < _angle(small @ prev, prev) + 1e-6  # no flip: at most the small motion
+        # and still a pose of the same object: an equivalent of the estimate
+        if axis is None:
+            assert min(_angle(got, new @ np.asarray(D).reshape(4, 4)[:3, :3]) for D in [np.eye(4), *discrete]) < 1e-6
+        else:
+            assert (
+                min(
+                    abs(1 - (got @ axis) @ (new @ np.asarray(D).reshape(4, 4)[:3, :3] @ axis))
+                    for D in [np.eye(4), *discrete]
+                )
+                < 1e-9
+            )
+        # a new track's canonical choice does not depend on which equivalent the detection returned
+        np.testing.assert_allclose(canonical(new, discrete, axis), canonical(small @ prev, discrete, axis), atol=1e-6)
+
+
+def test_without_symmetries_the_pose_is_its_own_equivalent():
+    R = Rotation.from_euler("xyz", [10, 100, -40], degrees=True).as_matrix()
+    np.testing.assert_allclose(nearest_equivalent(R, np.eye(3)), R)
+    np.testing.assert_allclose(canonical(R), R)
