@@ -99,8 +99,8 @@
     redetect_period_s: 2.0
     # mode track: ICP steps per tracked instance and frame
     track_icp_iters: 5
-    # mode track: lost when the depth points lie farther than this from the model [diameters]
-    track_max_residual: 0.03
+    # mode track: lost when the depth points lie farther than this from the model's surface [m]
+    track_max_residual: 0.006
     # mode track: lost when the model explains less of the depth points around it
     track_min_inlier_fraction: 0.6
     # poses per instance in ~/detections: the kept one, then distinct next-best ones with their confidence

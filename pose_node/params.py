@@ -307,9 +307,9 @@ PARAMS: tuple[Param, ...] = (
     _from(
         "track.max_residual",
         "track_max_residual",
-        "mode track: a track is lost when its depth points lie farther than this from the posed model, on average "
-        "[object diameters]",
-        range=(0.001, 1.0),
+        "mode track: a track is lost when its depth points lie farther than this from the posed model's surface, "
+        "on average [m]",
+        range=(0.0005, 0.1),
     ),
     _from(
         "track.min_inlier_fraction",

@@ -10,8 +10,9 @@ With ``mode`` track, a frame after a detection follows the published instances o
 (``PosePipeline.track``: ICP from their last poses, no networks) instead of detecting again. The
 whole pipeline runs on the first frame, when a track is lost (on that same frame, so none is
 skipped), after ``reset``, and when ``redetect_period_s`` has passed since the last detection (to
-find new objects). Detections that continue a track keep the symmetric equivalent nearest its pose;
-a new one starts from the canonical equivalent (model/inference/tracker.py).
+find new objects). A detection that continues a track held on that frame keeps the track's pose (and
+the detection's scores), one that continues a lost track takes the symmetric equivalent nearest its
+last pose, and a new one starts from the canonical equivalent (model/inference/tracker.py).
 
 No rclpy here: parameters come through a getter (the node's ``get_parameter``, or the
 defaults of pose_node/params.py with overrides).
@@ -210,14 +211,16 @@ class FrameProcessor:
         lost: list[str] = []
         if self._reset_pending:
             self._reset_pending, self.tracks, self._detected_s = False, [], None
-        if self._tracking_due(stamp_s, mask is not None):
+        held = []  # the tracks followed on this frame, when it is detected all the same
+        if self._can_track(stamp_s, mask is not None):
             followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get))
             lost = [
                 f"{self.pipeline.objects[d.class_idx].name}: {x}"
                 for d, x in zip(self.tracks, followed, strict=True)
                 if isinstance(x, str)
             ]
-            if not lost:
+            held = [x for x in followed if not isinstance(x, str)]
+            if not lost and stamp_s - self._detected_s < get("redetect_period_s"):
                 t1 = time.perf_counter()
                 objects = self._finish(followed, frame, stamp_s)
                 return Outcome(frame, objects, [], len(followed), t_decode, t1 - t0 - t_decode, work.scale, True)
@@ -231,7 +234,7 @@ class FrameProcessor:
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
         detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances, check=check)
         if get("mode") == "track":
-            detections = [self._symmetry_choice(d) for d in detections]
+            detections = [self._continue(d, held) for d in detections]
             self._detected_s = stamp_s
         t1 = time.perf_counter()
         objects = self._finish(detections, frame, stamp_s)
@@ -243,28 +246,44 @@ class FrameProcessor:
         self._reset_pending = True
         return len(self.tracks)
 
-    def _tracking_due(self, stamp_s: float, external_mask: bool) -> bool:
-        """Whether this frame follows the tracks instead of detecting (module docstring)."""
-        get = self.get
-        if get("mode") != "track" or external_mask or not self.tracks or self._detected_s is None:
+    def _can_track(self, stamp_s: float, external_mask: bool) -> bool:
+        """Whether this frame's tracks are followed (and, unless one is lost or redetect_period_s has passed,
+        the frame is not detected): mode track, tracks to follow, stamps that did not go back (a replay, a
+        restart: detect)."""
+        if self.get("mode") != "track" or external_mask or not self.tracks or self._detected_s is None:
             return False
-        since = stamp_s - self._detected_s
-        return 0.0 <= since < get("redetect_period_s")  # stamps that go back (a replay, a restart): detect
+        return stamp_s >= self._detected_s
 
-    def _symmetry_choice(self, d):
-        """A detection's pose as tracking wants it: the equivalent nearest the track it continues (its object's
-        nearest track within id_gate), else the canonical one (model/inference/tracker.py)."""
+    def _continue(self, d, held: list):
+        """A detection as tracking wants it (module docstring): the pose of the track it continues when that
+        track was held on this frame (its object's nearest within id_gate; the detection's scores are kept),
+        else the symmetric equivalent nearest the last pose of such a track, else the canonical one."""
         from dataclasses import replace
 
         from model.inference.tracker import canonical, nearest_equivalent
 
+        gate = self.get("id_gate") * self.pipeline.diameters[d.class_idx]
+
+        def nearest(tracks):
+            near = [p for p in tracks if p.class_idx == d.class_idx and np.linalg.norm(p.t_m2c - d.t_m2c) <= gate]
+            return min(near, key=lambda p: np.linalg.norm(p.t_m2c - d.t_m2c)) if near else None
+
+        h = nearest(held)
+        if h is not None:  # steadier than a fresh detection, and no flip
+            return replace(
+                d,
+                R_m2c=h.R_m2c,
+                t_m2c=h.t_m2c,
+                fit_residual_m=h.fit_residual_m,
+                valid_points=h.valid_points,
+                covariance=h.covariance,
+                covariance_features=h.covariance_features,
+            )
         disc, axis = self.pipeline._symmetry_of(d.class_idx)
         if not disc and axis is None:
             return d
-        gate = self.get("id_gate") * self.pipeline.diameters[d.class_idx]
-        near = [p for p in self.tracks if p.class_idx == d.class_idx and np.linalg.norm(p.t_m2c - d.t_m2c) <= gate]
-        if near:
-            prev = min(near, key=lambda p: np.linalg.norm(p.t_m2c - d.t_m2c))
+        prev = nearest(self.tracks)
+        if prev is not None:
             return replace(d, R_m2c=nearest_equivalent(d.R_m2c, prev.R_m2c, disc, axis))
         return replace(d, R_m2c=canonical(d.R_m2c, disc, axis))
 

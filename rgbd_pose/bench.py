@@ -676,6 +676,103 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
     return out
 
 
+def _noisy(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: float = 3.0):
+    """The frame with fresh sensor noise: Gaussian on the valid depth [m] and on the colour."""
+    from types import SimpleNamespace
+
+    depth = np.where(f.depth_m > 0, f.depth_m + rng.normal(0, depth_sd_m, f.depth_m.shape), 0).astype(np.float32)
+    rgb = np.clip(f.rgb + rng.normal(0, rgb_sd, f.rgb.shape), 0, 255).astype(np.uint8)
+    return SimpleNamespace(rgb=rgb, depth_m=depth, K=f.K)
+
+
+def tracking_run(ckpt, f, gts, objects, frames: int, params: dict, seed: int = 0) -> dict:
+    """``frames`` frames of one static scene ``f`` with fresh noise each, through FrameProcessor (the node's
+    frame path, from messages) with pose_node ``params``: per-frame cost, and per followed instance
+    (``~/<object>/pose``) the frame-to-frame jitter, flips (a turn of more than 30 degrees between two
+    frames), id changes and ADD(-S) against ground truth ``gts`` (BOP GT entries)."""
+    from model.offline.metrics import add_s, re
+    from pose_node.params import default_params
+    from pose_node.processing import FrameProcessor
+
+    proc = FrameProcessor(default_params({"checkpoint": str(ckpt), **params}))
+    rng = np.random.default_rng(seed)
+    costs, tracked, lost = [], 0, 0
+    last: dict[str, tuple] = {}
+    jitter_mm, jitter_deg, flips, id_changes, right, scored = [], [], 0, 0, 0, 0
+    period_ns = 33_333_333
+    for k in range(frames):
+        g = _noisy(f, rng)
+        msgs = bench_frame_messages(g, stamp_ns=(k + 1) * period_ns)
+        t0 = time.perf_counter()
+        out = proc(msgs[0], msgs[1], msgs[2])
+        costs.append((time.perf_counter() - t0) * 1e3)
+        tracked += out.tracked
+        lost += len(out.lost)
+        for r in out.objects:
+            d = r.pose
+            if d is None:
+                continue
+            i = r.ids[r.followed]
+            if r.name in last:
+                R_prev, t_prev, i0 = last[r.name]
+                jitter_mm.append(1000 * float(np.linalg.norm(d.t_m2c - t_prev)))
+                jitter_deg.append(re(d.R_m2c, R_prev))
+                flips += jitter_deg[-1] > 30.0
+                id_changes += i != i0
+            last[r.name] = (d.R_m2c, d.t_m2c, i)
+            o = objects[d.obj_id]
+            cands = [x for x in gts if x.obj_id == d.obj_id]
+            if cands:
+                gt = min(cands, key=lambda x: np.linalg.norm(x.t_m2c - d.t_m2c))
+                err = add_s(d.R_m2c, d.t_m2c, gt.R_m2c, gt.t_m2c, o.model_points.numpy(), bool(o.symmetric))
+                right += err < 0.1 * o.diameter
+                scored += 1
+    first, rest = costs[:1], costs[1:]
+    return {
+        "frames": frames,
+        "frames_tracked": tracked,
+        "tracks_lost": lost,
+        "first_frame_ms": first[0],
+        "frame_ms": _summary(rest),
+        "jitter_mm_p50": float(np.median(jitter_mm)) if jitter_mm else float("nan"),
+        "jitter_deg_p50": float(np.median(jitter_deg)) if jitter_deg else float("nan"),
+        "flips": int(flips),
+        "id_changes": int(id_changes),
+        "followed_poses": scored,
+        "add_s_right_fraction": right / scored if scored else float("nan"),
+    }
+
+
+def bench_tracking(repeats: int = 200) -> dict[str, dict]:
+    """Tracking against detection on a static scene of 5 objects with fresh sensor noise per frame, side by
+    side in one run: the frame path's cost per frame (FrameProcessor from messages: decode, then the
+    whole pipeline or the tracks' ICP), jitter, flips, id changes and ADD(-S) of ~/<object>/pose."""
+    import tempfile
+
+    from model.inference.pipeline import PosePipeline
+    from model.offline.bop import BopDataset
+
+    from .demo import _checkpoint
+    from .stream import make_stream_data
+
+    data = make_stream_data(
+        cache_dir() / "bench_stream_5obj_static", frames=1, objects_per_frame=(5, 5), seed=955, distractors=(0, 0)
+    )
+    ds = BopDataset(data, "train")
+    scene_id, im_id = ds.frames()[0]
+    f, gts = ds.frame(scene_id, im_id), ds.gt(scene_id, im_id)
+    frames = 300 if repeats >= 100 else 60
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt, trained = _checkpoint(Path(tmp))
+        objects = {o.obj_id: o for o in PosePipeline.from_checkpoint(ckpt).objects}
+        open_ = {"min_confidence": 0.0} if not trained else {}
+        for mode, n in (("detect", max(10, frames // 15)), ("track", frames)):
+            r = tracking_run(ckpt, f, gts, objects, n, {"mode": mode, **open_})
+            out[mode] = {**r, "checkpoint": "demo" if trained else "random weights"}
+    return out
+
+
 BENCHMARKS: dict[str, Callable[..., dict]] = {
     "adapters": bench_adapters,
     "voting": bench_voting,
@@ -685,6 +782,7 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {
     "training": bench_training,
     "frame_sizes": bench_frame_sizes,
     "large_frame": bench_large_frame,
+    "tracking": bench_tracking,
 }
 MISSING: list[str] = []
 

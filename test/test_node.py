@@ -12,6 +12,7 @@ test_node_faults.py.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import signal
 import subprocess
@@ -949,3 +950,69 @@ def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offer
     }
     assert ours == {"/pose_node/estimate", "/pose_node/reset"}
     assert "**Service** `~/estimate`" in readme and "**Service** `~/reset`" in readme
+
+
+# ---- mode track (the default) ----
+
+
+def _noisy_frame(frame, rng):
+    noisy = SimpleNamespace(**vars(frame))
+    depth = frame.depth_m + rng.normal(0, 0.001, frame.depth_m.shape)
+    noisy.depth_m = np.where(frame.depth_m > 0, depth, 0).astype(np.float32)
+    noisy.rgb = np.clip(frame.rgb + rng.normal(0, 3, frame.rgb.shape), 0, 255).astype(np.uint8)
+    return noisy
+
+
+def test_track_mode_follows_a_static_scene_resets_and_redetects_a_lost_track(rig):
+    """The default mode on a stream of one scene with fresh noise: detected once, then tracked (steady poses, the
+    same ids); ~/reset makes the next frame a detection; a frame without the objects loses the tracks."""
+    from std_srvs.srv import Trigger
+
+    from model.offline.metrics import re
+    from pose_node.params import BY_NAME
+
+    thresholds = {n: BY_NAME[n].default for n in ("max_sigma", "min_inlier_ratio", "min_seg_score", "min_confidence")}
+    with second_node(rig, "pose_node_track", "/tr", *(Parameter(k, value=v) for k, v in thresholds.items())) as (
+        node,
+        client,
+    ):
+        assert node.p("mode") == "track"
+        assert node.trigger_configure().name == "SUCCESS" and node.trigger_activate().name == "SUCCESS"
+        assert wait_for(lambda: client.rgb.get_subscription_count() > 0, 10)
+        time.sleep(0.5)
+        frame, rng = good_frame(rig), np.random.default_rng(5)
+
+        def send():
+            stamp = next_stamp()
+            client.send(*frame_messages(_noisy_frame(frame, rng), stamp), node=node)
+            client.arrays_at(stamp)
+            assert wait_for(lambda: stamp in client.detections, 10)
+            return stamp, node.health.counts()
+
+        stamps, counts = zip(*(send() for _ in range(8)), strict=True)
+        assert counts[0]["frames_tracked"] == 0 and counts[-1]["frames_tracked"] == 7, counts[-1]
+        ids = [sorted(d.id for d in client.detections[s].detections) for s in stamps]
+        assert len(ids[0]) >= 2 and all(i == ids[0] for i in ids), ids
+        # ~/<object>/pose while tracked: ICP settles the detection's pose over the first tracked frames, then it
+        # stays within a couple of mm and degrees of the last frame's (no flip; the bench's medians: 0.4 mm, 0.6 deg)
+        for name in client.poses[stamps[0]]:
+            poses = [pose_to_matrix(client.poses[s][name].pose) for s in stamps[4:]]
+            steps = [(np.linalg.norm(b[1] - a[1]), re(a[0], b[0])) for a, b in itertools.pairwise(poses)]
+            assert max(m for m, _ in steps) < 0.002 and max(d for _, d in steps) < 3.0, (name, steps)
+        # ~/reset: the next frame is detected, then tracking goes on
+        cli = client.node.create_client(Trigger, "/pose_node_track/reset")
+        assert cli.wait_for_service(5.0)
+        fut = cli.call_async(Trigger.Request())
+        assert wait_for(fut.done, 10) and fut.result().success and "track(s) dropped" in fut.result().message
+        _, after_reset = send()
+        assert after_reset["frames_tracked"] == counts[-1]["frames_tracked"]
+        _, tracked_again = send()
+        assert tracked_again["frames_tracked"] == after_reset["frames_tracked"] + 1
+        # the objects gone (the floor alone, farther): every track is lost, the frame is detected, nothing follows
+        empty = SimpleNamespace(**vars(frame))
+        empty.depth_m = np.where(frame.depth_m > 0, np.float32(frame.depth_m.max()), 0).astype(np.float32)
+        stamp = next_stamp()
+        client.send(*frame_messages(empty, stamp), node=node)
+        client.arrays_at(stamp)
+        lost = node.health.counts()
+        assert lost["tracks_lost"] >= len(ids[0]) and lost["frames_tracked"] == tracked_again["frames_tracked"]

@@ -534,3 +534,18 @@ def wait_until(cond, timeout=2.0):
             return False
         time.sleep(0.01)
     return True
+
+
+def test_the_track_parameters_reach_the_tracker_and_are_validated():
+    from model.inference.tracker import TrackConfig
+    from pose_node.params import PARAMS, default_params, track_config
+
+    assert track_config(default_params()) == TrackConfig()
+    track = [p for p in PARAMS if p.sets and p.sets.startswith("track.")]
+    assert {p.name for p in track} == {"track_icp_iters", "track_max_residual", "track_min_inlier_fraction"}
+    for p in track:
+        other = p.range[0] if p.default != p.range[0] else p.range[1]
+        assert getattr(track_config(default_params({p.name: type(p.default)(other)})), p.sets.split(".")[1]) == other
+    assert "outside" in check_value("track_max_residual", 0.5)
+    assert "not one of" in check_value("mode", "follow")
+    assert "outside" in check_value("redetect_period_s", 0.0)

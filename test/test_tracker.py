@@ -24,7 +24,7 @@ def _surface(n, seed):
     return p
 
 
-MODEL = torch.tensor(_surface(512, 0), dtype=torch.float32)
+MODEL = torch.tensor(_surface(1000, 0), dtype=torch.float32)  # TrackConfig.model_points
 NORMALS = model_normals(MODEL)
 DIAMETER = float(2 * np.linalg.norm(HALF))
 
@@ -46,7 +46,7 @@ def _depth(R, t, noise=0.0, seed=1, floor=0.7):
 
 def _step(depth, R, t, cfg=None):
     kw = {} if cfg is None else {"cfg": cfg}
-    (r,) = track_step(depth, torch.tensor(K, dtype=torch.float32), [MODEL], [NORMALS], [DIAMETER], [(R, t)], **kw)
+    (r,) = track_step(depth, torch.tensor(K, dtype=torch.float32), [MODEL], [NORMALS], [(R, t)], **kw)
     return r
 
 
@@ -64,7 +64,7 @@ def test_a_track_follows_its_object_from_a_nearby_pose():
     r = _step(depth, R0, T_TRUE + np.array([0.006, -0.004, 0.005]))
     assert r.lost is None, r
     assert np.linalg.norm(r.t_m2c - T_TRUE) < 0.0015 and _angle(r.R_m2c, R_TRUE) < 1.0
-    assert r.points >= 200 and r.residual < 0.01 and r.inlier_fraction > 0.9 and r.free_space < 0.05
+    assert r.points >= 200 and r.residual < 0.001 and r.inlier_fraction > 0.9 and r.free_space < 0.05
 
 
 def test_a_track_is_lost_when_its_object_is_gone_or_the_pose_is_far_off():

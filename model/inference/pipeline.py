@@ -287,6 +287,7 @@ class PosePipeline:
         self.obj_ids = list(obj_ids)
         self._model_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> m model points
         self._normal_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> their surface normals
+        self._spacing_cache: dict[int, torch.Tensor] = {}  # row -> tracking's model points' spacing
         self.device = device
         self.cfg = cfg  # checked by the setter
         # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
@@ -593,15 +594,12 @@ class PosePipeline:
         model, normals = self._model_batch(rows, cfg.model_points, normals=True)
         depth = to_device(torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)), self.device)
         Kt = torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device)
-        steps = track_step(
-            depth,
-            Kt,
-            list(model),
-            list(normals),
-            [self.diameters[r] for r in rows],
-            [(d.R_m2c, d.t_m2c) for d in tracks],
-            cfg,
-        )
+        from .refine import point_spacing
+
+        for r in set(rows) - set(self._spacing_cache):  # once per object
+            self._spacing_cache[r] = point_spacing(model[rows.index(r)])
+        spacing = torch.stack([self._spacing_cache[r] for r in rows])
+        steps = track_step(depth, Kt, list(model), list(normals), [(d.R_m2c, d.t_m2c) for d in tracks], cfg, spacing)
         out = []
         for d, s in zip(tracks, steps, strict=True):
             if s.lost is not None:
@@ -613,7 +611,7 @@ class PosePipeline:
                 d,
                 R_m2c=R,
                 t_m2c=s.t_m2c,
-                fit_residual_m=s.residual * self.diameters[d.class_idx],
+                fit_residual_m=s.residual,
                 valid_points=s.points,
             )
             out.append(self._with_covariance(moved) if self.model_points is not None else moved)

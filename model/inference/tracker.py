@@ -2,14 +2,15 @@
 
 Per track, on a new depth frame:
 
-1. **Region.** The model points, posed at the track's last pose, are projected into the image; the
-   depth readings inside their box (grown by ``TrackConfig.margin_px``) whose back-projected points lie
-   within ``TrackConfig.gate`` diameters of the last centre are the track's observed points (at most
-   ``n_points``, taken evenly). Nothing is segmented: the 3D gate keeps out the floor and neighbours
-   farther than the object's own size.
+1. **Region.** The model points, posed at the track's last pose, are projected into the image and
+   grown into a silhouette (by their spacing in pixels plus ``TrackConfig.margin_px``); the depth
+   readings inside it whose back-projected points lie within ``TrackConfig.surface_gate`` of the posed
+   model are the track's observed points (at most ``n_points``, taken evenly). Nothing is segmented:
+   the silhouette keeps out the floor beside the object, the gate what lies in front of or behind it,
+   and both let the object move a little between two frames.
 2. **ICP** from the last pose (model/inference/refine.py's point-to-plane ICP, ``icp_iters`` steps).
-3. **Checks**, each in object diameters or fractions, so one setting serves every object:
-   the fit residual (mean observed-to-model distance), the fraction of observed points the posed
+3. **Checks**: the fit residual (the mean distance of the observed points to the posed model's surface,
+   in metres: the sensor's noise sets its floor, whatever the object's size), the fraction of observed points the posed
    model explains (``inlier_fraction``), the fraction of model points in front of the observed depth
    (free space: the camera saw through where the pose puts surface), and how many points were found.
    A track that fails one is lost: the caller runs detection again.
@@ -33,14 +34,14 @@ from .refine import _nearest, free_space_violation, icp, point_spacing, surface_
 
 @dataclass(frozen=True)
 class TrackConfig:
-    model_points: int = 512  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
+    model_points: int = 1000  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
     icp_iters: int = 5
     trunc: float = 0.01  # [m] ICP pairs farther apart than this are ignored
-    n_points: int = 400  # observed points per track at most
-    margin_px: int = 8  # the projected model's box is grown by this much to look for the object
-    gate: float = 0.75  # observed points farther than this many diameters from the last centre are not its
+    n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
+    margin_px: int = 3  # the projected model's silhouette is grown by this much more than its points' spacing
+    surface_gate: float = 0.02  # [m] observed points farther than this from the posed model are not its
     min_points: int = 50  # a track with fewer observed points is lost (left the view, hidden)
-    max_residual: float = 0.03  # lost when the mean observed-to-model distance exceeds this many diameters
+    max_residual: float = 0.006  # [m] lost when the mean observed-to-model surface distance exceeds this
     min_inlier_fraction: float = 0.6  # lost when the posed model explains fewer of the observed points
     max_free_space: float = 0.25  # lost when more of the posed model lies in front of the observed depth
     free_space_tol: float = 0.01  # [m]
@@ -53,7 +54,7 @@ class TrackResult:
     R_m2c: np.ndarray
     t_m2c: np.ndarray
     points: int  # observed points used
-    residual: float  # in diameters
+    residual: float  # [m]
     inlier_fraction: float
     free_space: float
     lost: str | None  # why the track is lost, or None
@@ -112,10 +113,11 @@ def region_points(
     model: torch.Tensor,
     R: torch.Tensor,
     t: torch.Tensor,
-    diameter: float,
     cfg: TrackConfig,
+    spacing_m: float,
 ) -> torch.Tensor:
-    """The observed points (P x 3 [m], camera frame) of one track: see the module docstring, step 1."""
+    """The observed points (P x 3 [m], camera frame) of one track (module docstring, step 1); ``spacing_m``:
+    the model points' spacing (refine.point_spacing)."""
     H, W = depth.shape
     posed = model @ R.T + t
     z = posed[:, 2].clamp(min=1e-6)
@@ -124,22 +126,40 @@ def region_points(
     ok = posed[:, 2] > 1e-6
     if not bool(ok.any()):
         return depth.new_zeros((0, 3))
-    u0 = max(0, int(u[ok].min()) - cfg.margin_px)
-    v0 = max(0, int(v[ok].min()) - cfg.margin_px)
-    u1 = min(W, int(u[ok].max()) + cfg.margin_px + 1)
-    v1 = min(H, int(v[ok].max()) + cfg.margin_px + 1)
+    grow = 4 * cfg.margin_px + 16  # room for the silhouette's growth
+    u0 = max(0, int(u[ok].min()) - grow)
+    v0 = max(0, int(v[ok].min()) - grow)
+    u1 = min(W, int(u[ok].max()) + grow + 1)
+    v1 = min(H, int(v[ok].max()) + grow + 1)
     if u1 <= u0 or v1 <= v0:
         return depth.new_zeros((0, 3))
     d = depth[v0:v1, u0:u1]
-    vv, uu = torch.nonzero(d > 0, as_tuple=True)
+    # the silhouette: the projected points, each grown by about their spacing in pixels
+    spacing_px = float(K[0, 0]) * spacing_m / max(float(posed[:, 2].min()), 1e-3)
+    r = math.ceil(spacing_px) + cfg.margin_px
+    sil = torch.zeros((v1 - v0, u1 - u0), dtype=depth.dtype, device=depth.device)
+    ui = (u[ok].round().long() - u0).clamp(0, u1 - u0 - 1)
+    vi = (v[ok].round().long() - v0).clamp(0, v1 - v0 - 1)
+    sil[vi, ui] = 1.0
+    pool = torch.nn.functional.max_pool2d  # a square grown as a row, then a column: 2 (2r + 1) reads, not (2r + 1)^2
+    sil = pool(
+        pool(sil[None, None], (1, 2 * r + 1), stride=1, padding=(0, r)), (2 * r + 1, 1), stride=1, padding=(r, 0)
+    )
+    sil = sil[0, 0] > 0
+    near_z = sil & (d > 0) & (d > posed[:, 2].min() - cfg.surface_gate) & (d < posed[:, 2].max() + cfg.surface_gate)
+    # a fixed grid of pixels (every s-th column and row of the image), so that noise that moves the region's
+    # edge by a pixel does not change which points the rest of it gives: steadier poses from frame to frame
+    s = max(1, math.ceil(math.sqrt(float(near_z.sum()) / cfg.n_points)))
+    grid = torch.zeros_like(near_z)
+    grid[(-v0) % s :: s, (-u0) % s :: s] = True
+    vv, uu = torch.nonzero(near_z & grid, as_tuple=True)
     zz = d[vv, uu]
     x = (uu.to(depth.dtype) + u0 - K[0, 2]) / K[0, 0] * zz
     y = (vv.to(depth.dtype) + v0 - K[1, 2]) / K[1, 1] * zz
     pts = torch.stack([x, y, zz], -1)
-    pts = pts[(pts - t).norm(dim=-1) <= cfg.gate * diameter]
-    if len(pts) > cfg.n_points:  # evenly, so the same region gives the same points
-        pts = pts[torch.linspace(0, len(pts) - 1, cfg.n_points, device=pts.device).long()]
-    return pts
+    if len(pts):
+        pts = pts[torch.cdist(pts, posed).min(-1).values <= cfg.surface_gate]
+    return pts[: 2 * cfg.n_points]
 
 
 def track_step(
@@ -147,38 +167,38 @@ def track_step(
     K: torch.Tensor,
     models: list[torch.Tensor],
     normals: list[torch.Tensor] | None,
-    diameters: list[float],
     poses: list[tuple[np.ndarray, np.ndarray]],
     cfg: TrackConfig = TrackConfig(),
+    spacing: torch.Tensor | None = None,
 ) -> list[TrackResult]:
-    """One frame's step for every track (module docstring): ``models[i]`` (M x 3 [m]) / ``normals[i]`` /
-    ``diameters[i]`` of track i's object and its last pose ``poses[i]`` = (R 3 x 3, t (3,) [m])."""
+    """One frame's step for every track (module docstring): ``models[i]`` (M x 3 [m]) and ``normals[i]`` of
+    track i's object, and its last pose ``poses[i]`` = (R 3 x 3, t (3,) [m]); ``spacing``: the models'
+    ``point_spacing``, when the caller keeps it."""
     n = len(poses)
     if n == 0:
         return []
     dev, dt = depth.device, depth.dtype
     R0 = torch.tensor(np.stack([p[0] for p in poses]), dtype=dt, device=dev)
     t0 = torch.tensor(np.stack([p[1] for p in poses]), dtype=dt, device=dev)
-    obs = [region_points(depth, K, models[i], R0[i], t0[i], diameters[i], cfg) for i in range(n)]
+    model = torch.stack(models)
+    spacing = point_spacing(model) if spacing is None else spacing
+    obs = [region_points(depth, K, models[i], R0[i], t0[i], cfg, float(spacing[i])) for i in range(n)]
     N = max(1, max(len(o) for o in obs))
     points = torch.zeros((n, N, 3), dtype=dt, device=dev)
     valid = torch.zeros((n, N), dtype=torch.bool, device=dev)
     for i, o in enumerate(obs):
         points[i, : len(o)] = o
         valid[i, : len(o)] = True
-    model = torch.stack(models)
     nrm = torch.stack(normals) if normals is not None else None
     R, t = icp(points, valid, model, R0, t0, cfg.icp_iters, cfg.trunc, nrm)
     posed = model @ R.transpose(1, 2) + t[:, None]
     dist, _ = _nearest(points, posed)  # n x N
     w = valid.to(dt)
-    diam = torch.tensor(diameters, dtype=dt, device=dev)
-    spacing = point_spacing(model)
     if nrm is not None:  # against the surface: the model points' spacing sets no floor (refine.surface_fit)
         fit = surface_fit(points, valid, posed, nrm @ R.transpose(1, 2), cfg.trunc, spacing)
     else:
         fit = (dist.clamp(max=cfg.trunc) * w).sum(-1) / w.sum(-1).clamp(min=1)
-    residual = fit / diam
+    residual = fit
     inliers = ((dist < cfg.trunc + spacing[:, None]) & valid).sum(-1).to(dt) / w.sum(-1).clamp(min=1)
     free = torch.stack([free_space_violation(posed[i], depth, K, cfg.free_space_tol, 2, box=True) for i in range(n)])
     out = []
@@ -189,7 +209,7 @@ def track_step(
         if k < cfg.min_points:
             lost = f"{k} depth points in its region < {cfg.min_points} (left the view or hidden)"
         elif not math.isfinite(res) or res > cfg.max_residual:
-            lost = f"fit residual {res:.3f} diameters > {cfg.max_residual}"
+            lost = f"fit residual {1000 * res:.1f} mm > {1000 * cfg.max_residual:g} mm"
         elif inl < cfg.min_inlier_fraction:
             lost = f"the pose explains {100 * inl:.0f}% of its region < {100 * cfg.min_inlier_fraction:.0f}%"
         elif fs > cfg.max_free_space:
