@@ -11,7 +11,7 @@
     checkpoint: ""
     # inference device (read at configure)
     device: "auto"
-    # CPU threads for torch; 0 = torch's default (read at configure)
+    # CPU threads for torch; 0 = one fewer than the CPU cores, at least 1 (read at configure)
     torch_threads: 0
     # network precision fp32 | bf16 | fp16 (CUDA only), NHWC layout, torch.compile mode (read at configure)
     precision: fp32

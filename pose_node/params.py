@@ -68,7 +68,14 @@ PARAMS: tuple[Param, ...] = (
         read_only=True,
     ),
     Param("device", "auto", "inference device", choices=("auto", "cpu", "cuda"), read_only=True),
-    Param("torch_threads", 0, "CPU threads for torch; 0 = torch's default", range=(0, 256), read_only=True),
+    Param(
+        "torch_threads",
+        0,
+        "CPU threads for torch; 0 = one fewer than the CPU cores (at least 1), so that the executor's callbacks and "
+        "the middleware keep a core (docs/benchmarks.md)",
+        range=(0, 256),
+        read_only=True,
+    ),
     _from(
         "inference.precision",
         "precision",

@@ -20,6 +20,7 @@ defaults of pose_node/params.py with overrides).
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from collections.abc import Callable
@@ -139,8 +140,7 @@ class FrameProcessor:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         elif device == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("device is 'cuda' but torch sees no CUDA device; use device:=cpu or auto")
-        if get("torch_threads"):
-            torch.set_num_threads(get("torch_threads"))
+        torch.set_num_threads(get("torch_threads") or max(1, (os.cpu_count() or 1) - 1))
         ckpt = resolve_checkpoint(get("checkpoint"))
         self.pipeline = PosePipeline.from_checkpoint(ckpt, pipeline_config(get), device, inference_options(get))
         if self.pipeline.seg_net is None and not get("use_external_mask"):

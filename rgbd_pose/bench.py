@@ -196,7 +196,9 @@ def bench_networks(repeats: int = 200) -> dict[str, dict[str, float]]:
 
 
 def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str, float]]:
-    """pose_node as a process against a 30 Hz stream publisher process, 1 and 5 objects per frame.
+    """pose_node as a process against a 30 Hz stream publisher process: 1 and 5 objects per frame of a
+    scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
+    one view, tracked (``mode`` track, the default: a camera that does not jump between frames).
 
     End-to-end latency is receive time of a frame's poses minus its stamp (the
     publisher's wall clock at publish). The node reports its own ROS overhead
@@ -215,13 +217,14 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         names = [o.name for o in checkpoint_objects(ckpt)]
-        for n_obj in (1, 5):
+        runs = (
+            (1, "detect", f"bench_stream_{1}obj", 10, 901, ""),
+            (5, "detect", f"bench_stream_{5}obj", 10, 905, ""),
+            (5, "track", "bench_stream_5obj_static", 1, 955, "_track"),
+        )
+        for n_obj, mode, cache, views, seed, suffix in runs:
             data = make_stream_data(
-                cache_dir() / f"bench_stream_{n_obj}obj",
-                frames=10,
-                objects_per_frame=(n_obj, n_obj),
-                seed=900 + n_obj,
-                distractors=(0, 0),
+                cache_dir() / cache, frames=views, objects_per_frame=(n_obj, n_obj), seed=seed, distractors=(0, 0)
             )
             rec = run_stream(
                 data,
@@ -229,7 +232,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 names,
                 rate_hz=rate_hz,
                 frames=int(seconds * rate_hz),
-                params={"torch_threads": os.cpu_count() or 1},
+                params={"mode": mode},  # torch_threads: the node's default
             )
             lat = rec.latencies_ms().tolist()
             if not lat:
@@ -248,7 +251,10 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 node_inference_p50_ms=_number(v.get("inference_p50_ms")),
                 node_ros_overhead_p50_ms=_number(v.get("ros_overhead_p50_ms")),
             )
-            out[f"e2e_{n_obj}obj_{rate_hz:g}hz"] = r
+            if mode == "track":
+                r["frames_tracked"] = _number(v.get("frames_tracked"))
+                r["tracks_lost"] = _number(v.get("tracks_lost"))
+            out[f"e2e_{n_obj}obj_{rate_hz:g}hz{suffix}"] = r
     return out
 
 
@@ -685,11 +691,11 @@ def _noisy(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: float
     return SimpleNamespace(rgb=rgb, depth_m=depth, K=f.K)
 
 
-def tracking_run(ckpt, f, gts, objects, frames: int, params: dict, seed: int = 0) -> dict:
-    """``frames`` frames of one static scene ``f`` with fresh noise each, through FrameProcessor (the node's
-    frame path, from messages) with pose_node ``params``: per-frame cost, and per followed instance
-    (``~/<object>/pose``) the frame-to-frame jitter, flips (a turn of more than 30 degrees between two
-    frames), id changes and ADD(-S) against ground truth ``gts`` (BOP GT entries)."""
+def tracking_run(ckpt, sequence, objects, params: dict, noise: bool = True, seed: int = 0) -> dict:
+    """A sequence of (frame, its BOP ground truth) at 30 Hz through FrameProcessor (the node's frame path,
+    from messages) with pose_node ``params``, with fresh sensor noise per frame when ``noise``: per-frame
+    cost, and per followed instance (``~/<object>/pose``) the frame-to-frame jitter, flips (a turn of more
+    than 30 degrees between two frames), id changes and the fraction right by ADD(-S) < 0.1 d."""
     from model.offline.metrics import add_s, re
     from pose_node.params import default_params
     from pose_node.processing import FrameProcessor
@@ -700,8 +706,9 @@ def tracking_run(ckpt, f, gts, objects, frames: int, params: dict, seed: int = 0
     last: dict[str, tuple] = {}
     jitter_mm, jitter_deg, flips, id_changes, right, scored = [], [], 0, 0, 0, 0
     period_ns = 33_333_333
-    for k in range(frames):
-        g = _noisy(f, rng)
+    frames = len(sequence)
+    for k, (f, gts) in enumerate(sequence):
+        g = _noisy(f, rng) if noise else f
         msgs = bench_frame_messages(g, stamp_ns=(k + 1) * period_ns)
         t0 = time.perf_counter()
         out = proc(msgs[0], msgs[1], msgs[2])
@@ -767,10 +774,42 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
         ckpt, trained = _checkpoint(Path(tmp))
         objects = {o.obj_id: o for o in PosePipeline.from_checkpoint(ckpt).objects}
         open_ = {"min_confidence": 0.0} if not trained else {}
+        label = "demo" if trained else "random weights"
         for mode, n in (("detect", max(10, frames // 15)), ("track", frames)):
-            r = tracking_run(ckpt, f, gts, objects, n, {"mode": mode, **open_})
-            out[mode] = {**r, "checkpoint": "demo" if trained else "random weights"}
+            r = tracking_run(ckpt, [(f, gts)] * n, objects, {"mode": mode, **open_})
+            out[f"static_{mode}"] = {**r, "checkpoint": label}
+        # a moving camera (synth trajectories), the same frames in both modes
+        for trajectory in ("orbit", "handheld"):
+            seq = tracking_sequence(trajectory, 90 if frames >= 300 else 30)
+            for mode in ("detect", "track"):
+                r = tracking_run(ckpt, seq, objects, {"mode": mode, **open_}, noise=False)
+                out[f"{trajectory}_{mode}"] = {**r, "checkpoint": label}
     return out
+
+
+def tracking_sequence(trajectory: str, frames: int, seed: int = 960) -> list:
+    """A 30 Hz sequence of one scene of 5 demo objects along a camera ``trajectory`` (model/offline/synth.py),
+    with Gaussian depth noise, as [(frame, ground truth)] (rendered once, then cached)."""
+    from dataclasses import replace as _replace
+
+    from model.offline.bop import BopDataset
+    from model.offline.synth import SynthConfig, generate
+
+    from .resources import config_file
+
+    out = cache_dir() / f"bench_sequence_{trajectory}_{frames}"
+    if not (out / "synth_stats_train.json").exists():
+        cfg = _replace(
+            SynthConfig(),
+            objects_per_scene=(5, 5),
+            distractors=(0, 0),
+            trajectory=trajectory,
+            depth_model="gaussian",
+            elevation_deg=(40.0, 60.0),
+        )
+        generate(config_file("objects/demo.yaml"), out, 1, frames, seed=seed, workers=1, cfg=cfg, progress=False)
+    ds = BopDataset(out, "train")
+    return [(ds.frame(s, i), ds.gt(s, i)) for s, i in ds.frames()]
 
 
 BENCHMARKS: dict[str, Callable[..., dict]] = {
@@ -846,7 +885,23 @@ def to_markdown(results: dict) -> str:
         if bench == "soak":
             continue
         for case, r in cases.items():
-            lines.append(f"| {bench} | {case} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['n']} |")
+            if "p50_ms" in r:  # the tracking rows have their own table
+                lines.append(f"| {bench} | {case} | {r['p50_ms']:.3f} | {r['p95_ms']:.3f} | {r['n']} |")
+    tracking = results["results"].get("tracking", {})
+    if tracking:
+        lines += [
+            "",
+            "| Tracking case | frames (tracked) | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] | flips "
+            "| id changes | ADD(-S) right |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for case, r in tracking.items():
+            lines.append(
+                f"| {case} | {r['frames']} ({r['frames_tracked']}) | {r['tracks_lost']} | "
+                f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
+                f"{r['id_changes']} | "
+                f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} |"
+            )
     sizes = results["results"].get("frame_sizes", {})
     if sizes:
         lines += [

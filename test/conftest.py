@@ -16,6 +16,7 @@ import torch
 from rgbd_pose.resources import apply_loopback_dds, pick_domain_id
 
 _seed = os.environ.get("RGBD_POSE_TEST_DOMAIN_SEED")
+_TORCH_THREADS = torch.get_num_threads()
 DDS_ENV = apply_loopback_dds(pick_domain_id(int(_seed) if _seed else None))
 # what nodes write under $ROS_HOME (logs, pose_node's object info) stays out of the user's ~/.ros
 os.environ["ROS_HOME"] = tempfile.mkdtemp(prefix="rgbd_pose_test_ros_home_")
@@ -28,3 +29,4 @@ def _seeded_rngs():
     come from seeded Generators only (ruff NPY002)."""
     torch.manual_seed(0)
     random.seed(0)
+    torch.set_num_threads(_TORCH_THREADS)  # a FrameProcessor sets it for the process (torch_threads)

@@ -314,3 +314,32 @@ def test_reader_reads_the_generator_output(single_object_scenes):
         assert 0.97 <= info["visib_fract"] <= 1.0  # alone on the plane: fully visible
         assert info["px_count_visib"] == ds.mask(scene_id, im_id, 0).sum()
     assert (root / "models" / "obj_000001.ply").is_file()
+
+
+def test_camera_trajectories_move_the_camera_as_a_30_hz_sequence_would():
+    import math
+
+    import numpy as np
+    import pytest
+
+    from model.offline.synth import SynthConfig, camera_on_path
+
+    target = np.array([0.0, 0.0, 0.02])
+
+    def path():
+        return [0.3, math.radians(50), 0.7, target.copy(), np.zeros(3), np.zeros(3)]
+
+    still = [camera_on_path(SynthConfig(), path(), k, np.random.default_rng(0)) for k in range(3)]
+    assert all(v[:3] == still[0][:3] for v in still)  # none: the start itself (each image draws its own view)
+    p, rng = path(), np.random.default_rng(0)
+    orbit = [camera_on_path(SynthConfig(trajectory="orbit"), p, k, rng) for k in range(31)]
+    assert orbit[30][0] - orbit[0][0] == pytest.approx(math.radians(20.0))  # 20 degrees in one second
+    assert orbit[1][0] - orbit[0][0] == pytest.approx(math.radians(20.0) / 30)
+    approach = [camera_on_path(SynthConfig(trajectory="approach"), path(), k, rng) for k in (0, 30, 300)]
+    assert [round(a[2], 3) for a in approach] == [0.7, 0.6, 0.3]  # 10 cm/s, never nearer than 0.3 m
+    p, rng = path(), np.random.default_rng(1)
+    hand = [camera_on_path(SynthConfig(trajectory="handheld"), p, k, rng) for k in range(60)]
+    drift = np.linalg.norm(hand[-1][3] - target)
+    assert 0 < drift < 0.02 and np.linalg.norm(p[4]) > 0  # a slow random walk of the aim and the eye
+    with pytest.raises(ValueError, match="trajectory"):
+        SynthConfig(trajectory="spin")

@@ -55,6 +55,7 @@ APPEARANCES = ("random", "material", "flat", "texture", "grey")
 DISTRACTOR_SETS = ("random_urdfs", "primitives", "meshes")
 FLOORS = ("procedural", "flat", "images")
 DEPTH_MODELS = ("none", "gaussian", "structured_light", "tof")
+TRAJECTORIES = ("none", "orbit", "approach", "handheld")
 # What ``mixed`` draws from: the kinds of widely randomised training data. "meshes" and
 # "images" are left out on purpose, so that the suite's distractor and floor splits show
 # families no training set of this package has seen.
@@ -142,6 +143,15 @@ class SynthConfig:
     near: float = 0.05
     far: float = 5.0
     split: str = "train"
+    # camera motion within a scene, its images taken at ``frame_rate`` Hz (a sequence): none = a random view per
+    # image; orbit = about the pile at ``orbit_deg_s``; approach = towards it at ``approach_m_s``; handheld = a
+    # still view with a hand's drift (a random walk of ``handheld_mm`` per frame in position and aim). One light
+    # for the whole sequence; the sensor noise is fresh per image.
+    trajectory: str = "none"
+    frame_rate: float = 30.0
+    orbit_deg_s: float = 20.0
+    approach_m_s: float = 0.1
+    handheld_mm: float = 0.5
 
     def __post_init__(self):
         for name, kinds in (
@@ -153,6 +163,8 @@ class SynthConfig:
             value = getattr(self, name)
             if value not in (*kinds, "mixed"):
                 raise ValueError(f"SynthConfig.{name} must be one of {(*kinds, 'mixed')}, got {value!r}")
+        if self.trajectory not in TRAJECTORIES:
+            raise ValueError(f"SynthConfig.trajectory must be one of {TRAJECTORIES}, got {self.trajectory!r}")
 
     @property
     def K(self) -> np.ndarray:
@@ -481,29 +493,38 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
         cameras, gts, infos = {}, {}, {}
         K = scene_camera_K(cfg, rng2)
         proj = projection_matrix(cfg, K)
+        path = None  # a trajectory's start: (az, el, dist, target), drawn with the first image's view
         for im_id in range(images):
-            az = rng.uniform(0, 2 * math.pi)
-            el = math.radians(rng.uniform(*cfg.elevation_deg))
-            dist = rng.uniform(*cfg.distance)
-            target = centre + np.array([*(rng.normal(0, 0.02, 2)), 0.0])
+            if cfg.trajectory == "none" or path is None:
+                az = rng.uniform(0, 2 * math.pi)
+                el = math.radians(rng.uniform(*cfg.elevation_deg))
+                dist = rng.uniform(*cfg.distance)
+                target = centre + np.array([*(rng.normal(0, 0.02, 2)), 0.0])
+                light = rng.normal(size=3)
+                light[2] = abs(light[2]) + 0.5
+                lighting = dict(
+                    lightDirection=(light / np.linalg.norm(light)).tolist(),
+                    lightColor=(cfg.light_colour_min + (1 - cfg.light_colour_min) * rng.random(3)).tolist(),
+                    lightDistance=2.0,
+                    lightAmbientCoeff=float(rng.uniform(*cfg.ambient)),
+                    lightDiffuseCoeff=float(rng.uniform(*cfg.diffuse)),
+                    lightSpecularCoeff=float(rng.uniform(*cfg.specular)),
+                    shadow=int(rng.integers(cfg.shadow[0], cfg.shadow[1] + 1)),
+                )
+                path = [az, el, dist, target, np.zeros(3), np.zeros(3)]
+            az, el, dist, target = camera_on_path(cfg, path, im_id, rng2)
             eye = target + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+            if cfg.trajectory == "handheld":
+                eye = eye + path[4]
             R_w2c, t_w2c = look_at(eye, target)
-            light = rng.normal(size=3)
-            light[2] = abs(light[2]) + 0.5
             img = p.getCameraImage(
                 cfg.width,
                 cfg.height,
                 view_matrix(R_w2c, t_w2c),
                 proj,
                 renderer=p.ER_TINY_RENDERER,
-                lightDirection=(light / np.linalg.norm(light)).tolist(),
-                lightColor=(cfg.light_colour_min + (1 - cfg.light_colour_min) * rng.random(3)).tolist(),
-                lightDistance=2.0,
-                lightAmbientCoeff=float(rng.uniform(*cfg.ambient)),
-                lightDiffuseCoeff=float(rng.uniform(*cfg.diffuse)),
-                lightSpecularCoeff=float(rng.uniform(*cfg.specular)),
-                shadow=int(rng.integers(cfg.shadow[0], cfg.shadow[1] + 1)),
                 physicsClientId=cid,
+                **lighting,
             )
             rgb = np.reshape(np.asarray(img[2], dtype=np.uint8), (cfg.height, cfg.width, 4))[..., :3]
             depth = depth_from_buffer(np.reshape(np.asarray(img[3], dtype=np.float32), (cfg.height, cfg.width)), cfg)
@@ -534,6 +555,22 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
     finally:
         p.disconnect(physicsClientId=cid)
     return {"scene_id": scene_id, "images": images, "seconds": time.perf_counter() - t_start}
+
+
+def camera_on_path(cfg: SynthConfig, path: list, im_id: int, rng: np.random.Generator):
+    """(azimuth, elevation [rad], distance [m], target (3,)) of image ``im_id`` of a sequence that starts at
+    ``path`` = [az, el, dist, target, eye drift, target drift] (the drifts: handheld's random walk, updated in
+    place). ``trajectory`` none: the start itself."""
+    az, el, dist, target = path[0], path[1], path[2], path[3]
+    t = im_id / cfg.frame_rate
+    if cfg.trajectory == "orbit":
+        az = az + math.radians(cfg.orbit_deg_s) * t
+    elif cfg.trajectory == "approach":
+        dist = max(0.3, dist - cfg.approach_m_s * t)
+    elif cfg.trajectory == "handheld" and im_id > 0:
+        path[4] += rng.normal(0, cfg.handheld_mm / 1000, 3)
+        path[5] += rng.normal(0, cfg.handheld_mm / 1000, 3)
+    return az, el, dist, target + path[5]
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
