@@ -23,6 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 from conftest import DDS_ENV
 from node_harness import (
     Spinner,
@@ -825,6 +826,8 @@ def test_node_process_with_params_file_and_overrides_stops_on_a_signal_mid_frame
         "objects:=duck,mug,bunny,teddy,lego,jenga,torus,cylinder",
         "-p",
         "mode:=detect",
+        "-p",
+        f"torch_threads:={torch.get_num_threads()}",  # the offline poses' threads: the same sums, bit for bit
         "-p",
         "publish_tf:=true",
         "-p",
