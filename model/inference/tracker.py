@@ -8,7 +8,9 @@ Per track, on a new depth frame:
    model are the track's observed points (at most ``n_points``, taken evenly). Nothing is segmented:
    the silhouette keeps out the floor beside the object, the gate what lies in front of or behind it,
    and both let the object move a little between two frames.
-2. **ICP** from the last pose (model/inference/refine.py's point-to-plane ICP, ``icp_iters`` steps).
+2. **ICP** from the last pose (model/inference/refine.py's ICP, ``icp_iters`` steps), point-to-point by
+   default (``icp_mode``): point-to-plane lets a flat face slide along itself, and a block lying on the
+   floor drifted by 2-3 cm while the camera moved (docs/tracking.md).
 3. **Checks**: the fit residual (the mean distance of the observed points to the posed model's surface,
    in metres: the sensor's noise sets its floor, whatever the object's size), the fraction of observed points the posed
    model explains (``inlier_fraction``), the fraction of model points in front of the observed depth
@@ -36,6 +38,7 @@ from .refine import _nearest, free_space_violation, icp, point_spacing, surface_
 class TrackConfig:
     model_points: int = 1000  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
     icp_iters: int = 5
+    icp_mode: str = "point"  # "point" (Kabsch on nearest points) or "plane" (point-to-plane)
     trunc: float = 0.01  # [m] ICP pairs farther apart than this are ignored
     n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
     margin_px: int = 3  # the projected model's silhouette is grown by this much more than its points' spacing
@@ -190,7 +193,7 @@ def track_step(
         points[i, : len(o)] = o
         valid[i, : len(o)] = True
     nrm = torch.stack(normals) if normals is not None else None
-    R, t = icp(points, valid, model, R0, t0, cfg.icp_iters, cfg.trunc, nrm)
+    R, t = icp(points, valid, model, R0, t0, cfg.icp_iters, cfg.trunc, nrm if cfg.icp_mode == "plane" else None)
     posed = model @ R.transpose(1, 2) + t[:, None]
     dist, _ = _nearest(points, posed)  # n x N
     w = valid.to(dt)
