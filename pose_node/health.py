@@ -174,9 +174,9 @@ class NodeHealth:
                 self._last_log[cause] = now
         return log
 
-    def count(self, counter: str) -> None:
+    def count(self, counter: str, n: int = 1) -> None:
         with self._lock:
-            self._counts[counter] += 1
+            self._counts[counter] += n
 
     def frame_done(self, reports: list[Status], n_detections: int) -> None:
         with self._lock:

@@ -361,8 +361,7 @@ class PoseNode(LifecycleNode):
         self._outputs.publish(out)
         if out.tracked:
             self.health.count("frames_tracked")
-        for _ in out.lost:
-            self.health.count("tracks_lost")
+        self.health.count("tracks_lost", len(out.lost))
         published = {o.obj_id: o.name for o in self.objects}
         reports = object_reports(out, published, self.p("warn_sigma"), self.p("warn_inlier_ratio"))
         self.health.frame_done(reports, out.n_detections)

@@ -27,6 +27,7 @@ from vision_msgs.msg import Detection3DArray, VisionInfo
 from visualization_msgs.msg import MarkerArray
 
 from model.inference.checkpoint import CheckpointObject
+from model.inference.pipeline import detection_score
 from msg_adapters import (
     OverlayPose,
     debug_image,
@@ -54,11 +55,6 @@ MODEL_FRAME = (
     "object set scales it (config/objects/*.yaml); poses are model-to-camera in the image's optical frame "
     "(x right, y down, z forward)"
 )
-
-
-def score_of(d) -> float:
-    """A detection's score in [0, 1]: its confidence, else 1 - sigma (no confidence model)."""
-    return float(d.confidence) if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0.0, 1.0))
 
 
 def extents(o: CheckpointObject) -> np.ndarray:
@@ -153,7 +149,7 @@ class Outputs:
                     DetectionOut(
                         name=o.name,
                         instance_id=instance_id,
-                        score=score_of(d),
+                        score=detection_score(d),
                         R_m2c=d.R_m2c,
                         t_m2c=d.t_m2c,
                         covariance=d.covariance,

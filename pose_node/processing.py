@@ -279,7 +279,7 @@ class FrameProcessor:
                 covariance=h.covariance,
                 covariance_features=h.covariance_features,
             )
-        disc, axis = self.pipeline._symmetry_of(d.class_idx)
+        disc, axis = self.pipeline.symmetry_of(d.class_idx)
         if not disc and axis is None:
             return d
         prev = nearest(self.tracks)

@@ -682,7 +682,7 @@ def bench_training(repeats: int = 200, batch: int = 8) -> dict[str, dict[str, fl
     return out
 
 
-def _noisy(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: float = 3.0):
+def noisy_frame(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: float = 3.0):
     """The frame with fresh sensor noise: Gaussian on the valid depth [m] and on the colour."""
     from types import SimpleNamespace
 
@@ -708,7 +708,7 @@ def tracking_run(ckpt, sequence, objects, params: dict, noise: bool = True, seed
     period_ns = 33_333_333
     frames = len(sequence)
     for k, (f, gts) in enumerate(sequence):
-        g = _noisy(f, rng) if noise else f
+        g = noisy_frame(f, rng) if noise else f
         msgs = bench_frame_messages(g, stamp_ns=(k + 1) * period_ns)
         t0 = time.perf_counter()
         out = proc(msgs[0], msgs[1], msgs[2])

@@ -383,7 +383,8 @@ def replay_eval(
 ) -> dict:
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
     from model.inference.checkpoint import checkpoint_objects, resolve_checkpoint
-    from model.offline.evaluate import bop_score, plot_curves, score_frame, summarise
+    from model.inference.pipeline import detection_score
+    from model.offline.evaluate import plot_curves, score_frame, summarise
     from model.offline.metrics import BopResult, save_bop_results
 
     topics = topics or BagTopics()
@@ -412,7 +413,7 @@ def replay_eval(
         for p in fo.poses:
             # BOP score: evaluate's in-process (confidence, else 1 - sigma); the node publishes neither, only
             # its order (most confident first)
-            score = bop_score(p) if np.isfinite(p.sigma) else 1.0 / (1 + p.rank)
+            score = detection_score(p) if np.isfinite(p.sigma) else 1.0 / (1 + p.rank)
             results.append(BopResult(0, i, p.obj_id, score, p.R_m2c, p.t_m2c, fo.latency_ms / 1e3))
     n_frames = len(gts)
     lat = np.array([fo.latency_ms for fo in run.outputs.values()]) if run.outputs else np.array([np.nan])

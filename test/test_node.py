@@ -48,6 +48,7 @@ from vision_msgs.msg import Detection3DArray, VisionInfo  # noqa: E402
 from model.inference.pipeline import most_confident_first  # noqa: E402
 from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
 from pose_node.node import PoseNode  # noqa: E402
+from rgbd_pose.bench import noisy_frame  # noqa: E402
 
 OPEN_THRESHOLDS = [  # publish everything the pipeline computed: the tests compare against it
     Parameter("max_sigma", value=1.0),
@@ -370,12 +371,8 @@ def test_ids_stay_put_on_a_static_scene_with_fresh_noise_over_detections_and_tf(
     labels = []
     try:
         for _ in range(6):
-            noisy = SimpleNamespace(**vars(frame))
-            depth = frame.depth_m + rng.normal(0, 0.001, frame.depth_m.shape)
-            noisy.depth_m = np.where(frame.depth_m > 0, depth, 0).astype(np.float32)
-            noisy.rgb = np.clip(frame.rgb + rng.normal(0, 3, frame.rgb.shape), 0, 255).astype(np.uint8)
             stamp = next_stamp()
-            rig.client.send(*frame_messages(noisy, stamp, frame_id="cam_optical"), node=rig.node)
+            rig.client.send(*frame_messages(noisy_frame(frame, rng), stamp, frame_id="cam_optical"), node=rig.node)
             rig.client.arrays_at(stamp)
             assert wait_for(lambda s=stamp: s in rig.client.detections, 10)
             labels.append(sorted(d.id for d in rig.client.detections[stamp].detections))
@@ -958,14 +955,6 @@ def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offer
 # ---- mode track (the default) ----
 
 
-def _noisy_frame(frame, rng):
-    noisy = SimpleNamespace(**vars(frame))
-    depth = frame.depth_m + rng.normal(0, 0.001, frame.depth_m.shape)
-    noisy.depth_m = np.where(frame.depth_m > 0, depth, 0).astype(np.float32)
-    noisy.rgb = np.clip(frame.rgb + rng.normal(0, 3, frame.rgb.shape), 0, 255).astype(np.uint8)
-    return noisy
-
-
 def test_track_mode_follows_a_static_scene_resets_and_redetects_a_lost_track(rig):
     """The default mode on a stream of one scene with fresh noise: detected once, then tracked (steady poses, the
     same ids); ~/reset makes the next frame a detection; a frame without the objects loses the tracks."""
@@ -987,7 +976,7 @@ def test_track_mode_follows_a_static_scene_resets_and_redetects_a_lost_track(rig
 
         def send():
             stamp = next_stamp()
-            client.send(*frame_messages(_noisy_frame(frame, rng), stamp), node=node)
+            client.send(*frame_messages(noisy_frame(frame, rng), stamp), node=node)
             client.arrays_at(stamp)
             assert wait_for(lambda: stamp in client.detections, 10)
             return stamp, node.health.counts()

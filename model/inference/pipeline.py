@@ -176,6 +176,12 @@ class Detection:
     alternatives: tuple[Hypothesis, ...] = ()
 
 
+def detection_score(d) -> float:
+    """A detection's score in [0, 1] (BOP results, ~/detections): its confidence, else 1 - sigma (no confidence
+    model); ``d``: anything with ``confidence`` and ``sigma``."""
+    return float(d.confidence) if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0.0, 1.0))
+
+
 def most_confident_first(detections: list) -> list:
     """Detections by falling confidence; by rising sigma where they have none (no confidence model)."""
     return sorted(detections, key=lambda d: (-d.confidence if np.isfinite(d.confidence) else 0.0, d.sigma))
@@ -258,7 +264,14 @@ class PosePipeline:
         if symmetries is not None and len(symmetries) != len(obj_ids):
             raise ValueError(f"{len(symmetries)} symmetry entries for {len(obj_ids)} objects")
         self._symmetry = None  # every row's (discrete rotations, continuous axis), built once
-        self._axes = [None if s[1] is None else np.asarray(s[1], dtype=np.float64) for s in symmetries or ()]
+        # the same per row in numpy for the pose-level choices: (discrete 3 x 3 rotations, continuous axis or None)
+        self._symmetries = [
+            (
+                [np.asarray(T, dtype=np.float64).reshape(4, 4)[:3, :3] for T in s[0] or ()],
+                None if s[1] is None else np.asarray(s[1], dtype=np.float64),
+            )
+            for s in symmetries or ()
+        ]
         if symmetries is not None:
             from .refine import symmetry_tensors
 
@@ -605,7 +618,7 @@ class PosePipeline:
             if s.lost is not None:
                 out.append(s.lost)
                 continue
-            disc, axis = self._symmetry_of(d.class_idx)
+            disc, axis = self.symmetry_of(d.class_idx)
             R = nearest_equivalent(s.R_m2c, d.R_m2c, disc, axis)
             moved = replace(
                 d,
@@ -618,30 +631,17 @@ class PosePipeline:
         self.last_timings = {"track": time.perf_counter() - t0}
         return out
 
-    def _symmetry_of(self, row: int) -> tuple[list[np.ndarray], np.ndarray | None]:
+    def symmetry_of(self, row: int) -> tuple[list[np.ndarray], np.ndarray | None]:
         """Object ``row``'s discrete symmetry rotations (3 x 3, identity left out) and continuous axis (or None)."""
-        if self._symmetry is None:
-            return [], None
-        disc = [S for S in self._symmetry[0][row].cpu().double().numpy() if not np.allclose(S, np.eye(3))]
-        a = self._symmetry[1][row].cpu().double().numpy()
-        return disc, (a if np.linalg.norm(a) > 0 else None)
+        return self._symmetries[row] if self._symmetries else ([], None)
 
     def _equivalent_angle(self, row: int, Ra: np.ndarray, Rb: np.ndarray) -> float:
         """The angle [deg] between two rotations of object ``row``, the nearest of its symmetries taken
         (about a continuous axis: the angle between the posed axes)."""
-        disc, axis = np.eye(3)[None], None
-        if self._symmetry is not None:
-            disc = torch.cat([torch.eye(3)[None], self._symmetry[0][row].cpu()]).double().numpy()
-            a = self._symmetry[1][row].cpu().double().numpy()
-            axis = a if np.linalg.norm(a) > 0 else None
-        best = 180.0
-        for S in disc:
-            if axis is not None:
-                c = float(np.clip((Ra @ axis) @ (Rb @ S @ axis), -1.0, 1.0))
-            else:
-                c = float(np.clip((np.trace(Ra.T @ Rb @ S) - 1) / 2, -1.0, 1.0))
-            best = min(best, float(np.degrees(np.arccos(c))))
-        return best
+        from .tracker import nearest_equivalent
+
+        E = nearest_equivalent(Rb, Ra, *self.symmetry_of(row))
+        return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ E) - 1) / 2, -1.0, 1.0))))
 
     def _with_alternatives(self, d: Detection, i: int, cands, mask, depth_m, K, n: int) -> Detection:
         R_c, t_c, score, _, fit = (x[i] for x in cands)
@@ -676,7 +676,7 @@ class PosePipeline:
         )
         cov = None
         if self.covariance is not None and not d.degenerate:
-            cov = self.covariance.covariance(feats, d.t_m2c, d.R_m2c, self._axes[r] if self._axes else None)
+            cov = self.covariance.covariance(feats, d.t_m2c, d.R_m2c, self.symmetry_of(r)[1])
         return replace(d, covariance_features=feats, covariance=cov)
 
     def _with_confidence(self, d: Detection, mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Detection:

@@ -63,17 +63,15 @@ class TrackResult:
     lost: str | None  # why the track is lost, or None
 
 
-def _rotvec_about(axis: np.ndarray, phi: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
+def turned_nearest(R: np.ndarray, R_ref: np.ndarray, axis) -> np.ndarray:
+    """R turned about its model-frame ``axis``, R Rot(axis, phi), by the angle that brings it nearest R_ref:
+    phi maximises trace(R_ref^T R Rot(axis, phi)), in closed form."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
     K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(phi) * K + (1 - math.cos(phi)) * K @ K
-
-
-def _best_about_axis(M: np.ndarray, axis: np.ndarray) -> float:
-    """The angle phi that maximises trace(M Rot(axis, phi))."""
-    a = axis / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return math.atan2(float(np.trace(M @ K)), float(np.trace(M) - a @ M @ a))
+    M = R_ref.T @ R
+    phi = math.atan2(float(np.trace(M @ K)), float(np.trace(M) - a @ M @ a))
+    return R @ (np.eye(3) + math.sin(phi) * K + (1 - math.cos(phi)) * K @ K)
 
 
 def _rotation(S) -> np.ndarray:
@@ -97,7 +95,7 @@ def nearest_equivalent(R: np.ndarray, R_ref: np.ndarray, discrete=(), axis=None)
     best, best_tr = R, -np.inf
     for E in equivalents(R, discrete):
         if axis is not None:
-            E = E @ _rotvec_about(np.asarray(axis, dtype=np.float64), _best_about_axis(R_ref.T @ E, np.asarray(axis)))
+            E = turned_nearest(E, R_ref, axis)
         tr = float(np.trace(R_ref.T @ E))
         if tr > best_tr + 1e-12:
             best, best_tr = E, tr

@@ -40,7 +40,7 @@ import numpy as np
 
 from ..inference.confidence import FEATURES
 from ..inference.crops import mask_box
-from ..inference.pipeline import PipelineConfig, PosePipeline, PublishThresholds
+from ..inference.pipeline import PipelineConfig, PosePipeline, PublishThresholds, detection_score
 from ..inference.segnet import Instance
 from ..inference.uncertainty import FEATURES as COV_FEATURES
 from .bop import BopDataset
@@ -126,14 +126,16 @@ def evaluate(
         t_total += dt
         detections = [d for d in detections if not d.degenerate and (publish is None or publish.accepts(d))]
         for d in detections:
-            results.append(BopResult(scene_id, im_id, d.obj_id, bop_score(d), d.R_m2c, d.t_m2c, dt))
+            results.append(BopResult(scene_id, im_id, d.obj_id, detection_score(d), d.R_m2c, d.t_m2c, dt))
         visib = visib_fractions(ds, scene_id, im_id)
         gts = ds.gt(scene_id, im_id)  # after inference
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
         stage.append(
             match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib, min_visib_fract)
         )
-        labels = zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
+        labels = list(zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True))
+        # each true detection's error vectors, once: for detections.csv and the covariance's coverage
+        vectors = [error_vectors(d, gts[k], objects) if label == "true" else None for d, label, k in labels]
         scores.extend(
             [
                 scene_id,
@@ -147,17 +149,13 @@ def evaluate(
                 label,
                 int(label == "true" and pose_right(d, gts[k], objects)),
                 *(d.covariance_features if d.covariance_features is not None else [float("nan")] * len(COV_FEATURES)),
-                *error_row(d, gts[k] if label == "true" else None, objects),
+                *error_row(d, v),
             ]
-            for d, label, k in labels
+            for (d, label, k), v in zip(labels, vectors, strict=True)
         )
-        true = [
-            (d, gts[k])
-            for d, lb, k in zip(detections, stage[-1]["label"], stage[-1]["gt_index"], strict=True)
-            if lb == "true"
-        ]
-        errors.extend((d, g) for d, g in true if d.covariance is not None)
-        ranks.extend(right_rank(d, g, objects) for d, g in true)
+        true = [(d, gts[k], v) for (d, label, k), v in zip(labels, vectors, strict=True) if label == "true"]
+        errors.extend((d, v) for d, _, v in true if d.covariance is not None)
+        ranks.extend(right_rank(d, g, objects) for d, g, _ in true)
     save_bop_results(out / "results.csv", results)
     with open(out / "detections.csv", "w") as fh:  # every counted detection, for threshold sweeps
         fh.write(",".join(DETECTION_COLUMNS) + "\n")
@@ -167,7 +165,7 @@ def evaluate(
     metrics["publish_thresholds"] = asdict(publish) if publish is not None else None
     metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = asdict(config)  # every setting the poses were made with
-    metrics["covariance"] = covariance_summary(pipe.covariance, errors, objects) if pipe.covariance else None
+    metrics["covariance"] = covariance_summary(pipe.covariance, errors) if pipe.covariance else None
     metrics["hypotheses"] = hypotheses_summary(ranks, config.hypotheses_per_detection)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     (out / "metrics.md").write_text(markdown_table(metrics))
@@ -198,15 +196,13 @@ def hypotheses_summary(ranks: list[int], n: int) -> dict:
     }
 
 
-def covariance_summary(model, pairs: list, objects: dict) -> dict:
+def covariance_summary(model, pairs: list) -> dict:
     """How often the counted true detections' errors fall inside their covariance (uncertainty.coverage per
-    component, and ``ellipsoid_coverage``): ``pairs`` of (detection, its ground-truth instance)."""
+    component, and ``ellipsoid_coverage``): ``pairs`` of (detection, its ``error_vectors``)."""
     from ..inference.uncertainty import coverage, ellipsoid_coverage, error_components
 
     feats, samples, covs, ets, ers, axes = [], [], [], [], [], []
-    for d, g in pairs:
-        o = objects[g.obj_id]
-        et, er, axis = pose_error_vectors(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o.symmetries_discrete, o.continuous_axis)
+    for d, (et, er, axis) in pairs:
         feats.append(d.covariance_features)
         samples.append(error_components(et, er, d.t_m2c, axis))
         covs.append(d.covariance)
@@ -228,21 +224,19 @@ def covariance_summary(model, pairs: list, objects: dict) -> dict:
     }
 
 
-def error_row(d, g, objects: dict) -> list[float]:
-    """``ERROR_COLUMNS`` of detection ``d`` against ground-truth instance ``g`` (None: errors NaN)."""
-    if g is None:
-        return [*map(float, d.t_m2c), *[float("nan")] * 9]
+def error_vectors(d, g, objects: dict) -> tuple:
+    """Detection ``d``'s ``metrics.pose_error_vectors`` against ground-truth instance ``g``."""
     o = objects[g.obj_id]
-    err_t, err_r, axis = pose_error_vectors(
-        d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o.symmetries_discrete, o.continuous_axis
-    )
+    return pose_error_vectors(d.R_m2c, d.t_m2c, g.R_m2c, g.t_m2c, o.symmetries_discrete, o.continuous_axis)
+
+
+def error_row(d, vectors) -> list[float]:
+    """``ERROR_COLUMNS`` of detection ``d`` with its ``error_vectors`` (None: errors NaN)."""
+    if vectors is None:
+        return [*map(float, d.t_m2c), *[float("nan")] * 9]
+    err_t, err_r, axis = vectors
     axis = np.zeros(3) if axis is None else axis
     return [float(v) for v in (*d.t_m2c, *err_t, *err_r, *axis)]
-
-
-def bop_score(d) -> float:
-    """A detection's score in BOP results: its confidence (model/inference/confidence.py), else 1 - sigma."""
-    return float(d.confidence) if np.isfinite(d.confidence) else float(np.clip(1.0 - d.sigma, 0, 1))
 
 
 def pose_right(d, g, objects: dict, threshold: float = 0.1) -> bool:

@@ -79,18 +79,15 @@ def pose_error_vectors(R_est, t_est, R_gt, t_gt, symmetries_discrete=(), continu
     """
     from scipy.spatial.transform import Rotation
 
+    from ..inference.tracker import turned_nearest
+
     Re, te_, Rg, tg = _np(R_est), _np(t_est).reshape(3), _np(R_gt), _np(t_gt).reshape(3)
     cands = [np.eye(4)] + [np.asarray(S, dtype=np.float64).reshape(4, 4) for S in symmetries_discrete]
     best = None
     for S in cands:
         R, t = Rg @ S[:3, :3], tg + Rg @ S[:3, 3]
         if continuous_axis is not None:
-            a = np.asarray(continuous_axis, dtype=np.float64)
-            a = a / np.linalg.norm(a)
-            M = Re.T @ R
-            ax = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-            phi = math.atan2(np.trace(M @ ax), np.trace(M) - a @ M @ a)
-            R = R @ Rotation.from_rotvec(phi * a).as_matrix()
+            R = turned_nearest(R, Re, continuous_axis)
         w = Rotation.from_matrix(Re @ R.T).as_rotvec()
         if best is None or np.linalg.norm(w) < np.linalg.norm(best[1]):
             best = (te_ - t, w)
