@@ -95,8 +95,10 @@
     stale_after_s: 2.0
     # track: follow published instances by ICP between detections; detect: the whole pipeline every frame
     mode: track
-    # mode track: detect again after this long [s], to find objects that came into view
+    # mode track: detect again after this long [s], to find objects that came into view and correct the tracks
     redetect_period_s: 2.0
+    # mode track: detections after the first run beside the tracks, not on the frame path
+    background_detection: true
     # mode track: ICP steps per tracked instance and frame
     track_icp_iters: 5
     # mode track: lost when the depth points lie farther than this from the model's surface [m]

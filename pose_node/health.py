@@ -156,7 +156,15 @@ class NodeHealth:
         self._messages: dict[str, tuple[str, str]] = {}  # cause -> (level, last message)
         self._last_log: dict[str, float] = {}
         self._counts = dict.fromkeys(
-            ("frames_rejected", "frames_processed", "frames_abandoned", "frames_tracked", "tracks_lost"), 0
+            (
+                "frames_rejected",
+                "frames_processed",
+                "frames_abandoned",
+                "frames_tracked",
+                "tracks_lost",
+                "background_detections",
+            ),
+            0,
         )
         self._reports: list[Status] = []
         self._detections = 0

@@ -245,6 +245,8 @@ class PoseNode(LifecycleNode):
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
         self._outputs = self._object_info = None
+        if self._proc is not None:
+            self._proc.close()  # the background detector's thread
         self._proc = self._sync = None
 
     def destroy_node(self):
@@ -362,6 +364,10 @@ class PoseNode(LifecycleNode):
         if out.tracked:
             self.health.count("frames_tracked")
         self.health.count("tracks_lost", len(out.lost))
+        if out.merged:
+            self.health.count("background_detections")
+        if out.detector_error is not None:  # the tracks went on; the frame itself was good
+            self._problem("detection_failed", "WARN", f"background detection failed: {out.detector_error}", frame=False)
         published = {o.obj_id: o.name for o in self.objects}
         reports = object_reports(out, published, self.p("warn_sigma"), self.p("warn_inlier_ratio"))
         self.health.frame_done(reports, out.n_detections)

@@ -307,8 +307,16 @@ PARAMS: tuple[Param, ...] = (
     Param(
         "redetect_period_s",
         2.0,
-        "mode track: detect again after this long [s] (by the frames' stamps), to find objects that came into view",
+        "mode track: detect again after this long [s] (by the frames' stamps), to find objects that came into view "
+        "and to correct the tracks",
         range=(0.05, 3600.0),
+    ),
+    Param(
+        "background_detection",
+        True,
+        "mode track: detections after the first run on a thread beside the tracks (the frame path does not wait for "
+        "them; a finished one is merged into the tracks on a later frame); false: on the frame path, which then "
+        "drops the frames that arrive meanwhile (what an in-process replay uses, for repeatable poses)",
     ),
     _from("track.icp_iters", "track_icp_iters", "mode track: ICP steps per tracked instance and frame", range=(1, 50)),
     _from(

@@ -31,10 +31,11 @@ import numpy as np
 from model.inference.checkpoint import CheckpointObject
 from model.inference.crops import working_frame
 from model.inference.pipeline import PublishThresholds, most_confident_first
+from model.inference.tracker import CommonMotion
 from msg_adapters import decode_rgbd_frame, image_to_numpy, stamp_to_ns
 
 from .params import inference_options, pipeline_config, publish_thresholds, track_config
-from .tracking import InstanceIds
+from .tracking import InstanceIds, merge
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -121,7 +122,10 @@ class Outcome:
     inference_s: float
     working_scale: float = 1.0  # the working image's size over the input's (model.inference.crops.working_frame)
     tracked: bool = False  # the poses were followed from the last frame's (mode track), not detected
-    lost: list[str] = field(default_factory=list)  # why tracks were lost on this frame (it was then detected)
+    lost: list[str] = field(default_factory=list)  # why tracks were lost on this frame
+    # mode track with background_detection: a detection of an earlier frame was merged into the tracks on this one
+    merged: bool = False
+    detector_error: str | None = None  # that detection failed: why (the tracks went on)
 
 
 class FrameProcessor:
@@ -168,6 +172,12 @@ class FrameProcessor:
         self.tracks: list = []  # mode track: the last frame's published detections, followed on the next
         self._detected_s: float | None = None  # stamp of the last full detection
         self._reset_pending = False  # request_reset() from another thread; the next frame resets
+        self.track_keys: list[tuple[str, int]] = []  # (object, instance id) of each of self.tracks
+        self.motion = CommonMotion()  # the tracks' common motion, predicted for the next frame
+        self._lost_tracks: list = []  # the last poses of tracks lost lately (a re-found one keeps its equivalent)
+        self._background = None  # background.BackgroundDetector, started by the first frame that needs it
+        self._requested_s: float | None = None  # stamp of the last frame handed to the background detector
+        self._want_detection = False  # a track was lost since then
         self.device = device
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
@@ -210,21 +220,34 @@ class FrameProcessor:
         stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
         lost: list[str] = []
         if self._reset_pending:
-            self._reset_pending, self.tracks, self._detected_s = False, [], None
-        held = []  # the tracks followed on this frame, when it is detected all the same
+            self._reset_pending, self.tracks, self.track_keys, self._detected_s = False, [], [], None
+            self.motion.reset()
+            self._cancel_background()
+        held = []  # (key, Detection): the tracks followed on this frame
         if self._can_track(stamp_s, mask is not None):
-            followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get))
-            lost = [
-                f"{self.pipeline.objects[d.class_idx].name}: {x}"
-                for d, x in zip(self.tracks, followed, strict=True)
-                if isinstance(x, str)
-            ]
-            held = [x for x in followed if not isinstance(x, str)]
-            if not lost and stamp_s - self._detected_s < get("redetect_period_s"):
+            followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get), self.motion)
+            kept = [(d, x) for d, x in zip(self.tracks, followed, strict=True) if not isinstance(x, str)]
+            self.motion.update(
+                [(d.R_m2c, d.t_m2c) for d, _ in kept],
+                [(x.R_m2c, x.t_m2c) for _, x in kept],
+                [self.pipeline.model_points[d.class_idx].numpy() for d, _ in kept],
+            )
+            for d, key, x in zip(self.tracks, self.track_keys, followed, strict=True):
+                if isinstance(x, str):
+                    lost.append(f"{self.pipeline.objects[d.class_idx].name}: {x}")
+                    self._lost_tracks = [*self._lost_tracks[-15:], d]
+                else:
+                    held.append((key, x))
+            self._want_detection |= bool(lost)
+            if held and self._background_on():
+                return self._tracked_with_background(frame, work, stamp_s, held, lost, t0, t_decode)
+            if held and not lost and stamp_s - self._detected_s < get("redetect_period_s"):
                 t1 = time.perf_counter()
-                objects = self._finish(followed, frame, stamp_s)
-                return Outcome(frame, objects, [], len(followed), t_decode, t1 - t0 - t_decode, work.scale, True)
+                objects = self._finish([x for _, x in held], frame, stamp_s)
+                return Outcome(frame, objects, [], len(held), t_decode, t1 - t0 - t_decode, work.scale, True, lost)
             check()
+        # the whole pipeline on this frame: the first one, every track lost, mode detect, or background_detection off
+        self._cancel_background()
         instances = None
         if mask is not None:
             self.check_size("mask", mask)
@@ -232,13 +255,77 @@ class FrameProcessor:
         elif self.pipeline.seg_net is not None:
             instances = self.pipeline.segment(work.rgb, work.depth_m, work.K)
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
-        detections, skipped = self.pipeline.estimate(work.rgb, work.depth_m, work.K, instances=instances, check=check)
+        priors = [x for _, x in held]
+        detections, skipped = self.pipeline.estimate(
+            work.rgb, work.depth_m, work.K, instances=instances, check=check, priors=priors, prior_gate=get("id_gate")
+        )
         if get("mode") == "track":
-            detections = [self._continue(d, held) for d in detections]
-            self._detected_s = stamp_s
+            detections = self._merge(detections, held, held)
+            self._detected_s = self._requested_s = stamp_s
+            self._want_detection = False
         t1 = time.perf_counter()
         objects = self._finish(detections, frame, stamp_s)
         return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale, False, lost)
+
+    def _tracked_with_background(self, frame, work, stamp_s, held, lost, t0, t_decode) -> Outcome:
+        """A tracked frame beside the background detector: merge the detection it finished, if any, and hand it
+        this frame when one is due (redetect_period_s since the last, or a track lost since)."""
+        from .background import Job
+
+        bg = self._background
+        done = bg.take()
+        tracks, skipped, error = [x for _, x in held], [], None
+        if done is not None and done.error is not None:
+            error = done.error
+        elif done is not None:
+            tracks, skipped = self._merge(done.detections, done.job.held, held), done.skipped
+            self._detected_s = done.job.stamp_s
+        due = self._want_detection or stamp_s - self._requested_s >= self.get("redetect_period_s")
+        if due and bg.submit(Job(work.rgb, work.depth_m, work.K, stamp_s, held)):
+            self._requested_s, self._want_detection = stamp_s, False
+        t1 = time.perf_counter()
+        objects = self._finish(tracks, frame, stamp_s)
+        merged = done is not None and error is None
+        return Outcome(
+            frame, objects, skipped, len(tracks), t_decode, t1 - t0 - t_decode, work.scale, True, lost, merged, error
+        )
+
+    def _background_on(self) -> bool:
+        """Whether detections run beside the frame path (starting the detector on first use)."""
+        if not self.get("background_detection") or self.get("mode") != "track":
+            self._cancel_background()
+            return False
+        if self._background is None:
+            from .background import BackgroundDetector
+
+            self._background = BackgroundDetector(self._detect_job)
+        return True
+
+    def _detect_job(self, job, check) -> tuple[list, list]:
+        """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors."""
+        get = self.get
+        instances = self.pipeline.segment(job.rgb, job.depth_m, job.K)
+        check()
+        instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
+        return self.pipeline.estimate(
+            job.rgb,
+            job.depth_m,
+            job.K,
+            instances=instances,
+            check=check,
+            priors=[x for _, x in job.held],
+            prior_gate=get("id_gate"),
+        )
+
+    def _cancel_background(self) -> None:
+        if self._background is not None:
+            self._background.cancel()
+
+    def close(self) -> None:
+        """Stop the background detector's thread (the node's cleanup and shutdown)."""
+        bg, self._background = self._background, None
+        if bg is not None:
+            bg.close()
 
     def request_reset(self) -> int:
         """Forget every track before the next frame, which is then detected (``~/reset``, or a change of
@@ -254,38 +341,17 @@ class FrameProcessor:
             return False
         return stamp_s >= self._detected_s
 
-    def _continue(self, d, held: list):
-        """A detection as tracking wants it (module docstring): the pose of the track it continues when that
-        track was held on this frame (its object's nearest within id_gate; the detection's scores are kept),
-        else the symmetric equivalent nearest the last pose of such a track, else the canonical one."""
-        from dataclasses import replace
-
-        from model.inference.tracker import canonical, nearest_equivalent
-
-        gate = self.get("id_gate") * self.pipeline.diameters[d.class_idx]
-
-        def nearest(tracks):
-            near = [p for p in tracks if p.class_idx == d.class_idx and np.linalg.norm(p.t_m2c - d.t_m2c) <= gate]
-            return min(near, key=lambda p: np.linalg.norm(p.t_m2c - d.t_m2c)) if near else None
-
-        h = nearest(held)
-        if h is not None:  # steadier than a fresh detection, and no flip
-            return replace(
-                d,
-                R_m2c=h.R_m2c,
-                t_m2c=h.t_m2c,
-                fit_residual_m=h.fit_residual_m,
-                valid_points=h.valid_points,
-                covariance=h.covariance,
-                covariance_features=h.covariance_features,
-            )
-        disc, axis = self.pipeline.symmetry_of(d.class_idx)
-        if not disc and axis is None:
-            return d
-        prev = nearest(self.tracks)
-        if prev is not None:
-            return replace(d, R_m2c=nearest_equivalent(d.R_m2c, prev.R_m2c, disc, axis))
-        return replace(d, R_m2c=canonical(d.R_m2c, disc, axis))
+    def _merge(self, detections: list, then: list, now: list) -> list:
+        """tracking.merge with this processor's objects, id_gate and lately lost tracks."""
+        return merge(
+            detections,
+            then,
+            now,
+            self.pipeline.diameters,
+            self.pipeline.symmetry_of,
+            self.get("id_gate"),
+            self._lost_tracks,
+        )
 
     def _finish(self, detections, frame, stamp_s: float) -> list:
         """Thresholds, instance ids and (mode track) the tracks of the next frame."""
@@ -296,7 +362,9 @@ class FrameProcessor:
             centres, boxes = [d.t_m2c for d in r.selected], [d.box for d in r.selected]
             r.ids = self.ids.assign(r.name, centres, stamp_s, gate, get("id_grace_s"), boxes)
             r.followed = self.ids.follow(r.name, r.ids)
-        self.tracks = [d for r in objects for d in r.selected] if get("mode") == "track" else []
+        track = get("mode") == "track"
+        self.tracks = [d for r in objects for d in r.selected] if track else []
+        self.track_keys = [(r.name, i) for r in objects for i in r.ids] if track else []
         return objects
 
     def _mask_instances(self, msg, shape, work_shape) -> list:

@@ -7,7 +7,9 @@ once; so of two instances at a similar distance, the one whose box overlaps more
 by side whose centres were voted a few centimetres off). A detection without such an instance gets a
 new id. An instance unseen for longer than ``grace_s`` is forgotten, and so is every instance of
 an object when the stamps jump back (a camera restart or a replayed bag). ``~/<object>/pose`` follows
-one id: the one it followed while that is still published, else the most confident one. No rclpy.
+one id: the one it followed while that is still published, else the most confident one.
+
+``merge`` brings a detection of an earlier frame onto the tracks of this one (mode track). No rclpy.
 """
 
 from __future__ import annotations
@@ -92,3 +94,81 @@ class InstanceIds:
         index = ids.index(current) if current in ids else 0
         self._followed[name] = ids[index]
         return index
+
+
+AGREE_DIAMETERS, AGREE_DEG = 0.05, 10.0  # a detection this near a held track does not move it
+
+
+def _agree(R: np.ndarray, t: np.ndarray, track, diameter: float) -> bool:
+    """Whether pose (R, t) is within AGREE_DIAMETERS of the track's centre and AGREE_DEG of its rotation."""
+    cos = np.clip((np.trace(track.R_m2c.T @ R) - 1) / 2, -1.0, 1.0)
+    near = np.linalg.norm(t - track.t_m2c) <= AGREE_DIAMETERS * diameter
+    return bool(near and np.degrees(np.arccos(cos)) <= AGREE_DEG)
+
+
+def moved(d, then, now) -> tuple[np.ndarray, np.ndarray]:
+    """Detection ``d``'s pose moved by a track's motion in the camera frame from pose ``then`` to pose ``now``."""
+    M = now.R_m2c @ then.R_m2c.T
+    return M @ d.R_m2c, M @ (d.t_m2c - then.t_m2c) + now.t_m2c
+
+
+def merge(detections: list, then: list, now: list, diameters, symmetry_of, gate: float, lost: list = ()) -> list:
+    """Detections of a frame as tracks on this one: ``then`` and ``now`` are (key, Detection) lists of the
+    tracks held on the detection's frame and on this one (the same when this frame was detected itself);
+    ``diameters[row]`` and ``symmetry_of(row)`` (discrete rotations, continuous axis) per object row,
+    ``gate`` in diameters, ``lost``: the last poses of tracks lost lately.
+
+    A detection continues the track of its object nearest it on its frame, within the gate. When that
+    track's own pose won the verification there (``from_prior``), or the detection moved by the track's
+    motion since lies within AGREE_DIAMETERS and AGREE_DEG of the track's pose now, the track keeps its pose
+    (steadier than a fresh detection, and no flip) and takes the detection's scores. Otherwise the detection
+    corrects it: its pose moved by the track's motion since, as the symmetric equivalent nearest the track's
+    pose now. A detection that continues no held track is moved by the motion of the held track nearest it,
+    as the equivalent nearest a track lost near it lately, else the canonical one (model/inference/tracker.py).
+    Tracks that no detection continues are dropped: the detection decides what is there."""
+    from dataclasses import replace
+
+    from model.inference.tracker import canonical, nearest_equivalent
+
+    was, is_ = dict(then), dict(now)
+    both = [k for k in was if k in is_]
+    taken: set = set()
+    out = []
+    for d in detections:
+        row = d.class_idx
+        gate_m = gate * diameters[row]
+        disc, axis = symmetry_of(row)
+        near = sorted(
+            (float(np.linalg.norm(was[k].t_m2c - d.t_m2c)), k)
+            for k in both
+            if k not in taken and was[k].class_idx == row
+        )
+        key = near[0][1] if near and near[0][0] <= gate_m else None
+        if key is not None:
+            taken.add(key)
+            c = is_[key]
+            R, t = moved(d, was[key], c)
+            R = nearest_equivalent(R, c.R_m2c, disc, axis)
+            if d.from_prior or _agree(R, t, c, diameters[row]):
+                R, t = c.R_m2c, c.t_m2c
+                d = replace(
+                    d,
+                    fit_residual_m=c.fit_residual_m,
+                    valid_points=c.valid_points,
+                    covariance=c.covariance,
+                    covariance_features=c.covariance_features,
+                )
+            out.append(replace(d, R_m2c=R, t_m2c=t))
+            continue
+        ref = min(both, key=lambda k: float(np.linalg.norm(was[k].t_m2c - d.t_m2c)), default=None)
+        R, t = moved(d, was[ref], is_[ref]) if ref is not None else (d.R_m2c, d.t_m2c)
+        if disc or axis is not None:
+            prev = min(
+                (p for p in lost if p.class_idx == row), key=lambda p: float(np.linalg.norm(p.t_m2c - t)), default=None
+            )
+            if prev is not None and np.linalg.norm(prev.t_m2c - t) <= gate_m:
+                R = nearest_equivalent(R, prev.R_m2c, disc, axis)
+            else:
+                R = canonical(R, disc, axis)
+        out.append(replace(d, R_m2c=R, t_m2c=t))
+    return out

@@ -691,28 +691,40 @@ def noisy_frame(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: 
     return SimpleNamespace(rgb=rgb, depth_m=depth, K=f.K)
 
 
-def tracking_run(ckpt, sequence, objects, params: dict, noise: bool = True, seed: int = 0) -> dict:
+def tracking_run(
+    ckpt, sequence, objects, params: dict, noise: bool = True, seed: int = 0, pace_hz: float | None = None
+) -> dict:
     """A sequence of (frame, its BOP ground truth) at 30 Hz through FrameProcessor (the node's frame path,
     from messages) with pose_node ``params``, with fresh sensor noise per frame when ``noise``: per-frame
     cost, and per followed instance (``~/<object>/pose``) the frame-to-frame jitter, flips (a turn of more
-    than 30 degrees between two frames), id changes and the fraction right by ADD(-S) < 0.1 d."""
+    than 30 degrees between two frames to a symmetric equivalent of the last pose, within 15 degrees of it),
+    other turns of more than 30 degrees (``pose_switches``: to a pose that is not equivalent, a correction or
+    an error), id changes and the fraction right by ADD(-S) < 0.1 d. ``pace_hz``: frame k is not processed
+    before k / pace_hz s after the first (a camera's pace, for the background detector, which runs in real time
+    beside the frames); every frame is processed all the same."""
+    from model.inference.tracker import nearest_equivalent
     from model.offline.metrics import add_s, re
     from pose_node.params import default_params
     from pose_node.processing import FrameProcessor
 
     proc = FrameProcessor(default_params({"checkpoint": str(ckpt), **params}))
     rng = np.random.default_rng(seed)
-    costs, tracked, lost = [], 0, 0
+    costs, tracked, lost, merged = [], 0, 0, 0
+    recall: dict[int, int] = {}  # per object in view: frames its ~/<object>/pose was right
     last: dict[str, tuple] = {}
-    jitter_mm, jitter_deg, flips, id_changes, right, scored = [], [], 0, 0, 0, 0
+    jitter_mm, jitter_deg, flips, switches, id_changes, right, scored = [], [], 0, 0, 0, 0, 0
     period_ns = 33_333_333
     frames = len(sequence)
+    start = time.perf_counter()
     for k, (f, gts) in enumerate(sequence):
         g = noisy_frame(f, rng) if noise else f
         msgs = bench_frame_messages(g, stamp_ns=(k + 1) * period_ns)
+        if pace_hz:
+            time.sleep(max(0.0, start + k / pace_hz - time.perf_counter()))
         t0 = time.perf_counter()
         out = proc(msgs[0], msgs[1], msgs[2])
         costs.append((time.perf_counter() - t0) * 1e3)
+        merged += out.merged
         tracked += out.tracked
         lost += len(out.lost)
         for r in out.objects:
@@ -724,7 +736,10 @@ def tracking_run(ckpt, sequence, objects, params: dict, noise: bool = True, seed
                 R_prev, t_prev, i0 = last[r.name]
                 jitter_mm.append(1000 * float(np.linalg.norm(d.t_m2c - t_prev)))
                 jitter_deg.append(re(d.R_m2c, R_prev))
-                flips += jitter_deg[-1] > 30.0
+                if jitter_deg[-1] > 30.0:
+                    same = re(nearest_equivalent(d.R_m2c, R_prev, *proc.pipeline.symmetry_of(d.class_idx)), R_prev)
+                    flips += same < 15.0
+                    switches += same >= 15.0
                 id_changes += i != i0
             last[r.name] = (d.R_m2c, d.t_m2c, i)
             o = objects[d.obj_id]
@@ -734,19 +749,26 @@ def tracking_run(ckpt, sequence, objects, params: dict, noise: bool = True, seed
                 err = add_s(d.R_m2c, d.t_m2c, gt.R_m2c, gt.t_m2c, o.model_points.numpy(), bool(o.symmetric))
                 right += err < 0.1 * o.diameter
                 scored += 1
+                recall[d.obj_id] = recall.get(d.obj_id, 0) + int(err < 0.1 * o.diameter)
+    proc.close()
+    in_view = sorted({x.obj_id for _, gts in sequence for x in gts if x.obj_id in objects})
     first, rest = costs[:1], costs[1:]
     return {
         "frames": frames,
         "frames_tracked": tracked,
+        "background_detections": merged,
         "tracks_lost": lost,
         "first_frame_ms": first[0],
         "frame_ms": _summary(rest),
         "jitter_mm_p50": float(np.median(jitter_mm)) if jitter_mm else float("nan"),
         "jitter_deg_p50": float(np.median(jitter_deg)) if jitter_deg else float("nan"),
         "flips": int(flips),
+        "pose_switches": int(switches),
         "id_changes": int(id_changes),
         "followed_poses": scored,
         "add_s_right_fraction": right / scored if scored else float("nan"),
+        # BOP-style: per object of the scene, the fraction of frames whose pose was right (none published: wrong)
+        "add_s_recall_mean": float(np.mean([recall.get(i, 0) / frames for i in in_view])) if in_view else float("nan"),
     }
 
 
@@ -787,9 +809,9 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
     return out
 
 
-def tracking_sequence(trajectory: str, frames: int, seed: int = 960) -> list:
+def tracking_sequence(trajectory: str, frames: int, seed: int = 960, depth_model: str = "gaussian") -> list:
     """A 30 Hz sequence of one scene of 5 demo objects along a camera ``trajectory`` (model/offline/synth.py),
-    with Gaussian depth noise, as [(frame, ground truth)] (rendered once, then cached)."""
+    with the sensor noise of ``depth_model``, as [(frame, ground truth)] (rendered once, then cached)."""
     from dataclasses import replace as _replace
 
     from model.offline.bop import BopDataset
@@ -797,14 +819,17 @@ def tracking_sequence(trajectory: str, frames: int, seed: int = 960) -> list:
 
     from .resources import config_file
 
-    out = cache_dir() / f"bench_sequence_{trajectory}_{frames}"
+    name = f"bench_sequence_{trajectory}_{frames}"
+    if (seed, depth_model) != (960, "gaussian"):
+        name += f"_{seed}_{depth_model}"
+    out = cache_dir() / name
     if not (out / "synth_stats_train.json").exists():
         cfg = _replace(
             SynthConfig(),
             objects_per_scene=(5, 5),
             distractors=(0, 0),
             trajectory=trajectory,
-            depth_model="gaussian",
+            depth_model=depth_model,
             elevation_deg=(40.0, 60.0),
         )
         generate(config_file("objects/demo.yaml"), out, 1, frames, seed=seed, workers=1, cfg=cfg, progress=False)
@@ -892,14 +917,14 @@ def to_markdown(results: dict) -> str:
         lines += [
             "",
             "| Tracking case | frames (tracked) | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] | flips "
-            "| id changes | ADD(-S) right |",
-            "|---|---|---|---|---|---|---|---|",
+            "| other turns > 30 deg | id changes | ADD(-S) right |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for case, r in tracking.items():
             lines.append(
                 f"| {case} | {r['frames']} ({r['frames_tracked']}) | {r['tracks_lost']} | "
                 f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
-                f"{r['id_changes']} | "
+                f"{r.get('pose_switches', '-')} | {r['id_changes']} | "
                 f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} |"
             )
     sizes = results["results"].get("frame_sizes", {})

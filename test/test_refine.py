@@ -77,6 +77,32 @@ def test_verification_finds_the_right_anchor_that_sigma_ranked_low():
     assert ((tk - t).norm(dim=-1) < 0.003).all() and (res < 0.002).all()
 
 
+def test_a_prior_pose_competes_with_the_anchors_and_wins_only_where_it_fits_better():
+    model = asymmetric_model(400, seed=2)
+    R = random_rotations(3, seed=12)
+    t = torch.tensor([[0.0, 0.0, 0.6], [0.05, 0.02, 0.7], [-0.04, 0.01, 0.65]])
+    obs = torch.stack([_observed(model, R[i], t[i], seed=i) for i in range(3)])
+    A = 4
+    wrong = torch.stack([torch.stack([_axis_angle([1, 0, 0], 60 + 40 * a) @ R[i] for a in range(A)]) for i in range(3)])
+    quats = matrix_to_quaternion(wrong)
+    quats[1, 2] = matrix_to_quaternion(_axis_angle([0, 1, 1], 8) @ R[1])  # instance 1: one anchor is right
+    sigma = torch.arange(A, dtype=torch.float32).expand(3, A).clone()
+    valid = torch.ones(3, 256, dtype=torch.bool)
+    mdl = model.expand(3, -1, -1)
+    cfg = RefineConfig(top_k=A, icp_iters=5)
+    # the priors: near the truth for instance 0, 90 degrees off for instance 1, none for instance 2
+    R_p = torch.stack([_axis_angle([0, 0, 1], 4) @ R[0], _axis_angle([0, 0, 1], 90) @ R[1], R[2]])
+    has = torch.tensor([True, True, False])
+    info = {}
+    Rk, _, _, _ = verify_and_refine(obs, valid, quats, sigma, t, mdl, cfg, prior=(R_p, t, has), info=info)
+    R0, _, _, _ = verify_and_refine(obs, valid, quats, sigma, t, mdl, cfg)
+    assert info["from_prior"].tolist() == [True, False, False]
+    assert geodesic_angle(Rk[0], R[0]) < math.radians(2)  # the prior won, refined
+    assert geodesic_angle(R0[0], R[0]) > math.radians(30)  # every anchor alone is wrong
+    assert geodesic_angle(Rk[1], R[1]) < math.radians(2)  # the right anchor beat the wrong prior
+    assert torch.equal(Rk[2], R0[2])  # no prior: as without
+
+
 def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
     """Every anchor holds the object turned 135 degrees about one of its principal axes (a handle on the wrong
     side, a bunny facing backwards): ICP from them stalls; the twins of the kept pose include the way back."""

@@ -65,8 +65,7 @@ def test_a_track_follows_its_object_from_a_nearby_pose():
     assert r.lost is None, r
     for _ in range(5):  # and settled within a few frames
         r = _step(depth, r.R_m2c, r.t_m2c)
-    # point-to-point ICP on 1000 model points keeps a bias of the points' spacing: 1.7 degrees on this box
-    assert np.linalg.norm(r.t_m2c - T_TRUE) < 0.0015 and _angle(r.R_m2c, R_TRUE) < 2.5
+    assert np.linalg.norm(r.t_m2c - T_TRUE) < 0.0015 and _angle(r.R_m2c, R_TRUE) < 1.0
     assert r.points >= 200 and r.residual < 0.001 and r.inlier_fraction > 0.9 and r.free_space < 0.05
 
 
@@ -89,6 +88,30 @@ def test_a_static_object_under_fresh_noise_keeps_a_steady_pose():
     jitter_deg = [_angle(a[0], b[0]) for a, b in itertools.pairwise(poses)]
     assert np.median(jitter_mm) <= 1.0 and np.median(jitter_deg) <= 0.5, (np.median(jitter_mm), np.median(jitter_deg))
     assert np.linalg.norm(t - T_TRUE) < 0.003  # no drift either
+
+
+def test_a_box_sliding_along_its_long_side_is_followed_where_a_wide_band_lets_it_slip():
+    """1.5 mm a frame along the box's long side, 2 mm of noise, a floor 3 cm behind: the ICP band of 5 mm
+    follows; point-to-plane on the whole 2 cm region (floor included) slips by centimetres."""
+    from dataclasses import replace
+
+    from model.inference.tracker import TrackConfig
+
+    R = Rotation.from_euler("xyz", [35, 25, 30], degrees=True).as_matrix()
+    t0 = np.array([0.0, 0.0, 0.6])
+
+    def follow(cfg):
+        Rk, tk = R, t0
+        for k in range(1, 31):
+            t = t0 + k * 0.0015 * R[:, 0]
+            r = _step(_depth(R, t, noise=0.002, seed=k, floor=0.63), Rk, tk, cfg)
+            assert r.lost is None, (k, r.lost)
+            Rk, tk = r.R_m2c, r.t_m2c
+        return 1000 * np.linalg.norm(tk - t), _angle(Rk, R)
+
+    err_mm, err_deg = follow(TrackConfig())
+    assert err_mm < 1.5 and err_deg < 1.0, (err_mm, err_deg)
+    assert follow(replace(TrackConfig(), icp_gate=0.02))[0] > 10.0
 
 
 HALF_TURN_X = np.diag([1.0, -1.0, -1.0, 1.0]).reshape(-1)
@@ -142,3 +165,29 @@ def test_without_symmetries_the_pose_is_its_own_equivalent():
     R = Rotation.from_euler("xyz", [10, 100, -40], degrees=True).as_matrix()
     np.testing.assert_allclose(nearest_equivalent(R, np.eye(3)), R)
     np.testing.assert_allclose(canonical(R), R)
+
+
+def test_the_common_motion_predicts_a_camera_moving_over_still_objects_and_ignores_one_track():
+    from model.inference.tracker import CommonMotion
+
+    rng = np.random.default_rng(3)
+    poses = [(Rotation.random(random_state=i).as_matrix(), np.array([0.1 * i - 0.2, 0.05 * i, 0.6])) for i in range(5)]
+    models = [_surface(200, i) for i in range(5)]
+    M = Rotation.from_euler("xyz", [0.2, 0.6, 0.1], degrees=True).as_matrix()  # the camera's motion per frame
+    m_t = np.array([0.0015, -0.001, 0.0005])
+    cm = CommonMotion()
+    for _ in range(8):
+        after = [(M @ R, M @ t + m_t) for R, t in poses]
+        noisy = [
+            (Rotation.from_rotvec(rng.normal(0, 0.004, 3)).as_matrix() @ R, t + rng.normal(0, 3e-4, 3))
+            for R, t in after
+        ]
+        noisy[2] = poses[2]  # one track did not move (a block that slid back along its side): outvoted
+        cm.update(poses, noisy, models)
+        poses = after
+    R_pred, t_pred = cm.predict(*poses[0])
+    R_true, t_true = M @ poses[0][0], M @ poses[0][1] + m_t
+    assert np.linalg.norm(t_pred - t_true) < 1e-3 and _angle(R_pred, R_true) < 0.25
+    assert np.linalg.norm(t_pred - poses[0][1]) > 1.5e-3  # it does predict a motion
+    cm.update(poses[:2], poses[:2], models[:2])  # fewer than min_tracks: no prediction
+    assert np.array_equal(cm.predict(*poses[0])[0], poses[0][0])

@@ -70,3 +70,75 @@ def test_between_instances_at_a_similar_distance_the_overlapping_box_wins():
     # the gate still holds: far away, a full overlap is another instance
     far = ids.assign("mug", [c + np.array([0.3, 0, 0])], 0.2, GATE, GRACE, [(152, 101, 191, 141)])
     assert far not in ([a], [b])
+
+
+# ---- merge: a detection of an earlier frame onto this frame's tracks
+
+
+def _rot(axis, deg):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, dtype=float) / np.linalg.norm(axis)).as_matrix()
+
+
+DIAMETERS = [0.1, 0.1]  # object rows 0 (no symmetry) and 1 (a half turn about its x axis)
+HALF_TURN_X = np.diag([1.0, -1.0, -1.0])
+
+
+def _symmetry_of(row):
+    return ([HALF_TURN_X], None) if row == 1 else ([], None)
+
+
+def _merge(detections, then, now, lost=()):
+    from pose_node.tracking import merge
+
+    return merge(detections, then, now, DIAMETERS, _symmetry_of, 0.5, list(lost))
+
+
+def test_merge_keeps_a_track_that_won_or_agrees_and_takes_the_detections_scores():
+    from synthetic_pose import detection
+
+    track_then = detection(t_m2c=np.array([0.0, 0.0, 0.5]), confidence=0.5)
+    M = _rot([0, 1, 0], 3)  # the camera turned 3 degrees since the detection's frame
+    track_now = detection(R_m2c=M, t_m2c=M @ track_then.t_m2c + [0.01, 0, 0], confidence=0.5)
+    won = detection(t_m2c=np.array([0.002, 0, 0.5]), from_prior=True, confidence=0.9)
+    (a,) = _merge([won], [(("duck", 0), track_then)], [(("duck", 0), track_now)])
+    assert np.array_equal(a.R_m2c, track_now.R_m2c) and np.array_equal(a.t_m2c, track_now.t_m2c)
+    assert a.confidence == 0.9  # the detection's scores
+    near = detection(R_m2c=_rot([1, 0, 0], 6), t_m2c=np.array([0.003, 0, 0.5]), confidence=0.8)  # 6 deg, 3 mm
+    (b,) = _merge([near], [(("duck", 0), track_then)], [(("duck", 0), track_now)])
+    assert np.array_equal(b.R_m2c, track_now.R_m2c) and b.confidence == 0.8
+
+
+def test_merge_corrects_a_track_that_drifted_by_the_detection_moved_with_the_track():
+    from synthetic_pose import detection
+
+    track_then = detection(class_idx=1, t_m2c=np.array([0.03, 0.0, 0.5]))  # 3 cm off what was detected
+    M, shift = _rot([0, 1, 0], 4), np.array([0.01, 0.0, 0.0])
+    track_now = detection(class_idx=1, R_m2c=M, t_m2c=M @ track_then.t_m2c + shift)
+    right = detection(class_idx=1, R_m2c=_rot([0, 0, 1], 40) @ HALF_TURN_X, t_m2c=np.array([0.0, 0.0, 0.5]))
+    (c,) = _merge([right], [(("jenga", 0), track_then)], [(("jenga", 0), track_now)])
+    np.testing.assert_allclose(c.t_m2c, M @ right.t_m2c + shift, atol=1e-12)  # moved as the track moved
+    # the half-turned detection comes out as the equivalent nearest the track (no flip), turned by the motion
+    np.testing.assert_allclose(c.R_m2c, M @ _rot([0, 0, 1], 40), atol=1e-9)
+
+
+def test_merge_moves_a_new_instance_with_its_nearest_track_and_drops_tracks_no_detection_continues():
+    from synthetic_pose import detection
+
+    a_then, b_then = detection(t_m2c=np.array([0.0, 0.0, 0.5])), detection(t_m2c=np.array([0.3, 0.0, 0.6]))
+    shift = np.array([0.0, 0.02, 0.0])
+    a_now = detection(t_m2c=a_then.t_m2c + shift)
+    b_now = detection(t_m2c=b_then.t_m2c + shift)
+    new = detection(class_idx=1, R_m2c=_rot([0, 0, 1], 170) @ HALF_TURN_X, t_m2c=np.array([0.05, 0.0, 0.5]))
+    then, now = [(("duck", 0), a_then), (("duck", 1), b_then)], [(("duck", 0), a_now), (("duck", 1), b_now)]
+    out = _merge([new, detection(t_m2c=a_then.t_m2c)], then, now)  # the new one is nearest track a
+    assert len(out) == 2  # track b: no detection continued it, dropped
+    np.testing.assert_allclose(out[0].t_m2c, new.t_m2c + shift, atol=1e-12)
+    # a new symmetric instance starts from the canonical equivalent: the half turn nearest the camera's axes
+    np.testing.assert_allclose(out[0].R_m2c, _rot([0, 0, 1], 170), atol=1e-9)
+    np.testing.assert_allclose(out[1].t_m2c, a_now.t_m2c)
+    # near a track lost lately, it keeps that track's equivalent instead
+    lost = detection(class_idx=1, R_m2c=_rot([0, 0, 1], 165) @ HALF_TURN_X, t_m2c=new.t_m2c + shift)
+    (again,) = _merge([new], then, now, lost=[lost])
+    np.testing.assert_allclose(again.R_m2c, new.R_m2c, atol=1e-9)

@@ -163,6 +163,8 @@ class Detection:
     fit_residual_m: float = float("nan")  # mean observed->model distance after refinement (when on)
     # the pose is a twin's (model/inference/refine.py): turned away from the anchor whose sigma is reported
     from_twin: bool = False
+    # the pose is the prior's (PosePipeline.estimate's priors: a track's), refined; it fitted better than the anchors'
+    from_prior: bool = False
     # p(the pose is right) from the checkpoint's ConfidenceModel (model/inference/confidence.py); NaN without one
     confidence: float = float("nan")
     features: np.ndarray | None = None  # model/inference/confidence.py's FEATURES, when the pipeline computes them
@@ -467,10 +469,16 @@ class PosePipeline:
         K: np.ndarray,
         instances: list[Instance] | None = None,
         check: Callable[[], None] | None = None,
+        priors: list[Detection] | None = None,
+        prior_gate: float = 0.5,
     ) -> tuple[list[Detection], list[Skipped]]:
         """Poses of every instance in one frame; ``instances`` overrides the segmentation network.
 
         ``check`` is called between stages: it raises (e.g. :class:`Cancelled`) to abandon the frame.
+        ``priors``: poses known for this frame (tracks followed onto it). An instance's prior is the one of
+        its object nearest its voted centre, within ``prior_gate`` diameters; it competes in the
+        verification with the network's anchors (refine.verify_and_refine), and ``Detection.from_prior``
+        says when it won.
         """
         from voting_cuda import ransac_vote
 
@@ -539,6 +547,7 @@ class PosePipeline:
                     depth=to_device(depth, self.device),
                     K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device),
                 )
+            prior = self._priors(rows, vote.center, priors or [], prior_gate)
             R, t, anchor, residual = verify_and_refine(
                 batch.points.float(),
                 valid,
@@ -550,6 +559,7 @@ class PosePipeline:
                 normals=normals,
                 info=refine_info,
                 symmetry=sym,
+                prior=prior,
                 **fs,
             )
             t = torch.where(vote.degenerate[:, None], vote.center, t)  # no centre, nothing to refine from
@@ -575,6 +585,7 @@ class PosePipeline:
                     seg_score=inst.score,
                     fit_residual_m=float(residual[i]),
                     from_twin=bool(refine_info["from_twin"][i]) if "from_twin" in refine_info else False,
+                    from_prior=bool(refine_info["from_prior"][i]) if "from_prior" in refine_info else False,
                     vote_spread_m=float(spread[i]),
                 )
             )
@@ -592,11 +603,14 @@ class PosePipeline:
             self._lap("confidence", t0)
         return out, skipped
 
-    def track(self, depth_m: np.ndarray, K: np.ndarray, tracks: list[Detection], cfg=None) -> list[Detection | str]:
+    def track(
+        self, depth_m: np.ndarray, K: np.ndarray, tracks: list[Detection], cfg=None, motion=None
+    ) -> list[Detection | str]:
         """Each of ``tracks`` (detections of an earlier frame) followed on this frame's depth without the
         networks (model/inference/tracker.py): its updated Detection (new pose, residual and covariance;
         the detection's scores carried over), or why it is lost (a str). Symmetric objects keep the
-        equivalent nearest their last pose."""
+        equivalent nearest their last pose. ``motion``: a tracker.CommonMotion whose prediction starts each
+        track's ICP."""
         from .tracker import TrackConfig, nearest_equivalent, track_step
 
         cfg = cfg or TrackConfig()
@@ -612,7 +626,8 @@ class PosePipeline:
         for r in set(rows) - set(self._spacing_cache):  # once per object
             self._spacing_cache[r] = point_spacing(model[rows.index(r)])
         spacing = torch.stack([self._spacing_cache[r] for r in rows])
-        steps = track_step(depth, Kt, list(model), list(normals), [(d.R_m2c, d.t_m2c) for d in tracks], cfg, spacing)
+        starts = [(d.R_m2c, d.t_m2c) if motion is None else motion.predict(d.R_m2c, d.t_m2c) for d in tracks]
+        steps = track_step(depth, Kt, list(model), list(normals), starts, cfg, spacing)
         out = []
         for d, s in zip(tracks, steps, strict=True):
             if s.lost is not None:
@@ -630,6 +645,24 @@ class PosePipeline:
             out.append(self._with_covariance(moved) if self.model_points is not None else moved)
         self.last_timings = {"track": time.perf_counter() - t0}
         return out
+
+    def _priors(self, rows: list[int], centres: torch.Tensor, priors: list[Detection], gate: float):
+        """``estimate``'s priors as verify_and_refine's (R B x 3 x 3, t B x 3, has B), or None without any."""
+        if not priors:
+            return None
+        B = len(rows)
+        R = torch.eye(3).repeat(B, 1, 1)
+        t = centres.detach().float().cpu().clone()
+        has = torch.zeros(B, dtype=torch.bool)
+        for i, r in enumerate(rows):
+            c = t[i].double().numpy()
+            near = [p for p in priors if p.class_idx == r and np.linalg.norm(p.t_m2c - c) <= gate * self.diameters[r]]
+            if near:
+                p = min(near, key=lambda p: np.linalg.norm(p.t_m2c - c))
+                R[i], t[i], has[i] = torch.from_numpy(p.R_m2c).float(), torch.from_numpy(p.t_m2c).float(), True
+        if not bool(has.any()):
+            return None
+        return R.to(self.device), t.to(self.device), has.to(self.device)
 
     def symmetry_of(self, row: int) -> tuple[list[np.ndarray], np.ndarray | None]:
         """Object ``row``'s discrete symmetry rotations (3 x 3, identity left out) and continuous axis (or None)."""

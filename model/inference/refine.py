@@ -353,6 +353,7 @@ def verify_and_refine(
     depth: torch.Tensor | None = None,
     K: torch.Tensor | None = None,
     symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
+    prior: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     info: dict | None = None,
 ) -> tuple[torch.Tensor, ...]:
     """ICP from each of ``cfg.top_k`` lowest-sigma anchors, keep the best fit (``RefineConfig``'s fields below).
@@ -377,7 +378,10 @@ def verify_and_refine(
     (B int) counts them. ``info["candidates"]`` = (R B x C x 3 x 3, t B x C x 3, score B x C, anchor B x C,
     fit B x C [m]): every refined hypothesis and twin with its verification score (lower is better; inf
     for a twin that is a symmetry), unpolished, for the next-best distinct poses
-    (``PipelineConfig.hypotheses_per_detection``).
+    (``PipelineConfig.hypotheses_per_detection``). ``prior`` (R B x 3 x 3, t B x 3, has B bool): a pose per
+    instance known from elsewhere (a track's, followed from earlier frames), refined and scored like the
+    anchors; where it scores lower than the best of them it is kept (before the twins), and
+    ``info["from_prior"]`` (B bool) says so.
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -399,6 +403,7 @@ def verify_and_refine(
                 K=K,
                 info=infos[n],
                 symmetry=None if symmetry is None else tuple(x[i : i + chunk] for x in symmetry),
+                prior=None if prior is None else tuple(x[i : i + chunk] for x in prior),
             )
             for n, i in enumerate(range(0, B, chunk))
         ]
@@ -421,6 +426,14 @@ def verify_and_refine(
     R, t, residual, best_score = R_k[sel], t_k[sel], fit[ar, best], score[ar, best]
     anchor = idx[ar, best]
     cands = [(R_k.reshape(B, k, 3, 3), t_k.reshape(B, k, 3), score, idx, fit)]
+    from_prior = torch.zeros(B, dtype=torch.bool, device=R.device)
+    if prior is not None:
+        R_p, t_p, fit_p, score_p = _refine_and_score(*geom, *prior[:2], 1, icp_iters, trunc, *score_args)
+        from_prior = prior[2] & (score_p[:, 0] < best_score)
+        R = torch.where(from_prior[:, None, None], R_p, R)
+        t = torch.where(from_prior[:, None], t_p, t)
+        residual = torch.where(from_prior, fit_p[:, 0], residual)
+        best_score = torch.where(from_prior, score_p[:, 0], best_score)
     from_twin = torch.zeros(B, dtype=torch.bool, device=R.device)
     n_same = torch.zeros(B, dtype=torch.int64, device=R.device)
     if twin_steps > 1:
@@ -454,8 +467,9 @@ def verify_and_refine(
         t = torch.where(win[:, None], t_e[ar * E + be], t)
         residual = torch.where(win, fit_e[ar, be], residual)
         from_twin = win
+        from_prior = from_prior & ~win
     if info is not None:
-        info["from_twin"], info["symmetric_twins"] = from_twin, n_same
+        info["from_twin"], info["symmetric_twins"], info["from_prior"] = from_twin, n_same, from_prior
         info["candidates"] = tuple(torch.cat(x, 1) for x in zip(*cands, strict=True))
     if cfg.polish_iters > 0:
         R, t = icp(points, valid, model, R, t, cfg.polish_iters, trunc, normals)

@@ -4,13 +4,17 @@ Per track, on a new depth frame:
 
 1. **Region.** The model points, posed at the track's last pose, are projected into the image and
    grown into a silhouette (by their spacing in pixels plus ``TrackConfig.margin_px``); the depth
-   readings inside it whose back-projected points lie within ``TrackConfig.surface_gate`` of the posed
-   model are the track's observed points (at most ``n_points``, taken evenly). Nothing is segmented:
-   the silhouette keeps out the floor beside the object, the gate what lies in front of or behind it,
-   and both let the object move a little between two frames.
-2. **ICP** from the last pose (model/inference/refine.py's ICP, ``icp_iters`` steps), point-to-point by
-   default (``icp_mode``): point-to-plane lets a flat face slide along itself, and a block lying on the
-   floor drifted by 2-3 cm while the camera moved (docs/tracking.md).
+   readings inside it whose back-projected points lie within ``TrackConfig.surface_gate`` (2 cm) of the
+   posed model are the track's observed points (at most ``n_points``, on a fixed pixel grid). Nothing
+   is segmented: the silhouette keeps out most of the floor beside the object, the gate what lies in
+   front of or behind it.
+2. **ICP** from the last pose (model/inference/refine.py's ICP, ``icp_iters`` steps) on the observed
+   points within ``icp_gate`` (5 mm) of the posed model, point-to-plane by default (``icp_mode``). The
+   narrow band matters: within 2 cm a flat object's band of floor is a third of its points, and they
+   pull it along the floor. Point-to-plane matters too: with a few millimetres of sensor noise,
+   point-to-point pairs hold the model near where it started, and a block that slides along its long
+   side in the image is followed only through its small end face, which point-to-point weighs too
+   little to move it (docs/tracking.md).
 3. **Checks**: the fit residual (the mean distance of the observed points to the posed model's surface,
    in metres: the sensor's noise sets its floor, whatever the object's size), the fraction of observed points the posed
    model explains (``inlier_fraction``), the fraction of model points in front of the observed depth
@@ -31,18 +35,19 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .refine import _nearest, free_space_violation, icp, point_spacing, surface_fit
+from .refine import _nearest, free_space_violation, icp, kabsch, point_spacing, surface_fit
 
 
 @dataclass(frozen=True)
 class TrackConfig:
     model_points: int = 1000  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
     icp_iters: int = 5
-    icp_mode: str = "point"  # "point" (Kabsch on nearest points) or "plane" (point-to-plane)
-    trunc: float = 0.01  # [m] ICP pairs farther apart than this are ignored
+    icp_mode: str = "plane"  # "plane" (point-to-plane) or "point" (Kabsch on nearest points)
+    icp_gate: float = 0.005  # [m] ICP uses the observed points this near the posed model, and pairs this near
+    trunc: float = 0.01  # [m] the checks' distances are clamped here; their inliers are within it (plus spacing)
     n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
     margin_px: int = 3  # the projected model's silhouette is grown by this much more than its points' spacing
-    surface_gate: float = 0.02  # [m] observed points farther than this from the posed model are not its
+    surface_gate: float = 0.02  # [m] observed points farther than this from the posed model are not its (checks)
     min_points: int = 50  # a track with fewer observed points is lost (left the view, hidden)
     max_residual: float = 0.006  # [m] lost when the mean observed-to-model surface distance exceeds this
     min_inlier_fraction: float = 0.6  # lost when the posed model explains fewer of the observed points
@@ -116,24 +121,25 @@ def region_points(
     t: torch.Tensor,
     cfg: TrackConfig,
     spacing_m: float,
-) -> torch.Tensor:
-    """The observed points (P x 3 [m], camera frame) of one track (module docstring, step 1); ``spacing_m``:
-    the model points' spacing (refine.point_spacing)."""
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The observed points (P x 3 [m], camera frame) of one track (module docstring, step 1) and each one's
+    distance [m] to the posed model (P); ``spacing_m``: the model points' spacing (refine.point_spacing)."""
     H, W = depth.shape
     posed = model @ R.T + t
     z = posed[:, 2].clamp(min=1e-6)
     u = K[0, 0] * posed[:, 0] / z + K[0, 2]
     v = K[1, 1] * posed[:, 1] / z + K[1, 2]
     ok = posed[:, 2] > 1e-6
+    none = depth.new_zeros((0, 3)), depth.new_zeros(0)
     if not bool(ok.any()):
-        return depth.new_zeros((0, 3))
+        return none
     grow = 4 * cfg.margin_px + 16  # room for the silhouette's growth
     u0 = max(0, int(u[ok].min()) - grow)
     v0 = max(0, int(v[ok].min()) - grow)
     u1 = min(W, int(u[ok].max()) + grow + 1)
     v1 = min(H, int(v[ok].max()) + grow + 1)
     if u1 <= u0 or v1 <= v0:
-        return depth.new_zeros((0, 3))
+        return none
     d = depth[v0:v1, u0:u1]
     # the silhouette: the projected points, each grown by about their spacing in pixels
     spacing_px = float(K[0, 0]) * spacing_m / max(float(posed[:, 2].min()), 1e-3)
@@ -158,9 +164,22 @@ def region_points(
     x = (uu.to(depth.dtype) + u0 - K[0, 2]) / K[0, 0] * zz
     y = (vv.to(depth.dtype) + v0 - K[1, 2]) / K[1, 1] * zz
     pts = torch.stack([x, y, zz], -1)
-    if len(pts):
-        pts = pts[torch.cdist(pts, posed).min(-1).values <= cfg.surface_gate]
-    return pts[: 2 * cfg.n_points]
+    if not len(pts):
+        return none
+    dist = torch.cdist(pts, posed).min(-1).values
+    near = dist <= cfg.surface_gate
+    return pts[near][: 2 * cfg.n_points], dist[near][: 2 * cfg.n_points]
+
+
+def _padded(clouds: list[torch.Tensor], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Point clouds P_i x 3 as one n x N x 3 tensor and its n x N valid mask."""
+    N = max(1, max(len(c) for c in clouds))
+    points = like.new_zeros((len(clouds), N, 3))
+    valid = torch.zeros((len(clouds), N), dtype=torch.bool, device=like.device)
+    for i, c in enumerate(clouds):
+        points[i, : len(c)] = c
+        valid[i, : len(c)] = True
+    return points, valid
 
 
 def track_step(
@@ -184,14 +203,12 @@ def track_step(
     model = torch.stack(models)
     spacing = point_spacing(model) if spacing is None else spacing
     obs = [region_points(depth, K, models[i], R0[i], t0[i], cfg, float(spacing[i])) for i in range(n)]
-    N = max(1, max(len(o) for o in obs))
-    points = torch.zeros((n, N, 3), dtype=dt, device=dev)
-    valid = torch.zeros((n, N), dtype=torch.bool, device=dev)
-    for i, o in enumerate(obs):
-        points[i, : len(o)] = o
-        valid[i, : len(o)] = True
+    points, valid = _padded([o for o, _ in obs], depth)
+    # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
+    near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs], depth)
     nrm = torch.stack(normals) if normals is not None else None
-    R, t = icp(points, valid, model, R0, t0, cfg.icp_iters, cfg.trunc, nrm if cfg.icp_mode == "plane" else None)
+    plane = nrm if cfg.icp_mode == "plane" else None
+    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane)
     posed = model @ R.transpose(1, 2) + t[:, None]
     dist, _ = _nearest(points, posed)  # n x N
     w = valid.to(dt)
@@ -204,7 +221,7 @@ def track_step(
     free = torch.stack([free_space_violation(posed[i], depth, K, cfg.free_space_tol, 2, box=True) for i in range(n)])
     out = []
     for i in range(n):
-        k = len(obs[i])
+        k = len(obs[i][0])
         res, inl, fs = float(residual[i]), float(inliers[i]), float(free[i])
         lost = None
         if k < cfg.min_points:
@@ -217,3 +234,68 @@ def track_step(
             lost = f"{100 * fs:.0f}% of the model in front of the depth > {100 * cfg.max_free_space:.0f}%"
         out.append(TrackResult(R[i].double().cpu().numpy(), t[i].double().cpu().numpy(), k, res, inl, fs, lost))
     return out
+
+
+def _box_corners(model: np.ndarray) -> np.ndarray:
+    lo, hi = model.min(0), model.max(0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def _rigid(src: list, dst: list, keep: list) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid motion (R, t) carrying the kept tracks' points ``src`` onto ``dst``."""
+    a = torch.tensor(np.concatenate([x for x, k in zip(src, keep, strict=True) if k]))[None]
+    b = torch.tensor(np.concatenate([x for x, k in zip(dst, keep, strict=True) if k]))[None]
+    R, t = kabsch(a, b, torch.ones(a.shape[:2], dtype=a.dtype))
+    return R[0].numpy(), t[0].numpy()
+
+
+@dataclass
+class CommonMotion:
+    """The tracks' common motion from frame to frame, smoothed: the prediction of the next frame's.
+
+    When the camera moves over a still scene, every object moves by one rigid motion in the camera frame, and
+    the next frame's is much like this one's. Predicting it keeps each track's ICP near where its object is,
+    and a direction one object's shape leaves free (a block sliding along its long side) is carried by the
+    others. The motion of each frame is the least-squares rigid motion of the tracks' box corners from their
+    poses before to after (each track weighing the same), fitted again without the tracks it does not
+    explain (``outlier_m``), from ``min_tracks`` held tracks at least (fewer: no prediction). It is blended
+    into the prediction with weight ``smoothing`` (in the rotation vector and the translation), so that one
+    frame's noise moves it little."""
+
+    smoothing: float = 0.5
+    min_tracks: int = 3
+    outlier_m: float = 0.0005  # a track whose corners the motion misses by more (and by twice the median) is left out
+    R: np.ndarray = None  # the prediction: x_next = R x + t (camera frame)
+    t: np.ndarray = None
+
+    def __post_init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.R, self.t = np.eye(3), np.zeros(3)
+
+    def predict(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.R @ R, self.R @ t + self.t
+
+    def update(self, before: list, after: list, models: list[np.ndarray]) -> None:
+        """``before``/``after``: the held tracks' poses (R, t) on the last frame and on this one; ``models``
+        their model points (M x 3)."""
+        from scipy.spatial.transform import Rotation
+
+        if len(before) < self.min_tracks:
+            self.reset()
+            return
+        src, dst = [], []
+        for (R0, t0), (R1, t1), m in zip(before, after, models, strict=True):
+            c = _box_corners(np.asarray(m, dtype=np.float64))
+            src.append(c @ R0.T + t0)
+            dst.append(c @ R1.T + t1)
+        Rm, tm = _rigid(src, dst, [True] * len(src))
+        # a track that moved otherwise (an object pushed, a block that slid back along its side) is left out
+        err = [float(np.linalg.norm(s @ Rm.T + tm - d, axis=1).mean()) for s, d in zip(src, dst, strict=True)]
+        keep = [e <= max(2.0 * float(np.median(err)), self.outlier_m) for e in err]
+        if not all(keep) and sum(keep) >= 2:
+            Rm, tm = _rigid(src, dst, keep)
+        a = self.smoothing
+        w = a * Rotation.from_matrix(Rm).as_rotvec() + (1 - a) * Rotation.from_matrix(self.R).as_rotvec()
+        self.R, self.t = Rotation.from_rotvec(w).as_matrix(), a * tm + (1 - a) * self.t

@@ -1,0 +1,112 @@
+"""pose_node/processing.py in mode track with the background detector: tracked frames never wait for a
+detection, a finished one is merged into the tracks on a later frame, a reset discards a stale one, and a
+failing one is reported while the tracks go on. The shipped checkpoint on a synthetic scene."""
+
+import threading
+
+import numpy as np
+import pytest
+from node_harness import demo_checkpoint, frame_messages, synthetic_scenes
+
+from pose_node.params import default_params
+from pose_node.processing import FrameProcessor
+
+OPEN = {"min_confidence": 0.0, "max_sigma": 1.0, "min_inlier_ratio": 0.0, "min_seg_score": 0.0}
+
+
+@pytest.fixture(scope="module")
+def frame(tmp_path_factory):
+    ds = synthetic_scenes(tmp_path_factory.mktemp("track_mode"), scenes=1, images=1)
+    return ds.frame(*ds.frames()[0]), ds.gt(*ds.frames()[0])
+
+
+def _processor(thresholds=OPEN, **params):
+    get = default_params({"checkpoint": str(demo_checkpoint()), "device": "cpu", **thresholds, **params})
+    return FrameProcessor(get)
+
+
+def _run(proc, frame, stamp_s):
+    return proc(*frame_messages(frame[0], int(stamp_s * 1e9)))
+
+
+def _ids(out):
+    return sorted((r.name, i) for r in out.objects for i in r.ids)
+
+
+def test_tracked_frames_go_on_while_the_detector_works_and_its_result_is_merged(frame):
+    proc = _processor(redetect_period_s=0.05)
+    gate, detect = threading.Event(), proc._detect_job
+    proc._detect_job = lambda job, check: (gate.wait(60), detect(job, check))[1]  # held until the test says
+    try:
+        first = _run(proc, frame, 1.0)
+        assert not first.tracked and len(_ids(first)) >= 2  # the first frame: detected on the frame path
+        outs = [_run(proc, frame, 1.0 + k / 30) for k in range(1, 5)]
+        # every one tracked while the detection handed over on the second frame is still running
+        assert all(o.tracked and not o.merged for o in outs) and proc._background.busy
+        # a track lost on the way (this scene's bunny is detected 3 cm off) is dropped; the others keep their ids
+        held = set(_ids(outs[0]))
+        assert len(held) >= 2 and held <= set(_ids(first)) and all(set(_ids(o)) == held for o in outs)
+        gate.set()
+        assert proc._background.wait_idle(120)
+        merged = _run(proc, frame, 1.2)
+        assert merged.tracked and merged.merged and merged.detector_error is None
+        assert held <= set(_ids(merged))  # the same instances keep their ids
+        # a right track keeps its pose (the detection agreed, or the track's pose won its verification), tracked on
+        right = 0
+        for a, b in zip(outs[-1].objects, merged.objects, strict=True):
+            gt = [g for g in frame[1] if g.obj_id == a.obj_id]
+            if a.pose is not None and gt and np.linalg.norm(a.pose.t_m2c - gt[0].t_m2c) < 0.005:
+                assert b.pose is not None and np.linalg.norm(a.pose.t_m2c - b.pose.t_m2c) < 5e-4, a.name
+                right += 1
+        assert right >= 2
+    finally:
+        gate.set()
+        proc.close()
+
+
+def test_a_reset_discards_the_running_detection_and_detects_on_the_frame_path(frame):
+    proc = _processor(redetect_period_s=0.05)
+    gate, detect = threading.Event(), proc._detect_job
+    proc._detect_job = lambda job, check: (gate.wait(60), detect(job, check))[1]
+    try:
+        _run(proc, frame, 1.0)
+        assert _run(proc, frame, 1.1).tracked and proc._background.busy
+        assert proc.request_reset() >= 2
+        after = _run(proc, frame, 1.2)
+        assert not after.tracked  # detected on this frame
+        gate.set()
+        assert proc._background.wait_idle(120)
+        nxt = _run(proc, frame, 1.21)
+        assert nxt.tracked and not nxt.merged  # the stale detection was dropped
+    finally:
+        gate.set()
+        proc.close()
+
+
+def test_a_failing_background_detection_is_reported_and_the_tracks_go_on(frame):
+    proc = _processor(redetect_period_s=0.05)
+
+    def broken(job, check):
+        raise RuntimeError("out of memory in the segmentation")
+
+    proc._detect_job = broken
+    try:
+        first = _run(proc, frame, 1.0)
+        assert _run(proc, frame, 1.1).tracked
+        assert proc._background.wait_idle(30)
+        out = _run(proc, frame, 1.13)
+        assert out.tracked and out.detector_error == "RuntimeError: out of memory in the segmentation"
+        assert out.objects and set(_ids(out)) <= set(_ids(first))
+    finally:
+        proc.close()
+
+
+def test_without_background_detection_a_due_detection_runs_on_the_frame_path(frame):
+    proc = _processor({}, redetect_period_s=0.05, background_detection=False)  # the default thresholds: no track lost
+    try:
+        _run(proc, frame, 1.0)
+        assert _run(proc, frame, 1.02).tracked  # within the period
+        again = _run(proc, frame, 1.1)
+        assert not again.tracked and proc._background is None  # due: detected here, no thread started
+    finally:
+        proc.close()
