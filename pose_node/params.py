@@ -313,10 +313,10 @@ PARAMS: tuple[Param, ...] = (
     ),
     Param(
         "background_detection",
-        True,
-        "mode track: detections after the first run on a thread beside the tracks (the frame path does not wait for "
-        "them; a finished one is merged into the tracks on a later frame); false: on the frame path, which then "
-        "drops the frames that arrive meanwhile (what an in-process replay uses, for repeatable poses)",
+        False,
+        "mode track: re-detections run on a thread beside the tracks (the frame path does not wait for them; a "
+        "finished one is merged into the tracks on a later frame); false: on the frame path, which drops the "
+        "frames that arrive meanwhile. On 2 CPU cores the thread costs more than it saves (docs/tracking.md)",
     ),
     _from("track.icp_iters", "track_icp_iters", "mode track: ICP steps per tracked instance and frame", range=(1, 50)),
     _from(

@@ -7,12 +7,15 @@ in-process mode calls it directly on messages read from a bag, so both paths run
 same code and (voting is seeded per frame) give the same poses for the same frame.
 
 With ``mode`` track, a frame after a detection follows the published instances on the new depth
-(``PosePipeline.track``: ICP from their last poses, no networks) instead of detecting again. The
-whole pipeline runs on the first frame, when a track is lost (on that same frame, so none is
-skipped), after ``reset``, and when ``redetect_period_s`` has passed since the last detection (to
-find new objects). A detection that continues a track held on that frame keeps the track's pose (and
-the detection's scores), one that continues a lost track takes the symmetric equivalent nearest its
-last pose, and a new one starts from the canonical equivalent (model/inference/tracker.py).
+(``PosePipeline.track``: ICP from their last poses moved by the tracks' common motion, no networks)
+instead of detecting again. The whole pipeline runs on the first frame, when a track is lost (on that
+same frame, so none is skipped), after ``reset``, and when ``redetect_period_s`` has passed since the
+last detection (to find new objects and correct the tracks). A re-detection gets the tracks' poses as
+priors in its verification, and ``tracking.merge`` decides per detection: the track keeps its pose where
+its own pose fitted best or the two agree, is corrected where the detection fitted better and disagrees,
+and a new instance starts from the canonical symmetric equivalent (model/inference/tracker.py). With
+``background_detection`` the re-detections run on a thread beside the frame path (background.py) and are
+merged into the tracks on a later frame, moved by each track's motion since.
 
 No rclpy here: parameters come through a getter (the node's ``get_parameter``, or the
 defaults of pose_node/params.py with overrides).

@@ -198,7 +198,9 @@ def bench_networks(repeats: int = 200) -> dict[str, dict[str, float]]:
 def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str, float]]:
     """pose_node as a process against a 30 Hz stream publisher process: 1 and 5 objects per frame of a
     scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
-    one view, tracked (``mode`` track, the default: a camera that does not jump between frames).
+    one view, tracked (``mode`` track, the default: a camera that does not jump between frames), with the
+    re-detections on the frame path and beside it (``background_detection``). ``gap``: the stamp interval
+    between consecutive processed frames (how long a consumer waits for the next pose).
 
     End-to-end latency is receive time of a frame's poses minus its stamp (the
     publisher's wall clock at publish). The node reports its own ROS overhead
@@ -217,12 +219,14 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         names = [o.name for o in checkpoint_objects(ckpt)]
+        track = ("bench_stream_5obj_static", 1, 955)
         runs = (
-            (1, "detect", f"bench_stream_{1}obj", 10, 901, ""),
-            (5, "detect", f"bench_stream_{5}obj", 10, 905, ""),
-            (5, "track", "bench_stream_5obj_static", 1, 955, "_track"),
+            (1, {"mode": "detect"}, f"bench_stream_{1}obj", 10, 901, ""),
+            (5, {"mode": "detect"}, f"bench_stream_{5}obj", 10, 905, ""),
+            (5, {"mode": "track", "background_detection": False}, *track, "_track_frame_path"),
+            (5, {"mode": "track", "background_detection": True}, *track, "_track_background"),
         )
-        for n_obj, mode, cache, views, seed, suffix in runs:
+        for n_obj, params, cache, views, seed, suffix in runs:
             data = make_stream_data(
                 cache_dir() / cache, frames=views, objects_per_frame=(n_obj, n_obj), seed=seed, distractors=(0, 0)
             )
@@ -232,7 +236,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 names,
                 rate_hz=rate_hz,
                 frames=int(seconds * rate_hz),
-                params={"mode": mode},  # torch_threads: the node's default
+                params=params,  # torch_threads: the node's default
             )
             lat = rec.latencies_ms().tolist()
             if not lat:
@@ -250,10 +254,13 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 ),
                 node_inference_p50_ms=_number(v.get("inference_p50_ms")),
                 node_ros_overhead_p50_ms=_number(v.get("ros_overhead_p50_ms")),
+                gap_p95_ms=rec.gap_ms(95.0),
+                gap_max_ms=rec.gap_ms(),
             )
-            if mode == "track":
+            if params["mode"] == "track":
                 r["frames_tracked"] = _number(v.get("frames_tracked"))
                 r["tracks_lost"] = _number(v.get("tracks_lost"))
+                r["background_detections"] = _number(v.get("background_detections"))
             out[f"e2e_{n_obj}obj_{rate_hz:g}hz{suffix}"] = r
     return out
 
@@ -772,10 +779,25 @@ def tracking_run(
     }
 
 
+# the moving-camera sequences of bench_tracking: (trajectory, seed, depth model); the tuning ones were used to
+# choose the tracker's design and settings, the others were held out of every choice
+TUNING_SEQUENCES = (("orbit", 960, "gaussian"), ("handheld", 960, "gaussian"), ("handheld", 975, "tof"))
+HELD_OUT_SEQUENCES = (
+    ("orbit", 971, "gaussian"),
+    ("approach", 972, "gaussian"),
+    ("handheld", 973, "gaussian"),
+    ("orbit", 974, "structured_light"),
+    ("handheld", 976, "tof"),
+)
+
+
 def bench_tracking(repeats: int = 200) -> dict[str, dict]:
-    """Tracking against detection on a static scene of 5 objects with fresh sensor noise per frame, side by
-    side in one run: the frame path's cost per frame (FrameProcessor from messages: decode, then the
-    whole pipeline or the tracks' ICP), jitter, flips, id changes and ADD(-S) of ~/<object>/pose."""
+    """Tracking against detection, side by side in one run: a static scene of 5 objects with fresh sensor noise
+    per frame, and moving-camera sequences (TUNING_SEQUENCES, then HELD_OUT_SEQUENCES; the quick run: the
+    tuning ones, 30 frames), the same frames in each mode. Per case: the frame path's cost per frame
+    (FrameProcessor from messages: decode, then the whole pipeline or the tracks' ICP), jitter, flips, id
+    changes and ADD(-S) of ~/<object>/pose (tracking_run). Track mode runs at a camera's 30 Hz pace, and once
+    more with ``background_detection`` on the held-out sequences."""
     import tempfile
 
     from model.inference.pipeline import PosePipeline
@@ -790,7 +812,8 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
     ds = BopDataset(data, "train")
     scene_id, im_id = ds.frames()[0]
     f, gts = ds.frame(scene_id, im_id), ds.gt(scene_id, im_id)
-    frames = 300 if repeats >= 100 else 60
+    full = repeats >= 100
+    frames = 300 if full else 60
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
@@ -798,14 +821,19 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
         open_ = {"min_confidence": 0.0} if not trained else {}
         label = "demo" if trained else "random weights"
         for mode, n in (("detect", max(10, frames // 15)), ("track", frames)):
-            r = tracking_run(ckpt, [(f, gts)] * n, objects, {"mode": mode, **open_})
+            r = tracking_run(ckpt, [(f, gts)] * n, objects, {"mode": mode, **open_}, pace_hz=30.0)
             out[f"static_{mode}"] = {**r, "checkpoint": label}
-        # a moving camera (synth trajectories), the same frames in both modes
-        for trajectory in ("orbit", "handheld"):
-            seq = tracking_sequence(trajectory, 90 if frames >= 300 else 30)
-            for mode in ("detect", "track"):
-                r = tracking_run(ckpt, seq, objects, {"mode": mode, **open_}, noise=False)
-                out[f"{trajectory}_{mode}"] = {**r, "checkpoint": label}
+        sequences = [(s, "tuning") for s in (TUNING_SEQUENCES if full else TUNING_SEQUENCES[:2])]
+        sequences += [(s, "held out") for s in HELD_OUT_SEQUENCES] if full else []
+        for (trajectory, seed, depth_model), split in sequences:
+            seq = tracking_sequence(trajectory, 90 if full else 30, seed, depth_model)
+            name = f"{trajectory}_{seed}_{depth_model}"
+            modes = [("detect", {}), ("track", {})]
+            modes += [("track_background", {"background_detection": True})] if split == "held out" else []
+            for mode, extra in modes:
+                params = {"mode": mode.split("_")[0], **extra, **open_}
+                r = tracking_run(ckpt, seq, objects, params, noise=False, pace_hz=30.0 if mode != "detect" else None)
+                out[f"{name}_{mode}"] = {**r, "checkpoint": label, "split": split}
     return out
 
 
@@ -916,16 +944,18 @@ def to_markdown(results: dict) -> str:
     if tracking:
         lines += [
             "",
-            "| Tracking case | frames (tracked) | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] | flips "
-            "| other turns > 30 deg | id changes | ADD(-S) right |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| Tracking case | split | frames (tracked) | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] | flips "
+            "| other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for case, r in tracking.items():
+            recall = r.get("add_s_recall_mean")
             lines.append(
-                f"| {case} | {r['frames']} ({r['frames_tracked']}) | {r['tracks_lost']} | "
+                f"| {case} | {r.get('split', 'tuning')} | {r['frames']} ({r['frames_tracked']}) | {r['tracks_lost']} | "
                 f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
                 f"{r.get('pose_switches', '-')} | {r['id_changes']} | "
-                f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} |"
+                f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} | "
+                + (f"{100 * recall:.1f}% |" if recall is not None else "- |")
             )
     sizes = results["results"].get("frame_sizes", {})
     if sizes:

@@ -116,8 +116,7 @@ def run_in_process(contents: BagContents, params: dict, realtime: bool) -> RunRe
     from pose_node.sync import ApproximateTimeSync
     from pose_node.worker import LatestSlot
 
-    # detections on the frame path unless asked otherwise: a background detector's timing would change the poses
-    get = default_params({"background_detection": False, **params})
+    get = default_params(params)
     proc = FrameProcessor(get)
     index = _index_of(contents)
     outputs: dict[int, FrameOutput] = {}

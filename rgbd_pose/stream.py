@@ -235,6 +235,14 @@ class Recording:
             return None
         return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
 
+    def gap_ms(self, q: float = 100.0) -> float | None:
+        """The ``q``-th percentile [ms] of the stamp intervals between consecutive processed frames (100: the
+        longest): how long a consumer waits for the next pose."""
+        stamps = sorted(self.arrays)
+        if len(stamps) < 2:
+            return None
+        return float(np.percentile(np.diff(stamps) / 1e6, q))
+
     def last_status(self, suffix: str):
         for arr in reversed(self.diagnostics):
             for s in arr.status:

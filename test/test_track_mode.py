@@ -34,7 +34,7 @@ def _ids(out):
 
 
 def test_tracked_frames_go_on_while_the_detector_works_and_its_result_is_merged(frame):
-    proc = _processor(redetect_period_s=0.05)
+    proc = _processor(redetect_period_s=0.05, background_detection=True)
     gate, detect = threading.Event(), proc._detect_job
     proc._detect_job = lambda job, check: (gate.wait(60), detect(job, check))[1]  # held until the test says
     try:
@@ -65,7 +65,7 @@ def test_tracked_frames_go_on_while_the_detector_works_and_its_result_is_merged(
 
 
 def test_a_reset_discards_the_running_detection_and_detects_on_the_frame_path(frame):
-    proc = _processor(redetect_period_s=0.05)
+    proc = _processor(redetect_period_s=0.05, background_detection=True)
     gate, detect = threading.Event(), proc._detect_job
     proc._detect_job = lambda job, check: (gate.wait(60), detect(job, check))[1]
     try:
@@ -84,7 +84,7 @@ def test_a_reset_discards_the_running_detection_and_detects_on_the_frame_path(fr
 
 
 def test_a_failing_background_detection_is_reported_and_the_tracks_go_on(frame):
-    proc = _processor(redetect_period_s=0.05)
+    proc = _processor(redetect_period_s=0.05, background_detection=True)
 
     def broken(job, check):
         raise RuntimeError("out of memory in the segmentation")

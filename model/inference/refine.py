@@ -182,6 +182,7 @@ def icp(
     iters: int,
     trunc: float,
     normals: torch.Tensor | None = None,
+    hold: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """ICP of B poses: each observed point pairs with its nearest posed model point.
 
@@ -191,7 +192,7 @@ def icp(
     not held at the spacing of the model points.
     """
     if normals is not None:
-        return _icp_plane(points, valid, model, normals, R, t, iters, trunc)
+        return _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold)
     for _ in range(max(0, int(iters))):
         posed = model @ R.transpose(1, 2) + t[:, None]
         d, j = _nearest(points, posed)
@@ -204,9 +205,12 @@ def icp(
     return R, t
 
 
-def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
+def _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold=0.0):
     """Point-to-plane ICP (``icp`` with normals): per step, the small motion (rotation about the pairs' centroid,
-    then translation) that minimises the pairs' squared distances to their partners' tangent planes."""
+    then translation) that minimises the pairs' squared distances to their partners' tangent planes; ``hold`` >
+    0 adds that many pairs' worth of pull back towards the starting pose, per direction of motion (a direction
+    the pairs leave free stays where it started)."""
+    R0, t0 = R, t
     for _ in range(max(0, int(iters))):
         posed = model @ R.transpose(1, 2) + t[:, None]
         d, j = _nearest(points, posed)
@@ -223,6 +227,14 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
         # Marquardt damping, plus a floor for a direction no pair constrains (a cylinder's turn about its axis)
         diag = A.diagonal(dim1=1, dim2=2)
         lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdim=True) + 1e-12)
+        if hold > 0:  # a prior on the motion since the start: the deviation d, weighed like ``hold`` pairs
+            dR = R @ R0.transpose(1, 2)
+            d_rot = _rotvec(dR)
+            d_tr = c - ((c - t)[:, None] @ dR)[:, 0] - t0  # the pairs' centroid now, minus where it started
+            r2 = ((qc**2).sum(-1) * w).sum(-1) / w.sum(-1).clamp(min=1)  # the pairs' spread, for the turn
+            mu = hold * torch.cat([r2[:, None].expand(-1, 3), torch.ones_like(d_tr)], -1)
+            lam = lam + mu
+            b = b - mu * torch.cat([d_rot, d_tr], -1)
         x = torch.linalg.solve_ex(A + torch.diag_embed(lam), b[..., None])[0][..., 0]  # never raises
         om, tau = x[:, :3], x[:, 3:]
         scale = (0.3 / om.norm(dim=-1).clamp(min=1e-12)).clamp(max=1.0)  # at most ~17 degrees a step
@@ -234,6 +246,13 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc):
         R = torch.where(ok[:, None, None], R_new, R)
         t = torch.where(ok[:, None], t_new, t)
     return R, t
+
+
+def _rotvec(R: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors of B x 3 x 3 rotations (small angles exact enough: the motion of one frame)."""
+    w = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1) / 2
+    s = w.norm(dim=-1, keepdim=True).clamp(max=1.0)
+    return w * (torch.asin(s) / s.clamp(min=1e-12))
 
 
 def _refine_and_score(

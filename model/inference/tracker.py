@@ -1,23 +1,25 @@
 """Tracking: follow each detected instance from its previous pose on the next frame, without the networks.
 
-Per track, on a new depth frame:
+Per track, on a new depth frame, from its last pose moved by the tracks' common motion (``CommonMotion``:
+a camera moving over still objects moves them all alike, and the next frame's motion is much like this
+one's):
 
-1. **Region.** The model points, posed at the track's last pose, are projected into the image and
+1. **Region.** The model points, posed at that start, are projected into the image and
    grown into a silhouette (by their spacing in pixels plus ``TrackConfig.margin_px``); the depth
    readings inside it whose back-projected points lie within ``TrackConfig.surface_gate`` (2 cm) of the
    posed model are the track's observed points (at most ``n_points``, on a fixed pixel grid). Nothing
    is segmented: the silhouette keeps out most of the floor beside the object, the gate what lies in
    front of or behind it.
-2. **ICP** from the last pose (model/inference/refine.py's ICP, ``icp_iters`` steps) on the observed
+2. **ICP** from that start (model/inference/refine.py's ICP, ``icp_iters`` steps) on the observed
    points within ``icp_gate`` (5 mm) of the posed model, point-to-plane by default (``icp_mode``). The
    narrow band matters: within 2 cm a flat object's band of floor is a third of its points, and they
    pull it along the floor. Point-to-plane matters too: with a few millimetres of sensor noise,
    point-to-point pairs hold the model near where it started, and a block that slides along its long
    side in the image is followed only through its small end face, which point-to-point weighs too
    little to move it (docs/tracking.md).
-3. **Checks**: the fit residual (the mean distance of the observed points to the posed model's surface,
-   in metres: the sensor's noise sets its floor, whatever the object's size), the fraction of observed points the posed
-   model explains (``inlier_fraction``), the fraction of model points in front of the observed depth
+3. **Checks** on the region's points: the fit residual (their mean distance to the posed model's
+   surface, in metres: the sensor's noise sets its floor, whatever the object's size), the fraction of
+   them the posed model explains (``inlier_fraction``), the fraction of model points in front of the observed depth
    (free space: the camera saw through where the pose puts surface), and how many points were found.
    A track that fails one is lost: the caller runs detection again.
 4. **Symmetry.** Among the object's symmetric equivalents of the new pose, the one nearest the last
@@ -43,6 +45,7 @@ class TrackConfig:
     model_points: int = 1000  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
     icp_iters: int = 5
     icp_mode: str = "plane"  # "plane" (point-to-plane) or "point" (Kabsch on nearest points)
+    hold: float = 10.0  # point-to-plane: the pull back towards the predicted start, in pairs' worth (refine.icp)
     icp_gate: float = 0.005  # [m] ICP uses the observed points this near the posed model, and pairs this near
     trunc: float = 0.01  # [m] the checks' distances are clamped here; their inliers are within it (plus spacing)
     n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
@@ -208,7 +211,7 @@ def track_step(
     near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs], depth)
     nrm = torch.stack(normals) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
-    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane)
+    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold)
     posed = model @ R.transpose(1, 2) + t[:, None]
     dist, _ = _nearest(points, posed)  # n x N
     w = valid.to(dt)
