@@ -224,7 +224,7 @@ class FrameProcessor:
         lost: list[str] = []
         if self._reset_pending:
             self._reset_pending, self.tracks, self.track_keys, self._detected_s = False, [], [], None
-            self.motion.reset()
+            self._lost_tracks = []
             self._cancel_background()
         held = []  # (key, Detection): the tracks followed on this frame
         if self._can_track(stamp_s, mask is not None):
@@ -249,8 +249,11 @@ class FrameProcessor:
                 objects = self._finish([x for _, x in held], frame, stamp_s)
                 return Outcome(frame, objects, [], len(held), t_decode, t1 - t0 - t_decode, work.scale, True, lost)
             check()
-        # the whole pipeline on this frame: the first one, every track lost, mode detect, or background_detection off
+        # the whole pipeline on this frame: the first, one after a reset or a stamp that went back, mode detect,
+        # every track lost, or (background_detection off) a track lost or redetect_period_s passed
         self._cancel_background()
+        if not held:  # nothing followed onto this frame: no motion to go on from
+            self.motion.reset()
         instances = None
         if mask is not None:
             self.check_size("mask", mask)
