@@ -29,7 +29,7 @@ class Job:
     depth_m: object
     K: object
     stamp_s: float
-    held: list = field(default_factory=list)  # Detections: the tracks on this frame, the detector's priors
+    held: list = field(default_factory=list)  # (key, Detection): the tracks on this frame, the detector's priors
     generation: int = 0
 
 
