@@ -986,7 +986,7 @@ def test_track_mode_follows_a_static_scene_resets_and_redetects_a_lost_track(rig
         ids = [sorted(d.id for d in client.detections[s].detections) for s in stamps]
         assert len(ids[0]) >= 2 and all(i == ids[0] for i in ids), ids
         # ~/<object>/pose while tracked: ICP settles the detection's pose over the first tracked frames, then it
-        # stays within a couple of mm and degrees of the last frame's (no flip; the bench's medians: 0.4 mm, 0.6 deg)
+        # stays within a couple of mm and degrees of the last frame's (no flip; the bench's medians: 0.17 mm, 0.29 deg)
         for name in client.poses[stamps[0]]:
             poses = [pose_to_matrix(client.poses[s][name].pose) for s in stamps[4:]]
             steps = [(np.linalg.norm(b[1] - a[1]), re(a[0], b[0])) for a, b in itertools.pairwise(poses)]
