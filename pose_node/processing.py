@@ -34,7 +34,7 @@ import numpy as np
 from model.inference.checkpoint import CheckpointObject
 from model.inference.crops import working_frame
 from model.inference.pipeline import PublishThresholds, most_confident_first
-from model.inference.tracker import CommonMotion
+from model.inference.tracker import CommonMotion, box_corners
 from msg_adapters import decode_rgbd_frame, image_to_numpy, stamp_to_ns
 
 from .params import inference_options, pipeline_config, publish_thresholds, track_config
@@ -177,6 +177,7 @@ class FrameProcessor:
         self._reset_pending = False  # request_reset() from another thread; the next frame resets
         self.track_keys: list[tuple[str, int]] = []  # (object, instance id) of each of self.tracks
         self.motion = CommonMotion()  # the tracks' common motion, predicted for the next frame
+        self._corners = [box_corners(m.numpy()) for m in self.pipeline.model_points or []]  # its points, per object
         self._lost_tracks: list = []  # the last poses of tracks lost lately (a re-found one keeps its equivalent)
         self._background = None  # background.BackgroundDetector, started by the first frame that needs it
         self._requested_s: float | None = None  # stamp of the last frame handed to the background detector
@@ -229,18 +230,19 @@ class FrameProcessor:
         held = []  # (key, Detection): the tracks followed on this frame
         if self._can_track(stamp_s, mask is not None):
             followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get), self.motion)
-            kept = [(d, x) for d, x in zip(self.tracks, followed, strict=True) if not isinstance(x, str)]
-            self.motion.update(
-                [(d.R_m2c, d.t_m2c) for d, _ in kept],
-                [(x.R_m2c, x.t_m2c) for _, x in kept],
-                [self.pipeline.model_points[d.class_idx].numpy() for d, _ in kept],
-            )
+            before = []  # the held tracks' last frame, for the common motion
             for d, key, x in zip(self.tracks, self.track_keys, followed, strict=True):
                 if isinstance(x, str):
                     lost.append(f"{self.pipeline.objects[d.class_idx].name}: {x}")
                     self._lost_tracks = [*self._lost_tracks[-15:], d]
                 else:
                     held.append((key, x))
+                    before.append(d)
+            self.motion.update(
+                [(d.R_m2c, d.t_m2c) for d in before],
+                [(x.R_m2c, x.t_m2c) for _, x in held],
+                [self._corners[d.class_idx] for d in before],
+            )
             self._want_detection |= bool(lost)
             if held and self._background_on():
                 return self._tracked_with_background(frame, work, stamp_s, held, lost, t0, t_decode)

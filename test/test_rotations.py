@@ -242,3 +242,12 @@ def test_the_numpy_and_torch_rotation_conversions_agree():
     np.testing.assert_allclose(
         np_rot.standardize_quaternion(-q_np), standardize_quaternion(torch.from_numpy(-q_np)), atol=0
     )
+
+
+def test_matrix_to_rotvec_matches_scipy_including_zero_and_near_half_turns():
+    from model.inference.rotations import matrix_to_rotvec
+
+    w = torch.tensor(Rotation.random(200, random_state=4).as_rotvec(), dtype=torch.float64)
+    w = torch.cat([w, torch.zeros(1, 3), torch.tensor([[0.0, 0.0, math.pi - 1e-6]])])
+    R = torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix())
+    torch.testing.assert_close(matrix_to_rotvec(R), w, atol=1e-9, rtol=0)

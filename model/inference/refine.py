@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .rotations import quaternion_to_matrix, rotvec_to_matrix
+from .rotations import matrix_to_rotvec, quaternion_to_matrix, rotvec_to_matrix
 
 _MAX_HYPOTHESES = 256  # per batched ICP call: 256 x 256 points x 256 model points = 64 MB of distances
 
@@ -229,7 +229,7 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold=0.0):
         lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdim=True) + 1e-12)
         if hold > 0:  # a prior on the motion since the start: the deviation d, weighed like ``hold`` pairs
             dR = R @ R0.transpose(1, 2)
-            d_rot = _rotvec(dR)
+            d_rot = matrix_to_rotvec(dR)
             d_tr = c - ((c - t)[:, None] @ dR)[:, 0] - t0  # the pairs' centroid now, minus where it started
             r2 = ((qc**2).sum(-1) * w).sum(-1) / w.sum(-1).clamp(min=1)  # the pairs' spread, for the turn
             mu = hold * torch.cat([r2[:, None].expand(-1, 3), torch.ones_like(d_tr)], -1)
@@ -246,13 +246,6 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold=0.0):
         R = torch.where(ok[:, None, None], R_new, R)
         t = torch.where(ok[:, None], t_new, t)
     return R, t
-
-
-def _rotvec(R: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors of B x 3 x 3 rotations (small angles exact enough: the motion of one frame)."""
-    w = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1) / 2
-    s = w.norm(dim=-1, keepdim=True).clamp(max=1.0)
-    return w * (torch.asin(s) / s.clamp(min=1e-12))
 
 
 def _refine_and_score(

@@ -132,6 +132,14 @@ def rotvec_to_matrix(w: torch.Tensor) -> torch.Tensor:
     return eye + torch.sin(th) * Kx + (1 - torch.cos(th)) * (Kx @ Kx)
 
 
+def matrix_to_rotvec(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors [rad, axis x angle], angle in [0, pi]."""
+    q = matrix_to_quaternion(R)  # w >= 0
+    v = q[..., 1:]
+    s = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    return v * (2.0 * torch.atan2(s, q[..., :1]) / s.clamp(min=1e-12))
+
+
 def geodesic_angle(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     """Geodesic angle [rad] in [0, pi] between (..., 3, 3) rotation matrices.
 

@@ -239,7 +239,9 @@ def track_step(
     return out
 
 
-def _box_corners(model: np.ndarray) -> np.ndarray:
+def box_corners(model: np.ndarray) -> np.ndarray:
+    """The 8 corners (8 x 3, model frame) of the axis-aligned box of an object's model points (M x 3)."""
+    model = np.asarray(model, dtype=np.float64)
     lo, hi = model.min(0), model.max(0)
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
@@ -259,9 +261,10 @@ class CommonMotion:
     When the camera moves over a still scene, every object moves by one rigid motion in the camera frame, and
     the next frame's is much like this one's. Predicting it keeps each track's ICP near where its object is,
     and a direction one object's shape leaves free (a block sliding along its long side) is carried by the
-    others. The motion of each frame is the least-squares rigid motion of the tracks' box corners from their
-    poses before to after (each track weighing the same), fitted again without the tracks it does not
-    explain (``outlier_m``), from ``min_tracks`` held tracks at least (fewer: no prediction). It is blended
+    others. The motion of each frame is the least-squares rigid motion of the tracks' points (their objects'
+    ``box_corners``) from their poses before to after (each track weighing the same), fitted again without
+    the tracks it does not explain (``outlier_m``), from ``min_tracks`` held tracks at least (fewer: no
+    prediction). It is blended
     into the prediction with weight ``smoothing`` (in the rotation vector and the translation), so that one
     frame's noise moves it little."""
 
@@ -280,17 +283,17 @@ class CommonMotion:
     def predict(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.R @ R, self.R @ t + self.t
 
-    def update(self, before: list, after: list, models: list[np.ndarray]) -> None:
-        """``before``/``after``: the held tracks' poses (R, t) on the last frame and on this one; ``models``
-        their model points (M x 3)."""
+    def update(self, before: list, after: list, points: list[np.ndarray]) -> None:
+        """``before``/``after``: the held tracks' poses (R, t) on the last frame and on this one; ``points``: a
+        few model-frame points of each one's object (P x 3; its ``box_corners``)."""
         from scipy.spatial.transform import Rotation
 
         if len(before) < self.min_tracks:
             self.reset()
             return
         src, dst = [], []
-        for (R0, t0), (R1, t1), m in zip(before, after, models, strict=True):
-            c = _box_corners(np.asarray(m, dtype=np.float64))
+        for (R0, t0), (R1, t1), p in zip(before, after, points, strict=True):
+            c = np.asarray(p, dtype=np.float64)
             src.append(c @ R0.T + t0)
             dst.append(c @ R1.T + t1)
         Rm, tm = _rigid(src, dst, [True] * len(src))
