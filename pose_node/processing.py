@@ -183,6 +183,8 @@ class FrameProcessor:
         self._requested_s: float | None = None  # stamp of the last frame handed to the background detector
         self._want_detection = False  # a track was lost since then
         self.device = device
+        if get("mode") == "track":  # the tracks' nearest-point grids now, not on the first tracked frame
+            self.pipeline.tracking_grids(sorted(c - 1 for c in self.wanted_classes), track_config(get))
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (

@@ -8,8 +8,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from model.inference.nearest import NearestGrid
 from model.inference.refine import model_normals
-from model.inference.tracker import canonical, nearest_equivalent, track_step
+from model.inference.tracker import TrackConfig, canonical, grid_pad, nearest_equivalent, track_step
 
 K = np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]])
 H, W = 240, 320
@@ -44,9 +45,17 @@ def _depth(R, t, noise=0.0, seed=1, floor=0.7):
     return torch.tensor(depth, dtype=torch.float32)
 
 
+_GRIDS: dict[float, NearestGrid] = {}
+
+
 def _step(depth, R, t, cfg=None):
-    kw = {} if cfg is None else {"cfg": cfg}
-    (r,) = track_step(depth, torch.tensor(K, dtype=torch.float32), [MODEL], [NORMALS], [(R, t)], **kw)
+    """One track_step as the pipeline runs it: with the model's nearest-point grid (test_nearest.py)."""
+    cfg = cfg or TrackConfig()
+    pad = grid_pad(cfg)
+    if pad not in _GRIDS:
+        _GRIDS[pad] = NearestGrid(MODEL, pad)
+    grid = _GRIDS[pad]
+    (r,) = track_step(depth, torch.tensor(K, dtype=torch.float32), [MODEL], [NORMALS], [(R, t)], cfg, grids=[grid])
     return r
 
 
@@ -94,8 +103,6 @@ def test_a_box_sliding_along_its_long_side_is_followed_where_a_wide_band_lets_it
     """1.5 mm a frame along the box's long side, 2 mm of noise, a floor 3 cm behind: the ICP band of 5 mm
     follows; point-to-plane on the whole 2 cm region (floor included) slips by centimetres."""
     from dataclasses import replace
-
-    from model.inference.tracker import TrackConfig
 
     R = Rotation.from_euler("xyz", [35, 25, 30], degrees=True).as_matrix()
     t0 = np.array([0.0, 0.0, 0.6])

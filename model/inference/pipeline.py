@@ -303,6 +303,7 @@ class PosePipeline:
         self._model_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> m model points
         self._normal_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> their surface normals
         self._spacing_cache: dict[int, torch.Tensor] = {}  # row -> tracking's model points' spacing
+        self._grid_cache: dict[tuple, object] = {}  # (row, model points, pad) -> tracking's nearest.NearestGrid
         self.device = device
         self.cfg = cfg  # checked by the setter
         # seconds per stage of the last segment() / estimate() call (benchmarks, node diagnostics);
@@ -626,8 +627,9 @@ class PosePipeline:
         for r in set(rows) - set(self._spacing_cache):  # once per object
             self._spacing_cache[r] = point_spacing(model[rows.index(r)])
         spacing = torch.stack([self._spacing_cache[r] for r in rows])
+        grids = self.tracking_grids(rows, cfg)
         starts = [(d.R_m2c, d.t_m2c) if motion is None else motion.predict(d.R_m2c, d.t_m2c) for d in tracks]
-        steps = track_step(depth, Kt, list(model), list(normals), starts, cfg, spacing)
+        steps = track_step(depth, Kt, list(model), list(normals), starts, cfg, spacing, grids)
         out = []
         for d, s in zip(tracks, steps, strict=True):
             if s.lost is not None:
@@ -644,6 +646,25 @@ class PosePipeline:
             )
             out.append(self._with_covariance(moved) if self.model_points is not None else moved)
         self.last_timings = {"track": time.perf_counter() - t0}
+        return out
+
+    def tracking_grids(self, rows: list[int] | None = None, cfg=None) -> list:
+        """The nearest-point lookups (nearest.NearestGrid) of objects ``rows`` (default: all) for tracking
+        with ``cfg``, built on first use and kept (0.2-0.7 s an object on a CPU: a caller that must not
+        stall its first tracked frame calls this up front)."""
+        from .nearest import NearestGrid
+        from .tracker import TrackConfig, grid_pad
+
+        cfg = cfg or TrackConfig()
+        rows = list(range(len(self.objects))) if rows is None else rows
+        pad = grid_pad(cfg)
+        out = []
+        for r in rows:
+            key = (r, cfg.model_points, pad)
+            if key not in self._grid_cache:
+                model, _ = self._model_batch([r], cfg.model_points)
+                self._grid_cache[key] = NearestGrid(model[0], pad)
+            out.append(self._grid_cache[key])
         return out
 
     def _priors(self, rows: list[int], centres: torch.Tensor, priors: list[Detection], gate: float):

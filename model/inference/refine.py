@@ -63,6 +63,7 @@ def surface_fit(
     normals_posed: torch.Tensor,
     trunc: float,
     spacing: torch.Tensor,
+    nearest: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """``fit_residual`` against the model's surface rather than its points: each observed point's distance to
     the tangent plane of its nearest model point, or its distance to that point less the model's point
@@ -70,8 +71,9 @@ def surface_fit(
 
     With a few hundred model points, the point distance has a floor of about half their spacing (~6 mm on a
     12 cm mug at 256 points) that buries a thin part such as a handle; against the surface, the right pose
-    fits to the depth noise and a wrong one does not (docs/refine.md)."""
-    d, j = _nearest(obs, model_posed)
+    fits to the depth noise and a wrong one does not (docs/refine.md). ``nearest``: each observed point's
+    (distance, index) of its nearest model point, when the caller has them."""
+    d, j = _nearest(obs, model_posed) if nearest is None else nearest
     q = model_posed.gather(-2, j[..., None].expand(*j.shape, 3))
     n = normals_posed.gather(-2, j[..., None].expand(*j.shape, 3))
     r = torch.maximum(((obs - q) * n).sum(-1).abs(), d - spacing[..., None]).clamp(max=trunc)
@@ -183,6 +185,7 @@ def icp(
     trunc: float,
     normals: torch.Tensor | None = None,
     hold: float = 0.0,
+    nearest=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """ICP of B poses: each observed point pairs with its nearest posed model point.
 
@@ -190,12 +193,15 @@ def icp(
     point-to-plane: one damped Gauss-Newton step per iteration on the distances of the observed points
     to the tangent planes of their partners, which lets the model slide along its surface, so it is
     not held at the spacing of the model points.
+
+    ``nearest``: a function (points, R, t) -> (distance, index) of each point's nearest posed model point
+    (model/inference/nearest.py's ``GridBatch.query``); by default every distance is computed.
     """
     if normals is not None:
-        return _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold)
+        return _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold, nearest)
     for _ in range(max(0, int(iters))):
         posed = model @ R.transpose(1, 2) + t[:, None]
-        d, j = _nearest(points, posed)
+        d, j = _nearest(points, posed) if nearest is None else nearest(points, R, t)
         w = (valid & (d < trunc)).to(points.dtype)
         enough = w.sum(-1) >= 6  # Kabsch on fewer correspondences is unstable: keep that pose
         corr = model.gather(1, j[..., None].expand(-1, -1, 3))  # model-frame partner of each observed point
@@ -205,7 +211,7 @@ def icp(
     return R, t
 
 
-def _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold=0.0):
+def _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold=0.0, nearest=None):
     """Point-to-plane ICP (``icp`` with normals): per step, the small motion (rotation about the pairs' centroid,
     then translation) that minimises the pairs' squared distances to their partners' tangent planes; ``hold`` >
     0 adds that many pairs' worth of pull back towards the starting pose, per direction of motion (a direction
@@ -213,7 +219,7 @@ def _icp_plane(points, valid, model, normals, R, t, iters, trunc, hold=0.0):
     R0, t0 = R, t
     for _ in range(max(0, int(iters))):
         posed = model @ R.transpose(1, 2) + t[:, None]
-        d, j = _nearest(points, posed)
+        d, j = _nearest(points, posed) if nearest is None else nearest(points, R, t)
         w = (valid & (d < trunc)).to(points.dtype)
         enough = w.sum(-1) >= 6
         q = posed.gather(1, j[..., None].expand(-1, -1, 3))  # partner, camera frame

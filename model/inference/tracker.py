@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .nearest import CELL_M, GridBatch, NearestGrid
 from .refine import _nearest, free_space_violation, icp, kabsch, point_spacing, surface_fit
 
 
@@ -56,6 +57,12 @@ class TrackConfig:
     min_inlier_fraction: float = 0.6  # lost when the posed model explains fewer of the observed points
     max_free_space: float = 0.25  # lost when more of the posed model lies in front of the observed depth
     free_space_tol: float = 0.01  # [m]
+
+
+def grid_pad(cfg: TrackConfig) -> float:
+    """How far beyond an object's box its nearest-point grid must reach: the widest distance a track tells
+    apart (the region's surface gate), plus a cell."""
+    return max(cfg.surface_gate, cfg.trunc, cfg.icp_gate) + CELL_M
 
 
 @dataclass
@@ -124,9 +131,11 @@ def region_points(
     t: torch.Tensor,
     cfg: TrackConfig,
     spacing_m: float,
+    lookup: NearestGrid | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The observed points (P x 3 [m], camera frame) of one track (module docstring, step 1) and each one's
-    distance [m] to the posed model (P); ``spacing_m``: the model points' spacing (refine.point_spacing)."""
+    distance [m] to the posed model (P); ``spacing_m``: the model points' spacing (refine.point_spacing);
+    ``lookup``: the object's nearest-point grid (nearest.py), else every distance is computed."""
     H, W = depth.shape
     posed = model @ R.T + t
     z = posed[:, 2].clamp(min=1e-6)
@@ -169,7 +178,10 @@ def region_points(
     pts = torch.stack([x, y, zz], -1)
     if not len(pts):
         return none
-    dist = torch.cdist(pts, posed).min(-1).values
+    if lookup is None:
+        dist = torch.cdist(pts, posed).min(-1).values
+    else:
+        dist = GridBatch([lookup]).query(pts[None], R[None], t[None])[0][0]
     near = dist <= cfg.surface_gate
     return pts[near][: 2 * cfg.n_points], dist[near][: 2 * cfg.n_points]
 
@@ -193,10 +205,12 @@ def track_step(
     poses: list[tuple[np.ndarray, np.ndarray]],
     cfg: TrackConfig = TrackConfig(),
     spacing: torch.Tensor | None = None,
+    grids: list[NearestGrid] | None = None,
 ) -> list[TrackResult]:
     """One frame's step for every track (module docstring): ``models[i]`` (M x 3 [m]) and ``normals[i]`` of
     track i's object, and its last pose ``poses[i]`` = (R 3 x 3, t (3,) [m]); ``spacing``: the models'
-    ``point_spacing``, when the caller keeps it."""
+    ``point_spacing``, when the caller keeps it; ``grids``: each track's object's nearest-point lookup
+    (``NearestGrid(model, pad=grid_pad(cfg))``, kept by the caller), else every distance is computed."""
     n = len(poses)
     if n == 0:
         return []
@@ -205,18 +219,20 @@ def track_step(
     t0 = torch.tensor(np.stack([p[1] for p in poses]), dtype=dt, device=dev)
     model = torch.stack(models)
     spacing = point_spacing(model) if spacing is None else spacing
-    obs = [region_points(depth, K, models[i], R0[i], t0[i], cfg, float(spacing[i])) for i in range(n)]
+    g = grids or [None] * n
+    obs = [region_points(depth, K, models[i], R0[i], t0[i], cfg, float(spacing[i]), g[i]) for i in range(n)]
+    lookup = GridBatch(grids).query if grids else None
     points, valid = _padded([o for o, _ in obs], depth)
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
     near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs], depth)
     nrm = torch.stack(normals) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
-    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold)
+    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup)
     posed = model @ R.transpose(1, 2) + t[:, None]
-    dist, _ = _nearest(points, posed)  # n x N
+    dist, j = _nearest(points, posed) if lookup is None else lookup(points, R, t)  # n x N
     w = valid.to(dt)
     if nrm is not None:  # against the surface: the model points' spacing sets no floor (refine.surface_fit)
-        fit = surface_fit(points, valid, posed, nrm @ R.transpose(1, 2), cfg.trunc, spacing)
+        fit = surface_fit(points, valid, posed, nrm @ R.transpose(1, 2), cfg.trunc, spacing, (dist, j))
     else:
         fit = (dist.clamp(max=cfg.trunc) * w).sum(-1) / w.sum(-1).clamp(min=1)
     residual = fit
