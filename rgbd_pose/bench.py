@@ -717,6 +717,7 @@ def tracking_run(
     proc = FrameProcessor(default_params({"checkpoint": str(ckpt), **params}))
     rng = np.random.default_rng(seed)
     costs, tracked, lost, merged = [], 0, 0, 0
+    stages: dict[str, list[float]] = {}  # tracked frames: the tracks' stages [ms] (PosePipeline.track)
     recall: dict[int, int] = {}  # per object in view: frames its ~/<object>/pose was right
     last: dict[str, tuple] = {}
     jitter_mm, jitter_deg, flips, switches, id_changes, right, scored = [], [], 0, 0, 0, 0, 0
@@ -733,6 +734,11 @@ def tracking_run(
         costs.append((time.perf_counter() - t0) * 1e3)
         merged += out.merged
         tracked += out.tracked
+        if out.tracked and k > 0:
+            timings = dict(proc.pipeline.last_timings, decode=out.decode_s)
+            for name, v in timings.items():
+                if name == "decode" or name.startswith("track"):
+                    stages.setdefault(name, []).append(v * 1e3)
         lost += len(out.lost)
         for r in out.objects:
             d = r.pose
@@ -767,6 +773,7 @@ def tracking_run(
         "tracks_lost": lost,
         "first_frame_ms": first[0],
         "frame_ms": _summary(rest),
+        "tracked_stage_ms_p50": {k: float(np.median(v)) for k, v in sorted(stages.items())},
         "jitter_mm_p50": float(np.median(jitter_mm)) if jitter_mm else float("nan"),
         "jitter_deg_p50": float(np.median(jitter_deg)) if jitter_deg else float("nan"),
         "flips": int(flips),
@@ -945,17 +952,22 @@ def to_markdown(results: dict) -> str:
         lines += [
             "",
             "| Tracking case | split | frames (tracked) | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] | flips "
-            "| other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall "
+            "| tracked frame p50 [ms]: decode, region, ICP, checks, all tracks |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for case, r in tracking.items():
             recall = r.get("add_s_recall_mean")
+            st = r.get("tracked_stage_ms_p50") or {}
+            keys = ("decode", "track_region", "track_icp", "track_checks", "track")
+            stages = ", ".join(f"{st[k]:.1f}" for k in keys) if all(k in st for k in keys) else "-"
             lines.append(
                 f"| {case} | {r.get('split', 'tuning')} | {r['frames']} ({r['frames_tracked']}) | {r['tracks_lost']} | "
                 f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
                 f"{r.get('pose_switches', '-')} | {r['id_changes']} | "
                 f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} | "
                 + (f"{100 * recall:.1f}% |" if recall is not None else "- |")
+                + f" {stages} |"
             )
     sizes = results["results"].get("frame_sizes", {})
     if sizes:

@@ -629,7 +629,8 @@ class PosePipeline:
         spacing = torch.stack([self._spacing_cache[r] for r in rows])
         grids = self.tracking_grids(rows, cfg)
         starts = [(d.R_m2c, d.t_m2c) if motion is None else motion.predict(d.R_m2c, d.t_m2c) for d in tracks]
-        steps = track_step(depth, Kt, list(model), list(normals), starts, cfg, spacing, grids)
+        stages: dict[str, float] = {}
+        steps = track_step(depth, Kt, list(model), list(normals), starts, cfg, spacing, grids, stages)
         out = []
         for d, s in zip(tracks, steps, strict=True):
             if s.lost is not None:
@@ -645,7 +646,7 @@ class PosePipeline:
                 valid_points=s.points,
             )
             out.append(self._with_covariance(moved) if self.model_points is not None else moved)
-        self.last_timings = {"track": time.perf_counter() - t0}
+        self.last_timings = {"track": time.perf_counter() - t0, **{f"track_{k}": v for k, v in stages.items()}}
         return out
 
     def tracking_grids(self, rows: list[int] | None = None, cfg=None) -> list:

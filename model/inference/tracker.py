@@ -32,6 +32,7 @@ Batched over the tracks of a frame, on the device the pipeline runs on. No rclpy
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,14 +207,17 @@ def track_step(
     cfg: TrackConfig = TrackConfig(),
     spacing: torch.Tensor | None = None,
     grids: list[NearestGrid] | None = None,
+    timings: dict | None = None,
 ) -> list[TrackResult]:
     """One frame's step for every track (module docstring): ``models[i]`` (M x 3 [m]) and ``normals[i]`` of
     track i's object, and its last pose ``poses[i]`` = (R 3 x 3, t (3,) [m]); ``spacing``: the models'
     ``point_spacing``, when the caller keeps it; ``grids``: each track's object's nearest-point lookup
-    (``NearestGrid(model, pad=grid_pad(cfg))``, kept by the caller), else every distance is computed."""
+    (``NearestGrid(model, pad=grid_pad(cfg))``, kept by the caller), else every distance is computed.
+    ``timings``, a dict when given, gets each stage's seconds: ``region``, ``icp``, ``checks``."""
     n = len(poses)
     if n == 0:
         return []
+    t_start = time.perf_counter()
     dev, dt = depth.device, depth.dtype
     R0 = torch.tensor(np.stack([p[0] for p in poses]), dtype=dt, device=dev)
     t0 = torch.tensor(np.stack([p[1] for p in poses]), dtype=dt, device=dev)
@@ -222,12 +226,14 @@ def track_step(
     g = grids or [None] * n
     obs = [region_points(depth, K, models[i], R0[i], t0[i], cfg, float(spacing[i]), g[i]) for i in range(n)]
     lookup = GridBatch(grids).query if grids else None
+    t_region = time.perf_counter()
     points, valid = _padded([o for o, _ in obs], depth)
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
     near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs], depth)
     nrm = torch.stack(normals) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
     R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup)
+    t_icp = time.perf_counter()
     posed = model @ R.transpose(1, 2) + t[:, None]
     dist, j = _nearest(points, posed) if lookup is None else lookup(points, R, t)  # n x N
     w = valid.to(dt)
@@ -252,6 +258,8 @@ def track_step(
         elif fs > cfg.max_free_space:
             lost = f"{100 * fs:.0f}% of the model in front of the depth > {100 * cfg.max_free_space:.0f}%"
         out.append(TrackResult(R[i].double().cpu().numpy(), t[i].double().cpu().numpy(), k, res, inl, fs, lost))
+    if timings is not None:
+        timings.update(region=t_region - t_start, icp=t_icp - t_region, checks=time.perf_counter() - t_icp)
     return out
 
 
