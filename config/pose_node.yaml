@@ -97,8 +97,10 @@
     mode: track
     # mode track: detect again after this long [s], to find objects that came into view and correct the tracks
     redetect_period_s: 2.0
-    # mode track: re-detections on a thread beside the tracks instead of on the frame path
+    # mode track: re-detections beside the tracks instead of on the frame path
     background_detection: false
+    # background_detection: the detector in a child process (true) or on a thread of this one
+    detector_process: true
     # mode track: ICP steps per tracked instance and frame
     track_icp_iters: 5
     # mode track: lost when the depth points lie farther than this from the model's surface [m]

@@ -8,11 +8,17 @@ the finished detection (``take``) and merges it into the tracks it has followed 
 so the detector always works on a recent frame.
 
 ``cancel`` (a reset, a replay that jumps back, detection on the frame path) makes the running job's
-result be discarded, and stops it at its next stage. No rclpy.
+result be discarded, and stops it at its next stage.
+
+``DetectorProcess`` runs the detection itself in a child process, which the thread then only waits
+for: the detection's Python work no longer holds this interpreter's lock, which the frame path and the
+node's executor need (on 2 CPU cores, a detection on the thread halved the tracked frame rate,
+docs/tracking.md). No rclpy, here or in the child.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import threading
 import time
 from collections.abc import Callable
@@ -131,3 +137,136 @@ class BackgroundDetector:
                     result.seconds = time.perf_counter() - t0
                     self._result = result
                 self._cond.notify_all()
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """What the child process loads: the pipeline as PosePipeline.from_checkpoint builds it."""
+
+    checkpoint: str
+    config: object  # PipelineConfig
+    device: str
+    options: object  # InferenceOptions
+    threads: int  # torch's threads in the child
+
+
+@dataclass
+class Request:
+    """One frame for the child: what FrameProcessor's detection needs besides the pipeline."""
+
+    rgb: object
+    depth_m: object
+    K: object
+    config: object  # the PipelineConfig now (parameters may change while the node runs)
+    classes: set  # the segmentation classes to keep (the published objects)
+    max_instances: int
+    priors: list  # Detections: the tracks held on this frame
+    prior_gate: float
+
+
+class DetectorProcess:
+    """Segmentation and poses of a frame (``detect``) in a spawned child process that keeps the pipeline
+    loaded. Started on first use (loading takes seconds; the caller's thread waits, the frame path does
+    not); a child that died (a crash, the out-of-memory killer) fails that detection with an error and is
+    started again by the next one. Not thread-safe: one caller (the BackgroundDetector's thread)."""
+
+    def __init__(self, spec: DetectorSpec, start_timeout_s: float = 120.0):
+        self.spec = spec
+        self.start_timeout_s = start_timeout_s
+        self._proc = None
+        self._conn = None
+        self.starts = 0  # children started (a restart after a failure counts)
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def detect(self, request: Request) -> tuple[list, list]:
+        if self._proc is not None and not self._proc.is_alive():  # died since the last one: say so, once
+            code = self._proc.exitcode
+            self._stop()
+            raise RuntimeError(f"the detector process ended (exit code {code}); the next detection starts another")
+        if self._proc is None:
+            self._start()
+        try:
+            self._conn.send(request)
+            reply = self._conn.recv()
+        except (EOFError, OSError, BrokenPipeError) as exc:
+            code = self._proc.exitcode if self._proc is not None else None
+            self._stop()
+            raise RuntimeError(f"the detector process ended (exit code {code}): {type(exc).__name__}") from exc
+        if reply[0] == "error":
+            raise RuntimeError(reply[1])
+        return reply[1], reply[2]
+
+    def _start(self) -> None:
+        self._stop()
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process with DDS and torch threads
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_detector_main, args=(child, self.spec), name="pose_node_detector", daemon=True)
+        proc.start()
+        child.close()
+        self._proc, self._conn = proc, parent
+        self.starts += 1
+        if not parent.poll(self.start_timeout_s):
+            self._stop()
+            raise RuntimeError(f"the detector process did not load the pipeline in {self.start_timeout_s:g} s")
+        try:
+            reply = parent.recv()
+        except EOFError as exc:
+            code = proc.exitcode
+            self._stop()
+            raise RuntimeError(f"the detector process ended while loading (exit code {code})") from exc
+        if reply[0] == "error":
+            self._stop()
+            raise RuntimeError(f"the detector process could not load the pipeline: {reply[1]}")
+
+    def _stop(self) -> None:
+        proc, conn, self._proc, self._conn = self._proc, self._conn, None, None
+        if conn is not None:
+            try:
+                conn.send(None)
+            except (OSError, BrokenPipeError):
+                pass
+            conn.close()
+        if proc is not None:
+            proc.join(2.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(2.0)
+
+    def close(self) -> None:
+        self._stop()
+
+
+def _detector_main(conn, spec: DetectorSpec) -> None:
+    """The child: load the pipeline, then answer each Request with ("ok", detections, skipped) or ("error", why)
+    until a None or the parent's end."""
+    try:
+        import torch
+
+        from model.inference.pipeline import PosePipeline
+
+        torch.set_num_threads(max(1, int(spec.threads)))
+        pipeline = PosePipeline.from_checkpoint(spec.checkpoint, spec.config, spec.device, spec.options)
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready",))
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            return
+        if req is None:
+            return
+        try:
+            pipeline.cfg = req.config
+            instances = pipeline.segment(req.rgb, req.depth_m, req.K)
+            instances = [i for i in instances if i.class_id in req.classes][: req.max_instances]
+            detections, skipped = pipeline.estimate(
+                req.rgb, req.depth_m, req.K, instances=instances, priors=req.priors, prior_gate=req.prior_gate
+            )
+            conn.send(("ok", detections, skipped))
+        except Exception as exc:  # the parent reports it; the child goes on
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))

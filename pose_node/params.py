@@ -314,9 +314,15 @@ PARAMS: tuple[Param, ...] = (
     Param(
         "background_detection",
         False,
-        "mode track: re-detections run on a thread beside the tracks (the frame path does not wait for them; a "
-        "finished one is merged into the tracks on a later frame); false: on the frame path, which drops the "
-        "frames that arrive meanwhile. On 2 CPU cores the thread costs more than it saves (docs/tracking.md)",
+        "mode track: re-detections run beside the tracks (detector_process), so the frame path does not wait for "
+        "them; a finished one is merged into the tracks on a later frame; false: on the frame path, which drops "
+        "the frames that arrive meanwhile (docs/tracking.md)",
+    ),
+    Param(
+        "detector_process",
+        True,
+        "background_detection: the detector runs in a child process (its own interpreter, which holds no lock the "
+        "tracks need, and a second copy of the networks in memory); false: on a thread of the node's process",
     ),
     _from("track.icp_iters", "track_icp_iters", "mode track: ICP steps per tracked instance and frame", range=(1, 50)),
     _from(

@@ -150,6 +150,7 @@ class FrameProcessor:
         torch.set_num_threads(get("torch_threads") or max(1, (os.cpu_count() or 1) - 1))
         ckpt = resolve_checkpoint(get("checkpoint"))
         self.pipeline = PosePipeline.from_checkpoint(ckpt, pipeline_config(get), device, inference_options(get))
+        self.checkpoint = ckpt
         if self.pipeline.seg_net is None and not get("use_external_mask"):
             raise RuntimeError(
                 f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
@@ -180,6 +181,7 @@ class FrameProcessor:
         self._corners = [box_corners(m.numpy()) for m in self.pipeline.model_points or []]  # its points, per object
         self._lost_tracks: list = []  # the last poses of tracks lost lately (a re-found one keeps its equivalent)
         self._background = None  # background.BackgroundDetector, started by the first frame that needs it
+        self._detector_process = None  # background.DetectorProcess (detector_process), started on first use
         self._requested_s: float | None = None  # stamp of the last frame handed to the background detector
         self._want_detection = False  # a track was lost since then
         self.device = device
@@ -312,8 +314,12 @@ class FrameProcessor:
         return True
 
     def _detect_job(self, job, check) -> tuple[list, list]:
-        """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors."""
+        """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors; in
+        the child process with ``detector_process`` (the thread then only waits), else on the thread."""
         get = self.get
+        if get("detector_process"):
+            return self._in_process(job)
+        self._close_detector_process()
         instances = self.pipeline.segment(job.rgb, job.depth_m, job.K)
         check()
         instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
@@ -327,15 +333,42 @@ class FrameProcessor:
             prior_gate=get("id_gate"),
         )
 
+    def _in_process(self, job) -> tuple[list, list]:
+        from .background import DetectorProcess, DetectorSpec, Request
+
+        get = self.get
+        if self._detector_process is None:
+            threads = get("torch_threads") or max(1, (os.cpu_count() or 1) - 1)
+            options = inference_options(get)
+            spec = DetectorSpec(str(self.checkpoint), pipeline_config(get), self.device, options, threads)
+            self._detector_process = DetectorProcess(spec)
+        request = Request(
+            job.rgb,
+            job.depth_m,
+            job.K,
+            pipeline_config(get),
+            set(self.wanted_classes),
+            get("max_instances"),
+            [x for _, x in job.held],
+            get("id_gate"),
+        )
+        return self._detector_process.detect(request)
+
+    def _close_detector_process(self) -> None:
+        proc, self._detector_process = self._detector_process, None
+        if proc is not None:
+            proc.close()
+
     def _cancel_background(self) -> None:
         if self._background is not None:
             self._background.cancel()
 
     def close(self) -> None:
-        """Stop the background detector's thread (the node's cleanup and shutdown)."""
+        """Stop the background detector's thread and process (the node's cleanup and shutdown)."""
         bg, self._background = self._background, None
         if bg is not None:
             bg.close()
+        self._close_detector_process()
 
     def request_reset(self) -> int:
         """Forget every track before the next frame, which is then detected (``~/reset``, or a change of

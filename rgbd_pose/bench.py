@@ -795,6 +795,12 @@ HELD_OUT_SEQUENCES = (
     ("handheld", 973, "gaussian"),
     ("orbit", 974, "structured_light"),
     ("handheld", 976, "tof"),
+    # a second set, rendered after the nearest-point grid, with no setting chosen since
+    ("orbit", 981, "gaussian"),
+    ("approach", 982, "tof"),
+    ("handheld", 983, "structured_light"),
+    ("orbit", 984, "tof"),
+    ("approach", 985, "gaussian"),
 )
 
 

@@ -2,6 +2,8 @@
 detection, a finished one is merged into the tracks on a later frame, a reset discards a stale one, and a
 failing one is reported while the tracks go on. The shipped checkpoint on a synthetic scene."""
 
+import os
+import signal
 import threading
 
 import numpy as np
@@ -99,6 +101,52 @@ def test_a_failing_background_detection_is_reported_and_the_tracks_go_on(frame):
         assert out.objects and set(_ids(out)) <= set(_ids(first))
     finally:
         proc.close()
+
+
+def test_the_detector_process_gives_the_poses_this_process_gives(frame):
+    from pose_node.background import DetectorProcess, DetectorSpec, Request
+    from pose_node.params import inference_options, pipeline_config
+
+    proc = _processor()
+    get = proc.get
+    here = proc.pipeline.estimate(frame[0].rgb, frame[0].depth_m, frame[0].K)[0]
+    spec = DetectorSpec(str(proc.checkpoint), pipeline_config(get), "cpu", inference_options(get), 1)
+    child = DetectorProcess(spec)
+    try:
+        classes = {i + 1 for i in range(len(proc.pipeline.objects))}
+        there, _ = child.detect(
+            Request(frame[0].rgb, frame[0].depth_m, frame[0].K, pipeline_config(get), classes, 64, [], 0.5)
+        )
+        assert child.pid is not None and child.pid != os.getpid()
+    finally:
+        child.close()
+    assert len(there) == len(here) >= 2
+    for a, b in zip(sorted(here, key=lambda d: d.obj_id), sorted(there, key=lambda d: d.obj_id), strict=True):
+        assert a.obj_id == b.obj_id
+        assert np.allclose(a.t_m2c, b.t_m2c, atol=1e-5) and np.allclose(a.R_m2c, b.R_m2c, atol=1e-4)
+
+
+def test_a_detector_process_that_dies_fails_one_detection_and_the_next_starts_another(frame):
+    proc = _processor(redetect_period_s=0.05, background_detection=True)  # detector_process: the default
+    try:
+        _run(proc, frame, 1.0)
+        assert _run(proc, frame, 1.1).tracked
+        assert proc._background.wait_idle(120)
+        assert _run(proc, frame, 1.13).merged  # the child loaded the pipeline and detected
+        child = proc._detector_process
+        os.kill(child.pid, signal.SIGKILL)
+        child._proc.join(10)
+        assert _run(proc, frame, 1.2).tracked  # hands the dead child a frame
+        assert proc._background.wait_idle(30)
+        failed = _run(proc, frame, 1.23)
+        assert failed.tracked and "detector process ended" in failed.detector_error and failed.objects
+        assert _run(proc, frame, 1.3).tracked  # the next one starts a new child
+        assert proc._background.wait_idle(120)
+        again = _run(proc, frame, 1.33)
+        assert again.merged and again.detector_error is None and child.starts == 2
+    finally:
+        proc.close()
+    assert proc._detector_process is None
 
 
 def test_without_background_detection_a_due_detection_runs_on_the_frame_path(frame):
