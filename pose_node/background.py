@@ -18,11 +18,16 @@ docs/tracking.md). No rclpy, here or in the child.
 
 from __future__ import annotations
 
-import multiprocessing
+import os
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from pathlib import Path
 
 from model.inference.pipeline import Cancelled
 
@@ -165,16 +170,18 @@ class Request:
 
 
 class DetectorProcess:
-    """Segmentation and poses of a frame (``detect``) in a spawned child process that keeps the pipeline
-    loaded. Started on first use (loading takes seconds; the caller's thread waits, the frame path does
-    not); a child that died (a crash, the out-of-memory killer) fails that detection with an error and is
-    started again by the next one. Not thread-safe: one caller (the BackgroundDetector's thread)."""
+    """Segmentation and poses of a frame (``detect``) in a child process that keeps the pipeline loaded:
+    ``python -m pose_node.background``, a fresh interpreter (not a fork of one with DDS and torch threads,
+    and, unlike multiprocessing's spawn, one that does not import the caller's main script again), talking
+    over a socket pair. Started by ``start`` or on first use; a child that died (a crash, the out-of-memory
+    killer) fails one detection with an error that says so, and the next starts another. Not thread-safe:
+    one caller (the BackgroundDetector's thread)."""
 
     def __init__(self, spec: DetectorSpec, start_timeout_s: float = 120.0):
         self.spec = spec
         self.start_timeout_s = start_timeout_s
-        self._proc = None
-        self._conn = None
+        self._proc: subprocess.Popen | None = None
+        self._conn: Connection | None = None
         self.starts = 0  # children started (a restart after a failure counts)
 
     @property
@@ -182,8 +189,8 @@ class DetectorProcess:
         return self._proc.pid if self._proc is not None else None
 
     def detect(self, request: Request) -> tuple[list, list]:
-        if self._proc is not None and not self._proc.is_alive():  # died since the last one: say so, once
-            code = self._proc.exitcode
+        if self._proc is not None and self._proc.poll() is not None:  # died since the last one: say so, once
+            code = self._proc.returncode
             self._stop()
             raise RuntimeError(f"the detector process ended (exit code {code}); the next detection starts another")
         if self._proc is None:
@@ -191,32 +198,41 @@ class DetectorProcess:
         try:
             self._conn.send(request)
             reply = self._conn.recv()
-        except (EOFError, OSError, BrokenPipeError) as exc:
-            code = self._proc.exitcode if self._proc is not None else None
+        except (EOFError, OSError) as exc:
+            code = self._proc.poll() if self._proc is not None else None
             self._stop()
             raise RuntimeError(f"the detector process ended (exit code {code}): {type(exc).__name__}") from exc
         if reply[0] == "error":
             raise RuntimeError(reply[1])
         return reply[1], reply[2]
 
+    def start(self) -> None:
+        """Start the child and wait until it has loaded the pipeline (else ``detect`` does, on first use)."""
+        if self._proc is None:
+            self._start()
+
     def _start(self) -> None:
         self._stop()
-        ctx = multiprocessing.get_context("spawn")  # no fork of a process with DDS and torch threads
-        parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_detector_main, args=(child, self.spec), name="pose_node_detector", daemon=True)
-        proc.start()
-        child.close()
-        self._proc, self._conn = proc, parent
+        ours, theirs = socket.socketpair()
+        here = str(Path(__file__).resolve().parents[1])  # the folder that holds pose_node and model
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p))
+        cmd = [sys.executable, "-m", "pose_node.background", str(theirs.fileno())]
+        self._proc = subprocess.Popen(cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
+        theirs.close()
+        self._conn = Connection(ours.detach())
         self.starts += 1
-        if not parent.poll(self.start_timeout_s):
-            self._stop()
-            raise RuntimeError(f"the detector process did not load the pipeline in {self.start_timeout_s:g} s")
         try:
-            reply = parent.recv()
-        except EOFError as exc:
-            code = proc.exitcode
+            self._conn.send(self.spec)
+            if not self._conn.poll(self.start_timeout_s):
+                raise RuntimeError(f"the detector process did not load the pipeline in {self.start_timeout_s:g} s")
+            reply = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            code = self._proc.poll()
             self._stop()
             raise RuntimeError(f"the detector process ended while loading (exit code {code})") from exc
+        except RuntimeError:
+            self._stop()
+            raise
         if reply[0] == "error":
             self._stop()
             raise RuntimeError(f"the detector process could not load the pipeline: {reply[1]}")
@@ -226,23 +242,25 @@ class DetectorProcess:
         if conn is not None:
             try:
                 conn.send(None)
-            except (OSError, BrokenPipeError):
+            except OSError:
                 pass
             conn.close()
         if proc is not None:
-            proc.join(2.0)
-            if proc.is_alive():
+            try:
+                proc.wait(2.0)
+            except subprocess.TimeoutExpired:
                 proc.kill()
-                proc.join(2.0)
+                proc.wait(2.0)
 
     def close(self) -> None:
         self._stop()
 
 
-def _detector_main(conn, spec: DetectorSpec) -> None:
-    """The child: load the pipeline, then answer each Request with ("ok", detections, skipped) or ("error", why)
-    until a None or the parent's end."""
+def _detector_main(conn: Connection) -> None:
+    """The child: load the pipeline of the DetectorSpec it is sent, then answer each Request with ("ok",
+    detections, skipped) or ("error", why) until a None or the parent's end."""
     try:
+        spec = conn.recv()
         import torch
 
         from model.inference.pipeline import PosePipeline
@@ -270,3 +288,7 @@ def _detector_main(conn, spec: DetectorSpec) -> None:
             conn.send(("ok", detections, skipped))
         except Exception as exc:  # the parent reports it; the child goes on
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+if __name__ == "__main__":  # DetectorProcess's child: the socket's file descriptor
+    _detector_main(Connection(int(sys.argv[1])))

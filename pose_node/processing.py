@@ -187,6 +187,8 @@ class FrameProcessor:
         self.device = device
         if get("mode") == "track":  # the tracks' nearest-point grids now, not on the first tracked frame
             self.pipeline.tracking_grids(sorted(c - 1 for c in self.wanted_classes), track_config(get))
+            if get("background_detection") and get("detector_process"):  # loaded before the first frame
+                self._detector().start()
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (
@@ -334,14 +336,9 @@ class FrameProcessor:
         )
 
     def _in_process(self, job) -> tuple[list, list]:
-        from .background import DetectorProcess, DetectorSpec, Request
+        from .background import Request
 
         get = self.get
-        if self._detector_process is None:
-            threads = get("torch_threads") or max(1, (os.cpu_count() or 1) - 1)
-            options = inference_options(get)
-            spec = DetectorSpec(str(self.checkpoint), pipeline_config(get), self.device, options, threads)
-            self._detector_process = DetectorProcess(spec)
         request = Request(
             job.rgb,
             job.depth_m,
@@ -352,7 +349,19 @@ class FrameProcessor:
             [x for _, x in job.held],
             get("id_gate"),
         )
-        return self._detector_process.detect(request)
+        return self._detector().detect(request)
+
+    def _detector(self):
+        """The background.DetectorProcess (created, not started, on first use)."""
+        from .background import DetectorProcess, DetectorSpec
+
+        if self._detector_process is None:
+            get = self.get
+            threads = get("torch_threads") or max(1, (os.cpu_count() or 1) - 1)
+            options = inference_options(get)
+            spec = DetectorSpec(str(self.checkpoint), pipeline_config(get), self.device, options, threads)
+            self._detector_process = DetectorProcess(spec)
+        return self._detector_process
 
     def _close_detector_process(self) -> None:
         proc, self._detector_process = self._detector_process, None

@@ -135,7 +135,7 @@ def test_a_detector_process_that_dies_fails_one_detection_and_the_next_starts_an
         assert _run(proc, frame, 1.13).merged  # the child loaded the pipeline and detected
         child = proc._detector_process
         os.kill(child.pid, signal.SIGKILL)
-        child._proc.join(10)
+        child._proc.wait(10)
         assert _run(proc, frame, 1.2).tracked  # hands the dead child a frame
         assert proc._background.wait_idle(30)
         failed = _run(proc, frame, 1.23)
