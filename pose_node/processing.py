@@ -188,7 +188,7 @@ class FrameProcessor:
         if get("mode") == "track":  # the tracks' nearest-point grids now, not on the first tracked frame
             self.pipeline.tracking_grids(sorted(c - 1 for c in self.wanted_classes), track_config(get))
             if get("background_detection") and get("detector_process"):  # loaded before the first frame
-                self._detector().start()
+                self._child().start()
         pose = self.pipeline.pose_net
         n_params = sum(t.numel() for t in pose.parameters()) / 1e6
         self.description = (
@@ -320,7 +320,7 @@ class FrameProcessor:
         the child process with ``detector_process`` (the thread then only waits), else on the thread."""
         get = self.get
         if get("detector_process"):
-            return self._in_process(job)
+            return self._detect_in_child(job)
         self._close_detector_process()
         instances = self.pipeline.segment(job.rgb, job.depth_m, job.K)
         check()
@@ -335,7 +335,7 @@ class FrameProcessor:
             prior_gate=get("id_gate"),
         )
 
-    def _in_process(self, job) -> tuple[list, list]:
+    def _detect_in_child(self, job) -> tuple[list, list]:
         from .background import Request
 
         get = self.get
@@ -349,9 +349,9 @@ class FrameProcessor:
             [x for _, x in job.held],
             get("id_gate"),
         )
-        return self._detector().detect(request)
+        return self._child().detect(request)
 
-    def _detector(self):
+    def _child(self):
         """The background.DetectorProcess (created, not started, on first use)."""
         from .background import DetectorProcess, DetectorSpec
 

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from model.inference.nearest import NearestGrid
 from model.inference.refine import model_normals
-from model.inference.tracker import TrackConfig, canonical, grid_pad, nearest_equivalent, track_step
+from model.inference.tracker import TrackConfig, canonical, grid_pad, grown, nearest_equivalent, track_step
 
 K = np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]])
 H, W = 240, 320
@@ -198,3 +198,12 @@ def test_the_common_motion_predicts_a_camera_moving_over_still_objects_and_ignor
     assert np.linalg.norm(t_pred - poses[0][1]) > 1.5e-3  # it does predict a motion
     cm.update(poses[:2], poses[:2], models[:2])  # fewer than min_tracks: no prediction
     assert np.array_equal(cm.predict(*poses[0])[0], poses[0][0])
+
+
+@pytest.mark.parametrize("shape, r", [((200, 220), 7), ((37, 300), 10), ((5, 4), 3), ((64, 64), 0)])
+def test_a_silhouette_grows_as_max_pooling_grows_it(shape, r):
+    x = (torch.rand(shape, generator=torch.Generator().manual_seed(r)) > 0.98).float()
+    x[0, -1] = 1.0  # a corner: the window runs off the image
+    pool = torch.nn.functional.max_pool2d
+    want = pool(x[None, None], 2 * r + 1, stride=1, padding=r)[0, 0] > 0
+    assert torch.equal(grown(x, r), want)

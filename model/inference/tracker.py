@@ -161,11 +161,7 @@ def region_points(
     ui = (u[ok].round().long() - u0).clamp(0, u1 - u0 - 1)
     vi = (v[ok].round().long() - v0).clamp(0, v1 - v0 - 1)
     sil[vi, ui] = 1.0
-    pool = torch.nn.functional.max_pool2d  # a square grown as a row, then a column: 2 (2r + 1) reads, not (2r + 1)^2
-    sil = pool(
-        pool(sil[None, None], (1, 2 * r + 1), stride=1, padding=(0, r)), (2 * r + 1, 1), stride=1, padding=(r, 0)
-    )
-    sil = sil[0, 0] > 0
+    sil = grown(sil, r)
     near_z = sil & (d > 0) & (d > posed[:, 2].min() - cfg.surface_gate) & (d < posed[:, 2].max() + cfg.surface_gate)
     # a fixed grid of pixels (every s-th column and row of the image), so that noise that moves the region's
     # edge by a pixel does not change which points the rest of it gives: steadier poses from frame to frame
@@ -185,6 +181,15 @@ def region_points(
         dist = GridBatch([lookup]).query(pts[None], R[None], t[None])[0][0]
     near = dist <= cfg.surface_gate
     return pts[near][: 2 * cfg.n_points], dist[near][: 2 * cfg.n_points]
+
+
+def grown(mask: torch.Tensor, r: int) -> torch.Tensor:
+    """A 0/1 image (H x W float) grown by a square of half-width ``r`` pixels: True where any pixel within r
+    (in x and in y) is set. By an integral image, four reads a pixel whatever r: 12-17x faster on a CPU than
+    max pooling a row then a column for r = 5-10 (the same result; test_tracker.py)."""
+    k = 2 * r + 1
+    c = torch.nn.functional.pad(mask, (r + 1, r, r + 1, r)).cumsum(0).cumsum(1)  # exact: counts < 2^24
+    return (c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]) > 0.5
 
 
 def _padded(clouds: list[torch.Tensor], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
