@@ -26,7 +26,9 @@ one's):
    pose is kept (``nearest_equivalent``), so a symmetric object does not flip while it does not move.
    A new track starts from ``canonical`` (the equivalent whose model axes are nearest the camera's).
 
-Batched over the tracks of a frame, on the device the pipeline runs on. No rclpy.
+Batched over the tracks of a frame, on the device the pipeline runs on. Every "nearest model point" above is
+looked up in the object's grid (nearest.py: a few distances a point, not one to every model point) when the
+caller gives the grids, as PosePipeline.track does. No rclpy.
 """
 
 from __future__ import annotations
