@@ -246,11 +246,13 @@ class PoseNode(LifecycleNode):
                 self.destroy_lifecycle_publisher(pub)
         self._outputs = self._object_info = None
         if self._proc is not None:
-            self._proc.close()  # the background detector's thread
+            self._proc.close()  # the background detector: its thread and its child process
         self._proc = self._sync = None
 
     def destroy_node(self):
         self._stop_worker()
+        if self._proc is not None:  # destroyed without a shutdown: the detector's child goes too
+            self._proc.close()
         self.destroy_timer(self._diag_timer)  # no diagnostics from a node being destroyed
         return super().destroy_node()
 
