@@ -157,7 +157,7 @@ class DetectorSpec:
 
 @dataclass
 class Request:
-    """One frame for the child: what FrameProcessor's detection needs besides the pipeline."""
+    """One frame to detect (``detect``): what FrameProcessor's detection needs besides the pipeline."""
 
     rgb: object
     depth_m: object
@@ -167,6 +167,19 @@ class Request:
     max_instances: int
     priors: list  # Detections: the tracks held on this frame
     prior_gate: float
+
+
+def detect(pipeline, req: Request, check: Callable[[], None] | None = None) -> tuple[list, list]:
+    """The detector's work, on its thread or in the child: segmentation of ``req``'s frame, the instances of
+    its classes (at most ``max_instances``), and their poses with the tracks as priors; ``check`` as for
+    PosePipeline.estimate."""
+    check = check or (lambda: None)
+    instances = pipeline.segment(req.rgb, req.depth_m, req.K)
+    check()
+    instances = [i for i in instances if i.class_id in req.classes][: req.max_instances]
+    return pipeline.estimate(
+        req.rgb, req.depth_m, req.K, instances=instances, check=check, priors=req.priors, prior_gate=req.prior_gate
+    )
 
 
 class DetectorProcess:
@@ -280,12 +293,7 @@ def _detector_main(conn: Connection) -> None:
             return
         try:
             pipeline.cfg = req.config
-            instances = pipeline.segment(req.rgb, req.depth_m, req.K)
-            instances = [i for i in instances if i.class_id in req.classes][: req.max_instances]
-            detections, skipped = pipeline.estimate(
-                req.rgb, req.depth_m, req.K, instances=instances, priors=req.priors, prior_gate=req.prior_gate
-            )
-            conn.send(("ok", detections, skipped))
+            conn.send(("ok", *detect(pipeline, req)))
         except Exception as exc:  # the parent reports it; the child goes on
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 

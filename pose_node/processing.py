@@ -14,8 +14,9 @@ last detection (to find new objects and correct the tracks). A re-detection gets
 priors in its verification, and ``tracking.merge`` decides per detection: the track keeps its pose where
 its own pose fitted best or the two agree, is corrected where the detection fitted better and disagrees,
 and a new instance starts from the canonical symmetric equivalent (model/inference/tracker.py). With
-``background_detection`` the re-detections run on a thread beside the frame path (background.py) and are
-merged into the tracks on a later frame, moved by each track's motion since.
+``background_detection`` the re-detections run beside the frame path (background.py: in a child process,
+or on a thread with ``detector_process`` false) and are merged into the tracks on a later frame, moved by
+each track's motion since.
 
 No rclpy here: parameters come through a getter (the node's ``get_parameter``, or the
 defaults of pose_node/params.py with overrides).
@@ -318,25 +319,7 @@ class FrameProcessor:
     def _detect_job(self, job, check) -> tuple[list, list]:
         """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors; in
         the child process with ``detector_process`` (the thread then only waits), else on the thread."""
-        get = self.get
-        if get("detector_process"):
-            return self._detect_in_child(job)
-        self._close_detector_process()
-        instances = self.pipeline.segment(job.rgb, job.depth_m, job.K)
-        check()
-        instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
-        return self.pipeline.estimate(
-            job.rgb,
-            job.depth_m,
-            job.K,
-            instances=instances,
-            check=check,
-            priors=[x for _, x in job.held],
-            prior_gate=get("id_gate"),
-        )
-
-    def _detect_in_child(self, job) -> tuple[list, list]:
-        from .background import Request
+        from .background import Request, detect
 
         get = self.get
         request = Request(
@@ -349,7 +332,10 @@ class FrameProcessor:
             [x for _, x in job.held],
             get("id_gate"),
         )
-        return self._child().detect(request)
+        if get("detector_process"):
+            return self._child().detect(request)
+        self._close_detector_process()
+        return detect(self.pipeline, request, check)
 
     def _child(self):
         """The background.DetectorProcess (created, not started, on first use)."""

@@ -35,8 +35,9 @@ def _ids(out):
     return sorted((r.name, i) for r in out.objects for i in r.ids)
 
 
-def test_tracked_frames_go_on_while_the_detector_works_and_its_result_is_merged(frame):
-    proc = _processor(redetect_period_s=0.05, background_detection=True)
+@pytest.mark.parametrize("in_child", [True, False], ids=["child process", "thread"])
+def test_tracked_frames_go_on_while_the_detector_works_and_its_result_is_merged(frame, in_child):
+    proc = _processor(redetect_period_s=0.05, background_detection=True, detector_process=in_child)
     gate, detect = threading.Event(), proc._detect_job
     proc._detect_job = lambda job, check: (gate.wait(60), detect(job, check))[1]  # held until the test says
     try:
