@@ -51,9 +51,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.lifecycle import TransitionCallbackReturn
 
+    from .executor import NodeExecutor
     from .node import PoseNode
 
     try:
@@ -73,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"pose_node: configure failed: {node.config_error}", file=sys.stderr)
                 return 1
             node.trigger_activate()
-        # two threads: an ~/estimate call waits in its own callback group while the node's callbacks go on
-        executor = MultiThreadedExecutor(num_threads=2)
+        # two threads: an ~/estimate call waits in its own callback group while the node's callbacks go on;
+        # rclpy's MultiThreadedExecutor without its busy loop (executor.py)
+        executor = NodeExecutor(num_threads=2)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -43,6 +43,7 @@ from msg_adapters import (
     stamp_to_ns,
 )
 
+from .executor import no_events_publisher, no_events_subscription
 from .health import (
     NodeHealth,
     cause_of,
@@ -106,11 +107,16 @@ class PoseNode(LifecycleNode):
         self._stop = threading.Event()
         self._requests = FrameRequests()  # ~/estimate calls in waiting
         # /diagnostics from the start, in every state: a failed configure is reported too
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **no_events_publisher())
         self._diag_timer = self.create_timer(self.p("diagnostics_period"), self._publish_diagnostics)
         # its own group: a call waits for the worker while the other callbacks go on (multi-threaded executor)
         self.create_service(Trigger, "~/estimate", self._on_estimate, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, "~/reset", self._on_reset)
+        # the inputs' callbacks in a group that never refuses one: in the (mutually exclusive) default group, a
+        # message arriving while another callback of the group runs is handed to the other executor thread,
+        # refused, and handed out again until that callback ends (executor.py). They never block, and what they
+        # share is locked (sync.py, health.py).
+        self._input_group = ReentrantCallbackGroup()
 
     def p(self, name: str):
         return self.get_parameter(name).value
@@ -181,12 +187,24 @@ class PoseNode(LifecycleNode):
         for i, topic in enumerate(self._topics):  # rgb, depth[, mask]
             self._subs.append(
                 self.create_subscription(
-                    Image, topic, lambda m, i=i: self._on_image(i, m), _sensor_qos(), **_QOS_OVERRIDES
+                    Image,
+                    topic,
+                    lambda m, i=i: self._on_image(i, m),
+                    _sensor_qos(),
+                    callback_group=self._input_group,
+                    **no_events_subscription(),
+                    **_QOS_OVERRIDES,
                 )
             )
         self._subs.append(
             self.create_subscription(
-                CameraInfo, self.p("camera_info_topic"), self._on_info, _sensor_qos(), **_QOS_OVERRIDES
+                CameraInfo,
+                self.p("camera_info_topic"),
+                self._on_info,
+                _sensor_qos(),
+                callback_group=self._input_group,
+                **no_events_subscription(),
+                **_QOS_OVERRIDES,
             )
         )
         self.get_logger().info(f"active: {', '.join(self._topics)}, camera_info {self.p('camera_info_topic')}")

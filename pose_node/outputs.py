@@ -39,6 +39,7 @@ from msg_adapters import (
 )
 from msg_adapters.detections import DetectionOut, detection_array, tf_message, vision_info
 
+from .executor import no_events_publisher
 from .processing import Outcome
 
 _COLORS = [(0, 255, 0), (255, 64, 64), (64, 128, 255), (255, 200, 0), (255, 0, 255), (0, 255, 255)]
@@ -102,7 +103,10 @@ class Outputs:
     ):
         """``objects``: the published ones; ``class_of_name``: each one's segmentation class (its colour)."""
         self.node, self.objects, self.p = node, objects, get
-        make = node.create_lifecycle_publisher
+
+        def make(*args, **kwargs):
+            return node.create_lifecycle_publisher(*args, **kwargs, **no_events_publisher())
+
         self.per_object = {
             o.name: (
                 make(PoseStamped, f"~/{o.name}/pose", 10, **qos_overrides),

@@ -126,26 +126,33 @@ class LatestBySize:
     """The latest message (CameraInfo) per image size, the ``kept`` most recent sizes.
 
     A camera that changes resolution keeps frames of both sizes usable while they are in flight.
+    Thread-safe: the executor's threads put and get concurrently.
     """
 
     def __init__(self, kept: int = 4):
         self._kept = kept
         self._by_size: OrderedDict[tuple[int, int], object] = OrderedDict()  # newest last
+        self._lock = threading.Lock()
 
     def put(self, msg) -> None:
         key = (int(msg.width), int(msg.height))
-        self._by_size.pop(key, None)
-        self._by_size[key] = msg
-        while len(self._by_size) > self._kept:
-            self._by_size.popitem(last=False)
+        with self._lock:
+            self._by_size.pop(key, None)
+            self._by_size[key] = msg
+            while len(self._by_size) > self._kept:
+                self._by_size.popitem(last=False)
 
     def latest(self):
         """The latest message of any size, or None."""
-        return next(reversed(self._by_size.values()), None)
+        with self._lock:
+            return next(reversed(self._by_size.values()), None)
 
     def get(self, image):
         """The latest message of ``image``'s size, else the latest one (decoding then names the mismatch)."""
-        return self._by_size.get((int(image.width), int(image.height)), self.latest())
+        with self._lock:
+            found = self._by_size.get((int(image.width), int(image.height)))
+        return found if found is not None else self.latest()
 
     def clear(self) -> None:
-        self._by_size.clear()
+        with self._lock:
+            self._by_size.clear()

@@ -531,11 +531,11 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
     import rclpy
     from geometry_msgs.msg import PoseArray
     from rclpy.context import Context
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
 
+    from pose_node.executor import NodeExecutor
     from pose_node.node import PoseNode
     from pose_node.params import default_topics
 
@@ -577,7 +577,7 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
                 got.setdefault(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.monotonic())
 
         client.create_subscription(PoseArray, f"/pose_node/{name}/poses", on_array, 10)
-        ex = MultiThreadedExecutor(num_threads=4, context=ctx)
+        ex = NodeExecutor(num_threads=4, context=ctx)
         ex.add_node(node)
         ex.add_node(client)
         spin = threading.Thread(target=lambda: ex.spin(), daemon=True)

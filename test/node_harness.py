@@ -70,9 +70,9 @@ class Spinner:
     """Spin an executor with some nodes in a background thread (one rclpy context)."""
 
     def __init__(self, context, *nodes):
-        from rclpy.executors import MultiThreadedExecutor
+        from pose_node.executor import NodeExecutor  # what pose_node's main spins
 
-        self.executor = MultiThreadedExecutor(num_threads=4, context=context)
+        self.executor = NodeExecutor(num_threads=4, context=context)
         for n in nodes:
             self.executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, daemon=True)
