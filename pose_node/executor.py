@@ -9,15 +9,15 @@ whole run (docs/node.md has the figures):
 1. **Queued tasks handed out again.** It first hands out every task that has not started and is not
    done (so that a coroutine that awaited something is resumed). In the multi-threaded executor a
    task handed out has only been queued on the thread pool: until a pool thread starts it, each look
-   for work finds it again, queues it again and returns without waiting: 3,600 hand-outs a second
-   for 90 messages. (Upstream: ros2/rclpy#1452, fixed in later releases.) ``NodeExecutor`` counts a
-   callback's task as running from the moment it is handed to the pool.
+   for work finds it again, queues it again and returns without waiting: up to 3,800 hand-outs a
+   second for 90 messages (upstream: ros2/rclpy#1452, fixed in later releases). ``NodeExecutor``
+   counts a callback's task as running from the moment it is handed to the pool.
 2. **Event handlers that keep the wait from blocking.** rclpy gives every publisher and subscription
    default event handlers (a warning on an incompatible QoS or type), each a waitable in every wait
-   set. With them on the image subscriptions, the wait returned at once with nothing ready 400-3,600
-   times a second (rmw_fastrtps: the readers' status conditions stay triggered); without them, about
-   30. And 66 of them, one pair per publisher, were most of what the executor visits on every
-   wake-up. pose_node creates its publishers and subscriptions without them
+   set. With them on the image subscriptions, the wait returned at once with nothing ready 400-4,500
+   times a second (why, inside rmw_fastrtps, was not traced); without them, about 30. And 66 of
+   them, one pair per publisher, were most of what the executor visits on every wake-up. pose_node
+   creates its publishers and subscriptions without them
    (``no_events_publisher``, ``no_events_subscription``): what is lost is rclpy's log line about an
    incompatible QoS (the inputs are best effort and volatile, compatible with any publisher) or type.
 

@@ -953,17 +953,18 @@ def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offer
 
 
 def test_what_the_executor_visits_on_every_wake_up_stays_small(rig):
-    """The node's publishers carry no event handlers (each was a waitable the Python executor visits on every
-    wake-up: 66 of them with ~30 publishers), and the inputs' callbacks are in a group that never refuses one
-    (a refused one is handed out again at once: docs/node.md)."""
+    """The node's publishers and subscriptions carry no event handlers (each a waitable the Python executor
+    visits on every wake-up: 66 of them with ~30 publishers; on the subscriptions they kept the wait from
+    blocking), and the inputs' callbacks are in a group that never refuses one (a refused one is handed out
+    again at once): pose_node/executor.py, docs/node.md."""
     from rclpy.callback_groups import ReentrantCallbackGroup
 
     node = rig.node
     pubs = [p for p in node._outputs.all() if p is not None] + [node._diag_pub]
     assert len(pubs) > 10 and all(not p.event_handlers for p in pubs)
-    waitables = list(node.waitables)
-    assert len(waitables) <= 2 * len(node._subs) + 4, len(waitables)  # the inputs' own, rosout's, parameter events'
-    assert node._subs and all(isinstance(s.callback_group, ReentrantCallbackGroup) for s in node._subs)
+    assert node._subs and all(not s.event_handlers for s in node._subs)
+    assert len(list(node.waitables)) <= 2  # rclpy's own publishers' (/rosout, /parameter_events)
+    assert all(isinstance(s.callback_group, ReentrantCallbackGroup) for s in node._subs)
 
 
 # ---- mode track (the default) ----
