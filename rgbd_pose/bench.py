@@ -219,7 +219,9 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         names = [o.name for o in checkpoint_objects(ckpt)]
-        track = ("bench_stream_5obj_static", 1, 955)
+        # one view with all 5 objects in sight (at least 94% visible each); seed 955, the tracking benchmark's
+        # static scene, hides one of its 5 entirely
+        track = ("bench_stream_5obj_view", 1, 956)
         runs = (
             (1, {"mode": "detect"}, f"bench_stream_{1}obj", 10, 901, ""),
             (5, {"mode": "detect"}, f"bench_stream_{5}obj", 10, 905, ""),
