@@ -169,13 +169,14 @@ class Request:
     prior_gate: float
 
 
-def detect(pipeline, req: Request, check: Callable[[], None] | None = None) -> tuple[list, list]:
-    """The detector's work, on its thread or in the child: segmentation of ``req``'s frame, the instances of
-    its classes (at most ``max_instances``), and their poses with the tracks as priors; ``check`` as for
-    PosePipeline.estimate."""
+def detect(pipeline, req: Request, check: Callable[[], None] | None = None, instances=None) -> tuple[list, list]:
+    """A detection, on the frame path, the detector's thread or in the child: segmentation of ``req``'s frame
+    (unless ``instances`` are given: an external label image's), the instances of its classes (at most
+    ``max_instances``), and their poses with the tracks as priors; ``check`` as for PosePipeline.estimate."""
     check = check or (lambda: None)
-    instances = pipeline.segment(req.rgb, req.depth_m, req.K)
-    check()
+    if instances is None:
+        instances = pipeline.segment(req.rgb, req.depth_m, req.K)
+        check()
     instances = [i for i in instances if i.class_id in req.classes][: req.max_instances]
     return pipeline.estimate(
         req.rgb, req.depth_m, req.K, instances=instances, check=check, priors=req.priors, prior_gate=req.prior_gate

@@ -38,6 +38,7 @@ from model.inference.pipeline import PublishThresholds, most_confident_first
 from model.inference.tracker import CommonMotion, box_corners
 from msg_adapters import decode_rgbd_frame, image_to_numpy, stamp_to_ns
 
+from .background import BackgroundDetector, DetectorProcess, DetectorSpec, Job, Request, detect
 from .params import inference_options, pipeline_config, publish_thresholds, track_config
 from .tracking import InstanceIds, merge
 
@@ -62,6 +63,11 @@ def check_age(age_ms: float, max_age_ms: float) -> None:
             "max_age_ms:=0 or time synchronisation)",
             level="WARN",
         )
+
+
+def _torch_threads(get) -> int:
+    """torch's threads, in this process and the detector's: ``torch_threads``, or 0 = one fewer than the cores."""
+    return get("torch_threads") or max(1, (os.cpu_count() or 1) - 1)
 
 
 def parse_object_names(spec: str) -> list[str]:
@@ -148,10 +154,9 @@ class FrameProcessor:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         elif device == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("device is 'cuda' but torch sees no CUDA device; use device:=cpu or auto")
-        torch.set_num_threads(get("torch_threads") or max(1, (os.cpu_count() or 1) - 1))
+        torch.set_num_threads(_torch_threads(get))
         ckpt = resolve_checkpoint(get("checkpoint"))
         self.pipeline = PosePipeline.from_checkpoint(ckpt, pipeline_config(get), device, inference_options(get))
-        self.checkpoint = ckpt
         if self.pipeline.seg_net is None and not get("use_external_mask"):
             raise RuntimeError(
                 f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
@@ -263,17 +268,12 @@ class FrameProcessor:
         self._cancel_background()
         if not held:  # nothing followed onto this frame: no motion to go on from
             self.motion.reset()
-        instances = None
+        instances = None  # the segmentation's (background.detect), or the label image's
         if mask is not None:
             self.check_size("mask", mask)
             instances = self._mask_instances(mask, frame.rgb.shape[:2], work.depth_m.shape)
-        elif self.pipeline.seg_net is not None:
-            instances = self.pipeline.segment(work.rgb, work.depth_m, work.K)
-        instances = [i for i in instances if i.class_id in self.wanted_classes][: get("max_instances")]
-        priors = [x for _, x in held]
-        detections, skipped = self.pipeline.estimate(
-            work.rgb, work.depth_m, work.K, instances=instances, check=check, priors=priors, prior_gate=get("id_gate")
-        )
+        request = self._request(work.rgb, work.depth_m, work.K, held)
+        detections, skipped = detect(self.pipeline, request, check, instances)
         if get("mode") == "track":
             detections = self._merge(detections, held, held)
             self._detected_s = self._requested_s = stamp_s
@@ -285,8 +285,6 @@ class FrameProcessor:
     def _tracked_with_background(self, frame, work, stamp_s, held, lost, t0, t_decode) -> Outcome:
         """A tracked frame beside the background detector: merge the detection it finished, if any, and hand it
         this frame when one is due (redetect_period_s since the last, or a track lost since)."""
-        from .background import Job
-
         bg = self._background
         done = bg.take()
         tracks, skipped, error = [x for _, x in held], [], None
@@ -311,41 +309,42 @@ class FrameProcessor:
             self._cancel_background()
             return False
         if self._background is None:
-            from .background import BackgroundDetector
-
             self._background = BackgroundDetector(self._detect_job)
         return True
 
     def _detect_job(self, job, check) -> tuple[list, list]:
         """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors; in
         the child process with ``detector_process`` (the thread then only waits), else on the thread."""
-        from .background import Request, detect
-
-        get = self.get
-        request = Request(
-            job.rgb,
-            job.depth_m,
-            job.K,
-            pipeline_config(get),
-            set(self.wanted_classes),
-            get("max_instances"),
-            [x for _, x in job.held],
-            get("id_gate"),
-        )
-        if get("detector_process"):
+        request = self._request(job.rgb, job.depth_m, job.K, job.held)
+        if self.get("detector_process"):
             return self._child().detect(request)
         self._close_detector_process()
         return detect(self.pipeline, request, check)
 
+    def _request(self, rgb, depth_m, K, held) -> Request:
+        """A detection of this frame (background.detect) with this processor's settings, the held tracks
+        ((key, Detection) pairs) as priors."""
+        get = self.get
+        priors = [x for _, x in held]
+        return Request(
+            rgb,
+            depth_m,
+            K,
+            pipeline_config(get),
+            set(self.wanted_classes),
+            get("max_instances"),
+            priors,
+            get("id_gate"),
+        )
+
     def _child(self):
         """The background.DetectorProcess (created, not started, on first use)."""
-        from .background import DetectorProcess, DetectorSpec
-
         if self._detector_process is None:
             get = self.get
-            threads = get("torch_threads") or max(1, (os.cpu_count() or 1) - 1)
             options = inference_options(get)
-            spec = DetectorSpec(str(self.checkpoint), pipeline_config(get), self.device, options, threads)
+            spec = DetectorSpec(
+                str(self.pipeline.checkpoint), pipeline_config(get), self.device, options, _torch_threads(get)
+            )
             self._detector_process = DetectorProcess(spec)
         return self._detector_process
 

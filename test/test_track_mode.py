@@ -111,7 +111,7 @@ def test_the_detector_process_gives_the_poses_this_process_gives(frame):
     proc = _processor()
     get = proc.get
     here = proc.pipeline.estimate(frame[0].rgb, frame[0].depth_m, frame[0].K)[0]
-    spec = DetectorSpec(str(proc.checkpoint), pipeline_config(get), "cpu", inference_options(get), 1)
+    spec = DetectorSpec(str(proc.pipeline.checkpoint), pipeline_config(get), "cpu", inference_options(get), 1)
     child = DetectorProcess(spec)
     try:
         classes = {i + 1 for i in range(len(proc.pipeline.objects))}
