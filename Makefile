@@ -1,11 +1,13 @@
 # Two commands do everything: `make demo` and `make test`. Each creates .venv when
 # it is missing and (re)installs the pinned dependencies and the package only when
-# requirements.txt or the packaging files changed (stamp file .venv/.installed).
+# requirements.txt or the packaging files changed (stamp file .venv/.installed);
+# `make test` adds the test and lint tools of requirements-dev.txt (.venv/.installed-dev).
 
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 PYTEST_ARGS ?=
 
 .PHONY: test demo bench gpu-prep lint venv clean
@@ -25,7 +27,11 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml $(INTERFACE_FILES) | $
 	$(PY) scripts/build_interfaces.py --prefix $(VENV)
 	@touch $(STAMP)
 
-lint: $(STAMP)
+$(DEV_STAMP): requirements-dev.txt $(STAMP)
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements-dev.txt
+	@touch $(DEV_STAMP)
+
+lint: $(DEV_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 

@@ -1,15 +1,27 @@
 """The shipped checkpoint's accuracy under shift, end to end, as pose_node publishes it.
 
-A small split of the robustness suite's all-shifted kind (config/robustness_suite.yaml,
-``test_all``: another camera and image size, farther, the meshes' own materials, other
-distractors and floors, other light, structured-light depth) is rendered at test time with
-a fixed seed of its own, and the shipped checkpoint runs on it with the node's defaults
-and publish thresholds. The floors sit under the measured values (docs/robustness.md)
-with a margin for run-to-run and machine noise; random weights score near zero on each.
+A split of the robustness suite's all-shifted kind (config/robustness_suite.yaml, ``test_all``: another camera
+and image size, farther, the meshes' own materials, other distractors and floors, other light, structured-light
+depth) is rendered at test time with a seed of its own, and the shipped checkpoint runs on it with the node's
+defaults and publish thresholds.
+
+The figures are deterministic on one machine but not across machines: torch picks its CPU kernels (ATen's
+vectorised code, oneDNN, MKL) by the processor's instruction set, their last bits differ, and the pipeline's
+discrete choices (a pixel's class, a RANSAC inlier, the kept anchor) turn some of those differences into other
+poses (docs/robustness.md, "CI accuracy test"). So the split is large enough (~125 instances) that such a change
+moves a figure by a few points, and the floors sit under the lowest of six seeds of the split by more than that.
+Each run prints checksums of the rendered images and of the poses, so a difference between two machines shows
+which stage it comes from.
+
+``RGBD_POSE_ACCURACY_CHECKPOINT`` points the tests at another checkpoint directory: the random-weight one and the
+SegNet from before the robustness work fail them (docs/robustness.md).
 """
 
 import csv
+import hashlib
+import os
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from node_harness import demo_checkpoint
@@ -20,23 +32,46 @@ from pose_node.params import default_params, pipeline_config, publish_thresholds
 from rgbd_pose.resources import config_file
 from rgbd_pose.robustness import load_suite
 
-SEED = 5950  # no split of the suite and no training set uses it
-SCENES, IMAGES = 3, 3
+SEED = 5950  # no split of the suite and no training set uses it (nor 5951-5955, the seeds the floors come from)
+SCENES, IMAGES = 8, 3
 MIN_VISIB = 0.3  # the suite's rule
-# Measured with the shipped checkpoint and the node's defaults on this split (52 instances; docs/robustness.md,
-# "CI accuracy test"): ADD(-S) pooled over instances 0.42 end to end, 0.885 with true masks; recall 0.48;
-# 0.67 false detections per image; 31 poses published, 71% of them right. One instance is ~2 points, so
-# the floors leave ~6 instances (poses) of noise. The SegNet before the robustness work scored 0.06 / 0.035
-# here: it fails both first-stage floors.
-FLOOR_END_TO_END = 0.30
-FLOOR_TRUE_MASKS = 0.75
-FLOOR_RECALL = 0.33
-CEILING_FALSE_PER_IMAGE = 1.5
-FLOOR_PUBLISHED_RIGHT = 0.5  # of the published poses, the fraction with ADD(-S) < 0.1 d
+# Measured with the shipped checkpoint and the node's defaults on this split's kind, seeds 5950-5955, 119-132
+# instances each (docs/robustness.md, "CI accuracy test"): ADD(-S) pooled over instances 0.50-0.56 end to end,
+# 0.87-0.95 with true masks; recall 0.49-0.59; 0.25-0.75 false detections per image; 70-86 poses published,
+# 73-87% of them right. Other CPU kernels (ATen's default code, oneDNN's SSE4.1, MKL's compatible path, one
+# thread) moved seed 5950's figures by at most 0.01 pooled, 0.08 false per image and 2 published poses.
+# The floors sit about 0.1 (some 12 instances, over 2 standard errors) under the lowest seed.
+FLOOR_END_TO_END = 0.40
+FLOOR_TRUE_MASKS = 0.80
+FLOOR_RECALL = 0.40
+CEILING_FALSE_PER_IMAGE = 1.2
+FLOOR_PUBLISHED = 40
+FLOOR_PUBLISHED_RIGHT = 0.62  # of the published poses, the fraction with ADD(-S) < 0.1 d
 # the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma per
-# axis. A Gaussian gives 68%; on held-out splits of the calibration generator it is 68-73%, and 47-70% under
-# shift (docs/robustness.md). The band allows for ~25 detections here; random weights publish too few.
-COVERAGE_BAND = (0.35, 0.95)
+# axis. A Gaussian gives 68%; measured 42-72% end to end and 48-72% with true masks over the six seeds (118-363
+# samples per axis). Sigmas half as wide give about half that.
+COVERAGE_BAND = (0.30, 0.90)
+
+
+def checkpoint() -> Path:
+    other = os.environ.get("RGBD_POSE_ACCURACY_CHECKPOINT")
+    return Path(other) if other else demo_checkpoint()
+
+
+def split_checksum(root: Path) -> str:
+    """sha256 of every file the split's frames are read from (images, masks, cameras, ground truth)."""
+    h = hashlib.sha256()
+    for p in sorted((root / "ci_shifted").rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(root).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def poses_checksum(out: Path) -> str:
+    """sha256 of the poses evaluate wrote (results.csv without its time column)."""
+    lines = (out / "results.csv").read_text().splitlines()
+    return hashlib.sha256("\n".join(ln.rsplit(",", 1)[0] for ln in lines).encode()).hexdigest()[:16]
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +79,7 @@ def shifted(tmp_path_factory):
     root = tmp_path_factory.mktemp("shifted")
     cfg = replace(load_suite()["test_all"].synth, split="ci_shifted")
     generate(config_file("objects/demo.yaml"), root, SCENES, IMAGES, seed=SEED, workers=1, cfg=cfg, progress=False)
+    print(f"shifted split: {SCENES} x {IMAGES} frames, seed {SEED}, checksum {split_checksum(root)}")
     return root
 
 
@@ -52,10 +88,15 @@ def _pooled(metrics) -> float:
     return sum(v["add_s_accuracy_0.1d"] * v["instances"] for v in per) / sum(v["instances"] for v in per)
 
 
+def _coverage_in_band(cov) -> None:
+    for name, c in cov["components"].items():
+        assert COVERAGE_BAND[0] <= c["within_1sigma"] <= COVERAGE_BAND[1], (name, c)
+
+
 def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     get = default_params()
     m = evaluate(
-        demo_checkpoint(),
+        checkpoint(),
         shifted,
         "ci_shifted",
         tmp_path / "e2e",
@@ -64,30 +105,29 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
         min_visib_fract=MIN_VISIB,
         publish=publish_thresholds(get),
     )
-    assert m["instances"] >= 25
+    assert m["instances"] >= 100
     fs = m["first_stage"]
-    print(
-        f"shifted split: mean ADD(-S) {m['mean']['add_s_accuracy_0.1d']:.3f}, pooled {_pooled(m):.3f}, "
-        f"mean recall {fs['mean_recall']:.3f}, false/image {fs['false_detections_per_image']:.2f}"
-    )
     with open(tmp_path / "e2e" / "detections.csv") as fh:
         published = [r["pose_right"] == "1" for r in csv.DictReader(fh) if r["first_stage"] != "ignored"]
     right = sum(published) / max(len(published), 1)
-    print(f"shifted split: {len(published)} poses published, {100 * right:.1f}% right (ADD(-S) < 0.1 d)")
+    cov = m["covariance"]
+    print(
+        f"shifted split, end to end: poses checksum {poses_checksum(tmp_path / 'e2e')}; {m['instances']} instances, "
+        f"pooled ADD(-S) {_pooled(m):.3f}, mean recall {fs['mean_recall']:.3f}, false/image "
+        f"{fs['false_detections_per_image']:.2f}; {len(published)} poses published, {100 * right:.1f}% right; "
+        f"covariance {cov}"
+    )
     assert _pooled(m) >= FLOOR_END_TO_END
     assert fs["mean_recall"] >= FLOOR_RECALL
     assert fs["false_detections_per_image"] <= CEILING_FALSE_PER_IMAGE
-    assert len(published) >= 10 and right >= FLOOR_PUBLISHED_RIGHT
-    cov = m["covariance"]
-    print(f"shifted split: covariance {cov}")
-    assert cov["ellipsoid"]["samples"] >= 10
-    for name, c in cov["components"].items():
-        assert COVERAGE_BAND[0] <= c["within_1sigma"] <= COVERAGE_BAND[1], name
+    assert len(published) >= FLOOR_PUBLISHED and right >= FLOOR_PUBLISHED_RIGHT
+    assert cov is not None and cov["ellipsoid"]["samples"] >= 30
+    _coverage_in_band(cov)
 
 
 def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
     m = evaluate(
-        demo_checkpoint(),
+        checkpoint(),
         shifted,
         "ci_shifted",
         tmp_path / "gt",
@@ -96,7 +136,11 @@ def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
         config=pipeline_config(default_params()),
         min_visib_fract=MIN_VISIB,
     )
-    print(f"shifted split, true masks: pooled ADD(-S) {_pooled(m):.3f}; covariance {m['covariance']}")
+    cov = m["covariance"]
+    print(
+        f"shifted split, true masks: poses checksum {poses_checksum(tmp_path / 'gt')}; pooled ADD(-S) "
+        f"{_pooled(m):.3f}; covariance {cov}"
+    )
     assert _pooled(m) >= FLOOR_TRUE_MASKS
-    for name, c in m["covariance"]["components"].items():  # every instance: most of them shifted, some hard
-        assert c["samples"] >= 25 and COVERAGE_BAND[0] <= c["within_1sigma"] <= COVERAGE_BAND[1], name
+    assert cov is not None and all(c["samples"] >= 100 for c in cov["components"].values())
+    _coverage_in_band(cov)  # every instance: most of them shifted, some hard
