@@ -87,6 +87,10 @@
     refine_trunc: 0.02
     # reject larger images (width x height) as they arrive, before they are queued or decoded
     max_image_pixels: 16777216
+    # depth beyond this [m] (and below 1 mm, negative, NaN, inf) is invalid (0)
+    max_depth_m: 10.0
+    # a depth image with fewer valid pixels than this fraction (and than min_points) is refused as it arrives
+    min_valid_depth_fraction: 0.1
     # larger frames are scaled down to this many pixels after decoding; the segmentation input is at most this
     max_working_pixels: 1228800
     # drop a frame whose header stamp is older than this by the node's clock [ms]; 0 = off (clocks not in step)

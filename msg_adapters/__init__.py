@@ -11,6 +11,7 @@ from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, ENCODINGS, GREY_ENCODIN
 from .errors import (
     ArrayFormatError,
     DataLengthError,
+    EmptyImageError,
     ImageSizeMismatchError,
     InvalidCameraInfoError,
     InvalidDiagnosticError,
@@ -21,7 +22,20 @@ from .errors import (
 )
 from .frame import RGBDFrame, decode_rgbd_frame
 from .header import clock_msg, copy_header, copy_stamp, ns_to_stamp, stamp_to_ns
-from .image import INVALID_DEPTH, RGBD, depth_to_metres, image_to_numpy, numpy_to_image, rgbd_to_numpy
+from .image import (
+    INVALID_DEPTH,
+    MIN_DEPTH_M,
+    RGBD,
+    ROLE_ENCODINGS,
+    Depth,
+    check_image,
+    depth_in_metres,
+    depth_to_metres,
+    depth_valid_pixels,
+    image_to_numpy,
+    numpy_to_image,
+    rgbd_to_numpy,
+)
 from .markers import marker_array, mesh_marker
 from .overlay import OverlayPose, debug_image, draw_overlay
 from .poses import (
@@ -45,9 +59,13 @@ __all__ = [
     "GREY_ENCODINGS",
     "DEPTH_ENCODINGS",
     "DataLengthError",
+    "Depth",
+    "EmptyImageError",
     "ENCODINGS",
     "EncodingInfo",
     "INVALID_DEPTH",
+    "MIN_DEPTH_M",
+    "ROLE_ENCODINGS",
     "ImageSizeMismatchError",
     "InvalidCameraInfoError",
     "InvalidDiagnosticError",
@@ -60,12 +78,15 @@ __all__ = [
     "StepError",
     "UnsupportedEncodingError",
     "camera_info_to_intrinsics",
+    "check_image",
     "clock_msg",
     "copy_header",
     "copy_stamp",
     "debug_image",
     "decode_rgbd_frame",
+    "depth_in_metres",
     "depth_to_metres",
+    "depth_valid_pixels",
     "diagnostic_array",
     "diagnostic_status",
     "draw_overlay",

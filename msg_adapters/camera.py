@@ -15,6 +15,9 @@ from std_msgs.msg import Header
 from .errors import InvalidCameraInfoError
 from .header import copy_header
 
+# A focal length above this many times the image's larger side (a field of view under 0.6 degrees) is no
+# camera's: K of 1e12 would put every point on the optical axis and overflow the normals' arithmetic.
+_MAX_FOCAL_PER_PIXEL = 100.0
 # Coefficient counts of the distortion models in sensor_msgs/distortion_models.
 _DISTORTION_SIZES = {"plumb_bob": (5,), "rational_polynomial": (8,), "equidistant": (4,)}
 
@@ -74,7 +77,8 @@ def camera_info_to_intrinsics(
 
     Raises:
         InvalidCameraInfoError: uncalibrated (k[0] == 0 or p[0] == 0), non-finite or
-            malformed K/P, zero size, ROI outside the sensor, a distortion vector whose
+            malformed K/P, a focal length or principal point beyond 100 x the image's size, zero size,
+            ROI outside the sensor, a distortion vector whose
             length contradicts its model, or a size that contradicts ``image_shape``.
     """
     source = "p" if rectified else "k"
@@ -95,6 +99,13 @@ def camera_info_to_intrinsics(
     full_w, full_h = int(msg.width), int(msg.height)
     if full_w <= 0 or full_h <= 0:
         raise _fail(msg, f"width x height is {full_w}x{full_h}")
+    limit = _MAX_FOCAL_PER_PIXEL * max(full_w, full_h)
+    if max(K[0, 0], K[1, 1], abs(K[0, 1]), abs(K[0, 2]), abs(K[1, 2])) > limit:
+        raise _fail(
+            msg,
+            f"{source} {K[:2].tolist()} has a value above {_MAX_FOCAL_PER_PIXEL:g} x the {full_w}x{full_h} "
+            "image's larger side: no camera's intrinsics",
+        )
 
     bx, by = int(msg.binning_x) or 1, int(msg.binning_y) or 1  # 0 means 1 (no binning)
     roi = msg.roi

@@ -18,6 +18,10 @@ class DataLengthError(MessageAdapterError):
     """``len(Image.data)`` differs from ``height * step``."""
 
 
+class EmptyImageError(MessageAdapterError):
+    """``Image.width`` or ``Image.height`` is 0."""
+
+
 class StepError(MessageAdapterError):
     """``Image.step`` is smaller than ``width * bytes_per_pixel``."""
 

@@ -13,7 +13,11 @@ Conventions (the one way images come out of this module):
   consumer cannot corrupt a message another callback still holds. ``.copy()`` them
   to write. A copy is taken only for a foreign byte order or misaligned rows.
 * Depth leaves this module in metres (:func:`depth_to_metres`), the only place the
-  16UC1 millimetre scale is applied. Invalid depth is :data:`INVALID_DEPTH` (0.0).
+  16UC1 millimetre scale is applied. Invalid depth is :data:`INVALID_DEPTH` (0.0): no
+  return (0, NaN, +-Inf) and every value outside [:data:`MIN_DEPTH_M`, ``max_m``] (negative,
+  a denormal, 1e9 m), so nothing downstream divides by a depth of 1e-40 or squares one of 1e9.
+* :func:`check_image` is the layout check alone (encoding for the image's role, size, step,
+  data length): O(1), for a subscription callback, before a message is queued.
 """
 
 from __future__ import annotations
@@ -27,7 +31,14 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from .encodings import COLOR_ENCODINGS, DEPTH_ENCODINGS, GREY_ENCODINGS, encoding_info
-from .errors import ArrayFormatError, DataLengthError, ImageSizeMismatchError, StepError, UnsupportedEncodingError
+from .errors import (
+    ArrayFormatError,
+    DataLengthError,
+    EmptyImageError,
+    ImageSizeMismatchError,
+    StepError,
+    UnsupportedEncodingError,
+)
 from .header import copy_header
 
 #: Value that marks invalid depth (0, NaN, +-Inf, negative) in depth_to_metres output.
@@ -35,6 +46,15 @@ from .header import copy_header
 #: into sums downstream.
 INVALID_DEPTH = 0.0
 MM_TO_M = 0.001  # REP 118: 16UC1 depth is millimetres
+#: Nearer than this is no measurement [m]: 1 mm, the smallest 16UC1 value (no RGB-D camera sees that close).
+MIN_DEPTH_M = 0.001
+
+#: The encodings each role of an RGB-D frame accepts (rgbd_to_numpy, depth_to_metres; mask: a label image).
+ROLE_ENCODINGS = {
+    "rgb": COLOR_ENCODINGS | GREY_ENCODINGS,
+    "depth": DEPTH_ENCODINGS,
+    "mask": frozenset({"mono8", "mono16", "16UC1"}),
+}
 
 _HOST_BIG_ENDIAN = sys.byteorder == "big"
 
@@ -47,9 +67,8 @@ _TO_RGB = {
 }
 
 
-def _pixel_view(msg: Image) -> np.ndarray:
-    """Return the pixels of ``msg`` as H x W x C of the encoding's dtype, checked."""
-    info = encoding_info(msg.encoding)
+def _checked_layout(msg, info) -> tuple[int, int, int, int]:
+    """(height, width, step, row_bytes) of ``msg``, its step and data length checked against ``info``."""
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     row_bytes = width * info.pixel_size
     if step < row_bytes:
@@ -57,12 +76,38 @@ def _pixel_view(msg: Image) -> np.ndarray:
             f"Image.step={step} is smaller than width*pixel_size={width}*{info.pixel_size}={row_bytes} "
             f"for encoding {msg.encoding!r}"
         )
-    buf = np.frombuffer(msg.data, dtype=np.uint8) if len(msg.data) else np.empty(0, np.uint8)
-    if buf.size != height * step:
+    n = len(msg.data)
+    if n != height * step:
         raise DataLengthError(
-            f"len(Image.data)={buf.size} does not match height*step={height}*{step}={height * step} "
+            f"len(Image.data)={n} does not match height*step={height}*{step}={height * step} "
             f"(encoding {msg.encoding!r}, width {width})"
         )
+    return height, width, step, row_bytes
+
+
+def check_image(msg: Image, role: str) -> None:
+    """The layout of ``msg`` as the ``role`` ("rgb", "depth" or "mask") image of a frame, in O(1): an encoding
+    that role takes, a size above 0, ``step >= width * pixel_size``, ``len(data) == height * step``.
+
+    Raises:
+        UnsupportedEncodingError, EmptyImageError, StepError, DataLengthError.
+    """
+    allowed = ROLE_ENCODINGS[role]
+    if msg.encoding not in allowed:
+        raise UnsupportedEncodingError(
+            f"{role} Image.encoding {msg.encoding!r} is not one the {role} image takes; "
+            f"expected one of {', '.join(sorted(allowed))}"
+        )
+    if int(msg.width) <= 0 or int(msg.height) <= 0:
+        raise EmptyImageError(f"{role} Image is {msg.width}x{msg.height} (width x height)")
+    _checked_layout(msg, encoding_info(msg.encoding))
+
+
+def _pixel_view(msg: Image) -> np.ndarray:
+    """Return the pixels of ``msg`` as H x W x C of the encoding's dtype, checked."""
+    info = encoding_info(msg.encoding)
+    height, width, step, row_bytes = _checked_layout(msg, info)
+    buf = np.frombuffer(msg.data, dtype=np.uint8) if len(msg.data) else np.empty(0, np.uint8)
     rows = buf.reshape(height, step)[:, :row_bytes]
     dtype = info.dtype
     if dtype.itemsize > 1:
@@ -92,29 +137,67 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     return out
 
 
-def depth_to_metres(msg: Image) -> np.ndarray:
-    """Depth image -> float32 H x W metres along the optical axis (REP 118).
+class Depth(NamedTuple):
+    """A depth image in metres and how many of its pixels were measured but out of range."""
 
-    16UC1 is millimetres with 0 invalid; 32FC1 is metres with NaN/+-Inf invalid.
-    Every invalid value (and any negative one) becomes :data:`INVALID_DEPTH`.
+    depth_m: np.ndarray  # H x W float32 [m], INVALID_DEPTH where not valid
+    out_of_range: int  # finite, non-zero values outside [MIN_DEPTH_M, max_m], made INVALID_DEPTH
+
+
+def _depth_raw(msg: Image) -> np.ndarray:
+    if msg.encoding not in DEPTH_ENCODINGS:
+        raise UnsupportedEncodingError(
+            f"depth Image.encoding {msg.encoding!r} is not a depth encoding; expected 16UC1 (mm) or 32FC1 (m)"
+        )
+    return _pixel_view(msg)[..., 0]
+
+
+def _in_range(raw: np.ndarray, encoding: str, max_m: float) -> np.ndarray:
+    """One vectorised comparison: the pixels of valid depth (comparisons with NaN are False, no warning)."""
+    if encoding == "16UC1":
+        top = int(min(np.floor(max_m / MM_TO_M), 65535)) if np.isfinite(max_m) else 65535
+        return (raw >= 1) & (raw <= top)
+    return (raw >= np.float32(MIN_DEPTH_M)) & (raw <= np.float32(min(max_m, 3.0e38)))
+
+
+def depth_in_metres(msg: Image, max_m: float = float("inf")) -> Depth:
+    """Depth image -> :class:`Depth`: float32 H x W metres along the optical axis (REP 118).
+
+    16UC1 is millimetres with 0 invalid; 32FC1 is metres with NaN/+-Inf invalid. Every invalid value and
+    every one outside [MIN_DEPTH_M, ``max_m``] (negative, 1e9 m) becomes :data:`INVALID_DEPTH`, in one
+    vectorised pass and without a numpy warning; the out-of-range ones are counted.
 
     Raises:
         UnsupportedEncodingError: not a depth encoding (16UC1 or 32FC1).
         StepError, DataLengthError: as :func:`image_to_numpy`.
     """
-    if msg.encoding not in DEPTH_ENCODINGS:
-        raise UnsupportedEncodingError(
-            f"depth Image.encoding {msg.encoding!r} is not a depth encoding; expected 16UC1 (mm) or 32FC1 (m)"
-        )
-    raw = _pixel_view(msg)[..., 0]
+    raw = _depth_raw(msg)
+    ok = _in_range(raw, msg.encoding, max_m)
     if msg.encoding == "16UC1":
         depth = raw.astype(np.float32)
-        depth *= np.float32(MM_TO_M)  # 0 mm stays 0.0 == INVALID_DEPTH
-        return depth
-    depth = np.array(raw, dtype=np.float32, copy=True)
-    with np.errstate(invalid="ignore"):
-        depth[~(depth > 0) | ~np.isfinite(depth)] = INVALID_DEPTH
-    return depth
+        depth *= np.float32(MM_TO_M)
+        out = int(np.count_nonzero(raw)) - int(np.count_nonzero(ok))  # beyond max_m (0 is no return)
+    else:
+        depth = np.array(raw, dtype=np.float32, copy=True)
+        with np.errstate(invalid="ignore"):
+            measured = np.isfinite(depth) & (depth != 0)  # NaN, +-Inf and 0: no return, not out of range
+        out = int(np.count_nonzero(measured)) - int(np.count_nonzero(ok))
+    depth[~ok] = INVALID_DEPTH
+    return Depth(depth, out)
+
+
+def depth_to_metres(msg: Image, max_m: float = float("inf")) -> np.ndarray:
+    """Depth image -> float32 H x W metres (:func:`depth_in_metres` without the count)."""
+    return depth_in_metres(msg, max_m).depth_m
+
+
+def depth_valid_pixels(msg: Image, max_m: float = float("inf")) -> int:
+    """How many pixels of depth image ``msg`` are valid depth (in [MIN_DEPTH_M, ``max_m``]): one vectorised
+    comparison over the message's bytes, no copy for native byte order (for a subscription callback).
+
+    Raises the errors of :func:`depth_in_metres`.
+    """
+    return int(np.count_nonzero(_in_range(_depth_raw(msg), msg.encoding, max_m)))
 
 
 class RGBD(NamedTuple):
@@ -122,9 +205,10 @@ class RGBD(NamedTuple):
 
     rgb: np.ndarray
     depth_m: np.ndarray
+    depth_out_of_range: int = 0  # measured depth outside the valid range, made invalid (depth_in_metres)
 
 
-def rgbd_to_numpy(rgb_msg: Image, depth_msg: Image) -> RGBD:
+def rgbd_to_numpy(rgb_msg: Image, depth_msg: Image, max_depth_m: float = float("inf")) -> RGBD:
     """Decode an RGB image and its registered depth image together.
 
     Raises:
@@ -146,7 +230,8 @@ def rgbd_to_numpy(rgb_msg: Image, depth_msg: Image) -> RGBD:
     if rgb_msg.encoding in GREY_ENCODINGS:  # grey RGB, a read-only view for mono8
         grey = rgb if rgb.dtype == np.uint8 else (rgb >> 8).astype(np.uint8)
         rgb = np.broadcast_to(grey[..., None], (*grey.shape, 3))
-    return RGBD(rgb, depth_to_metres(depth_msg))
+    depth = depth_in_metres(depth_msg, max_depth_m)
+    return RGBD(rgb, depth.depth_m, depth.out_of_range)
 
 
 def numpy_to_image(

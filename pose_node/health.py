@@ -163,6 +163,7 @@ class NodeHealth:
                 "frames_tracked",
                 "tracks_lost",
                 "background_detections",
+                "frames_depth_out_of_range",
             ),
             0,
         )
@@ -236,8 +237,9 @@ def node_status(
         "frames_dropped": slot.dropped,
         "unsynced_dropped": sum(st.evicted) if st else 0,
         "messages_received": sum(st.received) if st else 0,
-        "frames_synchronised": slot.put_count,
+        "frames_synchronised": st.matched if st else slot.put_count,  # refused sets included (frames_rejected)
         "sync_resets": st.resets if st else 0,
+        "stamp_outliers": st.outliers if st else 0,
         "since_arrival_p50_ms": p50["arrival"],
         "inference_p50_ms": p50["inference"],
         "ros_overhead_p50_ms": p50["ros"],

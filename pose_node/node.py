@@ -38,6 +38,7 @@ from model._version import __version__
 from model.inference.checkpoint import CheckpointObject
 from model.inference.pipeline import Cancelled
 from msg_adapters import (
+    MessageAdapterError,
     diagnostic_array,
     diagnostic_status,
     stamp_to_ns,
@@ -170,7 +171,12 @@ class PoseNode(LifecycleNode):
         mask = [self.p("mask_topic")] if self.p("use_external_mask") else []
         self._topics = [self.p("rgb_topic"), self.p("depth_topic"), *mask]
         self._sync = ApproximateTimeSync(
-            len(self._topics), self.p("sync_queue_size"), self.p("sync_slop"), self._on_synced
+            len(self._topics),
+            self.p("sync_queue_size"),
+            self.p("sync_slop"),
+            self._on_synced,
+            sustain=len(self._topics) + 1,  # one set with all its stamps corrupted alike is no restart
+            on_outlier=self._outlier,
         )
         self._stop = threading.Event()  # each worker its own: one abandoned by a stop never runs on
         self._slot.reopen()
@@ -275,8 +281,18 @@ class PoseNode(LifecycleNode):
         return super().destroy_node()
 
     # ------------------------------------------------------------------ callbacks (never block)
+    # A malformed message is refused here, in O(1) (depth: one vectorised pass), before it can replace anything:
+    # checked in the worker, a bad set would take the one-slot mailbox from the good set before it, a bad
+    # CameraInfo would be the latest one for its size, and a bad image would sit in the synchroniser's queues.
     def _on_info(self, msg: CameraInfo) -> None:
         self._last_input[self.p("camera_info_topic")] = time.monotonic()
+        proc = self._proc
+        if proc is not None:
+            try:
+                proc.check_camera_info(msg)
+            except MessageAdapterError as exc:  # the last good one stays the latest
+                self._refused(exc, frame=False)
+                return
         self._infos.put(msg)
 
     def _on_image(self, index: int, msg: Image) -> None:
@@ -284,18 +300,42 @@ class PoseNode(LifecycleNode):
         proc, sync = self._proc, self._sync
         try:  # never queued: a stream of them costs nothing
             if proc is not None:
-                proc.check_size(("rgb", "depth", "mask")[index], msg)
-        except InputProblem as exc:  # counted by its cause (images_too_large)
-            self._problem(exc.cause, exc.level, str(exc), frame=False)
+                proc.check_message(("rgb", "depth", "mask")[index], msg)
+        except (InputProblem, MessageAdapterError) as exc:  # counted by its cause (images_too_large, ...)
+            self._refused(exc, frame=False)
             return
         if sync is not None:
             sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+
+    def _outlier(self, index: int, stamp_ns: int, newest_ns: int) -> None:
+        """The synchroniser dropped a message whose stamp jumped away from its stream's, once (sync.py)."""
+        self._problem(
+            "stamp_outlier",
+            "WARN",
+            f"{self._topics[index]} stamp {stamp_ns / 1e9:.3f} s is {(stamp_ns - newest_ns) / 1e9:+.3f} s from its "
+            f"stream's newest ({newest_ns / 1e9:.3f} s): dropped, the other messages kept",
+            frame=False,
+        )
 
     def _on_synced(self, rgb: Image, depth: Image, mask: Image | None = None) -> None:
         self._last_synced = time.monotonic()
         if self.p("trigger_mode") and not self._requests.wanted(self._last_synced):
             return  # on demand: nobody asked for this frame
-        self._slot.put(_Frame(rgb, depth, mask, self._infos.get(rgb), self._last_synced))
+        info, proc = self._infos.get(rgb), self._proc
+        if proc is not None:
+            try:  # before the mailbox: a set refused here leaves the set already waiting there
+                proc.check_set(rgb, depth, info, mask)
+                check_age(self._age_ms(rgb.header.stamp), self.p("max_age_ms"))
+            except (InputProblem, MessageAdapterError) as exc:
+                cause = self._refused(exc, frame=True)
+                self._requests.answer(self._last_synced, False, f"frame rejected ({cause}): {exc}")
+                return
+        self._slot.put(_Frame(rgb, depth, mask, info, self._last_synced))
+
+    def _refused(self, exc: Exception, frame: bool) -> str:
+        cause, level = cause_of(exc)
+        self._problem(cause, level, str(exc), frame=frame)
+        return cause
 
     # ------------------------------------------------------------------ ~/reset
     def _on_reset(self, request, response):
@@ -386,6 +426,8 @@ class PoseNode(LifecycleNode):
         self.health.count("tracks_lost", len(out.lost))
         if out.merged:
             self.health.count("background_detections")
+        if out.depth_out_of_range:
+            self.health.count("frames_depth_out_of_range")
         if out.detector_error is not None:  # the tracks went on; the frame itself was good
             self._problem("detection_failed", "WARN", f"background detection failed: {out.detector_error}", frame=False)
         published = {o.obj_id: o.name for o in self.objects}

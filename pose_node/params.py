@@ -273,6 +273,21 @@ PARAMS: tuple[Param, ...] = (
         'are queued or decoded (docs/node.md, "Bounded cost per frame")',
         range=(1, 1 << 30),
     ),
+    Param(
+        "max_depth_m",
+        10.0,
+        "depth farther than this [m], and nearer than 1 mm, negative or not finite, is invalid (0) in every "
+        "stage, the frames with such measured depth counted as frames_depth_out_of_range",
+        range=(0.01, 1000.0),
+    ),
+    Param(
+        "min_valid_depth_fraction",
+        0.1,
+        "refuse a depth image as it arrives when fewer than this fraction of its pixels (and fewer than "
+        "min_points) hold valid depth (no_valid_depth): nothing to estimate on, and what random or byte-swapped "
+        "data looks like (1-3% valid); 0 = min_points alone",
+        range=(0.0, 1.0),
+    ),
     _from(
         "pipeline.max_seg_pixels",
         "max_working_pixels",

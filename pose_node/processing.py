@@ -36,7 +36,15 @@ from model.inference.checkpoint import CheckpointObject
 from model.inference.crops import working_frame
 from model.inference.pipeline import PublishThresholds, most_confident_first
 from model.inference.tracker import CommonMotion, box_corners
-from msg_adapters import decode_rgbd_frame, image_to_numpy, stamp_to_ns
+from msg_adapters import (
+    ImageSizeMismatchError,
+    camera_info_to_intrinsics,
+    check_image,
+    decode_rgbd_frame,
+    depth_valid_pixels,
+    image_to_numpy,
+    stamp_to_ns,
+)
 
 from .background import BackgroundDetector, DetectorProcess, DetectorSpec, Job, Request, detect
 from .params import inference_options, pipeline_config, publish_thresholds, track_config
@@ -136,6 +144,7 @@ class Outcome:
     # mode track with background_detection: a detection of an earlier frame was merged into the tracks on this one
     merged: bool = False
     detector_error: str | None = None  # that detection failed: why (the tracks went on)
+    depth_out_of_range: int = 0  # measured depth pixels outside [1 mm, max_depth_m], made invalid
 
 
 class FrameProcessor:
@@ -214,6 +223,52 @@ class FrameProcessor:
                 "image_too_large", f"{name} image {msg.width}x{msg.height} exceeds max_image_pixels={limit}"
             )
 
+    def check_message(self, role: str, msg) -> None:
+        """The checks of one Image as it arrives, before it is queued (role "rgb", "depth" or "mask"): its size
+        against max_image_pixels, its layout (msg_adapters.check_image: encoding for the role, step, data length)
+        and, for depth, at least min_points pixels of valid depth (one vectorised pass). Raises InputProblem or
+        msg_adapters.MessageAdapterError."""
+        self.check_size(role, msg)
+        check_image(msg, role)
+        if role == "depth":
+            self._check_valid_depth(depth_valid_pixels(msg, self.get("max_depth_m")), msg)
+
+    def _check_valid_depth(self, valid: int, msg) -> None:
+        """InputProblem no_valid_depth when fewer than min_points pixels, or fewer than min_valid_depth_fraction of
+        them, hold valid depth."""
+        get = self.get
+        pixels = int(msg.width) * int(msg.height)
+        fraction = get("min_valid_depth_fraction")
+        if valid < get("min_points") or valid < fraction * pixels:
+            raise InputProblem(
+                "no_valid_depth",
+                f"depth image ({msg.encoding}, {msg.width}x{msg.height}) has {valid} pixels of valid depth "
+                f"(0.001 .. max_depth_m={get('max_depth_m'):g} m), {100.0 * valid / max(pixels, 1):.1f}%: fewer "
+                f"than min_points={get('min_points')} or min_valid_depth_fraction={fraction:g}",
+            )
+
+    def check_camera_info(self, msg):
+        """A CameraInfo as it arrives, before it can replace the latest one (finite K, positive focal lengths, a
+        size, ROI and binning that fit): raises msg_adapters.InvalidCameraInfoError."""
+        return camera_info_to_intrinsics(msg, rectified=self.get("rectified"))
+
+    def check_set(self, rgb, depth, info, mask=None) -> None:
+        """The O(1) checks of a synchronised set before it goes to the worker: rgb and depth (and the mask) of
+        one size, a CameraInfo that describes it. Raises InputProblem or msg_adapters.MessageAdapterError."""
+        size = (int(rgb.height), int(rgb.width))
+        if (int(depth.height), int(depth.width)) != size:
+            raise ImageSizeMismatchError(
+                f"rgb Image is {rgb.width}x{rgb.height} but depth Image is {depth.width}x{depth.height} "
+                "(width x height); depth must be registered to colour"
+            )
+        if mask is not None and (int(mask.height), int(mask.width)) != size:
+            raise InputProblem(
+                "bad_mask", f"mask {mask.width}x{mask.height} does not match the rgb image {rgb.width}x{rgb.height}"
+            )
+        if info is None:
+            raise InputProblem("no_camera_info", f"no CameraInfo received on {self.get('camera_info_topic')} yet")
+        camera_info_to_intrinsics(info, rectified=self.get("rectified"), image_shape=size)
+
     def __call__(self, rgb, depth, info, mask=None, check: Callable[[], None] = lambda: None) -> Outcome:
         """Raises InputProblem or msg_adapters.MessageAdapterError for a frame that cannot be used.
 
@@ -226,13 +281,22 @@ class FrameProcessor:
         self.check_size("rgb", rgb)
         self.check_size("depth", depth)
         t0 = time.perf_counter()
-        frame = decode_rgbd_frame(rgb, depth, info, rectified=get("rectified"))
-        if not np.any(frame.depth_m > 0):
-            raise InputProblem("no_valid_depth", f"depth image ({depth.encoding}) has no valid value")
+        frame = decode_rgbd_frame(rgb, depth, info, rectified=get("rectified"), max_depth_m=get("max_depth_m"))
+        self._check_valid_depth(int(np.count_nonzero(frame.depth_m)), depth)
         # every later stage at a bounded size: a large frame costs what one of max_working_pixels costs
         work = working_frame(frame.rgb, frame.depth_m, frame.camera.K, get("max_working_pixels"))
+        instances = None  # the label image's; else the segmentation's (background.detect)
+        if mask is not None:  # refused here, before anything of the tracks or the detector has changed
+            self.check_size("mask", mask)
+            instances = self._mask_instances(mask, frame.rgb.shape[:2], work.depth_m.shape)
         t_decode = time.perf_counter() - t0
         check()
+        out = self._estimate(frame, work, mask is not None, instances, t0, t_decode, check)
+        out.depth_out_of_range = frame.depth_out_of_range
+        return out
+
+    def _estimate(self, frame, work, external_mask: bool, instances, t0: float, t_decode: float, check) -> Outcome:
+        get = self.get
         stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
         lost: list[str] = []
         if self._reset_pending:
@@ -240,7 +304,7 @@ class FrameProcessor:
             self._lost_tracks = []
             self._cancel_background()
         held = []  # (key, Detection): the tracks followed on this frame
-        if self._can_track(stamp_s, mask is not None):
+        if self._can_track(stamp_s, external_mask):
             followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get), self.motion)
             before = []  # the held tracks' last frame, for the common motion
             for d, key, x in zip(self.tracks, self.track_keys, followed, strict=True):
@@ -268,10 +332,6 @@ class FrameProcessor:
         self._cancel_background()
         if not held:  # nothing followed onto this frame: no motion to go on from
             self.motion.reset()
-        instances = None  # the segmentation's (background.detect), or the label image's
-        if mask is not None:
-            self.check_size("mask", mask)
-            instances = self._mask_instances(mask, frame.rgb.shape[:2], work.depth_m.shape)
         request = self._request(work.rgb, work.depth_m, work.K, held)
         detections, skipped = detect(self.pipeline, request, check, instances)
         if get("mode") == "track":

@@ -483,7 +483,7 @@ BAD = {
     "wrong data length": (_bad_length, "DataLengthError", "data"),
     "rgb/depth sizes differ": (_size_mismatch, "ImageSizeMismatchError", "320"),
     "invalid camera info": (_bad_camera_info, "InvalidCameraInfoError", "uncalibrated"),
-    "no valid depth": (_no_valid_depth, "no_valid_depth", "no valid value"),
+    "no valid depth": (_no_valid_depth, "no_valid_depth", "0 pixels of valid depth"),
     "huge image": (_huge, "image_too_large", "40000x40000"),
 }
 

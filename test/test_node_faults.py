@@ -10,6 +10,7 @@ cases (SIGTERM mid-frame) are in test_node.py.
 
 from __future__ import annotations
 
+import array
 import contextlib
 import threading
 import time
@@ -112,10 +113,18 @@ def test_a_camera_restart_topics_gone_and_back_and_stamps_jumping_back(rig):
     c.depth = c.node.create_publisher(Image, c.topics["depth"], q)
     c.info = c.node.create_publisher(CameraInfo, c.topics["camera_info"], q)
     _answering(rig.node, c)
-    after = next_stamp()
-    c.send(*frame_messages(frame, after), node=rig.node)
-    c.arrays_at(after)
-    assert int(values(c.status("node", lambda s: True))["sync_resets"]) == resets + 1
+    # the restarted camera streams: its first set is held (one set whose stamps jumped alike may be corrupted)
+    # until the next one confirms the jump, then both are queued
+    first, after = next_stamp(), next_stamp()
+    _params(rig, max_age_ms=0.0)  # the second set waits in the mailbox while the first is processed
+    try:
+        c.send(*frame_messages(frame, first), node=rig.node)
+        c.send(*frame_messages(frame, after), node=rig.node)
+        c.arrays_at(after)
+    finally:
+        _params(rig, max_age_ms=1000.0)
+    node = c.status("node", lambda s: int(values(s)["sync_resets"]) > resets)  # a status after the jump
+    assert int(values(node)["sync_resets"]) == resets + 1
 
 
 def test_resolution_and_intrinsics_change_mid_stream(rig):
@@ -490,3 +499,57 @@ def test_the_relative_input_names_move_with_the_namespace_and_with_remapping(rig
         assert wait_for(lambda: mine <= graph(), 5)  # the graph sees them there too
     finally:
         node.destroy_node()
+
+
+def test_malformed_messages_are_refused_in_their_callbacks_and_leave_the_pipeline_as_it_was(rig):
+    """A refused message (or set) costs its callback and nothing else: the latest CameraInfo, the synchroniser's
+    queues, the mailbox and the tracks stay as they were, and the next good frame is tracked, not detected."""
+    import copy
+
+    node, c = rig.node, rig.client
+    _params(rig, mode="track", redetect_period_s=3600.0)  # the waits below must not make the next frame a detection
+    try:
+        frame = good_frame(rig)
+        for _ in range(2):  # a detection, then a tracked frame: tracks to keep
+            stamp = next_stamp()
+            c.send(*frame_messages(frame, stamp), node=node)
+            c.arrays_at(stamp)
+        info, pending, held = node._infos.latest(), node._sync.pending(), node._sync.held()
+        put, tracks, counts = node._slot.put_count, list(node._proc.tracks), node.health.counts()
+        assert tracks, "the scene's objects are tracked"
+        rgb, depth, good_info = frame_messages(frame, next_stamp())
+        with c.lock:
+            mark = len(c.diags)
+        bad_info = copy.deepcopy(good_info)
+        bad_info.k = [1e12, 0.0, 320.0, 0.0, 1e12, 240.0, 0.0, 0.0, 1.0]
+        node._on_info(bad_info)
+        bad_rgb, bad_depth = copy.deepcopy(rgb), copy.deepcopy(depth)
+        bad_rgb.encoding = "yuv422"
+        bad_depth.data = array.array("B", np.full(depth.height * depth.width, np.nan, np.float32).tobytes())
+        node._on_image(0, bad_rgb)
+        node._on_image(1, bad_depth)
+        small = frame_messages(_resized(frame, 320, 240), next_stamp())[1]
+        node._on_synced(rgb, small)  # sizes that differ: refused by the set's check, before the mailbox
+        assert node._infos.latest() is info and node._sync.pending() == pending and node._sync.held() == held
+        assert node._slot.put_count == put and node._proc.tracks == tracks
+        after = node.health.counts()
+        assert after["frames_rejected"] == counts["frames_rejected"] + 1  # the set; single messages are no frames
+        causes = {
+            "rejected_InvalidCameraInfoError",
+            "rejected_UnsupportedEncodingError",
+            "rejected_no_valid_depth",
+            "rejected_ImageSizeMismatchError",
+        }
+
+        def reported() -> set[str]:  # the input statuses since the refusals (they may span two periods)
+            with c.lock:
+                arrays = c.diags[mark:]
+            return {kv.key for a in arrays for st in a.status if st.name.endswith(": input") for kv in st.values}
+
+        assert wait_for(lambda: causes <= reported(), 5), reported()
+        good = next_stamp()
+        c.send(*frame_messages(frame, good), node=node)
+        c.arrays_at(good)
+        assert node.health.counts()["frames_tracked"] == counts["frames_tracked"] + 1  # followed, not detected again
+    finally:
+        _params(rig, mode="detect", redetect_period_s=2.0)

@@ -86,16 +86,75 @@ def test_three_inputs_need_all_three():
 
 def test_stamps_jumping_back_empty_the_queues_so_the_restarted_stream_matches():
     out = Collect()
-    sync = ApproximateTimeSync(2, queue_size=3, slop_s=0.01, callback=out, jump_back_s=1.0)
+    sync = ApproximateTimeSync(2, queue_size=3, slop_s=0.01, callback=out, jump_s=1.0)
     ahead = 100_000 * MS
     for k in range(5):  # colour images whose depth never came fill the colour queue
         sync.add(0, ahead + k * 33 * MS, f"old{k}")
     assert sync.pending() == [3, 0]
     sync.add(0, 500 * MS, "rgb")  # the driver restarted: its clock starts over
-    assert sync.stats.resets == 1 and sync.pending() == [1, 0]
-    assert sync.add(1, 500 * MS, "depth") and out.sets == [("rgb", "depth")]
+    assert sync.stats.resets == 0 and sync.pending() == [3, 0] and sync.held() == [1, 0]  # one stamp: held aside
+    assert sync.add(1, 500 * MS, "depth") and out.sets == [("rgb", "depth")]  # depth agrees: a restart
+    assert sync.stats.resets == 1 and sync.pending() == [0, 0] and sync.stats.outliers == 0
     sync.add(0, 200 * MS, "late")  # 0.3 s back: out of order, not a restart
-    assert sync.stats.resets == 1
+    assert sync.stats.resets == 1 and sync.pending() == [1, 0]
+
+
+def test_one_outlier_stamp_is_dropped_and_the_messages_around_it_still_match():
+    out, dropped = Collect(), []
+    sync = ApproximateTimeSync(
+        2, queue_size=10, slop_s=0.01, callback=out, jump_s=1.0, on_outlier=lambda *a: dropped.append(a)
+    )
+    year = 365 * 86400 * 1000 * MS
+    t0 = 1_000_000 * MS
+    sync.add(0, t0, "rgb0")
+    assert sync.add(1, t0, "depth0")
+    sync.add(0, t0 + 50 * MS, "rgb1")  # queued, waiting for its depth
+    for k, far in enumerate((t0 + 20 * year, t0 - 3 * year)):  # years ahead, years back: each once
+        assert not sync.add(1, far, f"bad{k}")
+        assert sync.pending() == [1, 0] and sync.held() == [0, 1]
+    assert sync.add(1, t0 + 50 * MS, "depth1")
+    assert out.sets == [("rgb0", "depth0"), ("rgb1", "depth1")]
+    assert sync.stats.outliers == 2 and sync.stats.resets == 0 and sync.held() == [0, 0]
+    assert dropped == [(1, t0 + 20 * year, t0), (1, t0 - 3 * year, t0)]  # input, its stamp, the stream's
+
+
+def test_one_set_with_every_stamp_corrupted_alike_is_no_restart():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=10, slop_s=0.01, callback=out, jump_s=1.0, sustain=3)
+    t0, far = 1_000_000 * MS, 50_000_000 * MS
+    sync.add(0, t0, "rgb0")
+    assert sync.add(1, t0, "depth0")
+    assert not sync.add(0, far, "rgb-bad") and not sync.add(1, far, "depth-bad")  # two agreeing: held, no set
+    assert sync.held() == [1, 1] and sync.stats.resets == 0
+    sync.add(0, t0 + 50 * MS, "rgb1")
+    assert sync.add(1, t0 + 50 * MS, "depth1")
+    assert out.sets == [("rgb0", "depth0"), ("rgb1", "depth1")]
+    assert sync.stats.outliers == 2 and sync.stats.resets == 0 and sync.held() == [0, 0]
+
+
+def test_a_sustained_jump_on_one_input_resets_after_sustain_messages():
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=10, slop_s=0.01, callback=out, jump_s=1.0, sustain=3)
+    t0, back = 1_000_000 * MS, 10_000 * MS
+    sync.add(0, t0, "rgb-old")  # never matched: the stream it belonged to is gone
+    for k in range(3):  # the colour driver restarted 990 s back; depth is silent
+        sync.add(0, back + k * 33 * MS, f"rgb{k}")
+        assert sync.stats.resets == (1 if k == 2 else 0)
+    assert sync.pending() == [3, 0] and sync.held() == [0, 0] and sync.stats.outliers == 0
+    assert sync.add(1, back + 33 * MS, "depth1") and out.sets == [("rgb1", "depth1")]
+
+
+def test_a_stamp_that_moves_on_with_the_clock_is_no_outlier():
+    """A paused camera (or bag) resumes: its stamp jumped ahead by about the time it was away."""
+    out = Collect()
+    sync = ApproximateTimeSync(2, queue_size=10, slop_s=0.01, callback=out, jump_s=1.0)
+    s = 30_000 * MS
+    sync.add(0, 0, "rgb0", now_ns=0)
+    sync.add(1, 0, "depth0", now_ns=0)
+    sync.add(0, s, "rgb1", now_ns=s - 200 * MS)  # 30 s later by both clocks
+    assert sync.add(1, s, "depth1", now_ns=s) and sync.stats.outliers == 0 and sync.held() == [0, 0]
+    sync.add(0, 3 * s, "rgb2", now_ns=s + 100 * MS)  # 60 s ahead 0.1 s later (more than jump_ahead_s): held
+    assert sync.held() == [1, 0]
 
 
 def test_bad_settings_are_refused():

@@ -203,15 +203,20 @@ def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02, wi
     down, up = pad[2 * step :, step : step + W], pad[:H, step : step + W]
     dzdu = (right - left) * np.float32(0.5 / step)
     dzdv = (down - up) * np.float32(0.5 / step)
-    ok = measured & (z > 0) & (right > 0) & (left > 0) & (down > 0) & (up > 0)
-    ok &= (np.abs(dzdu) < max_step) & (np.abs(dzdv) < max_step)
+    with np.errstate(invalid="ignore"):  # NaN depth (not from msg_adapters, which makes it 0) is no depth
+        ok = measured & (z > 0) & (right > 0) & (left > 0) & (down > 0) & (up > 0)
+        ok &= (np.abs(dzdu) < max_step) & (np.abs(dzdv) < max_step)
+    # the slopes of unknown pixels are 0 before they are scaled: a jump of 1e9 m times fx would overflow float32
+    dzdu, dzdv = np.where(ok, dzdu, np.float32(0.0)), np.where(ok, dzdv, np.float32(0.0))
     n = np.empty((3, H, W), np.float32)
-    inv_z = np.float32(1.0) / np.where(ok, z, np.float32(1.0))
-    np.multiply(dzdu, inv_z * np.float32(-K[0, 0]), out=n[0])
-    np.multiply(dzdv, inv_z * np.float32(-K[1, 1]), out=n[1])
-    n[2] = 1.0
-    n *= (np.float32(1.0) / np.sqrt(n[0] * n[0] + n[1] * n[1] + np.float32(1.0))) * ok  # unit, 0 where unknown
-    return n
+    # a depth near 0 (1e-40 m) or a focal length of 1e12 overflows: such a normal is across the ray, made 0 below
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        inv_z = np.float32(1.0) / np.where(ok, z, np.float32(1.0))
+        np.multiply(dzdu, inv_z * np.float32(-K[0, 0]), out=n[0])
+        np.multiply(dzdv, inv_z * np.float32(-K[1, 1]), out=n[1])
+        n[2] = 1.0
+        n *= (np.float32(1.0) / np.sqrt(n[0] * n[0] + n[1] * n[1] + np.float32(1.0))) * ok  # unit, 0 where unknown
+    return np.nan_to_num(n, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def seg_input(
