@@ -551,11 +551,11 @@ def bench_bad_input(repeats: int = 200) -> dict[str, dict]:
     """Good frames answered by a pose_node process (defaults, mode track) on a 20 Hz stream: all sets valid
     (control) against every other set malformed and 39 of 40 malformed (MALFORMED), in one run, control and
     every-other alternated in two blocks; then every other CameraInfo bad, every other set a valid variant, and
-    every other depth meaningless (standard_phases). ``repeats`` <= 50 (``--quick``): 40 + 80 + 160 + 3 x 20 sets,
+    every other depth meaningless (standard_phases). ``repeats`` <= 50 (``--quick``): 40 + 80 + 160 + 3 x 40 sets,
     else 200 + 400 + 2000 (50 good ones among them) + 3 x 200. Also the node log's tracebacks and numpy warnings
     and its RSS."""
     if repeats <= 50:
-        phases = standard_phases(40, 80, 160, blocks=2, variants=20)
+        phases = standard_phases(40, 80, 160, blocks=2, variants=40)
     else:
         phases = standard_phases(200, 400, 2000, blocks=2, variants=200)
     run = run_bad_input(phases)

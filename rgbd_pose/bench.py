@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .bad_input import bench_bad_input
 from .resources import cache_dir
 
 
@@ -200,7 +201,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
     one view, tracked (``mode`` track, the default: a camera that does not jump between frames), with the
     re-detections on the frame path and beside it (``background_detection``). ``gap``: the stamp interval
-    between consecutive processed frames (how long a consumer waits for the next pose).
+    between consecutive processed frames (how long a consumer waits for the next pose). ``--quick``: the one
+    view tracked (frame path), 4 s.
 
     End-to-end latency is receive time of a frame's poses minus its stamp (the
     publisher's wall clock at publish). The node reports its own ROS overhead
@@ -213,7 +215,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     from .demo import _checkpoint, _number
     from .stream import make_stream_data, run_stream
 
-    seconds = 4 if repeats <= 50 else 15
+    quick = repeats <= 50
+    seconds = 4 if quick else 15
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
@@ -228,6 +231,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
             (5, {"mode": "track", "background_detection": False}, *track, "_track_frame_path"),
             (5, {"mode": "track", "background_detection": True}, *track, "_track_background"),
         )
+        if quick:  # the default mode on the one view (detect mode's cost per frame: the tracking benchmark)
+            runs = (runs[2],)
         for n_obj, params, cache, views, seed, suffix in runs:
             data = make_stream_data(
                 cache_dir() / cache, frames=views, objects_per_frame=(n_obj, n_obj), seed=seed, distractors=(0, 0)
@@ -505,12 +510,16 @@ def _frame_cost_child(width: int, height: int, repeats: int, params: dict, keep_
 def bench_frame_sizes(repeats: int = 200) -> dict[str, dict]:
     """Time and peak RSS per frame for FRAME_SIZES, each in a fresh process, with the node's defaults
     and without the working-size bound (``max_working_pixels`` at its maximum: every stage at full size);
-    then the largest size with a very wide lens's focal length (frame_cost ``keep_focal``)."""
+    then the largest size with a very wide lens's focal length (frame_cost ``keep_focal``). ``--quick``: the
+    largest size with the defaults."""
     from pose_node.params import BY_NAME
 
     n = 3 if repeats < 100 else 5
     unbounded = {"max_working_pixels": int(BY_NAME["max_working_pixels"].range[1])}
     out = {}
+    if repeats <= 50:  # --quick: the largest size, with the defaults (640 x 480: the pipeline benchmark)
+        w, h = FRAME_SIZES[-1]
+        return {f"{w}x{h}": _frame_cost_child(w, h, n, {})}
     for w, h in FRAME_SIZES:
         out[f"{w}x{h}"] = _frame_cost_child(w, h, n, {})
         out[f"{w}x{h}_unbounded"] = _frame_cost_child(w, h, n, unbounded)
@@ -609,7 +618,8 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
         send(messages(W, H, warm))
         wait(warm)
         n = 2 if repeats < 100 else 3
-        for w, h in ((4000, 3000), (4096, 4096), (4100, 4100)):
+        sizes = ((4000, 3000), (4096, 4096), (4100, 4100))
+        for w, h in sizes[1:] if repeats <= 50 else sizes:  # --quick: the bound's worst and one over it
             good_ms, large_ms = [], []
             for _ in range(n):
                 s_large = time.time_ns()
@@ -809,7 +819,7 @@ HELD_OUT_SEQUENCES = (
 def bench_tracking(repeats: int = 200) -> dict[str, dict]:
     """Tracking against detection, side by side in one run: a static scene of 5 objects with fresh sensor noise
     per frame, and moving-camera sequences (TUNING_SEQUENCES, then HELD_OUT_SEQUENCES; the quick run: the
-    tuning ones, 30 frames), the same frames in each mode. Per case: the frame path's cost per frame
+    static scene alone, 60 frames), the same frames in each mode. Per case: the frame path's cost per frame
     (FrameProcessor from messages: decode, then the whole pipeline or the tracks' ICP), jitter, flips, id
     changes and ADD(-S) of ~/<object>/pose (tracking_run). Track mode runs at a camera's 30 Hz pace, and once
     more with ``background_detection`` on the held-out sequences."""
@@ -838,7 +848,7 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
         for mode, n in (("detect", max(10, frames // 15)), ("track", frames)):
             r = tracking_run(ckpt, [(f, gts)] * n, objects, {"mode": mode, **open_}, pace_hz=30.0)
             out[f"static_{mode}"] = {**r, "checkpoint": label}
-        sequences = [(s, "tuning") for s in (TUNING_SEQUENCES if full else TUNING_SEQUENCES[:2])]
+        sequences = [(s, "tuning") for s in TUNING_SEQUENCES] if full else []  # --quick: the static scene
         sequences += [(s, "held out") for s in HELD_OUT_SEQUENCES] if full else []
         for (trajectory, seed, depth_model), split in sequences:
             seq = tracking_sequence(trajectory, 90 if full else 30, seed, depth_model)
@@ -890,8 +900,8 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {
     "frame_sizes": bench_frame_sizes,
     "large_frame": bench_large_frame,
     "tracking": bench_tracking,
+    "bad_input": bench_bad_input,
 }
-MISSING: list[str] = []
 
 
 def machine_info() -> dict[str, object]:
@@ -927,12 +937,11 @@ def run(out: Path, quick: bool = False, only: list[str] | None = None, soak_minu
     if unknown:
         raise ValueError(f"unknown benchmark(s) {unknown}; available: {sorted(BENCHMARKS)} and soak")
     repeats = 50 if quick else 200
-    results = {
-        "machine": machine_info(),
-        "quick": quick,
-        "results": {name: BENCHMARKS[name](repeats=repeats) for name in names},
-        "not_measured_yet": MISSING,
-    }
+    results = {"machine": machine_info(), "quick": quick, "results": {}, "seconds": {}}
+    for name in names:
+        t0 = time.perf_counter()
+        results["results"][name] = BENCHMARKS[name](repeats=repeats)
+        results["seconds"][name] = time.perf_counter() - t0  # wall time of the benchmark, its setup included
     if soak_minutes > 0:
         results["results"]["soak"] = bench_soak(soak_minutes, out)
     (out / "bench.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -1026,11 +1035,35 @@ def to_markdown(results: dict) -> str:
                 f"{fmt(r['node_inference_p50_ms'])} | {fmt(r['node_ros_overhead_p50_ms'])} | "
                 f"{r['checkpoint']} |"
             )
+    bad = results["results"].get("bad_input", {})
+    if bad:
+        lines += [
+            "",
+            "| Bad input, 20 Hz, mode track | good sets sent | answered | fraction | of the control's | "
+            "mutated sets answered | malformed sets answered |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for case, r in bad.items():
+            if case == "node":
+                continue
+            rel = r.get("relative_to_control")
+            lines.append(
+                f"| {case} | {r['good_sent']} | {r['good_answered']} | {r['good_answered_fraction']:.2f} | "
+                f"{'-' if rel is None else f'{rel:.2f}'} | {r['bad_answered']} of {r['bad_sent']} | "
+                f"{r['malformed_answered']} |"
+            )
+        n = bad["node"]
+        lines.append(
+            f"\nNode log: {n['tracebacks']} tracebacks, {n['numpy_warnings']} numpy warnings; RSS "
+            f"{n['rss_start_mb']:.0f} MB at the start, {n['rss_end_mb']:.0f} MB at the end, "
+            f"peak {n['rss_peak_mb']:.0f} MB"
+        )
     for case, r in results["results"].get("training", {}).items():
         lines += [
             "",
             f"Training throughput, {case}: {r['samples_per_s']:.1f} samples/s (compute only, batch {r['batch']})",
         ]
-    if results.get("not_measured_yet"):
-        lines += ["", "Not measured yet (the code does not exist):"] + [f"- {s}" for s in results["not_measured_yet"]]
+    seconds = results.get("seconds", {})
+    if seconds:
+        lines += ["", "Wall time per benchmark [s]: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items())]
     return "\n".join(lines) + "\n"

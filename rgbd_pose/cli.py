@@ -26,7 +26,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from . import demo
 
-    return demo.run(frames=args.frames, rate_hz=args.rate, out=args.out)
+    return demo.run(seconds=args.seconds, detect_seconds=args.detect_seconds, out=args.out)
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -713,8 +713,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_replay_eval)
 
     p = sub.add_parser("demo", help="pose_node on a synthetic camera stream over loopback DDS, scored against GT")
-    p.add_argument("--frames", type=int, default=40, help="frames to publish (default: %(default)s)")
-    p.add_argument("--rate", type=float, default=10.0, help="publish rate [Hz] (default: %(default)s)")
+    p.add_argument(
+        "--seconds", type=float, default=12.0, help="stream length through the default mode (default: %(default)s)"
+    )
+    p.add_argument(
+        "--detect-seconds", type=float, default=5.0, help="stream length through mode detect (default: %(default)s)"
+    )
     p.add_argument("--out", default="demo_out", help="folder for overlay.png (default: %(default)s)")
     p.set_defaults(func=_cmd_demo)
     return parser

@@ -33,19 +33,27 @@ FRAME_ID = "camera_color_optical_frame"
 
 
 def make_stream_data(
-    out: Path, frames: int, objects_per_frame: tuple[int, int], seed: int, distractors: tuple[int, int] = (0, 2)
+    out: Path,
+    frames: int,
+    objects_per_frame: tuple[int, int],
+    seed: int,
+    distractors: tuple[int, int] = (0, 2),
+    scenes: int = 1,
+    trajectory: str = "none",
 ) -> Path:
-    """A one-scene synthetic BOP dataset (split ``train``) of the demo objects; reused when present."""
+    """A synthetic BOP dataset (split ``train``) of the demo objects, ``scenes`` scenes of ``frames`` images each;
+    ``trajectory`` (model/offline/synth.py): a camera moving at 30 Hz through each scene, else a random view per
+    image. Reused when present."""
     from model.offline.synth import SynthConfig, generate
 
     out = Path(out)
     if (out / "synth_stats_train.json").exists():
         return out
-    cfg = replace(SynthConfig(), objects_per_scene=objects_per_frame, distractors=distractors)
+    cfg = replace(SynthConfig(), objects_per_scene=objects_per_frame, distractors=distractors, trajectory=trajectory)
     generate(
         config_file("objects/demo.yaml"),
         out,
-        scenes=1,
+        scenes=scenes,
         images_per_scene=frames,
         seed=seed,
         workers=1,
@@ -53,6 +61,19 @@ def make_stream_data(
         progress=False,
     )
     return out
+
+
+def play_order(frames: list[tuple[int, int]], pingpong: int = 0) -> list[tuple[int, int]]:
+    """The order a stream plays a split's (scene_id, im_id) frames in: as listed, or with ``pingpong`` = n each
+    scene's sequence forth and back n times before the next scene (a camera that sweeps to and fro without a
+    jump, then a cut to the next scene)."""
+    if pingpong <= 0:
+        return list(frames)
+    order = []
+    for scene in dict.fromkeys(s for s, _ in frames):
+        seq = [f for f in frames if f[0] == scene]
+        order += (seq + seq[-2:0:-1]) * pingpong
+    return order
 
 
 def wait_matched(pubs, timeout_s: float, alive=lambda: True) -> bool:
@@ -77,19 +98,16 @@ def _publish_main(args) -> int:
     from msg_adapters import intrinsics_to_camera_info, numpy_to_image
 
     ds = BopDataset(args.data, args.split)
-    frames = ds.frames()
-    msgs = []
-    for scene_id, im_id in frames:  # build every message first: publishing must keep the rate
+    built = {}
+    for scene_id, im_id in ds.frames():  # build every message first: publishing must keep the rate
         f = ds.frame(scene_id, im_id)
         h = Header(frame_id=FRAME_ID)
-        msgs.append(
-            (
-                (scene_id, im_id),
-                numpy_to_image(f.rgb, "rgb8", h),
-                numpy_to_image(np.asarray(f.depth_m, np.float32), "32FC1", h),
-                intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h),
-            )
+        built[scene_id, im_id] = (
+            numpy_to_image(f.rgb, "rgb8", h),
+            numpy_to_image(np.asarray(f.depth_m, np.float32), "32FC1", h),
+            intrinsics_to_camera_info(f.K, f.rgb.shape[1], f.rgb.shape[0], h),
         )
+    msgs = [(key, *built[key]) for key in play_order(ds.frames(), args.pingpong)]
     rclpy.init()
     node = rclpy.create_node("rgbd_pose_stream")
     q = qos_profile_sensor_data
@@ -261,8 +279,10 @@ def run_stream(
     domain_id: int | None = None,
     timeout_s: float = 600.0,
     settle_s: float = 3.0,
+    pingpong: int = 0,
 ) -> Recording:
-    """Start pose_node and the stream publisher as processes, record what the node publishes."""
+    """Start pose_node and the stream publisher as processes, record what the node publishes (``pingpong``:
+    the publisher's play order, play_order)."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray, PoseStamped
     from sensor_msgs.msg import Image
@@ -298,7 +318,7 @@ def run_stream(
             if not np_.alive() or time.monotonic() > deadline:
                 raise RuntimeError("pose_node did not start:\n" + np_.log())
             time.sleep(0.1)
-        pub_cmd = publisher_command(data, rate_hz, frames, index_file)
+        pub_cmd = publisher_command(data, rate_hz, frames, index_file, pingpong)
         pub_proc = subprocess.run(pub_cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
         if pub_proc.returncode != 0:
             raise RuntimeError(f"stream publisher failed ({pub_proc.returncode}): {pub_proc.stderr[-2000:]}")
@@ -311,8 +331,9 @@ def run_stream(
     return rec
 
 
-def publisher_command(data, rate_hz: float, frames: int, index_file) -> list[str]:
-    """The command of a stream publisher process (``main``'s ``publish``): ``data``'s train split at ``rate_hz``."""
+def publisher_command(data, rate_hz: float, frames: int, index_file, pingpong: int = 0) -> list[str]:
+    """The command of a stream publisher process (``main``'s ``publish``): ``data``'s train split at ``rate_hz``,
+    in ``play_order(pingpong)``."""
     return [
         sys.executable,
         "-m",
@@ -326,6 +347,8 @@ def publisher_command(data, rate_hz: float, frames: int, index_file) -> list[str
         str(frames),
         "--index",
         str(index_file),
+        "--pingpong",
+        str(pingpong),
     ]
 
 
@@ -338,6 +361,9 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=30.0)
     p.add_argument("--frames", type=int, default=0, help="frames to publish (0: each once); loops over the split")
     p.add_argument("--index", required=True, help="JSON file for the stamp -> frame index")
+    p.add_argument(
+        "--pingpong", type=int, default=0, help="play each scene forth and back this many times, then the next scene"
+    )
     from pose_node.params import default_topics
 
     topics = default_topics()

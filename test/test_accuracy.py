@@ -13,8 +13,9 @@ moves a figure by a few points, and the floors sit under the lowest of six seeds
 Each run prints checksums of the rendered images and of the poses, so a difference between two machines shows
 which stage it comes from.
 
-``RGBD_POSE_ACCURACY_CHECKPOINT`` points the tests at another checkpoint directory: the random-weight one and the
-SegNet from before the robustness work fail them (docs/robustness.md).
+``RGBD_POSE_ACCURACY_CHECKPOINT`` points the tests at another checkpoint directory: random weights fail both, the
+SegNet from before the robustness work fails the end-to-end one, and the shipped checkpoint with its sigmas half
+or twice as wide fails both on their coverage (docs/robustness.md).
 """
 
 import csv
@@ -47,10 +48,15 @@ FLOOR_RECALL = 0.40
 CEILING_FALSE_PER_IMAGE = 1.2
 FLOOR_PUBLISHED = 40
 FLOOR_PUBLISHED_RIGHT = 0.62  # of the published poses, the fraction with ADD(-S) < 0.1 d
-# the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma per
-# axis. A Gaussian gives 68%; measured 42-72% end to end and 48-72% with true masks over the six seeds (118-363
-# samples per axis). Sigmas half as wide give about half that.
-COVERAGE_BAND = (0.30, 0.90)
+# the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma, per
+# axis. A Gaussian gives 68%. Measured over the six seeds (118-363 samples per axis), end to end: lateral
+# 0.42-0.54, depth 0.66-0.72, rotation 0.43-0.53; with true masks: 0.63-0.72, 0.55-0.65, 0.48-0.52. On seed 5950,
+# sigmas half as wide gave 0.30, 0.46, 0.26 and 0.43, 0.43, 0.30 (under every floor); twice as wide 0.75, 0.84,
+# 0.62 and 0.80, 0.68, 0.65 (over the ceilings of lateral end to end and of rotation with true masks).
+COVERAGE_BANDS = {
+    "end to end": {"lateral": (0.35, 0.66), "depth": (0.55, 0.85), "rotation": (0.35, 0.62)},
+    "true masks": {"lateral": (0.55, 0.82), "depth": (0.47, 0.75), "rotation": (0.40, 0.60)},
+}
 
 
 def checkpoint() -> Path:
@@ -88,9 +94,10 @@ def _pooled(metrics) -> float:
     return sum(v["add_s_accuracy_0.1d"] * v["instances"] for v in per) / sum(v["instances"] for v in per)
 
 
-def _coverage_in_band(cov) -> None:
+def _coverage_in_band(cov, run: str) -> None:
     for name, c in cov["components"].items():
-        assert COVERAGE_BAND[0] <= c["within_1sigma"] <= COVERAGE_BAND[1], (name, c)
+        lo, hi = COVERAGE_BANDS[run][name]
+        assert lo <= c["within_1sigma"] <= hi, (run, name, c)
 
 
 def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
@@ -122,7 +129,7 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     assert fs["false_detections_per_image"] <= CEILING_FALSE_PER_IMAGE
     assert len(published) >= FLOOR_PUBLISHED and right >= FLOOR_PUBLISHED_RIGHT
     assert cov is not None and cov["ellipsoid"]["samples"] >= 30
-    _coverage_in_band(cov)
+    _coverage_in_band(cov, "end to end")
 
 
 def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
@@ -143,4 +150,4 @@ def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
     )
     assert _pooled(m) >= FLOOR_TRUE_MASKS
     assert cov is not None and all(c["samples"] >= 100 for c in cov["components"].values())
-    _coverage_in_band(cov)  # every instance: most of them shifted, some hard
+    _coverage_in_band(cov, "true masks")  # every instance: most of them shifted, some hard

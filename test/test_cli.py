@@ -62,7 +62,12 @@ def test_bench_quick_writes_measured_figures(tmp_path):
     assert data["machine"]["cpus"] >= 1
     train = data["results"]["training"]["cpu_posenet_lite_train_step_b8"]
     assert train["samples_per_s"] == pytest.approx(8 / (train["p50_ms"] / 1e3))
-    assert "samples/s" in (tmp_path / "bench.md").read_text() and data["not_measured_yet"] == []
+    assert "samples/s" in (tmp_path / "bench.md").read_text() and set(data) == {
+        "machine",
+        "quick",
+        "results",
+        "seconds",
+    }
     stages = data["results"]["pipeline"]
     for n in (1, 5, 10):  # every stage of the frame path, per instance count
         parts = [
@@ -100,12 +105,16 @@ def test_bench_unknown_name_is_a_clear_error(tmp_path):
 
 @pytest.mark.slow
 def test_demo_runs_the_node_end_to_end(tmp_path):
-    out = run(BIN / "rgbd-pose", "demo", "--frames", "20", "--rate", "10", "--out", str(tmp_path), timeout=300)
+    out = run(BIN / "rgbd-pose", "demo", "--seconds", "4", "--detect-seconds", "3", "--out", str(tmp_path), timeout=400)
     assert out.returncode == 0, out.stdout + out.stderr
-    m = re.search(r"processed (\d+) of 20 published frames", out.stdout)
-    assert m and int(m.group(1)) >= 2, out.stdout
-    assert "| duck |" in out.stdout and "mean ADD(-S) accuracy" in out.stdout
-    assert re.search(r"end to end .*p50 \d+ ms", out.stdout)
+    for mode, sent in (("mode track \\(the default\\)", 120), ("mode detect", 90)):
+        m = re.search(
+            mode + r": processed (\d+) of (\d+) frames published at 30 Hz, [\d.]+ Hz; .*p50 \d+ ms", out.stdout
+        )
+        assert m and int(m.group(1)) >= 2 and int(m.group(2)) == sent, out.stdout
+    m = re.search(r"mode track \(the default\): .*; (\d+) frames tracked, (\d+) detected", out.stdout)
+    assert m and int(m.group(1)) >= 1 and int(m.group(2)) >= 1, out.stdout  # the default mode tracks
+    assert "| duck |" in out.stdout and "mean ADD(-S) accuracy over objects in view, mode track" in out.stdout
     import cv2
 
     overlay = cv2.imread(str(tmp_path / "overlay.png"))
