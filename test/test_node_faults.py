@@ -514,6 +514,8 @@ def test_malformed_messages_are_refused_in_their_callbacks_and_leave_the_pipelin
             stamp = next_stamp()
             c.send(*frame_messages(frame, stamp), node=node)
             c.arrays_at(stamp)
+        # the worker counts a frame after publishing it: the snapshot waits for the tracked frame's count
+        assert wait_for(lambda: node.health.counts()["frames_tracked"] >= 1, 5)
         info, pending, held = node._infos.latest(), node._sync.pending(), node._sync.held()
         put, tracks, counts = node._slot.put_count, list(node._proc.tracks), node.health.counts()
         assert tracks, "the scene's objects are tracked"
@@ -550,6 +552,7 @@ def test_malformed_messages_are_refused_in_their_callbacks_and_leave_the_pipelin
         good = next_stamp()
         c.send(*frame_messages(frame, good), node=node)
         c.arrays_at(good)
-        assert node.health.counts()["frames_tracked"] == counts["frames_tracked"] + 1  # followed, not detected again
+        # followed, not detected again (counted after it is published)
+        assert wait_for(lambda: node.health.counts()["frames_tracked"] == counts["frames_tracked"] + 1, 5)
     finally:
         _params(rig, mode="detect", redetect_period_s=2.0)
