@@ -362,6 +362,14 @@ PARAMS: tuple[Param, ...] = (
         "confidence; for a planner's second try when the first pose is ambiguous",
         range=(1, 20),
     ),
+    _from(
+        "pipeline.depth_proposals",
+        "depth_proposals",
+        "detection: regions of the depth above the support plane, split at depth jumps and named by the "
+        "segmentation's class probabilities, join its instances as proposals, and detections of one object are "
+        'kept once (docs/robustness.md, "Depth proposals": +1 to +3.5 points end to end on the shifted '
+        "validation splits, +50-230 ms a frame)",
+    ),
     Param(
         "id_gate",
         0.5,

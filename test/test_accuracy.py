@@ -117,12 +117,13 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     with open(tmp_path / "e2e" / "detections.csv") as fh:
         published = [r["pose_right"] == "1" for r in csv.DictReader(fh) if r["first_stage"] != "ignored"]
     right = sum(published) / max(len(published), 1)
-    cov = m["covariance"]
+    cov, masks = m["covariance"], m["mask_quality"]["all"]
     print(
         f"shifted split, end to end: poses checksum {poses_checksum(tmp_path / 'e2e')}; {m['instances']} instances, "
         f"pooled ADD(-S) {_pooled(m):.3f}, mean recall {fs['mean_recall']:.3f}, false/image "
         f"{fs['false_detections_per_image']:.2f}; {len(published)} poses published, {100 * right:.1f}% right; "
-        f"covariance {cov}"
+        f"proposal masks: best IoU >= 0.5 for {100 * masks['iou_at_least_0.5']:.1f}%, >= 0.8 for "
+        f"{100 * masks['iou_at_least_0.8']:.1f}%, class right {100 * masks['class_right']:.1f}%; covariance {cov}"
     )
     assert _pooled(m) >= FLOOR_END_TO_END
     assert fs["mean_recall"] >= FLOOR_RECALL

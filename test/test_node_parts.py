@@ -287,13 +287,17 @@ def test_the_node_defaults_are_the_dataclasses_and_every_pipeline_field_is_a_par
     set_by = {p.sets.split(".")[1] for p in PARAMS if p.sets and p.sets.startswith("pipeline.")}
     assert set_by | internal == {f.name for f in fields(PipelineConfig)}
     assert BY_NAME["icp_mode"].choices == ICP_MODES
-    # a parameter reaches its field: every numeric one, at a value other than its default
-    numeric = [p for p in PARAMS if p.sets and p.sets.startswith("pipeline.") and isinstance(p.default, (int, float))]
-    assert len(numeric) == len(set_by) - 1  # all but icp_mode (a string, checked by its choices)
+    # a parameter reaches its field: every numeric or boolean one, at a value other than its default
+    pipeline = [p for p in PARAMS if p.sets and p.sets.startswith("pipeline.")]
+    switches = [p for p in pipeline if isinstance(p.default, bool)]
+    numeric = [p for p in pipeline if isinstance(p.default, (int, float)) and p not in switches]
+    assert len(numeric) + len(switches) == len(set_by) - 1  # all but icp_mode (a string, checked by its choices)
     for p in numeric:
         other = p.range[0] if p.default != p.range[0] else p.range[1]
         cfg = pipeline_config(default_params({p.name: type(p.default)(other)}))
         assert getattr(cfg, p.sets.split(".")[1]) == type(p.default)(other), p.name
+    for p in switches:
+        assert getattr(pipeline_config(default_params({p.name: not p.default})), p.sets.split(".")[1]) is not p.default
 
 
 def test_the_paper_preset_is_the_papers_pose_stage():

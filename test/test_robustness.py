@@ -12,8 +12,9 @@ import torch
 
 from model.inference.objects import ObjectSetError, load_object_set
 from model.inference.refine import symmetric_twins, symmetry_tensors
+from model.inference.segnet import Instance
 from model.offline.bop import BopDataset, load_models_info
-from model.offline.evaluate import match_detections, summarise_first_stage
+from model.offline.evaluate import match_detections, score_masks, summarise_first_stage, summarise_masks
 from model.offline.synth import (
     APPEARANCES,
     DISTRACTOR_SETS,
@@ -248,6 +249,46 @@ def test_first_stage_needs_the_box_overlap():
     gts = [SimpleNamespace(obj_id=1)]
     fr = match_detections([_det(1, (5, 5, 15, 15))], gts, [[0, 0, 10, 10]], OBJECTS)  # IoU 25 / 175
     assert fr["gt"] == [(1, None)] and fr["false"] == [1]
+
+
+def _box_mask(x0, y0, x1, y1, shape=(40, 100)):
+    m = np.zeros(shape, bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def _proposal(class_id, mask):
+    ys, xs = np.nonzero(mask)
+    return Instance(
+        class_id, mask, (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1), 1.0, int(mask.sum())
+    )
+
+
+def test_mask_quality_scores_each_instance_by_its_best_proposal_whatever_its_class():
+    gts = [SimpleNamespace(obj_id=o) for o in (1, 2, 3, 1)]
+    true = [_box_mask(0, 0, 10, 10), _box_mask(20, 0, 40, 10), _box_mask(60, 0, 70, 10), _box_mask(80, 0, 90, 10)]
+    visib = [1.0, 1.0, 1.0, 0.05]  # the second duck is too hidden to score
+    obj_ids = [1, 2, 3]  # class_id k names obj_ids[k - 1]
+    proposals = [
+        _proposal(1, _box_mask(0, 0, 10, 10)),  # the duck, whole and named right
+        _proposal(3, _box_mask(20, 0, 30, 10)),  # the left half of the mug, named bunny
+        _proposal(2, _box_mask(30, 0, 40, 20)),  # the mug's right half and as much below it, named mug
+        _proposal(1, _box_mask(80, 0, 90, 10)),  # the hidden duck: not scored
+    ]  # the bunny: no proposal
+    rs = score_masks(proposals, obj_ids, gts, true, OBJECTS, visib, 0.1)
+    assert [r["obj_id"] for r in rs] == [1, 2, 3]
+    assert rs[0] == {"obj_id": 1, "iou": 1.0, "precision": 1.0, "recall": 1.0, "class_right": True}
+    # the mug: the half named bunny (IoU 100 / 200) beats the one that bled below (100 / 300)
+    assert rs[1] == {"obj_id": 2, "iou": 0.5, "precision": 1.0, "recall": 0.5, "class_right": False}
+    assert rs[2] == {"obj_id": 3, "iou": 0.0, "precision": 0.0, "recall": 0.0, "class_right": False}
+    s = summarise_masks(rs + rs, OBJECTS)
+    per = {v["name"]: v for v in s["per_object"].values()}
+    assert per["duck"]["iou_at_least_0.8"] == 1.0 and per["duck"]["unreached"] == 0 and per["duck"]["class_right"] == 1
+    assert per["mug"]["iou_at_least_0.5"] == 1.0 and per["mug"]["iou_at_least_0.8"] == 0.0
+    assert per["mug"]["recall_below_0.7"] == 1.0 and per["mug"]["class_right"] == 0.0
+    assert per["bunny"]["unreached"] == 2 and per["bunny"]["iou_median"] == 0.0
+    assert s["all"]["instances"] == 6 and s["all"]["unreached"] == 2
+    assert s["all"]["iou_at_least_0.5"] == pytest.approx(4 / 6) and s["all"]["iou_at_least_0.8"] == pytest.approx(2 / 6)
 
 
 # ---- symmetries ----

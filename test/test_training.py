@@ -223,6 +223,10 @@ def test_train_resume_and_evaluate(tiny_data, tmp_path):
         assert all(r.obj_id in {o.obj_id for o in load_object_set(DEMO)} for r in results)
         if gt_masks:
             assert len(results) == m["instances"], "with GT masks every instance gets an estimate"
+            assert m["mask_quality"] is None
+        else:  # every scored instance, by its best proposal
+            assert m["mask_quality"]["all"]["instances"] == m["instances"]
+            assert "Proposal masks" in (ev / "metrics.md").read_text()
     # a SegNet that also sees the depth's normals: trained, saved, loaded and run by evaluate alike
     train_seg(
         tiny_data,

@@ -65,6 +65,10 @@ class PipelineConfig:
     # poses per detection: the kept one, then the next-best verified hypotheses (other anchors, twins) that are
     # not within ALTERNATIVE_MIN_ANGLE_DEG of a kept one or a symmetry of it, each with its confidence
     hypotheses_per_detection: int = 1
+    # proposals from the depth too: regions above the support plane split at depth jumps, named by the
+    # segmentation's class probabilities, beside its instances; detections of one object then kept once
+    # (model/inference/depth_segments.py)
+    depth_proposals: bool = False
 
     @classmethod
     def paper(cls, **overrides) -> PipelineConfig:
@@ -227,6 +231,14 @@ class Skipped:
     obj_id: int
     box: tuple[int, int, int, int]
     reason: str
+
+
+def _duplicate_score(d: Detection) -> float:
+    """Which of two detections of one object to keep: the confidence, else the segmentation score."""
+    if d.degenerate:
+        return float("-inf")
+    c = d.confidence
+    return float(c) if c is not None and np.isfinite(c) else float(d.seg_score)
 
 
 class PosePipeline:
@@ -459,6 +471,12 @@ class PosePipeline:
         with self._autocast():
             logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=scale)
         out = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)
+        if cfg.depth_proposals and depth_m is not None and K is not None:
+            from .depth_segments import add_proposals, depth_segments, named_segments
+
+            probs = torch.softmax(logits[0].detach().float(), 0).cpu().numpy()
+            segments = depth_segments(depth_m, K, min_area=cfg.min_area, seed=cfg.seed)
+            out = add_proposals(out, named_segments(segments, probs, cfg.seg_min_conf))
         self._lap("segmentation", t0)
         return out
 
@@ -602,6 +620,12 @@ class PosePipeline:
             ]
         if self.confidence is not None or self.pose_features or cfg.hypotheses_per_detection > 1:
             self._lap("confidence", t0)
+        if cfg.depth_proposals and self.model_points is not None:  # a SegNet instance and a depth segment of one
+            # object: keep the surer pose
+            from .depth_segments import one_per_object
+
+            diameters = dict(zip(self.obj_ids, self.diameters, strict=True))
+            out = one_per_object(out, diameters, _duplicate_score)
         return out, skipped
 
     def track(

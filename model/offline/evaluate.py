@@ -26,6 +26,12 @@ class, greedily by IoU (at least ``DETECTION_IOU``). A match of the same object 
 detection; one of another object is a class confusion (a miss of the true object and a
 false detection of the other); a detection without a match is a false detection. A
 detection matched to an instance too hidden to score is ignored.
+
+The proposals' masks are scored too (``mask_quality``, segmentation only): each scored ground-truth
+instance's visible mask against every proposal of the segmentation, whatever its class. Per object: the
+IoU of the best proposal (its distribution, the fractions at IoU >= 0.5 and >= 0.8), that proposal's
+precision and recall against the true mask and whether it names the right object, and the instances
+that no proposal reaches (best IoU < 0.5).
 """
 
 from __future__ import annotations
@@ -108,7 +114,7 @@ def evaluate(
     pipe.pose_features = True  # detections.csv carries them, for rgbd-pose calibrate
     ds = BopDataset(data, split)
     frames = ds.frames()[: max_frames or None]
-    records, results, stage, scores, errors, ranks = [], [], [], [], [], []
+    records, results, stage, scores, errors, ranks, mask_records = [], [], [], [], [], [], []
     t_total = 0.0
     for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
         frame = ds.frame(scene_id, im_id)
@@ -121,6 +127,8 @@ def evaluate(
                     if m.any():
                         instances.append(Instance(obj_ids.index(g.obj_id) + 1, m, mask_box(m), 1.0, int(m.sum())))
         t0 = time.perf_counter()
+        if instances is None:  # the segmentation's proposals, as estimate would make them: scored below
+            instances = proposals = pipe.segment(frame.rgb, frame.depth_m, frame.K)
         detections, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
         dt = time.perf_counter() - t0
         t_total += dt
@@ -129,6 +137,9 @@ def evaluate(
             results.append(BopResult(scene_id, im_id, d.obj_id, detection_score(d), d.R_m2c, d.t_m2c, dt))
         visib = visib_fractions(ds, scene_id, im_id)
         gts = ds.gt(scene_id, im_id)  # after inference
+        if not gt_masks:
+            true_masks = [ds.mask(scene_id, im_id, k, visible=True) for k in range(len(gts))]
+            mask_records += score_masks(proposals, obj_ids, gts, true_masks, objects, visib, min_visib_fract)
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
         stage.append(
             match_detections(detections, gts, visible_boxes(ds, scene_id, im_id), objects, visib, min_visib_fract)
@@ -162,6 +173,7 @@ def evaluate(
         fh.writelines(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n" for row in scores)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     metrics["first_stage"] = summarise_first_stage(stage, objects)
+    metrics["mask_quality"] = None if gt_masks else summarise_masks(mask_records, objects)
     metrics["publish_thresholds"] = asdict(publish) if publish is not None else None
     metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = asdict(config)  # every setting the poses were made with
@@ -369,6 +381,66 @@ def match_detections(
     return out
 
 
+MASK_IOUS = (0.5, 0.8)  # the fractions of instances whose best proposal reaches these mask IoUs
+
+
+def score_masks(proposals, obj_ids, gts, true_masks, objects: dict, visib_fract=None, min_visib_fract=0.0) -> list:
+    """One record per scored ground-truth instance of a known object: its best proposal by mask IoU (any class).
+
+    ``proposals``: the segmentation's Instances (class_id 1.. = ``obj_ids``); ``true_masks``: each instance's
+    visible mask (H x W bool), in ``gts`` order. Record: obj_id, iou, precision and recall of the best proposal
+    (0 without one), class_right (it names the instance's object).
+    """
+    out = []
+    for k, g in enumerate(gts):
+        if g.obj_id not in objects or (visib_fract is not None and visib_fract[k] < min_visib_fract):
+            continue
+        m = true_masks[k]
+        n_true = int(m.sum())
+        if not n_true:
+            continue
+        best = {"obj_id": g.obj_id, "iou": 0.0, "precision": 0.0, "recall": 0.0, "class_right": False}
+        for p in proposals:
+            x0, y0, x1, y1 = p.box
+            inter = int(np.count_nonzero(m[y0:y1, x0:x1] & p.mask[y0:y1, x0:x1]))
+            if not inter:
+                continue
+            iou = inter / (n_true + p.area - inter)
+            if iou > best["iou"]:
+                right = 0 < p.class_id <= len(obj_ids) and obj_ids[p.class_id - 1] == g.obj_id
+                best.update(iou=iou, precision=inter / p.area, recall=inter / n_true, class_right=right)
+        out.append(best)
+    return out
+
+
+def summarise_masks(records: list[dict], objects: dict) -> dict:
+    """Per object and over every instance: the best proposal's mask IoU (median, p10, the fractions at
+    MASK_IOUS), its precision and recall (medians; the fraction with recall < 0.7), how often it names the
+    right object, and the instances no proposal reaches (best IoU < 0.5)."""
+
+    def summary(rs: list[dict]) -> dict:
+        iou = np.array([r["iou"] for r in rs])
+        prec, rec = np.array([r["precision"] for r in rs]), np.array([r["recall"] for r in rs])
+        return {
+            "instances": len(rs),
+            "iou_median": float(np.median(iou)),
+            "iou_p10": float(np.percentile(iou, 10)),
+            **{f"iou_at_least_{t:g}": float(np.mean(iou >= t)) for t in MASK_IOUS},
+            "unreached": int(np.sum(iou < MASK_IOUS[0])),
+            "precision_median": float(np.median(prec)),
+            "recall_median": float(np.median(rec)),
+            "recall_below_0.7": float(np.mean(rec < 0.7)),
+            "class_right": float(np.mean([r["class_right"] for r in rs])),
+        }
+
+    per = {}
+    for obj_id, o in objects.items():
+        rs = [r for r in records if r["obj_id"] == obj_id]
+        if rs:
+            per[str(obj_id)] = {"name": o.name, **summary(rs)}
+    return {"per_object": per, "all": summary(records) if records else None}
+
+
 def summarise_first_stage(frames: list[dict], objects: dict) -> dict:
     """Per object: recall, precision, what it was confused with; and false detections per image."""
     per, confusions = {}, {}
@@ -491,6 +563,23 @@ def markdown_table(m: dict) -> str:
                 f"| {v['name']} | {v['instances']} | {v['found']} | {v['missed']} | {v['confused']} | "
                 f"{100 * v['recall']:.1f} | {v['false_detections']} | {100 * v['precision']:.1f} | "
                 f"{conf} |"
+            )
+    mq = m.get("mask_quality")
+    if mq and mq["all"]:
+        lines += [
+            "",
+            "Proposal masks: each instance's best segmentation proposal by mask IoU, whatever its class.",
+            "",
+            "| Object | n | IoU median | IoU p10 | IoU >= 0.5 | IoU >= 0.8 | unreached | precision med. | "
+            "recall med. | recall < 0.7 | class right |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for v in [*mq["per_object"].values(), {"name": "**all**", **mq["all"]}]:
+            lines.append(
+                f"| {v['name']} | {v['instances']} | {v['iou_median']:.2f} | {v['iou_p10']:.2f} | "
+                f"{100 * v['iou_at_least_0.5']:.0f}% | {100 * v['iou_at_least_0.8']:.0f}% | {v['unreached']} | "
+                f"{v['precision_median']:.2f} | {v['recall_median']:.2f} | {100 * v['recall_below_0.7']:.0f}% | "
+                f"{100 * v['class_right']:.0f}% |"
             )
     hy = m.get("hypotheses")
     if hy and hy["per_detection"] > 1:
