@@ -367,8 +367,8 @@ PARAMS: tuple[Param, ...] = (
         "depth_proposals",
         "detection: regions of the depth above the support plane, split at depth jumps and named by the "
         "segmentation's class probabilities, join its instances as proposals, and detections of one object are "
-        'kept once (docs/robustness.md, "Depth proposals": +1 to +3.5 points end to end on the shifted '
-        "validation splits, +50-230 ms a frame)",
+        "kept once; needs a confidence fitted for it (rgbd-pose calibrate --param depth_proposals=true; "
+        'docs/robustness.md, "Proposal masks and depth proposals")',
     ),
     Param(
         "id_gate",

@@ -86,17 +86,19 @@ def calibrate(
     progress: bool = True,
     objects_yaml: str | Path | None = None,
     workers: int | None = None,
+    params: dict | None = None,
 ) -> tuple[ConfidenceModel, CovarianceModel | None]:
     """Fit and save the confidence and the covariance of ``checkpoint``'s detections on ``splits``
     (``out``: a folder for confidence.json and covariance.json, default the checkpoint); ``work`` gets
-    one evaluation folder per split. The covariance is None when too few detections were published."""
+    one evaluation folder per split. ``params``: pose_node parameters other than their defaults, for the
+    pipeline the fit is for. The covariance is None when too few detections were published."""
     from model.offline.evaluate import evaluate
     from pose_node.params import default_params, pipeline_config
 
     if not splits:
         raise ValueError("calibrate: no calibration splits given")
     robustness.render(data, splits, objects_yaml, workers)
-    get = default_params({})
+    get = default_params(params or {})
     Xs, ys = [], []
     for s in splits:
         evaluate(
@@ -113,9 +115,8 @@ def calibrate(
         Xs.append(X)
         ys.append(y)
     X, y = np.concatenate(Xs), np.concatenate(ys)
-    model = fit_confidence(
-        X, y, fitted_on={"splits": [s.name for s in splits], "detections": len(y), "right": int(y.sum())}
-    )
+    fitted_on = {"splits": [s.name for s in splits], **({"params": dict(params)} if params else {})}
+    model = fit_confidence(X, y, fitted_on={**fitted_on, "detections": len(y), "right": int(y.sum())})
     out = Path(out) if out else Path(checkpoint)
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / CONFIDENCE_FILE)
@@ -124,6 +125,6 @@ def calibrate(
     samples = [x for p in parts for x in p[1]]
     if len(samples) < MIN_DETECTIONS:
         return model, None
-    cov = fit_covariance(F, samples, fitted_on={"splits": [s.name for s in splits], "detections": len(samples)})
+    cov = fit_covariance(F, samples, fitted_on={**fitted_on, "detections": len(samples)})
     cov.save(out / COVARIANCE_FILE)
     return model, cov

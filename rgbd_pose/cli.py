@@ -134,6 +134,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         device=args.device,
         objects_yaml=args.objects,
         workers=args.workers,
+        params=dict(args.param or []),
     )
     fit = model.fitted_on or {}
     print(
@@ -515,6 +516,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--param",
+        type=_node_param,
+        action="append",
+        metavar="NAME=VALUE",
+        help="a pose_node parameter of the pipeline the fit is for, e.g. --param depth_proposals=true (repeatable)",
+    )
     p.set_defaults(func=_cmd_calibrate)
 
     for name, helptext in (

@@ -522,6 +522,8 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
             str(tmp_path / "calib"),
             "--workers",
             "1",
+            "--param",
+            "depth_proposals=true",
         ],
         capture_output=True,
         text=True,
@@ -533,6 +535,7 @@ def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     model = load_confidence(ckpt)
     assert model.features == FEATURES and model.fitted_on["splits"] == ["mine_calib"]
     assert 0 < model.fitted_on["right"] < model.fitted_on["detections"]
+    assert model.fitted_on["params"] == {"depth_proposals": True}  # the pipeline the fit is for
     # rendered once: a second run finds the splits and renders nothing
     again = subprocess.run([*cli[:-2], "--render-only"], capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "rendered" not in again.stdout
