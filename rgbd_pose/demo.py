@@ -3,7 +3,7 @@
 1. a synthetic camera sweeping to and fro over one scene of the demo objects, then cut to another scene
    (pybullet, 30 Hz orbit sequences, rendered once and cached);
 2. the ``pose_node`` executable with the demo checkpoint and its defaults (``mode`` track: the objects are
-   detected, then followed by ICP at camera rate, and detected again when the view changes), as its own process;
+   detected, then followed by ICP frame to frame, and detected again when the view changes), as its own process;
 3. the stream published at 30 Hz by another process (rgb8 + 32FC1 + CameraInfo);
 4. per object: the last pose, its sigma, and ADD(-S) against ground truth over the frames the node processed;
    the node's rate, latency, tracked frames and detections;
@@ -26,7 +26,7 @@ from model.inference.checkpoint import resolve_checkpoint
 from .resources import apply_loopback_dds, cache_dir
 
 STREAM_SEED = 20261212  # not a training seed (docs/training.md)
-SEQUENCE = dict(scenes=2, frames=45, trajectory="orbit")  # per scene 1.5 s of a 20 deg/s orbit
+SEQUENCE = dict(scenes=2, frames=45, trajectory="orbit", orbit_deg_s=5.0)  # per scene 1.5 s of a 5 deg/s orbit
 PINGPONG = 1  # each scene's orbit played forth and back once (2.9 s), then a cut to the next scene
 
 
@@ -112,13 +112,13 @@ def _accuracy(records, o) -> tuple[float | None, str, str]:
     return acc, f"{100 * acc:.0f}% of {err.size}", f"{1000 * finite.mean():.1f}" if finite.size else "-"
 
 
-def _rate_line(label: str, rec) -> str:
+def _rate_line(label: str, rec, rate_hz: float) -> str:
     v = _values(rec.last_status("node"))
     lat = rec.latencies_ms()
     rate = rec.processed_rate_hz() or 0.0
     gap = rec.gap_ms(50.0) or float("nan")  # ms between the stamps of consecutive processed frames
     line = (
-        f"{label}: processed {len(rec.arrays)} of {len(rec.index)} frames published at 30 Hz, {rate:.1f} Hz; "
+        f"{label}: processed {len(rec.arrays)} of {len(rec.index)} frames published at {rate_hz:g} Hz, {rate:.1f} Hz; "
         f"median interval between processed frames {gap:.0f} ms ({1e3 / gap:.1f} Hz); "
         f"latency (publish -> poses received) p50 {np.percentile(lat, 50) if lat.size else float('nan'):.0f} ms, "
         f"p95 {np.percentile(lat, 95) if lat.size else float('nan'):.0f} ms; "
@@ -150,15 +150,22 @@ def run(seconds: float = 12.0, detect_seconds: float = 5.0, rate_hz: float = 30.
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n_scenes, n_frames, trajectory = SEQUENCE["scenes"], SEQUENCE["frames"], SEQUENCE["trajectory"]
-    cache = cache_dir() / f"demo_sequence_{STREAM_SEED}_{n_scenes}x{n_frames}_{trajectory}"
+    speed = SEQUENCE["orbit_deg_s"]
+    cache = cache_dir() / f"demo_sequence_{STREAM_SEED}_{n_scenes}x{n_frames}_{trajectory}{speed:g}"
     data = make_stream_data(
-        cache, frames=n_frames, objects_per_frame=(4, 5), seed=STREAM_SEED, scenes=n_scenes, trajectory=trajectory
+        cache,
+        frames=n_frames,
+        objects_per_frame=(4, 5),
+        seed=STREAM_SEED,
+        scenes=n_scenes,
+        trajectory=trajectory,
+        orbit_deg_s=speed,
     )
     ds = BopDataset(data, "train")
     sweep_s = PINGPONG * 2 * (n_frames - 1) / 30.0
     print(
         f"stream: {n_scenes} synthetic scenes of the demo objects (seed {STREAM_SEED}), 640x480 at {rate_hz:g} Hz; "
-        f"the camera orbits each scene and back ({sweep_s:.1f} s), then cuts to the next"
+        f"the camera orbits each scene at {speed:g} deg/s and back ({sweep_s:.1f} s), then cuts to the next"
     )
     with tempfile.TemporaryDirectory() as tmp:
         ckpt, trained = _checkpoint(Path(tmp))
@@ -203,8 +210,8 @@ def run(seconds: float = 12.0, detect_seconds: float = 5.0, rate_hz: float = 30.
     for label, a in (("mode track", accs), ("mode detect", detect_accs)):
         if a:
             print(f"mean ADD(-S) accuracy over objects in view, {label}: {100 * np.mean(a):.1f}%{meaningless}")
-    print(_rate_line("mode track (the default)", track))
-    print(_rate_line("mode detect", detect))
+    print(_rate_line("mode track (the default)", track, rate_hz))
+    print(_rate_line("mode detect", detect, rate_hz))
     v = _values(track.last_status("node"))
     print(
         f"node (mode track): highest rate_hz on /diagnostics {_max_rate(track)}, latency p50 "

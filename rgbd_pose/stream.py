@@ -40,16 +40,19 @@ def make_stream_data(
     distractors: tuple[int, int] = (0, 2),
     scenes: int = 1,
     trajectory: str = "none",
+    orbit_deg_s: float | None = None,
 ) -> Path:
     """A synthetic BOP dataset (split ``train``) of the demo objects, ``scenes`` scenes of ``frames`` images each;
-    ``trajectory`` (model/offline/synth.py): a camera moving at 30 Hz through each scene, else a random view per
-    image. Reused when present."""
+    ``trajectory`` (model/offline/synth.py): a camera moving at 30 Hz through each scene (an orbit at
+    ``orbit_deg_s``, default the generator's), else a random view per image. Reused when present."""
     from model.offline.synth import SynthConfig, generate
 
     out = Path(out)
     if (out / "synth_stats_train.json").exists():
         return out
     cfg = replace(SynthConfig(), objects_per_scene=objects_per_frame, distractors=distractors, trajectory=trajectory)
+    if orbit_deg_s is not None:
+        cfg = replace(cfg, orbit_deg_s=orbit_deg_s)
     generate(
         config_file("objects/demo.yaml"),
         out,
