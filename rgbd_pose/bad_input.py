@@ -59,11 +59,6 @@ def _image_copy(msg):
     return out
 
 
-def _info_copy(msg):
-    out = copy.deepcopy(msg)
-    return out
-
-
 def _depth_values(depth, value: float):
     """A 32FC1 depth image of the same size with every pixel ``value``."""
     from msg_adapters import numpy_to_image
@@ -276,7 +271,7 @@ MALFORMED = tuple(k for k in MUTATIONS if k not in VALID_VARIANTS + INFO_FAULTS 
 def mutated(rgb, depth, info, rng: np.random.Generator, kinds: list[str] | None = None) -> BadSet:
     """A copy of the set with one or two mutations drawn from ``kinds`` (default: MALFORMED)."""
     names = list(kinds or MALFORMED)
-    s = BadSet(_image_copy(rgb), _image_copy(depth), _info_copy(info))
+    s = BadSet(_image_copy(rgb), _image_copy(depth), copy.deepcopy(info))
     chosen = rng.choice(names, size=min(len(names), int(rng.integers(1, 3))), replace=False)
     # a new depth image last: a byte swap or another encoding of the one it replaces would be lost with it
     chosen = sorted(chosen, key=lambda n: n in _NEW_DEPTH)
