@@ -4,8 +4,15 @@ named by the segmentation's class probabilities, joined to its instances, one de
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
-from model.inference.depth_segments import add_proposals, depth_segments, named_segments, one_per_object
+from model.inference.depth_segments import (
+    add_proposals,
+    depth_segments,
+    named_segments,
+    one_per_object,
+    surest_of_groups,
+)
 from model.inference.segnet import Instance
 
 K = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]])
@@ -46,6 +53,27 @@ def test_segments_are_named_by_the_class_that_claims_them_and_unclaimed_ones_are
     named = named_segments(segs, probs, min_conf=0.35)
     assert [(n.class_id, round(n.score, 2)) for n in named] == [(1, 0.5)]  # B: nothing claims it
     assert named[0].mask.sum() == named[0].area
+
+
+def test_a_segment_that_no_instance_covers_is_posed_as_its_top_classes_in_one_group():
+    segs = depth_segments(_table_scene(), K, min_area=50)
+    probs = np.zeros((4, H, W), np.float32)
+    probs[0] = 1.0
+    probs[:, 40:80, 30:70] = np.array([0.1, 0.5, 0.4, 0.0])[:, None, None]  # A as before
+    probs[:, 50:90, 70:110] = np.array([0.8, 0.05, 0.0, 0.15])[:, None, None]  # B: the SegNet saw background
+    a_covered = [Instance(1, segs[0][0], segs[0][1], 0.5, segs[0][2])]
+    named = named_segments(segs, probs, min_conf=0.35, instances=a_covered, top_k=2)
+    # A is covered: named as before, in no group; B is uncovered: its two most probable object classes, one group
+    assert [(n.class_id, n.group) for n in named] == [(1, -1), (3, 0), (1, 0)]
+    assert named[1].mask is named[2].mask and named[1].score == pytest.approx(0.15, abs=1e-4)
+    # top_k = 1 is the plain naming, whatever the instances
+    assert [(n.class_id, n.group) for n in named_segments(segs, probs, 0.35, a_covered)] == [(1, -1)]
+
+
+def test_of_each_group_the_surest_detection_stays_and_the_ungrouped_all_stay():
+    dets = [SimpleNamespace(s=s) for s in (0.2, 0.9, 0.5, 0.1, 0.3)]
+    kept = surest_of_groups(dets, [-1, 0, 0, -1, 1], score=lambda d: d.s)
+    assert kept == [dets[0], dets[1], dets[3], dets[4]]
 
 
 def _inst(class_id, x0, x1, score=0.9):

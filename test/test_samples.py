@@ -177,25 +177,35 @@ def test_pipeline_does_not_import_dataset_or_ground_truth_code():
     assert not {m for m in imported if m and m.split(".")[-1] in {"dataset", "bop", "evaluate", "synth"}}
 
 
-def test_mask_noise_makes_segmenter_like_errors_on_valid_depth_only():
+def test_mask_noise_makes_each_kind_of_segmenter_error_on_valid_depth_only():
     import cv2
 
     from model.offline.dataset import _mask_error
 
     mask = np.zeros((120, 160), bool)
     mask[40:80, 60:100] = True
+    neighbour = np.zeros_like(mask)
+    neighbour[40:80, 100:108] = True  # touches the object on its right
     valid = np.ones_like(mask)
     valid[:, 110:] = False  # no depth there: never added, a mask pixel without depth gives no point
-    grown = [_mask_error(mask, valid, np.random.default_rng(s)) for s in range(40)]
-    for g in grown:
-        assert (g >= mask).all(), "an error adds pixels, it never drops the object's own"
-        assert not (g & ~valid).any()
-    extra = [int((g & ~mask).sum()) for g in grown]
-    assert min(extra) > 0 and len(set(extra)) > 5, "every call errs, and by varying amounts"
-    # both kinds occur: a rim stays within 4 px of the mask, a blob reaches farther out on one side
+    errs = [_mask_error(mask, valid, np.random.default_rng(s), neighbours=lambda: [neighbour]) for s in range(120)]
+    assert all(not (e & ~valid).any() and not np.array_equal(e, mask) for e in errs), "every call errs, on depth"
+    grown = [e for e in errs if (e >= mask).all()]
+    shrunk = [e for e in errs if (e <= mask).all()]
+    assert len(grown) + len(shrunk) == len(errs), "an error adds pixels or takes them away, never both"
     band = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))).astype(bool)
-    rims = sum(not (g & ~band).any() for g in grown)
-    assert 0 < rims < len(grown)
+    rims = [e for e in grown if not (e & ~band).any() and (e & band & ~mask).sum() > 0.5 * (band & ~mask).sum()]
+    merged = [e for e in grown if (e & neighbour).sum() == neighbour.sum()]
+    blobs = [e for e in grown if (e & ~band).any() and not (e & neighbour).all()]
+    kept = [e.sum() / mask.sum() for e in shrunk]
+    eroded = [k for k in kept if k > 0.6 and k < 0.96]
+    cut = [e for e in shrunk if e.sum() < 0.81 * mask.sum()]
+    assert min(kept) >= 0.25, "a shrunk mask keeps at least a quarter of the object"
+    for name, kind in (("rim", rims), ("merge", merged), ("blob", blobs), ("erode", eroded), ("cut", cut)):
+        assert len(kind) >= 8, (name, len(kind))
+    # without neighbours there is nothing to merge with
+    alone = [_mask_error(mask, valid, np.random.default_rng(s)) for s in range(60)]
+    assert not any((e & neighbour).sum() == neighbour.sum() for e in alone)
 
 
 @pytest.mark.slow

@@ -93,17 +93,33 @@ def depth_segments(
     return out
 
 
-def named_segments(segments, probs: np.ndarray, min_conf: float) -> list[Instance]:
+def named_segments(
+    segments, probs: np.ndarray, min_conf: float, instances: list[Instance] = (), top_k: int = 1, cover_iou=0.5
+) -> list[Instance]:
     """Each segment as an Instance of the object class (1..C-1 of ``probs``, C x H x W softmax) with the
     highest mean probability over it, scored by that mean; a segment no class reaches ``min_conf`` on is left
-    out."""
+    out.
+
+    ``top_k`` > 1: a segment that none of ``instances`` covers (mask IoU >= ``cover_iou``, any class) is the
+    region that the segmentation missed or mislabelled. It becomes ``top_k`` Instances of one group, its
+    ``top_k`` most probable classes whatever their probability, and the pose stage keeps the class whose pose
+    explains it best (``PosePipeline.estimate``)."""
     out = []
+    group = 0
     for mask, (x0, y0, x1, y1), area in segments:
         sub = mask[y0:y1, x0:x1]
         mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
+        box = (x0, y0, x1, y1)
+        if top_k > 1:
+            seg = Instance(0, mask, box, 0.0, area)
+            if not any(mask_iou(i, seg) >= cover_iou for i in instances):
+                for c in np.argsort(-mean)[:top_k]:
+                    out.append(Instance(int(c) + 1, mask, box, float(mean[c]), area, group))
+                group += 1
+                continue
         c = int(np.argmax(mean))
         if mean[c] >= min_conf:
-            out.append(Instance(c + 1, mask, (x0, y0, x1, y1), float(mean[c]), area))
+            out.append(Instance(c + 1, mask, box, float(mean[c]), area))
     return out
 
 
@@ -114,6 +130,17 @@ def mask_iou(a: Instance, b: Instance) -> float:
         return 0.0
     inter = int(np.count_nonzero(a.mask[y0:y1, x0:x1] & b.mask[y0:y1, x0:x1]))
     return inter / (a.area + b.area - inter) if inter else 0.0
+
+
+def surest_of_groups(detections: list, groups: list[int], score) -> list:
+    """Of each group's detections (``groups[i]`` >= 0: detection i's group) the one with the highest
+    ``score(d)``; detections of no group (-1) all stay, in order."""
+    best: dict[int, int] = {}
+    for i, (d, g) in enumerate(zip(detections, groups, strict=True)):
+        if g >= 0 and (g not in best or score(d) > score(detections[best[g]])):
+            best[g] = i
+    keep = set(best.values())
+    return [d for i, (d, g) in enumerate(zip(detections, groups, strict=True)) if g < 0 or i in keep]
 
 
 def add_proposals(instances: list[Instance], segments: list[Instance], dup_iou: float = 0.8) -> list[Instance]:

@@ -69,6 +69,10 @@ class PipelineConfig:
     # segmentation's class probabilities, beside its instances; detections of one object then kept once
     # (model/inference/depth_segments.py)
     depth_proposals: bool = False
+    # with depth_proposals: a depth segment that no segmentation instance covers is posed as each of its this many
+    # most probable classes, and the surest pose kept (depth_segments.named_segments; 1 = its most probable
+    # class only, when that is at least seg_min_conf)
+    depth_proposal_classes: int = 1
 
     @classmethod
     def paper(cls, **overrides) -> PipelineConfig:
@@ -476,7 +480,8 @@ class PosePipeline:
 
             probs = torch.softmax(logits[0].detach().float(), 0).cpu().numpy()
             segments = depth_segments(depth_m, K, min_area=cfg.min_area, seed=cfg.seed)
-            out = add_proposals(out, named_segments(segments, probs, cfg.seg_min_conf))
+            named = named_segments(segments, probs, cfg.seg_min_conf, out, top_k=cfg.depth_proposal_classes)
+            out = add_proposals(out, named)
         self._lap("segmentation", t0)
         return out
 
@@ -622,7 +627,9 @@ class PosePipeline:
             self._lap("confidence", t0)
         if cfg.depth_proposals and self.model_points is not None:  # a SegNet instance and a depth segment of one
             # object: keep the surer pose
-            from .depth_segments import one_per_object
+            from .depth_segments import one_per_object, surest_of_groups
+
+            out = surest_of_groups(out, [inst.group for inst in kept], _duplicate_score)
 
             diameters = dict(zip(self.obj_ids, self.diameters, strict=True))
             out = one_per_object(out, diameters, _duplicate_score)

@@ -241,6 +241,8 @@ class Instance(NamedTuple):
     box: tuple[int, int, int, int]  # x0, y0, x1, y1, exclusive ends
     score: float  # mean probability of class_id over the mask
     area: int
+    # instances of one group are one region posed as several classes: estimate keeps the surest (-1: none)
+    group: int = -1
 
 
 def extract_instances(logits: torch.Tensor, min_area: int = 100, classes=None, min_conf: float = 0.6) -> list[Instance]:

@@ -33,10 +33,9 @@ class Augment:
     point_clip_m: float = 0.005
     occlusion: float = 0.0  # probability of pasting an occluder over part of the object
     background_swap: float = 0.0  # probability of replacing the background with noise texture
-    # probability of a predicted-mask-like error (beyond the paper): the ground-truth mask grown by a rim
-    # of 1-4 px, or bleeding onto a blob of what lies beside it (a neighbour, the table). Inference runs
-    # on the segmenter's masks, and the raw pose net trained on clean ones loses most on them
-    # (docs/training.md)
+    # probability of a predicted-mask-like error (beyond the paper; the kinds: _mask_error): grown, shrunk,
+    # cut to a part, bled onto what lies beside it or merged with a touching neighbour. Inference runs on
+    # the segmenter's masks, and a pose net trained on clean ones loses most on them (docs/training.md)
     mask_noise: float = 0.0
 
 
@@ -57,13 +56,49 @@ def color_jitter(rgb: np.ndarray, amount, rng: np.random.Generator) -> np.ndarra
     return img
 
 
-def _mask_error(mask: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``mask`` with a segmenter-like error: a rim of 1-4 px, or a blob beside it (on valid depth only)."""
-    if rng.random() < 0.5:
-        r = int(rng.integers(1, 5))
-        grown = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-        return grown.astype(bool) & valid
-    edge = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+MASK_ERRORS = ("rim", "blob", "erode", "cut", "merge")
+
+
+def _disc(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _mask_error(mask: np.ndarray, valid: np.ndarray, rng: np.random.Generator, neighbours=None) -> np.ndarray:
+    """``mask`` with one segmenter-like error, on valid depth only; ``neighbours()`` gives the frame's other
+    instances' visible masks (for "merge"). The errors (MASK_ERRORS), one drawn uniformly:
+
+    - rim: grown by 1-4 px; blob: bleeding onto an ellipse beside it (a neighbour, the table);
+    - erode: shrunk by 1-4 px (kept whole if that would leave under a quarter of it);
+    - cut: only the part on one side of a line through it, 30-80% of its pixels (a region split between
+      classes: the most common failure under shift, docs/training.md);
+    - merge: joined with a neighbour that touches it (a blob when none does).
+    """
+    kinds = MASK_ERRORS if neighbours is not None else MASK_ERRORS[:-1]
+    kind = kinds[int(rng.integers(len(kinds)))]
+    m8 = mask.astype(np.uint8)
+    if kind == "rim":
+        return cv2.dilate(m8, _disc(int(rng.integers(1, 5)))).astype(bool) & valid
+    if kind == "erode":
+        eroded = cv2.erode(m8, _disc(int(rng.integers(1, 5)))).astype(bool)
+        if eroded.sum() >= 0.25 * mask.sum():
+            return eroded
+        kind = "cut"
+    if kind == "cut":
+        ys, xs = np.nonzero(mask)
+        if len(ys) >= 8:
+            a = rng.uniform(0, np.pi)
+            proj = (xs - xs.mean()) * np.cos(a) + (ys - ys.mean()) * np.sin(a)
+            keep = proj <= np.quantile(proj, rng.uniform(0.3, 0.8))
+            out = np.zeros_like(mask)
+            out[ys[keep], xs[keep]] = True
+            return out
+        kind = "blob"
+    if kind == "merge":
+        near = cv2.dilate(m8, _disc(3)).astype(bool)
+        touching = [n for n in neighbours() if (n & near & ~mask).any()]
+        if touching:
+            return (mask | touching[int(rng.integers(len(touching)))]) & valid
+    edge = mask & ~cv2.erode(m8, np.ones((3, 3), np.uint8)).astype(bool)
     ys, xs = np.nonzero(edge if edge.any() else mask)
     i = rng.integers(len(ys))
     r = max(3, int(np.sqrt(mask.sum()) * rng.uniform(0.15, 0.4)))
@@ -180,7 +215,13 @@ class PoseSamples(Dataset):
             if aug.occlusion and rng.random() < aug.occlusion:
                 rgb, depth, mask = _occlude(rgb, depth, mask, rng)
             if aug.mask_noise and rng.random() < aug.mask_noise:
-                mask = _mask_error(mask, depth > 0, rng)
+                others = [j for j in range(len(self.ds.gt(scene_id, im_id))) if j != k]
+                mask = _mask_error(
+                    mask,
+                    depth > 0,
+                    rng,
+                    neighbours=lambda: [self.ds.mask(scene_id, im_id, j, visible=True) for j in others],
+                )
             if aug.color_jitter:
                 rgb = color_jitter(rgb, aug.color_jitter, rng)
         inp = make_pose_input(
