@@ -115,6 +115,8 @@
     hypotheses_per_detection: 1
     # detection: depth regions above the support plane, named by the segmentation, join its proposals
     depth_proposals: false
+    # detection: an uncovered depth region is posed as each of its this many most probable objects
+    depth_proposal_classes: 1
     # instance ids: a published instance continues the last frames' instance within this many diameters
     id_gate: 0.5
     # instance ids: an instance unseen for longer than this [s] is forgotten

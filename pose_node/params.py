@@ -370,6 +370,14 @@ PARAMS: tuple[Param, ...] = (
         "kept once; needs a confidence fitted for it (rgbd-pose calibrate --param depth_proposals=true; "
         'docs/robustness.md, "Proposal masks and depth proposals")',
     ),
+    _from(
+        "pipeline.depth_proposal_classes",
+        "depth_proposal_classes",
+        "detection, with depth_proposals: a depth region that no segmentation instance covers is posed as each of "
+        "its this many most probable objects and the surest pose kept (1: only its most probable object, when "
+        "at least seg_min_conf); each costs a pose estimate",
+        range=(1, 8),
+    ),
     Param(
         "id_gate",
         0.5,
