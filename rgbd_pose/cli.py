@@ -255,6 +255,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"rgbd-pose evaluate: error: {exc}", file=sys.stderr)
         return 2
+    if args.mask_bands:
+        from model.offline.evaluate import mask_bands, mask_bands_table
+
+        vf = args.min_visib_fract
+        b = mask_bands(
+            args.checkpoint,
+            args.data,
+            args.split,
+            args.out,
+            args.device,
+            args.max_frames,
+            config=pipeline_config(get),
+            min_visib_fract=vf,
+        )
+        print(mask_bands_table(b), end="")
+        print(f"wrote {args.out}/mask_bands.json")
+        return 0 if b["instances"] else 1
     m = evaluate(
         args.checkpoint,
         args.data,
@@ -622,6 +639,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="count only the detections pose_node would "
         "publish (max_sigma, min_inlier_ratio, min_seg_score, min_confidence: the node's defaults or "
         "--param's): what the node publishes",
+    )
+    p.add_argument(
+        "--mask-bands",
+        action="store_true",
+        help="instead: pose each instance with its true class from its true mask, its best SegNet proposal "
+        "and its best depth segment, grouped by that proposal's IoU (writes mask_bands.json; three pose "
+        "estimates per instance)",
     )
     p.set_defaults(func=_cmd_evaluate)
 

@@ -48,6 +48,8 @@ FLOOR_RECALL = 0.40
 CEILING_FALSE_PER_IMAGE = 1.2
 FLOOR_PUBLISHED = 40
 FLOOR_PUBLISHED_RIGHT = 0.62  # of the published poses, the fraction with ADD(-S) < 0.1 d
+# what the first stage costs: true-mask pooled ADD(-S) minus end-to-end pooled ADD(-S), on the same split
+CEILING_GAP_TO_TRUE_MASKS = 0.45
 # the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma, per
 # axis. A Gaussian gives 68%. Measured over the six seeds (118-363 samples per axis), end to end: lateral
 # 0.42-0.54, depth 0.66-0.72, rotation 0.43-0.53; with true masks: 0.63-0.72, 0.55-0.65, 0.48-0.52. On seed 5950,
@@ -100,26 +102,51 @@ def _coverage_in_band(cov, run: str) -> None:
         assert lo <= c["within_1sigma"] <= hi, (run, name, c)
 
 
-def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
+@pytest.fixture(scope="module")
+def end_to_end(shifted, tmp_path_factory):
+    """The shipped checkpoint on the split as the node runs it: (metrics, output folder)."""
+    out = tmp_path_factory.mktemp("e2e")
     get = default_params()
     m = evaluate(
         checkpoint(),
         shifted,
         "ci_shifted",
-        tmp_path / "e2e",
+        out,
         progress=False,
         config=pipeline_config(get),
         min_visib_fract=MIN_VISIB,
         publish=publish_thresholds(get),
     )
+    return m, out
+
+
+@pytest.fixture(scope="module")
+def true_masks(shifted, tmp_path_factory):
+    """The pose stage alone, on the true visible masks: (metrics, output folder)."""
+    out = tmp_path_factory.mktemp("gt")
+    m = evaluate(
+        checkpoint(),
+        shifted,
+        "ci_shifted",
+        out,
+        gt_masks=True,
+        progress=False,
+        config=pipeline_config(default_params()),
+        min_visib_fract=MIN_VISIB,
+    )
+    return m, out
+
+
+def test_the_shipped_checkpoint_holds_under_shift_end_to_end(end_to_end):
+    m, out = end_to_end
     assert m["instances"] >= 100
     fs = m["first_stage"]
-    with open(tmp_path / "e2e" / "detections.csv") as fh:
+    with open(out / "detections.csv") as fh:
         published = [r["pose_right"] == "1" for r in csv.DictReader(fh) if r["first_stage"] != "ignored"]
     right = sum(published) / max(len(published), 1)
     cov, masks = m["covariance"], m["mask_quality"]["all"]
     print(
-        f"shifted split, end to end: poses checksum {poses_checksum(tmp_path / 'e2e')}; {m['instances']} instances, "
+        f"shifted split, end to end: poses checksum {poses_checksum(out)}; {m['instances']} instances, "
         f"pooled ADD(-S) {_pooled(m):.3f}, mean recall {fs['mean_recall']:.3f}, false/image "
         f"{fs['false_detections_per_image']:.2f}; {len(published)} poses published, {100 * right:.1f}% right; "
         f"proposal masks: best IoU >= 0.5 for {100 * masks['iou_at_least_0.5']:.1f}%, >= 0.8 for "
@@ -133,22 +160,20 @@ def test_the_shipped_checkpoint_holds_under_shift_end_to_end(shifted, tmp_path):
     _coverage_in_band(cov, "end to end")
 
 
-def test_the_shipped_pose_stage_holds_under_shift(shifted, tmp_path):
-    m = evaluate(
-        checkpoint(),
-        shifted,
-        "ci_shifted",
-        tmp_path / "gt",
-        gt_masks=True,
-        progress=False,
-        config=pipeline_config(default_params()),
-        min_visib_fract=MIN_VISIB,
-    )
+def test_the_shipped_pose_stage_holds_under_shift(true_masks):
+    m, out = true_masks
     cov = m["covariance"]
     print(
-        f"shifted split, true masks: poses checksum {poses_checksum(tmp_path / 'gt')}; pooled ADD(-S) "
+        f"shifted split, true masks: poses checksum {poses_checksum(out)}; pooled ADD(-S) "
         f"{_pooled(m):.3f}; covariance {cov}"
     )
     assert _pooled(m) >= FLOOR_TRUE_MASKS
     assert cov is not None and all(c["samples"] >= 100 for c in cov["components"].values())
     _coverage_in_band(cov, "true masks")  # every instance: most of them shifted, some hard
+
+
+def test_end_to_end_stays_within_its_gap_to_the_true_masks(end_to_end, true_masks):
+    """What the first stage costs: the pose stage on the true masks against the whole pipeline."""
+    gap = _pooled(true_masks[0]) - _pooled(end_to_end[0])
+    print(f"shifted split: true masks - end to end = {gap:.3f} pooled ADD(-S)")
+    assert gap <= CEILING_GAP_TO_TRUE_MASKS

@@ -354,3 +354,21 @@ def test_the_object_set_symmetry_wins_over_the_datasets_models_info(tiny_data):
     assert ds.symmetry_overrides == [flip] and ds.symmetric[flip] == declared[flip]
     k = next(i for i, (s, im, j) in enumerate(ds.items) if ds.ds.gt(s, im)[j].obj_id == flip)
     assert bool(ds[k]["symmetric"]) == declared[flip]
+
+
+def test_evaluate_mask_bands_poses_each_instance_from_its_true_mask_and_its_proposals(tiny_data, tmp_path):
+    """In distribution the shipped checkpoint's pose stage is right from most true masks; every scored instance
+    lands in one band, and the proposals do not beat the true masks by more than chance."""
+    from rgbd_pose.cli import main
+
+    out = tmp_path / "bands"
+    args = ["evaluate", "--checkpoint", "checkpoints/demo", "--data", str(tiny_data), "--split", "train"]
+    assert main([*args, "--out", str(out), "--mask-bands", "--max-frames", "2", "--min-visib-fract", "0.3"]) == 0
+    b = json.loads((out / "mask_bands.json").read_text())
+    rows = b["instances_per_row"]
+    assert b["instances"] == len(rows) >= 4 and sum(x["instances"] for x in b["bands"]) == len(rows)
+    assert b["right_from_true"] >= 0.6, b["right_from_true"]
+    assert all(0.0 <= r["iou"] <= 1.0 and 0.0 <= r["depth_segment_iou"] <= 1.0 for r in rows)
+    assert sum(r["proposal"] and not r["true"] for r in rows) <= max(1, len(rows) // 4)
+    good = [r for r in rows if r["iou"] >= 0.8]
+    assert good and sum(r["proposal"] for r in good) >= 0.5 * len(good)

@@ -103,7 +103,9 @@ def named_segments(
     ``top_k`` > 1: a segment that none of ``instances`` covers (mask IoU >= ``cover_iou``, any class) is the
     region that the segmentation missed or mislabelled. It becomes ``top_k`` Instances of one group, its
     ``top_k`` most probable classes whatever their probability, and the pose stage keeps the class whose pose
-    explains it best (``PosePipeline.estimate``)."""
+    explains it best (``PosePipeline.estimate``). Their score is the segment's objectness (1 - its mean
+    background probability), the same for each: the segmentation says how sure it is that an object is there,
+    and the fit says which."""
     out = []
     group = 0
     for mask, (x0, y0, x1, y1), area in segments:
@@ -113,8 +115,9 @@ def named_segments(
         if top_k > 1:
             seg = Instance(0, mask, box, 0.0, area)
             if not any(mask_iou(i, seg) >= cover_iou for i in instances):
+                objectness = 1.0 - float(probs[0, y0:y1, x0:x1][sub].mean())
                 for c in np.argsort(-mean)[:top_k]:
-                    out.append(Instance(int(c) + 1, mask, box, float(mean[c]), area, group))
+                    out.append(Instance(int(c) + 1, mask, box, objectness, area, group))
                 group += 1
                 continue
         c = int(np.argmax(mean))

@@ -36,6 +36,7 @@ that no proposal reaches (best IoU < 0.5).
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from dataclasses import asdict
@@ -631,3 +632,122 @@ def plot_curves(records: list[dict], objects: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+MASK_BANDS = (0.0, 0.5, 0.7, 0.8, 0.9, 1.0)  # edges of the proposal-IoU bands of mask_bands
+
+
+def mask_bands(
+    ckpt_dir,
+    data,
+    split: str,
+    out,
+    device: str = "cpu",
+    max_frames: int | None = None,
+    progress: bool = True,
+    config: PipelineConfig | None = None,
+    min_visib_fract: float = 0.3,
+) -> dict:
+    """Where the end-to-end accuracy goes: each scored instance posed three times with its true class, from
+    its true visible mask, from its best SegNet proposal (by mask IoU, any class) and from its best depth
+    segment (model/inference/depth_segments.py), grouped by the best SegNet proposal's IoU.
+
+    The true class factors out the naming and the instance rule: the bands say what a mask of that quality
+    costs the pose stage, and the instances below IoU 0.5 what no proposal of the SegNet reaches. Writes and
+    returns ``mask_bands.json``: per band the instance count and the fraction right (ADD(-S) < 0.1 d) from each
+    mask, with each depth segment's share at IoU >= 0.5.
+    """
+    from tqdm import tqdm
+
+    from ..inference.depth_segments import depth_segments
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = config or PipelineConfig()
+    pipe = PosePipeline.from_checkpoint(ckpt_dir, config, device, segmentation=True)
+    if pipe.seg_net is None:
+        raise ValueError(f"{ckpt_dir} has no seg.pt: mask bands compare its proposals with the true masks")
+    objects = {o.obj_id: o for o in pipe.objects}
+    obj_ids = [o.obj_id for o in pipe.objects]
+    ds = BopDataset(data, split)
+    rows = []
+
+    def best(m, masks):
+        n, top, top_iou = int(m.sum()), None, 0.0
+        for pm, area in masks:
+            inter = int(np.count_nonzero(m & pm))
+            iou = inter / (n + area - inter) if inter else 0.0
+            if iou > top_iou:
+                top, top_iou = pm, iou
+        return top, top_iou
+
+    for scene_id, im_id in tqdm(ds.frames()[: max_frames or None], desc="mask bands", disable=not progress):
+        frame = ds.frame(scene_id, im_id)
+        proposals = [(p.mask, p.area) for p in pipe.segment(frame.rgb, frame.depth_m, frame.K)]
+        segments = [(m, a) for m, _, a in depth_segments(frame.depth_m, frame.K, min_area=config.min_area)]
+        gts = ds.gt(scene_id, im_id)  # after inference
+        visib = visib_fractions(ds, scene_id, im_id)
+        for k, g in enumerate(gts):
+            if g.obj_id not in objects or (visib is not None and visib[k] < min_visib_fract):
+                continue
+            true = ds.mask(scene_id, im_id, k, visible=True)
+            if not true.any():
+                continue
+            seg, seg_iou = best(true, proposals)
+            dseg, dseg_iou = best(true, segments)
+            row = {"obj_id": g.obj_id, "iou": seg_iou, "depth_segment_iou": dseg_iou}
+            for name, m in (("true", true), ("proposal", seg), ("depth_segment", dseg)):
+                right = False
+                if m is not None:
+                    inst = Instance(obj_ids.index(g.obj_id) + 1, m, mask_box(m), 1.0, int(m.sum()))
+                    dets, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, [inst])
+                    right = bool(dets) and not dets[0].degenerate and pose_right(dets[0], g, objects)
+                row[name] = right
+            rows.append(row)
+    bands = []
+    for lo, hi in itertools.pairwise(MASK_BANDS):
+        rs = [r for r in rows if lo <= r["iou"] < hi or (hi == MASK_BANDS[-1] and r["iou"] == hi)]
+        bands.append(
+            {
+                "iou": [lo, hi],
+                "instances": len(rs),
+                **{
+                    f"right_from_{name}": (float(np.mean([r[name] for r in rs])) if rs else None)
+                    for name in ("true", "proposal", "depth_segment")
+                },
+                "depth_segment_iou_at_least_0.5": (
+                    float(np.mean([r["depth_segment_iou"] >= 0.5 for r in rs])) if rs else None
+                ),
+            }
+        )
+    summary = {
+        "instances": len(rows),
+        **{f"right_from_{n}": float(np.mean([r[n] for r in rows])) if rows else None for n in ("true", "proposal")},
+        "bands": bands,
+        "min_visib_fract": min_visib_fract,
+        "instances_per_row": rows,
+    }
+    (out / "mask_bands.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def mask_bands_table(summary: dict) -> str:
+    """Markdown: one row per proposal-IoU band of :func:`mask_bands`."""
+    lines = [
+        f"{summary['instances']} instances; right from the true masks "
+        f"{100 * (summary['right_from_true'] or 0):.1f}%, from the best proposals (true class) "
+        f"{100 * (summary['right_from_proposal'] or 0):.1f}%",
+        "",
+        "| best proposal IoU | instances | right: true mask | best proposal | best depth segment "
+        "| depth segment IoU >= 0.5 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for b in summary["bands"]:
+        if not b["instances"]:
+            continue
+        lines.append(
+            f"| {b['iou'][0]:.1f}-{b['iou'][1]:.1f} | {b['instances']} | {100 * b['right_from_true']:.1f}% | "
+            f"{100 * b['right_from_proposal']:.1f}% | {100 * b['right_from_depth_segment']:.1f}% | "
+            f"{100 * b['depth_segment_iou_at_least_0.5']:.0f}% |"
+        )
+    return "\n".join(lines) + "\n"
