@@ -113,10 +113,10 @@
     track_min_inlier_fraction: 0.6
     # poses per instance in ~/detections: the kept one, then distinct next-best ones with their confidence
     hypotheses_per_detection: 1
-    # detection: depth regions above the support plane, named by the segmentation, join its proposals
-    depth_proposals: false
-    # detection: an uncovered depth region is posed as each of its this many most probable objects
-    depth_proposal_classes: 1
+    # detection: depth regions above the support plane that the segmentation leaves out join its proposals
+    depth_proposals: true
+    # detection: such a region is posed as each of its this many most probable objects, the surest kept
+    depth_proposal_classes: 4
     # instance ids: a published instance continues the last frames' instance within this many diameters
     id_gate: 0.5
     # instance ids: an instance unseen for longer than this [s] is forgotten

@@ -365,17 +365,17 @@ PARAMS: tuple[Param, ...] = (
     _from(
         "pipeline.depth_proposals",
         "depth_proposals",
-        "detection: regions of the depth above the support plane, split at depth jumps and named by the "
-        "segmentation's class probabilities, join its instances as proposals, and detections of one object are "
-        "kept once; needs a confidence fitted for it (rgbd-pose calibrate --param depth_proposals=true; "
+        "detection: regions of the depth above the support plane, split at depth jumps, that no segmentation "
+        "instance covers join its instances as proposals (what it missed, or cut up and mislabelled), and "
+        "detections of one object are kept once; the confidence is fitted with them (rgbd-pose calibrate; "
         'docs/robustness.md, "Proposal masks and depth proposals")',
     ),
     _from(
         "pipeline.depth_proposal_classes",
         "depth_proposal_classes",
-        "detection, with depth_proposals: a depth region that no segmentation instance covers is posed as each of "
-        "its this many most probable objects and the surest pose kept (1: only its most probable object, when "
-        "at least seg_min_conf); each costs a pose estimate",
+        "detection, with depth_proposals: such a region is posed as each of its this many most probable objects "
+        "(a quick verification each) and the surest pose kept, scored by how sure the segmentation is that an "
+        "object is there; 1: only its most probable object, when at least seg_min_conf",
         range=(1, 8),
     ),
     Param(

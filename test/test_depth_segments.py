@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from model.inference.depth_segments import (
-    add_proposals,
     depth_segments,
     named_segments,
     one_per_object,
@@ -63,11 +62,12 @@ def test_a_segment_that_no_instance_covers_is_posed_as_its_top_classes_in_one_gr
     probs[:, 50:90, 70:110] = np.array([0.8, 0.05, 0.0, 0.15])[:, None, None]  # B: the SegNet saw background
     a_covered = [Instance(1, segs[0][0], segs[0][1], 0.5, segs[0][2])]
     named = named_segments(segs, probs, min_conf=0.35, instances=a_covered, top_k=2)
-    # A is covered: named as before, in no group; B is uncovered: its two most probable object classes, one group
-    assert [(n.class_id, n.group) for n in named] == [(1, -1), (3, 0), (1, 0)]
-    assert named[1].mask is named[2].mask and named[1].score == pytest.approx(0.15, abs=1e-4)
-    # top_k = 1 is the plain naming, whatever the instances
-    assert [(n.class_id, n.group) for n in named_segments(segs, probs, 0.35, a_covered)] == [(1, -1)]
+    # A is covered: no proposal; B is not: its two most probable object classes, one group, scored by objectness
+    assert [(n.class_id, n.group) for n in named] == [(3, 0), (1, 0)]
+    assert named[0].mask is named[1].mask and named[0].score == pytest.approx(0.2, abs=1e-4)
+    # top_k = 1: B's most probable class only when it reaches min_conf (0.15 does not)
+    assert named_segments(segs, probs, 0.35, a_covered) == []
+    assert [(n.class_id, n.group) for n in named_segments(segs, probs, 0.1, a_covered)] == [(3, -1)]
 
 
 def test_of_each_group_the_surest_detection_stays_and_the_ungrouped_all_stay():
@@ -82,11 +82,32 @@ def _inst(class_id, x0, x1, score=0.9):
     return Instance(class_id, m, (x0, 40, x1, 80), score, int(m.sum()))
 
 
-def test_a_segment_that_an_instance_of_its_class_already_covers_is_left_out():
-    seg_a, seg_b = _inst(1, 30, 70), _inst(1, 100, 140)
-    segnet = [_inst(1, 31, 70), _inst(2, 100, 140)]  # A almost exactly; B named as another class
-    out = add_proposals(segnet, [seg_a, seg_b], dup_iou=0.8)
-    assert out[:2] == segnet and out[2:] == [seg_b]
+def test_a_segment_that_the_instances_already_cover_is_no_proposal():
+    segs = depth_segments(_table_scene(), K, min_area=50)
+    a_mask, a_box, a_area = next(sg for sg in segs if sg[1][0] == 30)
+    probs = np.zeros((4, H, W), np.float32)
+    probs[0] = 1.0
+    probs[:, 40:80, 30:70] = np.array([0.1, 0.9, 0.0, 0.0])[:, None, None]
+    probs[:, 50:90, 70:110] = np.array([0.1, 0.0, 0.9, 0.0])[:, None, None]
+    assert [n.class_id for n in named_segments(segs, probs, 0.35)] == [1, 2]
+    # an instance of any class that covers A (IoU >= 0.5; here its lower 25 rows, IoU 0.6) leaves A out
+    half = a_mask.copy()
+    half[:55] = False
+    cover = Instance(3, half, (30, 55, 70, 80), 0.5, int(half.sum()))
+    assert [n.class_id for n in named_segments(segs, probs, 0.35, [cover])] == [2]
+    # A and B as one depth region (same depth): two sure instances, each most of it, cover it
+    depth = _table_scene()
+    depth[50:90, 70:110] += 0.04
+    depth[40:80, 30:70] = depth[40:80, 30:70]  # unchanged: A's and B's surfaces now meet without a jump
+    merged = [sg for sg in depth_segments(depth, K, min_area=50) if sg[2] > 2500]
+    assert len(merged) == 1
+    ia = Instance(1, a_mask, a_box, 0.9, a_area)
+    b_mask = np.zeros((H, W), bool)
+    b_mask[50:86, 70:110] = True  # IoU 0.45 with the region: neither instance covers it alone
+    ib = Instance(2, b_mask, (70, 50, 110, 86), 0.9, int(b_mask.sum()))
+    assert named_segments(merged, probs, 0.35, [ia, ib], top_k=2) == []
+    unsure = [ia._replace(score=0.5), ib._replace(score=0.5)]  # a region split between two unsure labels
+    assert len(named_segments(merged, probs, 0.35, unsure, top_k=2)) == 2
 
 
 def test_one_detection_per_object_keeps_the_surer_of_two_close_ones():
@@ -96,6 +117,38 @@ def test_one_detection_per_object_keeps_the_surer_of_two_close_ones():
     dets = [det(1, 0.0, 0.4), det(1, 0.01, 0.9), det(1, 0.2, 0.3), det(2, 0.0, 0.5)]
     kept = one_per_object(dets, {1: 0.1, 2: 0.1}, score=lambda d: d.score)
     assert kept == [dets[1], dets[2], dets[3]]  # 1 cm apart (< 0.3 x 10 cm): one; 20 cm: another; other object
+
+
+def test_the_pipeline_names_a_region_that_the_segnet_missed_by_the_fit_of_each_class():
+    """The shipped checkpoint on the benchmark frame (8 objects, each with its own class): one SegNet instance is
+    taken away and its depth segment is offered as every class, in one group. The pose stage keeps one
+    detection of the group, of the object that is there, where the SegNet's instance put it."""
+    from dataclasses import replace
+
+    from node_harness import demo_checkpoint
+
+    from model.inference.depth_segments import mask_iou
+    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from rgbd_pose.bench import bench_frame
+
+    f, _ = bench_frame()
+    pipe = PosePipeline.from_checkpoint(demo_checkpoint(), PipelineConfig(), "cpu")
+    segnet = pipe.segment(f.rgb, f.depth_m, f.K)
+    full, _ = pipe.estimate(f.rgb, f.depth_m, f.K, segnet)
+    segments = [Instance(0, m, b, 0.0, a) for m, b, a in depth_segments(f.depth_m, f.K)]
+    pairs = sorted(((mask_iou(i, sg), k, sg) for k, i in enumerate(segnet) for sg in segments), key=lambda x: -x[0])
+    iou, k, seg = pairs[0]
+    assert iou >= 0.8
+    missed = segnet[k]
+    group = [Instance(c, seg.mask, seg.box, 0.9, seg.area, 0) for c in range(1, len(pipe.obj_ids) + 1)]
+    cfg = replace(pipe.cfg, depth_proposals=True, depth_proposal_classes=len(pipe.obj_ids))
+    dets, _ = pipe.estimate(f.rgb, f.depth_m, f.K, segnet[:k] + segnet[k + 1 :] + group, config=cfg)
+    from_group = [d for d in dets if d.box == seg.box]
+    assert len(from_group) == 1 and from_group[0].obj_id == pipe.obj_ids[missed.class_id - 1]
+    ref = next(d for d in full if d.obj_id == from_group[0].obj_id)
+    diameter = pipe.diameters[missed.class_id - 1]
+    assert np.linalg.norm(from_group[0].t_m2c - ref.t_m2c) < 0.1 * diameter
+    assert "proposal_classes" in pipe.last_timings
 
 
 def _close_pairs(dets, diameters) -> int:
@@ -108,9 +161,9 @@ def _close_pairs(dets, diameters) -> int:
     )
 
 
-def test_the_pipeline_with_depth_proposals_adds_proposals_and_keeps_one_pose_per_object():
-    """The shipped checkpoint on the benchmark frame (8 objects): the proposals are the SegNet's and then depth
-    segments; estimated as they are, some objects get two poses at one place; with depth_proposals, one."""
+def test_on_a_frame_the_segnet_covers_depth_proposals_add_nothing_and_keep_one_pose_per_object():
+    """The benchmark frame in distribution: every depth segment is one SegNet instance or touching ones that it
+    proposes whole, so depth proposals add no pose estimate and no second pose of an object."""
     from dataclasses import replace
 
     from node_harness import demo_checkpoint
@@ -121,15 +174,9 @@ def test_the_pipeline_with_depth_proposals_adds_proposals_and_keeps_one_pose_per
     f, _ = bench_frame()
     pipe = PosePipeline.from_checkpoint(demo_checkpoint(), PipelineConfig(), "cpu")
     off = pipe.segment(f.rgb, f.depth_m, f.K)
-    pipe.cfg = replace(pipe.cfg, depth_proposals=True)
+    pipe.cfg = replace(pipe.cfg, depth_proposals=True, depth_proposal_classes=4)
     on = pipe.segment(f.rgb, f.depth_m, f.K)
-    assert len(on) > len(off) and all(
-        a.class_id == b.class_id and np.array_equal(a.mask, b.mask) for a, b in zip(on, off, strict=False)
-    )
+    assert [(i.class_id, i.box) for i in on] == [(i.class_id, i.box) for i in off]
     diameters = dict(zip(pipe.obj_ids, pipe.diameters, strict=True))
-    pipe.cfg = replace(pipe.cfg, depth_proposals=False)
-    every, _ = pipe.estimate(f.rgb, f.depth_m, f.K, on)
-    assert len(every) == len(on) and _close_pairs(every, diameters) >= 1
-    pipe.cfg = replace(pipe.cfg, depth_proposals=True)
     kept, _ = pipe.estimate(f.rgb, f.depth_m, f.K)
-    assert len(off) <= len(kept) < len(every) and _close_pairs(kept, diameters) == 0
+    assert len(kept) == len(off) and _close_pairs(kept, diameters) == 0

@@ -6,13 +6,15 @@ object's. The depth sees whole surfaces instead. :func:`depth_segments` removes 
 support surface: a RANSAC plane fit on a subsample of the points, everything within ``plane_tol`` of it or
 behind it), splits the rest at depth jumps (a pixel farther than a neighbour by more than ``rel_jump`` x its
 depth is cut, so the nearer surface keeps its rim) and returns the connected regions. :func:`named_segments`
-gives each region the object class with the highest mean probability over it (the SegNet's softmax), when
-that mean reaches ``min_conf``: a distractor or a patch of floor, which no class claims, is no proposal.
-:func:`add_proposals` joins them to the SegNet's instances, leaving out a region that one of them already
-covers (mask IoU >= ``dup_iou`` with an instance of its class).
+keeps the regions that no SegNet instance covers (what it missed, or cut up and mislabelled) and names them:
+by the class with the highest mean SegNet probability over the region, or, with ``top_k`` > 1, as each of its
+``top_k`` most probable classes in one group, of which the pose stage keeps the surest
+(:func:`surest_of_groups`): where the segmentation cannot name a region, the fit of each candidate's model at
+its pose does.
 
-Two proposals of one object then give two detections; ``PosePipeline.estimate`` keeps the more confident of
-detections of one object whose centres are closer than ``DUPLICATE_DIAMETERS`` x its diameter.
+A SegNet fragment and the region around it can still give two detections of one object;
+``PosePipeline.estimate`` keeps the more confident of detections of one object whose centres are closer than
+``DUPLICATE_DIAMETERS`` x its diameter (:func:`one_per_object`).
 
 No ROS, no torch: numpy and OpenCV on the frame's arrays, deterministic for a given ``seed``.
 """
@@ -28,23 +30,21 @@ DUPLICATE_DIAMETERS = 0.3  # detections of one object closer than this x its dia
 
 
 def _support_plane(points: np.ndarray, rng: np.random.Generator, iters: int, tol: float):
-    """(unit normal towards the camera, offset) of the plane with the most of ``points`` within ``tol``."""
-    best, best_n = None, 0
-    n = len(points)
-    for _ in range(iters):
-        a, b, c = points[rng.integers(0, n, 3)]
-        normal = np.cross(b - a, c - a)
-        length = np.linalg.norm(normal)
-        if length < 1e-12:
-            continue
-        normal /= length
-        offset = -float(normal @ a)
-        inliers = int(np.count_nonzero(np.abs(points @ normal + offset) < tol))
-        if inliers > best_n:
-            best, best_n = (normal, offset), inliers
-    if best is None:
+    """(unit normal towards the camera, offset) of the plane with the most of ``points`` within ``tol``: ``iters``
+    planes through three random points, scored at once."""
+    if len(points) < 3:
         return None
-    normal, offset = best
+    a, b, c = (points[rng.integers(0, len(points), iters)] for _ in range(3))
+    normal = np.cross(b - a, c - a)
+    length = np.linalg.norm(normal, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        return None
+    normal = normal[ok] / length[ok, None]
+    offset = -np.einsum("ij,ij->i", normal, a[ok])
+    inliers = np.count_nonzero(np.abs(points @ normal.T + offset) < tol, axis=0)
+    k = int(np.argmax(inliers))
+    normal, offset = normal[k], float(offset[k])
     if normal[2] > 0:  # the camera looks along +z: the side facing it has a negative z component
         normal, offset = -normal, -offset
     return normal, offset
@@ -66,18 +66,21 @@ def depth_segments(
     valid = depth_m > 0
     if np.count_nonzero(valid) < 3:
         return []
-    v, u = np.mgrid[0:H, 0:W]
-    z = depth_m.astype(np.float64)
-    points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
+    z = depth_m.astype(np.float32)
+    ray_u = ((np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0])[None, :]  # x / z of each column
+    ray_v = ((np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1])[:, None]  # y / z of each row
     rng = np.random.default_rng(seed)
-    measured = points[valid]
-    plane = _support_plane(
-        measured[rng.integers(0, len(measured), min(sample, len(measured)))], rng, plane_iters, plane_tol
-    )
+    idx = np.flatnonzero(valid)
+    idx = idx[rng.integers(0, len(idx), min(sample, len(idx)))]
+    r, c = np.divmod(idx, W)
+    zs = z.ravel()[idx].astype(np.float64)
+    sampled = np.stack([ray_u[0, c] * zs, ray_v[r, 0] * zs, zs], -1)
+    plane = _support_plane(sampled, rng, plane_iters, plane_tol)
     fg = valid.copy()
     if plane is not None:
-        normal, offset = plane
-        fg &= points @ normal + offset > plane_tol  # in front of the plane, off it
+        (nx, ny, nz), offset = plane
+        height = z * (nx * ray_u + ny * ray_v + nz) + offset  # signed distance of each pixel's point from the plane
+        fg &= height > plane_tol  # in front of the plane, off it
     padded = np.pad(z, 1, mode="edge")
     jump = np.zeros_like(valid)
     for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
@@ -94,32 +97,47 @@ def depth_segments(
 
 
 def named_segments(
-    segments, probs: np.ndarray, min_conf: float, instances: list[Instance] = (), top_k: int = 1, cover_iou=0.5
+    segments,
+    probs: np.ndarray,
+    min_conf: float,
+    instances: list[Instance] = (),
+    top_k: int = 1,
+    cover_iou: float = 0.5,
+    sure_score: float = 0.8,
+    sure_cover: float = 0.8,
 ) -> list[Instance]:
-    """Each segment as an Instance of the object class (1..C-1 of ``probs``, C x H x W softmax) with the
-    highest mean probability over it, scored by that mean; a segment no class reaches ``min_conf`` on is left
-    out.
+    """Proposals of the segments that ``instances`` (the segmentation's) leave out.
 
-    ``top_k`` > 1: a segment that none of ``instances`` covers (mask IoU >= ``cover_iou``, any class) is the
-    region that the segmentation missed or mislabelled. It becomes ``top_k`` Instances of one group, its
-    ``top_k`` most probable classes whatever their probability, and the pose stage keeps the class whose pose
-    explains it best (``PosePipeline.estimate``). Their score is the segment's objectness (1 - its mean
-    background probability), the same for each: the segmentation says how sure it is that an object is there,
-    and the fit says which."""
+    - A segment that an instance covers (mask IoU >= ``cover_iou``, any class) is an object that the
+      segmentation proposes already: no proposal. Posing it again costs a full pose estimate, on every frame.
+    - So is one that lies for ``sure_cover`` or more inside instances scored ``sure_score`` or more: touching
+      objects in one depth region, each proposed whole.
+    - Any other is a region that the segmentation missed, or cut up and mislabelled. With ``top_k`` = 1 it is
+      an Instance of the object class (1..C-1 of ``probs``, C x H x W softmax) with the highest mean probability
+      over it, scored by that mean, when that reaches ``min_conf`` (a distractor or a patch of floor, which no
+      class claims, is no proposal). With ``top_k`` > 1 it is ``top_k`` Instances of one group, its most probable
+      classes whatever their probability, each scored by the segment's objectness (1 - its mean background
+      probability): the segmentation says how sure it is that an object is there, and the pose stage keeps the
+      class whose pose explains the segment best (``PosePipeline.estimate``)."""
     out = []
     group = 0
+    sure = np.zeros(probs.shape[1:], bool)
+    for i in instances:
+        if i.score >= sure_score:
+            sure |= i.mask
     for mask, (x0, y0, x1, y1), area in segments:
-        sub = mask[y0:y1, x0:x1]
-        mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
         box = (x0, y0, x1, y1)
+        if any(mask_iou(i, Instance(0, mask, box, 0.0, area)) >= cover_iou for i in instances):
+            continue
+        sub = mask[y0:y1, x0:x1]
+        if np.count_nonzero(sure[y0:y1, x0:x1] & sub) >= sure_cover * area:
+            continue
+        mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
         if top_k > 1:
-            seg = Instance(0, mask, box, 0.0, area)
-            if not any(mask_iou(i, seg) >= cover_iou for i in instances):
-                objectness = 1.0 - float(probs[0, y0:y1, x0:x1][sub].mean())
-                for c in np.argsort(-mean)[:top_k]:
-                    out.append(Instance(int(c) + 1, mask, box, objectness, area, group))
-                group += 1
-                continue
+            objectness = 1.0 - float(probs[0, y0:y1, x0:x1][sub].mean())
+            out.extend(Instance(int(c) + 1, mask, box, objectness, area, group) for c in np.argsort(-mean)[:top_k])
+            group += 1
+            continue
         c = int(np.argmax(mean))
         if mean[c] >= min_conf:
             out.append(Instance(c + 1, mask, box, float(mean[c]), area))
@@ -144,12 +162,6 @@ def surest_of_groups(detections: list, groups: list[int], score) -> list:
             best[g] = i
     keep = set(best.values())
     return [d for i, (d, g) in enumerate(zip(detections, groups, strict=True)) if g < 0 or i in keep]
-
-
-def add_proposals(instances: list[Instance], segments: list[Instance], dup_iou: float = 0.8) -> list[Instance]:
-    """``instances`` and then each segment that no instance of its class covers (mask IoU >= ``dup_iou``)."""
-    extra = [s for s in segments if not any(i.class_id == s.class_id and mask_iou(i, s) >= dup_iou for i in instances)]
-    return list(instances) + extra
 
 
 def one_per_object(detections: list, diameters: dict[int, float], score) -> list:

@@ -65,14 +65,11 @@ class PipelineConfig:
     # poses per detection: the kept one, then the next-best verified hypotheses (other anchors, twins) that are
     # not within ALTERNATIVE_MIN_ANGLE_DEG of a kept one or a symmetry of it, each with its confidence
     hypotheses_per_detection: int = 1
-    # proposals from the depth too: regions above the support plane split at depth jumps, named by the
-    # segmentation's class probabilities, beside its instances; detections of one object then kept once
-    # (model/inference/depth_segments.py)
-    depth_proposals: bool = False
-    # with depth_proposals: a depth segment that no segmentation instance covers is posed as each of its this many
-    # most probable classes, and the surest pose kept (depth_segments.named_segments; 1 = its most probable
-    # class only, when that is at least seg_min_conf)
-    depth_proposal_classes: int = 1
+    # proposals from the depth too: regions above the support plane split at depth jumps that no segmentation
+    # instance covers, each posed as its depth_proposal_classes most probable objects, and the surest pose kept
+    # (model/inference/depth_segments.py); detections of one object then kept once
+    depth_proposals: bool = True
+    depth_proposal_classes: int = 4
 
     @classmethod
     def paper(cls, **overrides) -> PipelineConfig:
@@ -476,12 +473,11 @@ class PosePipeline:
             logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=scale)
         out = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)
         if cfg.depth_proposals and depth_m is not None and K is not None:
-            from .depth_segments import add_proposals, depth_segments, named_segments
+            from .depth_segments import depth_segments, named_segments
 
             probs = torch.softmax(logits[0].detach().float(), 0).cpu().numpy()
             segments = depth_segments(depth_m, K, min_area=cfg.min_area, seed=cfg.seed)
-            named = named_segments(segments, probs, cfg.seg_min_conf, out, top_k=cfg.depth_proposal_classes)
-            out = add_proposals(out, named)
+            out = out + named_segments(segments, probs, cfg.seg_min_conf, out, top_k=cfg.depth_proposal_classes)
         self._lap("segmentation", t0)
         return out
 
@@ -495,6 +491,7 @@ class PosePipeline:
         check: Callable[[], None] | None = None,
         priors: list[Detection] | None = None,
         prior_gate: float = 0.5,
+        config: PipelineConfig | None = None,
     ) -> tuple[list[Detection], list[Skipped]]:
         """Poses of every instance in one frame; ``instances`` overrides the segmentation network.
 
@@ -502,7 +499,11 @@ class PosePipeline:
         ``priors``: poses known for this frame (tracks followed onto it). An instance's prior is the one of
         its object nearest its voted centre, within ``prior_gate`` diameters; it competes in the
         verification with the network's anchors (refine.verify_and_refine), and ``Detection.from_prior``
-        says when it won.
+        says when it won. ``config``: this frame's settings in place of ``self.cfg``.
+
+        Instances of one group (``Instance.group``: a depth segment posed as several classes;
+        depth_segments.named_segments) are first posed with a quick verification (at most 3 anchors, no twins, no
+        polish); only each group's surest member goes on to the full one.
         """
         from voting_cuda import ransac_vote
 
@@ -512,9 +513,15 @@ class PosePipeline:
         if instances is None:
             instances = self.segment(rgb, depth_m, K)
             check()
-        cfg = self.cfg  # one frame, one configuration (the node may set another meanwhile)
-        for stage in ("crops", "pose_net", "voting", "refine", "confidence"):
+        cfg = config or self.cfg  # one frame, one configuration (the node may set another meanwhile)
+        t0 = time.perf_counter()
+        quick = any(i.group >= 0 for i in instances) and cfg.depth_proposal_classes > 1
+        if quick:
+            instances = self._surest_classes(rgb, depth_m, K, instances, cfg, check)
+        for stage in ("crops", "pose_net", "voting", "refine", "confidence", "proposal_classes"):
             self.last_timings.pop(stage, None)
+        if quick:
+            self._lap("proposal_classes", t0)
         t0 = time.perf_counter()
         inputs, kept, skipped = [], [], []
         c = self.pose_net.cfg
@@ -634,6 +641,25 @@ class PosePipeline:
             diameters = dict(zip(self.obj_ids, self.diameters, strict=True))
             out = one_per_object(out, diameters, _duplicate_score)
         return out, skipped
+
+    def _surest_classes(self, rgb, depth_m, K, instances: list[Instance], cfg: PipelineConfig, check) -> list:
+        """``instances`` with each group cut to its member whose quick pose is the most confident."""
+        from .depth_segments import surest_of_groups
+
+        grouped = [i for i in instances if i.group >= 0]
+        quick = replace(
+            cfg,
+            verify_top_k=min(cfg.verify_top_k, 3),
+            twin_steps=0,
+            polish_iters=0,
+            depth_proposals=False,
+            depth_proposal_classes=1,
+        )
+        dets, _ = self.estimate(rgb, depth_m, K, grouped, check, config=quick)
+        group_of = {(i.box, i.class_id): i.group for i in grouped}
+        dets = surest_of_groups(dets, [group_of[(d.box, d.class_idx + 1)] for d in dets], _duplicate_score)
+        won = {(d.box, d.class_idx + 1) for d in dets}
+        return [i for i in instances if i.group < 0 or (i.box, i.class_id) in won]
 
     def track(
         self, depth_m: np.ndarray, K: np.ndarray, tracks: list[Detection], cfg=None, motion=None
