@@ -204,8 +204,8 @@ class PublishThresholds:
 
     max_sigma: float = 0.5
     min_inlier_ratio: float = 0.2
-    min_seg_score: float = 0.6
-    min_confidence: float = 0.5
+    min_seg_score: float = 0.5
+    min_confidence: float = 0.6
 
     def reason(self, d: Detection) -> str | None:
         """Why detection ``d`` is not published, or None when it passes every threshold."""
