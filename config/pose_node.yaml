@@ -40,9 +40,9 @@
     # publish a pose only when the voting inlier ratio is at least this
     min_inlier_ratio: 0.2
     # publish a pose only when its segmented region's score (the mean probability of its class over the mask) is at least this; external masks score 1 (docs/node.md)
-    min_seg_score: 0.5
+    min_seg_score: 0.6
     # publish a pose only when its confidence (the probability that it is right, from how the posed model fits the depth and the mask: the checkpoint's confidence.json, model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0
-    min_confidence: 0.6
+    min_confidence: 0.5
     # diagnostics: WARN for a published object whose sigma is above this
     warn_sigma: 0.15
     # diagnostics: WARN for a published object whose inlier ratio is below this
@@ -113,8 +113,9 @@
     track_min_inlier_fraction: 0.6
     # poses per instance in ~/detections: the kept one, then distinct next-best ones with their confidence
     hypotheses_per_detection: 1
-    # detection: depth regions above the support plane that the segmentation leaves out join its proposals
-    depth_proposals: true
+    # detection: depth regions above the support plane that the segmentation leaves out join its proposals (off:
+    # docs/robustness.md, "Depth proposals")
+    depth_proposals: false
     # detection: such a region is posed as each of its this many most probable objects, the surest kept
     depth_proposal_classes: 4
     # instance ids: a published instance continues the last frames' instance within this many diameters

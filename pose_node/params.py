@@ -367,8 +367,9 @@ PARAMS: tuple[Param, ...] = (
         "depth_proposals",
         "detection: regions of the depth above the support plane, split at depth jumps, that no segmentation "
         "instance covers join its instances as proposals (what it missed, or cut up and mislabelled), and "
-        "detections of one object are kept once; the confidence is fitted with them (rgbd-pose calibrate; "
-        'docs/robustness.md, "Proposal masks and depth proposals")',
+        "detections of one object are kept once; needs a confidence fitted for them (rgbd-pose calibrate --param "
+        "depth_proposals=true) and its own publish thresholds; off: on held-out splits it gains under strong shift, "
+        'loses a little under mild shift and costs up to 2x a detection (docs/robustness.md, "Depth proposals")',
     ),
     _from(
         "pipeline.depth_proposal_classes",

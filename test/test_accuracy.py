@@ -37,11 +37,13 @@ SEED = 5950  # no split of the suite and no training set uses it (nor 5951-5955,
 SCENES, IMAGES = 8, 3
 MIN_VISIB = 0.3  # the suite's rule
 # Measured with the shipped checkpoint and the node's defaults on this split's kind, seeds 5950-5955, 119-132
-# instances each (docs/robustness.md, "CI accuracy test"): ADD(-S) pooled over instances 0.49-0.58 end to end,
-# 0.87-0.95 with true masks, a gap of 0.32-0.44 between them; recall 0.52-0.61; 0.08-0.58 false detections per
-# image; 75-85 poses published, 77-96% of them right. Other CPU kernels (ATen's default code, oneDNN's SSE4.1,
-# MKL's compatible path, one thread) moved seed 5950's figures by at most 0.01 pooled, 0.08 false per image and
-# 2 published poses. The floors sit about 0.1 (some 12 instances, over 2 standard errors) under the lowest seed.
+# instances each (docs/robustness.md, "CI accuracy test"): ADD(-S) pooled over instances 0.50-0.56 end to end,
+# 0.87-0.95 with true masks, a gap of 0.36-0.44 between them; recall 0.49-0.59; 0.25-0.75 false detections per
+# image; 70-86 poses published, 73-87% of them right. With depth proposals (their own confidence and thresholds)
+# 0.49-0.58, 0.87-0.95, a gap of 0.32-0.44, 75-85 published and 77-96% right. Other CPU kernels (ATen's default
+# code, oneDNN's SSE4.1, MKL's compatible path, one thread) moved seed 5950's figures by at most 0.01 pooled, 0.08
+# false per image and 2 published poses. The floors sit about 0.1 (some 12 instances, over 2 standard errors)
+# under the lowest seed.
 FLOOR_END_TO_END = 0.40
 FLOOR_TRUE_MASKS = 0.80
 FLOOR_RECALL = 0.40
@@ -51,11 +53,12 @@ FLOOR_PUBLISHED_RIGHT = 0.65  # of the published poses, the fraction with ADD(-S
 # what the first stage costs: true-mask pooled ADD(-S) minus end-to-end pooled ADD(-S), on the same split
 CEILING_GAP_TO_TRUE_MASKS = 0.50
 # the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma, per
-# axis. A Gaussian gives 68%. Measured over the six seeds (about 110-380 samples per axis), end to end: lateral
-# 0.32-0.56, depth 0.60-0.71, rotation 0.42-0.50; with true masks: 0.59-0.70, 0.57-0.66, 0.43-0.49. On seed 5950,
-# sigmas half as wide gave 0.32, 0.42, 0.23 and 0.42, 0.43, 0.28 (depth and rotation under their floors end to end,
-# every axis with true masks); twice as wide 0.74, 0.85, 0.63 and 0.79, 0.69, 0.62 (over the ceilings of every axis
-# end to end and of rotation with true masks).
+# axis. A Gaussian gives 68%. Measured over the six seeds (118-363 samples per axis), end to end: lateral
+# 0.42-0.54, depth 0.66-0.72, rotation 0.43-0.53; with true masks: 0.63-0.72, 0.55-0.65, 0.48-0.52 (with depth
+# proposals and their fit 0.32-0.56, 0.60-0.71, 0.42-0.50 and 0.59-0.70, 0.57-0.66, 0.43-0.49). On seed 5950,
+# sigmas half as wide gave 0.30, 0.46, 0.26 and 0.43, 0.43, 0.30 (depth and rotation under their floors end to
+# end, every axis with true masks); twice as wide 0.75, 0.84, 0.62 and 0.80, 0.68, 0.65 (over the ceilings of
+# every axis end to end and of rotation with true masks); the depth proposals' fit likewise.
 COVERAGE_BANDS = {
     "end to end": {"lateral": (0.25, 0.66), "depth": (0.52, 0.82), "rotation": (0.35, 0.60)},
     "true masks": {"lateral": (0.52, 0.80), "depth": (0.48, 0.75), "rotation": (0.37, 0.57)},

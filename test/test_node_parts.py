@@ -337,9 +337,9 @@ def test_select_publishes_only_detections_passing_every_threshold():
     (r,) = pick(dets)
     assert r.selected == [good] and len(r.detections) == 6 and r.rejected is None
     (r,) = pick([unsure])
-    assert r.selected == [] and r.rejected == "segmentation score 0.40 < min_seg_score 0.5"
+    assert r.selected == [] and r.rejected == "segmentation score 0.40 < min_seg_score 0.6"
     (r,) = pick([doubtful])
-    assert r.selected == [] and r.rejected == "confidence 0.30 < min_confidence 0.6"
+    assert r.selected == [] and r.rejected == "confidence 0.30 < min_confidence 0.5"
     limits = publish_thresholds(default_params({"min_seg_score": 0.3, "min_confidence": 0.0}))
     assert pick(dets)[0].selected == [unsure, good, doubtful]  # most confident first
     nan = float("nan")

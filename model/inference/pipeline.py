@@ -68,7 +68,7 @@ class PipelineConfig:
     # proposals from the depth too: regions above the support plane split at depth jumps that no segmentation
     # instance covers, each posed as its depth_proposal_classes most probable objects, and the surest pose kept
     # (model/inference/depth_segments.py); detections of one object then kept once
-    depth_proposals: bool = True
+    depth_proposals: bool = False
     depth_proposal_classes: int = 4
 
     @classmethod
@@ -204,8 +204,8 @@ class PublishThresholds:
 
     max_sigma: float = 0.5
     min_inlier_ratio: float = 0.2
-    min_seg_score: float = 0.5
-    min_confidence: float = 0.6
+    min_seg_score: float = 0.6
+    min_confidence: float = 0.5
 
     def reason(self, d: Detection) -> str | None:
         """Why detection ``d`` is not published, or None when it passes every threshold."""

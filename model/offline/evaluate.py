@@ -649,8 +649,9 @@ def mask_bands(
     min_visib_fract: float = 0.3,
 ) -> dict:
     """Where the end-to-end accuracy goes: each scored instance posed three times with its true class, from
-    its true visible mask, from its best SegNet proposal (by mask IoU, any class) and from its best depth
-    segment (model/inference/depth_segments.py), grouped by the best SegNet proposal's IoU.
+    its true visible mask, from its best proposal (by mask IoU, any class: the segmentation's instances, and the
+    depth proposals with ``config.depth_proposals``) and from its best depth segment
+    (model/inference/depth_segments.py), grouped by the best proposal's IoU.
 
     The true class factors out the naming and the instance rule: the bands say what a mask of that quality
     costs the pose stage, and the instances below IoU 0.5 what no proposal of the SegNet reaches. Writes and
