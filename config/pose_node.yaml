@@ -118,6 +118,8 @@
     depth_proposals: false
     # detection: such a region is posed as each of its this many most probable objects, the surest kept
     depth_proposal_classes: 4
+    # detection: such a region only when the segmentation thinks it at least this likely an object
+    depth_proposal_min_objectness: 0.5
     # instance ids: a published instance continues the last frames' instance within this many diameters
     id_gate: 0.5
     # instance ids: an instance unseen for longer than this [s] is forgotten

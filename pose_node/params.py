@@ -379,6 +379,14 @@ PARAMS: tuple[Param, ...] = (
         "object is there; 1: only its most probable object, when at least seg_min_conf",
         range=(1, 8),
     ),
+    _from(
+        "pipeline.depth_proposal_min_objectness",
+        "depth_proposal_min_objectness",
+        "detection, with depth_proposal_classes > 1: pose such a region only when the segmentation thinks it at "
+        "least this likely an object (1 - its mean background probability; a distractor or the floor costs no "
+        "estimate); a pose under min_seg_score is not published anyway",
+        range=(0.0, 1.0),
+    ),
     Param(
         "id_gate",
         0.5,

@@ -65,6 +65,8 @@ def test_a_segment_that_no_instance_covers_is_posed_as_its_top_classes_in_one_gr
     # A is covered: no proposal; B is not: its two most probable object classes, one group, scored by objectness
     assert [(n.class_id, n.group) for n in named] == [(3, 0), (1, 0)]
     assert named[0].mask is named[1].mask and named[0].score == pytest.approx(0.2, abs=1e-4)
+    # a region the segmentation thinks more likely background (objectness 0.2) is no proposal at 0.5
+    assert named_segments(segs, probs, 0.35, a_covered, top_k=2, min_objectness=0.5) == []
     # top_k = 1: B's most probable class only when it reaches min_conf (0.15 does not)
     assert named_segments(segs, probs, 0.35, a_covered) == []
     assert [(n.class_id, n.group) for n in named_segments(segs, probs, 0.1, a_covered)] == [(3, -1)]

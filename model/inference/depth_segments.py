@@ -105,6 +105,7 @@ def named_segments(
     cover_iou: float = 0.5,
     sure_score: float = 0.8,
     sure_cover: float = 0.8,
+    min_objectness: float = 0.0,
 ) -> list[Instance]:
     """Proposals of the segments that ``instances`` (the segmentation's) leave out.
 
@@ -118,7 +119,8 @@ def named_segments(
       class claims, is no proposal). With ``top_k`` > 1 it is ``top_k`` Instances of one group, its most probable
       classes whatever their probability, each scored by the segment's objectness (1 - its mean background
       probability): the segmentation says how sure it is that an object is there, and the pose stage keeps the
-      class whose pose explains the segment best (``PosePipeline.estimate``)."""
+      class whose pose explains the segment best (``PosePipeline.estimate``). A segment whose objectness is under
+      ``min_objectness`` is no proposal (a distractor, the floor: posing it would cost ``top_k`` estimates)."""
     out = []
     group = 0
     sure = np.zeros(probs.shape[1:], bool)
@@ -135,6 +137,8 @@ def named_segments(
         mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
         if top_k > 1:
             objectness = 1.0 - float(probs[0, y0:y1, x0:x1][sub].mean())
+            if objectness < min_objectness:
+                continue
             out.extend(Instance(int(c) + 1, mask, box, objectness, area, group) for c in np.argsort(-mean)[:top_k])
             group += 1
             continue

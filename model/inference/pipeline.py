@@ -70,6 +70,8 @@ class PipelineConfig:
     # (model/inference/depth_segments.py); detections of one object then kept once
     depth_proposals: bool = False
     depth_proposal_classes: int = 4
+    # ... only a region the segmentation thinks this likely an object (1 - its mean background probability)
+    depth_proposal_min_objectness: float = 0.5
 
     @classmethod
     def paper(cls, **overrides) -> PipelineConfig:
@@ -477,7 +479,14 @@ class PosePipeline:
 
             probs = torch.softmax(logits[0].detach().float(), 0).cpu().numpy()
             segments = depth_segments(depth_m, K, min_area=cfg.min_area, seed=cfg.seed)
-            out = out + named_segments(segments, probs, cfg.seg_min_conf, out, top_k=cfg.depth_proposal_classes)
+            out = out + named_segments(
+                segments,
+                probs,
+                cfg.seg_min_conf,
+                out,
+                top_k=cfg.depth_proposal_classes,
+                min_objectness=cfg.depth_proposal_min_objectness,
+            )
         self._lap("segmentation", t0)
         return out
 
