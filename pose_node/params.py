@@ -369,7 +369,7 @@ PARAMS: tuple[Param, ...] = (
         "instance covers join its instances as proposals (what it missed, or cut up and mislabelled), and "
         "detections of one object are kept once; needs a confidence fitted for them (rgbd-pose calibrate --param "
         "depth_proposals=true) and its own publish thresholds; off: on held-out splits it gains under strong shift, "
-        'loses a little under mild shift and costs up to 2x a detection (docs/robustness.md, "Depth proposals")',
+        'loses a little under mild shift and costs 1.2-1.6x a detection (docs/robustness.md, "Depth proposals")',
     ),
     _from(
         "pipeline.depth_proposal_classes",
