@@ -54,14 +54,14 @@ FLOOR_PUBLISHED_RIGHT = 0.65  # of the published poses, the fraction with ADD(-S
 CEILING_GAP_TO_TRUE_MASKS = 0.50
 # the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma, per
 # axis. A Gaussian gives 68%. Measured over the six seeds (118-363 samples per axis), end to end: lateral
-# 0.42-0.54, depth 0.66-0.72, rotation 0.43-0.53; with true masks: 0.63-0.72, 0.55-0.65, 0.48-0.52 (with depth
-# proposals and their fit 0.32-0.56, 0.60-0.71, 0.42-0.50 and 0.59-0.70, 0.57-0.66, 0.43-0.49). On seed 5950,
-# sigmas half as wide gave 0.30, 0.46, 0.26 and 0.43, 0.43, 0.30 (depth and rotation under their floors end to
-# end, every axis with true masks); twice as wide 0.75, 0.84, 0.62 and 0.80, 0.68, 0.65 (over the ceilings of
-# every axis end to end and of rotation with true masks); the depth proposals' fit likewise.
+# 0.42-0.54, depth 0.66-0.72, rotation 0.43-0.53; with true masks: 0.63-0.72, 0.55-0.65, 0.48-0.52. On seed 5950,
+# sigmas half as wide gave 0.30, 0.46, 0.26 and 0.43, 0.43, 0.30 (under every floor); twice as wide 0.75, 0.84,
+# 0.62 and 0.80, 0.68, 0.65 (over the ceilings of lateral end to end and of rotation with true masks). Depth
+# proposals with their own fit (not the default) give 0.32-0.56, 0.60-0.71, 0.42-0.50 and 0.59-0.70, 0.57-0.66,
+# 0.43-0.49: switching them on needs bands of their own.
 COVERAGE_BANDS = {
-    "end to end": {"lateral": (0.25, 0.66), "depth": (0.52, 0.82), "rotation": (0.35, 0.60)},
-    "true masks": {"lateral": (0.52, 0.80), "depth": (0.48, 0.75), "rotation": (0.37, 0.57)},
+    "end to end": {"lateral": (0.35, 0.66), "depth": (0.55, 0.85), "rotation": (0.35, 0.62)},
+    "true masks": {"lateral": (0.55, 0.82), "depth": (0.47, 0.75), "rotation": (0.40, 0.60)},
 }
 
 
