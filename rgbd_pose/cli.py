@@ -258,7 +258,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.mask_bands:
         from model.offline.evaluate import mask_bands, mask_bands_table
 
-        vf = args.min_visib_fract
         b = mask_bands(
             args.checkpoint,
             args.data,
@@ -267,7 +266,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             args.device,
             args.max_frames,
             config=pipeline_config(get),
-            min_visib_fract=vf,
+            min_visib_fract=args.min_visib_fract,
         )
         print(mask_bands_table(b), end="")
         print(f"wrote {args.out}/mask_bands.json")

@@ -129,7 +129,8 @@ def named_segments(
             sure |= i.mask
     for mask, (x0, y0, x1, y1), area in segments:
         box = (x0, y0, x1, y1)
-        if any(mask_iou(i, Instance(0, mask, box, 0.0, area)) >= cover_iou for i in instances):
+        seg = Instance(0, mask, box, 0.0, area)
+        if any(mask_iou(i, seg) >= cover_iou for i in instances):
             continue
         sub = mask[y0:y1, x0:x1]
         if np.count_nonzero(sure[y0:y1, x0:x1] & sub) >= sure_cover * area:

@@ -524,7 +524,7 @@ class PosePipeline:
             check()
         cfg = config or self.cfg  # one frame, one configuration (the node may set another meanwhile)
         t0 = time.perf_counter()
-        quick = any(i.group >= 0 for i in instances) and cfg.depth_proposal_classes > 1
+        quick = any(i.group >= 0 for i in instances)
         if quick:
             instances = self._surest_classes(rgb, depth_m, K, instances, cfg, check)
         for stage in ("crops", "pose_net", "voting", "refine", "confidence", "proposal_classes"):
@@ -643,9 +643,7 @@ class PosePipeline:
             self._lap("confidence", t0)
         if cfg.depth_proposals and self.model_points is not None:  # a SegNet instance and a depth segment of one
             # object: keep the surer pose
-            from .depth_segments import one_per_object, surest_of_groups
-
-            out = surest_of_groups(out, [inst.group for inst in kept], _duplicate_score)
+            from .depth_segments import one_per_object
 
             diameters = dict(zip(self.obj_ids, self.diameters, strict=True))
             out = one_per_object(out, diameters, _duplicate_score)
@@ -656,15 +654,9 @@ class PosePipeline:
         from .depth_segments import surest_of_groups
 
         grouped = [i for i in instances if i.group >= 0]
-        quick = replace(
-            cfg,
-            verify_top_k=min(cfg.verify_top_k, 3),
-            twin_steps=0,
-            polish_iters=0,
-            depth_proposals=False,
-            depth_proposal_classes=1,
-        )
-        dets, _ = self.estimate(rgb, depth_m, K, grouped, check, config=quick)
+        quick = replace(cfg, verify_top_k=min(cfg.verify_top_k, 3), twin_steps=0, polish_iters=0, depth_proposals=False)
+        # posed as plain instances (no group): the quick pass is one estimate, not another round of this
+        dets, _ = self.estimate(rgb, depth_m, K, [i._replace(group=-1) for i in grouped], check, config=quick)
         group_of = {(i.box, i.class_id): i.group for i in grouped}
         dets = surest_of_groups(dets, [group_of[(d.box, d.class_idx + 1)] for d in dets], _duplicate_score)
         won = {(d.box, d.class_idx + 1) for d in dets}

@@ -660,7 +660,7 @@ def mask_bands(
     """
     from tqdm import tqdm
 
-    from ..inference.depth_segments import depth_segments
+    from ..inference.depth_segments import depth_segments, mask_iou
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -673,19 +673,16 @@ def mask_bands(
     ds = BopDataset(data, split)
     rows = []
 
-    def best(m, masks):
-        n, top, top_iou = int(m.sum()), None, 0.0
-        for pm, area in masks:
-            inter = int(np.count_nonzero(m & pm))
-            iou = inter / (n + area - inter) if inter else 0.0
-            if iou > top_iou:
-                top, top_iou = pm, iou
-        return top, top_iou
+    def best(true: Instance, candidates: list[Instance]):
+        """The candidate mask with the highest IoU with ``true`` (None without overlap), and that IoU."""
+        ious = [mask_iou(true, c) for c in candidates]
+        k = int(np.argmax(ious)) if ious else -1
+        return (candidates[k].mask, ious[k]) if ious and ious[k] > 0 else (None, 0.0)
 
     for scene_id, im_id in tqdm(ds.frames()[: max_frames or None], desc="mask bands", disable=not progress):
         frame = ds.frame(scene_id, im_id)
-        proposals = [(p.mask, p.area) for p in pipe.segment(frame.rgb, frame.depth_m, frame.K)]
-        segments = [(m, a) for m, _, a in depth_segments(frame.depth_m, frame.K, min_area=config.min_area)]
+        proposals = pipe.segment(frame.rgb, frame.depth_m, frame.K)
+        segments = [Instance(0, m, b, 0.0, a) for m, b, a in depth_segments(frame.depth_m, frame.K, config.min_area)]
         gts = ds.gt(scene_id, im_id)  # after inference
         visib = visib_fractions(ds, scene_id, im_id)
         for k, g in enumerate(gts):
@@ -694,8 +691,9 @@ def mask_bands(
             true = ds.mask(scene_id, im_id, k, visible=True)
             if not true.any():
                 continue
-            seg, seg_iou = best(true, proposals)
-            dseg, dseg_iou = best(true, segments)
+            target = Instance(0, true, mask_box(true), 0.0, int(true.sum()))
+            seg, seg_iou = best(target, proposals)
+            dseg, dseg_iou = best(target, segments)
             row = {"obj_id": g.obj_id, "iou": seg_iou, "depth_segment_iou": dseg_iou}
             for name, m in (("true", true), ("proposal", seg), ("depth_segment", dseg)):
                 right = False
