@@ -3,6 +3,11 @@
 The model frame (used by published poses, exported PLYs and every metric): the mesh
 scaled by ``scale``, then shifted so its axis-aligned bounding-box centre is the
 origin, as BOP models are. Voting aims at this origin. Schema: docs/data.md.
+
+Meshes that the package does not ship (a third-party object set such as YCB-Video) are
+named by file name and read from a directory that the user passes (``mesh_dir``; the
+commands' ``--meshes DIR``); ``resolved_object_set`` writes a copy of the YAML with
+absolute mesh paths, which every later stage reads like any other object set.
 """
 
 from __future__ import annotations
@@ -37,10 +42,14 @@ class ObjectModel:
     continuous_axis: np.ndarray | None = None  # unit axis through the origin
     mesh_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # scaled-mesh -> model frame shift [m]
     scale: np.ndarray = field(default_factory=lambda: np.ones(3))
+    # ``metric: add_s``: scored with ADD-S (and trained with the nearest-point loss) without a declared
+    # symmetry, as a benchmark's protocol may ask for a nearly symmetric object (YCB-Video's clamps)
+    add_s: bool = False
 
     @property
     def symmetric(self) -> bool:
-        return bool(self.symmetries_discrete) or self.continuous_axis is not None
+        """Scored with ADD-S and trained with the nearest-point loss: a declared symmetry, or ``metric: add_s``."""
+        return bool(self.symmetries_discrete) or self.continuous_axis is not None or self.add_s
 
     def symmetry_transforms(self, step_deg: float = CONTINUOUS_STEP_DEG) -> list[np.ndarray]:
         """All symmetry transforms (4 x 4, identity first); continuous axes sampled every step_deg.
@@ -65,15 +74,29 @@ class ObjectModel:
         pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
         return np.asarray(pts, dtype=np.float32)
 
+    def surface_distance(self, transforms, n: int = 2000, seed: int = 0) -> np.ndarray:
+        """len(transforms) x n distances [m] from n surface points, each moved by a transform (4 x 4,
+        model frame), to the surface (the nearest of 8n other samples): near zero for a true symmetry."""
+        from scipy.spatial import cKDTree
 
-def resolve_mesh(spec: str, base: Path) -> Path:
-    """'pybullet_data:<path>', an absolute path, or a path relative to the YAML file."""
+        pts = self.sample_points(n, seed=seed).astype(np.float64)
+        tree = cKDTree(self.sample_points(8 * n, seed=seed + 1))
+        T = np.asarray(transforms, dtype=np.float64).reshape(-1, 4, 4)
+        moved = np.einsum("kij,nj->kni", T[:, :3, :3], pts) + T[:, None, :3, 3]
+        return tree.query(moved.reshape(-1, 3))[0].reshape(len(T), n)
+
+
+def resolve_mesh(spec: str, base: Path, mesh_dir: Path | None = None) -> Path:
+    """'pybullet_data:<path>', an absolute path, or a relative path: in ``mesh_dir`` when one is given,
+    else relative to the YAML file."""
     if spec.startswith("pybullet_data:"):
         import pybullet_data
 
         return Path(pybullet_data.getDataPath()) / spec.split(":", 1)[1]
     path = Path(spec)
-    return path if path.is_absolute() else (base / path)
+    if path.is_absolute():
+        return path
+    return (Path(mesh_dir) if mesh_dir is not None else base) / path
 
 
 def _scale(value, where: str) -> np.ndarray:
@@ -130,7 +153,7 @@ def load_mesh(path: Path, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
 def diameter(vertices: np.ndarray) -> float:
     """Largest distance between two vertices [m] (over the convex hull's vertices)."""
     try:
-        hull = vertices[trimesh.convex.hull_points(vertices)] if len(vertices) > 4 else vertices
+        hull = trimesh.convex.hull_points(vertices) if len(vertices) > 4 else vertices
     except Exception:  # degenerate (flat) meshes: fall back to all vertices
         hull = vertices
     hull = np.asarray(hull, dtype=np.float64)
@@ -140,15 +163,35 @@ def diameter(vertices: np.ndarray) -> float:
     return d
 
 
-def load_object_set(path: str | Path, names: list[str] | None = None) -> list[ObjectModel]:
-    """Read an object-set YAML; ``names`` keeps only those objects (in file order)."""
-    path = Path(path)
+def _read(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise ObjectSetError(f"{path}: cannot read object set: {exc}") from exc
     if not isinstance(data, dict) or not isinstance(data.get("objects"), list) or not data["objects"]:
         raise ObjectSetError(f"{path}: expected a non-empty 'objects:' list")
+    return data
+
+
+def _metric(entry: dict, discrete, axis, where: str) -> bool:
+    """True for ``metric: add_s``; ``add`` (or no key) scores asymmetric objects with ADD."""
+    metric = entry.get("metric")
+    if metric in (None, "add"):
+        if metric == "add" and (discrete or axis is not None):
+            raise ObjectSetError(f"{where}: metric add contradicts the declared symmetry (scored with ADD-S)")
+        return False
+    if metric != "add_s":
+        raise ObjectSetError(f"{where}: metric must be add or add_s, got {metric!r}")
+    return True
+
+
+def load_object_set(
+    path: str | Path, names: list[str] | None = None, mesh_dir: str | Path | None = None
+) -> list[ObjectModel]:
+    """Read an object-set YAML; ``names`` keeps only those objects (in file order); ``mesh_dir``: where
+    relative mesh paths are (default: the YAML's directory)."""
+    path = Path(path)
+    data = _read(path)
     models, seen_ids, seen_names = [], set(), set()
     for i, entry in enumerate(data["objects"]):
         where = f"{path}: objects[{i}]"
@@ -166,14 +209,22 @@ def load_object_set(path: str | Path, names: list[str] | None = None) -> list[Ob
             raise ObjectSetError(f"{where}: duplicate id {obj_id} or name {name!r}")
         seen_ids.add(obj_id)
         seen_names.add(name)
-        mesh_path = resolve_mesh(str(entry["mesh"]), path.parent)
+        mesh_path = resolve_mesh(str(entry["mesh"]), path.parent, mesh_dir)
         if not mesh_path.is_file():
-            raise ObjectSetError(f"{where} ({name}): mesh {entry['mesh']!r} not found at {mesh_path}")
+            hint = (
+                ""
+                if mesh_dir is not None or Path(str(entry["mesh"])).is_absolute()
+                else "; if the meshes are not next to the YAML, pass the directory that holds them (--meshes DIR)"
+            )
+            raise ObjectSetError(f"{where} ({name}): mesh {entry['mesh']!r} not found at {mesh_path}{hint}")
         scale = _scale(entry.get("scale", 1.0), f"{where} ({name})")
         discrete, axis = _symmetry(entry.get("symmetry", "none"), f"{where} ({name})")
+        add_s = _metric(entry, discrete, axis, f"{where} ({name})")
         vertices, faces, offset = load_mesh(mesh_path, scale)
         models.append(
-            ObjectModel(obj_id, name, mesh_path, vertices, faces, diameter(vertices), discrete, axis, offset, scale)
+            ObjectModel(
+                obj_id, name, mesh_path, vertices, faces, diameter(vertices), discrete, axis, offset, scale, add_s
+            )
         )
     if names is not None:
         unknown = sorted(set(names) - seen_names)
@@ -181,3 +232,19 @@ def load_object_set(path: str | Path, names: list[str] | None = None) -> list[Ob
             raise ObjectSetError(f"{path}: unknown object name(s) {unknown}; known: {sorted(seen_names)}")
         models = [m for m in models if m.name in names]
     return models
+
+
+def resolved_object_set(path: str | Path, mesh_dir: str | Path, out: str | Path) -> Path:
+    """Write ``out``: the object set ``path`` with every relative mesh path made absolute in ``mesh_dir``
+    (checked by loading it). Returns ``out``."""
+    path, out = Path(path), Path(out)
+    data = _read(path)
+    for entry in data["objects"]:
+        if isinstance(entry, dict) and "mesh" in entry:
+            entry["mesh"] = str(resolve_mesh(str(entry["mesh"]), path.parent, Path(mesh_dir).resolve()))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(
+        f"# {path.name} with its meshes in {Path(mesh_dir).resolve()}\n" + yaml.safe_dump(data, sort_keys=False)
+    )
+    load_object_set(out)
+    return out

@@ -246,8 +246,8 @@ def train_pose(
         symmetric=declared,
     )
     train_ds = PoseSamples(data, split, obj_ids, augment=aug, seed=cfg.seed, **sample_args)
-    if train_ds.symmetry_overrides and rank == 0:
-        names = [o.name for o in objects if o.obj_id in train_ds.symmetry_overrides]
+    names = [o.name for o in objects if o.obj_id in train_ds.symmetry_overrides and not o.add_s]
+    if names and rank == 0:  # (an object scored with ADD-S by its metric has no symmetry in models_info)
         print(
             f"train-pose: {names}: symmetry as declared in {objects_yaml}, not as in {data}/models/models_info.json "
             "(the dataset was made from another object set)",

@@ -1,0 +1,129 @@
+"""The YCB-Video object set (config/objects/ycbv.yaml) against its meshes.
+
+The meshes are not part of the package: the tests read them from $RGBD_POSE_YCBV_MESHES, or
+from ../shared/objects/ycbv beside the repository, and are skipped where neither exists.
+"""
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from model.inference.objects import ObjectSetError, load_object_set, resolved_object_set
+from rgbd_pose.resources import config_file
+
+YCBV = config_file("objects/ycbv.yaml")
+MESHES = Path(os.environ.get("RGBD_POSE_YCBV_MESHES", Path(__file__).resolve().parents[2] / "shared/objects/ycbv"))
+if not (MESHES / "002_master_chef_can.ply").is_file():
+    pytest.skip(f"no YCB-Video meshes at {MESHES} (set RGBD_POSE_YCBV_MESHES)", allow_module_level=True)
+
+# A declared symmetry maps the surface onto itself to within these fractions of the diameter
+# (mean, and 95th percentile of the point-to-surface distance): the rule config/objects/ycbv.yaml states.
+MAX_MEAN, MAX_P95 = 0.025, 0.06
+# YCB-Video's ADD(-S) protocol scores these with ADD-S
+PROTOCOL_ADD_S = {"bowl", "wood_block", "large_clamp", "extra_large_clamp", "foam_brick"}
+
+
+@pytest.fixture(scope="module")
+def objects():
+    return {o.name: o for o in load_object_set(YCBV, mesh_dir=MESHES)}
+
+
+def _turns():
+    """Half and quarter turns about each model axis (4 x 4)."""
+    out = []
+    for axis in np.eye(3):
+        for deg in (90, 180, 270):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis).as_matrix()
+            out.append(T)
+    return out
+
+
+def _error(obj, transforms):
+    """(mean, 95th percentile) point-to-surface distance per transform, as fractions of the diameter."""
+    d = obj.surface_distance(transforms) / obj.diameter
+    return d.mean(1), np.percentile(d, 95, axis=1)
+
+
+def test_ids_names_and_meshes_are_ycb_videos(objects):
+    files = sorted(p.name for p in MESHES.glob("*.ply"))
+    assert len(objects) == 21 == len(files)
+    for (name, o), f in zip(sorted(objects.items(), key=lambda kv: kv[1].obj_id), files, strict=True):
+        assert o.mesh_path.name == f, f"id {o.obj_id}: {o.mesh_path.name} is not the {o.obj_id}th mesh {f}"
+        assert f.endswith(f"_{name}.ply"), f"{name}: named unlike its mesh {f}"
+        assert re.fullmatch(r"[a-z][a-z0-9_]*", name)
+    assert [o.obj_id for o in sorted(objects.values(), key=lambda o: o.obj_id)] == list(range(1, 22))
+    for o in objects.values():  # the model frame: bounding-box centre at the origin, metres
+        np.testing.assert_allclose((o.vertices.min(0) + o.vertices.max(0)) / 2, 0, atol=1e-9)
+        assert 0.08 < o.diameter < 0.35, f"{o.name}: diameter {o.diameter} m"
+
+
+def test_declared_symmetries_map_the_mesh_onto_itself(objects):
+    checked = 0
+    for o in objects.values():
+        transforms = o.symmetry_transforms(step_deg=45)[1:]
+        if not transforms:
+            continue
+        mean, p95 = _error(o, transforms)
+        for T, m, p in zip(transforms, mean, p95, strict=True):
+            assert m <= MAX_MEAN and p <= MAX_P95, (
+                f"{o.name}: {T[:3, :3].round(2).tolist()} leaves {1000 * m * o.diameter:.1f} mm mean, "
+                f"{1000 * p * o.diameter:.1f} mm at the 95th percentile (diameter {1000 * o.diameter:.0f} mm)"
+            )
+            checked += 1
+    assert checked >= 60
+
+
+def test_no_undeclared_quarter_or_half_turn_passes_the_rule(objects):
+    """The converse: an object that declares no symmetry has none by the same rule (the bleach
+    bottle's half turn about z: 1.8% mean but 6.5% at the 95th percentile, its nozzle), so ADD does
+    not call its right poses wrong. The rule itself fails on what it must: a box's quarter turns."""
+    for o in objects.values():
+        if o.symmetries_discrete or o.continuous_axis is not None:
+            continue
+        mean, p95 = _error(o, _turns())
+        passing = (mean <= MAX_MEAN) & (p95 <= MAX_P95)
+        assert not passing.any(), f"{o.name}: an undeclared turn maps it onto itself ({mean.min():.3f})"
+    mean, p95 = _error(objects["cracker_box"], _turns())
+    assert ((mean > MAX_MEAN) | (p95 > MAX_P95)).sum() == 6  # quarter turns fail, half turns pass
+
+
+def test_discrete_symmetries_form_a_group(objects):
+    for o in objects.values():
+        group = [np.eye(4)] + [np.asarray(T) for T in o.symmetries_discrete]
+        for A in group:
+            for B in group:
+                assert any(np.allclose(A @ B, C, atol=1e-6) for C in group), f"{o.name}: not closed"
+
+
+def test_the_ycbv_protocols_add_s_objects_are_scored_with_add_s(objects):
+    assert {n for n, o in objects.items() if o.symmetric} >= PROTOCOL_ADD_S
+    assert objects["large_clamp"].add_s and not objects["large_clamp"].symmetries_discrete
+    assert not any(objects[n].symmetric for n in ("mug", "banana", "power_drill", "scissors", "pitcher_base"))
+
+
+def test_meshes_are_read_from_the_directory_passed(tmp_path):
+    with pytest.raises(ObjectSetError, match=r"002_master_chef_can.ply.*--meshes DIR"):
+        load_object_set(YCBV)
+    out = resolved_object_set(YCBV, MESHES, tmp_path / "ycbv.yaml")
+    objs = load_object_set(out, names=["mug", "bowl"])
+    assert [o.mesh_path for o in objs] == [MESHES.resolve() / "024_bowl.ply", MESHES.resolve() / "025_mug.ply"]
+    assert objs[0].continuous_axis is not None  # symmetries survive the rewrite
+
+
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        ("{id: 1, name: a, mesh: 025_mug.ply, metric: adds}", "metric must be add or add_s"),
+        ("{id: 1, name: a, mesh: 024_bowl.ply, metric: add, symmetry: {continuous_axis: [0, 0, 1]}}", "contradicts"),
+    ],
+)
+def test_metric_key_errors(tmp_path, entry, message):
+    f = tmp_path / "set.yaml"
+    f.write_text(f"objects: [{entry}]\n")
+    with pytest.raises(ObjectSetError, match=message):
+        load_object_set(f, mesh_dir=MESHES)
