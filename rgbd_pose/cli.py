@@ -288,6 +288,27 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0 if m["instances"] else 1
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .fit import fit, load_fit_config
+
+    report = fit(
+        args.objects,
+        args.out,
+        hours=args.hours,
+        meshes=args.meshes,
+        work=args.work,
+        config=load_fit_config(args.config),
+        device=args.device,
+        workers=args.workers,
+    )
+    v = report["validation"]
+    print(
+        f"{args.out}: validation mean ADD(-S) {100 * v['predicted']['add_s_accuracy_0.1d']:.1f}% end to end, "
+        f"{100 * v['true']['add_s_accuracy_0.1d']:.1f}% with true masks; pose_node -p checkpoint:={args.out}"
+    )
+    return 0
+
+
 def _cmd_export_checkpoint(args: argparse.Namespace) -> int:
     from model.inference.checkpoint import export_checkpoint_dir
 
@@ -647,6 +668,26 @@ def build_parser() -> argparse.ArgumentParser:
         "estimates per instance)",
     )
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "fit",
+        help="from an object set to a checkpoint in one command: render, train both networks, calibrate, report "
+        "(resumable; docs/fit.md)",
+    )
+    p.add_argument("--objects", required=True, help="object-set YAML (config/objects/*.yaml or your own)")
+    p.add_argument("--meshes", default=None, help="the directory of the object set's meshes, when not beside the YAML")
+    p.add_argument("--out", required=True, help="the checkpoint directory to write (pose_node checkpoint:=OUT)")
+    p.add_argument(
+        "--hours",
+        type=float,
+        default=8.0,
+        help="wall-clock budget over every run of this command (default: %(default)s)",
+    )
+    p.add_argument("--work", default=None, help="data, training runs and state (default: OUT.work)")
+    p.add_argument("--config", default=None, help="a YAML of rgbd_pose/fit.py FitConfig fields")
+    p.add_argument("--device", default="auto", help="training device (default: cuda when available)")
+    p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
+    p.set_defaults(func=_cmd_fit)
 
     p = sub.add_parser("export-checkpoint", help="copy a checkpoint directory without its optimizer state (to ship)")
     p.add_argument("src")

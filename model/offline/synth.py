@@ -19,6 +19,16 @@ generator come from one stream and stay in their order, so the default config wr
 the same scenes as before these options existed; the draws the options add come from a
 second stream.
 
+Meshes: pybullet loads OBJ and STL files as they are. Any other format trimesh reads (PLY, ...)
+is rendered from an OBJ with the file's own vertices and units (so ``scale`` and the model-frame
+offset apply to it as to the source) and box-projected texture coordinates, a texture repeating
+every ``UV_TILE_M``; it is written once per mesh file and scale into ``MESH_CACHE_DIR`` and
+reused from there. Its collision shape is the mesh's convex hull. Where a texture is wanted
+(appearance ``texture``), an OBJ or STL without texture coordinates gets such an OBJ as its
+visual shape and keeps its own file for collision. On a mesh with generated UVs, ``texture``
+shows a procedural texture and ``random`` gives each object either a random flat colour or a
+random procedural texture; untextured OBJ and STL meshes take a flat colour under ``random``.
+
 Camera model: TinyRenderer is one pixel row off an ideal pinhole camera (measured,
 ../shared/docs/environment.md), so the OpenGL projection is built with cy + 1; the
 depth error against ray-plane intersection is then ~0.003 mm instead of ~1 mm.
@@ -121,7 +131,8 @@ class SynthConfig:
     objects_per_scene: tuple[int, int] = (3, 8)  # drawn from the set, one instance each
     distractors: tuple[int, int] = (1, 4)
     drop_area: float = 0.25  # side of the square the objects are dropped over [m]
-    # per object: random = a random flat colour for untextured meshes, textured ones keep their
+    # per object: random = a random flat colour for untextured meshes (for meshes with generated UVs,
+    # see pybullet_mesh: a flat colour or a procedural texture, half and half), textured ones keep their
     # texture; material = the mesh's own material or texture (untextured meshes render white/grey);
     # flat = a random flat colour for every object; texture = a random procedural texture;
     # grey = a random grey; mixed = one of these per object
@@ -262,6 +273,9 @@ def _procedural_texture(rng: np.random.Generator, path: Path, size: int = 256) -
 
 
 def _has_texture(mesh_path: Path) -> bool:
+    """An OBJ whose material has a diffuse texture map (the mesh's own texture)."""
+    if mesh_path.suffix.lower() != ".obj":
+        return False
     try:
         text = mesh_path.read_text(errors="ignore")
     except OSError:
@@ -271,6 +285,98 @@ def _has_texture(mesh_path: Path) -> bool:
             mtl = mesh_path.parent / line.split(maxsplit=1)[1].strip()
             return mtl.exists() and "map_Kd" in mtl.read_text(errors="ignore")
     return False
+
+
+# mesh files pybullet's GEOM_MESH loads; any other (PLY, OFF, GLB, ...) is converted to an OBJ
+NATIVE_MESH_SUFFIXES = (".obj", ".stl")
+UV_TILE_M = 0.08  # a procedural texture repeats every 8 cm on a mesh with generated UVs
+MESH_CACHE_DIR = Path(tempfile.gettempdir()) / "rgbd_pose_mesh_cache"
+_UV_OBJ_VERSION = 1  # part of the cache key: a change to the written OBJ invalidates old files
+_uv_obj_cache: dict[tuple, Path] = {}
+
+
+def _has_uvs(mesh_path: Path) -> bool:
+    """An OBJ with texture coordinates (``vt`` lines)."""
+    if mesh_path.suffix.lower() != ".obj":
+        return False
+    try:
+        with mesh_path.open("rb") as f:
+            return any(line.startswith(b"vt ") for line in f)
+    except OSError:
+        return False
+
+
+def box_uvs(vertices: np.ndarray, faces: np.ndarray, tile: float = UV_TILE_M) -> np.ndarray:
+    """Box (tri-planar) texture coordinates, F x 3 x 2: each face projected along its normal's dominant axis.
+
+    ``vertices`` are in metres, so a texture repeats every ``tile`` metres on every object; all
+    coordinates are >= 0 (measured from the mesh's bounding-box corner)."""
+    v = vertices - vertices.min(0)
+    tri = v[faces]  # F x 3 x 3
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    other = np.array([[1, 2], [0, 2], [0, 1]])[np.abs(normal).argmax(1)]  # the axes other than the normal's largest
+    uv = np.take_along_axis(tri, np.broadcast_to(other[:, None, :], (len(faces), 3, 2)), axis=2)
+    return uv / tile
+
+
+def write_uv_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray) -> None:
+    """A Wavefront OBJ of the mesh with per-face-corner texture coordinates (``f v/vt``); the vertices
+    are written as given (17 significant digits: they read back to the same doubles)."""
+    n_f = len(faces)
+    vt = np.arange(1, 3 * n_f + 1).reshape(n_f, 3)
+    corners = np.stack([faces + 1, vt], 2).reshape(-1)  # v/vt of each corner, 1-based
+    text = "".join(
+        (
+            "# box-projected texture coordinates, written by rgbd_pose synth\n",
+            ("v %.17g %.17g %.17g\n" * len(vertices)) % tuple(np.asarray(vertices, np.float64).reshape(-1)),
+            ("vt %.6f %.6f\n" * (3 * n_f)) % tuple(uvs.reshape(-1)),
+            ("f %d/%d %d/%d %d/%d\n" * n_f) % tuple(corners.tolist()),
+        )
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    part = path.with_name(f"{path.name}.{os.getpid()}.part")
+    part.write_text(text)
+    os.replace(part, path)  # atomic: worker processes may write the same file at once
+
+
+def uv_obj(mesh_path: Path, scale: np.ndarray) -> Path:
+    """An OBJ of ``mesh_path`` (any format trimesh reads) with box-projected UVs, in the mesh's own units
+    and vertices, so meshScale and the model-frame offset apply to it as to the source. Written once per
+    (file, mtime, size, scale) into MESH_CACHE_DIR and reused from there by every later scene and process."""
+    st = mesh_path.stat()
+    key = (str(mesh_path.resolve()), st.st_mtime_ns, st.st_size, tuple(float(s) for s in scale), _UV_OBJ_VERSION)
+    cached = _uv_obj_cache.get(key)
+    if cached is not None and cached.exists():
+        return cached
+    import hashlib
+
+    import trimesh
+
+    digest = hashlib.sha1(repr(key).encode()).hexdigest()[:16]
+    out = MESH_CACHE_DIR / f"{mesh_path.stem}_{digest}.obj"
+    if not out.exists():
+        mesh = trimesh.load(str(mesh_path), force="mesh", process=False)  # as load_mesh reads it
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+        write_uv_obj(out, vertices, faces, box_uvs(vertices * np.asarray(scale, np.float64), faces))
+    _uv_obj_cache[key] = out
+    return out
+
+
+def pybullet_mesh(obj: ObjectModel, uvs: bool = False) -> tuple[Path, Path, bool]:
+    """(visual file, collision file, whether the visual file has generated UVs) for ``obj``'s pybullet shapes.
+
+    An OBJ or STL is loaded as it is; with ``uvs`` (a texture is wanted) one without texture coordinates
+    gets an OBJ with box-projected UVs for its visual shape and keeps its own file for collision. Any
+    other format (PLY, ...) becomes such an OBJ for both shapes: a dynamic body's collision shape is then
+    the mesh's convex hull (an OBJ's collision shape is a convex hull per object in the file)."""
+    path = obj.mesh_path
+    if path.suffix.lower() in NATIVE_MESH_SUFFIXES:
+        if not uvs or _has_uvs(path):
+            return path, path, False
+        return uv_obj(path, obj.scale), path, True
+    converted = uv_obj(path, obj.scale)
+    return converted, converted, True
 
 
 def _random_quat_xyzw(rng: np.random.Generator) -> list[float]:
@@ -382,11 +488,18 @@ def _set_appearance(
     rng2: np.random.Generator,
     tmp: Path,
     white: int,
+    generated_uvs: bool = False,
 ) -> None:
+    """The object's look; ``generated_uvs``: its visual mesh is an OBJ with box-projected UVs (pybullet_mesh),
+    on which random also draws a procedural texture for half the objects (from ``rng2``)."""
     kind = _kind("appearance", kind, rng2)
     if kind == "random":
         if not _has_texture(obj.mesh_path):
-            p.changeVisualShape(body, -1, rgbaColor=[*(0.2 + 0.8 * rng.random(3)), 1.0], physicsClientId=cid)
+            colour = [*(0.2 + 0.8 * rng.random(3)), 1.0]  # always drawn, so the other draws keep their order
+            if generated_uvs and rng2.random() < 0.5:
+                _procedural_object_texture(p, cid, body, rng2, tmp)
+            else:
+                p.changeVisualShape(body, -1, rgbaColor=colour, physicsClientId=cid)
     elif kind == "flat":
         p.changeVisualShape(
             body, -1, textureUniqueId=white, rgbaColor=[*(0.15 + 0.85 * rng2.random(3)), 1.0], physicsClientId=cid
@@ -395,11 +508,15 @@ def _set_appearance(
         g = float(rng2.uniform(0.3, 0.95))
         p.changeVisualShape(body, -1, textureUniqueId=white, rgbaColor=[g, g, g, 1.0], physicsClientId=cid)
     elif kind == "texture":
-        path = tmp / f"obj_{body}.png"
-        _procedural_texture(rng2, path, size=128)
-        tex = p.loadTexture(str(path), physicsClientId=cid)
-        p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
+        _procedural_object_texture(p, cid, body, rng2, tmp)
     # "material": the mesh as its files describe it
+
+
+def _procedural_object_texture(p, cid: int, body: int, rng: np.random.Generator, tmp: Path) -> None:
+    path = tmp / f"obj_{body}.png"
+    _procedural_texture(rng, path, size=128)
+    tex = p.loadTexture(str(path), physicsClientId=cid)
+    p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
 
 
 def _add_distractor(
@@ -470,12 +587,21 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
             chosen = [objects[i] for i in sorted(rng.choice(len(objects), n_obj, replace=False))]
             bodies: list[tuple[int, ObjectModel]] = []
             for k, obj in enumerate(chosen):
-                kw = dict(fileName=str(obj.mesh_path), meshScale=obj.scale.tolist(), physicsClientId=cid)
-                vis = p.createVisualShape(p.GEOM_MESH, visualFramePosition=obj.mesh_offset.tolist(), **kw)
-                col = p.createCollisionShape(p.GEOM_MESH, collisionFramePosition=obj.mesh_offset.tolist(), **kw)
+                # the kind first (the same rng2 draw as inside _set_appearance: nothing else draws from rng2
+                # in between). An OBJ or STL renders as it always has (so do the data sets made of them);
+                # a mesh pybullet cannot load gets box-projected UVs, so that textures show on it
+                kind = _kind("appearance", cfg.appearance, rng2)
+                vis_file, col_file, generated_uvs = pybullet_mesh(obj)
+                kw = dict(meshScale=obj.scale.tolist(), physicsClientId=cid)
+                vis = p.createVisualShape(
+                    p.GEOM_MESH, fileName=str(vis_file), visualFramePosition=obj.mesh_offset.tolist(), **kw
+                )
+                col = p.createCollisionShape(
+                    p.GEOM_MESH, fileName=str(col_file), collisionFramePosition=obj.mesh_offset.tolist(), **kw
+                )
                 pos = [*((rng.random(2) - 0.5) * cfg.drop_area), 0.05 + 0.06 * k]
                 body = p.createMultiBody(0.1, col, vis, pos, _random_quat_xyzw(rng), physicsClientId=cid)
-                _set_appearance(p, cid, body, obj, cfg.appearance, rng, rng2, tmp, white)
+                _set_appearance(p, cid, body, obj, kind, rng, rng2, tmp, white, generated_uvs)
                 bodies.append((body, obj))
             lo, hi = cfg.distractors
             for k in range(int(rng.integers(lo, hi + 1))):

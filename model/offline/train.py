@@ -139,9 +139,11 @@ def _split_by_scene(items, fraction: float, seed: int):
 
 
 @torch.no_grad()
-def _init_weights(load_fn, ckpt: Path, dev, net) -> None:
+def _init_weights(load_fn, ckpt: Path, dev, net, partial: bool = False) -> None:
     """Start from another checkpoint's weights (fine-tuning): same architecture, fresh optimizer and epoch 0.
-    A SegNet may start from a narrower one (``widen_state``: lite -> mid)."""
+    A SegNet may start from a narrower one (``widen_state``: lite -> mid). ``partial``: a network of the
+    same architecture for another object set: every tensor whose name and shape match (the trunks; not the
+    per-object heads) is copied, the rest keeps its fresh initialisation."""
     from ..inference.segnet import SegNet, widen_state
 
     loaded, _ = load_fn(ckpt, dev)
@@ -149,6 +151,13 @@ def _init_weights(load_fn, ckpt: Path, dev, net) -> None:
         state = loaded.state_dict()
         if isinstance(net, SegNet) and loaded.cfg.stages != net.cfg.stages:
             state = widen_state(state, net)
+        if partial:
+            own = net.state_dict()
+            state = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+            if not state:
+                raise ValueError("no tensor matches")
+            net.load_state_dict(state, strict=False)
+            return
         net.load_state_dict(state)
     except (RuntimeError, ValueError) as e:
         raise ValueError(f"--init {ckpt}: its network does not match this config's ({e})") from e
@@ -218,11 +227,13 @@ def train_pose(
     device: str = "auto",
     progress: bool = True,
     init: str | Path | None = None,
+    init_partial: bool = False,
 ) -> dict:
     """Train the pose network on a BOP dataset of ``objects_yaml``'s objects; returns the summary.
 
     ``init``: a checkpoint directory whose pose.pt weights start the run (fine-tuning); ignored
-    when ``resume`` finds a checkpoint in ``out``.
+    when ``resume`` finds a checkpoint in ``out``. ``init_partial``: that checkpoint is of another
+    object set, and only its matching tensors are taken (``_init_weights``).
     """
     from tqdm import tqdm
 
@@ -278,7 +289,7 @@ def train_pose(
     if resume and ckpt.exists():
         state = _resume(load_pose_checkpoint, ckpt, dev, net, opt)
     elif init is not None:
-        _init_weights(load_pose_checkpoint, Path(init) / "pose.pt", dev, net)
+        _init_weights(load_pose_checkpoint, Path(init) / "pose.pt", dev, net, init_partial)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     weights = LossWeights(regulariser=cfg.regulariser_weight, ranking=cfg.ranking_weight)
     meta_objects = object_meta(objects)
@@ -450,8 +461,9 @@ def train_seg(
     device: str = "auto",
     progress: bool = True,
     init: str | Path | None = None,
+    init_partial: bool = False,
 ) -> dict:
-    """Train the SegNet; ``init`` as train_pose's (seg.pt of that directory)."""
+    """Train the SegNet; ``init`` and ``init_partial`` as train_pose's (seg.pt of that directory)."""
     from tqdm import tqdm
 
     rank, world = _dist()
@@ -485,7 +497,7 @@ def train_seg(
     if resume and ckpt.exists():
         state = _resume(load_seg_checkpoint, ckpt, dev, net, opt)
     elif init is not None:
-        _init_weights(load_seg_checkpoint, Path(init) / "seg.pt", dev, net)
+        _init_weights(load_seg_checkpoint, Path(init) / "seg.pt", dev, net, init_partial)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     weight = torch.ones(len(obj_ids) + 1, device=dev)
     weight[0] = cfg.background_weight

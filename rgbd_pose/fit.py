@@ -1,0 +1,505 @@
+"""``rgbd-pose fit``: one command from an object set to a checkpoint that pose_node loads.
+
+Stages, each resumable, in a work folder beside the checkpoint (``CKPT.work`` by default):
+
+1. render: the validation and calibration splits, then training scenes in batches, drawn from
+   ``FitConfig.cameras`` in turn (640 x 480 and 1280 x 720 sensors, focal lengths 480-1100 px,
+   0.4-1.5 m, structured-light and time-of-flight depth with their holes), appearance-agnostic
+   (random flat colours, procedural textures, grey, white) with distractors and touching objects;
+2. train: the SegNet and the pose net side by side, each in its own process with half the cores,
+   in chunks of ``chunk_steps`` steps saved after each one; from ``init`` (the shipped demo
+   checkpoint) every tensor that does not depend on the object set;
+3. calibrate: the detection confidence and the covariance on the calibration split;
+4. report: end to end and true-mask figures on the validation split, ``fit_report.md`` / ``.json``.
+
+The budget (``--hours``) is wall-clock time on this machine, counted over every sitting, and spread
+over the stages by ``FitConfig.shares``. Each trainer stops the last chunk that fits in its share;
+the pose net kept is the best chunk on the validation split (true masks). Running the command
+again goes on where it stopped; with a larger ``--hours`` the training goes on from its last
+chunk, and the calibration and the report are redone for the new weights. Nothing is chosen
+on test data: the splits are rendered from seeds of their own.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import yaml
+
+STATE_FILE = "fit_state.json"
+REPORT = "fit_report"
+
+
+@dataclass(frozen=True)
+class FitCamera:
+    """A family of sensors the training data covers (a SynthConfig subset)."""
+
+    width: int
+    height: int
+    focal: tuple[float, float]
+    weight: float = 1.0  # share of the training scenes
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    shares: dict = field(default_factory=lambda: {"render": 0.12, "train": 0.78, "calibrate": 0.07, "report": 0.03})
+    cameras: tuple = (
+        FitCamera(640, 480, (480.0, 720.0), 2.0),
+        FitCamera(1280, 720, (600.0, 1100.0), 1.0),
+    )
+    # the SynthConfig fields of every split (model/offline/synth.py)
+    synth: dict = field(
+        default_factory=lambda: {
+            "distance": [0.4, 1.5],
+            "elevation_deg": [20, 85],
+            "principal_offset": 15,
+            "appearance": "mixed",
+            "distractor_set": "mixed",
+            "distractors": [1, 6],
+            "floor": "mixed",
+            "objects_per_scene": [3, 8],
+            "drop_area": 0.35,
+            "ambient": [0.2, 0.8],
+            "diffuse": [0.3, 0.9],
+            "specular": [0.0, 0.5],
+            "light_colour_min": 0.55,
+            "depth_model": "mixed",
+            "depth_holes": 0.003,
+        }
+    )
+    images_per_scene: int = 20
+    scenes_per_batch: int = 10
+    max_train_scenes: int = 400
+    val_scenes: int = 8
+    calib_scenes: int = 16
+    split_images_per_scene: int = 10
+    seed: int = 9100  # train scenes; val seed + 1, calib seed + 2
+    init: str | None = "demo"  # a checkpoint directory whose shared tensors start both nets; "demo": the shipped one
+    pose: dict = field(
+        default_factory=lambda: {
+            "net": "lite",
+            "batch_size": 8,
+            "lr": 3e-4,
+            "ranking_weight": 1.0,
+            "n_model_points": 200,
+            "min_visib_fract": 0.2,
+        }
+    )
+    seg: dict = field(
+        default_factory=lambda: {
+            "net": "lite",
+            "batch_size": 4,
+            "lr": 6e-4,
+            "depth_input": "normals",
+            "normal_window": 3,
+            "input_focal": 360.0,
+        }
+    )
+    chunk_steps: dict = field(default_factory=lambda: {"seg": 250, "pose": 400})
+    lr_drop_at: float = 0.75  # of a trainer's share: from there on its rate is x lr_drop_factor
+    lr_drop_factor: float = 0.2
+
+
+def load_fit_config(path: str | Path | None) -> FitConfig:
+    if path is None:
+        return FitConfig()
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    known = {f.name for f in fields(FitConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown fit key(s) {unknown}; known: {sorted(known)}")
+    if "cameras" in data:
+        data["cameras"] = tuple(FitCamera(**{**c, "focal": tuple(c["focal"])}) for c in data["cameras"])
+    for key in ("shares", "synth", "pose", "seg", "chunk_steps"):
+        if key in data:
+            data[key] = {**getattr(FitConfig(), key), **data[key]}
+    cfg = replace(FitConfig(), **data)
+    if abs(sum(cfg.shares.values()) - 1.0) > 1e-6 or set(cfg.shares) != {"render", "train", "calibrate", "report"}:
+        raise ValueError(f"{path}: shares must give render, train, calibrate and report, summing to 1")
+    return cfg
+
+
+class FitState:
+    """The work folder's ``fit_state.json``: what each stage has done and the seconds it spent."""
+
+    def __init__(self, work: Path):
+        self.path = work / STATE_FILE
+        self.data = json.loads(self.path.read_text()) if self.path.exists() else {"spent_s": {}, "stages": {}}
+
+    def spent(self, stage: str) -> float:
+        return float(self.data["spent_s"].get(stage, 0.0))
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.data["spent_s"][stage] = self.spent(stage) + seconds
+        self.save()
+
+    def stage(self, name: str) -> dict:
+        return self.data["stages"].setdefault(name, {})
+
+    def save(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=1) + "\n")
+        tmp.replace(self.path)
+
+
+def _synth(cfg: FitConfig, camera: FitCamera, split: str):
+    from model.offline.synth import synth_config
+
+    return synth_config(
+        split=split,
+        **{**cfg.synth, "width": camera.width, "height": camera.height, "focal": list(camera.focal)},
+    )
+
+
+def _camera_of_batch(cfg: FitConfig, batch: int) -> FitCamera:
+    """The camera family of training batch ``batch``: the cameras in turn, by their weights."""
+    weights = [c.weight for c in cfg.cameras]
+    cycle = []
+    for i, w in enumerate(weights):
+        cycle += [i] * max(1, round(w / min(weights)))
+    return cfg.cameras[cycle[batch % len(cycle)]]
+
+
+def _say(msg: str) -> None:
+    print(f"fit: {msg}", flush=True)
+
+
+def render_stage(cfg, objects_yaml, data: Path, state: FitState, budget_s: float, workers) -> None:
+    """Validation and calibration splits (the first camera family, each from its own seed), then training
+    batches until the render share or ``max_train_scenes``."""
+    from model.offline.synth import generate
+
+    st = state.stage("render")
+    small = [("val", cfg.val_scenes, cfg.seed + 1, cfg.cameras[0]), ("calib", cfg.calib_scenes, cfg.seed + 2, None)]
+    for split, scenes, seed, camera in small:
+        if st.get(split):
+            continue
+        t0 = time.perf_counter()
+        # calib: half its scenes from each of the first two camera families, as two scene ranges of one split
+        parts = (
+            [(camera, 0, scenes)]
+            if camera
+            else [(c, k * (scenes // 2), scenes // 2) for k, c in enumerate(cfg.cameras[:2])]
+        )
+        for cam, first, n in parts:
+            generate(
+                objects_yaml,
+                data,
+                n,
+                cfg.split_images_per_scene,
+                seed,
+                workers,
+                _synth(cfg, cam, split),
+                progress=False,
+                first_scene=first,
+            )
+        st[split] = True
+        state.add("render", time.perf_counter() - t0)
+        _say(f"rendered {split} ({scenes} x {cfg.split_images_per_scene}) in {time.perf_counter() - t0:.0f} s")
+    done = int(st.get("train_scenes", 0))
+    while done < cfg.max_train_scenes:
+        batch = done // cfg.scenes_per_batch
+        per_scene = st.get("seconds_per_scene")
+        if done and per_scene and state.spent("render") + per_scene * cfg.scenes_per_batch > budget_s:
+            break
+        n = min(cfg.scenes_per_batch, cfg.max_train_scenes - done)
+        t0 = time.perf_counter()
+        generate(
+            objects_yaml,
+            data,
+            n,
+            cfg.images_per_scene,
+            cfg.seed,
+            workers,
+            _synth(cfg, _camera_of_batch(cfg, batch), "train"),
+            progress=False,
+            first_scene=done,
+        )
+        dt = time.perf_counter() - t0
+        done += n
+        st["train_scenes"] = done
+        st["seconds_per_scene"] = dt / n
+        state.add("render", dt)
+        _say(
+            f"rendered training scenes {done}/{cfg.max_train_scenes} ({dt:.0f} s; "
+            f"render {state.spent('render'):.0f} of {budget_s:.0f} s)"
+        )
+    state.save()
+
+
+def _trainer(kind: str, args: dict) -> None:
+    """One trainer's loop in its own process: chunk after chunk until its share is spent."""
+    import torch
+
+    from model.offline.train import TrainPoseConfig, TrainSegConfig, load_config, train_pose, train_seg
+
+    torch.set_num_threads(args["threads"])
+    out = Path(args["out"])
+    progress_file = out / "fit_progress.json"
+    prog = json.loads(progress_file.read_text()) if progress_file.exists() else {"spent_s": 0.0, "chunks": 0}
+    budget, steps = args["budget_s"], args["chunk_steps"]
+    while True:
+        last = prog.get("last_chunk_s")
+        if last and prog["spent_s"] + last > budget:
+            break
+        if prog["spent_s"] >= budget:
+            break
+        if prog.get("drop_epoch") is None and prog["spent_s"] >= args["lr_drop_at"] * budget:
+            prog["drop_epoch"] = prog["chunks"]
+        overrides = {
+            **args["train"],
+            "epochs": prog["chunks"] + 1,
+            "max_steps_per_epoch": steps,
+            "lr_drop_epoch": prog.get("drop_epoch") or 0,
+            "lr_drop_factor": args["lr_drop_factor"],
+            "seed": prog["chunks"],  # another shuffle per chunk: a chunk is part of an epoch
+        }
+        fresh = prog["chunks"] == 0 and args["init"]
+        t0 = time.perf_counter()
+        if kind == "seg":
+            cfg = load_config(TrainSegConfig, None, overrides)
+            summary = train_seg(
+                args["data"],
+                args["objects"],
+                out,
+                cfg,
+                resume=True,
+                device=args["device"],
+                progress=False,
+                init=args["init"] if fresh else None,
+                init_partial=True,
+            )
+            figure = f"loss {summary['history'][-1]['loss']:.3f}"
+        else:
+            cfg = load_config(TrainPoseConfig, None, {"lr_schedule": "none", **overrides})
+            summary = train_pose(
+                args["data"],
+                args["objects"],
+                out,
+                cfg,
+                val_split="val",
+                resume=True,
+                device=args["device"],
+                progress=False,
+                init=args["init"] if fresh else None,
+                init_partial=True,
+            )
+            val = summary["history"][-1]
+            figure = f"validation ADD(-S) {100 * val.get('accuracy_0.1d', float('nan')):.1f}%"
+            if val.get("accuracy_0.1d", -1) > prog.get("best", -1):
+                prog["best"], prog["best_chunk"] = val["accuracy_0.1d"], prog["chunks"] + 1
+                shutil.copy(out / "pose.pt", out / "best_pose.pt")
+        dt = time.perf_counter() - t0
+        prog["chunks"] += 1
+        prog["spent_s"] += dt
+        prog["last_chunk_s"] = dt
+        progress_file.write_text(json.dumps(prog, indent=1) + "\n")
+        _say(f"{kind} chunk {prog['chunks']}: {figure}, {dt:.0f} s ({prog['spent_s']:.0f} of {budget:.0f} s)")
+
+
+def train_stage(cfg, objects_yaml, data: Path, work: Path, budget_s: float, device: str) -> dict:
+    """Both trainers side by side; returns each one's progress."""
+    threads = max(1, (os.cpu_count() or 2) // 2)
+    init = cfg.init
+    if init == "demo":
+        from model.inference.checkpoint import resolve_checkpoint
+
+        init = str(resolve_checkpoint(None))
+    procs = []
+    ctx = mp.get_context("spawn")
+    for kind in ("seg", "pose"):
+        args = {
+            "out": str(work / kind),
+            "data": str(data),
+            "objects": str(objects_yaml),
+            "budget_s": budget_s,
+            "chunk_steps": cfg.chunk_steps[kind],
+            "lr_drop_at": cfg.lr_drop_at,
+            "lr_drop_factor": cfg.lr_drop_factor,
+            "train": getattr(cfg, kind),
+            "init": init,
+            "device": device,
+            "threads": threads,
+        }
+        p = ctx.Process(target=_trainer, args=(kind, args), name=f"fit-{kind}")
+        p.start()
+        procs.append(p)
+    for p in procs:
+        p.join()
+    bad = [p.name for p in procs if p.exitcode != 0]
+    if bad:
+        raise RuntimeError(f"fit: {', '.join(bad)} failed (exit codes {[p.exitcode for p in procs]}); see above")
+    return {k: json.loads((work / k / "fit_progress.json").read_text()) for k in ("seg", "pose")}
+
+
+def _assemble(work: Path, out: Path, objects_yaml) -> dict:
+    """The checkpoint: the last SegNet and the best pose net, without optimizer state."""
+    from model.inference.checkpoint import export_checkpoint_dir
+
+    tmp = work / "assembled"
+    tmp.mkdir(parents=True, exist_ok=True)
+    shutil.copy(work / "seg" / "seg.pt", tmp / "seg.pt")
+    best = work / "pose" / "best_pose.pt"
+    shutil.copy(best if best.exists() else work / "pose" / "pose.pt", tmp / "pose.pt")
+    return export_checkpoint_dir(tmp, out, objects_yaml)
+
+
+def fit(
+    objects: str | Path,
+    out: str | Path,
+    hours: float = 8.0,
+    meshes: str | Path | None = None,
+    work: str | Path | None = None,
+    config: FitConfig | None = None,
+    device: str = "auto",
+    workers: int | None = None,
+) -> dict:
+    """Run (or go on with) every stage within ``hours`` in all; returns the report."""
+    from model.inference.confidence import CONFIDENCE_FILE
+    from model.inference.objects import load_object_set, resolved_object_set
+    from model.offline.evaluate import evaluate
+
+    from .calibrate import calibrate
+    from .robustness import SuiteSplit
+
+    cfg = config or FitConfig()
+    out = Path(out)
+    work = Path(work) if work else out.with_name(out.name + ".work")
+    work.mkdir(parents=True, exist_ok=True)
+    state = FitState(work)
+    objects_yaml = work / "objects.yaml"
+    if meshes is not None:
+        resolved_object_set(objects, meshes, objects_yaml)
+    else:
+        load_object_set(objects)
+        shutil.copy(objects, objects_yaml)
+    names = [o.name for o in load_object_set(objects_yaml)]
+    budget_s = hours * 3600.0
+    state.data.update(budget_s=budget_s, objects=str(objects), config=asdict(cfg))
+    state.save()
+    share = {k: v * budget_s for k, v in cfg.shares.items()}
+    data = work / "data"
+    _say(f"{len(names)} objects, budget {hours:g} h: " + ", ".join(f"{k} {v / 60:.0f} min" for k, v in share.items()))
+
+    render_stage(cfg, objects_yaml, data, state, share["render"], workers)
+
+    t0 = time.perf_counter()
+    progress = train_stage(cfg, objects_yaml, data, work, share["train"], device)
+    state.add("train", time.perf_counter() - t0)
+    version = {k: progress[k]["chunks"] for k in progress} | {"best_pose_chunk": progress["pose"].get("best_chunk")}
+
+    cal = state.stage("calibrate")
+    if cal.get("version") != version:
+        t0 = time.perf_counter()
+        _assemble(work, out, objects_yaml)
+        split = SuiteSplit(
+            "calib",
+            "calib",
+            cfg.seed + 2,
+            cfg.calib_scenes,
+            cfg.split_images_per_scene,
+            _synth(cfg, cfg.cameras[0], "calib"),
+        )
+        try:
+            conf, cov = calibrate(
+                out,
+                data,
+                [split],
+                work / "calibrate",
+                out,
+                device=device if device != "auto" else "cpu",
+                progress=False,
+                objects_yaml=objects_yaml,
+                workers=workers,
+            )
+            cal.update(
+                version=version,
+                detections=(conf.fitted_on or {}).get("detections"),
+                right=(conf.fitted_on or {}).get("right"),
+                covariance=cov is not None,
+                error=None,
+            )
+        except ValueError as exc:  # too few detections, or none right: the nets need more training
+            (out / CONFIDENCE_FILE).unlink(missing_ok=True)
+            cal.update(version=version, detections=None, right=None, covariance=False, error=str(exc))
+        state.add("calibrate", time.perf_counter() - t0)
+        _say(
+            f"confidence not fitted ({cal['error']}): this checkpoint publishes nothing; run fit again with more hours"
+            if cal["error"]
+            else f"calibrated on {cal['detections']} detections ({cal['right']} right); covariance "
+            f"{'fitted' if cal['covariance'] else 'not fitted (too few published detections)'}"
+        )
+
+    rep = state.stage("report")
+    if rep.get("version") != version:
+        t0 = time.perf_counter()
+        figures = {}
+        for masks in ("predicted", "true"):
+            m = evaluate(
+                out, data, "val", work / f"val_{masks}", gt_masks=masks == "true", progress=False, min_visib_fract=0.3
+            )
+            figures[masks] = {
+                "add_s_accuracy_0.1d": m["mean"]["add_s_accuracy_0.1d"],
+                "per_object": {v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
+                "instances": m["instances"],
+            }
+        rep.update(version=version, figures=figures)
+        state.add("report", time.perf_counter() - t0)
+    report = {
+        "objects": str(objects),
+        "names": names,
+        "budget_h": hours,
+        "spent_h": {k: round(state.spent(k) / 3600.0, 3) for k in cfg.shares},
+        "train_scenes": state.stage("render").get("train_scenes", 0),
+        "images_per_scene": cfg.images_per_scene,
+        "seg": progress["seg"],
+        "pose": progress["pose"],
+        "calibration": cal,
+        "validation": rep["figures"],
+        "checkpoint": str(out),
+    }
+    (out / f"{REPORT}.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / f"{REPORT}.md").write_text(report_markdown(report))
+    state.save()
+    _say(f"wrote {out} ({out / (REPORT + '.md')})")
+    return report
+
+
+def report_markdown(r: dict) -> str:
+    v = r["validation"]
+    lines = [
+        f"# rgbd-pose fit: {r['objects']}",
+        "",
+        f"Budget {r['budget_h']:g} h; spent "
+        + ", ".join(f"{k} {60 * h:.0f} min" for k, h in r["spent_h"].items())
+        + ".",
+        f"Training data: {r['train_scenes']} scenes x {r['images_per_scene']} images.",
+        f"SegNet: {r['seg']['chunks']} chunks; pose net: {r['pose']['chunks']} chunks, the best "
+        f"(chunk {r['pose'].get('best_chunk')}) kept.",
+        f"Confidence not fitted ({r['calibration']['error']}): the node publishes nothing with this checkpoint."
+        if r["calibration"].get("error")
+        else f"Confidence fitted on {r['calibration'].get('detections')} detections "
+        f"({r['calibration'].get('right')} right); covariance "
+        f"{'fitted' if r['calibration'].get('covariance') else 'not fitted'}.",
+        "",
+        "Validation split (the fit's generator, its own seed), mean ADD(-S) at 0.1 d, instances at least 30% visible:",
+        "",
+        "| object | end to end | true masks |",
+        "|---|---|---|",
+    ]
+    for name in r["names"]:
+        p, t = v["predicted"]["per_object"].get(name), v["true"]["per_object"].get(name)
+        fmt = lambda x: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"  # noqa: E731
+        lines.append(f"| {name} | {fmt(p)} | {fmt(t)} |")
+    lines.append(
+        f"| **mean** | **{100 * v['predicted']['add_s_accuracy_0.1d']:.1f}%** | "
+        f"**{100 * v['true']['add_s_accuracy_0.1d']:.1f}%** |"
+    )
+    return "\n".join(lines) + "\n"
