@@ -431,7 +431,8 @@ def fit(
             cal.update(version=version, detections=None, right=None, covariance=False, error=str(exc))
         state.add("calibrate", time.perf_counter() - t0)
         _say(
-            f"confidence not fitted ({cal['error']}): this checkpoint publishes nothing; run fit again with more hours"
+            f"confidence not fitted ({cal['error']}): pose_node refuses this checkpoint (unless min_confidence:=0); "
+            "run fit again with more hours"
             if cal["error"]
             else f"calibrated on {cal['detections']} detections ({cal['right']} right); covariance "
             f"{'fitted' if cal['covariance'] else 'not fitted (too few published detections)'}"
@@ -483,7 +484,8 @@ def report_markdown(r: dict) -> str:
         f"Training data: {r['train_scenes']} scenes x {r['images_per_scene']} images.",
         f"SegNet: {r['seg']['chunks']} chunks; pose net: {r['pose']['chunks']} chunks, the best "
         f"(chunk {r['pose'].get('best_chunk')}) kept.",
-        f"Confidence not fitted ({r['calibration']['error']}): the node publishes nothing with this checkpoint."
+        f"Confidence not fitted ({r['calibration']['error']}): pose_node refuses this checkpoint unless "
+        "min_confidence:=0."
         if r["calibration"].get("error")
         else f"Confidence fitted on {r['calibration'].get('detections')} detections "
         f"({r['calibration'].get('right')} right); covariance "

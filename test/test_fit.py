@@ -72,7 +72,7 @@ def test_fit_writes_a_checkpoint_the_node_loads_and_goes_on_where_it_stopped(tmp
     assert pipe.seg_net is not None
     report = json.loads((out / "fit_report.json").read_text())
     # calibrated on the calib split; a confidence.json only where the fit succeeded (too few right
-    # detections for a net this short-trained is reported, and the node then publishes nothing)
+    # detections for a net this short-trained is reported, and the node then refuses the checkpoint)
     assert len((work / "calibrate" / "calib" / "detections.csv").read_text().splitlines()) > 5
     assert (out / "confidence.json").exists() == (report["calibration"]["error"] is None)
     assert (pipe.confidence is not None) == (report["calibration"]["error"] is None)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from model.inference.objects import ObjectSetError, load_object_set, resolved_object_set
@@ -127,3 +128,45 @@ def test_metric_key_errors(tmp_path, entry, message):
     f.write_text(f"objects: [{entry}]\n")
     with pytest.raises(ObjectSetError, match=message):
         load_object_set(f, mesh_dir=MESHES)
+
+
+def test_a_checkpoint_carries_the_meshes_convex_hulls_not_the_meshes(objects):
+    """The YCB meshes are not the package's to ship: a checkpoint's marker mesh is each one's convex hull."""
+    from model.inference.checkpoint import object_meta
+
+    for o, e in zip(objects.values(), object_meta(list(objects.values())), strict=True):
+        v = e["mesh_vertices"].numpy()
+        assert len(v) < len(o.vertices) and e["mesh_faces"].shape[1] == 3, o.name
+        hull = trimesh.Trimesh(v, e["mesh_faces"].numpy(), process=False)
+        assert hull.is_convex and hull.volume >= 0.99 * trimesh.Trimesh(o.vertices, o.faces).convex_hull.volume
+        assert len(e["model_points"]) == 1000  # the metrics' points, sampled from the mesh itself
+
+
+def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(objects, tmp_path):
+    """The node's interface with a YCB-Video checkpoint (untrained networks: the topics, not the accuracy)."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from model import build_pose_net, build_seg_net
+    from model.inference.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
+    from pose_node.node import PoseNode
+
+    ordered = sorted(objects.values(), key=lambda o: o.obj_id)
+    save_pose_checkpoint(tmp_path / "pose.pt", build_pose_net("lite", n_objects=21), object_meta(ordered))
+    seg = build_seg_net("lite", n_classes=22, depth_input="normals", normal_window=3, input_focal=360.0)
+    save_seg_checkpoint(tmp_path / "seg.pt", seg, [o.obj_id for o in ordered])
+    ctx = Context()
+    rclpy.init(context=ctx)
+    params = [Parameter("checkpoint", value=str(tmp_path)), Parameter("min_confidence", value=0.0)]  # no calibration
+    node = PoseNode("pose_node", context=ctx, parameter_overrides=params)
+    try:
+        assert node.trigger_configure().name == "SUCCESS", node.config_error
+        topics = {t for t, _ in node.get_publisher_names_and_types_by_node("pose_node", "/")}
+        for o in ordered:
+            for suffix in ("pose", "poses", "pose_with_covariance"):
+                assert f"/pose_node/{o.name}/{suffix}" in topics, (o.name, suffix)
+        assert "/pose_node/detections" in topics
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)

@@ -14,6 +14,9 @@
 # declare none.
 # metric: add_s scores the two clamps with ADD-S without a symmetry, as YCB-Video's ADD(-S)
 # protocol does (it scores bowl, wood block, both clamps and foam brick with ADD-S).
+# The meshes are not the package's to redistribute: a checkpoint carries, besides the 1000 model
+# points that every metric uses, only their convex hulls (for the RViz markers).
+marker_mesh: convex_hull
 objects:
   - id: 1
     name: master_chef_can

@@ -90,23 +90,23 @@ def pose_config_from_dict(d: dict) -> PoseNetConfig:
 
 
 def object_meta(objects) -> list[dict]:
-    """Checkpoint metadata from model.inference.objects.ObjectModel entries (model points sampled once)."""
-    return [
-        {
-            "obj_id": int(o.obj_id),
-            "name": o.name,
-            "diameter": float(o.diameter),
-            "symmetric": bool(o.symmetric),
-            "symmetries_discrete": [
-                np.asarray(T, dtype=np.float64).reshape(-1).tolist() for T in o.symmetries_discrete
-            ],
-            "continuous_axis": None if o.continuous_axis is None else np.asarray(o.continuous_axis).tolist(),
-            "model_points": torch.from_numpy(o.sample_points(1000, seed=o.obj_id)),
-            "mesh_vertices": torch.as_tensor(o.vertices, dtype=torch.float32),
-            "mesh_faces": torch.as_tensor(o.faces, dtype=torch.int64),
-        }
-        for o in objects
-    ]
+    """Checkpoint metadata from model.inference.objects.ObjectModel entries (model points sampled once;
+    the marker mesh is the mesh or its convex hull, ``ObjectModel.marker_mesh``)."""
+    return [_object_entry(o, *o.marker_mesh()) for o in objects]
+
+
+def _object_entry(o, marker_vertices, marker_faces) -> dict:
+    return {
+        "obj_id": int(o.obj_id),
+        "name": o.name,
+        "diameter": float(o.diameter),
+        "symmetric": bool(o.symmetric),
+        "symmetries_discrete": [np.asarray(T, dtype=np.float64).reshape(-1).tolist() for T in o.symmetries_discrete],
+        "continuous_axis": None if o.continuous_axis is None else np.asarray(o.continuous_axis).tolist(),
+        "model_points": torch.from_numpy(o.sample_points(1000, seed=o.obj_id)),
+        "mesh_vertices": torch.as_tensor(marker_vertices, dtype=torch.float32),
+        "mesh_faces": torch.as_tensor(marker_faces, dtype=torch.int64),
+    }
 
 
 def save_pose_checkpoint(path, net: PoseNet, objects: list[dict], train_state: dict | None = None) -> None:

@@ -45,6 +45,9 @@ class ObjectModel:
     # ``metric: add_s``: scored with ADD-S (and trained with the nearest-point loss) without a declared
     # symmetry, as a benchmark's protocol may ask for a nearly symmetric object (YCB-Video's clamps)
     add_s: bool = False
+    # the object set's ``marker_mesh: convex_hull``: checkpoints carry the mesh's convex hull (for RViz
+    # markers) instead of the mesh, for meshes that are not the package's to redistribute
+    marker_hull: bool = False
 
     @property
     def symmetric(self) -> bool:
@@ -67,6 +70,13 @@ class ObjectModel:
             T[:3, :3] = Rotation.from_rotvec(self.continuous_axis * math.radians(k * step_deg)).as_matrix()
             out += [T @ D for D in discrete]
         return out
+
+    def marker_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices V x 3 [m], faces F x 3) that a checkpoint carries for markers: the mesh, or its convex hull."""
+        if not self.marker_hull:
+            return self.vertices, self.faces
+        hull = trimesh.Trimesh(self.vertices, self.faces, process=False).convex_hull
+        return np.asarray(hull.vertices, dtype=np.float64), np.asarray(hull.faces, dtype=np.int64)
 
     def sample_points(self, n: int, seed: int = 0) -> np.ndarray:
         """n points on the surface [m], model frame (area-weighted, reproducible)."""
@@ -192,6 +202,9 @@ def load_object_set(
     relative mesh paths are (default: the YAML's directory)."""
     path = Path(path)
     data = _read(path)
+    marker = data.get("marker_mesh", "mesh")
+    if marker not in ("mesh", "convex_hull"):
+        raise ObjectSetError(f"{path}: marker_mesh must be mesh or convex_hull, got {marker!r}")
     models, seen_ids, seen_names = [], set(), set()
     for i, entry in enumerate(data["objects"]):
         where = f"{path}: objects[{i}]"
@@ -223,7 +236,18 @@ def load_object_set(
         vertices, faces, offset = load_mesh(mesh_path, scale)
         models.append(
             ObjectModel(
-                obj_id, name, mesh_path, vertices, faces, diameter(vertices), discrete, axis, offset, scale, add_s
+                obj_id,
+                name,
+                mesh_path,
+                vertices,
+                faces,
+                diameter(vertices),
+                discrete,
+                axis,
+                offset,
+                scale,
+                add_s,
+                marker == "convex_hull",
             )
         )
     if names is not None:
