@@ -422,6 +422,9 @@ def _cmd_replay_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+MESHES_HELP = "the directory of the object set's meshes, when the YAML names them by file name (docs/data.md)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rgbd-pose",
@@ -446,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("synth", help="render a synthetic BOP dataset of an object set with pybullet")
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped config/objects/demo.yaml)")
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--first-scene", type=int, default=0, help="id of the first scene (grows a dataset; default 0)")
@@ -508,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="only val, test or calib splits (all: val and test)",
     )
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
     p.add_argument("--render-only", action="store_true", help="render the missing splits and stop")
     p.add_argument(
@@ -551,6 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", default=None, help="suite YAML (default: config/robustness_suite.yaml)")
     p.add_argument("--splits", nargs="+", metavar="NAME", help="only these calib splits (default: every one)")
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPU count)")
     p.add_argument("--device", default="cpu")
     p.add_argument(
@@ -570,6 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--data", required=True, help="BOP dataset folder")
         p.add_argument("--split", default="train")
         p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+        p.add_argument("--meshes", default=None, help=MESHES_HELP)
         p.add_argument("--out", required=True, help="checkpoint directory (pose.pt / seg.pt go here)")
         p.add_argument("--config", default=None, help="training config YAML (config/train_*.yaml)")
         p.add_argument("--epochs", type=int)
@@ -675,7 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(resumable; docs/fit.md)",
     )
     p.add_argument("--objects", required=True, help="object-set YAML (config/objects/*.yaml or your own)")
-    p.add_argument("--meshes", default=None, help="the directory of the object set's meshes, when not beside the YAML")
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.add_argument("--out", required=True, help="the checkpoint directory to write (pose_node checkpoint:=OUT)")
     p.add_argument(
         "--hours",
@@ -698,6 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="object-set YAML whose symmetry declarations replace the pose "
         "checkpoint's (the same objects; a symmetric/asymmetric change needs retraining)",
     )
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.set_defaults(func=_cmd_export_checkpoint)
 
     p = sub.add_parser("ablation", help="train and score each variant of the method (anchors, L_reg, regression, ...)")
@@ -706,6 +714,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--test-data", default=None, help="BOP dataset to score on (default: --data)")
     p.add_argument("--test-split", default="test")
     p.add_argument("--objects", default=None, help="object-set YAML (default: the shipped demo.yaml)")
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.add_argument("--out", required=True)
     p.add_argument("--config", default=None, help="base training config: the full method (config/train_pose_lite.yaml)")
     p.add_argument("--epochs", type=int)
@@ -729,6 +738,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     p.add_argument("--rate", type=float, default=10.0, help="frames per second of the bag (default: %(default)s)")
     p.add_argument("--objects", default=None, help="object-set YAML naming the ground-truth topics (default: demo)")
+    p.add_argument("--meshes", default=None, help=MESHES_HELP)
     p.add_argument("--topics", nargs="+", metavar="KEY=TOPIC", help=topics_help)
     p.add_argument("--gt-topic-prefix", default="/ground_truth", help="ground truth on PREFIX/<object>/poses")
     p.add_argument("--max-frames", type=int, default=None)
@@ -796,6 +806,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _with_meshes(args: argparse.Namespace) -> None:
+    """--objects YAML --meshes DIR: every stage reads a copy of the YAML with absolute mesh paths."""
+    if getattr(args, "meshes", None) is None or args.command == "fit":  # fit keeps its copy in its work folder
+        return
+    import hashlib
+    import tempfile
+
+    from model.inference.objects import resolved_object_set
+
+    from .resources import config_file
+
+    objects = Path(args.objects or config_file("objects/demo.yaml")).resolve()
+    key = hashlib.sha1(f"{objects}|{Path(args.meshes).resolve()}".encode()).hexdigest()[:12]
+    out = Path(tempfile.gettempdir()) / "rgbd_pose_objects" / f"{objects.stem}-{key}.yaml"
+    args.objects = str(resolved_object_set(objects, args.meshes, out))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -803,6 +830,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        _with_meshes(args)
         return int(args.func(args))
     except (ValueError, FileNotFoundError) as exc:
         print(f"rgbd-pose {args.command}: error: {exc}", file=sys.stderr)

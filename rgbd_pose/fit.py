@@ -47,6 +47,12 @@ class FitCamera:
     weight: float = 1.0  # share of the training scenes
 
 
+def _synth_fit_yaml() -> dict:
+    from .resources import config_file
+
+    return yaml.safe_load(config_file("synth_fit.yaml").read_text())
+
+
 @dataclass(frozen=True)
 class FitConfig:
     shares: dict = field(default_factory=lambda: {"render": 0.12, "train": 0.78, "calibrate": 0.07, "report": 0.03})
@@ -54,26 +60,8 @@ class FitConfig:
         FitCamera(640, 480, (480.0, 720.0), 2.0),
         FitCamera(1280, 720, (600.0, 1100.0), 1.0),
     )
-    # the SynthConfig fields of every split (model/offline/synth.py)
-    synth: dict = field(
-        default_factory=lambda: {
-            "distance": [0.4, 1.5],
-            "elevation_deg": [20, 85],
-            "principal_offset": 15,
-            "appearance": "mixed",
-            "distractor_set": "mixed",
-            "distractors": [1, 6],
-            "floor": "mixed",
-            "objects_per_scene": [3, 8],
-            "drop_area": 0.35,
-            "ambient": [0.2, 0.8],
-            "diffuse": [0.3, 0.9],
-            "specular": [0.0, 0.5],
-            "light_colour_min": 0.55,
-            "depth_model": "mixed",
-            "depth_holes": 0.003,
-        }
-    )
+    # the SynthConfig fields of every split (model/offline/synth.py): config/synth_fit.yaml
+    synth: dict = field(default_factory=lambda: _synth_fit_yaml())
     images_per_scene: int = 20
     scenes_per_batch: int = 10
     max_train_scenes: int = 400

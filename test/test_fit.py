@@ -101,3 +101,24 @@ def test_init_from_another_object_set_takes_the_trunk_and_leaves_the_heads():
     assert torch.equal(net.classifier.weight, head)  # 3 classes, not the demo's 9: left as initialised
     with pytest.raises(ValueError, match="does not match"):
         _init_weights(load_seg_checkpoint, resolve_checkpoint(None) / "seg.pt", torch.device("cpu"), net)
+
+
+def test_the_ycbv_suite_is_the_fits_generator_in_distribution_and_leaves_it_when_all_shifted():
+    from dataclasses import asdict, replace
+
+    from rgbd_pose import robustness
+    from rgbd_pose.fit import FitConfig, _synth
+    from rgbd_pose.resources import config_file
+
+    suite = robustness.load_suite(config_file("robustness_suite_ycbv.yaml"))
+    cfg = FitConfig()
+    for name, camera in (("test_ycbv", cfg.cameras[0]), ("test_ycbv_hd", cfg.cameras[1]), ("val_ycbv", cfg.cameras[0])):
+        assert asdict(suite[name].synth) == asdict(replace(_synth(cfg, camera, "train"), split=name)), name
+    shifted = suite["test_ycbv_all"].synth
+    assert (shifted.width, shifted.height) not in {(c.width, c.height) for c in cfg.cameras}
+    assert max(shifted.focal) < min(c.focal[0] for c in cfg.cameras)
+    assert max(shifted.distance) > cfg.synth["distance"][1] and shifted.principal_offset > cfg.synth["principal_offset"]
+    assert shifted.distractor_set == "meshes" and shifted.floor == "images"  # families no fit data has
+    assert shifted.depth_holes > cfg.synth["depth_holes"] and max(shifted.objects_per_scene) > 8
+    assert {s.seed for s in suite.values()}.isdisjoint({cfg.seed, cfg.seed + 1, cfg.seed + 2})
+    assert {s.role for s in suite.values()} == {"val", "test"}

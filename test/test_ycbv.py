@@ -170,3 +170,15 @@ def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(objects, t
     finally:
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def test_commands_take_the_mesh_directory(tmp_path, capsys):
+    from rgbd_pose.cli import main
+
+    args = ["synth", "--objects", str(YCBV), "--out", str(tmp_path / "d"), "--scenes", "1", "--images-per-scene", "1"]
+    small = ["--width", "160", "--height", "120", "--workers", "1"]
+    assert main([*args, *small]) == 2
+    assert "--meshes DIR" in capsys.readouterr().err
+    assert main([*args, *small, "--meshes", str(MESHES)]) == 0
+    assert len(list((tmp_path / "d" / "models").glob("obj_*.ply"))) == 21
+    assert list((tmp_path / "d" / "train" / "000000" / "rgb").glob("*.png"))
