@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-from model.inference.pipeline import Cancelled
+from model.inference.results import Cancelled
 
 
 @dataclass

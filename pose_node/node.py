@@ -36,7 +36,7 @@ from std_srvs.srv import Trigger
 
 from model._version import __version__
 from model.inference.checkpoint import CheckpointObject
-from model.inference.pipeline import Cancelled
+from model.inference.results import Cancelled
 from msg_adapters import (
     MessageAdapterError,
     diagnostic_array,

@@ -27,7 +27,7 @@ from vision_msgs.msg import Detection3DArray, VisionInfo
 from visualization_msgs.msg import MarkerArray
 
 from model.inference.checkpoint import CheckpointObject
-from model.inference.pipeline import detection_score
+from model.inference.results import detection_score
 from msg_adapters import (
     OverlayPose,
     debug_image,

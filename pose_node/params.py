@@ -13,14 +13,8 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
-from model.inference.pipeline import (
-    COMPILE_MODES,
-    ICP_MODES,
-    PRECISIONS,
-    InferenceOptions,
-    PipelineConfig,
-    PublishThresholds,
-)
+from model.inference.config import COMPILE_MODES, ICP_MODES, PRECISIONS, InferenceOptions, PipelineConfig
+from model.inference.publish import PublishThresholds
 from model.inference.tracker import TrackConfig
 
 

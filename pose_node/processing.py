@@ -34,7 +34,8 @@ import numpy as np
 
 from model.inference.checkpoint import CheckpointObject
 from model.inference.crops import working_frame
-from model.inference.pipeline import PublishThresholds, most_confident_first
+from model.inference.publish import PublishThresholds
+from model.inference.results import most_confident_first
 from model.inference.tracker import CommonMotion, box_corners
 from msg_adapters import (
     ImageSizeMismatchError,

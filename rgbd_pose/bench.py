@@ -383,8 +383,9 @@ def _bench_frames(ckpt, device, options, counts, f, masks, msgs, repeats) -> dic
     ``msgs`` (rgb, depth, CameraInfo messages) adds the decode and publish stages; None
     times the pipeline from arrays.
     """
+    from model.inference.config import InferenceOptions
     from model.inference.crops import mask_box
-    from model.inference.pipeline import InferenceOptions, PosePipeline
+    from model.inference.pipeline import PosePipeline
     from model.inference.segnet import Instance
     from pose_node.params import default_params, pipeline_config
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from model.inference.confidence import CONFIDENCE_FILE, FEATURES, ConfidenceModel, fit_confidence
-from model.inference.pipeline import PublishThresholds
+from model.inference.publish import PublishThresholds
 from model.inference.uncertainty import (
     COVARIANCE_FILE,
     MIN_DETECTIONS,

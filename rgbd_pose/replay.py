@@ -383,7 +383,7 @@ def replay_eval(
 ) -> dict:
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
     from model.inference.checkpoint import checkpoint_objects, resolve_checkpoint
-    from model.inference.pipeline import detection_score
+    from model.inference.results import detection_score
     from model.offline.evaluate import plot_curves, score_frame, summarise
     from model.offline.metrics import BopResult, save_bop_results
 

@@ -237,7 +237,7 @@ def sweep_scores(eval_dirs: list[str | Path], seg_scores=SEG_SCORES, confidences
 
     import numpy as np
 
-    from model.inference.pipeline import PublishThresholds
+    from model.inference.publish import PublishThresholds
 
     rows, gt_per_object, frames = [], {}, 0
     for d in eval_dirs:

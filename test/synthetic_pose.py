@@ -75,7 +75,7 @@ def detection(**overrides):
     """A pipeline Detection of object 1 at 0.5 m straight ahead, identity rotation, plausible scores."""
     import numpy as np
 
-    from model.inference.pipeline import Detection
+    from model.inference.results import Detection
 
     d = dict(
         obj_id=1,

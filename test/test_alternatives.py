@@ -9,8 +9,10 @@ from scipy.spatial.transform import Rotation
 from synthetic_pose import detection
 
 from model.inference.confidence import ConfidenceModel
-from model.inference.pipeline import ALTERNATIVE_MIN_ANGLE_DEG, PipelineConfig, PosePipeline
+from model.inference.config import ALTERNATIVE_MIN_ANGLE_DEG, PipelineConfig
+from model.inference.pipeline import PosePipeline
 from model.inference.posenet import build_pose_net
+from model.inference.score import equivalent_angle
 from pose_node.params import default_params, pipeline_config
 
 K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
@@ -44,7 +46,9 @@ def test_next_best_poses_are_distinct_best_first_and_scored():
     pipe = _pipe()
     depth, mask = np.full((240, 320), 0.5), np.ones((240, 320), bool)
     rots = [np.eye(3), _rot(5), _rot(90), _rot(100), _rot(180, (1, 0, 0)), _rot(45, (0, 1, 0))]
-    d = pipe._with_alternatives(_det(), 0, _cands(rots, [0.1, 0.2, 0.3, 0.35, 0.4, float("inf")]), mask, depth, K, 3)
+    d = pipe.scorer.with_alternatives(
+        _det(), 0, _cands(rots, [0.1, 0.2, 0.3, 0.35, 0.4, float("inf")]), mask, depth, K, 3
+    )
     # the kept pose and one 5 degrees from it are not alternatives; 100 is 10 degrees from 90; inf never counts
     got = [h.R_m2c for h in d.alternatives]
     assert len(got) == 2
@@ -52,7 +56,7 @@ def test_next_best_poses_are_distinct_best_first_and_scored():
     assert all(0.0 <= h.confidence <= 1.0 for h in d.alternatives)
     conf = [h.confidence for h in d.alternatives]
     assert conf == sorted(conf, reverse=True)
-    one = pipe._with_alternatives(_det(), 0, _cands(rots, [0.1, 0.2, 0.3, 0.35, 0.4, 0.5]), mask, depth, K, 1)
+    one = pipe.scorer.with_alternatives(_det(), 0, _cands(rots, [0.1, 0.2, 0.3, 0.35, 0.4, 0.5]), mask, depth, K, 1)
     assert len(one.alternatives) == 1
 
 
@@ -61,12 +65,12 @@ def test_a_symmetry_of_the_object_is_not_an_alternative():
     pipe = _pipe(symmetries=[((tuple(flip),), None)])
     depth, mask = np.full((240, 320), 0.5), np.ones((240, 320), bool)
     rots = [np.eye(3), _rot(180, (1, 0, 0)), _rot(90)]
-    d = pipe._with_alternatives(_det(), 0, _cands(rots, [0.1, 0.2, 0.3]), mask, depth, K, 3)
+    d = pipe.scorer.with_alternatives(_det(), 0, _cands(rots, [0.1, 0.2, 0.3]), mask, depth, K, 3)
     assert len(d.alternatives) == 1
     assert np.allclose(d.alternatives[0].R_m2c, _rot(90))
     # about a continuous axis any turn is the same pose: only a tilt of the axis counts
     pipe = _pipe(symmetries=[((), (0.0, 0.0, 1.0))])
-    d = pipe._with_alternatives(
+    d = pipe.scorer.with_alternatives(
         _det(), 0, _cands([np.eye(3), _rot(120), _rot(60, (1, 0, 0))], [0.1, 0.2, 0.3]), mask, depth, K, 3
     )
     assert len(d.alternatives) == 1 and np.allclose(d.alternatives[0].R_m2c, _rot(60, (1, 0, 0)))
@@ -92,7 +96,7 @@ def test_the_shipped_pipeline_adds_alternatives_and_keeps_its_poses(tmp_path):
         for i, h in enumerate(db.alternatives):
             assert 0.0 <= h.confidence <= 1.0
             for other in kept[: i + 1]:
-                assert three._equivalent_angle(db.class_idx, other, h.R_m2c) >= ALTERNATIVE_MIN_ANGLE_DEG
+                assert equivalent_angle(other, h.R_m2c, *three.symmetry_of(db.class_idx)) >= ALTERNATIVE_MIN_ANGLE_DEG
 
 
 def test_evaluate_counts_wrong_kept_poses_that_a_next_best_one_rescues():

@@ -18,7 +18,7 @@ from model.inference.confidence import (
     pose_features,
     project,
 )
-from model.inference.pipeline import PublishThresholds
+from model.inference.publish import PublishThresholds
 
 K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
 H, W = 240, 320
@@ -134,8 +134,8 @@ def test_the_pipeline_gives_each_detection_its_confidence():
     depth, mask = _scene(R, t, pts)
     pipe = PosePipeline(None, net, [5], model_points=[torch.from_numpy(pts).float()], confidence=m)
     det = detection(obj_id=5, box=(0, 0, 1, 1))
-    right = pipe._with_confidence(det, mask, depth, K)
-    wrong = pipe._with_confidence(replace(det, t_m2c=t + np.array([0.07, 0, 0])), mask, depth, K)
+    right = pipe.scorer.with_confidence(det, mask, depth, K)
+    wrong = pipe.scorer.with_confidence(replace(det, t_m2c=t + np.array([0.07, 0, 0])), mask, depth, K)
     assert right.confidence > 0.85 > 0.15 > wrong.confidence
     assert right.features.shape == (len(FEATURES),)
 

@@ -129,8 +129,9 @@ def test_the_pipeline_names_a_region_that_the_segnet_missed_by_the_fit_of_each_c
 
     from node_harness import demo_checkpoint
 
+    from model.inference.config import PipelineConfig
     from model.inference.depth_segments import mask_iou
-    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.pipeline import PosePipeline
     from rgbd_pose.bench import bench_frame
 
     f, _ = bench_frame()
@@ -170,7 +171,8 @@ def test_on_a_frame_the_segnet_covers_depth_proposals_add_nothing_and_keep_one_p
 
     from node_harness import demo_checkpoint
 
-    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.config import PipelineConfig
+    from model.inference.pipeline import PosePipeline
     from rgbd_pose.bench import bench_frame
 
     f, _ = bench_frame()

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from model.inference.checkpoint import resolve_checkpoint
+from model.inference.config import InferenceOptions, PipelineConfig
 from model.inference.crops import mask_box
-from model.inference.pipeline import InferenceOptions, PipelineConfig, PosePipeline
+from model.inference.pipeline import PosePipeline
 from model.inference.segnet import Instance
 from rgbd_pose.bench import bench_frame
 

@@ -45,7 +45,7 @@ from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 from tf2_msgs.msg import TFMessage  # noqa: E402
 from vision_msgs.msg import Detection3DArray, VisionInfo  # noqa: E402
 
-from model.inference.pipeline import most_confident_first  # noqa: E402
+from model.inference.results import most_confident_first  # noqa: E402
 from msg_adapters import numpy_to_image, pose_to_matrix  # noqa: E402
 from pose_node.node import PoseNode  # noqa: E402
 from rgbd_pose.bench import noisy_frame  # noqa: E402

@@ -277,7 +277,8 @@ def test_the_node_defaults_are_the_dataclasses_and_every_pipeline_field_is_a_par
     """One source per setting: PipelineConfig / PublishThresholds / InferenceOptions hold the defaults."""
     from dataclasses import fields
 
-    from model.inference.pipeline import ICP_MODES, InferenceOptions, PipelineConfig, PublishThresholds
+    from model.inference.config import ICP_MODES, InferenceOptions, PipelineConfig
+    from model.inference.publish import PublishThresholds
     from pose_node.params import BY_NAME, default_params, inference_options, pipeline_config, publish_thresholds
 
     get = default_params()
@@ -301,7 +302,7 @@ def test_the_node_defaults_are_the_dataclasses_and_every_pipeline_field_is_a_par
 
 
 def test_the_paper_preset_is_the_papers_pose_stage():
-    from model.inference.pipeline import PipelineConfig
+    from model.inference.config import PipelineConfig
 
     paper, shipped = PipelineConfig.paper(), PipelineConfig()
     assert not paper.refines and paper.depth_gate == 0 and paper.size_gate == 0 and paper.twin_steps == 0

@@ -139,7 +139,8 @@ def test_twin_turns_recover_a_pose_that_every_anchor_had_turned_the_wrong_way():
 
 def test_the_pipeline_needs_model_points_for_refinement():
     from model import build_pose_net
-    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.config import PipelineConfig
+    from model.inference.pipeline import PosePipeline
 
     net = build_pose_net("lite", n_objects=1)
     with pytest.raises(ValueError, match="need the objects' model points"):
@@ -179,7 +180,9 @@ def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
     import numpy as np
 
     from model import build_pose_net
-    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.config import PipelineConfig
+    from model.inference.crops import depth_gate
+    from model.inference.pipeline import PosePipeline
 
     cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
     pipe = PosePipeline(
@@ -191,12 +194,11 @@ def test_the_depth_gate_drops_a_mask_bleeding_onto_the_background():
     depth[:, 12:] = 0.95  # the table behind it, 35 cm away
     depth[0, 0] = 0.0  # a hole
     mask = np.ones((20, 20), bool)  # the predicted mask covers both
-    kept = pipe._gate(mask, depth, 0)
+    d = pipe.diameters[0]
+    kept = depth_gate(mask, depth, d, 0.5, 30)
     assert kept[:, :12].sum() == 239 and not kept[:, 12:].any()
-    pipe.cfg = PipelineConfig(depth_gate=0.0)
-    assert pipe._gate(mask, depth, 0) is mask  # off
-    pipe.cfg = PipelineConfig(depth_gate=0.5, min_points=500)
-    assert pipe._gate(mask, depth, 0) is mask  # too little would be left: keep the mask as it is
+    assert depth_gate(mask, depth, d, 0.0, 30) is mask  # off
+    assert depth_gate(mask, depth, d, 0.5, 500) is mask  # too little would be left: keep the mask as it is
 
 
 def test_the_size_gate_skips_a_region_wider_than_the_object_and_says_so():
@@ -205,7 +207,9 @@ def test_the_size_gate_skips_a_region_wider_than_the_object_and_says_so():
     import numpy as np
 
     from model import build_pose_net
-    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.config import PipelineConfig
+    from model.inference.crops import size_gate
+    from model.inference.pipeline import PosePipeline
     from model.inference.segnet import Instance
 
     cube = torch.tensor([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
@@ -217,16 +221,18 @@ def test_the_size_gate_skips_a_region_wider_than_the_object_and_says_so():
     depth[100:200, 150:250] = 0.6  # the cube: 100 px = 12 cm at 0.6 m
     cube_mask = np.zeros_like(depth, bool)
     cube_mask[100:200, 150:250] = True
-    pipe._size_gate(cube_mask, depth, K, 0)  # passes
+    size_gate(cube_mask, depth, K, pipe.diameters[0], 1.5, 30)  # passes
     floor = np.zeros_like(depth, bool)
     floor[250:, :] = True  # 400 px at 1.2 m = 0.96 m across
     with pytest.raises(ValueError, match=r"region spans \d+ mm, more than size_gate 1.5"):
-        pipe._size_gate(floor, depth, K, 0)
+        size_gate(floor, depth, K, pipe.diameters[0], 1.5, 30)
     rgb = np.zeros((300, 400, 3), np.uint8)
     _, skipped = pipe.estimate(rgb, depth, K, [Instance(1, floor, (0, 250, 400, 300), 0.9, int(floor.sum()))])
     assert len(skipped) == 1 and "size_gate" in skipped[0].reason
+    size_gate(floor, depth, K, pipe.diameters[0], 0.0, 30)  # off
     pipe.cfg = PipelineConfig(size_gate=0.0)
-    pipe._size_gate(floor, depth, K, 0)  # off
+    _, skipped = pipe.estimate(rgb, depth, K, [Instance(1, floor, (0, 250, 400, 300), 0.9, int(floor.sum()))])
+    assert not any("size_gate" in s.reason for s in skipped)
 
 
 def _plate_with_stalk():
@@ -430,7 +436,8 @@ def test_point_to_plane_icp_keeps_a_pose_it_cannot_improve_and_stays_finite_on_a
 
 def test_the_pipeline_rejects_an_unknown_icp_mode():
     from model import build_pose_net
-    from model.inference.pipeline import PipelineConfig, PosePipeline
+    from model.inference.config import PipelineConfig
+    from model.inference.pipeline import PosePipeline
 
     net = build_pose_net("lite", n_objects=1)
     with pytest.raises(ValueError, match="icp_mode must be one of plane, point, got 'planar'"):

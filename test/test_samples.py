@@ -8,9 +8,10 @@ import torch
 from scipy.spatial import cKDTree
 
 from model import build_pose_net
+from model.inference.config import PipelineConfig
 from model.inference.crops import crop_square, mask_box
 from model.inference.objects import load_object_set
-from model.inference.pipeline import PipelineConfig, PosePipeline
+from model.inference.pipeline import PosePipeline
 from model.inference.segnet import Instance, SegNetConfig
 from model.offline.bop import BopDataset
 from model.offline.dataset import Augment, PoseSamples, make_loader
@@ -122,16 +123,16 @@ def test_inference_never_touches_ground_truth(synth_root, monkeypatch):
     net = build_pose_net("lite", n_objects=len(OBJ_IDS))
     pipe = PosePipeline(FixedSegmenter(labels, len(OBJ_IDS) + 1), net, OBJ_IDS, PipelineConfig.paper())
     frame = ds.frame(scene_id, im_id)
-    import model.inference.pipeline as pipeline_module
+    import model.inference.crops as crops_module
 
     used_masks = []
-    real = pipeline_module.make_pose_input
+    real = crops_module.make_pose_input
 
     def recording(rgb, depth, K, mask, **kw):
         used_masks.append(mask.copy())
         return real(rgb, depth, K, mask, **kw)
 
-    monkeypatch.setattr(pipeline_module, "make_pose_input", recording)
+    monkeypatch.setattr(crops_module, "make_pose_input", recording)
     detections, skipped = pipe.estimate(frame.rgb, frame.depth_m, frame.K)
     assert used_masks, "no crop was built"
     predicted = [labels == c for c in np.unique(labels) if c > 0]
@@ -169,12 +170,15 @@ def test_pipeline_does_not_import_dataset_or_ground_truth_code():
     import ast
     from pathlib import Path
 
-    import model.inference.pipeline as pipeline_module
+    import model.inference as inference
 
-    tree = ast.parse(Path(pipeline_module.__file__).read_text())
-    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
-    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    assert not {m for m in imported if m and m.split(".")[-1] in {"dataset", "bop", "evaluate", "synth"}}
+    files = sorted(Path(inference.__file__).parent.glob("*.py"))  # the pipeline and every stage module
+    assert len(files) > 10
+    for f in files:
+        tree = ast.parse(f.read_text())
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert not {m for m in imported if m and m.split(".")[-1] in {"dataset", "bop", "evaluate", "synth"}}, f
 
 
 def test_mask_noise_makes_each_kind_of_segmenter_error_on_valid_depth_only():

@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 import torch
 
+from .results import Skipped
+
 BORDERS = tuple(range(40, 641, 40))
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -204,3 +206,72 @@ def resize_labels(labels: np.ndarray, width: int, height: int) -> np.ndarray:
         return labels
     src = labels.astype(np.uint16) if labels.dtype not in (np.uint8, np.uint16, np.int16, np.float32) else labels
     return cv2.resize(np.ascontiguousarray(src), (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
+
+
+class CropBatch(NamedTuple):
+    """The crop stage's output: the instances that could be posed, their inputs and batch, and the others."""
+
+    instances: list  # segnet.Instance, in batch order
+    inputs: list[PoseInput]
+    batch: PoseBatch | None  # None when no instance could be cropped
+    skipped: list  # results.Skipped
+
+
+def depth_gate(mask: np.ndarray, depth_m: np.ndarray, diameter: float, gate: float, min_points: int) -> np.ndarray:
+    """``mask`` without the pixels whose depth is farther than gate x diameter from the mask's median depth
+    (a mask bled onto the table or a neighbour); ``mask`` itself when off or when too little would be left."""
+    valid = mask & (depth_m > 0)
+    if gate <= 0 or not valid.any():
+        return mask
+    z = depth_m[valid]  # the mask's pixels only: a full-image pass per instance costs ~1 ms
+    near = np.abs(z - np.median(z)) < gate * diameter
+    if near.sum() < min_points:
+        return mask
+    kept = np.zeros_like(valid)
+    kept[valid] = near
+    return kept
+
+
+def size_gate(mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, diameter: float, gate: float, min_points: int):
+    """ValueError (the instance is skipped, with this reason) when the region's points spread wider across
+    the view than gate x the object's diameter (5th to 95th percentile of x and of y); 0 = off."""
+    if gate <= 0:
+        return
+    v, u = np.nonzero(mask & (depth_m > 0))
+    if u.size < min_points:
+        return  # make_pose_input says why
+    z = depth_m[v, u]
+    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+    spread = max(np.subtract(*np.percentile(x, [95, 5])), np.subtract(*np.percentile(y, [95, 5])))
+    if spread > gate * diameter:
+        raise ValueError(
+            f"region spans {spread * 1000:.0f} mm, more than size_gate {gate} x the "
+            f"object's diameter ({diameter * 1000:.0f} mm)"
+        )
+
+
+def crop(instances, rgb, depth_m, K, obj_ids, diameters, n_points, crop_size, cfg, device) -> CropBatch:
+    """The crop stage: each instance of a known object through the depth and size gates (``cfg``: a
+    PipelineConfig; ``diameters`` per pose-net row, None without model points) to its network input."""
+    inputs, kept, skipped = [], [], []
+    for inst in instances:
+        obj_id = obj_ids[inst.class_id - 1] if 0 < inst.class_id <= len(obj_ids) else -1
+        if obj_id < 0:
+            skipped.append(Skipped(obj_id, inst.box, f"class {inst.class_id} is not a known object"))
+            continue
+        try:
+            mask = inst.mask
+            if diameters is not None:
+                d = diameters[inst.class_id - 1]
+                mask = depth_gate(mask, depth_m, d, cfg.depth_gate, cfg.min_points)
+                size_gate(mask, depth_m, K, d, cfg.size_gate, cfg.min_points)
+            inp = make_pose_input(
+                rgb, depth_m, K, mask, n_points=n_points, crop_size=crop_size, min_points=cfg.min_points
+            )
+        except ValueError as exc:
+            skipped.append(Skipped(obj_id, inst.box, str(exc)))
+            continue
+        inputs.append(inp)
+        kept.append(inst)
+    batch = collate(inputs, [i.class_id - 1 for i in kept], device=device) if inputs else None
+    return CropBatch(kept, inputs, batch, skipped)

@@ -34,7 +34,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from .rotations import matrix_to_rotvec, quaternion_to_matrix, rotvec_to_matrix
@@ -493,3 +495,45 @@ def verify_and_refine(
         R, t = icp(points, valid, model, R, t, cfg.polish_iters, trunc, normals)
         residual = fit_residual(points, valid, model @ R.transpose(1, 2) + t[:, None], trunc)
     return R, t, anchor, residual
+
+
+class Verified(NamedTuple):
+    """The verification stage's poses: B x 3 x 3, B x 3 [m], the anchor each came from, the observed ->
+    model residual [m] (NaN when nothing was refined), and verify_and_refine's ``info``."""
+
+    R: torch.Tensor
+    t: torch.Tensor
+    anchor: torch.Tensor
+    residual: torch.Tensor
+    info: dict
+
+
+def verify(points, pred, center, degenerate, model, normals, symmetry, prior, depth_m, K, cfg) -> Verified:
+    """The verification stage (``cfg``: a PipelineConfig): the network's anchors (and ``prior``, a track's
+    pose) verified on the depth and refined by ICP; the network's lowest-sigma pose and the voted centre
+    as they are when ``cfg.refines`` is off. An instance whose voting fixed no centre keeps it."""
+    if not cfg.refines:
+        return Verified(pred.R, center, pred.anchor, torch.full((len(center),), float("nan")), {})
+    info: dict = {}
+    fs = {}
+    if cfg.free_space_weight > 0:
+        fs = dict(
+            depth=torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)).to(points.device),
+            K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=points.device),
+        )
+    R, t, anchor, residual = verify_and_refine(
+        points.float(),
+        torch.ones(points.shape[:2], dtype=torch.bool, device=points.device),
+        pred.quats.float(),
+        pred.sigma.float(),
+        center.float(),
+        model,
+        cfg.refine,
+        normals=normals,
+        info=info,
+        symmetry=symmetry,
+        prior=prior,
+        **fs,
+    )
+    t = torch.where(degenerate[:, None], center, t)  # no centre, nothing to refine from
+    return Verified(R, t, anchor, residual, info)

@@ -48,7 +48,7 @@ def run_ablation(
     """Train and score each variant; writes OUT/<variant>/, OUT/ablation.json and OUT/ablation.md."""
     import torch
 
-    from ..inference.pipeline import PipelineConfig
+    from ..inference.config import PipelineConfig
     from .evaluate import evaluate
     from .train import train_pose
 

@@ -46,8 +46,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..inference.confidence import FEATURES
+from ..inference.config import PipelineConfig
 from ..inference.crops import mask_box
-from ..inference.pipeline import PipelineConfig, PosePipeline, PublishThresholds, detection_score
+from ..inference.pipeline import PosePipeline
+from ..inference.publish import PublishThresholds
+from ..inference.results import detection_score
 from ..inference.segnet import Instance
 from ..inference.uncertainty import FEATURES as COV_FEATURES
 from .bop import BopDataset
