@@ -1,7 +1,9 @@
-"""Inference: segmentation -> per-instance crops -> one pose-network batch -> voting.
+"""The frame path, ``PosePipeline.estimate``, as its stages: propose (segmentation) -> crop (crops.py)
+-> pose net -> vote (vote.py) -> verify and refine (refine.py) -> score (score.py); ``track`` follows
+known poses on the depth alone (tracker.py).
 
 The inputs are sensor data only (RGB, depth in metres, K) and, optionally, instance
-masks from an external segmenter. Ground truth has no way in: this module never
+masks from an external segmenter. Ground truth has no way in: no inference module
 imports the dataset code, and a test runs it with every ground-truth accessor
 rigged to fail.
 """
