@@ -23,7 +23,7 @@ setup(
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         (f"share/{PACKAGE}/config/objects", sorted(glob("config/objects/*.yaml"))),
         (f"share/{PACKAGE}/config/objects/meshes", sorted(glob("config/objects/meshes/*"))),
-        # the default checkpoint of pose_node, evaluate and the demo (model.inference.checkpoint.resolve_checkpoint)
+        # the default checkpoint of pose_node, evaluate and the demo (pose_node.install.resolve_checkpoint)
         (f"share/{PACKAGE}/checkpoints/demo", sorted(glob("checkpoints/demo/*"))),
     ],
     install_requires=["setuptools"],

@@ -154,9 +154,9 @@ class FrameProcessor:
     def __init__(self, get: Callable[[str], object]):
         import torch
 
-        from model.inference.checkpoint import resolve_checkpoint
         from model.inference.confidence import CONFIDENCE_FILE
         from model.inference.pipeline import PosePipeline
+        from pose_node.install import resolve_checkpoint
 
         self.get = get
         device = get("device")

@@ -72,7 +72,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     robustness.render(args.data, splits, args.objects, args.workers)
     if args.render_only:
         return 0
-    from model.inference.checkpoint import resolve_checkpoint
+    from pose_node.install import resolve_checkpoint
 
     params = dict(args.param or [])
     if args.sweep:
@@ -116,9 +116,9 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from model.inference.checkpoint import resolve_checkpoint
     from model.inference.confidence import CONFIDENCE_FILE
     from model.inference.uncertainty import COVARIANCE_FILE, MIN_DETECTIONS
+    from pose_node.install import resolve_checkpoint
 
     from . import robustness
     from .calibrate import calibrate

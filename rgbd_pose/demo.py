@@ -21,7 +21,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from model.inference.checkpoint import resolve_checkpoint
+from pose_node.install import resolve_checkpoint
 
 from .resources import apply_loopback_dds, cache_dir
 

@@ -297,7 +297,7 @@ def train_stage(cfg, objects_yaml, data: Path, work: Path, budget_s: float, devi
     threads = max(1, (os.cpu_count() or 2) // 2)
     init = cfg.init
     if init == "demo":
-        from model.inference.checkpoint import resolve_checkpoint
+        from pose_node.install import resolve_checkpoint
 
         init = str(resolve_checkpoint(None))
     procs = []

@@ -382,10 +382,11 @@ def replay_eval(
     domain_id: int | None = None,
 ) -> dict:
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
-    from model.inference.checkpoint import checkpoint_objects, resolve_checkpoint
+    from model.inference.checkpoint import checkpoint_objects
     from model.inference.results import detection_score
     from model.offline.evaluate import plot_curves, score_frame, summarise
     from model.offline.metrics import BopResult, save_bop_results
+    from pose_node.install import resolve_checkpoint
 
     topics = topics or BagTopics()
     if mode not in ("node", "in-process"):

@@ -11,18 +11,14 @@ import os
 from collections.abc import MutableMapping
 from pathlib import Path
 
-PACKAGE = "rgbd_pose"
+from pose_node.install import share_dir
+
 DDS_PROFILE = "fastdds_loopback.xml"
-_SOURCE_CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
 def config_dir() -> Path:
     """The config/ folder: the source tree's (editable install) or share/rgbd_pose/config."""
-    if _SOURCE_CONFIG.is_dir():
-        return _SOURCE_CONFIG
-    from ament_index_python.packages import get_package_share_directory
-
-    return Path(get_package_share_directory(PACKAGE)) / "config"
+    return share_dir() / "config"
 
 
 def config_file(name: str) -> Path:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.inference.checkpoint import checkpoints_dir
+from pose_node.install import checkpoints_dir
 from rgbd_pose.resources import config_file
 
 DEMO_OBJECTS = config_file("objects/demo.yaml")

@@ -15,8 +15,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("rgbd_pose", "pose_node", "msg_adapters", "model", "voting_cuda")
-ROS_MODULES = (
+ROS_MODULES = (  # model/ and voting_cuda/ import none of these: no ROS, and no install layout
     "rclpy",
+    "ament_index_python",
     "sensor_msgs",
     "geometry_msgs",
     "std_msgs",
@@ -145,6 +146,13 @@ def test_the_frame_path_loads_no_offline_code():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_ros_check_catches_rclpy_and_the_install_layout(tmp_path):
+    for source in ("import rclpy.node", "from ament_index_python.packages import get_package_share_directory"):
+        f = tmp_path / "m.py"
+        f.write_text(f"def f():\n    {source}\n")  # function-local imports count too
+        assert imported_modules(f) & set(ROS_MODULES), source
 
 
 def test_importing_model_and_voting_loads_no_rclpy():

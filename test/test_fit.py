@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from model import build_seg_net
-from model.inference.checkpoint import checkpoint_objects, load_seg_checkpoint, resolve_checkpoint
+from model.inference.checkpoint import checkpoint_objects, load_seg_checkpoint
 from model.inference.pipeline import PosePipeline
 from model.offline.train import _init_weights
+from pose_node.install import resolve_checkpoint
 from rgbd_pose.cli import main
 from rgbd_pose.fit import FitCamera, FitState, _camera_of_batch, load_fit_config
 

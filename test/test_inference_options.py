@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from model.inference.checkpoint import resolve_checkpoint
 from model.inference.config import InferenceOptions, PipelineConfig
 from model.inference.crops import mask_box
 from model.inference.pipeline import PosePipeline
 from model.inference.segnet import Instance
+from pose_node.install import resolve_checkpoint
 from rgbd_pose.bench import bench_frame
 
 CFG = PipelineConfig.paper(verify_top_k=10, icp_iters=5, depth_gate=0.5)

@@ -113,7 +113,7 @@ def test_installed_executable_runs_the_installed_code(colcon_install):
 @pytest.mark.slow
 def test_the_installed_package_finds_its_shipped_checkpoint(colcon_install):
     env = run_env(colcon_install)
-    code = "from model.inference.checkpoint import resolve_checkpoint; print(resolve_checkpoint())"
+    code = "from pose_node.install import resolve_checkpoint; print(resolve_checkpoint())"
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=colcon_install, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     found = Path(out.stdout.strip())

@@ -253,29 +253,3 @@ def export_checkpoint_dir(src, dst, objects_yaml=None) -> dict[str, int]:
         tmp.replace(dst / name)
         sizes[name] = (dst / name).stat().st_size
     return sizes
-
-
-DEMO_CHECKPOINT = "demo"
-_SOURCE_ROOT = Path(__file__).resolve().parents[2]  # the source tree, in an editable install
-_SOURCE_CHECKPOINTS = _SOURCE_ROOT / "checkpoints"
-
-
-def checkpoints_dir() -> Path:
-    """The shipped checkpoints/ folder: the source tree's or share/rgbd_pose/checkpoints."""
-    if _SOURCE_CHECKPOINTS.is_dir() or (_SOURCE_ROOT / "config").is_dir():  # a source tree (editable install)
-        return _SOURCE_CHECKPOINTS
-    from ament_index_python.packages import get_package_share_directory
-
-    return Path(get_package_share_directory("rgbd_pose")) / "checkpoints"
-
-
-def resolve_checkpoint(path: str | Path | None = None) -> Path:
-    """A checkpoint directory: ``path``, or the shipped checkpoints/demo when empty.
-
-    FileNotFoundError names the directory and what a checkpoint directory holds.
-    """
-    directory = Path(path) if path else checkpoints_dir() / DEMO_CHECKPOINT
-    if not (directory / "pose.pt").is_file():
-        hint = "" if path else " (the shipped demo checkpoint is missing: train one, docs/training.md)"
-        raise FileNotFoundError(f"checkpoint directory {directory} has no pose.pt{hint}")
-    return directory
