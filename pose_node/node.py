@@ -123,9 +123,9 @@ class PoseNode(LifecycleNode):
         return self.get_parameter(name).value
 
     @property
-    def objects(self) -> list[CheckpointObject]:
-        """The published objects (after a successful configure)."""
-        return self._proc.objects if self._proc is not None else []
+    def published_objects(self) -> list[CheckpointObject]:
+        """The objects this node publishes (the ``objects`` parameter's; after a successful configure)."""
+        return self._proc.published_objects if self._proc is not None else []
 
     def _new_windows(self, frames: int) -> None:
         self._stats = RollingStats(frames)  # publish time minus the header stamp
@@ -161,7 +161,7 @@ class PoseNode(LifecycleNode):
             self._proc, self.config_error = None, str(exc)
             return TransitionCallbackReturn.FAILURE
         self.config_error = ""
-        self._outputs = Outputs(self, self.objects, self._proc.class_of_name, self.p, _QOS_OVERRIDES)
+        self._outputs = Outputs(self, self.published_objects, self._proc.class_of_name, self.p, _QOS_OVERRIDES)
         try:
             method = f"rgbd_pose {__version__}: 6D poses from RGB-D (Tian et al., ICRA 2020); {self._proc.description}"
             self._object_info = self._outputs.write_object_info(str(self._proc.pipeline.checkpoint), method)
@@ -185,7 +185,9 @@ class PoseNode(LifecycleNode):
             target=self._run_worker, args=(self._stop,), name="pose_node_worker", daemon=True
         )
         self._worker.start()
-        self.get_logger().info(f"configured: {self._proc.description}; objects {[o.name for o in self.objects]}")
+        self.get_logger().info(
+            f"configured: {self._proc.description}; objects {[o.name for o in self.published_objects]}"
+        )
         self.state = "inactive"
         return TransitionCallbackReturn.SUCCESS
 
@@ -430,7 +432,7 @@ class PoseNode(LifecycleNode):
             self.health.count("frames_depth_out_of_range")
         if out.detector_error is not None:  # the tracks went on; the frame itself was good
             self._problem("detection_failed", "WARN", f"background detection failed: {out.detector_error}", frame=False)
-        published = {o.obj_id: o.name for o in self.objects}
+        published = {o.obj_id: o.name for o in self.published_objects}
         reports = object_reports(out, published, self.p("warn_sigma"), self.p("warn_inlier_ratio"))
         self.health.frame_done(reports, out.n_detections)
 

@@ -170,15 +170,17 @@ PARAMS: tuple[Param, ...] = (
         range=(0.0, 1.0),
     ),
     Param("max_instances", 20, "most instances per frame (highest segmentation score first)", range=(1, 1000)),
-    _from("pipeline.hyps_per_round", "vote_hyps_per_round", "RANSAC centre hypotheses per round", range=(1, 65536)),
     _from(
-        "pipeline.max_rounds",
+        "pipeline.vote_hyps_per_round", "vote_hyps_per_round", "RANSAC centre hypotheses per round", range=(1, 65536)
+    ),
+    _from(
+        "pipeline.vote_max_rounds",
         "vote_max_rounds",
         "RANSAC rounds at most (early stop on a stable centre)",
         range=(1, 1000),
     ),
     _from(
-        "pipeline.inlier_threshold",
+        "pipeline.vote_inlier_threshold",
         "vote_inlier_threshold",
         "cosine between a point's vector and the direction to the centre for it to count as an inlier",
         range=(0.0, 1.0),
@@ -283,7 +285,7 @@ PARAMS: tuple[Param, ...] = (
         range=(0.0, 1.0),
     ),
     _from(
-        "pipeline.max_seg_pixels",
+        "pipeline.max_working_pixels",
         "max_working_pixels",
         "larger frames are scaled down to this many pixels after decoding "
         "(colour area-averaged, depth nearest, K scaled), and the segmentation network's input is at most this "

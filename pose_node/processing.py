@@ -185,9 +185,9 @@ class FrameProcessor:
         unknown = sorted(set(wanted) - {o.name for o in objects})
         if unknown:
             raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o.name for o in objects]}")
-        self.objects = [o for o in objects if not wanted or o.name in wanted]  # the published ones
+        self.published_objects = [o for o in objects if not wanted or o.name in wanted]  # the `objects` parameter's
         self.class_of_name = {o.name: i + 1 for i, o in enumerate(objects)}
-        self.wanted_classes = {self.class_of_name[o.name] for o in self.objects}
+        self.wanted_classes = {self.class_of_name[o.name] for o in self.published_objects}
         self.ids = InstanceIds()
         self.tracks: list = []  # mode track: the last frame's published detections, followed on the next
         self._detected_s: float | None = None  # stamp of the last full detection
@@ -454,7 +454,7 @@ class FrameProcessor:
     def _finish(self, detections, frame, stamp_s: float) -> list:
         """Thresholds, instance ids and (mode track) the tracks of the next frame."""
         get = self.get
-        objects = select(detections, self.objects, self.class_of_name, publish_thresholds(get))
+        objects = select(detections, self.published_objects, self.class_of_name, publish_thresholds(get))
         for r in objects:
             gate = get("id_gate") * r.obj.diameter
             centres, boxes = [d.t_m2c for d in r.selected], [d.box for d in r.selected]

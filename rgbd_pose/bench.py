@@ -580,7 +580,7 @@ def bench_large_frame(repeats: int = 200) -> dict[str, dict]:
             client.create_publisher(Image, topics["rgb"], q),
             client.create_publisher(Image, topics["depth"], q),
         )
-        name = node.objects[0].name
+        name = node.published_objects[0].name
         got: dict[int, float] = {}
         lock = threading.Lock()
 

@@ -307,7 +307,7 @@ def test_the_paper_preset_is_the_papers_pose_stage():
     paper, shipped = PipelineConfig.paper(), PipelineConfig()
     assert not paper.refines and paper.depth_gate == 0 and paper.size_gate == 0 and paper.twin_steps == 0
     assert shipped.refines and shipped.icp_mode == "plane"
-    assert (paper.seg_min_conf, paper.hyps_per_round) == (shipped.seg_min_conf, shipped.hyps_per_round)
+    assert (paper.seg_min_conf, paper.vote_hyps_per_round) == (shipped.seg_min_conf, shipped.vote_hyps_per_round)
     assert PipelineConfig.paper(icp_iters=3).icp_iters == 3
 
 
@@ -613,3 +613,14 @@ def test_the_track_parameters_reach_the_tracker_and_are_validated():
     assert "outside" in check_value("track_max_residual", 0.5)
     assert "not one of" in check_value("mode", "follow")
     assert "outside" in check_value("redetect_period_s", 0.0)
+
+
+def test_each_parameter_is_named_as_the_field_it_sets():
+    """A parameter and its config field agree: the same name, or the field behind a tracking prefix."""
+    from pose_node.params import PARAMS
+
+    set_by = [p for p in PARAMS if p.sets]
+    assert len(set_by) > 20
+    for p in set_by:
+        owner, field = p.sets.split(".", 1)
+        assert p.name == (f"track_{field}" if owner == "track" else field), p.name

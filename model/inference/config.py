@@ -22,9 +22,9 @@ class PipelineConfig:
     min_area: int = 100  # segmentation regions below this are dropped [px]
     seg_min_conf: float = 0.35  # a class is an object of its region when this sure (model/inference/segnet.py)
     min_points: int = 30  # instances with fewer mask & depth pixels are skipped
-    hyps_per_round: int = 128
-    max_rounds: int = 20
-    inlier_threshold: float = 0.99
+    vote_hyps_per_round: int = 128  # RANSAC (voting_cuda.ransac_vote)
+    vote_max_rounds: int = 20
+    vote_inlier_threshold: float = 0.99
     seed: int = 0  # voting generator seed: the same frame gives the same poses
     # depth-based verification of the top-k anchors and ICP (model/inference/refine.py; 0 = the paper's choice)
     verify_top_k: int = 10
@@ -52,7 +52,7 @@ class PipelineConfig:
     size_gate: float = 1.5
     # the segmentation network's input is at most this many pixels, whatever the image size and focal
     # length ask for (SegNetConfig.input_focal): its time and memory have a ceiling
-    max_seg_pixels: int = 1280 * 960
+    max_working_pixels: int = 1280 * 960
     # poses per detection: the kept one, then the next-best verified hypotheses (other anchors, twins) that are
     # not within ALTERNATIVE_MIN_ANGLE_DEG of a kept one or a symmetry of it, each with its confidence
     hypotheses_per_detection: int = 1

@@ -106,6 +106,10 @@ class PosePipeline:
             if self.seg_net is not None:
                 self.seg_net.compile(mode=options.compile, dynamic=False)
         self.obj_ids = list(obj_ids)
+        # from_checkpoint's: a CheckpointObject per row, the directory, pose.pt's header
+        self.objects: list[CheckpointObject] = []
+        self.checkpoint: Path | None = None
+        self.pose_meta: dict = {}
         self._model_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> m model points
         self._normal_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> their surface normals
         self._spacing_cache: dict[int, torch.Tensor] = {}  # row -> tracking's model points' spacing
@@ -219,9 +223,9 @@ class PosePipeline:
         t0 = time.perf_counter()
         cfg = self.cfg
         x = to_device(torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None], self.device)
-        # the focal length sets the scale (SegNetConfig.input_focal); max_seg_pixels bounds what it costs
+        # the focal length sets the scale (SegNetConfig.input_focal); max_working_pixels bounds what it costs
         H, W = rgb.shape[:2]
-        scale = min(self.seg_net.input_scale_for(K), (cfg.max_seg_pixels / float(H * W)) ** 0.5)
+        scale = min(self.seg_net.input_scale_for(K), (cfg.max_working_pixels / float(H * W)) ** 0.5)
         with self._autocast():
             logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=scale)
         out = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)
@@ -384,7 +388,7 @@ class PosePipeline:
         with ``cfg``, built on first use and kept (0.2-0.7 s an object on a CPU: a caller that must not
         stall its first tracked frame calls this up front)."""
         cfg = cfg or TrackConfig()
-        rows = list(range(len(self.objects))) if rows is None else rows
+        rows = list(range(len(self.obj_ids))) if rows is None else rows
         pad = grid_pad(cfg)
         out = []
         for r in rows:

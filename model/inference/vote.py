@@ -27,10 +27,10 @@ def vote(points: torch.Tensor, directions: torch.Tensor, cfg) -> Votes:
     v = ransac_vote(
         points,
         directions,
-        hyps_per_round=cfg.hyps_per_round,
-        max_rounds=cfg.max_rounds,
-        inlier_threshold=cfg.inlier_threshold,
+        hyps_per_round=cfg.vote_hyps_per_round,
+        max_rounds=cfg.vote_max_rounds,
+        inlier_threshold=cfg.vote_inlier_threshold,
         generator=gen,
     )
-    spread = vote_spread(points.float(), directions.float(), v.center.float(), cfg.inlier_threshold)
+    spread = vote_spread(points.float(), directions.float(), v.center.float(), cfg.vote_inlier_threshold)
     return Votes(v.center, v.inlier_ratio, v.inlier_count, v.degenerate, spread)
