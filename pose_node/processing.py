@@ -13,7 +13,7 @@ same frame, so none is skipped), after ``reset``, and when ``redetect_period_s``
 last detection (to find new objects and correct the tracks). A re-detection gets the tracks' poses as
 priors in its verification, and ``tracking.merge`` decides per detection: the track keeps its pose where
 its own pose fitted best or the two agree, is corrected where the detection fitted better and disagrees,
-and a new instance starts from the canonical symmetric equivalent (model/inference/tracker.py). With
+and a new instance starts from the canonical symmetric equivalent (model/inference/symmetry.py). With
 ``background_detection`` the re-detections run beside the frame path (background.py: in a child process,
 or on a thread with ``detector_process`` false) and are merged into the tracks on a later frame, moved by
 each track's motion since.

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.inference.symmetry import canonical, nearest_equivalent, rotation_angle_deg
+
 
 @dataclass
 class _Instance:
@@ -101,9 +103,8 @@ AGREE_DIAMETERS, AGREE_DEG = 0.05, 10.0  # a detection this near a held track do
 
 def _agree(R: np.ndarray, t: np.ndarray, track, diameter: float) -> bool:
     """Whether pose (R, t) is within AGREE_DIAMETERS of the track's centre and AGREE_DEG of its rotation."""
-    cos = np.clip((np.trace(track.R_m2c.T @ R) - 1) / 2, -1.0, 1.0)
     near = np.linalg.norm(t - track.t_m2c) <= AGREE_DIAMETERS * diameter
-    return bool(near and np.degrees(np.arccos(cos)) <= AGREE_DEG)
+    return bool(near and rotation_angle_deg(track.R_m2c, R) <= AGREE_DEG)
 
 
 def moved(d, then, now) -> tuple[np.ndarray, np.ndarray]:
@@ -124,11 +125,9 @@ def merge(detections: list, then: list, now: list, diameters, symmetry_of, gate:
     (steadier than a fresh detection, and no flip) and takes the detection's scores. Otherwise the detection
     corrects it: its pose moved by the track's motion since, as the symmetric equivalent nearest the track's
     pose now. A detection that continues no held track is moved by the motion of the held track nearest it,
-    as the equivalent nearest a track lost near it lately, else the canonical one (model/inference/tracker.py).
+    as the equivalent nearest a track lost near it lately, else the canonical one (model/inference/symmetry.py).
     Tracks that no detection continues are dropped: the detection decides what is there."""
     from dataclasses import replace
-
-    from model.inference.tracker import canonical, nearest_equivalent
 
     was, is_ = dict(then), dict(now)
     both = [k for k in was if k in is_]

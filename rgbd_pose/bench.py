@@ -722,7 +722,7 @@ def tracking_run(
     an error), id changes and the fraction right by ADD(-S) < 0.1 d. ``pace_hz``: frame k is not processed
     before k / pace_hz s after the first (a camera's pace, for the background detector, which runs in real time
     beside the frames); every frame is processed all the same."""
-    from model.inference.tracker import nearest_equivalent
+    from model.inference.symmetry import nearest_equivalent
     from model.offline.metrics import add_s, re
     from pose_node.params import default_params
     from pose_node.processing import FrameProcessor

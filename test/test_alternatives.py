@@ -12,7 +12,7 @@ from model.inference.confidence import ConfidenceModel
 from model.inference.config import ALTERNATIVE_MIN_ANGLE_DEG, PipelineConfig
 from model.inference.pipeline import PosePipeline
 from model.inference.posenet import build_pose_net
-from model.inference.score import equivalent_angle
+from model.inference.symmetry import equivalent_angle
 from pose_node.params import default_params, pipeline_config
 
 K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])

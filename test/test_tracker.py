@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from model.inference.nearest import NearestGrid
 from model.inference.refine import model_normals
-from model.inference.tracker import TrackConfig, canonical, grid_pad, grown, nearest_equivalent, track_step
+from model.inference.symmetry import canonical, nearest_equivalent
+from model.inference.tracker import TrackConfig, grid_pad, grown, track_step
 
 K = np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]])
 H, W = 240, 320

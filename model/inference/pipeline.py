@@ -28,7 +28,8 @@ from .refine import Verified, model_normals, point_spacing, symmetry_tensors, ve
 from .results import Detection, Skipped, duplicate_score
 from .score import Scorer, detections
 from .segnet import Instance, extract_instances, seg_input
-from .tracker import TrackConfig, grid_pad, nearest_equivalent, track_step
+from .symmetry import nearest_equivalent
+from .tracker import TrackConfig, grid_pad, track_step
 from .uncertainty import load_covariance
 from .vote import vote
 

@@ -11,7 +11,7 @@ import torch
 from .confidence import pose_features
 from .config import ALTERNATIVE_MIN_ANGLE_DEG
 from .results import Detection, Hypothesis
-from .tracker import nearest_equivalent
+from .symmetry import equivalent_angle
 from .uncertainty import covariance_features
 
 
@@ -44,13 +44,6 @@ def detections(crops, pred, votes, verified, obj_ids: list[int]) -> list[Detecti
             )
         )
     return out
-
-
-def equivalent_angle(Ra: np.ndarray, Rb: np.ndarray, discrete=(), axis=None) -> float:
-    """The angle [deg] between two rotations of an object, the nearest of its symmetries taken (about a
-    continuous axis: the angle between the posed axes)."""
-    E = nearest_equivalent(Rb, Ra, discrete, axis)
-    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ E) - 1) / 2, -1.0, 1.0))))
 
 
 class Scorer:

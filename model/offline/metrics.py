@@ -17,7 +17,6 @@ numpy arrays or torch tensors; the single-pose functions return Python floats.
 from __future__ import annotations
 
 import csv
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+
+from ..inference.symmetry import rotation_angle_deg, turned_nearest
 
 
 def _np(x) -> np.ndarray:
@@ -57,10 +58,7 @@ def add_s(R_est, t_est, R_gt, t_gt, pts, symmetric: bool) -> float:
 
 def re(R_est, R_gt) -> float:
     """Rotation error [deg]: the geodesic angle between R_est and R_gt."""
-    rel = _np(R_est).T @ _np(R_gt)
-    cos = (np.trace(rel) - 1.0) / 2.0
-    sin = np.linalg.norm([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]]) / 2.0
-    return math.degrees(math.atan2(sin, cos))
+    return rotation_angle_deg(_np(R_est), _np(R_gt))
 
 
 def te(t_est, t_gt) -> float:
@@ -78,8 +76,6 @@ def pose_error_vectors(R_est, t_est, R_gt, t_gt, symmetries_discrete=(), continu
     is found in closed form (it maximises trace(R_est^T R_gt S Rot(a, phi))), so w has no part along it.
     """
     from scipy.spatial.transform import Rotation
-
-    from ..inference.tracker import turned_nearest
 
     Re, te_, Rg, tg = _np(R_est), _np(t_est).reshape(3), _np(R_gt), _np(t_gt).reshape(3)
     cands = [np.eye(4)] + [np.asarray(S, dtype=np.float64).reshape(4, 4) for S in symmetries_discrete]
