@@ -1,4 +1,6 @@
-# Parameters of rgbd_pose's pose_node (README, "Node interface", has types and ranges):
+# Parameters of rgbd_pose's pose_node, every one at its default (docs/node.md, "Parameters", has
+# types and ranges). Generated from pose_node/params.py by scripts/generate_params.py: edit the
+# table there, not this file.
 #   ros2 run rgbd_pose pose_node --ros-args --params-file config/pose_node.yaml
 # The section is "/**" (any node name), like -p, so -p given after --params-file wins
 # and a renamed node (-r __node:=left_pose) still reads it. A "pose_node:" section
@@ -11,15 +13,17 @@
     checkpoint: ""
     # inference device (read at configure)
     device: "auto"
-    # CPU threads for torch; 0 = one fewer than the CPU cores, at least 1 (read at configure)
+    # CPU threads for torch; 0 = one fewer than the CPU cores (at least 1), so that the executor's callbacks and the middleware keep a core (docs/benchmarks.md) (read at configure)
     torch_threads: 0
-    # network precision fp32 | bf16 | fp16 (CUDA only), NHWC layout, torch.compile mode (read at configure)
-    precision: fp32
+    # network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, ICP and poses stay fp32 (read at configure)
+    precision: "fp32"
+    # run the networks' convolutions in NHWC layout (read at configure)
     channels_last: false
-    compile: none
+    # torch.compile mode of the networks (reduce-overhead = CUDA graphs); the first frames of each batch size compile (read at configure)
+    compile: "none"
     # comma-separated object names to publish; empty = every object of the checkpoint (read at configure)
     objects: ""
-    # colour image (sensor_msgs/Image) (read at configure)
+    # colour image (sensor_msgs/Image); relative names resolve in the node's namespace (depth_image_proc's names) (read at configure)
     rgb_topic: "rgb/image_rect_color"
     # depth registered to the colour image: 16UC1 mm or 32FC1 m (read at configure)
     depth_topic: "depth_registered/image_rect"
@@ -51,7 +55,7 @@
     min_points: 30
     # drop segmented regions smaller than this [px]
     min_area: 100
-    # a class is an object of its segmented region when its pixels' mean probability reaches this (0 = every class)
+    # a class is an object of its segmented region when its pixels' mean probability reaches this; unsure patches join their neighbour (0 = every class is an object)
     seg_min_conf: 0.35
     # most instances per frame (highest segmentation score first)
     max_instances: 20
@@ -70,7 +74,7 @@
     # ICP steps per hypothesis (0 = none)
     icp_iters: 5
     # ICP and verification: point-to-plane on the model's surface normals, scored against the surface, or point-to-point, scored against the points (docs/refine.md)
-    icp_mode: plane
+    icp_mode: "plane"
     # verification: the kept pose turned by 360/n degree steps about each of the model's principal axes makes 3 (n-1) twin hypotheses, which compete with it (docs/refine.md); 0 = off
     twin_steps: 8
     # verification: only the k twins that fit best as they are get ICP (0 = all of them: about 1.4x the refinement's CPU time at twin_steps 8)
@@ -85,53 +89,52 @@
     free_space_margin_px: 4
     # ICP / fit: observed points farther than this from the model are ignored [m]
     refine_trunc: 0.02
-    # reject larger images (width x height) as they arrive, before they are queued or decoded
+    # reject larger images (width x height) as they arrive, before they are queued or decoded (docs/node.md, "Bounded cost per frame")
     max_image_pixels: 16777216
-    # depth beyond this [m] (and below 1 mm, negative, NaN, inf) is invalid (0)
+    # depth farther than this [m], and nearer than 1 mm, negative or not finite, is invalid (0) in every stage, the frames with such measured depth counted as frames_depth_out_of_range
     max_depth_m: 10.0
-    # a depth image with fewer valid pixels than this fraction (and than min_points) is refused as it arrives
+    # refuse a depth image as it arrives when fewer than this fraction of its pixels (and fewer than min_points) hold valid depth (no_valid_depth): nothing to estimate on, and what random or byte-swapped data looks like (1-3% valid); 0 = min_points alone
     min_valid_depth_fraction: 0.1
-    # larger frames are scaled down to this many pixels after decoding; the segmentation input is at most this
+    # larger frames are scaled down to this many pixels after decoding (colour area-averaged, depth nearest, K scaled), and the segmentation network's input is at most this large: the time and memory of a frame have a ceiling whatever the camera sends
     max_working_pixels: 1228800
-    # drop a frame whose header stamp is older than this by the node's clock [ms]; 0 = off (clocks not in step)
+    # drop a synchronised frame whose header stamp is older than this by the node's clock when the worker takes it, counted as frames_too_old; needs the camera's clock in step with the node's (or use_sim_time); 0 = off
     max_age_ms: 1000.0
-    # /diagnostics: WARN "no input", naming the silent topics, after this long without a synchronised frame [s]
+    # /diagnostics: WARN "no input", naming the silent topics, when no synchronised frame arrived for this long while active; object statuses then stop repeating the last frame
     stale_after_s: 2.0
-    # track: follow published instances by ICP between detections; detect: the whole pipeline every frame
-    mode: track
-    # mode track: detect again after this long [s], to find objects that came into view and correct the tracks
+    # track: after a detection, follow the published instances on each new frame by ICP from their last poses (no networks; the whole pipeline again when a track is lost, on ~/reset and every redetect_period_s); detect: the whole pipeline on every frame
+    mode: "track"
+    # mode track: detect again after this long [s] (by the frames' stamps), to find objects that came into view and to correct the tracks
     redetect_period_s: 2.0
-    # mode track: re-detections beside the tracks instead of on the frame path
+    # mode track: re-detections run beside the tracks (detector_process), so the frame path does not wait for them; a finished one is merged into the tracks on a later frame; false: on the frame path, which drops the frames that arrive meanwhile (docs/tracking.md)
     background_detection: false
-    # background_detection: the detector in a child process (true) or on a thread of this one
+    # background_detection: the detector runs in a child process (its own interpreter, which holds no lock the tracks need, and a second copy of the networks in memory); false: on a thread of the node's process
     detector_process: true
     # mode track: ICP steps per tracked instance and frame
     track_icp_iters: 5
-    # mode track: lost when the depth points lie farther than this from the model's surface [m]
+    # mode track: a track is lost when its depth points lie farther than this from the posed model's surface, on average [m]
     track_max_residual: 0.006
-    # mode track: lost when the model explains less of the depth points around it
+    # mode track: a track is lost when the posed model explains less than this fraction of the depth points around it
     track_min_inlier_fraction: 0.6
-    # poses per instance in ~/detections: the kept one, then distinct next-best ones with their confidence
+    # poses per instance in ~/detections: the kept one, then the next-best verified ones (other anchors and twins) that turn at least 20 degrees from each kept one and are no symmetry of it, each scored by its confidence; for a planner's second try when the first pose is ambiguous
     hypotheses_per_detection: 1
-    # detection: depth regions above the support plane that the segmentation leaves out join its proposals (off:
-    # docs/robustness.md, "Depth proposals")
+    # detection: regions of the depth above the support plane, split at depth jumps, that no segmentation instance covers join its instances as proposals (what it missed, or cut up and mislabelled), and detections of one object are kept once; needs a confidence fitted for them (rgbd-pose calibrate --param depth_proposals=true) and its own publish thresholds; off: on held-out splits it gains under strong shift, loses a little under mild shift and costs 1.2-1.6x a detection (docs/robustness.md, "Depth proposals")
     depth_proposals: false
-    # detection: such a region is posed as each of its this many most probable objects, the surest kept
+    # detection, with depth_proposals: such a region is posed as each of its this many most probable objects (a quick verification each) and the surest pose kept, scored by how sure the segmentation is that an object is there; 1: only its most probable object, when at least seg_min_conf
     depth_proposal_classes: 4
-    # detection: such a region only when the segmentation thinks it at least this likely an object
+    # detection, with depth_proposal_classes > 1: pose such a region only when the segmentation thinks it at least this likely an object (1 - its mean background probability; a distractor or the floor costs no estimate); a pose under min_seg_score is not published anyway
     depth_proposal_min_objectness: 0.5
-    # instance ids: a published instance continues the last frames' instance within this many diameters
+    # instance ids: a published instance continues the last frames' instance of its object whose centre is within this many object diameters; ~/<object>/pose follows one id while it is published
     id_gate: 0.5
-    # instance ids: an instance unseen for longer than this [s] is forgotten
+    # instance ids: an instance unseen for longer than this [s] is forgotten (it comes back with a new id)
     id_grace_s: 1.0
-    # on demand: process only the frames ~/estimate (std_srvs/Trigger) calls ask for
+    # on demand: process only the frames that ~/estimate (std_srvs/Trigger) calls ask for, the next synchronised one after each call; false = every frame, and a call answers with the next one
     trigger_mode: false
-    # how long an ~/estimate call waits for the next synchronised frame to be processed [s]
+    # how long an ~/estimate call waits for the next synchronised frame to be processed
     trigger_timeout_s: 5.0
-    # broadcast each published instance on /tf (child frame <tf_prefix><object>_<instance id>)
+    # broadcast each published instance on /tf: parent = the image's optical frame, child = <tf_prefix><object>_<instance id> (read at configure)
     publish_tf: false
-    # the /tf child frames' prefix
-    tf_prefix: rgbd_pose/
+    # the /tf child frames' prefix (letters, digits, _ and /, not starting with /) (read at configure)
+    tf_prefix: "rgbd_pose/"
     # publish ~/markers (MarkerArray of the meshes at their poses)
     publish_markers: false
     # publish ~/debug_image (projected model points and axes)
@@ -140,11 +143,3 @@
     diagnostics_period: 1.0
     # frames in the rate / latency window of the diagnostics
     latency_window: 100
-    # QoS of any input or output (rclpy's QoSOverridingOptions: history, depth, reliability; read when
-    # created; by the topic's resolved name). Inputs default to sensor data (best effort, keep last 5), outputs
-    # to reliable, keep last 10:
-    # qos_overrides:
-    #   /camera/color/image_raw:
-    #     subscription:
-    #       reliability: reliable
-    #       depth: 10

@@ -27,7 +27,7 @@ Services:
   ~/estimate        std_srvs/Trigger   answers with the next synchronised frame (trigger_mode: only those run)
 
 Parameters: --ros-args --params-file <share>/rgbd_pose/config/pose_node.yaml, or -p name:=value
-(README, "Node interface", lists every parameter with its default and range).
+(docs/node.md, "Parameters", lists every parameter with its default and range).
 """
 
 

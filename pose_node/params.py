@@ -3,12 +3,14 @@
 Each entry gives the default, a description, a range or a set of choices, and
 whether it can change at run time. ``read_only`` ones shape the node (model,
 topics, QoS) and take effect when it is (re)configured: in managed mode
-``cleanup`` + ``configure``, otherwise a restart. The README's parameter table
-is checked against this one by test/test_node_params.py.
+``cleanup`` + ``configure``, otherwise a restart. config/pose_node.yaml and the
+parameter table of docs/node.md are generated from it (scripts/generate_params.py;
+test/test_node_parts.py fails while they are stale), and the README's input table too.
 """
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -492,7 +494,7 @@ def check_value(name: str, value) -> str | None:
 
 
 def markdown_table() -> str:
-    """The README's parameter table."""
+    """The parameter table of docs/node.md."""
     rows = ["| Parameter | Type | Default | Range / choices | Run time | Description |", "|---|---|---|---|---|---|"]
     for p in PARAMS:
         rng = ", ".join(p.choices) if p.choices else (f"{p.range[0]} .. {p.range[1]}" if p.range else "")
@@ -508,6 +510,37 @@ def markdown_table() -> str:
             f"{'no' if p.read_only else 'yes'} | {p.description} |"
         )
     return "\n".join(rows)
+
+
+PARAMS_YAML_HEADER = """\
+# Parameters of rgbd_pose's pose_node, every one at its default (docs/node.md, "Parameters", has
+# types and ranges). Generated from pose_node/params.py by scripts/generate_params.py: edit the
+# table there, not this file.
+#   ros2 run rgbd_pose pose_node --ros-args --params-file config/pose_node.yaml
+# The section is "/**" (any node name), like -p, so -p given after --params-file wins
+# and a renamed node (-r __node:=left_pose) still reads it. A "pose_node:" section
+# would beat every -p override.
+"""
+
+
+def _yaml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)  # a YAML double-quoted scalar
+    text = repr(v)
+    if isinstance(v, float) and "." not in text and "e" in text:  # 1e-05: YAML 1.1 reads a float only as 1.0e-05
+        text = text.replace("e", ".0e")
+    return text
+
+
+def params_yaml() -> str:
+    """config/pose_node.yaml: every parameter at its default, its description as the comment above it."""
+    lines = [PARAMS_YAML_HEADER.rstrip("\n"), "/**:", "  ros__parameters:"]
+    for p in PARAMS:
+        lines.append(f"    # {p.description}{' (read at configure)' if p.read_only else ''}")
+        lines.append(f"    {p.name}: {_yaml_value(p.default)}")
+    return "\n".join(lines) + "\n"
 
 
 def default_params(overrides: dict | None = None) -> Callable[[str], object]:

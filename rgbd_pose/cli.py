@@ -1,6 +1,6 @@
 """``rgbd-pose``: one command line with subcommands.
 
-Subcommands are added by the issues that build them; each is imported lazily so
+Each subcommand's module is imported when it runs, so
 that ``rgbd-pose --help`` stays fast and needs neither torch nor rclpy.
 """
 

@@ -159,3 +159,15 @@ def test_train_commands_pass_the_lr_drop_to_the_config(cmd, train_fn, monkeypatc
     assert cmd != "train-pose" or cfg.mask_noise == 0.5
     main([cmd, "--data", str(tmp_path), "--out", str(tmp_path / "o")])
     assert (seen["cfg"].lr_drop_epoch, seen["cfg"].lr_drop_factor) == (0, 0.1), "unset: the config's defaults"
+
+
+def test_the_docs_name_every_benchmark_and_the_readme_stays_a_front_door():
+    from pathlib import Path
+
+    from rgbd_pose.bench import BENCHMARKS
+
+    root = Path(__file__).resolve().parents[1]
+    cli_md = (root / "docs" / "cli.md").read_text()
+    row = next(line for line in cli_md.splitlines() if line.startswith("| `bench` |"))
+    assert all(f" {name} " in row or f" {name}`" in row for name in [*BENCHMARKS, "soak"]), row
+    assert len((root / "README.md").read_text().splitlines()) <= 220  # the details live in docs/

@@ -87,7 +87,7 @@ def test_a_queued_callback_is_handed_to_the_pool_once():
 
 def test_rclpys_executor_hands_it_over_again_and_again():
     """The installed rclpy's behaviour that NodeExecutor exists for: when this fails, rclpy has the fix
-    (ros2/rclpy#1547) and NodeExecutor can go."""
+    (issue ros2/rclpy#1452, fixed by pull request #1547) and NodeExecutor can go."""
     n, got = handed_to_pool(MultiThreadedExecutor)
     assert sorted(got) == [str(i) for i in range(MESSAGES)]
     assert n > 20 * MESSAGES, f"{n} hand-overs for {MESSAGES} callbacks"

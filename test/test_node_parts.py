@@ -262,10 +262,14 @@ def test_parameter_values_are_checked_with_reasons():
     assert "letters, digits" in check_value("tf_prefix", "my frame ")
 
 
-def test_every_default_is_valid_and_the_yaml_matches_the_table():
+def test_every_default_is_valid_and_the_yaml_is_the_tables():
+    from pose_node.params import params_yaml
+
     for p in PARAMS:
         assert check_value(p.name, p.default) is None, p.name
-    data = yaml.safe_load(config_file("pose_node.yaml").read_text())
+    text = config_file("pose_node.yaml").read_text()
+    assert text == params_yaml(), "config/pose_node.yaml is stale: run scripts/generate_params.py"
+    data = yaml.safe_load(text)
     values = data["/**"]["ros__parameters"]
     names = {p.name for p in PARAMS}
     assert set(values) == names, set(values) ^ names  # the file lists them all (README), no unknown one
@@ -311,9 +315,11 @@ def test_the_paper_preset_is_the_papers_pose_stage():
     assert PipelineConfig.paper(icp_iters=3).icp_iters == 3
 
 
-def test_readme_documents_every_parameter():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert markdown_table() in readme, "README parameter table is stale: paste pose_node.params.markdown_table()"
+def test_the_docs_document_every_parameter():
+    root = Path(__file__).resolve().parents[1]
+    node_md = (root / "docs" / "node.md").read_text()
+    assert markdown_table() in node_md, "docs/node.md's parameter table is stale: run scripts/generate_params.py"
+    readme = (root / "README.md").read_text()
     assert topics_table() in readme, "README input table is stale: paste pose_node.params.topics_table()"
 
 

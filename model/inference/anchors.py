@@ -22,7 +22,7 @@ from .rotations import matrix_to_quaternion
 SUPPORTED = (12, 24, 60)
 _PHI = (1.0 + math.sqrt(5.0)) / 2.0
 
-# Generators of the icosahedral group (../shared/docs/method.md): closing {I}
+# Generators of the icosahedral group (the method's 60 anchors, docs/geometry.md): closing {I}
 # under right-multiplication by these two gives all 60 rotations.
 _ICO_GENERATORS = (
     np.array([[-_PHI / 2, 1 / (2 * _PHI), -0.5], [-1 / (2 * _PHI), 0.5, _PHI / 2], [0.5, _PHI / 2, -1 / (2 * _PHI)]]),

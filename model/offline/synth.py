@@ -14,23 +14,23 @@ lighting ranges, ``depth_model`` / ``depth_holes``, and clutter (``objects_per_s
 ``distractors``, ``drop_area``). Each categorical field also takes ``mixed``: a random
 choice per scene or object among the kinds listed for it.
 
-Determinism: a scene depends on (seed, scene id) only. The draws of the original
-generator come from one stream and stay in their order, so the default config writes
-the same scenes as before these options existed; the draws the options add come from a
-second stream.
+Determinism: a scene depends on (seed, scene id) only. Two random streams: the first draws
+what the default config varies, always in the same order; the second draws what the other
+options vary. So the default config's scenes stay the same whichever options exist (a test
+pins one).
 
 Meshes: pybullet loads OBJ and STL files as they are. Any other format trimesh reads (PLY, ...)
 is rendered from an OBJ with the file's own vertices and units (so ``scale`` and the model-frame
 offset apply to it as to the source) and box-projected texture coordinates, a texture repeating
 every ``UV_TILE_M``; it is written once per mesh file and scale into ``MESH_CACHE_DIR`` and
-reused from there. Its collision shape is the mesh's convex hull. Where a texture is wanted
-(appearance ``texture``), an OBJ or STL without texture coordinates gets such an OBJ as its
-visual shape and keeps its own file for collision. On a mesh with generated UVs, ``texture``
+reused from there. Its collision shape is the mesh's convex hull. (``pybullet_mesh(uvs=True)``
+gives an OBJ or STL without texture coordinates such an OBJ as its visual shape; scenes do not
+use it, so that data sets of OBJ meshes render as they always have.) On a mesh with generated UVs, ``texture``
 shows a procedural texture and ``random`` gives each object either a random flat colour or a
 random procedural texture; untextured OBJ and STL meshes take a flat colour under ``random``.
 
-Camera model: TinyRenderer is one pixel row off an ideal pinhole camera (measured,
-../shared/docs/environment.md), so the OpenGL projection is built with cy + 1; the
+Camera model: TinyRenderer is one pixel row off an ideal pinhole camera (measured:
+docs/data.md), so the OpenGL projection is built with cy + 1; the
 depth error against ray-plane intersection is then ~0.003 mm instead of ~1 mm.
 The full (unoccluded) mask is rasterised from the posed mesh with the same K; the
 visible mask comes from the renderer's segmentation buffer.
@@ -566,8 +566,8 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
     import pybullet as p
     import pybullet_data
 
-    rng = np.random.default_rng([seed, scene_id])  # the original generator's draws, in their order
-    rng2 = np.random.default_rng([seed, scene_id, 1])  # the draws of the options added since
+    rng = np.random.default_rng([seed, scene_id])  # the default config's draws, in a fixed order
+    rng2 = np.random.default_rng([seed, scene_id, 1])  # the other options' draws
     objects = load_object_set(objects_yaml)
     scene_dir = Path(out_dir) / cfg.split / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
