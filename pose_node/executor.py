@@ -10,8 +10,9 @@ whole run (docs/node.md has the figures):
    done (so that a coroutine that awaited something is resumed). In the multi-threaded executor a
    task handed out has only been queued on the thread pool: until a pool thread starts it, each look
    for work finds it again, queues it again and returns without waiting: up to 3,800 hand-outs a
-   second for 90 messages (upstream: issue ros2/rclpy#1452, fixed by pull request #1547 after Jazzy's 7.1). ``NodeExecutor``
-   counts a callback's task as running from the moment it is handed to the pool.
+   second for 90 messages (upstream: issue ros2/rclpy#1452, fixed by pull request #1547 after
+   Jazzy's 7.1). ``NodeExecutor`` counts a callback's task as running from the moment it is handed
+   to the pool.
 2. **Event handlers that keep the wait from blocking.** rclpy gives every publisher and subscription
    default event handlers (a warning on an incompatible QoS or type), each a waitable in every wait
    set. With them on the image subscriptions, the wait returned at once with nothing ready 400-4,500
