@@ -30,6 +30,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 from model.inference.results import Cancelled
+from model.inference.sequence import Request, detect
 
 
 @dataclass
@@ -153,34 +154,6 @@ class DetectorSpec:
     device: str
     options: object  # InferenceOptions
     threads: int  # torch's threads in the child
-
-
-@dataclass
-class Request:
-    """One frame to detect (``detect``): what FrameProcessor's detection needs besides the pipeline."""
-
-    rgb: object
-    depth_m: object
-    K: object
-    config: object  # the PipelineConfig now (parameters may change while the node runs)
-    classes: set  # the segmentation classes to keep (the published objects)
-    max_instances: int
-    priors: list  # Detections: the tracks held on this frame
-    prior_gate: float
-
-
-def detect(pipeline, req: Request, check: Callable[[], None] | None = None, instances=None) -> tuple[list, list]:
-    """A detection, on the frame path, the detector's thread or in the child: segmentation of ``req``'s frame
-    (unless ``instances`` are given: an external label image's), the instances of its classes (at most
-    ``max_instances``), and their poses with the tracks as priors; ``check`` as for PosePipeline.estimate."""
-    check = check or (lambda: None)
-    if instances is None:
-        instances = pipeline.segment(req.rgb, req.depth_m, req.K)
-        check()
-    instances = [i for i in instances if i.class_id in req.classes][: req.max_instances]
-    return pipeline.estimate(
-        req.rgb, req.depth_m, req.K, instances=instances, check=check, priors=req.priors, prior_gate=req.prior_gate
-    )
 
 
 class DetectorProcess:

@@ -144,7 +144,7 @@ class Outputs:
         for r in out.objects:
             o, ok = r.obj, r.selected
             pose_pub, poses_pub, cov_pub = self.per_object[o.name]
-            if r.pose is not None:  # the instance it followed, while published (tracking.py)
+            if r.pose is not None:  # the instance it followed, while published (model/inference/instances.py)
                 pose_pub.publish(pose_stamped(r.pose.R_m2c, r.pose.t_m2c, header))
                 cov_pub.publish(pose_with_covariance_stamped(r.pose.R_m2c, r.pose.t_m2c, r.pose.covariance, header))
             poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))

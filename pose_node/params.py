@@ -17,6 +17,7 @@ from dataclasses import dataclass, fields
 
 from model.inference.config import COMPILE_MODES, ICP_MODES, PRECISIONS, InferenceOptions, PipelineConfig
 from model.inference.publish import PublishThresholds
+from model.inference.sequence import MODES, SequenceSettings
 from model.inference.tracker import TrackConfig
 
 
@@ -315,7 +316,7 @@ PARAMS: tuple[Param, ...] = (
         "track: after a detection, follow the published instances on each new frame by ICP from their last poses "
         "(no networks; the whole pipeline again when a track is lost, on ~/reset and every redetect_period_s); "
         "detect: the whole pipeline on every frame",
-        choices=("track", "detect"),
+        choices=MODES,
     ),
     Param(
         "redetect_period_s",
@@ -581,3 +582,17 @@ def publish_thresholds(get) -> PublishThresholds:
 
 def inference_options(get) -> InferenceOptions:
     return _dataclass_from("inference", get)
+
+
+def sequence_settings(get) -> SequenceSettings:
+    """The SequenceSettings (model/inference/sequence.py) of parameter getter ``get``."""
+    return SequenceSettings(
+        mode=get("mode"),
+        redetect_period_s=get("redetect_period_s"),
+        id_gate=get("id_gate"),
+        id_grace_s=get("id_grace_s"),
+        max_instances=get("max_instances"),
+        track=track_config(get),
+        pipeline=pipeline_config(get),
+        publish=publish_thresholds(get),
+    )

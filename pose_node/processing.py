@@ -6,17 +6,11 @@ node's thresholds. The node publishes its result; ``rgbd-pose replay-eval`` in i
 in-process mode calls it directly on messages read from a bag, so both paths run the
 same code and (voting is seeded per frame) give the same poses for the same frame.
 
-With ``mode`` track, a frame after a detection follows the published instances on the new depth
-(``PosePipeline.track``: ICP from their last poses moved by the tracks' common motion, no networks)
-instead of detecting again. The whole pipeline runs on the first frame, when a track is lost (on that
-same frame, so none is skipped), after ``reset``, and when ``redetect_period_s`` has passed since the
-last detection (to find new objects and correct the tracks). A re-detection gets the tracks' poses as
-priors in its verification, and ``tracking.merge`` decides per detection: the track keeps its pose where
-its own pose fitted best or the two agree, is corrected where the detection fitted better and disagrees,
-and a new instance starts from the canonical symmetric equivalent (model/inference/symmetry.py). With
-``background_detection`` the re-detections run beside the frame path (background.py: in a child process,
-or on a thread with ``detector_process`` false) and are merged into the tracks on a later frame, moved by
-each track's motion since.
+The stream's state (tracks, their common motion, the re-detection schedule, instance ids) is a
+``model.inference.sequence.FrameSequence``, shared with the bench and ``rgbd-pose evaluate --param
+mode=track``; this module adds the messages' checks and decoding and, with ``background_detection``,
+the detector beside the frame path (background.py: in a child process, or on a thread with
+``detector_process`` false), whose detections are merged into the tracks on a later frame.
 
 No rclpy here: parameters come through a getter (the node's ``get_parameter``, or the
 defaults of pose_node/params.py with overrides).
@@ -32,11 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.inference.checkpoint import CheckpointObject
 from model.inference.crops import working_frame
-from model.inference.publish import PublishThresholds
-from model.inference.results import most_confident_first
-from model.inference.tracker import CommonMotion, box_corners
+from model.inference.sequence import FrameSequence, ObjectResult, detect
 from msg_adapters import (
     ImageSizeMismatchError,
     camera_info_to_intrinsics,
@@ -47,9 +38,8 @@ from msg_adapters import (
     stamp_to_ns,
 )
 
-from .background import BackgroundDetector, DetectorProcess, DetectorSpec, Job, Request, detect
-from .params import inference_options, pipeline_config, publish_thresholds, track_config
-from .tracking import InstanceIds, merge
+from .background import BackgroundDetector, DetectorProcess, DetectorSpec, Job
+from .params import inference_options, pipeline_config, sequence_settings, track_config
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -82,53 +72,6 @@ def _torch_threads(get) -> int:
 def parse_object_names(spec: str) -> list[str]:
     """The ``objects`` parameter ("mug, duck") as names; empty = every object of the checkpoint."""
     return [s.strip() for s in str(spec).split(",") if s.strip()]
-
-
-@dataclass
-class ObjectResult:
-    """One object of the published set in one frame."""
-
-    obj: CheckpointObject  # name, obj_id, model points, mesh, ...
-    detections: list  # every instance estimated, most confident first (most_confident_first)
-    selected: list  # those that pass the thresholds (what the node publishes), in that order
-    rejected: str | None = None  # when none passes: why the first of them did not (for /diagnostics)
-    ids: list[int] = field(default_factory=list)  # the selected instances' ids (tracking.InstanceIds)
-    followed: int | None = None  # index in ``selected`` of the instance ~/<object>/pose publishes
-
-    @property
-    def pose(self):
-        """The detection ~/<object>/pose publishes: the followed instance, else the most confident; or None."""
-        if not self.selected:
-            return None
-        return self.selected[self.followed if self.followed is not None else 0]
-
-    @property
-    def name(self) -> str:
-        return self.obj.name
-
-    @property
-    def obj_id(self) -> int:
-        return self.obj.obj_id
-
-
-def select(
-    detections, objects: list[CheckpointObject], class_of_name: dict[str, int], limits: PublishThresholds
-) -> list[ObjectResult]:
-    """Per published object: its detections, most confident first (lowest sigma without a confidence
-    model), and those that pass ``limits`` (``PublishThresholds.reason``: thresholds and not degenerate).
-
-    ``class_of_name``: each object's segmentation class (pose-net row + 1).
-    """
-    by_class: dict[int, list] = {}
-    for d in detections:
-        by_class.setdefault(d.class_idx + 1, []).append(d)
-    out = []
-    for o in objects:
-        dets = most_confident_first(by_class.get(class_of_name[o.name], []))
-        why = [limits.reason(d) for d in dets]
-        ok = [d for d, w in zip(dets, why, strict=True) if w is None]
-        out.append(ObjectResult(o, dets, ok, why[0] if dets and not ok else None))
-    return out
 
 
 @dataclass
@@ -185,21 +128,15 @@ class FrameProcessor:
         unknown = sorted(set(wanted) - {o.name for o in objects})
         if unknown:
             raise RuntimeError(f"objects {unknown} are not in {ckpt}; it has {[o.name for o in objects]}")
-        self.published_objects = [o for o in objects if not wanted or o.name in wanted]  # the `objects` parameter's
-        self.class_of_name = {o.name: i + 1 for i, o in enumerate(objects)}
-        self.wanted_classes = {self.class_of_name[o.name] for o in self.published_objects}
-        self.ids = InstanceIds()
-        self.tracks: list = []  # mode track: the last frame's published detections, followed on the next
-        self._detected_s: float | None = None  # stamp of the last full detection
+        published = [o for o in objects if not wanted or o.name in wanted]  # the `objects` parameter's
+        # the stream's state: tracks, motion, re-detection schedule, instance ids (model/inference/sequence.py)
+        self.sequence = FrameSequence(self.pipeline, published)
+        self.published_objects = self.sequence.published
+        self.class_of_name = self.sequence.class_of_name
+        self.wanted_classes = self.sequence.wanted_classes
         self._reset_pending = False  # request_reset() from another thread; the next frame resets
-        self.track_keys: list[tuple[str, int]] = []  # (object, instance id) of each of self.tracks
-        self.motion = CommonMotion()  # the tracks' common motion, predicted for the next frame
-        self._corners = [box_corners(m.numpy()) for m in self.pipeline.model_points or []]  # its points, per object
-        self._lost_tracks: list = []  # the last poses of tracks lost lately (a re-found one keeps its equivalent)
         self._background = None  # background.BackgroundDetector, started by the first frame that needs it
         self._detector_process = None  # background.DetectorProcess (detector_process), started on first use
-        self._requested_s: float | None = None  # stamp of the last frame handed to the background detector
-        self._want_detection = False  # a track was lost since then
         self.device = device
         if get("mode") == "track":  # the tracks' nearest-point grids now, not on the first tracked frame
             self.pipeline.tracking_grids(sorted(c - 1 for c in self.wanted_classes), track_config(get))
@@ -296,69 +233,54 @@ class FrameProcessor:
         out.depth_out_of_range = frame.depth_out_of_range
         return out
 
+    @property
+    def tracks(self) -> list:
+        """The detections followed onto the next frame (mode track)."""
+        return self.sequence.tracks
+
     def _estimate(self, frame, work, external_mask: bool, instances, t0: float, t_decode: float, check) -> Outcome:
-        get = self.get
+        seq, s = self.sequence, sequence_settings(self.get)
         stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
-        lost: list[str] = []
         if self._reset_pending:
-            self._reset_pending, self.tracks, self.track_keys, self._detected_s = False, [], [], None
-            self._lost_tracks = []
+            self._reset_pending = False
+            seq.reset()
             self._cancel_background()
-        held = []  # (key, Detection): the tracks followed on this frame
-        if self._can_track(stamp_s, external_mask):
-            followed = self.pipeline.track(work.depth_m, work.K, self.tracks, track_config(get), self.motion)
-            before = []  # the held tracks' last frame, for the common motion
-            for d, key, x in zip(self.tracks, self.track_keys, followed, strict=True):
-                if isinstance(x, str):
-                    lost.append(f"{self.pipeline.objects[d.class_idx].name}: {x}")
-                    self._lost_tracks = [*self._lost_tracks[-15:], d]
-                else:
-                    held.append((key, x))
-                    before.append(d)
-            self.motion.update(
-                [(d.R_m2c, d.t_m2c) for d in before],
-                [(x.R_m2c, x.t_m2c) for _, x in held],
-                [self._corners[d.class_idx] for d in before],
-            )
-            self._want_detection |= bool(lost)
+        held, lost = [], []  # (key, Detection): the tracks followed on this frame
+        if seq.can_track(stamp_s, external_mask, s):
+            held, lost = seq.follow(work.depth_m, work.K, s)
             if held and self._background_on():
                 return self._tracked_with_background(frame, work, stamp_s, held, lost, t0, t_decode)
-            if held and not lost and stamp_s - self._detected_s < get("redetect_period_s"):
-                t1 = time.perf_counter()
-                objects = self._finish([x for _, x in held], frame, stamp_s)
-                return Outcome(frame, objects, [], len(held), t_decode, t1 - t0 - t_decode, work.scale, True, lost)
+            step = seq.tracked_step(held, lost, stamp_s, s)
+            if step is not None:
+                return self._outcome(frame, work, step, t0, t_decode)
             check()
         # the whole pipeline on this frame: the first, one after a reset or a stamp that went back, mode detect,
         # every track lost, or (background_detection off) a track lost or redetect_period_s passed
         self._cancel_background()
-        if not held:  # nothing followed onto this frame: no motion to go on from
-            self.motion.reset()
-        request = self._request(work.rgb, work.depth_m, work.K, held)
-        detections, skipped = detect(self.pipeline, request, check, instances)
-        if get("mode") == "track":
-            detections = self._merge(detections, held, held)
-            self._detected_s = self._requested_s = stamp_s
-            self._want_detection = False
-        t1 = time.perf_counter()
-        objects = self._finish(detections, frame, stamp_s)
-        return Outcome(frame, objects, skipped, len(detections), t_decode, t1 - t0 - t_decode, work.scale, False, lost)
+        step = seq.detected_step(work.rgb, work.depth_m, work.K, stamp_s, held, lost, s, instances, check)
+        return self._outcome(frame, work, step, t0, t_decode)
+
+    def _outcome(self, frame, work, step, t0: float, t_decode: float) -> Outcome:
+        inference_s = time.perf_counter() - t0 - t_decode
+        n = step.n_detections
+        return Outcome(frame, step.objects, step.skipped, n, t_decode, inference_s, work.scale, step.tracked, step.lost)
 
     def _tracked_with_background(self, frame, work, stamp_s, held, lost, t0, t_decode) -> Outcome:
         """A tracked frame beside the background detector: merge the detection it finished, if any, and hand it
         this frame when one is due (redetect_period_s since the last, or a track lost since)."""
-        bg = self._background
+        bg, seq, s = self._background, self.sequence, sequence_settings(self.get)
         done = bg.take()
         tracks, skipped, error = [x for _, x in held], [], None
         if done is not None and done.error is not None:
             error = done.error
         elif done is not None:
-            tracks, skipped = self._merge(done.detections, done.job.held, held), done.skipped
-            self._detected_s = done.job.stamp_s
-        due = self._want_detection or stamp_s - self._requested_s >= self.get("redetect_period_s")
+            tracks, skipped = seq.merge_detections(done.detections, done.job.held, held, s), done.skipped
+            seq.detected_s = done.job.stamp_s
+        due = seq.want_detection or stamp_s - seq.requested_s >= s.redetect_period_s
         if due and bg.submit(Job(work.rgb, work.depth_m, work.K, stamp_s, held)):
-            self._requested_s, self._want_detection = stamp_s, False
+            seq.requested_s, seq.want_detection = stamp_s, False
         t1 = time.perf_counter()
-        objects = self._finish(tracks, frame, stamp_s)
+        objects = seq.finish(tracks, stamp_s, s)
         merged = done is not None and error is None
         return Outcome(
             frame, objects, skipped, len(tracks), t_decode, t1 - t0 - t_decode, work.scale, True, lost, merged, error
@@ -376,27 +298,11 @@ class FrameProcessor:
     def _detect_job(self, job, check) -> tuple[list, list]:
         """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors; in
         the child process with ``detector_process`` (the thread then only waits), else on the thread."""
-        request = self._request(job.rgb, job.depth_m, job.K, job.held)
+        request = self.sequence.request(job.rgb, job.depth_m, job.K, job.held, sequence_settings(self.get))
         if self.get("detector_process"):
             return self._child().detect(request)
         self._close_detector_process()
         return detect(self.pipeline, request, check)
-
-    def _request(self, rgb, depth_m, K, held) -> Request:
-        """A detection of this frame (background.detect) with this processor's settings, the held tracks
-        ((key, Detection) pairs) as priors."""
-        get = self.get
-        priors = [x for _, x in held]
-        return Request(
-            rgb,
-            depth_m,
-            K,
-            pipeline_config(get),
-            set(self.wanted_classes),
-            get("max_instances"),
-            priors,
-            get("id_gate"),
-        )
 
     def _child(self):
         """The background.DetectorProcess (created, not started, on first use)."""
@@ -429,41 +335,7 @@ class FrameProcessor:
         """Forget every track before the next frame, which is then detected (``~/reset``, or a change of
         ``mode``); safe from any thread. Returns how many tracks there were."""
         self._reset_pending = True
-        return len(self.tracks)
-
-    def _can_track(self, stamp_s: float, external_mask: bool) -> bool:
-        """Whether this frame's tracks are followed (and, unless one is lost or redetect_period_s has passed,
-        the frame is not detected): mode track, tracks to follow, stamps that did not go back (a replay, a
-        restart: detect)."""
-        if self.get("mode") != "track" or external_mask or not self.tracks or self._detected_s is None:
-            return False
-        return stamp_s >= self._detected_s
-
-    def _merge(self, detections: list, then: list, now: list) -> list:
-        """tracking.merge with this processor's objects, id_gate and lately lost tracks."""
-        return merge(
-            detections,
-            then,
-            now,
-            self.pipeline.diameters,
-            self.pipeline.symmetry_of,
-            self.get("id_gate"),
-            self._lost_tracks,
-        )
-
-    def _finish(self, detections, frame, stamp_s: float) -> list:
-        """Thresholds, instance ids and (mode track) the tracks of the next frame."""
-        get = self.get
-        objects = select(detections, self.published_objects, self.class_of_name, publish_thresholds(get))
-        for r in objects:
-            gate = get("id_gate") * r.obj.diameter
-            centres, boxes = [d.t_m2c for d in r.selected], [d.box for d in r.selected]
-            r.ids = self.ids.assign(r.name, centres, stamp_s, gate, get("id_grace_s"), boxes)
-            r.followed = self.ids.follow(r.name, r.ids)
-        track = get("mode") == "track"
-        self.tracks = [d for r in objects for d in r.selected] if track else []
-        self.track_keys = [(r.name, i) for r in objects for i in r.ids] if track else []
-        return objects
+        return len(self.sequence.tracks)
 
     def _mask_instances(self, msg, shape, work_shape) -> list:
         from model.inference.crops import resize_labels

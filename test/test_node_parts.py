@@ -13,8 +13,9 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from model.inference.sequence import select
 from pose_node.params import PARAMS, check_value, markdown_table, topics_table
-from pose_node.processing import FrameProcessor, select
+from pose_node.processing import FrameProcessor
 from pose_node.sync import ApproximateTimeSync
 from pose_node.worker import LatestSlot, RollingStats
 from rgbd_pose.resources import config_file
@@ -515,8 +516,8 @@ def test_health_names_causes_levels_and_silent_topics():
 def test_object_reports_say_published_not_published_low_confidence_or_skipped():
     from types import SimpleNamespace
 
+    from model.inference.sequence import ObjectResult
     from pose_node.health import object_reports
-    from pose_node.processing import ObjectResult
 
     def det(sigma=0.05, ratio=0.9):
         return SimpleNamespace(

@@ -105,7 +105,8 @@ def test_a_failing_background_detection_is_reported_and_the_tracks_go_on(frame):
 
 
 def test_the_detector_process_gives_the_poses_this_process_gives(frame):
-    from pose_node.background import DetectorProcess, DetectorSpec, Request
+    from model.inference.sequence import Request
+    from pose_node.background import DetectorProcess, DetectorSpec
     from pose_node.params import inference_options, pipeline_config
 
     proc = _processor()

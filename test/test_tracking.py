@@ -1,8 +1,8 @@
-"""pose_node/tracking.py: instance ids across frames, and the instance ~/<object>/pose follows."""
+"""model/inference/instances.py: instance ids across frames, and the instance ~/<object>/pose follows."""
 
 import numpy as np
 
-from pose_node.tracking import InstanceIds
+from model.inference.instances import InstanceIds
 
 GATE, GRACE = 0.05, 1.0  # [m], [s]
 
@@ -90,7 +90,7 @@ def _symmetry_of(row):
 
 
 def _merge(detections, then, now, lost=()):
-    from pose_node.tracking import merge
+    from model.inference.instances import merge
 
     return merge(detections, then, now, DIAMETERS, _symmetry_of, 0.5, list(lost))
 
