@@ -238,18 +238,22 @@ def _cmd_train_seg(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from model.offline.evaluate import evaluate
-    from pose_node.params import BY_NAME, default_params, pipeline_config, publish_thresholds
+    from pose_node.params import BY_NAME, default_params, pipeline_config, publish_thresholds, sequence_settings
 
     params = dict(args.param or [])
-    scored = ("pipeline.", "publish.")
-    unused = sorted(k for k in params if k in BY_NAME and not (BY_NAME[k].sets or "").startswith(scored))
+    scored = ("pipeline.", "publish.", "track.")
+    stream = {"mode", "redetect_period_s", "id_gate", "id_grace_s", "max_instances"}
+    unused = sorted(
+        k for k in params if k in BY_NAME and k not in stream and not (BY_NAME[k].sets or "").startswith(scored)
+    )
     if unused:
         print(
             f"rgbd-pose evaluate: error: {', '.join(unused)} do not change what evaluate scores (it takes the "
-            "pipeline's parameters and the publish thresholds)",
+            "pipeline's parameters, the publish thresholds, and mode with the tracking parameters)",
             file=sys.stderr,
         )
         return 2
+    params.setdefault("mode", "detect")  # every frame detected, unless --param mode=track
     try:
         get = default_params(params)
     except ValueError as exc:
@@ -282,6 +286,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         config=pipeline_config(get),
         min_visib_fract=args.min_visib_fract,
         publish=publish_thresholds(get) if args.publish_thresholds else None,
+        sequence=sequence_settings(get) if get("mode") == "track" else None,
+        frame_rate_hz=args.frame_rate,
     )
     print((Path(args.out) / "metrics.md").read_text(), end="")
     print(f"wrote {args.out}/results.csv, metrics.json, metrics.md, accuracy_curves.png")
@@ -666,6 +672,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="count only the detections pose_node would "
         "publish (max_sigma, min_inlier_ratio, min_seg_score, min_confidence: the node's defaults or "
         "--param's): what the node publishes",
+    )
+    p.add_argument(
+        "--frame-rate",
+        type=float,
+        default=30.0,
+        help="with --param mode=track: the camera rate a scene's frames are streamed at [Hz] (default: %(default)s)",
     )
     p.add_argument(
         "--mask-bands",

@@ -372,3 +372,31 @@ def test_evaluate_mask_bands_poses_each_instance_from_its_true_mask_and_its_prop
     assert sum(r["proposal"] and not r["true"] for r in rows) <= max(1, len(rows) // 4)
     good = [r for r in rows if r["iou"] >= 0.8]
     assert good and sum(r["proposal"] for r in good) >= 0.5 * len(good)
+
+
+def test_evaluate_scores_a_sequence_in_track_mode(tmp_path):
+    """--param mode=track: each scene streamed as pose_node's FrameSequence sees it (detected, then followed);
+    with frames farther apart than redetect_period_s every frame is detected again, as in detect mode."""
+    from dataclasses import replace as dc_replace
+
+    from model.offline.evaluate import evaluate
+    from pose_node.install import resolve_checkpoint
+    from pose_node.params import default_params, sequence_settings
+
+    data = tmp_path / "seq"
+    cfg = dc_replace(SynthConfig(), trajectory="orbit", objects_per_scene=(3, 3), distractors=(0, 0))
+    generate(DEMO, data, scenes=1, images_per_scene=4, seed=31, workers=1, cfg=cfg, progress=False)
+    get = default_params({"mode": "track", "min_confidence": 0.0})
+    track = evaluate(
+        resolve_checkpoint(), data, "train", tmp_path / "track", progress=False, sequence=sequence_settings(get)
+    )
+    assert track["mode"] == "track" and track["tracked_frames"] == 3  # frame 0 detected, 1-3 followed
+    assert track["instances"] > 0 and track["mean"]["add_s_accuracy_0.1d"] > 0.3
+    assert "mode track: 3 tracked" in (tmp_path / "track" / "metrics.md").read_text()
+    every = sequence_settings(default_params({"mode": "track", "min_confidence": 0.0, "redetect_period_s": 0.05}))
+    again = evaluate(
+        resolve_checkpoint(), data, "train", tmp_path / "again", progress=False, sequence=every, frame_rate_hz=10.0
+    )
+    assert again["tracked_frames"] == 0
+    detect = evaluate(resolve_checkpoint(), data, "train", tmp_path / "detect", progress=False)
+    assert detect["mode"] == "detect" and detect["tracked_frames"] == 0

@@ -52,6 +52,7 @@ from ..inference.pipeline import PosePipeline
 from ..inference.publish import PublishThresholds
 from ..inference.results import detection_score
 from ..inference.segnet import Instance
+from ..inference.sequence import FrameSequence, SequenceSettings
 from ..inference.uncertainty import FEATURES as COV_FEATURES
 from .bop import BopDataset
 from .metrics import BopResult, add, add_s, adds, auc, pose_error_vectors, re, save_bop_results, te
@@ -104,7 +105,12 @@ def evaluate(
     config: PipelineConfig | None = None,
     min_visib_fract: float = 0.1,
     publish: PublishThresholds | None = None,
+    sequence: SequenceSettings | None = None,
+    frame_rate_hz: float = 30.0,
 ) -> dict:
+    """Score ``split``: every frame detected, or with ``sequence`` (mode track) each scene as a camera stream
+    at ``frame_rate_hz`` (FrameSequence: detected, then followed by tracking and re-detected as pose_node
+    does; what the stream publishes is scored)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -120,6 +126,8 @@ def evaluate(
     frames = ds.frames()[: max_frames or None]
     records, results, stage, scores, errors, ranks, mask_records = [], [], [], [], [], [], []
     t_total = 0.0
+    track = sequence is not None and sequence.mode == "track"
+    stream, stream_scene, tracked_frames = None, None, 0
     for scene_id, im_id in tqdm(frames, desc="evaluate", disable=not progress):
         frame = ds.frame(scene_id, im_id)
         instances = None
@@ -131,9 +139,16 @@ def evaluate(
                     if m.any():
                         instances.append(Instance(obj_ids.index(g.obj_id) + 1, m, mask_box(m), 1.0, int(m.sum())))
         t0 = time.perf_counter()
-        if instances is None:  # the segmentation's proposals, as estimate would make them: scored below
-            instances = proposals = pipe.segment(frame.rgb, frame.depth_m, frame.K)
-        detections, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
+        if track:
+            if scene_id != stream_scene:  # a scene is one stream: its frames in order, im_id / frame_rate_hz apart
+                stream, stream_scene = FrameSequence(pipe, pipe.objects), scene_id
+            step = stream.step(frame.rgb, frame.depth_m, frame.K, im_id / frame_rate_hz, sequence, instances)
+            detections = [d for r in step.objects for d in r.detections]
+            tracked_frames += step.tracked
+        else:
+            if instances is None:  # the segmentation's proposals, as estimate would make them: scored below
+                instances = proposals = pipe.segment(frame.rgb, frame.depth_m, frame.K)
+            detections, _ = pipe.estimate(frame.rgb, frame.depth_m, frame.K, instances)
         dt = time.perf_counter() - t0
         t_total += dt
         detections = [d for d in detections if not d.degenerate and (publish is None or publish.accepts(d))]
@@ -141,7 +156,7 @@ def evaluate(
             results.append(BopResult(scene_id, im_id, d.obj_id, detection_score(d), d.R_m2c, d.t_m2c, dt))
         visib = visib_fractions(ds, scene_id, im_id)
         gts = ds.gt(scene_id, im_id)  # after inference
-        if not gt_masks:
+        if not gt_masks and not track:
             true_masks = [ds.mask(scene_id, im_id, k, visible=True) for k in range(len(gts))]
             mask_records += score_masks(proposals, obj_ids, gts, true_masks, objects, visib, min_visib_fract)
         records.extend(score_frame(detections, gts, objects, scene_id, im_id, visib, min_visib_fract))
@@ -177,7 +192,9 @@ def evaluate(
         fh.writelines(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n" for row in scores)
     metrics = summarise(records, objects, gt_masks, len(frames), t_total)
     metrics["first_stage"] = summarise_first_stage(stage, objects)
-    metrics["mask_quality"] = None if gt_masks else summarise_masks(mask_records, objects)
+    metrics["mask_quality"] = None if gt_masks or track else summarise_masks(mask_records, objects)
+    metrics["mode"] = "track" if track else "detect"
+    metrics["tracked_frames"] = tracked_frames
     metrics["publish_thresholds"] = asdict(publish) if publish is not None else None
     metrics["min_visib_fract"] = min_visib_fract
     metrics["pipeline"] = asdict(config)  # every setting the poses were made with
@@ -533,8 +550,9 @@ def summarise(records: list[dict], objects: dict, gt_masks: bool, n_frames: int,
 
 def markdown_table(m: dict) -> str:
     lines = [
-        f"Masks: {m['masks']}. Frames: {m['frames']}, instances: {m['instances']}, "
-        f"{m['seconds_per_frame'] * 1000:.0f} ms per frame.",
+        f"Masks: {m['masks']}. Frames: {m['frames']}"
+        + (f" (streamed, mode track: {m['tracked_frames']} tracked)" if m.get("mode") == "track" else "")
+        + f", instances: {m['instances']}, {m['seconds_per_frame'] * 1000:.0f} ms per frame.",
         "",
         "| Object | sym | n | detected | ADD(-S) 0.1d | ADD-S AUC | ADD(-S) AUC | rot err med [deg] | "
         "trans err med [mm] |",
