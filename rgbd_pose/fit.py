@@ -453,6 +453,7 @@ def fit(
         "calibration": cal,
         "validation": rep["figures"],
         "checkpoint": str(out),
+        "machine": _machine(device),
     }
     (out / f"{REPORT}.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / f"{REPORT}.md").write_text(report_markdown(report))
@@ -461,11 +462,28 @@ def fit(
     return report
 
 
+def _machine(device: str) -> str:
+    """This machine in words: CPU, cores, and the training device."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:  # the model name where the kernel gives it (Linux)
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+    gpu = f", {torch.cuda.get_device_name(0)}" if dev.startswith("cuda") else ""
+    return f"{cpu}, {os.cpu_count()} cores, trained on {dev}{gpu}"
+
+
 def report_markdown(r: dict) -> str:
     v = r["validation"]
     lines = [
         f"# rgbd-pose fit: {r['objects']}",
         "",
+        f"Machine: {r.get('machine', '?')}.",
         f"Budget {r['budget_h']:g} h; spent "
         + ", ".join(f"{k} {60 * h:.0f} min" for k, h in r["spent_h"].items())
         + ".",

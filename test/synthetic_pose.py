@@ -1,7 +1,9 @@
-"""Small synthetic pose samples for network tests: an asymmetric object at known poses."""
+"""Small synthetic pose samples for network tests: an asymmetric object at known poses; a ray caster for
+the renderer's depth."""
 
 import math
 
+import numpy as np
 import torch
 
 
@@ -73,8 +75,6 @@ def rotation_error_deg(R_pred, R_gt):
 
 def detection(**overrides):
     """A pipeline Detection of object 1 at 0.5 m straight ahead, identity rotation, plausible scores."""
-    import numpy as np
-
     from model.inference.results import Detection
 
     d = dict(
@@ -94,3 +94,23 @@ def detection(**overrides):
         fit_residual_m=0.003,
     )
     return Detection(**{**d, **overrides})
+
+
+def ray_mesh_depth(rays: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Möller-Trumbore from the camera centre: the nearest hit's optical depth per ray (rays with z = 1;
+    tris T x 3 x 3 in the camera frame), inf where a ray hits nothing."""
+    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    out = np.full(len(rays), np.inf)
+    for i, ray in enumerate(rays):
+        pvec = np.cross(ray, e2)
+        det = (e1 * pvec).sum(1)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        u = (-v0 * pvec).sum(1) * inv
+        q = np.cross(-v0, e1)
+        v = (ray * q).sum(1) * inv
+        t = (e2 * q).sum(1) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+        if hit.any():
+            out[i] = t[hit].min()
+    return out

@@ -166,3 +166,14 @@ def test_ros_quaternion_order_appears_only_in_poses():
     sources = [p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))]
     users = [p.relative_to(ROOT).as_posix() for p in sources if re.search(r"\bQuaternion\(", p.read_text())]
     assert users == ["msg_adapters/poses.py"]
+
+
+def test_estimate_reads_as_its_stages():
+    """PosePipeline.estimate stays a list of its stages (each in its own module): 40 lines at most."""
+    tree = ast.parse((ROOT / "model" / "inference" / "pipeline.py").read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "PosePipeline")
+    est = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "estimate")
+    start = min([est.lineno, *(d.lineno for d in est.decorator_list)])
+    assert est.end_lineno - start + 1 <= 40
+    called = {n.func.id for n in ast.walk(est) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+    assert {"crop", "vote"} <= called  # the stage functions of crops.py and vote.py

@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from synthetic_pose import ray_mesh_depth
 
 from model.inference.objects import ObjectSetError, load_object_set
 from model.offline.bop import BopDataset, BopFormatError, load_models_info
@@ -185,28 +186,6 @@ def single_object_scenes(tmp_path_factory):
     return out, stats
 
 
-def _ray_mesh_depth(origins_dirs, tris):
-    """Möller-Trumbore: nearest hit distance along each ray (unit z-component rays -> optical depth)."""
-    d = origins_dirs
-    v0, v1, v2 = tris[:, 0], tris[:, 1], tris[:, 2]
-    e1, e2 = v1 - v0, v2 - v0
-    out = np.full(len(d), np.inf)
-    for i, ray in enumerate(d):
-        pvec = np.cross(ray, e2)
-        det = (e1 * pvec).sum(1)
-        ok = np.abs(det) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        tvec = -v0
-        u = (tvec * pvec).sum(1) * inv
-        q = np.cross(tvec, e1)
-        v = (ray * q).sum(1) * inv
-        t = (e2 * q).sum(1) * inv
-        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
-        if hit.any():
-            out[i] = t[hit].min()
-    return out
-
-
 @pytest.mark.slow
 def test_synthetic_gt_reprojects_into_the_rendered_mask(single_object_scenes):
     """GT-posed vertices projected with K land in the renderer's mask (segmentation buffer).
@@ -264,7 +243,7 @@ def test_synthetic_depth_matches_the_gt_mesh(single_object_scenes):
         ys, xs = np.nonzero(ds.mask(scene_id, im_id, 0) & (f.depth_m > 0))
         pick = rng.choice(len(xs), min(150, len(xs)), replace=False)
         rays = np.stack([(xs[pick] - f.K[0, 2]) / f.K[0, 0], (ys[pick] - f.K[1, 2]) / f.K[1, 1], np.ones(len(pick))], 1)
-        truth = _ray_mesh_depth(rays, tris)
+        truth = ray_mesh_depth(rays, tris)
         found = np.isfinite(truth)
         object_errors.append(np.abs(f.depth_m[ys[pick], xs[pick]][found] - truth[found]))
         # the ground plane too, by ray-plane intersection in the world frame

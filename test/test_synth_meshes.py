@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 import yaml
+from synthetic_pose import ray_mesh_depth
 
 from model.inference.objects import load_object_set
 from model.offline import synth
@@ -64,25 +65,6 @@ def _visible(ds: BopDataset):
                 mask = ds.mask(scene_id, im_id, k, visible=True)
                 inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
                 out.append((im_id, k, g, mask, inner))
-    return out
-
-
-def _ray_depth(rays: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """Möller-Trumbore from the camera centre: the nearest hit's optical depth per ray (z = 1), inf if none."""
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    out = np.full(len(rays), np.inf)
-    for i, ray in enumerate(rays):
-        pvec = np.cross(ray, e2)
-        det = (e1 * pvec).sum(1)
-        ok = np.abs(det) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        u = (-v0 * pvec).sum(1) * inv
-        q = np.cross(-v0, e1)
-        v = (ray * q).sum(1) * inv
-        t = (e2 * q).sum(1) * inv
-        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
-        if hit.any():
-            out[i] = t[hit].min()
     return out
 
 
@@ -142,7 +124,7 @@ def test_ply_objects_are_rendered_with_their_model_geometry(scenes):
         pick = rng.choice(len(xs), min(80, len(xs)), replace=False)
         rays = np.stack([(xs[pick] - f.K[0, 2]) / f.K[0, 0], (ys[pick] - f.K[1, 2]) / f.K[1, 1], np.ones(len(pick))], 1)
         obj = objs[g.obj_id]
-        truth = _ray_depth(rays, (obj.vertices @ g.R_m2c.T + g.t_m2c)[obj.faces])
+        truth = ray_mesh_depth(rays, (obj.vertices @ g.R_m2c.T + g.t_m2c)[obj.faces])
         hit = np.isfinite(truth)
         assert hit.mean() > 0.95, (im_id, obj.name, hit.mean())  # the mask is the posed model's silhouette
         err = np.abs(f.depth_m[ys[pick], xs[pick]][hit] - truth[hit])

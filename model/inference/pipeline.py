@@ -173,11 +173,14 @@ class PosePipeline:
             pred = self.pose_net.predict(rgb, batch.points, batch.choose, batch.obj_idx)
         return type(pred)(*(x[:n] if x is not None else None for x in pred))
 
-    def _lap(self, stage: str, t0: float) -> float:
+    def _lap(self, stage: str, t0: float, check: Callable[[], None] | None = None) -> float:
+        """Stage ``stage`` took since ``t0`` (in ``last_timings``); then ``check`` (estimate's). Returns now."""
         if self.sync_timings and self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         t1 = time.perf_counter()
         self.last_timings[stage] = t1 - t0
+        if check is not None:
+            check()
         return t1
 
     @property
@@ -256,55 +259,48 @@ class PosePipeline:
         prior_gate: float = 0.5,
         config: PipelineConfig | None = None,
     ) -> tuple[list[Detection], list[Skipped]]:
-        """Poses of every instance in one frame; ``instances`` overrides the segmentation network.
-
-        The stages, each timed in ``last_timings``: propose (segmentation, and each group's surest class),
-        crop (model/inference/crops.py), pose net, vote (vote.py), verify and refine (refine.py), score
-        (score.py: covariance, confidence, alternatives).
-
-        ``check`` is called between stages: it raises (e.g. :class:`Cancelled`) to abandon the frame.
-        ``priors``: poses known for this frame (tracks followed onto it). An instance's prior is the one of
-        its object nearest its voted centre, within ``prior_gate`` diameters; it competes in the
-        verification with the network's anchors (refine.verify_and_refine), and ``Detection.from_prior``
-        says when it won. ``config``: this frame's settings in place of ``self.cfg``.
-
-        Instances of one group (``Instance.group``: a depth segment posed as several classes;
-        depth_segments.named_segments) are first posed with a quick verification (at most 3 anchors, no twins, no
-        polish); only each group's surest member goes on to the full one.
-        """
+        """Poses of every instance in one frame (``instances``: in place of the segmentation's), stage by stage,
+        each timed in ``last_timings``. ``check`` is called between stages and raises to abandon the frame
+        (:class:`Cancelled`). ``priors``: poses known for this frame (tracks): an instance's is its object's
+        nearest its voted centre within ``prior_gate`` diameters, verified beside the network's anchors
+        (``Detection.from_prior`` when it won). ``config``: this frame's settings in place of ``self.cfg``."""
         check = check or (lambda: None)
         cfg = config or self.cfg  # one frame, one configuration (the node may set another meanwhile)
         instances = self._propose(rgb, depth_m, K, instances, cfg, check)
-        t0 = time.perf_counter()
-        c = self.pose_net.cfg
+        t0, c = time.perf_counter(), self.pose_net.cfg
         crops = crop(
             instances, rgb, depth_m, K, self.obj_ids, self.diameters, c.n_points, c.crop_size, cfg, self.device
         )
         if crops.batch is None:
             return [], crops.skipped
-        t0 = self._lap("crops", t0)
-        check()
+        t0 = self._lap("crops", t0, check)
         pred = self._predict(crops.batch)
-        t0 = self._lap("pose_net", t0)
-        check()
+        t0 = self._lap("pose_net", t0, check)
         votes = vote(crops.batch.points, pred.directions, cfg)
-        t0 = self._lap("voting", t0)
-        check()
+        t0 = self._lap("voting", t0, check)
         verified = self._verify(crops, pred, votes, depth_m, K, cfg, priors, prior_gate)
         if cfg.refines:
-            t0 = self._lap("refine", t0)
-            check()
+            t0 = self._lap("refine", t0, check)
+        return self._score(crops, pred, votes, verified, depth_m, K, cfg, t0), crops.skipped
+
+    def _score(self, crops, pred, votes, verified, depth_m, K, cfg: PipelineConfig, t0: float) -> list[Detection]:
+        """The score stage: Detections with covariance, confidence and alternatives (score.py); of a SegNet
+        instance and a depth segment of one object, the surer."""
         out = detections(crops, pred, votes, verified, self.obj_ids)
         if self.scorer is not None:
             out = self.scorer(out, crops, verified, depth_m, K, cfg, self.pose_features)
         if self.confidence is not None or self.pose_features or cfg.hypotheses_per_detection > 1:
             self._lap("confidence", t0)
-        if cfg.depth_proposals and self.model_points is not None:  # a SegNet instance and a depth segment of one
+        if cfg.depth_proposals and self.model_points is not None:
             out = one_per_object(out, dict(zip(self.obj_ids, self.diameters, strict=True)), duplicate_score)
-        return out, crops.skipped
+        return out
 
     def _propose(self, rgb, depth_m, K, instances, cfg: PipelineConfig, check) -> list[Instance]:
-        """The propose stage: the segmentation's instances (unless given), each group cut to its surest member."""
+        """The propose stage: the segmentation's instances (unless given), each group cut to its surest member.
+
+        Instances of one group (``Instance.group``: a depth segment posed as several classes;
+        depth_segments.named_segments) are first posed with a quick verification (at most 3 anchors, no
+        twins, no polish); only each group's surest member goes on to the full one."""
         if instances is None:
             instances = self.segment(rgb, depth_m, K)
             check()
