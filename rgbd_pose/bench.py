@@ -864,7 +864,7 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
 
 
 def tracking_sequence(trajectory: str, frames: int, seed: int = 960, depth_model: str = "gaussian") -> list:
-    """A 30 Hz sequence of one scene of 5 demo objects along a camera ``trajectory`` (model/offline/synth.py),
+    """A 30 Hz sequence of one scene of 5 demo objects along a camera ``trajectory`` (model/offline/sensor.py),
     with the sensor noise of ``depth_model``, as [(frame, ground truth)] (rendered once, then cached)."""
     from dataclasses import replace as _replace
 

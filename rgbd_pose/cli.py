@@ -32,7 +32,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     import yaml
 
-    from model.offline.synth import SynthConfig, generate, synth_config
+    from model.offline.synth import generate
+    from model.offline.synth_config import SynthConfig, synth_config
 
     from .resources import config_file
 
@@ -260,7 +261,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(f"rgbd-pose evaluate: error: {exc}", file=sys.stderr)
         return 2
     if args.mask_bands:
-        from model.offline.evaluate import mask_bands, mask_bands_table
+        from model.offline.mask_quality import mask_bands, mask_bands_table
 
         b = mask_bands(
             args.checkpoint,
@@ -464,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
     p.add_argument("--split", default="train", help="BOP split folder name (default: %(default)s)")
     p.add_argument("--config", default=None, help="SynthConfig YAML (e.g. config/synth_wide.yaml); flags win")
-    from model.offline.synth import APPEARANCES, DEPTH_MODELS, DISTRACTOR_SETS, FLOORS, SynthConfig
+    from model.offline.synth_config import APPEARANCES, DEPTH_MODELS, DISTRACTOR_SETS, FLOORS, SynthConfig
 
     d = SynthConfig()
     for flag, kind, nargs, helptext in (
@@ -500,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
             dest=flag,
             choices=(*kinds, "mixed"),
             default=None,
-            help=f"model/offline/synth.py SynthConfig.{flag} (default: {getattr(d, flag)})",
+            help=f"model/offline/synth_config.py SynthConfig.{flag} (default: {getattr(d, flag)})",
         )
     p.add_argument("--depth-noise", action="store_true", help="the same as --depth-model gaussian")
     p.set_defaults(func=_cmd_synth)

@@ -81,7 +81,7 @@ def _max_rate(rec) -> str | None:
 
 def _scored(rec, ds, ckpt_objects) -> list[dict]:
     """score_frame records of every processed frame's ~/<object>/poses against its ground truth."""
-    from model.offline.evaluate import score_frame
+    from model.offline.scoring import score_frame
     from msg_adapters import pose_to_matrix
 
     objects = {o.obj_id: o for o in ckpt_objects}

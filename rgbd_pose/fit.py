@@ -60,7 +60,7 @@ class FitConfig:
         FitCamera(640, 480, (480.0, 720.0), 2.0),
         FitCamera(1280, 720, (600.0, 1100.0), 1.0),
     )
-    # the SynthConfig fields of every split (model/offline/synth.py): config/synth_fit.yaml
+    # the SynthConfig fields of every split (model/offline/synth_config.py): config/synth_fit.yaml
     synth: dict = field(default_factory=lambda: _synth_fit_yaml())
     images_per_scene: int = 20
     scenes_per_batch: int = 10
@@ -138,7 +138,7 @@ class FitState:
 
 
 def _synth(cfg: FitConfig, camera: FitCamera, split: str):
-    from model.offline.synth import synth_config
+    from model.offline.synth_config import synth_config
 
     return synth_config(
         split=split,

@@ -384,8 +384,9 @@ def replay_eval(
     """Replay ``bag`` through pose_node, score against ground truth, write OUT/; returns the metrics."""
     from model.inference.checkpoint import checkpoint_objects
     from model.inference.results import detection_score
-    from model.offline.evaluate import plot_curves, score_frame, summarise
     from model.offline.metrics import BopResult, save_bop_results
+    from model.offline.report import plot_curves
+    from model.offline.scoring import score_frame, summarise
     from pose_node.install import resolve_checkpoint
 
     topics = topics or BagTopics()
@@ -467,7 +468,7 @@ def _json_default(o):
 
 
 def replay_markdown(m: dict) -> str:
-    from model.offline.evaluate import markdown_table
+    from model.offline.report import markdown_table
 
     r = m["replay"]
     lat = r["latency_ms"]

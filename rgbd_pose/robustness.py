@@ -1,7 +1,7 @@
 """``rgbd-pose robustness``: the robustness suite, rendered and scored (docs/robustness.md).
 
 The suite (``config/robustness_suite.yaml``) is a list of synthetic splits of the object
-set, each a ``model/offline/synth.py`` SynthConfig that moves one way a user's data differs from
+set, each a ``model/offline/synth_config.py`` SynthConfig that moves one way a user's data differs from
 the training data (camera, distance, appearance, distractors, floor, lighting, depth
 sensor, clutter) beyond the training range, one that moves all of them, and the
 in-distribution splits. Splits have a role: ``val`` ones are for choices, ``test`` ones
@@ -23,7 +23,8 @@ from pathlib import Path
 
 import yaml
 
-from model.offline.synth import SynthConfig, generate, synth_config
+from model.offline.synth import generate
+from model.offline.synth_config import SynthConfig, synth_config
 
 from .resources import config_file
 

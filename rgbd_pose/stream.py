@@ -43,7 +43,7 @@ def make_stream_data(
     orbit_deg_s: float | None = None,
 ) -> Path:
     """A synthetic BOP dataset (split ``train``) of the demo objects, ``scenes`` scenes of ``frames`` images each;
-    ``trajectory`` (model/offline/synth.py): a camera moving at 30 Hz through each scene (an orbit at
+    ``trajectory`` (model/offline/sensor.py): a camera moving at 30 Hz through each scene (an orbit at
     ``orbit_deg_s``, default the generator's), else a random view per image. Reused when present."""
     from model.offline.synth import SynthConfig, generate
 

@@ -102,7 +102,7 @@ def test_the_shipped_pipeline_adds_alternatives_and_keeps_its_poses(tmp_path):
 def test_evaluate_counts_wrong_kept_poses_that_a_next_best_one_rescues():
     from types import SimpleNamespace
 
-    from model.offline.evaluate import hypotheses_summary, right_rank
+    from model.offline.scoring import hypotheses_summary, right_rank
 
     o = SimpleNamespace(
         model_points=torch.tensor([[0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.05]]), symmetric=False, diameter=0.1

@@ -194,7 +194,7 @@ def test_synthetic_gt_reprojects_into_the_rendered_mask(single_object_scenes):
     gets one pixel of tolerance; the silhouette IoU check below is what catches a one-row
     or one-column offset: shifting K by a pixel must make the agreement worse.
     """
-    from model.offline.synth import rasterise_mask
+    from model.offline.sensor import rasterise_mask
 
     root, _ = single_object_scenes
     ds = BopDataset(root, "train")
@@ -301,7 +301,8 @@ def test_camera_trajectories_move_the_camera_as_a_30_hz_sequence_would():
     import numpy as np
     import pytest
 
-    from model.offline.synth import SynthConfig, camera_on_path
+    from model.offline.sensor import camera_on_path
+    from model.offline.synth_config import SynthConfig
 
     target = np.array([0.0, 0.0, 0.02])
 

@@ -183,7 +183,7 @@ def test_scoring_leaves_out_hidden_instances_and_counts_them():
 
     from model.inference.checkpoint import CheckpointObject
     from model.offline.bop import GtPose
-    from model.offline.evaluate import score_frame, summarise
+    from model.offline.scoring import score_frame, summarise
 
     pts = torch.rand(50, 3) * 0.1
     objects = {1: CheckpointObject(obj_id=1, name="a", diameter=0.1, symmetric=False, model_points=pts)}

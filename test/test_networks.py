@@ -264,7 +264,7 @@ def test_smoothed_normals_keep_a_plane_and_survive_sensor_noise():
     """window w: the same normal on a clean plane, holes filled from their neighbours, and against
     structured-light-like disparity noise an error of a few degrees where neighbours' differences give ~50."""
     from model.inference.segnet import depth_normals
-    from model.offline.synth import _structured_light
+    from model.offline.sensor import _structured_light
 
     K = np.array([[600.0, 0, 80], [0, 600.0, 60], [0, 0, 1]])
     u = np.mgrid[0:120, 0:160][1].astype(np.float64)

@@ -250,7 +250,8 @@ def next_stamp() -> int:
 
 
 def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
-    from model.offline.evaluate import evaluate, score_frame, visib_fractions
+    from model.offline.evaluate import evaluate
+    from model.offline.scoring import score_frame, visib_fractions
 
     objects = {o.obj_id: o for o in rig.objects}
     records, compared = [], 0
@@ -299,7 +300,7 @@ def test_poses_carry_the_input_header_and_equal_the_offline_pipeline(rig):
             0.1,
         )  # evaluate's default
     metrics = evaluate(rig.ckpt, rig.ds.root, "train", rig.root / "eval", progress=False, config=node_pipeline_config())
-    from model.offline.evaluate import summarise
+    from model.offline.scoring import summarise
 
     assert compared > 0, "the frames gave detections to compare"
     mine = summarise(records, objects, False, len(rig.ds.frames()), 0.0)
@@ -925,7 +926,7 @@ def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offer
     from pathlib import Path
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    table = readme.split("**Outputs**", 1)[1].split("**Service**", 1)[0]
+    table = readme.split("**Outputs**", 1)[1].split("**Services**", 1)[0]
     documented = set(re.findall(r"^\| `([^`]+)` \|", table, flags=re.M))
     names = {o.name for o in rig.objects}
 
@@ -949,7 +950,8 @@ def test_the_readme_interface_tables_list_every_topic_and_service_the_node_offer
         )
     }
     assert ours == {"/pose_node/estimate", "/pose_node/reset"}
-    assert "**Service** `~/estimate`" in readme and "**Service** `~/reset`" in readme
+    said = readme.split("**Services**", 1)[1].split("\n\n", 1)[0]
+    assert "`~/estimate`" in said and "`~/reset`" in said
 
 
 def test_what_the_executor_visits_on_every_wake_up_stays_small(rig):
@@ -979,6 +981,9 @@ def test_track_mode_follows_a_static_scene_resets_and_redetects_a_lost_track(rig
     from pose_node.params import BY_NAME
 
     thresholds = {n: BY_NAME[n].default for n in ("max_sigma", "min_inlier_ratio", "min_seg_score", "min_confidence")}
+    # the stamps are the wall clock's: on a loaded machine the first detection alone can outlast the default
+    # id_grace_s (1 s: new ids) and 8 frames redetect_period_s (2 s: a detection), so neither runs out here
+    thresholds.update(redetect_period_s=600.0, id_grace_s=600.0)
     with second_node(rig, "pose_node_track", "/tr", *(Parameter(k, value=v) for k, v in thresholds.items())) as (
         node,
         client,

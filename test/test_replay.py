@@ -205,7 +205,7 @@ def _mean_over(data: Path, ckpt, out_dir: Path, frames) -> dict:
 
     from model.inference.checkpoint import checkpoint_objects
     from model.offline.bop import BopDataset
-    from model.offline.evaluate import score_frame, summarise
+    from model.offline.scoring import score_frame, summarise
 
     ds = BopDataset(data, "train")
     by_id = {o.obj_id: o for o in checkpoint_objects(ckpt)}

@@ -14,19 +14,11 @@ from model.inference.objects import ObjectSetError, load_object_set
 from model.inference.refine import symmetric_twins, symmetry_tensors
 from model.inference.segnet import Instance
 from model.offline.bop import BopDataset, load_models_info
-from model.offline.evaluate import match_detections, score_masks, summarise_first_stage, summarise_masks
-from model.offline.synth import (
-    APPEARANCES,
-    DISTRACTOR_SETS,
-    FLOORS,
-    MIXED,
-    SynthConfig,
-    _structured_light,
-    _time_of_flight,
-    generate,
-    scene_camera_K,
-    synth_config,
-)
+from model.offline.mask_quality import score_masks, summarise_masks
+from model.offline.scoring import match_detections, summarise_first_stage
+from model.offline.sensor import _structured_light, _time_of_flight, scene_camera_K
+from model.offline.synth import generate
+from model.offline.synth_config import APPEARANCES, DISTRACTOR_SETS, FLOORS, MIXED, SynthConfig, synth_config
 from rgbd_pose.resources import config_file
 from rgbd_pose.robustness import load_suite, select
 

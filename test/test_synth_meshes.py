@@ -1,6 +1,6 @@
 """Synthetic scenes of meshes pybullet cannot load as they are: geometry-only PLYs (the YCB-Video set).
 
-Such a mesh is rendered from an OBJ with box-projected UVs (model/offline/synth.py, ``pybullet_mesh``);
+Such a mesh is rendered from an OBJ with box-projected UVs (model/offline/meshes.py, ``pybullet_mesh``);
 the scenes must show the same geometry as the object set's model (units, scale, model-frame offset), and
 the ``texture`` appearance must put a texture on it, not one flat colour.
 """
@@ -17,9 +17,11 @@ import yaml
 from synthetic_pose import ray_mesh_depth
 
 from model.inference.objects import load_object_set
-from model.offline import synth
+from model.offline import meshes
 from model.offline.bop import BopDataset
-from model.offline.synth import generate, pybullet_mesh, synth_config
+from model.offline.meshes import pybullet_mesh
+from model.offline.synth import generate
+from model.offline.synth_config import synth_config
 
 YCBV = Path(__file__).resolve().parents[2] / "shared" / "objects" / "ycbv"
 MESHES = ("002_master_chef_can", "003_cracker_box", "037_scissors")
@@ -69,8 +71,8 @@ def _visible(ds: BopDataset):
 
 
 def test_a_ply_becomes_an_obj_with_its_own_vertices_and_box_uvs(tmp_path, monkeypatch):
-    monkeypatch.setattr(synth, "MESH_CACHE_DIR", tmp_path / "cache")
-    monkeypatch.setattr(synth, "_uv_obj_cache", {})
+    monkeypatch.setattr(meshes, "MESH_CACHE_DIR", tmp_path / "cache")
+    monkeypatch.setattr(meshes, "_uv_obj_cache", {})
     (obj,) = load_object_set(_object_set(tmp_path), names=["scissors_mm"])
     t0 = time.perf_counter()
     vis, col, generated = pybullet_mesh(obj)
@@ -96,7 +98,7 @@ def test_a_ply_becomes_an_obj_with_its_own_vertices_and_box_uvs(tmp_path, monkey
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     top = np.abs(normal).argmax(1) == 2  # faces facing +-z take (x, y)
     assert top.sum() > 100
-    dxy = (tri[top, :, :2] - tri[top, :1, :2]) / synth.UV_TILE_M
+    dxy = (tri[top, :, :2] - tri[top, :1, :2]) / meshes.UV_TILE_M
     np.testing.assert_allclose(uv[top] - uv[top, :1], dxy, atol=2e-6)
 
     # an OBJ with UVs stays as it is; one without them gets UVs for its visual shape only when asked

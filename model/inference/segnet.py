@@ -178,7 +178,7 @@ def depth_normals(depth_m: np.ndarray, K: np.ndarray, max_step: float = 0.02, wi
     than ``max_step`` metres per pixel between neighbours (an object's silhouette), get 0.
     ``window`` w > 0: the depth is first averaged over the valid pixels of a (2 w + 1)^2 box
     (holes filled from their neighbours), and the differences span +-w pixels. Against
-    structured-light-like noise (model/offline/synth.py) the median normal error drops from ~50 to
+    structured-light-like noise (model/offline/sensor.py) the median normal error drops from ~50 to
     ~3 degrees at w = 3; on clean depth it costs ~1 degree.
     """
     z = np.asarray(depth_m, dtype=np.float32)
