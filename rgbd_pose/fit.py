@@ -160,8 +160,8 @@ def _say(msg: str) -> None:
 
 
 def render_stage(cfg, objects_yaml, data: Path, state: FitState, budget_s: float, workers) -> None:
-    """Validation and calibration splits (the first camera family, each from its own seed), then training
-    batches until the render share or ``max_train_scenes``."""
+    """The validation split (the first camera family) and the calibration split (half from each of the first
+    two), each from its own seed, then training batches until the render share or ``max_train_scenes``."""
     from model.offline.synth import generate
 
     st = state.stage("render")
