@@ -1,4 +1,4 @@
-"""Synthetic scenes of meshes pybullet cannot load as they are: geometry-only PLYs (the YCB-Video set).
+"""Synthetic scenes of meshes pybullet cannot load as they are: geometry-only PLYs (as the YCB-Video set's).
 
 Such a mesh is rendered from an OBJ with box-projected UVs (model/offline/meshes.py, ``pybullet_mesh``);
 the scenes must show the same geometry as the object set's model (units, scale, model-frame offset), and
@@ -23,26 +23,26 @@ from model.offline.meshes import pybullet_mesh
 from model.offline.synth import generate
 from model.offline.synth_config import synth_config
 
-YCBV = Path(__file__).resolve().parents[2] / "shared" / "objects" / "ycbv"
-MESHES = ("002_master_chef_can", "003_cracker_box", "037_scissors")
-if not all((YCBV / f"{name}.ply").is_file() for name in MESHES):
-    pytest.skip(f"the YCB-Video meshes are not at {YCBV}", allow_module_level=True)
-
-# the scissors again, in millimetres and moved off its own origin: scale 1e-3 and an offset of 10 cm
+DEMO = Path(__file__).resolve().parents[1] / "config" / "objects" / "demo.yaml"
+# the bunny again, in millimetres and moved off its own origin: scale 1e-3 and an offset of 10 cm
 # that only the OBJ's meshScale and visualFramePosition undo, as for the source file
 SHIFT_MM = np.array([60.0, -80.0, 20.0])
 
 
 def _object_set(root: Path) -> Path:
-    scissors_mm = trimesh.load(str(YCBV / "037_scissors.ply"), force="mesh", process=False)
-    scissors_mm.vertices = scissors_mm.vertices * 1000.0 + SHIFT_MM
-    scissors_mm.export(str(root / "scissors_mm.ply"))
+    """Three geometry-only PLYs of the shapes and sizes of a can, a box and a scanned toy (the demo's bunny,
+    written in mm): what a user's CAD model or untextured scan looks like."""
+    trimesh.creation.cylinder(radius=0.05, height=0.14, sections=48).export(str(root / "can.ply"))
+    trimesh.creation.box((0.07, 0.16, 0.21)).export(str(root / "box.ply"))
+    bunny = next(o for o in load_object_set(DEMO) if o.name == "bunny")
+    bunny_mm = trimesh.Trimesh(bunny.vertices * 1000.0 + SHIFT_MM, bunny.faces, process=False)
+    bunny_mm.export(str(root / "bunny_mm.ply"))
     objects = [
-        {"id": 1, "name": "can", "mesh": str(YCBV / "002_master_chef_can.ply"), "scale": 1.0, "symmetry": "none"},
-        {"id": 2, "name": "box", "mesh": str(YCBV / "003_cracker_box.ply"), "scale": 1.0, "symmetry": "none"},
-        {"id": 3, "name": "scissors_mm", "mesh": "scissors_mm.ply", "scale": 0.001, "symmetry": "none"},
+        {"id": 1, "name": "can", "mesh": "can.ply", "scale": 1.0, "symmetry": "none"},
+        {"id": 2, "name": "box", "mesh": "box.ply", "scale": 1.0, "symmetry": "none"},
+        {"id": 3, "name": "bunny_mm", "mesh": "bunny_mm.ply", "scale": 0.001, "symmetry": "none"},
     ]
-    path = root / "ycbv.yaml"
+    path = root / "objects.yaml"
     path.write_text(yaml.safe_dump({"objects": objects}))
     return path
 
@@ -50,7 +50,7 @@ def _object_set(root: Path) -> Path:
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     """One scene, two images, with appearance texture and (same seed, so the same geometry) flat."""
-    root = tmp_path_factory.mktemp("ycbv")
+    root = tmp_path_factory.mktemp("plys")
     objects_yaml = _object_set(root)
     for appearance in ("texture", "flat"):
         cfg = synth_config(width=320, height=240, appearance=appearance, distractors=[0, 0], split=appearance)
@@ -73,7 +73,7 @@ def _visible(ds: BopDataset):
 def test_a_ply_becomes_an_obj_with_its_own_vertices_and_box_uvs(tmp_path, monkeypatch):
     monkeypatch.setattr(meshes, "MESH_CACHE_DIR", tmp_path / "cache")
     monkeypatch.setattr(meshes, "_uv_obj_cache", {})
-    (obj,) = load_object_set(_object_set(tmp_path), names=["scissors_mm"])
+    (obj,) = load_object_set(_object_set(tmp_path), names=["bunny_mm"])
     t0 = time.perf_counter()
     vis, col, generated = pybullet_mesh(obj)
     seconds = time.perf_counter() - t0
@@ -102,7 +102,7 @@ def test_a_ply_becomes_an_obj_with_its_own_vertices_and_box_uvs(tmp_path, monkey
     np.testing.assert_allclose(uv[top] - uv[top, :1], dxy, atol=2e-6)
 
     # an OBJ with UVs stays as it is; one without them gets UVs for its visual shape only when asked
-    demo = {o.name: o for o in load_object_set(Path(__file__).resolve().parents[1] / "config/objects/demo.yaml")}
+    demo = {o.name: o for o in load_object_set(DEMO)}
     assert pybullet_mesh(demo["duck"], uvs=True) == (demo["duck"].mesh_path, demo["duck"].mesh_path, False)
     bunny = demo["bunny"].mesh_path
     assert pybullet_mesh(demo["bunny"]) == (bunny, bunny, False)

@@ -1,7 +1,9 @@
-"""The YCB-Video object set (config/objects/ycbv.yaml) against its meshes.
+"""The YCB-Video object set (config/objects/ycbv.yaml): its symmetries against its meshes, and the
+commands and the node with it.
 
-The meshes are not part of the package: the tests read them from $RGBD_POSE_YCBV_MESHES, or
-from ../shared/objects/ycbv beside the repository, and are skipped where neither exists.
+The meshes are not part of the package (third-party scans): the symmetry and hull tests read them from
+$RGBD_POSE_YCBV_MESHES, or from ../shared/objects/ycbv beside the repository, and are skipped where
+neither exists. The rest run everywhere, on stand-in PLYs of the set's file names.
 """
 
 import os
@@ -18,8 +20,10 @@ from rgbd_pose.resources import config_file
 
 YCBV = config_file("objects/ycbv.yaml")
 MESHES = Path(os.environ.get("RGBD_POSE_YCBV_MESHES", Path(__file__).resolve().parents[2] / "shared/objects/ycbv"))
-if not (MESHES / "002_master_chef_can.ply").is_file():
-    pytest.skip(f"no YCB-Video meshes at {MESHES} (set RGBD_POSE_YCBV_MESHES)", allow_module_level=True)
+needs_meshes = pytest.mark.skipif(
+    not (MESHES / "002_master_chef_can.ply").is_file(),
+    reason=f"the YCB-Video meshes are third-party and not at {MESHES} (set RGBD_POSE_YCBV_MESHES)",
+)
 
 # A declared symmetry maps the surface onto itself to within these fractions of the diameter
 # (mean, and 95th percentile of the point-to-surface distance): the rule config/objects/ycbv.yaml states.
@@ -31,6 +35,15 @@ PROTOCOL_ADD_S = {"bowl", "wood_block", "large_clamp", "extra_large_clamp", "foa
 @pytest.fixture(scope="module")
 def objects():
     return {o.name: o for o in load_object_set(YCBV, mesh_dir=MESHES)}
+
+
+@pytest.fixture(scope="module")
+def stand_ins(tmp_path_factory):
+    """A folder of geometry-only PLYs named as config/objects/ycbv.yaml names the meshes (boxes of 6-15 cm)."""
+    root = tmp_path_factory.mktemp("ycbv_stand_ins")
+    for k, name in enumerate(re.findall(r"mesh: (\S+\.ply)", YCBV.read_text())):
+        trimesh.creation.box((0.06 + 0.004 * k, 0.08, 0.15 - 0.003 * k)).export(str(root / name))
+    return root
 
 
 def _turns():
@@ -50,6 +63,7 @@ def _error(obj, transforms):
     return d.mean(1), np.percentile(d, 95, axis=1)
 
 
+@needs_meshes
 def test_ids_names_and_meshes_are_ycb_videos(objects):
     files = sorted(p.name for p in MESHES.glob("*.ply"))
     assert len(objects) == 21 == len(files)
@@ -63,6 +77,7 @@ def test_ids_names_and_meshes_are_ycb_videos(objects):
         assert 0.08 < o.diameter < 0.35, f"{o.name}: diameter {o.diameter} m"
 
 
+@needs_meshes
 def test_declared_symmetries_map_the_mesh_onto_itself(objects):
     checked = 0
     for o in objects.values():
@@ -79,6 +94,7 @@ def test_declared_symmetries_map_the_mesh_onto_itself(objects):
     assert checked >= 60
 
 
+@needs_meshes
 def test_no_undeclared_quarter_or_half_turn_passes_the_rule(objects):
     """The converse: an object that declares no symmetry has none by the same rule (the bleach
     bottle's half turn about z: 1.8% mean but 6.5% at the 95th percentile, its nozzle), so ADD does
@@ -93,6 +109,7 @@ def test_no_undeclared_quarter_or_half_turn_passes_the_rule(objects):
     assert ((mean > MAX_MEAN) | (p95 > MAX_P95)).sum() == 6  # quarter turns fail, half turns pass
 
 
+@needs_meshes
 def test_discrete_symmetries_form_a_group(objects):
     for o in objects.values():
         group = [np.eye(4)] + [np.asarray(T) for T in o.symmetries_discrete]
@@ -101,18 +118,19 @@ def test_discrete_symmetries_form_a_group(objects):
                 assert any(np.allclose(A @ B, C, atol=1e-6) for C in group), f"{o.name}: not closed"
 
 
+@needs_meshes
 def test_the_ycbv_protocols_add_s_objects_are_scored_with_add_s(objects):
     assert {n for n, o in objects.items() if o.symmetric} >= PROTOCOL_ADD_S
     assert objects["large_clamp"].add_s and not objects["large_clamp"].symmetries_discrete
     assert not any(objects[n].symmetric for n in ("mug", "banana", "power_drill", "scissors", "pitcher_base"))
 
 
-def test_meshes_are_read_from_the_directory_passed(tmp_path):
+def test_meshes_are_read_from_the_directory_passed(stand_ins, tmp_path):
     with pytest.raises(ObjectSetError, match=r"002_master_chef_can.ply.*--meshes DIR"):
         load_object_set(YCBV)
-    out = resolved_object_set(YCBV, MESHES, tmp_path / "ycbv.yaml")
+    out = resolved_object_set(YCBV, stand_ins, tmp_path / "ycbv.yaml")
     objs = load_object_set(out, names=["mug", "bowl"])
-    assert [o.mesh_path for o in objs] == [MESHES.resolve() / "024_bowl.ply", MESHES.resolve() / "025_mug.ply"]
+    assert [o.mesh_path for o in objs] == [stand_ins.resolve() / "024_bowl.ply", stand_ins.resolve() / "025_mug.ply"]
     assert objs[0].continuous_axis is not None  # symmetries survive the rewrite
 
 
@@ -123,13 +141,14 @@ def test_meshes_are_read_from_the_directory_passed(tmp_path):
         ("{id: 1, name: a, mesh: 024_bowl.ply, metric: add, symmetry: {continuous_axis: [0, 0, 1]}}", "contradicts"),
     ],
 )
-def test_metric_key_errors(tmp_path, entry, message):
+def test_metric_key_errors(stand_ins, tmp_path, entry, message):
     f = tmp_path / "set.yaml"
     f.write_text(f"objects: [{entry}]\n")
     with pytest.raises(ObjectSetError, match=message):
-        load_object_set(f, mesh_dir=MESHES)
+        load_object_set(f, mesh_dir=stand_ins)
 
 
+@needs_meshes
 def test_a_checkpoint_carries_the_meshes_convex_hulls_not_the_meshes(objects):
     """The YCB meshes are not the package's to ship: a checkpoint's marker mesh is each one's convex hull."""
     from model.inference.checkpoint import object_meta
@@ -142,7 +161,7 @@ def test_a_checkpoint_carries_the_meshes_convex_hulls_not_the_meshes(objects):
         assert len(e["model_points"]) == 1000  # the metrics' points, sampled from the mesh itself
 
 
-def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(objects, tmp_path):
+def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(stand_ins, tmp_path):
     """The node's interface with a YCB-Video checkpoint (untrained networks: the topics, not the accuracy)."""
     rclpy = pytest.importorskip("rclpy")
     from rclpy.context import Context
@@ -152,7 +171,7 @@ def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(objects, t
     from model.inference.checkpoint import object_meta, save_pose_checkpoint, save_seg_checkpoint
     from pose_node.node import PoseNode
 
-    ordered = sorted(objects.values(), key=lambda o: o.obj_id)
+    ordered = load_object_set(YCBV, mesh_dir=stand_ins)
     save_pose_checkpoint(tmp_path / "pose.pt", build_pose_net("lite", n_objects=21), object_meta(ordered))
     seg = build_seg_net("lite", n_classes=22, depth_input="normals", normal_window=3, input_focal=360.0)
     save_seg_checkpoint(tmp_path / "seg.pt", seg, [o.obj_id for o in ordered])
@@ -172,13 +191,13 @@ def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(objects, t
         rclpy.shutdown(context=ctx)
 
 
-def test_commands_take_the_mesh_directory(tmp_path, capsys):
+def test_commands_take_the_mesh_directory(stand_ins, tmp_path, capsys):
     from rgbd_pose.cli import main
 
     args = ["synth", "--objects", str(YCBV), "--out", str(tmp_path / "d"), "--scenes", "1", "--images-per-scene", "1"]
     small = ["--width", "160", "--height", "120", "--workers", "1"]
     assert main([*args, *small]) == 2
     assert "--meshes DIR" in capsys.readouterr().err
-    assert main([*args, *small, "--meshes", str(MESHES)]) == 0
+    assert main([*args, *small, "--meshes", str(stand_ins)]) == 0
     assert len(list((tmp_path / "d" / "models").glob("obj_*.ply"))) == 21
     assert list((tmp_path / "d" / "train" / "000000" / "rgb").glob("*.png"))
