@@ -249,7 +249,7 @@ class FrameProcessor:
         if seq.can_track(stamp_s, external_mask, s):
             held, lost = seq.follow(work.depth_m, work.K, s)
             if held and self._background_on():
-                return self._tracked_with_background(frame, work, stamp_s, held, lost, t0, t_decode)
+                return self._tracked_with_background(frame, work, stamp_s, held, lost, t0, t_decode, s)
             step = seq.tracked_step(held, lost, stamp_s, s)
             if step is not None:
                 return self._outcome(frame, work, step, t0, t_decode)
@@ -265,10 +265,10 @@ class FrameProcessor:
         n = step.n_detections
         return Outcome(frame, step.objects, step.skipped, n, t_decode, inference_s, work.scale, step.tracked, step.lost)
 
-    def _tracked_with_background(self, frame, work, stamp_s, held, lost, t0, t_decode) -> Outcome:
+    def _tracked_with_background(self, frame, work, stamp_s, held, lost, t0, t_decode, s) -> Outcome:
         """A tracked frame beside the background detector: merge the detection it finished, if any, and hand it
         this frame when one is due (redetect_period_s since the last, or a track lost since)."""
-        bg, seq, s = self._background, self.sequence, sequence_settings(self.get)
+        bg, seq = self._background, self.sequence
         done = bg.take()
         tracks, skipped, error = [x for _, x in held], [], None
         if done is not None and done.error is not None:

@@ -61,7 +61,7 @@ class FitConfig:
         FitCamera(1280, 720, (600.0, 1100.0), 1.0),
     )
     # the SynthConfig fields of every split (model/offline/synth_config.py): config/synth_fit.yaml
-    synth: dict = field(default_factory=lambda: _synth_fit_yaml())
+    synth: dict = field(default_factory=_synth_fit_yaml)
     images_per_scene: int = 20
     scenes_per_batch: int = 10
     max_train_scenes: int = 400
