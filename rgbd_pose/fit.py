@@ -16,7 +16,8 @@ The budget (``--hours``) is wall-clock time on this machine, counted over every 
 over the stages by ``FitConfig.shares``. Each trainer stops the last chunk that fits in its share;
 the pose net kept is the best chunk on the validation split (true masks). Running the command
 again goes on where it stopped; with a larger ``--hours`` the training goes on from its last
-chunk, and the calibration and the report are redone for the new weights. Nothing is chosen
+chunk (at the full rate again until the last quarter of the new share), and the calibration
+and the report are redone for the new weights. Nothing is chosen
 on test data: the splits are rendered from seeds of their own.
 """
 
@@ -241,6 +242,8 @@ def _trainer(kind: str, args: dict) -> None:
             break
         if prog.get("drop_epoch") is None and prog["spent_s"] >= args["lr_drop_at"] * budget:
             prog["drop_epoch"] = prog["chunks"]
+        elif prog.get("drop_epoch") is not None and prog["spent_s"] < args["lr_drop_at"] * budget:
+            prog["drop_epoch"] = None  # a larger budget: back to the full rate until its own last quarter
         overrides = {
             **args["train"],
             "epochs": prog["chunks"] + 1,

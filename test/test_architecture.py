@@ -177,3 +177,14 @@ def test_estimate_reads_as_its_stages():
     assert est.end_lineno - start + 1 <= 40
     called = {n.func.id for n in ast.walk(est) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
     assert {"crop", "vote"} <= called  # the stage functions of crops.py and vote.py
+
+
+def test_no_module_over_600_lines():
+    """Files in the package's layers stay readable: 600 lines at most each."""
+    long = {
+        str(p.relative_to(ROOT)): n
+        for layer in ("model", "pose_node", "rgbd_pose", "msg_adapters", "voting_cuda")
+        for p in (ROOT / layer).rglob("*.py")
+        if (n := len(p.read_text().splitlines())) > 600
+    }
+    assert not long, f"over 600 lines: {long}"

@@ -67,7 +67,7 @@ def test_a_short_soak_runs_the_node_and_the_stream_and_writes_its_figures(tmp_pa
 
 @pytest.mark.slow
 def test_frame_cost_scales_a_large_frame_to_the_working_size():
-    from rgbd_pose.bench import _frame_cost_child
+    from rgbd_pose.bench.frame_sizes import _frame_cost_child
 
     r = _frame_cost_child(1920, 1080, 1, {})
     assert not r["over"] and r["working_scale"] == pytest.approx((1280 * 960 / (1920 * 1080)) ** 0.5, abs=2e-3)

@@ -1,0 +1,93 @@
+"""Scores of a pose stream against ground truth, frame after frame: what a consumer of ``~/<object>/pose``
+sees over a sequence (jitter, flips to a symmetric equivalent, other sudden turns, id changes, ADD(-S)).
+
+The caller feeds each frame's followed poses (one per object name) with the frame's ground truth;
+:meth:`SequenceScore.summary` gives the figures. Used by the tracking benchmark (rgbd_pose/bench/).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from model.inference.symmetry import nearest_equivalent
+
+from .metrics import add_s, re
+
+TURN_DEG = 30.0  # a frame-to-frame turn above this is a flip or a switch
+SAME_DEG = 15.0  # a turn whose nearest symmetric equivalent of the last pose is within this: a flip
+
+
+@dataclass
+class FollowedPose:
+    """One published ``~/<object>/pose`` of a frame: the object's name, instance id and pose (model to camera)."""
+
+    name: str
+    instance_id: int
+    obj_id: int
+    R_m2c: np.ndarray
+    t_m2c: np.ndarray
+
+
+@dataclass
+class SequenceScore:
+    """Accumulates a stream's followed poses. ``objects``: obj_id -> ObjectInfo (model_points, diameter,
+    symmetric); ``symmetry_of``: obj_id -> (discrete rotations, continuous axis), as
+    nearest_equivalent takes them; ``threshold``: ADD(-S) right below this fraction of the diameter."""
+
+    objects: dict
+    symmetry_of: object
+    threshold: float = 0.1
+    frames: int = 0
+    jitter_mm: list = field(default_factory=list)
+    jitter_deg: list = field(default_factory=list)
+    flips: int = 0
+    switches: int = 0
+    id_changes: int = 0
+    right: int = 0
+    scored: int = 0
+    recall: dict = field(default_factory=dict)  # obj_id -> frames its followed pose was right
+    in_view: set = field(default_factory=set)
+    _last: dict = field(default_factory=dict)  # name -> (R, t, instance id)
+
+    def add_frame(self, poses: list[FollowedPose], gts: list) -> None:
+        """A frame's followed poses and its ground truth (objects with obj_id, R_m2c, t_m2c)."""
+        self.frames += 1
+        self.in_view.update(g.obj_id for g in gts if g.obj_id in self.objects)
+        for p in poses:
+            if p.name in self._last:
+                R_prev, t_prev, i0 = self._last[p.name]
+                self.jitter_mm.append(1000 * float(np.linalg.norm(p.t_m2c - t_prev)))
+                self.jitter_deg.append(re(p.R_m2c, R_prev))
+                if self.jitter_deg[-1] > TURN_DEG:
+                    same = re(nearest_equivalent(p.R_m2c, R_prev, *self.symmetry_of(p.obj_id)), R_prev)
+                    self.flips += same < SAME_DEG
+                    self.switches += same >= SAME_DEG
+                self.id_changes += p.instance_id != i0
+            self._last[p.name] = (p.R_m2c, p.t_m2c, p.instance_id)
+            cands = [g for g in gts if g.obj_id == p.obj_id]
+            if not cands:
+                continue
+            o = self.objects[p.obj_id]
+            gt = min(cands, key=lambda g: np.linalg.norm(g.t_m2c - p.t_m2c))
+            ok = add_s(p.R_m2c, p.t_m2c, gt.R_m2c, gt.t_m2c, o.model_points.numpy(), bool(o.symmetric))
+            ok = ok < self.threshold * o.diameter
+            self.right += ok
+            self.scored += 1
+            self.recall[p.obj_id] = self.recall.get(p.obj_id, 0) + int(ok)
+
+    def summary(self) -> dict:
+        nan = float("nan")
+        ids = sorted(self.in_view)
+        return {
+            "jitter_mm_p50": float(np.median(self.jitter_mm)) if self.jitter_mm else nan,
+            "jitter_deg_p50": float(np.median(self.jitter_deg)) if self.jitter_deg else nan,
+            "flips": int(self.flips),
+            "pose_switches": int(self.switches),
+            "id_changes": int(self.id_changes),
+            "followed_poses": self.scored,
+            "add_s_right_fraction": self.right / self.scored if self.scored else nan,
+            # BOP-style: per object of the scene, the fraction of frames whose pose was right (none published: wrong)
+            "add_s_recall_mean": float(np.mean([self.recall.get(i, 0) / self.frames for i in ids])) if ids else nan,
+        }

@@ -1,0 +1,105 @@
+"""The benchmarks' inputs: camera messages, the benchmark frame, noisy copies and tracking sequences
+(rendered once, then cached under ``cache_dir()``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..resources import cache_dir
+
+
+def synthetic_rgbd_messages(width: int = 640, height: int = 480, seed: int = 0):
+    """A random 640x480 rgb8 + 16UC1 + CameraInfo triple, as a camera driver sends them."""
+    from std_msgs.msg import Header
+
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+
+    rng = np.random.default_rng(seed)
+    header = Header(frame_id="camera_color_optical_frame")
+    rgb = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    depth_mm = rng.integers(0, 3000, (height, width), dtype=np.uint16)
+    K = np.array([[615.0, 0.0, width / 2], [0.0, 615.0, height / 2], [0.0, 0.0, 1.0]])
+    info = intrinsics_to_camera_info(K, width, height, header)
+    return numpy_to_image(rgb, "rgb8", header), numpy_to_image(depth_mm, "16UC1", header), info
+
+
+def bench_frame():
+    """The benchmark frame: 640x480, the 8 demo objects, no distractors (generated once, then cached)."""
+    from model.offline.bop import BopDataset
+
+    from ..stream import make_stream_data
+
+    data = make_stream_data(
+        cache_dir() / "bench_stream_8obj", frames=2, objects_per_frame=(8, 8), seed=908, distractors=(0, 0)
+    )
+    ds = BopDataset(data, "train")
+    scene_id, im_id = ds.frames()[0]
+    masks = [(g.obj_id, ds.mask(scene_id, im_id, k, visible=True)) for k, g in enumerate(ds.gt(scene_id, im_id))]
+    return ds.frame(scene_id, im_id), masks
+
+
+def bench_frame_messages(
+    f, width: int | None = None, height: int | None = None, stamp_ns: int = 0, keep_focal: bool = False
+):
+    """(rgb8, 16UC1, CameraInfo) messages of a frame as a camera driver sends them, optionally resized to
+    width x height (colour linear, depth nearest, K scaled with it; ``keep_focal``: the focal length kept,
+    a much wider lens)."""
+    import cv2
+    from std_msgs.msg import Header
+
+    from model.inference.crops import scale_intrinsics
+    from msg_adapters import intrinsics_to_camera_info, numpy_to_image
+
+    H, W = f.depth_m.shape
+    w, h = width or W, height or H
+    rgb, depth, K = f.rgb, f.depth_m, np.asarray(f.K, dtype=np.float64)
+    if (w, h) != (W, H):
+        rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR)
+        depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+        K = scale_intrinsics(K, w / W, h / H)
+        if keep_focal:
+            K[0, 0], K[1, 1] = f.K[0, 0], f.K[1, 1]
+    hdr = Header(frame_id="camera_color_optical_frame")
+    hdr.stamp.sec, hdr.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return (
+        numpy_to_image(rgb, "rgb8", hdr),
+        numpy_to_image(np.round(depth * 1000).astype(np.uint16), "16UC1", hdr),
+        intrinsics_to_camera_info(K, w, h, hdr),
+    )
+
+
+def noisy_frame(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: float = 3.0):
+    """The frame with fresh sensor noise: Gaussian on the valid depth [m] and on the colour."""
+    from types import SimpleNamespace
+
+    depth = np.where(f.depth_m > 0, f.depth_m + rng.normal(0, depth_sd_m, f.depth_m.shape), 0).astype(np.float32)
+    rgb = np.clip(f.rgb + rng.normal(0, rgb_sd, f.rgb.shape), 0, 255).astype(np.uint8)
+    return SimpleNamespace(rgb=rgb, depth_m=depth, K=f.K)
+
+
+def tracking_sequence(trajectory: str, frames: int, seed: int = 960, depth_model: str = "gaussian") -> list:
+    """A 30 Hz sequence of one scene of 5 demo objects along a camera ``trajectory`` (model/offline/sensor.py),
+    with the sensor noise of ``depth_model``, as [(frame, ground truth)] (rendered once, then cached)."""
+    from dataclasses import replace as _replace
+
+    from model.offline.bop import BopDataset
+    from model.offline.synth import SynthConfig, generate
+
+    from ..resources import config_file
+
+    name = f"bench_sequence_{trajectory}_{frames}"
+    if (seed, depth_model) != (960, "gaussian"):
+        name += f"_{seed}_{depth_model}"
+    out = cache_dir() / name
+    if not (out / "synth_stats_train.json").exists():
+        cfg = _replace(
+            SynthConfig(),
+            objects_per_scene=(5, 5),
+            distractors=(0, 0),
+            trajectory=trajectory,
+            depth_model=depth_model,
+            elevation_deg=(40.0, 60.0),
+        )
+        generate(config_file("objects/demo.yaml"), out, 1, frames, seed=seed, workers=1, cfg=cfg, progress=False)
+    ds = BopDataset(out, "train")
+    return [(ds.frame(s, i), ds.gt(s, i)) for s, i in ds.frames()]

@@ -1,0 +1,86 @@
+"""``node``: pose_node as a process against a 30 Hz stream."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..resources import cache_dir
+from .timing import summary
+
+
+def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str, float]]:
+    """pose_node as a process against a 30 Hz stream publisher process: 1 and 5 objects per frame of a
+    scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
+    one view, tracked (``mode`` track, the default: a camera that does not jump between frames), with the
+    re-detections on the frame path and beside it (``background_detection``). ``gap``: the stamp interval
+    between consecutive processed frames (how long a consumer waits for the next pose). ``--quick``: the one
+    view tracked (frame path), 4 s.
+
+    End-to-end latency is receive time of a frame's poses minus its stamp (the
+    publisher's wall clock at publish). The node reports its own ROS overhead
+    (decode + publish) and inference time per frame on /diagnostics.
+    """
+    import tempfile
+
+    from model.inference.checkpoint import checkpoint_objects
+
+    from ..demo import _checkpoint, _number
+    from ..stream import make_stream_data, run_stream
+
+    quick = repeats <= 50
+    seconds = 4 if quick else 15
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt, trained = _checkpoint(Path(tmp))
+        label = "demo" if trained else "random weights"
+        names = [o.name for o in checkpoint_objects(ckpt)]
+        # one view with all 5 objects in sight (at least 94% visible each); seed 955, the tracking benchmark's
+        # static scene, hides one of its 5 entirely
+        track = ("bench_stream_5obj_view", 1, 956)
+        runs = (
+            (1, {"mode": "detect"}, f"bench_stream_{1}obj", 10, 901, ""),
+            (5, {"mode": "detect"}, f"bench_stream_{5}obj", 10, 905, ""),
+            (5, {"mode": "track", "background_detection": False}, *track, "_track_frame_path"),
+            (5, {"mode": "track", "background_detection": True}, *track, "_track_background"),
+        )
+        if quick:  # the default mode on the one view (detect mode's cost per frame: the tracking benchmark)
+            runs = (runs[2],)
+        for n_obj, params, cache, views, seed, suffix in runs:
+            data = make_stream_data(
+                cache_dir() / cache, frames=views, objects_per_frame=(n_obj, n_obj), seed=seed, distractors=(0, 0)
+            )
+            rec = run_stream(
+                data,
+                ckpt,
+                names,
+                rate_hz=rate_hz,
+                frames=int(seconds * rate_hz),
+                params=params,  # torch_threads: the node's default
+            )
+            lat = rec.latencies_ms().tolist()
+            if not lat:
+                raise RuntimeError(f"node published nothing in the {n_obj}-object run:\n{rec.node_output[-2000:]}")
+            node = rec.last_status("node")
+            v = {kv.key: kv.value for kv in node.values} if node is not None else {}
+            r = summary(lat)
+            r.update(
+                published_frames=len(rec.index),
+                processed_frames=len(rec.arrays),
+                processed_rate_hz=rec.processed_rate_hz(),
+                checkpoint=label,
+                poses_per_frame=float(
+                    np.mean([sum(len(m.poses) for _, m in per.values()) for per in rec.arrays.values()])
+                ),
+                node_inference_p50_ms=_number(v.get("inference_p50_ms")),
+                node_ros_overhead_p50_ms=_number(v.get("ros_overhead_p50_ms")),
+                gap_p95_ms=rec.gap_ms(95.0),
+                gap_max_ms=rec.gap_ms(),
+            )
+            if params["mode"] == "track":
+                r["frames_tracked"] = _number(v.get("frames_tracked"))
+                r["tracks_lost"] = _number(v.get("tracks_lost"))
+                r["background_detections"] = _number(v.get("background_detections"))
+            out[f"e2e_{n_obj}obj_{rate_hz:g}hz{suffix}"] = r
+    return out
