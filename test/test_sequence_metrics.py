@@ -63,3 +63,22 @@ def test_add_s_objects_score_the_flip_right():
         score.add_frame([FollowedPose("a", 0, 1, R, t)], [_gt(1, t)])
     s = score.summary()
     assert s["add_s_right_fraction"] == 1.0 and s["flips"] == 1 and s["pose_switches"] == 0
+
+
+def test_every_ground_truth_instance_is_scored_with_its_ids():
+    """Two instances of object 2: one right on every frame (its id changes once), one right on 1 of 3 frames."""
+    t = np.array([0.0, 0.0, 0.6])
+    gts = [_gt(2, t), _gt(2, t + np.array([0.3, 0, 0]))]
+    score = SequenceScore(_objects(), _symmetry_of)
+    per_frame = [
+        [FollowedPose("b", 0, 2, np.eye(3), t), FollowedPose("b", 1, 2, np.eye(3), t + np.array([0.3, 0, 0]))],
+        [FollowedPose("b", 0, 2, np.eye(3), t), FollowedPose("b", 1, 2, RX90, t + np.array([0.3, 0, 0]))],
+        [FollowedPose("b", 5, 2, np.eye(3), t)],
+    ]
+    for instances in per_frame:
+        score.add_frame(instances[:1], gts, instances)
+    s = score.summary()
+    assert s["instances_in_view"] == 2 and s["instances_steady"] == 1
+    assert s["instance_recall_min"] == pytest.approx(1 / 3)
+    assert s["instance_id_changes"] == 1
+    assert "instances_in_view" not in SequenceScore(_objects(), _symmetry_of).summary()  # not fed: not scored

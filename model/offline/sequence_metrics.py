@@ -1,7 +1,9 @@
 """Scores of a pose stream against ground truth, frame after frame: what a consumer of ``~/<object>/pose``
 sees over a sequence (jitter, flips to a symmetric equivalent, other sudden turns, id changes, ADD(-S)).
 
-The caller feeds each frame's followed poses (one per object name) with the frame's ground truth;
+The caller feeds each frame's followed poses (one per object name) with the frame's ground truth, and
+optionally every published instance (``~/<object>/poses``, ``~/detections``): then each ground-truth
+instance is scored too (how many frames it had a right pose; how often the id of that pose changed).
 :meth:`SequenceScore.summary` gives the figures. Used by the tracking benchmark (rgbd_pose/bench/).
 """
 
@@ -17,6 +19,7 @@ from .metrics import add_s, re
 
 TURN_DEG = 30.0  # a frame-to-frame turn above this is a flip or a switch
 SAME_DEG = 15.0  # a turn whose nearest symmetric equivalent of the last pose is within this: a flip
+STEADY = 0.9  # a ground-truth instance with a right pose on at least this fraction of the frames is steady
 
 
 @dataclass
@@ -49,11 +52,34 @@ class SequenceScore:
     scored: int = 0
     recall: dict = field(default_factory=dict)  # obj_id -> frames its followed pose was right
     in_view: set = field(default_factory=set)
+    instance_right: dict = field(default_factory=dict)  # ground-truth instance index -> frames with a right pose
+    instance_id_changes: int = 0  # a ground-truth instance's right pose came with another id than the last one
+    scored_instances: bool = False
     _last: dict = field(default_factory=dict)  # name -> (R, t, instance id)
+    _last_instance_id: dict = field(default_factory=dict)  # ground-truth instance index -> id of its right pose
 
-    def add_frame(self, poses: list[FollowedPose], gts: list) -> None:
-        """A frame's followed poses and its ground truth (objects with obj_id, R_m2c, t_m2c)."""
+    def _error(self, p: FollowedPose, gt) -> float:
+        """ADD(-S) of ``p`` against ``gt`` as a fraction of the object's diameter."""
+        o = self.objects[p.obj_id]
+        err = add_s(p.R_m2c, p.t_m2c, gt.R_m2c, gt.t_m2c, o.model_points.numpy(), bool(o.symmetric))
+        return err / o.diameter
+
+    def add_frame(self, poses: list[FollowedPose], gts: list, instances: list[FollowedPose] | None = None) -> None:
+        """A frame's followed poses, its ground truth (objects with obj_id, R_m2c, t_m2c, in the same order on
+        every frame of a scene) and, optionally, every instance published on the frame."""
         self.frames += 1
+        if instances is not None:
+            self.scored_instances = True
+            for k, g in enumerate(gts):
+                if g.obj_id not in self.objects:
+                    continue
+                errors = [(self._error(p, g), p.instance_id) for p in instances if p.obj_id == g.obj_id]
+                err, iid = min(errors, key=lambda e: e[0]) if errors else (float("inf"), None)
+                right = err < self.threshold
+                self.instance_right[k] = self.instance_right.get(k, 0) + int(right)
+                if right:
+                    self.instance_id_changes += k in self._last_instance_id and self._last_instance_id[k] != iid
+                    self._last_instance_id[k] = iid
         self.in_view.update(g.obj_id for g in gts if g.obj_id in self.objects)
         for p in poses:
             if p.name in self._last:
@@ -69,10 +95,8 @@ class SequenceScore:
             cands = [g for g in gts if g.obj_id == p.obj_id]
             if not cands:
                 continue
-            o = self.objects[p.obj_id]
             gt = min(cands, key=lambda g: np.linalg.norm(g.t_m2c - p.t_m2c))
-            ok = add_s(p.R_m2c, p.t_m2c, gt.R_m2c, gt.t_m2c, o.model_points.numpy(), bool(o.symmetric))
-            ok = ok < self.threshold * o.diameter
+            ok = self._error(p, gt) < self.threshold
             self.right += ok
             self.scored += 1
             self.recall[p.obj_id] = self.recall.get(p.obj_id, 0) + int(ok)
@@ -90,4 +114,13 @@ class SequenceScore:
             "add_s_right_fraction": self.right / self.scored if self.scored else nan,
             # BOP-style: per object of the scene, the fraction of frames whose pose was right (none published: wrong)
             "add_s_recall_mean": float(np.mean([self.recall.get(i, 0) / self.frames for i in ids])) if ids else nan,
+        } | (self._instance_summary() if self.scored_instances else {})
+
+    def _instance_summary(self) -> dict:
+        right = [n / self.frames for n in self.instance_right.values()]
+        return {
+            "instances_in_view": len(right),
+            "instances_steady": sum(r >= STEADY for r in right),  # a right pose on >= STEADY of the frames
+            "instance_recall_min": min(right) if right else float("nan"),
+            "instance_id_changes": int(self.instance_id_changes),
         }

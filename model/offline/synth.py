@@ -224,6 +224,9 @@ def render_scene(scene_id: int, images: int, cfg: SynthConfig, objects_yaml: str
             lo, hi = cfg.objects_per_scene
             n_obj = int(rng.integers(min(lo, len(objects)), min(hi, len(objects)) + 1))
             chosen = [objects[i] for i in sorted(rng.choice(len(objects), n_obj, replace=False))]
+            if cfg.extra_instances[1] > 0:  # drawn only then: scenes without them render as they always have
+                n_extra = int(rng.integers(cfg.extra_instances[0], cfg.extra_instances[1] + 1))
+                chosen += [chosen[i] for i in rng.choice(len(chosen), n_extra)]
             bodies: list[tuple[int, ObjectModel]] = []
             for k, obj in enumerate(chosen):
                 # the kind first (the same rng2 draw as inside _set_appearance: nothing else draws from rng2

@@ -75,6 +75,7 @@ class SynthConfig:
     distance: tuple[float, float] = (0.45, 0.85)  # camera to pile centre [m]
     elevation_deg: tuple[float, float] = (25.0, 80.0)
     objects_per_scene: tuple[int, int] = (3, 8)  # drawn from the set, one instance each
+    extra_instances: tuple[int, int] = (0, 0)  # then this many more instances of objects already drawn
     distractors: tuple[int, int] = (1, 4)
     drop_area: float = 0.25  # side of the square the objects are dropped over [m]
     # per object: random = a random flat colour for untextured meshes (for meshes with generated UVs,

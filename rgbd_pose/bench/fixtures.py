@@ -103,3 +103,50 @@ def tracking_sequence(trajectory: str, frames: int, seed: int = 960, depth_model
         generate(config_file("objects/demo.yaml"), out, 1, frames, seed=seed, workers=1, cfg=cfg, progress=False)
     ds = BopDataset(out, "train")
     return [(ds.frame(s, i), ds.gt(s, i)) for s, i in ds.frames()]
+
+
+# the full-table views (objects of the demo set, more instances of some of them, distractors): the first seed
+# from the base whose view shows every instance at least TABLE_MIN_VISIB visible (BOP visib_fract)
+TABLE_VIEWS = {8: dict(objects=(8, 8), extra=(0, 0), seed=1800), 12: dict(objects=(8, 8), extra=(4, 4), seed=1900)}
+TABLE_MIN_VISIB = 0.5
+TABLE_FRAMES = 30  # a static camera: the same view, each image with its own sensor noise
+
+
+def table_view(n_instances: int, tries: int = 40):
+    """A static view of a full table: ``n_instances`` (8 or 12, TABLE_VIEWS) instances, every one at least half
+    visible, with two distractors, seen TABLE_FRAMES times by a camera that does not move, each image with its
+    own sensor noise; as (dataset directory (split ``train``), [(frame, ground truth)]) (rendered once, then
+    cached)."""
+    from dataclasses import replace as _replace
+
+    from model.offline.bop import BopDataset
+    from model.offline.scoring import visib_fractions
+    from model.offline.synth import SynthConfig, generate
+
+    from ..resources import config_file
+
+    view = TABLE_VIEWS[n_instances]
+    cfg = _replace(
+        SynthConfig(),
+        objects_per_scene=view["objects"],
+        extra_instances=view["extra"],
+        distractors=(2, 2),
+        drop_area=0.3,
+        elevation_deg=(55.0, 75.0),
+        distance=(0.6, 0.8),
+        trajectory="orbit",
+        orbit_deg_s=0.0,
+        depth_model="structured_light",  # a consumer RGB-D camera's noise, quantisation and shadows
+    )
+    for seed in range(view["seed"], view["seed"] + tries):
+        out = cache_dir() / f"bench_table_{n_instances}_{seed}_static{TABLE_FRAMES}"
+        if not (out / "synth_stats_train.json").exists():
+            generate(
+                config_file("objects/demo.yaml"), out, 1, TABLE_FRAMES, seed=seed, workers=1, cfg=cfg, progress=False
+            )
+        ds = BopDataset(out, "train")
+        frames = ds.frames()
+        gts, visib = ds.gt(*frames[0]), visib_fractions(ds, *frames[0])
+        if len(gts) == n_instances and min(visib) >= TABLE_MIN_VISIB:
+            return out, [(ds.frame(*k), ds.gt(*k)) for k in frames]
+    raise RuntimeError(f"no {n_instances}-instance table view with every instance {TABLE_MIN_VISIB:.0%} visible")

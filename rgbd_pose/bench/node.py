@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..resources import cache_dir
+from .fixtures import table_view
 from .timing import summary
 
 
@@ -14,7 +15,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     """pose_node as a process against a 30 Hz stream publisher process: 1 and 5 objects per frame of a
     scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
     one view, tracked (``mode`` track, the default: a camera that does not jump between frames), with the
-    re-detections on the frame path and beside it (``background_detection``). ``gap``: the stamp interval
+    re-detections on the frame path and beside it (``background_detection``); and the same two for the full
+    tables of 8 and 12 instances (fixtures.table_view). ``gap``: the stamp interval
     between consecutive processed frames (how long a consumer waits for the next pose). ``--quick``: the one
     view tracked (frame path), 4 s.
 
@@ -36,21 +38,33 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         names = [o.name for o in checkpoint_objects(ckpt)]
+
         # one view with all 5 objects in sight (at least 94% visible each); seed 955, the tracking benchmark's
         # static scene, hides one of its 5 entirely
-        track = ("bench_stream_5obj_view", 1, 956)
-        runs = (
-            (1, {"mode": "detect"}, f"bench_stream_{1}obj", 10, 901, ""),
-            (5, {"mode": "detect"}, f"bench_stream_{5}obj", 10, 905, ""),
-            (5, {"mode": "track", "background_detection": False}, *track, "_track_frame_path"),
-            (5, {"mode": "track", "background_detection": True}, *track, "_track_background"),
-        )
-        if quick:  # the default mode on the one view (detect mode's cost per frame: the tracking benchmark)
-            runs = (runs[2],)
-        for n_obj, params, cache, views, seed, suffix in runs:
-            data = make_stream_data(
+        def stream(n_obj, cache, views, seed):
+            return lambda: make_stream_data(
                 cache_dir() / cache, frames=views, objects_per_frame=(n_obj, n_obj), seed=seed, distractors=(0, 0)
             )
+
+        track = stream(5, "bench_stream_5obj_view", 1, 956)
+        frame_path, background = {"mode": "track", "background_detection": False}, {"mode": "track"}
+        background["background_detection"] = True
+        runs = [
+            (1, {"mode": "detect"}, stream(1, "bench_stream_1obj", 10, 901), ""),
+            (5, {"mode": "detect"}, stream(5, "bench_stream_5obj", 10, 905), ""),
+            (5, frame_path, track, "_track_frame_path"),
+            (5, background, track, "_track_background"),
+        ]
+        for n in (8, 12):  # the full tables: a static camera, fresh sensor noise per image (fixtures.table_view)
+            table = lambda n=n: table_view(n)[0]  # noqa: E731
+            runs += [
+                (n, frame_path, table, "_table_track_frame_path"),
+                (n, background, table, "_table_track_background"),
+            ]
+        if quick:  # the default mode on the one view (detect mode's cost per frame: the tracking benchmark)
+            runs = [runs[2]]
+        for n_obj, params, make_data, suffix in runs:
+            data = make_data()
             rec = run_stream(
                 data,
                 ckpt,

@@ -22,24 +22,33 @@ def to_markdown(results: dict) -> str:
     if tracking:
         lines += [
             "",
-            "| Tracking case | split | frames (tracked) | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] | flips "
-            "| other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall "
-            "| tracked frame p50 [ms]: decode, region, ICP, checks, all tracks |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| Tracking case | split | frames (tracked) | tracks | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] "
+            "| flips | other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall "
+            "| instances steady (id changes) | tracked frame p50 [ms]: decode, region, ICP, checks, all tracks |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for case, r in tracking.items():
             recall = r.get("add_s_recall_mean")
             st = r.get("tracked_stage_ms_p50") or {}
             keys = ("decode", "track_region", "track_icp", "track_checks", "track")
             stages = ", ".join(f"{st[k]:.1f}" for k in keys) if all(k in st for k in keys) else "-"
+            steady = (
+                f"{r['instances_steady']} of {r['instances_in_view']} ({r['instance_id_changes']})"
+                if "instances_in_view" in r
+                else "-"
+            )
             lines.append(
-                f"| {case} | {r.get('split', 'tuning')} | {r['frames']} ({r['frames_tracked']}) | {r['tracks_lost']} | "
+                f"| {case} | {r.get('split', 'tuning')} | {r['frames']} ({r['frames_tracked']}) | "
+                f"{r.get('tracks_p50', 0):.0f} | {r['tracks_lost']} | "
                 f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
                 f"{r.get('pose_switches', '-')} | {r['id_changes']} | "
                 f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} | "
                 + (f"{100 * recall:.1f}% |" if recall is not None else "- |")
-                + f" {stages} |"
+                + f" {steady} | {stages} |"
             )
+        extra = tracking.get("table12_track", {}).get("ms_per_extra_track")
+        if extra is not None:
+            lines.append(f"\nTracked frame, cost per extra track (table8 -> table12, track): {extra:.1f} ms")
     sizes = results["results"].get("frame_sizes", {})
     if sizes:
         lines += [

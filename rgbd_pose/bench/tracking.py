@@ -10,7 +10,7 @@ import numpy as np
 from model.offline.sequence_metrics import FollowedPose, SequenceScore
 
 from ..resources import cache_dir
-from .fixtures import bench_frame_messages, noisy_frame, tracking_sequence
+from .fixtures import bench_frame_messages, noisy_frame, table_view, tracking_sequence
 from .timing import summary
 
 
@@ -32,7 +32,7 @@ def tracking_run(
     rows = {o.obj_id: i for i, o in enumerate(proc.pipeline.objects)}
     score = SequenceScore(objects, lambda obj_id: proc.pipeline.symmetry_of(rows[obj_id]))
     rng = np.random.default_rng(seed)
-    costs, tracked, lost, merged = [], 0, 0, 0
+    costs, tracked, lost, merged, tracks = [], 0, 0, 0, []
     stages: dict[str, list[float]] = {}  # tracked frames: the tracks' stages [ms] (PosePipeline.track)
     period_ns = 33_333_333
     start = time.perf_counter()
@@ -52,12 +52,19 @@ def tracking_run(
                 if name == "decode" or name.startswith("track"):
                     stages.setdefault(name, []).append(v * 1e3)
         lost += len(out.lost)
+        if out.tracked:
+            tracks.append(out.n_detections)
         followed = [
             FollowedPose(r.name, r.ids[r.followed], r.pose.obj_id, r.pose.R_m2c, r.pose.t_m2c)
             for r in out.objects
             if r.pose is not None
         ]
-        score.add_frame(followed, gts)
+        published = [
+            FollowedPose(r.name, i, d.obj_id, d.R_m2c, d.t_m2c)
+            for r in out.objects
+            for d, i in zip(r.selected, r.ids, strict=True)
+        ]
+        score.add_frame(followed, gts, published)
     proc.close()
     first, rest = costs[:1], costs[1:]
     return {
@@ -68,6 +75,7 @@ def tracking_run(
         "first_frame_ms": first[0],
         "frame_ms": summary(rest),
         "tracked_stage_ms_p50": {k: float(np.median(v)) for k, v in sorted(stages.items())},
+        "tracks_p50": float(np.median(tracks)) if tracks else 0.0,  # on the tracked frames
         **score.summary(),
     }
 
@@ -90,10 +98,21 @@ HELD_OUT_SEQUENCES = (
 )
 
 
+def per_extra_track(fewer: dict, more: dict) -> float:
+    """The tracked frame's cost per track more, between two tracking_run results: the difference of the frame
+    cost over the difference of the tracks followed (medians of the tracked frames)."""
+    dn = more["tracks_p50"] - fewer["tracks_p50"]
+    if dn <= 0:
+        return float("nan")
+    return (more["frame_ms"]["p50_ms"] - fewer["frame_ms"]["p50_ms"]) / dn
+
+
 def bench_tracking(repeats: int = 200) -> dict[str, dict]:
     """Tracking against detection, side by side in one run: a static scene of 5 objects with fresh sensor noise
-    per frame, and moving-camera sequences (TUNING_SEQUENCES, then HELD_OUT_SEQUENCES; the quick run: the
-    static scene alone, 60 frames), the same frames in each mode. Per case: the frame path's cost per frame
+    per frame, the full-table views of 8 and 12 instances (fixtures.table_view; also with
+    ``background_detection``, and the cost per extra track between the two), and moving-camera sequences
+    (TUNING_SEQUENCES, then HELD_OUT_SEQUENCES; the quick run: the static views alone, 60 frames), the same
+    frames in each mode. Per case: the frame path's cost per frame
     (FrameProcessor from messages: decode, then the whole pipeline or the tracks' ICP), jitter, flips, id
     changes and ADD(-S) of ~/<object>/pose (tracking_run). Track mode runs at a camera's 30 Hz pace, and once
     more with ``background_detection`` on the held-out sequences."""
@@ -122,6 +141,16 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
         for mode, n in (("detect", max(10, frames // 15)), ("track", frames)):
             r = tracking_run(ckpt, [(f, gts)] * n, objects, {"mode": mode, **open_}, pace_hz=30.0)
             out[f"static_{mode}"] = {**r, "checkpoint": label}
+        for n_instances in (8, 12):  # the full tables (fixtures.TABLE_VIEWS)
+            _, view = table_view(n_instances)  # its own sensor noise per image: cycled, not noised again
+            modes = [("detect", {}, max(10, frames // 15)), ("track", {}, frames)]
+            modes += [("track_background", {"background_detection": True}, frames)] if full else []
+            for mode, extra, n in modes:
+                params = {"mode": mode.split("_")[0], **extra, **open_}
+                seq = [view[k % len(view)] for k in range(n)]
+                r = tracking_run(ckpt, seq, objects, params, noise=False, pace_hz=30.0)
+                out[f"table{n_instances}_{mode}"] = {**r, "checkpoint": label}
+        out["table12_track"]["ms_per_extra_track"] = per_extra_track(out["table8_track"], out["table12_track"])
         sequences = [(s, "tuning") for s in TUNING_SEQUENCES] if full else []  # --quick: the static scene
         sequences += [(s, "held out") for s in HELD_OUT_SEQUENCES] if full else []
         for (trajectory, seed, depth_model), split in sequences:

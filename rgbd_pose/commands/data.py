@@ -34,6 +34,7 @@ def add_synth(sub) -> None:
         ("distance", float, 2, "camera distance range [m]"),
         ("elevation_deg", float, 2, "camera elevation range"),
         ("objects_per_scene", int, 2, "objects of the set per scene, one instance each"),
+        ("extra_instances", int, 2, "then more instances of objects already in the scene"),
         ("distractors", int, 2, "distractors per scene"),
         ("drop_area", float, None, "side of the square the objects are dropped over [m] (smaller: more occlusion)"),
         ("ambient", float, 2, "lighting: ambient coefficient range"),
