@@ -323,3 +323,20 @@ def test_camera_trajectories_move_the_camera_as_a_30_hz_sequence_would():
     assert 0 < drift < 0.02 and np.linalg.norm(p[4]) > 0  # a slow random walk of the aim and the eye
     with pytest.raises(ValueError, match="trajectory"):
         SynthConfig(trajectory="spin")
+
+
+def test_extra_instances_render_more_of_the_objects_drawn(tmp_path):
+    """extra_instances: several instances of one object in a scene, each with its own ground truth and mask."""
+    cfg = replace(
+        SynthConfig(), width=160, height=120, cx=79.5, cy=59.5, fx=150.0, fy=150.0, distractors=(0, 0),
+        objects_per_scene=(2, 2), extra_instances=(3, 3), elevation_deg=(80.0, 85.0), distance=(0.5, 0.5),
+    )  # fmt: skip
+    generate(DEMO, tmp_path, 1, 1, seed=3, workers=1, cfg=cfg, progress=False)
+    ds = BopDataset(tmp_path, "train")
+    scene_id, im_id = ds.frames()[0]
+    gts = ds.gt(scene_id, im_id)
+    ids = [g.obj_id for g in gts]
+    assert len(ids) == 5 and len(set(ids)) == 2  # two objects drawn, three more instances of them
+    masks = [ds.mask(scene_id, im_id, k, visible=False) for k in range(len(gts))]
+    assert all(m.any() for m in masks)
+    assert len({tuple(np.round(g.t_m2c, 3)) for g in gts}) == 5  # each instance placed on its own
