@@ -81,26 +81,20 @@ class TrackResult:
     lost: str | None  # why the track is lost, or None
 
 
-def region_points(
-    depth: torch.Tensor,
-    K: torch.Tensor,
-    model: torch.Tensor,
-    R: torch.Tensor,
-    t: torch.Tensor,
-    cfg: TrackConfig,
+def region_candidates(
+    depth: torch.Tensor, K: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor, cfg: TrackConfig,
     spacing_m: float,
-    lookup: NearestGrid | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The observed points (P x 3 [m], camera frame) of one track (module docstring, step 1) and each one's
-    distance [m] to the posed model (P); ``spacing_m``: the model points' spacing (refine.point_spacing);
-    ``lookup``: the object's nearest-point grid (nearest.py), else every distance is computed."""
+) -> torch.Tensor:  # fmt: skip
+    """The depth points (P x 3 [m], camera frame) of one track's region (module docstring, step 1) before the
+    surface gate: the silhouette of the posed model, grown, within its depth range, on a fixed pixel grid;
+    ``spacing_m``: the model points' spacing (refine.point_spacing)."""
     H, W = depth.shape
     posed = model @ R.T + t
     z = posed[:, 2].clamp(min=1e-6)
     u = K[0, 0] * posed[:, 0] / z + K[0, 2]
     v = K[1, 1] * posed[:, 1] / z + K[1, 2]
     ok = posed[:, 2] > 1e-6
-    none = depth.new_zeros((0, 3)), depth.new_zeros(0)
+    none = depth.new_zeros((0, 3))
     if not bool(ok.any()):
         return none
     grow = 4 * cfg.margin_px + 16  # room for the silhouette's growth
@@ -129,15 +123,34 @@ def region_points(
     zz = d[vv, uu]
     x = (uu.to(depth.dtype) + u0 - K[0, 2]) / K[0, 0] * zz
     y = (vv.to(depth.dtype) + v0 - K[1, 2]) / K[1, 1] * zz
-    pts = torch.stack([x, y, zz], -1)
-    if not len(pts):
-        return none
-    if lookup is None:
-        dist = torch.cdist(pts, posed).min(-1).values
+    return torch.stack([x, y, zz], -1)
+
+
+def region_points(
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    models: list[torch.Tensor],
+    R: torch.Tensor,
+    t: torch.Tensor,
+    cfg: TrackConfig,
+    spacing: torch.Tensor,
+    grids: list[NearestGrid] | None = None,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per track i (``models[i]`` posed at R[i], t[i]): its observed points (P x 3 [m], camera frame; module
+    docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: each track's object's
+    nearest-point grid (nearest.py), queried for every track at once; else every distance is computed."""
+    cands = [region_candidates(depth, K, models[i], R[i], t[i], cfg, float(spacing[i])) for i in range(len(models))]
+    if grids:
+        points, _ = _padded(cands, depth)
+        dists = list(GridBatch(grids).query(points, R, t)[0])
     else:
-        dist = GridBatch([lookup]).query(pts[None], R[None], t[None])[0][0]
-    near = dist <= cfg.surface_gate
-    return pts[near][: 2 * cfg.n_points], dist[near][: 2 * cfg.n_points]
+        dists = [torch.cdist(c, m @ r.T + x).min(-1).values for c, m, r, x in zip(cands, models, R, t, strict=True)]
+    out = []
+    for c, d in zip(cands, dists, strict=True):
+        d = d[: len(c)]
+        near = d <= cfg.surface_gate
+        out.append((c[near][: 2 * cfg.n_points], d[near][: 2 * cfg.n_points]))
+    return out
 
 
 def grown(mask: torch.Tensor, r: int) -> torch.Tensor:
@@ -185,8 +198,7 @@ def track_step(
     t0 = torch.tensor(np.stack([p[1] for p in poses]), dtype=dt, device=dev)
     model = torch.stack(models)
     spacing = point_spacing(model) if spacing is None else spacing
-    g = grids or [None] * n
-    obs = [region_points(depth, K, models[i], R0[i], t0[i], cfg, float(spacing[i]), g[i]) for i in range(n)]
+    obs = region_points(depth, K, models, R0, t0, cfg, spacing, grids)
     lookup = GridBatch(grids).query if grids else None
     t_region = time.perf_counter()
     points, valid = _padded([o for o, _ in obs], depth)
@@ -205,7 +217,7 @@ def track_step(
         fit = (dist.clamp(max=cfg.trunc) * w).sum(-1) / w.sum(-1).clamp(min=1)
     residual = fit
     inliers = ((dist < cfg.trunc + spacing[:, None]) & valid).sum(-1).to(dt) / w.sum(-1).clamp(min=1)
-    free = torch.stack([free_space_violation(posed[i], depth, K, cfg.free_space_tol, 2, box=True) for i in range(n)])
+    free = free_space_violation(posed, depth, K, cfg.free_space_tol, 2, box=True)  # one box around every track
     out = []
     for i in range(n):
         k = len(obs[i][0])
