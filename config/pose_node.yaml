@@ -103,7 +103,7 @@
     stale_after_s: 2.0
     # track: after a detection, follow the published instances on each new frame by ICP from their last poses (no networks; the whole pipeline again when a track is lost, on ~/reset and every redetect_period_s); detect: the whole pipeline on every frame
     mode: "track"
-    # mode track: detect again after this long [s] (by the frames' stamps), to find objects that came into view and to correct the tracks
+    # mode track: detect again this long [s] after the last detection (by the frames' stamps, from the first frame after it, or after its result merged), to find objects that came into view and to correct the tracks
     redetect_period_s: 2.0
     # mode track: re-detections run beside the tracks (detector_process), so the frame path does not wait for them; a finished one is merged into the tracks on a later frame; false: on the frame path, which drops the frames that arrive meanwhile (docs/tracking.md)
     background_detection: false

@@ -50,17 +50,31 @@ def _checked(R_m2c: np.ndarray, t_m2c: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return R, t
 
 
+# the checked poses converted lately, by their bytes: a frame publishes each pose in several messages (pose,
+# pose_with_covariance, poses, detections, the box centre, TF), and a tracked frame keeps its alternatives;
+# the check and the conversion (~0.25 ms) are done once, each message gets its own Pose
+_POSES: dict[bytes, tuple[float, ...]] = {}
+_POSES_MAX = 1024
+
+
 def pose_msg(R_m2c: np.ndarray, t_m2c: np.ndarray) -> Pose:
     """Rotation matrix and translation [m] -> geometry_msgs/Pose.
 
     Raises:
         InvalidPoseError: R is not a proper rotation or t is not 3 finite numbers.
     """
-    R, t = _checked(R_m2c, t_m2c)
-    return Pose(
-        position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
-        orientation=quaternion_to_ros(matrix_to_quaternion(R)),
-    )
+    R = np.ascontiguousarray(R_m2c, dtype=np.float64)
+    t = np.ascontiguousarray(t_m2c, dtype=np.float64)
+    key = R.tobytes() + t.tobytes() + repr((R.shape, t.shape)).encode()
+    v = _POSES.get(key)
+    if v is None:
+        R, t = _checked(R, t)
+        q = quaternion_to_ros(matrix_to_quaternion(R))
+        v = (float(t[0]), float(t[1]), float(t[2]), q.x, q.y, q.z, q.w)
+        if len(_POSES) >= _POSES_MAX:
+            _POSES.clear()
+        _POSES[key] = v
+    return Pose(position=Point(x=v[0], y=v[1], z=v[2]), orientation=Quaternion(x=v[3], y=v[4], z=v[5], w=v[6]))
 
 
 def pose_stamped(R_m2c: np.ndarray, t_m2c: np.ndarray, header: Header) -> PoseStamped:

@@ -321,8 +321,8 @@ PARAMS: tuple[Param, ...] = (
     Param(
         "redetect_period_s",
         2.0,
-        "mode track: detect again after this long [s] (by the frames' stamps), to find objects that came into view "
-        "and to correct the tracks",
+        "mode track: detect again this long [s] after the last detection (by the frames' stamps, from the first "
+        "frame after it, or after its result merged), to find objects that came into view and to correct the tracks",
         range=(0.05, 3600.0),
     ),
     Param(

@@ -276,6 +276,7 @@ class FrameProcessor:
         elif done is not None:
             tracks, skipped = seq.merge_detections(done.detections, done.job.held, held, s), done.skipped
             seq.detected_s = done.job.stamp_s
+            seq.requested_s = stamp_s  # the next one a period after this result: the detector is not kept busy
         due = seq.want_detection or stamp_s - seq.requested_s >= s.redetect_period_s
         if due and bg.submit(Job(work.rgb, work.depth_m, work.K, stamp_s, held)):
             seq.requested_s, seq.want_detection = stamp_s, False

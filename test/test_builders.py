@@ -196,3 +196,25 @@ def test_overlay_draws_where_the_camera_sees():
     assert msg.encoding == "rgb8" and msg.header.frame_id == "camera_color_optical_frame"
     np.testing.assert_array_equal(out[215, 345], [255, 0, 255])
     np.testing.assert_array_equal(img[215, 345], [255, 0, 255])
+
+
+def test_a_pose_converted_again_is_a_message_of_its_own():
+    """pose_msg keeps the conversions of the poses it saw lately: the same values, a fresh message each time,
+    and a bad pose still refused."""
+    from msg_adapters import InvalidPoseError, poses
+
+    R = Rotation.from_euler("xyz", [0.3, -1.2, 2.0]).as_matrix()
+    t = np.array([0.1, -0.2, 0.7])
+    a, b = poses.pose_msg(R, t), poses.pose_msg(R.copy(), t.copy())
+    assert a == b and a is not b and a.orientation is not b.orientation
+    a.position.x = 5.0  # a caller that edits its message changes no other one
+    assert poses.pose_msg(R, t).position.x == pytest.approx(0.1)
+    R2, t2 = poses.pose_to_matrix(b)
+    assert np.allclose(R2, R) and np.allclose(t2, t)
+    with pytest.raises(InvalidPoseError):
+        poses.pose_msg(R * 2.0, t)
+    with pytest.raises(InvalidPoseError):
+        poses.pose_msg(R, np.zeros(300))  # another shape: refused, not confused with a cached pose
+    for k in range(poses._POSES_MAX + 10):  # bounded
+        poses.pose_msg(R, t + k * 1e-3)
+    assert len(poses._POSES) <= poses._POSES_MAX

@@ -445,3 +445,17 @@ def test_the_pipeline_rejects_an_unknown_icp_mode():
     for bad in ({"twin_steps": -1}, {"twin_keep": -2}):
         with pytest.raises(ValueError, match="twin_steps and twin_keep must be >= 0"):
             PosePipeline(None, net, [5], PipelineConfig(**bad), model_points=[torch.zeros(10, 3)])
+
+
+def test_the_window_read_at_the_points_is_nearest_depth_exactly():
+    """free_space_violation reads nearest_depth at the points when that is cheaper than filtering the box: the
+    same values, holes and the image's border included."""
+    from model.inference.refine import _window_min_at, nearest_depth
+
+    g = torch.Generator().manual_seed(0)
+    depth = torch.rand(60, 80, generator=g) + 0.5
+    depth[torch.rand(60, 80, generator=g) < 0.05] = 0.0  # holes
+    u = torch.cat([torch.randint(0, 80, (500,), generator=g), torch.tensor([0, 79, 0, 79])])
+    v = torch.cat([torch.randint(0, 60, (500,), generator=g), torch.tensor([0, 0, 59, 59])])  # the corners
+    for r in (1, 2, 3):
+        assert torch.equal(_window_min_at(depth, u, v, r), nearest_depth(depth, r)[v, u])

@@ -138,11 +138,32 @@ def free_space_violation(
             return torch.zeros(model_posed.shape[:-2], dtype=model_posed.dtype, device=model_posed.device)
         u0, v0 = max(0, int(u[inside].min()) - margin_px), max(0, int(v[inside].min()) - margin_px)
         u1, v1 = min(W, int(u[inside].max()) + margin_px + 1), min(H, int(v[inside].max()) + margin_px + 1)
+        # the window read at the points where that is cheaper than filtering the box (on a CPU, 25 reads a point
+        # cost about what a quarter of a box pixel's filter does: 8 tracks x 1000 points, 300 x 400 px: 1.9 ms
+        # against 4.9)
+        if u.numel() * (2 * margin_px + 1) ** 2 < 4 * (u1 - u0) * (v1 - v0):
+            d = _window_min_at(depth, u, v, margin_px)
+            return (inside & (d > 0) & (z < d - tol)).to(model_posed.dtype).mean(-1)
         depth = depth[v0:v1, u0:u1]
     near = nearest_depth(depth, margin_px)
     h, w = near.shape
     d = near.reshape(-1)[(v - v0).clamp(0, h - 1) * w + (u - u0).clamp(0, w - 1)]
     return (inside & (d > 0) & (z < d - tol)).to(model_posed.dtype).mean(-1)
+
+
+def _window_min_at(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor, radius: int) -> torch.Tensor:
+    """nearest_depth(depth, radius) read at pixels (u, v) (long, inside the image) only: the minimum of the
+    (2 radius + 1)^2 window in the image around each. An offset past the border reads the border pixel, which
+    lies in the window too, so the result is nearest_depth's exactly."""
+    H, W = depth.shape
+    flat = depth.reshape(-1)
+    out = None
+    for dv in range(-radius, radius + 1):
+        row = (v + dv).clamp(0, H - 1) * W
+        for du in range(-radius, radius + 1):
+            x = flat[row + (u + du).clamp(0, W - 1)]
+            out = x if out is None else torch.minimum(out, x)
+    return out
 
 
 def kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -142,6 +142,9 @@ class FrameSequence:
         self.tracks: list = []  # mode track: the last frame's published detections, followed on the next
         self.track_keys: list[tuple[str, int]] = []  # (object, instance id) of each of self.tracks
         self.detected_s: float | None = None  # stamp of the last full detection
+        # the re-detection period counts from the first frame after a detection on the frame path (a detection
+        # that takes longer than the period leaves the stream a period of tracked frames all the same)
+        self.since_s: float | None = None
         self.requested_s: float | None = None  # stamp of the last frame handed to a background detector
         self.want_detection = False  # a track was lost since then
         self.motion = CommonMotion()  # the tracks' common motion, predicted for the next frame
@@ -151,6 +154,7 @@ class FrameSequence:
     def reset(self) -> None:
         """Forget every track: the next frame is detected."""
         self.tracks, self.track_keys, self.detected_s, self.lost_tracks = [], [], None, []
+        self.since_s = None
 
     def can_track(self, stamp_s: float, external_mask: bool, s: SequenceSettings) -> bool:
         """Whether this frame's tracks are followed: mode track, tracks to follow, stamps that did not go back
@@ -205,7 +209,9 @@ class FrameSequence:
     def tracked_step(self, held, lost, stamp_s: float, s: SequenceSettings) -> Step | None:
         """The frame as tracked when no detection is due (tracks held, none lost, redetect_period_s not over);
         None when it must be detected."""
-        if held and not lost and stamp_s - self.detected_s < s.redetect_period_s:
+        if self.since_s is None:
+            self.since_s = stamp_s
+        if held and not lost and stamp_s - self.since_s < s.redetect_period_s:
             return Step(self.finish([x for _, x in held], stamp_s, s), [], len(held), True, lost)
         return None
 
@@ -219,6 +225,7 @@ class FrameSequence:
         if s.mode == "track":
             detections = self.merge_detections(detections, held, held, s)
             self.detected_s = self.requested_s = stamp_s
+            self.since_s = None
             self.want_detection = False
         return Step(self.finish(detections, stamp_s, s), skipped, len(detections), False, lost)
 
