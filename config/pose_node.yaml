@@ -105,6 +105,8 @@
     mode: "track"
     # mode track: detect again this long [s] after the last detection (by the frames' stamps, from the first frame after it, or after its result merged), to find objects that came into view and to correct the tracks
     redetect_period_s: 2.0
+    # mode track: a re-detection poses only the instances that no held track explains (its object, boxes overlapping by IoU >= 0.5); the tracks it explains go on as they are. false: every instance posed again, each track kept or corrected by its detection (docs/tracking.md)
+    redetect_untracked_only: true
     # mode track: re-detections run beside the tracks (detector_process), so the frame path does not wait for them; a finished one is merged into the tracks on a later frame; false: on the frame path, which drops the frames that arrive meanwhile (docs/tracking.md)
     background_detection: false
     # background_detection: the detector runs in a child process (its own interpreter, which holds no lock the tracks need, and a second copy of the networks in memory); false: on a thread of the node's process

@@ -326,6 +326,13 @@ PARAMS: tuple[Param, ...] = (
         range=(0.05, 3600.0),
     ),
     Param(
+        "redetect_untracked_only",
+        True,
+        "mode track: a re-detection poses only the instances that no held track explains (its object, boxes "
+        "overlapping by IoU >= 0.5); the tracks it explains go on as they are. false: every instance posed again, "
+        "each track kept or corrected by its detection (docs/tracking.md)",
+    ),
+    Param(
         "background_detection",
         False,
         "mode track: re-detections run beside the tracks (detector_process), so the frame path does not wait for "
@@ -592,6 +599,7 @@ def sequence_settings(get) -> SequenceSettings:
         id_gate=get("id_gate"),
         id_grace_s=get("id_grace_s"),
         max_instances=get("max_instances"),
+        redetect_untracked_only=get("redetect_untracked_only"),
         track=track_config(get),
         pipeline=pipeline_config(get),
         publish=publish_thresholds(get),

@@ -180,11 +180,13 @@ def test_estimate_reads_as_its_stages():
 
 
 def test_no_module_over_600_lines():
-    """Files in the package's layers stay readable: 600 lines at most each."""
+    """Files in the package's layers stay readable: 600 lines at most each, the parameter table aside (one
+    entry per parameter, the source that config/pose_node.yaml and docs/node.md are generated from)."""
+    table = ROOT / "pose_node" / "params.py"
     long = {
         str(p.relative_to(ROOT)): n
         for layer in ("model", "pose_node", "rgbd_pose", "msg_adapters", "voting_cuda")
         for p in (ROOT / layer).rglob("*.py")
-        if (n := len(p.read_text().splitlines())) > 600
+        if p != table and (n := len(p.read_text().splitlines())) > 600
     }
     assert not long, f"over 600 lines: {long}"

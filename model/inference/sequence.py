@@ -8,7 +8,9 @@ a detection follows the tracks on the new depth (``PosePipeline.track``: ICP fro
 moved by the common motion, no networks) instead of detecting again. The whole pipeline runs on
 the first frame, when a track is lost (on that same frame, so none is skipped), after a reset,
 when the stamps go back, and when ``redetect_period_s`` has passed since the last detection. A
-re-detection gets the tracks' poses as priors in its verification, and ``instances.merge`` decides
+re-detection poses the instances that no track explains (``explained``; with
+``redetect_untracked_only``, else every one) with the tracks' poses as priors in its verification; the
+tracks it explains go on as they are. ``instances.merge`` decides
 per detection: the track keeps its pose where its own fitted best or the two agree, is corrected
 where the detection fitted better, and a new instance starts from the canonical symmetric
 equivalent (symmetry.py). A detector beside the frame path (pose_node/background.py) uses the same
@@ -18,11 +20,13 @@ pieces: ``Request``/``detect``, ``merge_detections``, ``finish``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+
+import numpy as np
 
 from .checkpoint import CheckpointObject
 from .config import PipelineConfig
-from .instances import InstanceIds, merge
+from .instances import InstanceIds, box_iou, merge
 from .publish import PublishThresholds
 from .results import most_confident_first
 from .tracker import CommonMotion, TrackConfig, box_corners
@@ -89,6 +93,7 @@ class Request:
     max_instances: int
     priors: list  # Detections: the tracks held on this frame
     prior_gate: float
+    untracked_only: bool = False  # pose only the instances that no prior explains (explained)
 
 
 def detect(pipeline, req: Request, check: Callable[[], None] | None = None, instances=None) -> tuple[list, list]:
@@ -100,9 +105,54 @@ def detect(pipeline, req: Request, check: Callable[[], None] | None = None, inst
         instances = pipeline.segment(req.rgb, req.depth_m, req.K)
         check()
     instances = [i for i in instances if i.class_id in req.classes][: req.max_instances]
-    return pipeline.estimate(
+    held = []
+    if req.untracked_only and req.priors and pipeline.model_points is not None:
+        instances, held = explained(instances, req.priors, pipeline.model_points, req.K)
+    detections, skipped = pipeline.estimate(
         req.rgb, req.depth_m, req.K, instances=instances, check=check, priors=req.priors, prior_gate=req.prior_gate
     )
+    return [*detections, *held], skipped
+
+
+EXPLAINED_IOU = 0.5  # an instance whose box overlaps a track's projected box of its object this much: explained
+
+
+def projected_box(model_points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple:
+    """The image box (x0, y0, x1, y1) of model points (M x 3) posed at (R, t), through K."""
+    p = model_points @ np.asarray(R).T + np.asarray(t)
+    z = np.maximum(p[:, 2], 1e-6)
+    u, v = K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]
+    return float(u.min()), float(v.min()), float(u.max()) + 1, float(v.max()) + 1
+
+
+def explained(instances: list, priors: list, model_points, K) -> tuple[list, list]:
+    """The instances that no prior (a track held on the frame) explains, and the priors that explain one, marked
+    ``from_prior``. A prior explains the instance of its object whose box overlaps its projected box most, at
+    least EXPLAINED_IOU; each explains one. A region posed as several classes (``Instance.group``) goes with
+    its explained member. The re-detection then poses what is new, and the tracks it explains go on as they
+    are (they are checked against the depth on every frame)."""
+    K = np.asarray(K, dtype=np.float64)
+    boxes = [projected_box(model_points[d.class_idx].numpy(), d.R_m2c, d.t_m2c, K) for d in priors]
+    pairs = sorted(
+        (
+            (box_iou(inst.box, boxes[j]), k, j)
+            for k, inst in enumerate(instances)
+            for j, d in enumerate(priors)
+            if inst.class_id == d.class_idx + 1
+        ),
+        reverse=True,
+    )
+    used_inst, used_prior = set(), set()
+    for iou, k, j in pairs:
+        if iou < EXPLAINED_IOU:
+            break
+        if k in used_inst or j in used_prior:
+            continue
+        used_inst.add(k)
+        used_prior.add(j)
+    groups = {instances[k].group for k in used_inst if instances[k].group >= 0}
+    kept = [inst for k, inst in enumerate(instances) if k not in used_inst and inst.group not in groups]
+    return kept, [replace(priors[j], from_prior=True) for j in sorted(used_prior)]
 
 
 @dataclass(frozen=True)
@@ -114,6 +164,7 @@ class SequenceSettings:
     id_gate: float = 0.5
     id_grace_s: float = 1.0
     max_instances: int = 20
+    redetect_untracked_only: bool = True
     track: TrackConfig = field(default_factory=TrackConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     publish: PublishThresholds = field(default_factory=PublishThresholds)
@@ -186,7 +237,10 @@ class FrameSequence:
     def request(self, rgb, depth_m, K, held, s: SequenceSettings) -> Request:
         """A detection of this frame with these settings, the held tracks ((key, Detection) pairs) as priors."""
         priors = [x for _, x in held]
-        return Request(rgb, depth_m, K, s.pipeline, set(self.wanted_classes), s.max_instances, priors, s.id_gate)
+        return Request(
+            rgb, depth_m, K, s.pipeline, set(self.wanted_classes), s.max_instances, priors, s.id_gate,
+            s.redetect_untracked_only,
+        )  # fmt: skip
 
     def merge_detections(self, detections: list, then: list, now: list, s: SequenceSettings) -> list:
         """instances.merge with this stream's objects, id_gate and lately lost tracks."""
