@@ -23,8 +23,9 @@ setup(
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         (f"share/{PACKAGE}/config/objects", sorted(glob("config/objects/*.yaml"))),
         (f"share/{PACKAGE}/config/objects/meshes", sorted(glob("config/objects/meshes/*"))),
-        # the default checkpoint of pose_node, evaluate and the demo (pose_node.install.resolve_checkpoint)
-        (f"share/{PACKAGE}/checkpoints/demo", sorted(glob("checkpoints/demo/*"))),
+        # the default checkpoint of pose_node, evaluate and the demo (pose_node.install.resolve_checkpoint), and
+        # the YCB-Video objects' (checkpoint:=checkpoints/ycbv)
+        *[(f"share/{PACKAGE}/{d}", sorted(glob(f"{d}/*"))) for d in sorted(glob("checkpoints/*")) if glob(f"{d}/*")],
     ],
     install_requires=["setuptools"],
     extras_require={"test": ["pytest", "hypothesis"]},

@@ -26,11 +26,15 @@ def checkpoints_dir() -> Path:
 
 
 def resolve_checkpoint(path: str | Path | None = None) -> Path:
-    """A checkpoint directory: ``path``, or the shipped checkpoints/demo when empty.
+    """A checkpoint directory: ``path``, or the shipped checkpoints/demo when empty. A relative ``path`` that is
+    not there from the working directory is looked up among the shipped files too, so ``checkpoints/ycbv``
+    works from anywhere.
 
     FileNotFoundError names the directory and what a checkpoint directory holds.
     """
     directory = Path(path) if path else checkpoints_dir() / DEMO_CHECKPOINT
+    if path and not directory.is_absolute() and not directory.exists() and (share_dir() / directory).is_dir():
+        directory = share_dir() / directory
     if not (directory / "pose.pt").is_file():
         hint = "" if path else " (the shipped demo checkpoint is missing: train one, docs/training.md)"
         raise FileNotFoundError(f"checkpoint directory {directory} has no pose.pt{hint}")

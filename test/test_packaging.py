@@ -119,3 +119,16 @@ def test_the_installed_package_finds_its_shipped_checkpoint(colcon_install):
     found = Path(out.stdout.strip())
     assert found == colcon_install / "rgbd_pose/share/rgbd_pose/checkpoints/demo"
     assert sorted(p.name for p in found.iterdir()) == sorted(p.name for p in (ROOT / "checkpoints/demo").iterdir())
+
+
+def test_a_shipped_checkpoint_resolves_by_its_relative_path_from_anywhere(tmp_path, monkeypatch):
+    from pose_node.install import resolve_checkpoint, share_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert resolve_checkpoint("checkpoints/demo") == share_dir() / "checkpoints/demo"
+    own = tmp_path / "checkpoints" / "demo"  # one of the user's own, there from the working directory: it wins
+    own.mkdir(parents=True)
+    (own / "pose.pt").write_bytes(b"")
+    assert resolve_checkpoint("checkpoints/demo") == Path("checkpoints/demo")
+    with pytest.raises(FileNotFoundError, match=r"checkpoints/nothing has no pose\.pt"):
+        resolve_checkpoint("checkpoints/nothing")
