@@ -7,7 +7,8 @@ selected detections per object (``select``: the publish policy). With ``mode`` t
 a detection follows the tracks on the new depth (``PosePipeline.track``: ICP from their last poses
 moved by the common motion, no networks) instead of detecting again. The whole pipeline runs on
 the first frame, when a track is lost (on that same frame, so none is skipped), after a reset,
-when the stamps go back, and when ``redetect_period_s`` has passed since the last detection. A
+when the stamps go back, and when ``redetect_period_s`` has passed since the frame after the last
+detection. A
 re-detection poses the instances that no track explains (``explained``; with
 ``redetect_untracked_only``, else every one) with the tracks' poses as priors in its verification; the
 tracks it explains go on as they are. ``instances.merge`` decides
