@@ -7,7 +7,7 @@ Each becomes a ``vision_msgs/Detection3D``:
   distinct ones; ``class_id`` is the object's name, ``score`` its confidence in [0, 1], and the pose a
   ``PoseWithCovariance`` (the next-best poses' covariance is unknown: element 0 is -1);
 - ``bbox``: the model's axis-aligned box (the model frame's origin is its centre) at the kept pose;
-- ``id``: "<object>_<instance id>", stable while the instance is seen (pose_node/tracking.py).
+- ``id``: "<object>_<instance id>", stable while the instance is seen (model/inference/instances.py).
 
 The same instance goes to ``/tf`` as a ``TransformStamped`` from the image's optical frame to
 "<prefix><object>_<instance id>". vision_msgs and tf2_msgs come from a ROS install or from
@@ -33,7 +33,7 @@ from vision_msgs.msg import (
 
 from .errors import InvalidPoseError
 from .header import copy_header
-from .poses import pose_msg, pose_with_covariance
+from .poses import pose_msg, pose_to_matrix, pose_with_covariance
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,19 @@ def detection_msg(d: DetectionOut, header: Header) -> Detection3D:
 def detection_array(detections: list[DetectionOut], header: Header) -> Detection3DArray:
     """Every published instance of one frame in one message; empty = looked, found none."""
     return Detection3DArray(header=copy_header(header), detections=[detection_msg(d, header) for d in detections])
+
+
+def detection_poses(msg: Detection3DArray) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
+    """A Detection3DArray as the node publishes it -> (object name, instance id, R_m2c, t_m2c) of each
+    detection's kept pose (its first result); for a client that follows instances by id."""
+    out = []
+    for d in msg.detections:
+        name, _, instance_id = d.id.rpartition("_")
+        if not d.results or not name or not instance_id.isdigit():
+            raise ValueError(f"detection id {d.id!r} is not <object>_<instance id>, or it has no result")
+        R, t = pose_to_matrix(d.results[0].pose.pose)
+        out.append((name, int(instance_id), R, t))
+    return out
 
 
 def tf_message(detections: list[DetectionOut], header: Header, prefix: str) -> TFMessage:

@@ -242,6 +242,7 @@ class Recording:
     index: list[dict]  # published frames: stamp_ns, scene_id, im_id
     arrays: dict[int, dict[str, tuple[float, object]]] = field(default_factory=dict)  # stamp -> name -> (t, msg)
     poses: dict[int, dict[str, object]] = field(default_factory=dict)
+    detections: dict[int, object] = field(default_factory=dict)  # stamp -> ~/detections (Detection3DArray)
     diagnostics: list = field(default_factory=list)
     debug_image: object = None
     node_output: str = ""
@@ -289,6 +290,7 @@ def run_stream(
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray, PoseStamped
     from sensor_msgs.msg import Image
+    from vision_msgs.msg import Detection3DArray
 
     node_args = {"diagnostics_period": 0.5, **(params or {})}
     if checkpoint is not None:
@@ -310,6 +312,12 @@ def run_stream(
     for name in object_names:
         listener.create_subscription(PoseArray, f"/pose_node/{name}/poses", lambda m, n=name: on_array(m, n), 50)
         listener.create_subscription(PoseStamped, f"/pose_node/{name}/pose", lambda m, n=name: on_pose(m, n), 50)
+
+    def on_detections(msg):
+        with lock:
+            rec.detections[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = msg
+
+    listener.create_subscription(Detection3DArray, "/pose_node/detections", on_detections, 50)
     listener.create_subscription(DiagnosticArray, "/diagnostics", lambda m: rec.diagnostics.append(m), 50)
     listener.create_subscription(Image, "/pose_node/debug_image", lambda m: setattr(rec, "debug_image", m), 2)
     index_file = Path(tempfile.mkstemp(prefix="rgbd_pose_stream_", suffix=".json")[1])

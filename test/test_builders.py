@@ -218,3 +218,22 @@ def test_a_pose_converted_again_is_a_message_of_its_own():
     for k in range(poses._POSES_MAX + 10):  # bounded
         poses.pose_msg(R, t + k * 1e-3)
     assert len(poses._POSES) <= poses._POSES_MAX
+
+
+def test_detection_poses_read_back_what_detection_array_writes():
+    from msg_adapters.detections import DetectionOut, detection_array, detection_poses
+
+    R = Rotation.from_euler("xyz", [0.1, 0.2, -0.3]).as_matrix()
+    dets = [
+        DetectionOut("master_chef_can", 3, 0.9, R, np.array([0.1, 0.0, 0.7]), None, np.ones(3) * 0.1),
+        DetectionOut("mug", 0, 0.5, np.eye(3), np.array([0.0, 0.1, 0.6]), None, np.ones(3) * 0.1),
+    ]
+    msg = deserialize_message(
+        serialize_message(detection_array(dets, Header(frame_id="cam"))), type(detection_array([], Header()))
+    )
+    got = detection_poses(msg)
+    assert [(n, i) for n, i, _, _ in got] == [("master_chef_can", 3), ("mug", 0)]  # a name with underscores
+    assert np.allclose(got[0][2], R) and np.allclose(got[0][3], [0.1, 0.0, 0.7])
+    msg.detections[0].id = "nameless"
+    with pytest.raises(ValueError, match="not <object>_<instance id>"):
+        detection_poses(msg)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.offline.sequence_metrics import FollowedPose, SequenceScore
+
 from ..resources import cache_dir
 from .fixtures import table_view
 from .timing import summary
@@ -27,6 +29,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     import tempfile
 
     from model.inference.checkpoint import checkpoint_objects
+    from model.inference.pipeline import PosePipeline
 
     from ..demo import _checkpoint, _number
     from ..stream import make_stream_data, run_stream
@@ -38,6 +41,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         ckpt, trained = _checkpoint(Path(tmp))
         label = "demo" if trained else "random weights"
         names = [o.name for o in checkpoint_objects(ckpt)]
+        pipe = PosePipeline.from_checkpoint(ckpt)
+        objects, rows = {o.obj_id: o for o in pipe.objects}, {o.obj_id: i for i, o in enumerate(pipe.objects)}
 
         # one view with all 5 objects in sight (at least 94% visible each); seed 955, the tracking benchmark's
         # static scene, hides one of its 5 entirely
@@ -92,9 +97,36 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 gap_p95_ms=rec.gap_ms(95.0),
                 gap_max_ms=rec.gap_ms(),
             )
+            if suffix.startswith("_table"):  # a known static view: what a client of the topics got, scored
+                r.update(stream_scores(rec, data, objects, lambda obj_id: pipe.symmetry_of(rows[obj_id])))
             if params["mode"] == "track":
                 r["frames_tracked"] = _number(v.get("frames_tracked"))
                 r["tracks_lost"] = _number(v.get("tracks_lost"))
                 r["background_detections"] = _number(v.get("background_detections"))
             out[f"e2e_{n_obj}obj_{rate_hz:g}hz{suffix}"] = r
     return out
+
+
+def stream_scores(rec, data, objects: dict, symmetry_of) -> dict:
+    """A node run's poses as its client got them, against the stream's ground truth (SequenceScore): per
+    processed frame, ``~/<object>/pose`` (the followed instances) and ``~/detections`` (every instance, with
+    its id); ``symmetry_of``: obj_id -> (discrete rotations, axis). The run's first second (the first detection)
+    is left out."""
+    from model.offline.bop import BopDataset
+    from msg_adapters import pose_to_matrix
+    from msg_adapters.detections import detection_poses
+
+    ds = BopDataset(data, "train")
+    frame_of = {e["stamp_ns"]: (e["scene_id"], e["im_id"]) for e in rec.index}
+    by_name = {o.name: o.obj_id for o in objects.values()}
+    score = SequenceScore(objects, symmetry_of)
+    stamps = sorted(s for s in rec.detections if s in frame_of)
+    for stamp in [s for s in stamps if s >= stamps[0] + 1_000_000_000] if stamps else []:
+        gts = ds.gt(*frame_of[stamp])
+        followed = []
+        for name, msg in rec.poses.get(stamp, {}).items():
+            R, t = pose_to_matrix(msg.pose)
+            followed.append(FollowedPose(name, 0, by_name[name], R, t))
+        published = [FollowedPose(n, i, by_name[n], R, t) for n, i, R, t in detection_poses(rec.detections[stamp])]
+        score.add_frame(followed, gts, published)
+    return {"scored_frames": score.frames, **score.summary()}
