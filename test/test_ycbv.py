@@ -201,3 +201,32 @@ def test_commands_take_the_mesh_directory(stand_ins, tmp_path, capsys):
     assert main([*args, *small, "--meshes", str(stand_ins)]) == 0
     assert len(list((tmp_path / "d" / "models").glob("obj_*.ply"))) == 21
     assert list((tmp_path / "d" / "train" / "000000" / "rgb").glob("*.png"))
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "ycbv"
+
+
+def test_the_shipped_checkpoint_is_the_sets_and_pose_node_runs_it():
+    """checkpoints/ycbv (made by rgbd-pose fit): at most 30 MB, the set's 21 objects in id order, a fitted
+    confidence, and pose_node configures it by its relative path (its own calibration, no override)."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from model.inference.checkpoint import checkpoint_objects
+    from pose_node.node import PoseNode
+
+    assert sum(f.stat().st_size for f in SHIPPED.iterdir()) <= 30e6
+    names = [o.name for o in checkpoint_objects(SHIPPED)]
+    assert [o.obj_id for o in checkpoint_objects(SHIPPED)] == list(range(1, 22))
+    assert names[0] == "master_chef_can" and names[-1] == "foam_brick" and len(set(names)) == 21
+    assert (SHIPPED / "confidence.json").is_file() and (SHIPPED / "fit_report.md").is_file()
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = PoseNode("pose_node", context=ctx, parameter_overrides=[Parameter("checkpoint", value="checkpoints/ycbv")])
+    try:
+        assert node.trigger_configure().name == "SUCCESS", node.config_error
+        assert [o.name for o in node.published_objects] == names
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
