@@ -376,7 +376,7 @@ def test_evaluate_mask_bands_poses_each_instance_from_its_true_mask_and_its_prop
 
 def test_evaluate_scores_a_sequence_in_track_mode(tmp_path):
     """--param mode=track: each scene streamed as pose_node's FrameSequence sees it (detected, then followed);
-    with frames farther apart than redetect_period_s every frame is detected again, as in detect mode."""
+    the frames' spacing (``frame_rate_hz``) sets when redetect_period_s has passed."""
     from dataclasses import replace as dc_replace
 
     from model.offline.evaluate import evaluate
@@ -393,10 +393,12 @@ def test_evaluate_scores_a_sequence_in_track_mode(tmp_path):
     assert track["mode"] == "track" and track["tracked_frames"] == 3  # frame 0 detected, 1-3 followed
     assert track["instances"] > 0 and track["mean"]["add_s_accuracy_0.1d"] > 0.3
     assert "mode track: 3 tracked" in (tmp_path / "track" / "metrics.md").read_text()
-    every = sequence_settings(default_params({"mode": "track", "min_confidence": 0.0, "redetect_period_s": 0.05}))
+    # at 10 Hz with a 0.15 s period: frame 0 detected, 1 and 2 followed (the period counts from frame 1, the
+    # first after the detection), 3 detected again, 0.2 s after frame 1; at 30 Hz all three are followed
+    often = sequence_settings(default_params({"mode": "track", "min_confidence": 0.0, "redetect_period_s": 0.15}))
     again = evaluate(
-        resolve_checkpoint(), data, "train", tmp_path / "again", progress=False, sequence=every, frame_rate_hz=10.0
+        resolve_checkpoint(), data, "train", tmp_path / "again", progress=False, sequence=often, frame_rate_hz=10.0
     )
-    assert again["tracked_frames"] == 0
+    assert again["tracked_frames"] == 2
     detect = evaluate(resolve_checkpoint(), data, "train", tmp_path / "detect", progress=False)
     assert detect["mode"] == "detect" and detect["tracked_frames"] == 0
