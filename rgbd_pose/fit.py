@@ -10,7 +10,9 @@ Stages, each resumable, in a work folder beside the checkpoint (``CKPT.work`` by
    in chunks of ``chunk_steps`` steps saved after each one; from ``init`` (the shipped demo
    checkpoint) every tensor that does not depend on the object set;
 3. calibrate: the detection confidence and the covariance on the calibration split;
-4. report: end to end and true-mask figures on the validation split, ``fit_report.md`` / ``.json``.
+4. report: end to end (every detection, and what pose_node publishes at its default thresholds, with
+   a warning when that is little) and true-mask figures on the validation split, ``fit_report.md`` /
+   ``.json``.
 
 The budget (``--hours``) is wall-clock time on this machine, counted over every sitting, and spread
 over the stages by ``FitConfig.shares``. Each trainer stops the last chunk that fits in its share;
@@ -355,6 +357,7 @@ def fit(
     """Run (or go on with) every stage within ``hours`` in all; returns the report."""
     from model.inference.confidence import CONFIDENCE_FILE
     from model.inference.objects import load_object_set, resolved_object_set
+    from model.inference.publish import PublishThresholds
     from model.offline.evaluate import evaluate
 
     from .calibrate import calibrate
@@ -433,9 +436,17 @@ def fit(
     if rep.get("version") != version:
         t0 = time.perf_counter()
         figures = {}
-        for masks in ("predicted", "true"):
+        # every detection, what pose_node publishes at its default thresholds, and the pose stage alone
+        for masks, publish in (("predicted", None), ("published", PublishThresholds()), ("true", None)):
             m = evaluate(
-                out, data, "val", work / f"val_{masks}", gt_masks=masks == "true", progress=False, min_visib_fract=0.3
+                out,
+                data,
+                "val",
+                work / f"val_{masks}",
+                gt_masks=masks == "true",
+                progress=False,
+                min_visib_fract=0.3,
+                publish=publish,
             )
             figures[masks] = {
                 "add_s_accuracy_0.1d": m["mean"]["add_s_accuracy_0.1d"],
@@ -444,6 +455,8 @@ def fit(
             }
         rep.update(version=version, figures=figures)
         state.add("report", time.perf_counter() - t0)
+    if quiet_node(rep["figures"]):
+        _say(QUIET_NODE)
     report = {
         "objects": str(objects),
         "names": names,
@@ -481,6 +494,21 @@ def _machine(device: str) -> str:
     return f"{cpu}, {os.cpu_count()} cores, trained on {dev}{gpu}"
 
 
+QUIET_NODE = (
+    "warning: at pose_node's default publish thresholds (min_seg_score, min_confidence, ...) few of this "
+    "checkpoint's detections are published: run fit again with more hours, or give the node masks "
+    "(use_external_mask)"
+)
+
+
+def quiet_node(figures: dict) -> bool:
+    """Whether what the node publishes scores under a quarter of what every detection scores (the fit's
+    validation figures): a first stage too unsure for the node's thresholds."""
+    every = figures["predicted"]["add_s_accuracy_0.1d"]
+    published = figures.get("published", {}).get("add_s_accuracy_0.1d")
+    return published is not None and every > 0 and published < 0.25 * every
+
+
 def report_markdown(r: dict) -> str:
     v = r["validation"]
     lines = [
@@ -502,15 +530,18 @@ def report_markdown(r: dict) -> str:
         "",
         "Validation split (the fit's generator, its own seed), mean ADD(-S) at 0.1 d, instances at least 30% visible:",
         "",
-        "| object | end to end | true masks |",
-        "|---|---|---|",
+        "| object | end to end, every detection | end to end, as pose_node publishes | true masks |",
+        "|---|---|---|---|",
     ]
+    pub = v.get("published", {"per_object": {}, "add_s_accuracy_0.1d": float("nan")})
+    fmt = lambda x: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"  # noqa: E731
     for name in r["names"]:
-        p, t = v["predicted"]["per_object"].get(name), v["true"]["per_object"].get(name)
-        fmt = lambda x: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"  # noqa: E731
-        lines.append(f"| {name} | {fmt(p)} | {fmt(t)} |")
+        p, n, t = (x["per_object"].get(name) for x in (v["predicted"], pub, v["true"]))
+        lines.append(f"| {name} | {fmt(p)} | {fmt(n)} | {fmt(t)} |")
     lines.append(
-        f"| **mean** | **{100 * v['predicted']['add_s_accuracy_0.1d']:.1f}%** | "
-        f"**{100 * v['true']['add_s_accuracy_0.1d']:.1f}%** |"
+        f"| **mean** | **{fmt(v['predicted']['add_s_accuracy_0.1d'])}** | **{fmt(pub['add_s_accuracy_0.1d'])}** | "
+        f"**{fmt(v['true']['add_s_accuracy_0.1d'])}** |"
     )
+    if quiet_node(v):
+        lines += ["", f"**{QUIET_NODE[0].upper() + QUIET_NODE[1:]}.**"]
     return "\n".join(lines) + "\n"

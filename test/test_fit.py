@@ -77,7 +77,7 @@ def test_fit_writes_a_checkpoint_the_node_loads_and_goes_on_where_it_stopped(tmp
     assert len((work / "calibrate" / "calib" / "detections.csv").read_text().splitlines()) > 5
     assert (out / "confidence.json").exists() == (report["calibration"]["error"] is None)
     assert (pipe.confidence is not None) == (report["calibration"]["error"] is None)
-    assert report["train_scenes"] == 2 and set(report["validation"]) == {"predicted", "true"}
+    assert report["train_scenes"] == 2 and set(report["validation"]) == {"predicted", "published", "true"}
     assert "| duck |" in (out / "fit_report.md").read_text()
     render_spent = state.spent("render")
 
@@ -123,3 +123,25 @@ def test_the_ycbv_suite_is_the_fits_generator_in_distribution_and_leaves_it_when
     assert shifted.depth_holes > cfg.synth["depth_holes"] and max(shifted.objects_per_scene) > 8
     assert {s.seed for s in suite.values()}.isdisjoint({cfg.seed, cfg.seed + 1, cfg.seed + 2})
     assert {s.role for s in suite.values()} == {"val", "test"}
+
+
+def test_the_report_warns_when_the_node_would_publish_little():
+    from rgbd_pose.fit import QUIET_NODE, quiet_node, report_markdown
+
+    def figures(every, published):
+        return {
+            "predicted": {"add_s_accuracy_0.1d": every, "per_object": {"a": every}},
+            "published": {"add_s_accuracy_0.1d": published, "per_object": {"a": published}},
+            "true": {"add_s_accuracy_0.1d": 0.9, "per_object": {"a": 0.9}},
+        }
+
+    assert quiet_node(figures(0.30, 0.0)) and quiet_node(figures(0.30, 0.07))
+    assert not quiet_node(figures(0.30, 0.25)) and not quiet_node(figures(0.0, 0.0))
+    report = {
+        "objects": "o.yaml", "names": ["a"], "budget_h": 1.0, "spent_h": {"train": 1.0}, "train_scenes": 1,
+        "images_per_scene": 1, "seg": {"chunks": 1}, "pose": {"chunks": 1, "best_chunk": 1},
+        "calibration": {"detections": 10, "right": 5, "covariance": False}, "validation": figures(0.3, 0.0),
+    }  # fmt: skip
+    md = report_markdown(report)
+    assert "| a | 30.0% | 0.0% | 90.0% |" in md and QUIET_NODE[1:] in md
+    assert QUIET_NODE[1:] not in report_markdown({**report, "validation": figures(0.3, 0.28)})
