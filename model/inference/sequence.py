@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .checkpoint import CheckpointObject
+from .confidence import project
 from .config import PipelineConfig
 from .instances import InstanceIds, box_iou, merge
 from .publish import PublishThresholds
@@ -120,10 +121,8 @@ EXPLAINED_IOU = 0.5  # an instance whose box overlaps a track's projected box of
 
 def projected_box(model_points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple:
     """The image box (x0, y0, x1, y1) of model points (M x 3) posed at (R, t), through K."""
-    p = model_points @ np.asarray(R).T + np.asarray(t)
-    z = np.maximum(p[:, 2], 1e-6)
-    u, v = K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]
-    return float(u.min()), float(v.min()), float(u.max()) + 1, float(v.max()) + 1
+    uv = project(model_points @ np.asarray(R).T + np.asarray(t), K)
+    return float(uv[:, 0].min()), float(uv[:, 1].min()), float(uv[:, 0].max()) + 1, float(uv[:, 1].max()) + 1
 
 
 def explained(instances: list, priors: list, model_points, K) -> tuple[list, list]:

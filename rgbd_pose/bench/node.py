@@ -52,8 +52,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
             )
 
         track = stream(5, "bench_stream_5obj_view", 1, 956)
-        frame_path, background = {"mode": "track", "background_detection": False}, {"mode": "track"}
-        background["background_detection"] = True
+        frame_path = {"mode": "track", "background_detection": False}
+        background = {"mode": "track", "background_detection": True}
         runs = [
             (1, {"mode": "detect"}, stream(1, "bench_stream_1obj", 10, 901), ""),
             (5, {"mode": "detect"}, stream(5, "bench_stream_5obj", 10, 905), ""),
@@ -121,7 +121,9 @@ def stream_scores(rec, data, objects: dict, symmetry_of) -> dict:
     by_name = {o.name: o.obj_id for o in objects.values()}
     score = SequenceScore(objects, symmetry_of)
     stamps = sorted(s for s in rec.detections if s in frame_of)
-    for stamp in [s for s in stamps if s >= stamps[0] + 1_000_000_000] if stamps else []:
+    for stamp in stamps:
+        if stamp < stamps[0] + 1_000_000_000:
+            continue
         gts = ds.gt(*frame_of[stamp])
         followed = []
         for name, msg in rec.poses.get(stamp, {}).items():
