@@ -163,6 +163,7 @@ class NodeHealth:
                 "frames_tracked",
                 "tracks_lost",
                 "background_detections",
+                "redetections_deferred",
                 "frames_depth_out_of_range",
             ),
             0,

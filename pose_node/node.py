@@ -428,6 +428,8 @@ class PoseNode(LifecycleNode):
         self.health.count("tracks_lost", len(out.lost))
         if out.merged:
             self.health.count("background_detections")
+        if out.deferred:
+            self.health.count("redetections_deferred")
         if out.depth_out_of_range:
             self.health.count("frames_depth_out_of_range")
         if out.detector_error is not None:  # the tracks went on; the frame itself was good

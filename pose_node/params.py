@@ -326,6 +326,14 @@ PARAMS: tuple[Param, ...] = (
         range=(0.05, 3600.0),
     ),
     Param(
+        "redetect_still_period_s",
+        10.0,
+        "mode track: while nothing changed since the period began (every held track within 1 cm and 15 deg of "
+        "where it was, the depth outside their boxes within 2 cm + 1 cm per metre), a re-detection waits this long "
+        "[s] instead of redetect_period_s; redetect_period_s or less: every redetect_period_s (docs/tracking.md)",
+        range=(0.05, 3600.0),
+    ),
+    Param(
         "redetect_untracked_only",
         True,
         "mode track: a re-detection poses only the instances that no held track explains (its object, boxes "
@@ -600,6 +608,7 @@ def sequence_settings(get) -> SequenceSettings:
         id_grace_s=get("id_grace_s"),
         max_instances=get("max_instances"),
         redetect_untracked_only=get("redetect_untracked_only"),
+        redetect_still_period_s=get("redetect_still_period_s"),
         track=track_config(get),
         pipeline=pipeline_config(get),
         publish=publish_thresholds(get),

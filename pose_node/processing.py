@@ -22,7 +22,7 @@ import os
 import re
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -89,6 +89,7 @@ class Outcome:
     merged: bool = False
     detector_error: str | None = None  # that detection failed: why (the tracks went on)
     depth_out_of_range: int = 0  # measured depth pixels outside [1 mm, max_depth_m], made invalid
+    deferred: bool = False  # a re-detection was due by redetect_period_s, deferred: nothing had changed
 
 
 class FrameProcessor:
@@ -250,9 +251,10 @@ class FrameProcessor:
             held, lost = seq.follow(work.depth_m, work.K, s)
             if held and self._background_on():
                 return self._tracked_with_background(frame, work, stamp_s, held, lost, t0, t_decode, s)
-            step = seq.tracked_step(held, lost, stamp_s, s)
+            deferred = seq.deferred
+            step = seq.tracked_step(held, lost, stamp_s, s, work.depth_m, work.K)
             if step is not None:
-                return self._outcome(frame, work, step, t0, t_decode)
+                return replace(self._outcome(frame, work, step, t0, t_decode), deferred=seq.deferred > deferred)
             check()
         # the whole pipeline on this frame: the first, one after a reset or a stamp that went back, mode detect,
         # every track lost, or (background_detection off) a track lost or redetect_period_s passed
@@ -267,7 +269,7 @@ class FrameProcessor:
 
     def _tracked_with_background(self, frame, work, stamp_s, held, lost, t0, t_decode, s) -> Outcome:
         """A tracked frame beside the background detector: merge the detection it finished, if any, and hand it
-        this frame when one is due (redetect_period_s since the last, or a track lost since)."""
+        this frame when one is due (a track lost since the last, or ``redetection_due``: its period)."""
         bg, seq = self._background, self.sequence
         done = bg.take()
         tracks, skipped, error = [x for _, x in held], [], None
@@ -277,14 +279,27 @@ class FrameProcessor:
             tracks, skipped = seq.merge_detections(done.detections, done.job.held, held, s), done.skipped
             seq.detected_s = done.job.stamp_s
             seq.requested_s = stamp_s  # the next one a period after this result: the detector is not kept busy
-        due = seq.want_detection or stamp_s - seq.requested_s >= s.redetect_period_s
+            seq.reference = None  # the scene to compare with: this frame's, with the merged tracks
+        deferred = seq.deferred
+        due = seq.want_detection or seq.redetection_due(seq.requested_s, stamp_s, work.depth_m, work.K, tracks, s)
         if due and bg.submit(Job(work.rgb, work.depth_m, work.K, stamp_s, held)):
             seq.requested_s, seq.want_detection = stamp_s, False
         t1 = time.perf_counter()
         objects = seq.finish(tracks, stamp_s, s)
         merged = done is not None and error is None
         return Outcome(
-            frame, objects, skipped, len(tracks), t_decode, t1 - t0 - t_decode, work.scale, True, lost, merged, error
+            frame,
+            objects,
+            skipped,
+            len(tracks),
+            t_decode,
+            t1 - t0 - t_decode,
+            work.scale,
+            True,
+            lost,
+            merged,
+            error,
+            deferred=seq.deferred > deferred,
         )
 
     def _background_on(self) -> bool:

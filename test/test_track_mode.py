@@ -23,6 +23,8 @@ def frame(tmp_path_factory):
 
 
 def _processor(thresholds=OPEN, **params):
+    # every frame here is the same view: without the still gate (scene_change), so that the period alone decides
+    params.setdefault("redetect_still_period_s", params.get("redetect_period_s", 2.0))
     get = default_params({"checkpoint": str(demo_checkpoint()), "device": "cpu", **thresholds, **params})
     return FrameProcessor(get)
 

@@ -394,8 +394,10 @@ def test_evaluate_scores_a_sequence_in_track_mode(tmp_path):
     assert track["instances"] > 0 and track["mean"]["add_s_accuracy_0.1d"] > 0.3
     assert "mode track: 3 tracked" in (tmp_path / "track" / "metrics.md").read_text()
     # at 10 Hz with a 0.15 s period: frame 0 detected, 1 and 2 followed (the period counts from frame 1, the
-    # first after the detection), 3 detected again, 0.2 s after frame 1; at 30 Hz all three are followed
-    often = sequence_settings(default_params({"mode": "track", "min_confidence": 0.0, "redetect_period_s": 0.15}))
+    # first after the detection), 3 detected again, 0.2 s after frame 1; at 30 Hz all three are followed. The
+    # still gate off (redetect_still_period_s as short): the orbit moves the camera less in 0.2 s than it asks
+    params = {"mode": "track", "min_confidence": 0.0, "redetect_period_s": 0.15, "redetect_still_period_s": 0.15}
+    often = sequence_settings(default_params(params))
     again = evaluate(
         resolve_checkpoint(), data, "train", tmp_path / "again", progress=False, sequence=often, frame_rate_hz=10.0
     )

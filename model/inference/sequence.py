@@ -8,13 +8,13 @@ a detection follows the tracks on the new depth (``PosePipeline.track``: ICP fro
 moved by the common motion, no networks) instead of detecting again. The whole pipeline runs on
 the first frame, when a track is lost (on that same frame, so none is skipped), after a reset,
 when the stamps go back, and when ``redetect_period_s`` has passed since the frame after the last
-detection. A
-re-detection poses the instances that no track explains (``explained``; with
-``redetect_untracked_only``, else every one) with the tracks' poses as priors in its verification; the
-tracks it explains go on as they are. ``instances.merge`` decides
-per detection: the track keeps its pose where its own fitted best or the two agree, is corrected
-where the detection fitted better, and a new instance starts from the canonical symmetric
-equivalent (symmetry.py). A detector beside the frame path (pose_node/background.py) uses the same
+detection, unless nothing changed since that frame (scene_change.Reference: the held tracks and the
+depth outside them; ``redetection_due``): then it waits for ``redetect_still_period_s``. A re-detection
+poses the instances that no track explains (``explained``; with ``redetect_untracked_only``, else every
+one) with the tracks' poses as priors in its verification; the tracks it explains go on as they are.
+``instances.merge`` decides per detection: the track keeps its pose where its own fitted best or the two
+agree, is corrected where the detection fitted better, and a new instance starts from the canonical
+symmetric equivalent (symmetry.py). A detector beside the frame path (pose_node/background.py) uses the same
 pieces: ``Request``/``detect``, ``merge_detections``, ``finish``.
 """
 
@@ -31,6 +31,7 @@ from .config import PipelineConfig
 from .instances import InstanceIds, box_iou, merge
 from .publish import PublishThresholds
 from .results import most_confident_first
+from .scene_change import Reference
 from .tracker import CommonMotion, TrackConfig, box_corners
 
 MODES = ("track", "detect")  # the first: pose_node's default
@@ -165,6 +166,7 @@ class SequenceSettings:
     id_grace_s: float = 1.0
     max_instances: int = 20
     redetect_untracked_only: bool = True
+    redetect_still_period_s: float = 10.0
     track: TrackConfig = field(default_factory=TrackConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     publish: PublishThresholds = field(default_factory=PublishThresholds)
@@ -201,11 +203,42 @@ class FrameSequence:
         self.motion = CommonMotion()  # the tracks' common motion, predicted for the next frame
         self._corners = [box_corners(m.numpy()) for m in pipeline.model_points or []]  # per object
         self.lost_tracks: list = []  # the last poses of tracks lost lately (a re-found one keeps its equivalent)
+        # the scene at the start of the period (scene_change): while it did not change, a re-detection waits for
+        # redetect_still_period_s; checked_s: the last time it was compared
+        self.reference: Reference | None = None
+        self.checked_s: float | None = None
+        self.deferred = 0  # re-detections deferred so far: nothing had changed
+        self.last_change: str | None = None  # what the last comparison found changed
 
     def reset(self) -> None:
         """Forget every track: the next frame is detected."""
         self.tracks, self.track_keys, self.detected_s, self.lost_tracks = [], [], None, []
-        self.since_s = None
+        self.since_s = self.reference = None
+
+    def redetection_due(self, clock_s: float, stamp_s: float, depth_m, K, tracks: list, s: SequenceSettings) -> bool:
+        """Whether a re-detection is due on this frame, ``clock_s`` the start of the period: redetect_period_s
+        has passed, and the scene changed since the reference (scene_change.Reference, of the period's first
+        frame or, beside a background detector, of the frame that merged its result: the held tracks, the depth
+        outside them; compared once a period) or redetect_still_period_s has passed too.
+        Without a depth (``depth_m`` None) or with redetect_still_period_s <= redetect_period_s, the period
+        alone. ``tracks``: the Detections held on this frame."""
+        gate = depth_m is not None and bool(self._corners) and s.redetect_still_period_s > s.redetect_period_s
+        if gate and self.reference is None:
+            self.reference, self.checked_s = Reference.capture(depth_m, tracks), stamp_s
+        if stamp_s - clock_s < s.redetect_period_s:
+            return False
+        if not gate or stamp_s - clock_s >= s.redetect_still_period_s:
+            return True
+        if stamp_s - self.checked_s < s.redetect_period_s:
+            return False  # compared less than a period ago: nothing had changed
+        K = np.asarray(K, dtype=np.float64)
+        points = self.pipeline.model_points
+        boxes = [projected_box(points[d.class_idx].numpy(), d.R_m2c, d.t_m2c, K) for d in tracks]
+        self.checked_s = stamp_s
+        self.last_change = self.reference.changed(depth_m, tracks, boxes, self.pipeline.symmetry_of)
+        if self.last_change is None:
+            self.deferred += 1
+        return self.last_change is not None
 
     def can_track(self, stamp_s: float, external_mask: bool, s: SequenceSettings) -> bool:
         """Whether this frame's tracks are followed: mode track, tracks to follow, stamps that did not go back
@@ -260,13 +293,14 @@ class FrameSequence:
         self.track_keys = [(r.name, i) for r in objects for i in r.ids] if track else []
         return objects
 
-    def tracked_step(self, held, lost, stamp_s: float, s: SequenceSettings) -> Step | None:
-        """The frame as tracked when no detection is due (tracks held, none lost, redetect_period_s not over);
-        None when it must be detected."""
+    def tracked_step(self, held, lost, stamp_s: float, s: SequenceSettings, depth_m=None, K=None) -> Step | None:
+        """The frame as tracked when no detection is due (tracks held, none lost, no re-detection due:
+        ``redetection_due``, given the frame's depth and intrinsics); None when it must be detected."""
         if self.since_s is None:
-            self.since_s = stamp_s
-        if held and not lost and stamp_s - self.since_s < s.redetect_period_s:
-            return Step(self.finish([x for _, x in held], stamp_s, s), [], len(held), True, lost)
+            self.since_s, self.reference = stamp_s, None
+        tracks = [x for _, x in held]
+        if held and not lost and not self.redetection_due(self.since_s, stamp_s, depth_m, K, tracks, s):
+            return Step(self.finish(tracks, stamp_s, s), [], len(held), True, lost)
         return None
 
     def detected_step(
@@ -279,7 +313,7 @@ class FrameSequence:
         if s.mode == "track":
             detections = self.merge_detections(detections, held, held, s)
             self.detected_s = self.requested_s = stamp_s
-            self.since_s = None
+            self.since_s = self.reference = None
             self.want_detection = False
         return Step(self.finish(detections, stamp_s, s), skipped, len(detections), False, lost)
 
@@ -288,7 +322,7 @@ class FrameSequence:
         held, lost = [], []
         if self.can_track(stamp_s, instances is not None, s):
             held, lost = self.follow(depth_m, K, s)
-            tracked = self.tracked_step(held, lost, stamp_s, s)
+            tracked = self.tracked_step(held, lost, stamp_s, s, depth_m, K)
             if tracked is not None:
                 return tracked
             if check is not None:

@@ -255,7 +255,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     params = dict(args.param or [])
     scored = ("pipeline.", "publish.", "track.")
-    stream = {"mode", "redetect_period_s", "id_gate", "id_grace_s", "max_instances"}
+    stream = {
+        *("mode", "redetect_period_s", "redetect_still_period_s", "redetect_untracked_only"),
+        *("id_gate", "id_grace_s", "max_instances"),
+    }
     unused = sorted(
         k for k in params if k in BY_NAME and k not in stream and not (BY_NAME[k].sets or "").startswith(scored)
     )
