@@ -85,6 +85,18 @@ def test_loader_batches_instances_of_different_sizes(synth_root):
     assert batch["model_points"].shape == (4, 500, 3)
 
 
+def test_an_instance_without_depth_pixels_gives_its_place_to_the_next(synth_root):
+    """The ground-truth info can count pixels that the stored depth lacks: such an item gives the next usable
+    one instead of stopping the training run (an empty mask raised in make_pose_input)."""
+    ds = PoseSamples(synth_root, "train", OBJ_IDS, n_points=64, crop_size=64)
+    scene_id, im_id, k = ds.items[0]
+    frame = ds.ds.frame(scene_id, im_id)
+    hole = ds.ds.mask(scene_id, im_id, k, visible=True)
+    ds._frame_cache[(scene_id, im_id)] = replace(frame, depth_m=np.where(hole, 0.0, frame.depth_m))
+    first, nxt = ds[0], ds[1]
+    assert first["obj_id"] == nxt["obj_id"] and torch.equal(first["t_gt"], nxt["t_gt"])
+
+
 class FixedSegmenter(torch.nn.Module):
     """A stand-in segmentation network that returns logits for given label images."""
 

@@ -200,11 +200,23 @@ class PoseSamples(Dataset):
         self._epoch = epoch
 
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        """Item ``idx``; when its instance has no pixel with depth in its image (its ground-truth info counted
+        pixels the stored depth does not have), the next item that has, so that a long training run does not
+        stop on one bad instance."""
+        for step in range(len(self.items)):
+            sample = self._sample((idx + step) % len(self.items))
+            if sample is not None:
+                return sample
+        raise ValueError("PoseSamples: no instance has pixels with depth")
+
+    def _sample(self, idx: int) -> dict[str, torch.Tensor] | None:
         scene_id, im_id, k = self.items[idx]
         rng = np.random.default_rng([self.seed, self._epoch, idx])
         frame = self._frame(scene_id, im_id)
         g = self.ds.gt(scene_id, im_id)[k]
         mask = self.ds.mask(scene_id, im_id, k, visible=True) & (frame.depth_m > 0)
+        if mask.sum() < 2:
+            return None
         rgb, depth = frame.rgb, frame.depth_m
         aug = self.augment
         t = g.t_m2c.astype(np.float32)
