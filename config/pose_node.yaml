@@ -129,7 +129,7 @@
     depth_proposal_min_objectness: 0.5
     # instance ids: a published instance continues the last frames' instance of its object whose centre is within this many object diameters; ~/<object>/pose follows one id while it is published
     id_gate: 0.5
-    # instance ids: an instance unseen for longer than this [s] is forgotten (it comes back with a new id)
+    # instance ids: an instance missing from the processed frames for longer than this [s] is forgotten (it comes back with a new id); a gap between two processed frames does not count
     id_grace_s: 1.0
     # on demand: process only the frames that ~/estimate (std_srvs/Trigger) calls ask for, the next synchronised one after each call; false = every frame, and a call answers with the next one
     trigger_mode: false

@@ -411,7 +411,8 @@ PARAMS: tuple[Param, ...] = (
     Param(
         "id_grace_s",
         1.0,
-        "instance ids: an instance unseen for longer than this [s] is forgotten (it comes back with a new id)",
+        "instance ids: an instance missing from the processed frames for longer than this [s] is forgotten (it "
+        "comes back with a new id); a gap between two processed frames does not count",
         range=(0.0, 3600.0),
     ),
     Param(

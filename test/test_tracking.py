@@ -29,8 +29,11 @@ def test_a_moved_instance_a_short_absence_and_a_long_one():
     (a,) = ids.assign("duck", [c], 0.0, GATE, GRACE)
     assert ids.assign("duck", [c + np.array([0.2, 0, 0])], 0.1, GATE, GRACE) != [a]  # beyond the gate: another instance
     assert ids.assign("duck", [c], 0.6, GATE, GRACE) == [a]  # back within the grace period: the same id
+    assert ids.assign("duck", [], 0.7, GATE, GRACE) == []  # a frame without it
     (b,) = ids.assign("duck", [c], 3.0, GATE, GRACE)
-    assert b != a  # gone for 2.4 s > 1 s: a new instance
+    assert b != a  # missing from the frames for 2.3 s > 1 s: a new instance
+    # no frame for 2 s (a detection that took that long), then the same instance: the same id
+    assert ids.assign("duck", [c], 5.0, GATE, GRACE) == [b]
     assert ids.assign("duck", [c], 0.5, GATE, GRACE) != [b]  # stamps jumped back: forgotten
     assert ids.assign("mug", [c], 0.5, GATE, GRACE) == [0]  # ids count per object
 

@@ -5,9 +5,11 @@ within ``gate_m``: the pairs are taken greedily by the cost ``distance / gate_m 
 (the image boxes of the detection and of the instance's last sighting, when given), each instance
 once; so of two instances at a similar distance, the one whose box overlaps more wins (two mugs side
 by side whose centres were voted a few centimetres off). A detection without such an instance gets a
-new id. An instance unseen for longer than ``grace_s`` is forgotten, and so is every instance of
-an object when the stamps jump back (a camera restart or a replayed bag). ``~/<object>/pose`` follows
-one id: the one it followed while that is still published, else the most confident one.
+new id. An instance missing from the frames for longer than ``grace_s`` (from the first frame that
+did not show it: a gap between two frames, such as a detection that took longer, does not count) is
+forgotten, and so is every instance of an object when the stamps jump back (a camera restart or a
+replayed bag). ``~/<object>/pose`` follows one id: the one it followed while that is still published,
+else the most confident one.
 
 ``merge`` brings a detection of an earlier frame onto the tracks of this one (mode track). No rclpy.
 """
@@ -27,6 +29,7 @@ class _Instance:
     centre: np.ndarray  # (3,) [m], camera frame, at its last sighting
     seen_s: float  # stamp of its last sighting [s]
     box: tuple | None = None  # its image box (x0, y0, x1, y1) at its last sighting
+    missed_s: float | None = None  # stamp of the first frame since that did not show it
 
 
 def box_iou(a, b) -> float:
@@ -58,12 +61,12 @@ class InstanceIds:
         boxes: list[tuple] | None = None,
     ) -> list[int]:
         """The ids of one frame's published instances of object ``name`` (``centres``: their t_m2c [m];
-        ``boxes``: their image boxes, for the overlap term)."""
+        ``boxes``: their image boxes, for the overlap term). Called on every frame, also with no instance."""
         boxes = boxes if boxes is not None else [None] * len(centres)
         known = self._instances.get(name, [])
         if known and stamp_s < max(k.seen_s for k in known) - grace_s:
             known = []  # stamps went back: another stream, not the instances seen before
-        known = [k for k in known if stamp_s - k.seen_s <= grace_s]
+        known = [k for k in known if k.missed_s is None or stamp_s - k.missed_s <= grace_s]
         pairs = []
         for i, c in enumerate(centres):
             for j, k in enumerate(known):
@@ -85,7 +88,10 @@ class InstanceIds:
             ids[i]: _Instance(ids[i], np.asarray(centres[i], dtype=np.float64), stamp_s, boxes[i])
             for i in range(len(ids))
         }
-        self._instances[name] = [*seen.values(), *(k for j, k in enumerate(known) if j not in taken)]
+        missed = [k for j, k in enumerate(known) if j not in taken]
+        for k in missed:
+            k.missed_s = stamp_s if k.missed_s is None else k.missed_s
+        self._instances[name] = [*seen.values(), *missed]
         return ids
 
     def follow(self, name: str, ids: list[int]) -> int | None:
