@@ -191,13 +191,16 @@ def depth_to_metres(msg: Image, max_m: float = float("inf")) -> np.ndarray:
     return depth_in_metres(msg, max_m).depth_m
 
 
-def depth_valid_pixels(msg: Image, max_m: float = float("inf")) -> int:
+def depth_valid_pixels(msg: Image, max_m: float = float("inf"), stride: int = 1) -> int:
     """How many pixels of depth image ``msg`` are valid depth (in [MIN_DEPTH_M, ``max_m``]): one vectorised
     comparison over the message's bytes, no copy for native byte order (for a subscription callback).
+    ``stride`` > 1: of the pixels on every stride-th row and column only, a lower bound of the count that
+    costs 1 / stride^2 as much.
 
     Raises the errors of :func:`depth_in_metres`.
     """
-    return int(np.count_nonzero(_in_range(_depth_raw(msg), msg.encoding, max_m)))
+    raw = _depth_raw(msg)
+    return int(np.count_nonzero(_in_range(raw[::stride, ::stride] if stride > 1 else raw, msg.encoding, max_m)))
 
 
 class RGBD(NamedTuple):

@@ -170,7 +170,12 @@ class FrameProcessor:
         self.check_size(role, msg)
         check_image(msg, role)
         if role == "depth":
-            self._check_valid_depth(depth_valid_pixels(msg, self.get("max_depth_m")), msg)
+            # every frame of the stream arrives here: a count on every 4th row and column, a lower bound, is
+            # enough almost always; the whole count only where that is short of the limits
+            max_m, pixels = self.get("max_depth_m"), int(msg.width) * int(msg.height)
+            need = max(self.get("min_points"), self.get("min_valid_depth_fraction") * pixels)
+            if depth_valid_pixels(msg, max_m, stride=4) < need:
+                self._check_valid_depth(depth_valid_pixels(msg, max_m), msg)
 
     def _check_valid_depth(self, valid: int, msg) -> None:
         """InputProblem no_valid_depth when fewer than min_points pixels, or fewer than min_valid_depth_fraction of

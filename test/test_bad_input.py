@@ -100,6 +100,8 @@ def test_depth_out_of_range_is_invalid_counted_and_warns_nothing():
         warnings.simplefilter("error")
         d = depth_in_metres(numpy_to_image(raw, "32FC1"), max_m=4.0)
         assert depth_valid_pixels(numpy_to_image(raw, "32FC1"), 4.0) == 2
+        # on every 2nd row and column (0.75 m at column 8 is on it, MIN_DEPTH_M at 9 is not): a lower bound
+        assert depth_valid_pixels(numpy_to_image(raw, "32FC1"), 4.0, stride=2) == 1
         swapped = depth_in_metres(numpy_to_image(raw, "32FC1", is_bigendian=True), max_m=4.0)
     np.testing.assert_array_equal(d.depth_m, np.array([[0, 0, 0, 0, 0, 0, 0, 0, 0.75, MIN_DEPTH_M]], np.float32))
     assert d.out_of_range == 4  # -0.5, 1e-40, 1e9, 5 m; NaN, +-inf and 0 are "no return", not out of range

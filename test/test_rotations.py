@@ -251,3 +251,8 @@ def test_matrix_to_rotvec_matches_scipy_including_zero_and_near_half_turns():
     w = torch.cat([w, torch.zeros(1, 3), torch.tensor([[0.0, 0.0, math.pi - 1e-6]])])
     R = torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix())
     torch.testing.assert_close(matrix_to_rotvec(R), w, atol=1e-9, rtol=0)
+    # a batch without a near half turn takes the skew part and the trace: the same vectors, tiny angles included
+    small = w.norm(dim=-1) < 2.6
+    tiny = torch.tensor([[1e-9, -2e-9, 0.5e-9], [1e-5, 0.0, 0.0]], dtype=torch.float64)
+    R_small = torch.cat([R[small], torch.from_numpy(Rotation.from_rotvec(tiny.numpy()).as_matrix())])
+    torch.testing.assert_close(matrix_to_rotvec(R_small), torch.cat([w[small], tiny]), atol=1e-9, rtol=0)

@@ -133,11 +133,21 @@ def rotvec_to_matrix(w: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_to_rotvec(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors [rad, axis x angle], angle in [0, pi]."""
-    q = matrix_to_quaternion(R)  # w >= 0
-    v = q[..., 1:]
-    s = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    return v * (2.0 * torch.atan2(s, q[..., :1]) / s.clamp(min=1e-12))
+    """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors [rad, axis x angle], angle in [0, pi].
+
+    From the skew part (sin(angle) x axis) and the trace (cos(angle)): a few operations, exact from 0 to
+    well past a right angle; where any angle is near a half turn (cos < -0.9), whose skew part vanishes,
+    by the quaternion (Shepperd) for all."""
+    _check_matrix(R)
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True) - 1.0) / 2.0
+    if bool((cos < -0.9).any()):
+        q = matrix_to_quaternion(R)  # w >= 0
+        v = q[..., 1:]
+        s = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+        return v * (2.0 * torch.atan2(s, q[..., :1]) / s.clamp(min=1e-12))
+    v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1) / 2.0
+    s = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # sin(angle)
+    return v * (torch.atan2(s, cos) / s.clamp(min=1e-12))
 
 
 def geodesic_angle(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:

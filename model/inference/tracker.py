@@ -81,39 +81,43 @@ class TrackResult:
     lost: str | None  # why the track is lost, or None
 
 
+def _projected(K: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
+    """Every track's model points posed (n x M x 3) and projected: u, v (n x M), in front of the camera (n x M)."""
+    posed = model @ R.transpose(1, 2) + t[:, None]
+    z = posed[..., 2].clamp(min=1e-6)
+    u = K[0, 0] * posed[..., 0] / z + K[0, 2]
+    v = K[1, 1] * posed[..., 1] / z + K[1, 2]
+    return posed, u, v, posed[..., 2] > 1e-6
+
+
 def region_candidates(
-    depth: torch.Tensor, K: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor, cfg: TrackConfig,
-    spacing_m: float,
+    depth: torch.Tensor, K: torch.Tensor, u: torch.Tensor, v: torch.Tensor, bounds: list, cfg: TrackConfig,
+    spacing_px: float,
 ) -> torch.Tensor:  # fmt: skip
     """The depth points (P x 3 [m], camera frame) of one track's region (module docstring, step 1) before the
-    surface gate: the silhouette of the posed model, grown, within its depth range, on a fixed pixel grid;
-    ``spacing_m``: the model points' spacing (refine.point_spacing)."""
+    surface gate: the silhouette of the posed model (its points in front of the camera projected at ``u``,
+    ``v``), grown, within its depth range, on a fixed pixel grid. ``bounds``: (u min, v min, u max, v max) of
+    those points, and (z min, z max) of all; ``spacing_px``: the model points' spacing (refine.point_spacing)
+    in pixels at z min."""
     H, W = depth.shape
-    posed = model @ R.T + t
-    z = posed[:, 2].clamp(min=1e-6)
-    u = K[0, 0] * posed[:, 0] / z + K[0, 2]
-    v = K[1, 1] * posed[:, 1] / z + K[1, 2]
-    ok = posed[:, 2] > 1e-6
     none = depth.new_zeros((0, 3))
-    if not bool(ok.any()):
-        return none
+    umin, vmin, umax, vmax, zmin, zmax = bounds
     grow = 4 * cfg.margin_px + 16  # room for the silhouette's growth
-    u0 = max(0, int(u[ok].min()) - grow)
-    v0 = max(0, int(v[ok].min()) - grow)
-    u1 = min(W, int(u[ok].max()) + grow + 1)
-    v1 = min(H, int(v[ok].max()) + grow + 1)
+    u0 = max(0, int(umin) - grow)
+    v0 = max(0, int(vmin) - grow)
+    u1 = min(W, int(umax) + grow + 1)
+    v1 = min(H, int(vmax) + grow + 1)
     if u1 <= u0 or v1 <= v0:
         return none
     d = depth[v0:v1, u0:u1]
     # the silhouette: the projected points, each grown by about their spacing in pixels
-    spacing_px = float(K[0, 0]) * spacing_m / max(float(posed[:, 2].min()), 1e-3)
     r = math.ceil(spacing_px) + cfg.margin_px
     sil = torch.zeros((v1 - v0, u1 - u0), dtype=depth.dtype, device=depth.device)
-    ui = (u[ok].round().long() - u0).clamp(0, u1 - u0 - 1)
-    vi = (v[ok].round().long() - v0).clamp(0, v1 - v0 - 1)
+    ui = (u.round().long() - u0).clamp(0, u1 - u0 - 1)
+    vi = (v.round().long() - v0).clamp(0, v1 - v0 - 1)
     sil[vi, ui] = 1.0
     sil = grown(sil, r)
-    near_z = sil & (d > 0) & (d > posed[:, 2].min() - cfg.surface_gate) & (d < posed[:, 2].max() + cfg.surface_gate)
+    near_z = sil & (d > 0) & (d > zmin - cfg.surface_gate) & (d < zmax + cfg.surface_gate)
     # a fixed grid of pixels (every s-th column and row of the image), so that noise that moves the region's
     # edge by a pixel does not change which points the rest of it gives: steadier poses from frame to frame
     s = max(1, math.ceil(math.sqrt(float(near_z.sum()) / cfg.n_points)))
@@ -139,7 +143,20 @@ def region_points(
     """Per track i (``models[i]`` posed at R[i], t[i]): its observed points (P x 3 [m], camera frame; module
     docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: each track's object's
     nearest-point grid (nearest.py), queried for every track at once; else every distance is computed."""
-    cands = [region_candidates(depth, K, models[i], R[i], t[i], cfg, float(spacing[i])) for i in range(len(models))]
+    # every track's projection at once, and its bounds in one read (one sync, not a few per track)
+    posed, u, v, ok = _projected(K, torch.stack(models), R, t)
+    inf = torch.full_like(u, math.inf)
+    z = posed[..., 2]
+    uv_lo = [torch.where(ok, x, inf).min(1).values for x in (u, v)]
+    uv_hi = [torch.where(ok, x, -inf).max(1).values for x in (u, v)]
+    bounds = torch.stack([*uv_lo, *uv_hi, z.min(1).values, z.max(1).values, ok.any(1).to(z.dtype)], -1).tolist()
+    fx, spacing_m = float(K[0, 0]), spacing.tolist()
+    cands = [
+        region_candidates(depth, K, u[i][ok[i]], v[i][ok[i]], b[:6], cfg, fx * spacing_m[i] / max(b[4], 1e-3))
+        if b[6]
+        else depth.new_zeros((0, 3))
+        for i, b in enumerate(bounds)
+    ]
     if grids:
         points, _ = _padded(cands, depth)
         dists = list(GridBatch(grids).query(points, R, t)[0])
