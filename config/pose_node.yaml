@@ -15,6 +15,8 @@
     device: "auto"
     # CPU threads for torch; 0 = one fewer than the CPU cores (at least 1), so that the executor's callbacks and the middleware keep a core (docs/benchmarks.md) (read at configure)
     torch_threads: 0
+    # configure: one detection of a made-up frame, so that the first frame does not pay the first calls' one-time costs (~0.9 s on 2 CPU cores); the background detector's process does the same (read at configure)
+    warm_up: true
     # network precision: fp32, or bf16 / fp16 autocast (fp16: CUDA only); voting, ICP and poses stay fp32 (read at configure)
     precision: "fp32"
     # run the networks' convolutions in NHWC layout (read at configure)

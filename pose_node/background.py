@@ -254,6 +254,7 @@ def _detector_main(conn: Connection) -> None:
 
         torch.set_num_threads(max(1, int(spec.threads)))
         pipeline = PosePipeline.from_checkpoint(spec.checkpoint, spec.config, spec.device, spec.options)
+        pipeline.warm_up()  # its first detection is as fast as the next ones
     except Exception as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return

@@ -73,6 +73,13 @@ PARAMS: tuple[Param, ...] = (
         range=(0, 256),
         read_only=True,
     ),
+    Param(
+        "warm_up",
+        True,
+        "configure: one detection of a made-up frame, so that the first frame does not pay the first calls' "
+        "one-time costs (~0.9 s on 2 CPU cores); the background detector's process does the same",
+        read_only=True,
+    ),
     _from(
         "inference.precision",
         "precision",

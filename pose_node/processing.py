@@ -139,6 +139,8 @@ class FrameProcessor:
         self._background = None  # background.BackgroundDetector, started by the first frame that needs it
         self._detector_process = None  # background.DetectorProcess (detector_process), started on first use
         self.device = device
+        if get("warm_up"):  # the first calls' one-time costs now, not on the first frame
+            self.pipeline.warm_up()
         if get("mode") == "track":  # the tracks' nearest-point grids now, not on the first tracked frame
             self.pipeline.tracking_grids(sorted(c - 1 for c in self.wanted_classes), track_config(get))
             if get("background_detection") and get("detector_process"):  # loaded before the first frame

@@ -89,3 +89,18 @@ def test_cuda_pipeline_matches_cpu(frame, options):
     assert len(ref) == len(got) and seg
     dt = [np.linalg.norm(a.t_m2c - b.t_m2c) for a, b in zip(ref, got, strict=True)]
     assert np.median(dt) < (5e-4 if not options else 0.002), dt  # fp32 on CUDA: TF32 convolutions
+
+
+def test_warm_up_detects_a_made_up_frame_and_changes_nothing(frame):
+    """pose_node's configure step (``warm_up``): the poses of a real frame afterwards are those without it."""
+    cold, warm = pipeline(), pipeline()
+    before = dict(warm.last_timings)
+    assert warm.warm_up() > 0 and warm.last_timings == before
+    (a, seg_a), (b, seg_b) = run(cold, frame), run(warm, frame)
+    assert len(a) == len(b) >= 3 and [i.box for i in seg_a] == [i.box for i in seg_b]
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x.t_m2c, y.t_m2c, atol=1e-6)
+        np.testing.assert_allclose(x.R_m2c, y.R_m2c, atol=1e-5)
+    # a pipeline of external masks (no segmentation network) warms up its pose stage alone
+    warm.seg_net = None
+    assert warm.warm_up() > 0

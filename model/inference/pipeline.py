@@ -283,6 +283,26 @@ class PosePipeline:
             t0 = self._lap("refine", t0, check)
         return self._score(crops, pred, votes, verified, depth_m, K, cfg, t0), crops.skipped
 
+    def warm_up(self, height: int = 480, width: int = 640) -> float:
+        """One detection of a made-up frame (a box on a tilted table, seen at 600 px focal length), so that the
+        first calls' one-time costs (lazy imports inside torch, the allocator's first blocks, on CUDA its
+        kernel choices: ~0.9 s on 2 CPU cores) are paid now and not by the first frame. Returns its seconds;
+        ``last_timings`` is left as it was."""
+        t0, timings = time.perf_counter(), dict(self.last_timings)
+        K = np.array([[600.0, 0.0, width / 2], [0.0, 600.0, height / 2], [0.0, 0.0, 1.0]])
+        depth = np.repeat(np.linspace(0.6, 0.9, height, dtype=np.float32)[:, None], width, axis=1)
+        y0, x0 = height // 2 - 40, width // 2 - 40
+        depth[y0 : y0 + 80, x0 : x0 + 80] -= 0.05
+        rgb = np.full((height, width, 3), 128, np.uint8)
+        rgb[y0 : y0 + 80, x0 : x0 + 80] = (200, 60, 40)
+        if self.seg_net is not None:
+            self.segment(rgb, depth, K)
+        mask = np.zeros((height, width), bool)
+        mask[y0 : y0 + 80, x0 : x0 + 80] = True
+        self.estimate(rgb, depth, K, instances=[Instance(1, mask, (x0, y0, x0 + 80, y0 + 80), 1.0, int(mask.sum()))])
+        self.last_timings = timings
+        return time.perf_counter() - t0
+
     def _score(self, crops, pred, votes, verified, depth_m, K, cfg: PipelineConfig, t0: float) -> list[Detection]:
         """The score stage: Detections with covariance, confidence and alternatives (score.py); of a SegNet
         instance and a depth segment of one object, the surer."""
