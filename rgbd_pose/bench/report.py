@@ -22,7 +22,8 @@ def to_markdown(results: dict) -> str:
     if tracking:
         lines += [
             "",
-            "| Tracking case | split | frames (tracked) | tracks | tracks lost | frame p50 [ms] | jitter p50 [mm, deg] "
+            "| Tracking case | split | frames (tracked) | tracks | tracks lost (re-detections deferred) "
+            "| frame p50 [ms] | jitter p50 [mm, deg] "
             "| flips | other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall "
             "| instances steady (id changes) | tracked frame p50 [ms]: decode, region, ICP, checks, all tracks |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -39,7 +40,7 @@ def to_markdown(results: dict) -> str:
             )
             lines.append(
                 f"| {case} | {r.get('split', 'tuning')} | {r['frames']} ({r['frames_tracked']}) | "
-                f"{r.get('tracks_p50', 0):.0f} | {r['tracks_lost']} | "
+                f"{r.get('tracks_p50', 0):.0f} | {r['tracks_lost']} ({r.get('redetections_deferred', '-')}) | "
                 f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
                 f"{r.get('pose_switches', '-')} | {r['id_changes']} | "
                 f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} | "

@@ -65,6 +65,7 @@ def tracking_run(
             for d, i in zip(r.selected, r.ids, strict=True)
         ]
         score.add_frame(followed, gts, published)
+    deferred = proc.sequence.deferred
     proc.close()
     first, rest = costs[:1], costs[1:]
     return {
@@ -72,6 +73,7 @@ def tracking_run(
         "frames_tracked": tracked,
         "background_detections": merged,
         "tracks_lost": lost,
+        "redetections_deferred": deferred,  # nothing had changed (scene_change)
         "first_frame_ms": first[0],
         "frame_ms": summary(rest),
         "tracked_stage_ms_p50": {k: float(np.median(v)) for k, v in sorted(stages.items())},
