@@ -100,6 +100,8 @@ def test_a_re_detection_waits_for_the_still_period_while_nothing_changes():
     assert seq.tracked_step(held, [], 1.5, s, changed, K) is not None  # within the period: tracked
     assert seq.tracked_step(held, [], 2.2, s, changed, K) is None
     assert "depth outside the tracks" in seq.last_change and seq.deferred == 0
+    # a background detector that was busy: the change still holds on the next frames, until a detection
+    assert seq.redetection_due(0.0, 2.3, changed, K, [x for _, x in held], s)
     # the gate off (still period not above the period), or no depth given: the period alone
     for off, depth in ((SequenceSettings(redetect_period_s=2.0, redetect_still_period_s=2.0), _table(rng)), (s, None)):
         seq = _sequence()

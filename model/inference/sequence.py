@@ -208,7 +208,7 @@ class FrameSequence:
         self.reference: Reference | None = None
         self.checked_s: float | None = None
         self.deferred = 0  # re-detections deferred so far: nothing had changed
-        self.last_change: str | None = None  # what the last comparison found changed
+        self.last_change: str | None = None  # what the last comparison with the reference found changed
 
     def reset(self) -> None:
         """Forget every track: the next frame is detected."""
@@ -224,13 +224,13 @@ class FrameSequence:
         alone. ``tracks``: the Detections held on this frame."""
         gate = depth_m is not None and bool(self._corners) and s.redetect_still_period_s > s.redetect_period_s
         if gate and self.reference is None:
-            self.reference, self.checked_s = Reference.capture(depth_m, tracks), stamp_s
+            self.reference, self.checked_s, self.last_change = Reference.capture(depth_m, tracks), stamp_s, None
         if stamp_s - clock_s < s.redetect_period_s:
             return False
         if not gate or stamp_s - clock_s >= s.redetect_still_period_s:
             return True
         if stamp_s - self.checked_s < s.redetect_period_s:
-            return False  # compared less than a period ago: nothing had changed
+            return self.last_change is not None  # compared less than a period ago: as then
         K = np.asarray(K, dtype=np.float64)
         points = self.pipeline.model_points
         boxes = [projected_box(points[d.class_idx].numpy(), d.R_m2c, d.t_m2c, K) for d in tracks]
