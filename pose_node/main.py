@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.impl.implementation_singleton import rclpy_implementation
     from rclpy.lifecycle import TransitionCallbackReturn
 
     from .executor import NodeExecutor
@@ -81,6 +82,11 @@ def main(argv: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except rclpy_implementation.RCLError:
+        # SIGINT / SIGTERM shut the context down while the executor was building its wait set: rcl says the
+        # context is invalid where rclpy would have said ExternalShutdownException a moment later
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
