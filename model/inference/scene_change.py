@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_erosion
 
 from .symmetry import equivalent_angle
 
@@ -84,7 +85,7 @@ class Reference:
             r0, r1 = max(0, math.floor((y0 - m) / s)), max(0, math.ceil((y1 + m) / s))
             c0, c1 = max(0, math.floor((x0 - m) / s)), max(0, math.ceil((x1 + m) / s))
             diff[r0:r1, c0:c1] = False
-        n = int(_eroded(diff).sum())
+        n = int(binary_erosion(diff, np.ones((3, 3), bool), border_value=0).sum())  # the border counts as False
         if n >= cfg.min_changed:
             return f"the depth outside the tracks changed ({n} samples of {s} x {s} px)"
         return None
@@ -98,16 +99,3 @@ def _sparse(depth_m, stride: int) -> np.ndarray:
     d = depth_m.detach().cpu().numpy() if hasattr(depth_m, "detach") else np.asarray(depth_m)
     d = np.asarray(d[::stride, ::stride], dtype=np.float32)
     return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
-
-
-def _eroded(mask: np.ndarray) -> np.ndarray:
-    """True where the whole 3 x 3 neighbourhood is True (the border counts as False)."""
-    out = np.zeros_like(mask)
-    if mask.shape[0] < 3 or mask.shape[1] < 3:
-        return out
-    core = np.ones((mask.shape[0] - 2, mask.shape[1] - 2), dtype=bool)
-    for dy in range(3):
-        for dx in range(3):
-            core &= mask[dy : dy + mask.shape[0] - 2, dx : dx + mask.shape[1] - 2]
-    out[1:-1, 1:-1] = core
-    return out
