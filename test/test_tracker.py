@@ -26,8 +26,8 @@ def _surface(n, seed):
     return p
 
 
-MODEL = torch.tensor(_surface(1000, 0), dtype=torch.float32)  # TrackConfig.model_points
-NORMALS = model_normals(MODEL)
+MODEL = _surface(1000, 0)  # TrackConfig.model_points
+NORMALS = model_normals(torch.tensor(MODEL)).numpy()
 DIAMETER = float(2 * np.linalg.norm(HALF))
 
 
@@ -43,7 +43,7 @@ def _depth(R, t, noise=0.0, seed=1, floor=0.7):
     far = np.maximum(t1, t2).min(-1)
     depth = np.where((near <= far) & (near > 0), near, floor)  # the ray parameter is the depth, as z = 1
     depth = depth + np.random.default_rng(seed).normal(0, noise, depth.shape)
-    return torch.tensor(depth, dtype=torch.float32)
+    return depth.astype(np.float32)
 
 
 _GRIDS: dict[float, NearestGrid] = {}
@@ -56,7 +56,7 @@ def _step(depth, R, t, cfg=None):
     if pad not in _GRIDS:
         _GRIDS[pad] = NearestGrid(MODEL, pad)
     grid = _GRIDS[pad]
-    (r,) = track_step(depth, torch.tensor(K, dtype=torch.float32), [MODEL], [NORMALS], [(R, t)], cfg, grids=[grid])
+    (r,) = track_step(depth, K, [MODEL], [NORMALS], [(R, t)], cfg, grids=[grid])
     return r
 
 
@@ -203,8 +203,29 @@ def test_the_common_motion_predicts_a_camera_moving_over_still_objects_and_ignor
 
 @pytest.mark.parametrize("shape, r", [((200, 220), 7), ((37, 300), 10), ((5, 4), 3), ((64, 64), 0)])
 def test_a_silhouette_grows_as_max_pooling_grows_it(shape, r):
-    x = (torch.rand(shape, generator=torch.Generator().manual_seed(r)) > 0.98).float()
-    x[0, -1] = 1.0  # a corner: the window runs off the image
+    x = (np.random.default_rng(r).random(shape) > 0.98).astype(np.int32)
+    x[0, -1] = 1  # a corner: the window runs off the image
     pool = torch.nn.functional.max_pool2d
-    want = pool(x[None, None], 2 * r + 1, stride=1, padding=r)[0, 0] > 0
-    assert torch.equal(grown(x, r), want)
+    want = pool(torch.tensor(x, dtype=torch.float32)[None, None], 2 * r + 1, stride=1, padding=r)[0, 0] > 0
+    assert np.array_equal(grown(x, r), want.numpy())
+
+
+@pytest.mark.parametrize("mode", ["plane", "point"])
+def test_the_trackers_icp_steps_as_the_detections_icp(mode):
+    """tracker.icp (numpy, float64) and refine.icp (torch, the detection's refinement) are one method: from
+    the same start on the same points they reach the same pose."""
+    from model.inference import refine, tracker
+
+    depth = _depth(R_TRUE, T_TRUE, noise=0.001)
+    R0 = Rotation.from_euler("xyz", [3, -2, 2], degrees=True).as_matrix() @ R_TRUE
+    t0 = T_TRUE + np.array([0.006, -0.004, 0.005])
+    ((obs, _),) = tracker.region_points(depth, K, MODEL[None], R0[None], t0[None], TrackConfig(), np.array([0.004]))
+    pts, valid = obs[None], np.ones((1, len(obs)), dtype=bool)
+    nrm = NORMALS[None] if mode == "plane" else None
+    R_np, t_np = tracker.icp(pts, valid, MODEL[None], R0[None], t0[None], 5, 0.01, nrm, 10.0)
+    T = lambda x: torch.tensor(x)  # noqa: E731
+    R_t, t_t = refine.icp(
+        T(pts), T(valid), T(MODEL[None]), T(R0[None]), T(t0[None]), 5, 0.01, None if nrm is None else T(nrm), 10.0
+    )
+    assert _angle(R_np[0], R_t[0].numpy()) < 1e-4 and np.linalg.norm(t_np[0] - t_t[0].numpy()) < 1e-7
+    assert _angle(R_np[0], R0) > 1.0  # and it moved

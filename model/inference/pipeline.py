@@ -24,12 +24,12 @@ from .config import COMPILE_MODES, ICP_MODES, PRECISIONS, InferenceOptions, Pipe
 from .crops import crop, to_device
 from .depth_segments import depth_segments, named_segments, one_per_object, surest_of_groups
 from .nearest import NearestGrid
-from .refine import Verified, model_normals, point_spacing, symmetry_tensors, verify
+from .refine import Verified, model_normals, symmetry_tensors, verify
 from .results import Detection, Skipped, duplicate_score
 from .score import Scorer, detections
 from .segnet import Instance, extract_instances, seg_input
 from .symmetry import nearest_equivalent
-from .tracker import TrackConfig, grid_pad, track_step
+from .tracker import TrackConfig, grid_pad, point_spacing, track_step
 from .uncertainty import load_covariance
 from .vote import vote
 
@@ -113,7 +113,7 @@ class PosePipeline:
         self.pose_meta: dict = {}
         self._model_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> m model points
         self._normal_cache: dict[tuple[int, int], torch.Tensor] = {}  # (row, m) -> their surface normals
-        self._spacing_cache: dict[int, torch.Tensor] = {}  # row -> tracking's model points' spacing
+        self._track_cache: dict[tuple, tuple] = {}  # (row, model points) -> tracking's points, normals, spacing
         self._grid_cache: dict[tuple, object] = {}  # (row, model points, pad) -> tracking's nearest.NearestGrid
         self.device = device
         self.cfg = cfg  # checked by the setter
@@ -372,16 +372,12 @@ class PosePipeline:
             return []
         t0 = time.perf_counter()
         rows = [d.class_idx for d in tracks]
-        model, normals = self._model_batch(rows, cfg.model_points, normals=True)
-        depth = to_device(torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)), self.device)
-        Kt = torch.as_tensor(np.asarray(K, dtype=np.float32), device=self.device)
-        for r in set(rows) - set(self._spacing_cache):  # once per object
-            self._spacing_cache[r] = point_spacing(model[rows.index(r)])
-        spacing = torch.stack([self._spacing_cache[r] for r in rows])
+        objects = [self._tracking_object(r, cfg.model_points) for r in rows]
+        model, normals, spacing = ([o[k] for o in objects] for k in range(3))
         grids = self.tracking_grids(rows, cfg)
         starts = [(d.R_m2c, d.t_m2c) if motion is None else motion.predict(d.R_m2c, d.t_m2c) for d in tracks]
         stages: dict[str, float] = {}
-        steps = track_step(depth, Kt, list(model), list(normals), starts, cfg, spacing, grids, stages)
+        steps = track_step(depth_m, K, model, normals, starts, cfg, np.array(spacing), grids, stages)
         out = []
         for d, s in zip(tracks, steps, strict=True):
             if s.lost is not None:
@@ -400,6 +396,14 @@ class PosePipeline:
         self.last_timings = {"track": time.perf_counter() - t0, **{f"track_{k}": v for k, v in stages.items()}}
         return out
 
+    def _tracking_object(self, row: int, m: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """Object ``row``'s m model points and normals (M x 3, float64 numpy: tracker.py runs on the CPU) and
+        their point spacing [m], kept after the first call."""
+        if (row, m) not in self._track_cache:
+            pts, nrm = (x[0].double().cpu().numpy() for x in self._model_batch([row], m, normals=True))
+            self._track_cache[row, m] = (pts, nrm, float(point_spacing(pts[None])[0]))
+        return self._track_cache[row, m]
+
     def tracking_grids(self, rows: list[int] | None = None, cfg=None) -> list:
         """The nearest-point lookups (nearest.NearestGrid) of objects ``rows`` (default: all) for tracking
         with ``cfg``, built on first use and kept (0.2-0.7 s an object on a CPU: a caller that must not
@@ -411,8 +415,7 @@ class PosePipeline:
         for r in rows:
             key = (r, cfg.model_points, pad)
             if key not in self._grid_cache:
-                model, _ = self._model_batch([r], cfg.model_points)
-                self._grid_cache[key] = NearestGrid(model[0], pad)
+                self._grid_cache[key] = NearestGrid(self._tracking_object(r, cfg.model_points)[0], pad)
             out.append(self._grid_cache[key])
         return out
 

@@ -26,8 +26,11 @@ one's):
    pose is kept (``nearest_equivalent``), so a symmetric object does not flip while it does not move.
    A new track starts from ``canonical`` (the equivalent whose model axes are nearest the camera's).
 
-Batched over the tracks of a frame, on the device the pipeline runs on. Every "nearest model point" above is
-looked up in the object's grid (nearest.py: a few distances a point, not one to every model point) when the
+Batched over the tracks of a frame, in numpy (float64) on the CPU whatever device the networks run on: a
+tracked frame of 8 tracks is ~2,500 operations on arrays of a few thousand points, so the cost is the
+dispatch of each operation (~0.5 us in numpy, 1.5-4 us in torch on a CPU, more with a GPU's launches and
+syncs), not the arithmetic (docs/tracking.md has the figures). Every "nearest model point" above is looked
+up in the object's grid (nearest.py: a few distances a point, not one to every model point) when the
 caller gives the grids, as PosePipeline.track does. No rclpy.
 """
 
@@ -38,10 +41,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
+from scipy.ndimage import minimum_filter
+from scipy.spatial.transform import Rotation
 
-from .nearest import CELL_M, GridBatch, NearestGrid
-from .refine import _nearest, free_space_violation, icp, kabsch, point_spacing, surface_fit
+from .nearest import CELL_M, GridBatch, NearestGrid, as_array
 
 
 @dataclass(frozen=True)
@@ -81,26 +84,28 @@ class TrackResult:
     lost: str | None  # why the track is lost, or None
 
 
-def _projected(K: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
-    """Every track's model points posed (n x M x 3) and projected: u, v (n x M), in front of the camera (n x M)."""
-    posed = model @ R.transpose(1, 2) + t[:, None]
-    z = posed[..., 2].clamp(min=1e-6)
-    u = K[0, 0] * posed[..., 0] / z + K[0, 2]
-    v = K[1, 1] * posed[..., 1] / z + K[1, 2]
-    return posed, u, v, posed[..., 2] > 1e-6
+def _posed(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Points ``model`` (n x M x 3, model frame) of n tracks posed at (R n x 3 x 3, t n x 3): camera frame."""
+    return model @ R.transpose(0, 2, 1) + t[:, None]
+
+
+def _project(K: np.ndarray, posed: np.ndarray):
+    """Pixel coordinates u, v of camera-frame points (... x 3), and whether each is in front of the camera."""
+    z = posed[..., 2]
+    zs = np.maximum(z, 1e-6)
+    return K[0, 0] * posed[..., 0] / zs + K[0, 2], K[1, 1] * posed[..., 1] / zs + K[1, 2], z > 1e-6
 
 
 def region_candidates(
-    depth: torch.Tensor, K: torch.Tensor, u: torch.Tensor, v: torch.Tensor, bounds: list, cfg: TrackConfig,
+    depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, bounds: list, cfg: TrackConfig,
     spacing_px: float,
-) -> torch.Tensor:  # fmt: skip
+) -> np.ndarray:  # fmt: skip
     """The depth points (P x 3 [m], camera frame) of one track's region (module docstring, step 1) before the
     surface gate: the silhouette of the posed model (its points in front of the camera projected at ``u``,
     ``v``), grown, within its depth range, on a fixed pixel grid. ``bounds``: (u min, v min, u max, v max) of
     those points, and (z min, z max) of all; ``spacing_px``: the model points' spacing (refine.point_spacing)
     in pixels at z min."""
     H, W = depth.shape
-    none = depth.new_zeros((0, 3))
     umin, vmin, umax, vmax, zmin, zmax = bounds
     grow = 4 * cfg.margin_px + 16  # room for the silhouette's growth
     u0 = max(0, int(umin) - grow)
@@ -108,60 +113,59 @@ def region_candidates(
     u1 = min(W, int(umax) + grow + 1)
     v1 = min(H, int(vmax) + grow + 1)
     if u1 <= u0 or v1 <= v0:
-        return none
+        return np.zeros((0, 3))
     d = depth[v0:v1, u0:u1]
     # the silhouette: the projected points, each grown by about their spacing in pixels
     r = math.ceil(spacing_px) + cfg.margin_px
-    sil = torch.zeros((v1 - v0, u1 - u0), dtype=depth.dtype, device=depth.device)
-    ui = (u.round().long() - u0).clamp(0, u1 - u0 - 1)
-    vi = (v.round().long() - v0).clamp(0, v1 - v0 - 1)
-    sil[vi, ui] = 1.0
-    sil = grown(sil, r)
-    near_z = sil & (d > 0) & (d > zmin - cfg.surface_gate) & (d < zmax + cfg.surface_gate)
+    sil = np.zeros((v1 - v0, u1 - u0), dtype=np.int32)
+    vi = np.clip(np.rint(v).astype(np.int64) - v0, 0, v1 - v0 - 1)
+    ui = np.clip(np.rint(u).astype(np.int64) - u0, 0, u1 - u0 - 1)
+    sil[vi, ui] = 1
+    near_z = grown(sil, r) & (d > 0) & (d > zmin - cfg.surface_gate) & (d < zmax + cfg.surface_gate)
     # a fixed grid of pixels (every s-th column and row of the image), so that noise that moves the region's
     # edge by a pixel does not change which points the rest of it gives: steadier poses from frame to frame
-    s = max(1, math.ceil(math.sqrt(float(near_z.sum()) / cfg.n_points)))
-    grid = torch.zeros_like(near_z)
-    grid[(-v0) % s :: s, (-u0) % s :: s] = True
-    vv, uu = torch.nonzero(near_z & grid, as_tuple=True)
-    zz = d[vv, uu]
-    x = (uu.to(depth.dtype) + u0 - K[0, 2]) / K[0, 0] * zz
-    y = (vv.to(depth.dtype) + v0 - K[1, 2]) / K[1, 1] * zz
-    return torch.stack([x, y, zz], -1)
+    s = max(1, math.ceil(math.sqrt(np.count_nonzero(near_z) / cfg.n_points)))
+    gv, gu = (-v0) % s, (-u0) % s
+    vv, uu = np.nonzero(near_z[gv::s, gu::s])
+    vv, uu = vv * s + gv, uu * s + gu
+    zz = d[vv, uu].astype(np.float64)
+    x = (uu + u0 - K[0, 2]) / K[0, 0] * zz
+    y = (vv + v0 - K[1, 2]) / K[1, 1] * zz
+    return np.stack([x, y, zz], -1)
 
 
 def region_points(
-    depth: torch.Tensor,
-    K: torch.Tensor,
-    models: list[torch.Tensor],
-    R: torch.Tensor,
-    t: torch.Tensor,
+    depth: np.ndarray,
+    K: np.ndarray,
+    model: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
     cfg: TrackConfig,
-    spacing: torch.Tensor,
+    spacing: np.ndarray,
     grids: list[NearestGrid] | None = None,
-) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per track i (``models[i]`` posed at R[i], t[i]): its observed points (P x 3 [m], camera frame; module
-    docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: each track's object's
-    nearest-point grid (nearest.py), queried for every track at once; else every distance is computed."""
-    # every track's projection at once, and its bounds in one read (one sync, not a few per track)
-    posed, u, v, ok = _projected(K, torch.stack(models), R, t)
-    inf = torch.full_like(u, math.inf)
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per track i (``model[i]``, n x M x 3, posed at R[i], t[i]): its observed points (P x 3 [m], camera
+    frame; module docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: each
+    track's object's nearest-point grid (nearest.py), queried for every track at once; else every distance
+    is computed."""
+    posed = _posed(model, R, t)
+    u, v, ok = _project(K, posed)
     z = posed[..., 2]
-    uv_lo = [torch.where(ok, x, inf).min(1).values for x in (u, v)]
-    uv_hi = [torch.where(ok, x, -inf).max(1).values for x in (u, v)]
-    bounds = torch.stack([*uv_lo, *uv_hi, z.min(1).values, z.max(1).values, ok.any(1).to(z.dtype)], -1).tolist()
-    fx, spacing_m = float(K[0, 0]), spacing.tolist()
+    lo = [np.where(ok, x, np.inf).min(1) for x in (u, v)]
+    hi = [np.where(ok, x, -np.inf).max(1) for x in (u, v)]
+    bounds = np.stack([*lo, *hi, z.min(1), z.max(1)], -1).tolist()
+    fx = float(K[0, 0])
     cands = [
-        region_candidates(depth, K, u[i][ok[i]], v[i][ok[i]], b[:6], cfg, fx * spacing_m[i] / max(b[4], 1e-3))
-        if b[6]
-        else depth.new_zeros((0, 3))
+        region_candidates(depth, K, u[i][ok[i]], v[i][ok[i]], b, cfg, fx * float(spacing[i]) / max(b[4], 1e-3))
+        if ok[i].any()
+        else np.zeros((0, 3))
         for i, b in enumerate(bounds)
     ]
     if grids:
-        points, _ = _padded(cands, depth)
+        points, _ = _padded(cands)
         dists = list(GridBatch(grids).query(points, R, t)[0])
     else:
-        dists = [torch.cdist(c, m @ r.T + x).min(-1).values for c, m, r, x in zip(cands, models, R, t, strict=True)]
+        dists = [_nearest(c[None], p[None])[0][0] for c, p in zip(cands, posed, strict=True)]
     out = []
     for c, d in zip(cands, dists, strict=True):
         d = d[: len(c)]
@@ -170,71 +174,225 @@ def region_points(
     return out
 
 
-def grown(mask: torch.Tensor, r: int) -> torch.Tensor:
-    """A 0/1 image (H x W float) grown by a square of half-width ``r`` pixels: True where any pixel within r
-    (in x and in y) is set. By an integral image, four reads a pixel whatever r: 12-17x faster on a CPU than
-    max pooling a row then a column for r = 5-10 (the same result; test_tracker.py)."""
+def grown(mask: np.ndarray, r: int) -> np.ndarray:
+    """A 0/1 image (H x W, integer) grown by a square of half-width ``r`` pixels: True where any pixel within
+    r (in x and in y) is set. By an integral image, four reads a pixel whatever r (the same result as max
+    pooling; test_tracker.py)."""
     k = 2 * r + 1
-    c = torch.nn.functional.pad(mask, (r + 1, r, r + 1, r)).cumsum(0).cumsum(1)  # exact: counts < 2^24
-    return (c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]) > 0.5
+    c = np.pad(mask.astype(np.int32, copy=False), ((r + 1, r), (r + 1, r))).cumsum(0).cumsum(1)
+    return (c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]) > 0
 
 
-def _padded(clouds: list[torch.Tensor], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Point clouds P_i x 3 as one n x N x 3 tensor and its n x N valid mask."""
+def _padded(clouds: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Point clouds P_i x 3 as one n x N x 3 array and its n x N valid mask."""
     N = max(1, max(len(c) for c in clouds))
-    points = like.new_zeros((len(clouds), N, 3))
-    valid = torch.zeros((len(clouds), N), dtype=torch.bool, device=like.device)
+    points = np.zeros((len(clouds), N, 3))
+    valid = np.zeros((len(clouds), N), dtype=bool)
     for i, c in enumerate(clouds):
         points[i, : len(c)] = c
         valid[i, : len(c)] = True
     return points, valid
 
 
+def _nearest(points: np.ndarray, posed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every distance measured: (distance n x N, index n x N) of each of ``points`` (n x N x 3) to the nearest
+    of ``posed`` (n x M x 3)."""
+    diff = points[:, :, None] - posed[:, None]
+    d2 = np.einsum("...i,...i->...", diff, diff)
+    j = d2.argmin(-1)
+    return np.sqrt(np.take_along_axis(d2, j[..., None], -1)[..., 0]), j
+
+
+def point_spacing(model: np.ndarray) -> np.ndarray:
+    """Mean distance from each model point to its nearest other point (refine.point_spacing); n x M x 3 -> n [m]."""
+    from scipy.spatial import cKDTree
+
+    return np.array([cKDTree(m).query(m, 2)[0][:, 1].mean() for m in model])
+
+
+def _rows(x: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """``x`` (n x M x ...) read at indices ``j`` (n x N) per track: n x N x ..."""
+    n, M = x.shape[:2]
+    return np.take(x.reshape(n * M, *x.shape[2:]), j + (np.arange(n) * M)[:, None], axis=0)
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least squares R, t with dst ~ src @ R^T + t; src/dst B x N x 3, w B x N -> (B x 3 x 3, B x 3)."""
+    ws = np.maximum(w.sum(-1, keepdims=True), 1e-9)
+    cs = (w[..., None] * src).sum(1) / ws
+    cd = (w[..., None] * dst).sum(1) / ws
+    H = ((src - cs[:, None]) * w[..., None]).transpose(0, 2, 1) @ (dst - cd[:, None])
+    U, _, Vh = np.linalg.svd(H)
+    V, Ut = Vh.transpose(0, 2, 1), U.transpose(0, 2, 1)
+    D = np.tile(np.eye(3), (len(H), 1, 1))
+    D[:, 2, 2] = np.sign(np.linalg.det(V @ Ut))
+    R = V @ D @ Ut
+    return R, cd - (R @ cs[..., None])[..., 0]
+
+
+def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, nearest=None):
+    """ICP of n tracks, as refine.icp does it for the detection's hypotheses (its docstring): point-to-plane
+    with ``normals`` (n x M x 3, model frame; a damped Gauss-Newton step an iteration, ``hold`` pairs' worth
+    of pull back towards the start), else point-to-point (weighted Kabsch). ``points`` n x N x 3 with
+    ``valid`` n x N; ``model`` n x M x 3; pairs within ``trunc`` [m]; ``nearest``: (points, R, t) ->
+    (distance, index), by default every distance measured."""
+    if nearest is None:
+        nearest = lambda p, R_, t_: _nearest(p, _posed(model, R_, t_))  # noqa: E731
+    R0, t0 = R, t
+    for _ in range(max(0, int(iters))):
+        d, j = nearest(points, R, t)
+        w = (valid & (d < trunc)).astype(np.float64)
+        ws = w.sum(-1)
+        enough = ws >= 6  # on fewer pairs a step is unstable: keep that pose
+        if normals is None:
+            R_new, t_new = kabsch(_rows(model, j), points, w)
+            R = np.where(enough[:, None, None], R_new, R)
+            t = np.where(enough[:, None], t_new, t)
+            continue
+        Rt = R.transpose(0, 2, 1)
+        q = _rows(model, j) @ Rt + t[:, None]  # partner, camera frame
+        n = _rows(normals, j) @ Rt
+        c = (w[..., None] * q).sum(1) / np.maximum(ws, 1e-9)[:, None]  # rotate about the pairs' centroid
+        qc = q - c[:, None]
+        J = np.concatenate([np.cross(qc, n), n], -1)  # n x N x 6
+        e = np.einsum("bni,bni->bn", q - points, n)  # signed distance to the partner's plane
+        Jw = J * w[..., None]
+        A = Jw.transpose(0, 2, 1) @ J
+        b = -np.einsum("bni,bn->bi", Jw, e)
+        # Marquardt damping, plus a floor for a direction no pair constrains (a cylinder's turn about its axis)
+        diag = np.diagonal(A, axis1=1, axis2=2)
+        lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdims=True) + 1e-12)
+        if hold > 0:  # a prior on the motion since the start: the deviation, weighed like ``hold`` pairs
+            dR = R @ R0.transpose(0, 2, 1)
+            d_rot = _rotvec(dR)
+            d_tr = c - ((c - t)[:, None] @ dR)[:, 0] - t0  # the pairs' centroid now, minus where it started
+            r2 = (np.einsum("bni,bni->bn", qc, qc) * w).sum(-1) / np.maximum(ws, 1)  # the pairs' spread, for the turn
+            mu = hold * np.concatenate([np.repeat(r2[:, None], 3, -1), np.ones_like(d_tr)], -1)
+            lam = lam + mu
+            b = b - mu * np.concatenate([d_rot, d_tr], -1)
+        x = _solve(A + lam[:, :, None] * np.eye(6), b)
+        om, tau = x[:, :3], x[:, 3:]
+        scale = np.minimum(0.3 / np.maximum(np.linalg.norm(om, axis=-1), 1e-12), 1.0)[:, None]  # <= ~17 deg a step
+        om, tau = om * scale, tau * scale
+        dR = _rotmat(om)
+        R_new = dR @ R
+        t_new = (dR @ (t - c)[..., None])[..., 0] + c + tau
+        ok = enough & np.isfinite(x).all(-1)
+        R = np.where(ok[:, None, None], R_new, R)
+        t = np.where(ok[:, None], t_new, t)
+    return R, t
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b per track (A n x 6 x 6, b n x 6); NaN for a system that cannot be solved: never raises."""
+    with np.errstate(all="ignore"):
+        try:
+            return np.linalg.solve(A, b[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            out = np.full_like(b, np.nan)
+            for i in range(len(A)):
+                try:
+                    out[i] = np.linalg.solve(A[i], b[i])
+                except np.linalg.LinAlgError:
+                    pass
+            return out
+
+
+def _rotmat(w: np.ndarray) -> np.ndarray:
+    """Rotation vectors (n x 3 [rad]) -> matrices (n x 3 x 3); a non-finite vector gives a NaN matrix."""
+    good = np.isfinite(w).all(-1)
+    out = np.full((len(w), 3, 3), np.nan)
+    out[good] = Rotation.from_rotvec(w[good]).as_matrix()
+    return out
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n x 3 x 3) -> rotation vectors (n x 3 [rad])."""
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def surface_fit(points, valid, posed, normals_posed, trunc, spacing, nearest) -> np.ndarray:
+    """refine.surface_fit for n tracks: each observed point's distance to the tangent plane of its nearest
+    posed model point (``nearest``: (distance, index), n x N), or to that point less the model's ``spacing``
+    (n [m]) where larger; truncated at ``trunc``, averaged over the ``valid`` points."""
+    d, j = nearest
+    q, n = _rows(posed, j), _rows(normals_posed, j)
+    r = np.minimum(np.maximum(np.abs(np.einsum("bni,bni->bn", points - q, n)), d - spacing[:, None]), trunc)
+    w = valid.astype(np.float64)
+    return (r * w).sum(-1) / np.maximum(w.sum(-1), 1.0)
+
+
+def free_space_violation(posed: np.ndarray, depth: np.ndarray, K: np.ndarray, tol: float, margin_px: int) -> np.ndarray:
+    """refine.free_space_violation for n tracks (n x M x 3 posed points, camera frame): the fraction of each
+    track's points that project onto a valid reading (the nearest within ``margin_px``) more than ``tol``
+    behind them. The readings' minimum filter runs on each track's box only (8 boxes of a table's objects
+    cost a tenth of the one box around them all)."""
+    H, W = depth.shape
+    u, v, front = _project(K, posed)
+    u, v = np.rint(u), np.rint(v)
+    inside = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    u = np.clip(np.nan_to_num(u, nan=-1.0), 0, W - 1).astype(np.int64)  # a pose gone NaN: outside
+    v = np.clip(np.nan_to_num(v, nan=-1.0), 0, H - 1).astype(np.int64)
+    out = np.zeros(posed.shape[0])
+    for i in np.flatnonzero(inside.any(-1)):
+        ins = inside[i]
+        ui, vi = u[i][ins], v[i][ins]
+        u0, v0 = max(0, int(ui.min()) - margin_px), max(0, int(vi.min()) - margin_px)
+        u1, v1 = min(W, int(ui.max()) + margin_px + 1), min(H, int(vi.max()) + margin_px + 1)
+        # the nearest reading within the margin; a hole in the window gives 0 (unknown), as refine.nearest_depth
+        near = minimum_filter(depth[v0:v1, u0:u1], size=2 * margin_px + 1, mode="nearest")
+        d = near[vi - v0, ui - u0]
+        out[i] = np.count_nonzero((d > 0) & (posed[i, ins, 2] < d - tol)) / ins.size
+    return out
+
+
 def track_step(
-    depth: torch.Tensor,
-    K: torch.Tensor,
-    models: list[torch.Tensor],
-    normals: list[torch.Tensor] | None,
+    depth,
+    K,
+    models: list,
+    normals: list | None,
     poses: list[tuple[np.ndarray, np.ndarray]],
     cfg: TrackConfig = TrackConfig(),
-    spacing: torch.Tensor | None = None,
+    spacing=None,
     grids: list[NearestGrid] | None = None,
     timings: dict | None = None,
 ) -> list[TrackResult]:
-    """One frame's step for every track (module docstring): ``models[i]`` (M x 3 [m]) and ``normals[i]`` of
-    track i's object, and its last pose ``poses[i]`` = (R 3 x 3, t (3,) [m]); ``spacing``: the models'
-    ``point_spacing``, when the caller keeps it; ``grids``: each track's object's nearest-point lookup
-    (``NearestGrid(model, pad=grid_pad(cfg))``, kept by the caller), else every distance is computed.
+    """One frame's step for every track (module docstring): ``depth`` H x W [m] (0 = no reading), ``K`` 3 x 3;
+    ``models[i]`` (M x 3 [m]) and ``normals[i]`` of track i's object, and its last pose ``poses[i]`` = (R 3 x 3,
+    t (3,) [m]); ``spacing``: the models' ``point_spacing`` (n [m]), when the caller keeps it; ``grids``: each
+    track's object's nearest-point lookup (``NearestGrid(model, pad=grid_pad(cfg))``, kept by the caller),
+    else every distance is computed. Arrays or tensors (on any device); the step runs in numpy.
     ``timings``, a dict when given, gets each stage's seconds: ``region``, ``icp``, ``checks``."""
     n = len(poses)
     if n == 0:
         return []
     t_start = time.perf_counter()
-    dev, dt = depth.device, depth.dtype
-    R0 = torch.tensor(np.stack([p[0] for p in poses]), dtype=dt, device=dev)
-    t0 = torch.tensor(np.stack([p[1] for p in poses]), dtype=dt, device=dev)
-    model = torch.stack(models)
-    spacing = point_spacing(model) if spacing is None else spacing
-    obs = region_points(depth, K, models, R0, t0, cfg, spacing, grids)
+    depth = depth.detach().cpu().numpy() if hasattr(depth, "detach") else np.asarray(depth)
+    K = as_array(K)
+    R0 = np.stack([np.asarray(p[0], dtype=np.float64) for p in poses])
+    t0 = np.stack([np.asarray(p[1], dtype=np.float64) for p in poses])
+    model = np.stack([as_array(m) for m in models])
+    spacing = point_spacing(model) if spacing is None else as_array(spacing)
+    obs = region_points(depth, K, model, R0, t0, cfg, spacing, grids)
     lookup = GridBatch(grids).query if grids else None
     t_region = time.perf_counter()
-    points, valid = _padded([o for o, _ in obs], depth)
+    points, valid = _padded([o for o, _ in obs])
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
-    near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs], depth)
-    nrm = torch.stack(normals) if normals is not None else None
+    near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs])
+    nrm = np.stack([as_array(x) for x in normals]) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
     R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup)
     t_icp = time.perf_counter()
-    posed = model @ R.transpose(1, 2) + t[:, None]
+    posed = _posed(model, R, t)
     dist, j = _nearest(points, posed) if lookup is None else lookup(points, R, t)  # n x N
-    w = valid.to(dt)
+    w = valid.astype(np.float64)
+    count = np.maximum(w.sum(-1), 1)
     if nrm is not None:  # against the surface: the model points' spacing sets no floor (refine.surface_fit)
-        fit = surface_fit(points, valid, posed, nrm @ R.transpose(1, 2), cfg.trunc, spacing, (dist, j))
+        residual = surface_fit(points, valid, posed, nrm @ R.transpose(0, 2, 1), cfg.trunc, spacing, (dist, j))
     else:
-        fit = (dist.clamp(max=cfg.trunc) * w).sum(-1) / w.sum(-1).clamp(min=1)
-    residual = fit
-    inliers = ((dist < cfg.trunc + spacing[:, None]) & valid).sum(-1).to(dt) / w.sum(-1).clamp(min=1)
-    free = free_space_violation(posed, depth, K, cfg.free_space_tol, 2, box=True)  # one box around every track
+        residual = (np.minimum(dist, cfg.trunc) * w).sum(-1) / count
+    inliers = ((dist < cfg.trunc + spacing[:, None]) & valid).sum(-1) / count
+    free = free_space_violation(posed, depth, K, cfg.free_space_tol, 2)
     out = []
     for i in range(n):
         k = len(obs[i][0])
@@ -248,7 +406,7 @@ def track_step(
             lost = f"the pose explains {100 * inl:.0f}% of its region < {100 * cfg.min_inlier_fraction:.0f}%"
         elif fs > cfg.max_free_space:
             lost = f"{100 * fs:.0f}% of the model in front of the depth > {100 * cfg.max_free_space:.0f}%"
-        out.append(TrackResult(R[i].double().cpu().numpy(), t[i].double().cpu().numpy(), k, res, inl, fs, lost))
+        out.append(TrackResult(R[i].copy(), t[i].copy(), k, res, inl, fs, lost))
     if timings is not None:
         timings.update(region=t_region - t_start, icp=t_icp - t_region, checks=time.perf_counter() - t_icp)
     return out
@@ -263,10 +421,10 @@ def box_corners(model: np.ndarray) -> np.ndarray:
 
 def _rigid(src: list, dst: list, keep: list) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares rigid motion (R, t) carrying the kept tracks' points ``src`` onto ``dst``."""
-    a = torch.tensor(np.concatenate([x for x, k in zip(src, keep, strict=True) if k]))[None]
-    b = torch.tensor(np.concatenate([x for x, k in zip(dst, keep, strict=True) if k]))[None]
-    R, t = kabsch(a, b, torch.ones(a.shape[:2], dtype=a.dtype))
-    return R[0].numpy(), t[0].numpy()
+    a = np.concatenate([x for x, k in zip(src, keep, strict=True) if k])[None]
+    b = np.concatenate([x for x, k in zip(dst, keep, strict=True) if k])[None]
+    R, t = kabsch(a, b, np.ones(a.shape[:2]))
+    return R[0], t[0]
 
 
 @dataclass
@@ -301,8 +459,6 @@ class CommonMotion:
     def update(self, before: list, after: list, points: list[np.ndarray]) -> None:
         """``before``/``after``: the held tracks' poses (R, t) on the last frame and on this one; ``points``: a
         few model-frame points of each one's object (P x 3; its ``box_corners``)."""
-        from scipy.spatial.transform import Rotation
-
         if len(before) < self.min_tracks:
             self.reset()
             return
