@@ -107,6 +107,8 @@
     mode: "track"
     # mode track: detect again this long [s] after the last detection (by the frames' stamps, from the first frame after it, or after its result merged), to find objects that came into view and to correct the tracks
     redetect_period_s: 2.0
+    # mode track: when the last detection left an instance of a published object unpublished (below the thresholds: no track follows it), detect again this long [s] after it instead of redetect_period_s (the still gate applies as to redetect_period_s); redetect_period_s or more: every redetect_period_s
+    redetect_unpublished_period_s: 0.5
     # mode track: while nothing changed since the period began (every held track within 1 cm and 15 deg of where it was, the depth outside their boxes within 2 cm + 1 cm per metre), a re-detection waits this long [s] instead of redetect_period_s; redetect_period_s or less: every redetect_period_s (docs/tracking.md)
     redetect_still_period_s: 10.0
     # mode track: a re-detection poses only the instances that no held track explains (its object, boxes overlapping by IoU >= 0.5); the tracks it explains go on as they are. false: every instance posed again, each track kept or corrected by its detection (docs/tracking.md)

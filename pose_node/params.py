@@ -333,6 +333,14 @@ PARAMS: tuple[Param, ...] = (
         range=(0.05, 3600.0),
     ),
     Param(
+        "redetect_unpublished_period_s",
+        0.5,
+        "mode track: when the last detection left an instance of a published object unpublished (below the "
+        "thresholds: no track follows it), detect again this long [s] after it instead of redetect_period_s (the "
+        "still gate applies as to redetect_period_s); redetect_period_s or more: every redetect_period_s",
+        range=(0.05, 3600.0),
+    ),
+    Param(
         "redetect_still_period_s",
         10.0,
         "mode track: while nothing changed since the period began (every held track within 1 cm and 15 deg of "
@@ -617,6 +625,7 @@ def sequence_settings(get) -> SequenceSettings:
         max_instances=get("max_instances"),
         redetect_untracked_only=get("redetect_untracked_only"),
         redetect_still_period_s=get("redetect_still_period_s"),
+        redetect_unpublished_period_s=get("redetect_unpublished_period_s"),
         track=track_config(get),
         pipeline=pipeline_config(get),
         publish=publish_thresholds(get),

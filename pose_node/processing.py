@@ -292,8 +292,8 @@ class FrameProcessor:
         if due and bg.submit(Job(work.rgb, work.depth_m, work.K, stamp_s, held)):
             seq.requested_s, seq.want_detection = stamp_s, False
         t1 = time.perf_counter()
-        objects = seq.finish(tracks, stamp_s, s)
         merged = done is not None and error is None
+        objects = seq.finish(tracks, stamp_s, s, tracked=not merged)
         return Outcome(
             frame,
             objects,

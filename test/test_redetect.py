@@ -59,3 +59,37 @@ def test_the_period_counts_from_the_first_frame_after_a_detection():
     assert seq.tracked_step(held, [], 4.4, s) is not None
     assert seq.tracked_step(held, [], 4.6, s) is None  # 2 s after that first frame: detect
     assert seq.tracked_step(held, ["a: fit residual"], 2.6, s) is None  # a track lost: detect
+
+
+def test_a_detection_that_left_an_instance_unpublished_is_followed_by_one_sooner():
+    """Nothing tracks an instance below the thresholds: the next re-detection comes after
+    redetect_unpublished_period_s, not redetect_period_s; once every instance is published, the period again."""
+    from dataclasses import replace
+
+    box = SimpleNamespace(name="box", obj_id=1, diameter=0.1)
+    pipe = SimpleNamespace(objects=[box], model_points=None)
+    seq = FrameSequence(pipe, [box])
+    s = SequenceSettings(redetect_period_s=2.0, redetect_unpublished_period_s=0.5)
+    good = replace(
+        _det(0, [0, 0, 0.6]), degenerate=False, sigma=0.1, inlier_ratio=0.9, seg_score=0.9, confidence=0.9, box=None
+    )
+    weak = replace(good, t_m2c=np.array([0.2, 0, 0.6]), confidence=0.1)  # below min_confidence: not published
+
+    def detected(dets, stamp):
+        seq.finish(dets, stamp, s)
+        seq.detected_s, seq.since_s = stamp, None
+        return [(("box", i), d) for i, d in enumerate(seq.tracks)]
+
+    held = detected([good, weak], 0.0)
+    assert len(held) == 1 and seq.unpublished
+    assert seq.tracked_step(held, [], 0.1, s) is not None  # the period's first frame
+    assert seq.tracked_step(held, [], 0.5, s) is not None
+    assert seq.tracked_step(held, [], 0.65, s) is None  # 0.55 s after it: detect again
+    held = detected([good], 1.0)
+    assert not seq.unpublished
+    assert seq.tracked_step(held, [], 1.1, s) is not None
+    assert seq.tracked_step(held, [], 2.0, s) is not None  # the tracked frames' own thresholds do not count
+    assert seq.tracked_step(held, [], 3.2, s) is None
+    # with redetect_unpublished_period_s at redetect_period_s or more: the period alone
+    seq.unpublished = True
+    assert seq.period(replace(s, redetect_unpublished_period_s=5.0)) == 2.0

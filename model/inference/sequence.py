@@ -8,8 +8,10 @@ a detection follows the tracks on the new depth (``PosePipeline.track``: ICP fro
 moved by the common motion, no networks) instead of detecting again. The whole pipeline runs on
 the first frame, when a track is lost (on that same frame, so none is skipped), after a reset,
 when the stamps go back, and when ``redetect_period_s`` has passed since the frame after the last
-detection, unless nothing changed since that frame (scene_change.Reference: the held tracks and the
-depth outside them; ``redetection_due``): then it waits for ``redetect_still_period_s``. A re-detection
+detection (``redetect_unpublished_period_s`` when that detection left an instance of a published
+object below the thresholds: nothing follows it, and a view a little later may pose it), unless
+nothing changed since that frame (scene_change.Reference: the held tracks and the depth outside
+them; ``redetection_due``): then it waits for ``redetect_still_period_s``. A re-detection
 poses the instances that no track explains (``explained``; with ``redetect_untracked_only``, else every
 one) with the tracks' poses as priors in its verification; the tracks it explains go on as they are.
 ``instances.merge`` decides per detection: the track keeps its pose where its own fitted best or the two
@@ -167,6 +169,7 @@ class SequenceSettings:
     max_instances: int = 20
     redetect_untracked_only: bool = True
     redetect_still_period_s: float = 10.0
+    redetect_unpublished_period_s: float = 0.5
     track: TrackConfig = field(default_factory=TrackConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     publish: PublishThresholds = field(default_factory=PublishThresholds)
@@ -209,6 +212,9 @@ class FrameSequence:
         self.checked_s: float | None = None
         self.deferred = 0  # re-detections deferred so far: nothing had changed
         self.last_change: str | None = None  # what the last comparison with the reference found changed
+        # the last detection left an instance of a published object below the thresholds: no track follows it,
+        # and the next re-detection is due after redetect_unpublished_period_s
+        self.unpublished = False
 
     def reset(self) -> None:
         """Forget every track: the next frame is detected."""
@@ -222,14 +228,15 @@ class FrameSequence:
         outside them; compared once a period) or redetect_still_period_s has passed too.
         Without a depth (``depth_m`` None) or with redetect_still_period_s <= redetect_period_s, the period
         alone. ``tracks``: the Detections held on this frame."""
-        gate = depth_m is not None and bool(self._corners) and s.redetect_still_period_s > s.redetect_period_s
+        period = self.period(s)
+        gate = depth_m is not None and bool(self._corners) and s.redetect_still_period_s > period
         if gate and self.reference is None:
             self.reference, self.checked_s, self.last_change = Reference.capture(depth_m, tracks), stamp_s, None
-        if stamp_s - clock_s < s.redetect_period_s:
+        if stamp_s - clock_s < period:
             return False
         if not gate or stamp_s - clock_s >= s.redetect_still_period_s:
             return True
-        if stamp_s - self.checked_s < s.redetect_period_s:
+        if stamp_s - self.checked_s < period:
             return self.last_change is not None  # compared less than a period ago: as then
         K = np.asarray(K, dtype=np.float64)
         points = self.pipeline.model_points
@@ -239,6 +246,11 @@ class FrameSequence:
         if self.last_change is None:
             self.deferred += 1
         return self.last_change is not None
+
+    def period(self, s: SequenceSettings) -> float:
+        """The re-detection period now: redetect_unpublished_period_s while the last detection left an instance
+        unpublished (``unpublished``), else redetect_period_s."""
+        return min(s.redetect_period_s, s.redetect_unpublished_period_s) if self.unpublished else s.redetect_period_s
 
     def can_track(self, stamp_s: float, external_mask: bool, s: SequenceSettings) -> bool:
         """Whether this frame's tracks are followed: mode track, tracks to follow, stamps that did not go back
@@ -280,8 +292,9 @@ class FrameSequence:
         p = self.pipeline
         return merge(detections, then, now, p.diameters, p.symmetry_of, s.id_gate, self.lost_tracks)
 
-    def finish(self, detections, stamp_s: float, s: SequenceSettings) -> list[ObjectResult]:
-        """Thresholds, instance ids and (mode track) the tracks of the next frame."""
+    def finish(self, detections, stamp_s: float, s: SequenceSettings, tracked: bool = False) -> list[ObjectResult]:
+        """Thresholds, instance ids and (mode track) the tracks of the next frame; ``tracked``: ``detections`` are
+        the tracks followed onto this frame, not a detection's."""
         objects = select(detections, self.published, self.class_of_name, s.publish)
         for r in objects:
             gate = s.id_gate * r.obj.diameter
@@ -289,6 +302,8 @@ class FrameSequence:
             r.ids = self.ids.assign(r.name, centres, stamp_s, gate, s.id_grace_s, boxes)
             r.followed = self.ids.follow(r.name, r.ids)
         track = s.mode == "track"
+        if track and not tracked:
+            self.unpublished = any(len(r.selected) < len(r.detections) for r in objects)
         self.tracks = [d for r in objects for d in r.selected] if track else []
         self.track_keys = [(r.name, i) for r in objects for i in r.ids] if track else []
         return objects
@@ -300,7 +315,7 @@ class FrameSequence:
             self.since_s, self.reference = stamp_s, None
         tracks = [x for _, x in held]
         if held and not lost and not self.redetection_due(self.since_s, stamp_s, depth_m, K, tracks, s):
-            return Step(self.finish(tracks, stamp_s, s), [], len(held), True, lost)
+            return Step(self.finish(tracks, stamp_s, s, tracked=True), [], len(held), True, lost)
         return None
 
     def detected_step(
