@@ -82,3 +82,17 @@ def test_every_ground_truth_instance_is_scored_with_its_ids():
     assert s["instance_recall_min"] == pytest.approx(1 / 3)
     assert s["instance_id_changes"] == 1
     assert "instances_in_view" not in SequenceScore(_objects(), _symmetry_of).summary()  # not fed: not scored
+
+
+def test_a_pose_that_moves_with_its_object_has_no_error_jitter():
+    """A camera that moves: the poses change by 5 mm and 2 deg a frame with the ground truth; the error jitter
+    is what the error changes (1 mm a frame here), not the motion."""
+    score = SequenceScore(_objects(), _symmetry_of)
+    for k in range(5):
+        R = Rotation.from_euler("y", 2 * k, degrees=True).as_matrix()
+        t = np.array([0.005 * k, 0.0, 0.6])
+        off = np.array([0.001 * (k % 2), 0.0, 0.0])  # the estimate: 0 and 1 mm off the truth in turn
+        score.add_frame([FollowedPose("b", 0, 2, R, t + off)], [SimpleNamespace(obj_id=2, R_m2c=R, t_m2c=t)])
+    s = score.summary()
+    assert s["jitter_mm_p50"] > 4.0 and s["jitter_deg_p50"] == pytest.approx(2.0, abs=1e-6)
+    assert s["error_jitter_mm_p50"] == pytest.approx(1.0, abs=1e-6) and s["error_jitter_deg_p50"] < 1e-4

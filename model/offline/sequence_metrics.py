@@ -45,6 +45,10 @@ class SequenceScore:
     frames: int = 0
     jitter_mm: list = field(default_factory=list)
     jitter_deg: list = field(default_factory=list)
+    # the frame-to-frame change of each followed pose's error against its ground truth (in mm and degrees): the
+    # jitter a moving camera's stream shows, its own motion taken out (on a still one, the jitter above)
+    error_jitter_mm: list = field(default_factory=list)
+    error_jitter_deg: list = field(default_factory=list)
     flips: int = 0
     switches: int = 0
     id_changes: int = 0
@@ -56,6 +60,7 @@ class SequenceScore:
     instance_id_changes: int = 0  # a ground-truth instance's right pose came with another id than the last one
     scored_instances: bool = False
     _last: dict = field(default_factory=dict)  # name -> (R, t, instance id)
+    _last_error: dict = field(default_factory=dict)  # name -> (rotation error, translation error, instance id)
     _last_instance_id: dict = field(default_factory=dict)  # ground-truth instance index -> id of its right pose
 
     def _error(self, p: FollowedPose, gt) -> float:
@@ -96,6 +101,12 @@ class SequenceScore:
             if not cands:
                 continue
             gt = min(cands, key=lambda g: np.linalg.norm(g.t_m2c - p.t_m2c))
+            E, e = gt.R_m2c.T @ p.R_m2c, p.t_m2c - gt.t_m2c  # the error, in the model frame and the camera's
+            last = self._last_error.get(p.name)
+            if last is not None and last[2] == p.instance_id:
+                self.error_jitter_mm.append(1000 * float(np.linalg.norm(e - last[1])))
+                self.error_jitter_deg.append(re(E, last[0]))
+            self._last_error[p.name] = (E, e, p.instance_id)
             ok = self._error(p, gt) < self.threshold
             self.right += ok
             self.scored += 1
@@ -107,6 +118,8 @@ class SequenceScore:
         return {
             "jitter_mm_p50": float(np.median(self.jitter_mm)) if self.jitter_mm else nan,
             "jitter_deg_p50": float(np.median(self.jitter_deg)) if self.jitter_deg else nan,
+            "error_jitter_mm_p50": float(np.median(self.error_jitter_mm)) if self.error_jitter_mm else nan,
+            "error_jitter_deg_p50": float(np.median(self.error_jitter_deg)) if self.error_jitter_deg else nan,
             "flips": int(self.flips),
             "pose_switches": int(self.switches),
             "id_changes": int(self.id_changes),

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..resources import cache_dir
@@ -80,9 +82,16 @@ def noisy_frame(f, rng: np.random.Generator, depth_sd_m: float = 0.001, rgb_sd: 
 def tracking_sequence(trajectory: str, frames: int, seed: int = 960, depth_model: str = "gaussian") -> list:
     """A 30 Hz sequence of one scene of 5 demo objects along a camera ``trajectory`` (model/offline/sensor.py),
     with the sensor noise of ``depth_model``, as [(frame, ground truth)] (rendered once, then cached)."""
+    from model.offline.bop import BopDataset
+
+    ds = BopDataset(tracking_sequence_dir(trajectory, frames, seed, depth_model), "train")
+    return [(ds.frame(s, i), ds.gt(s, i)) for s, i in ds.frames()]
+
+
+def tracking_sequence_dir(trajectory: str, frames: int, seed: int = 960, depth_model: str = "gaussian") -> Path:
+    """The dataset directory (split ``train``, one scene) of ``tracking_sequence``, rendered on first use."""
     from dataclasses import replace as _replace
 
-    from model.offline.bop import BopDataset
     from model.offline.synth import SynthConfig, generate
 
     from ..resources import config_file
@@ -101,8 +110,7 @@ def tracking_sequence(trajectory: str, frames: int, seed: int = 960, depth_model
             elevation_deg=(40.0, 60.0),
         )
         generate(config_file("objects/demo.yaml"), out, 1, frames, seed=seed, workers=1, cfg=cfg, progress=False)
-    ds = BopDataset(out, "train")
-    return [(ds.frame(s, i), ds.gt(s, i)) for s, i in ds.frames()]
+    return out
 
 
 # the full-table views (objects of the demo set, more instances of some of them, distractors): the first seed

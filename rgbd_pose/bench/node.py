@@ -9,16 +9,22 @@ import numpy as np
 from model.offline.sequence_metrics import FollowedPose, SequenceScore
 
 from ..resources import cache_dir
-from .fixtures import table_view
+from .fixtures import table_view, tracking_sequence_dir
 from .timing import summary
+
+# held-out hand-held sequences of the tracking benchmark (bench/tracking.py HELD_OUT_SEQUENCES), cross-process
+MOVING_SEQUENCES = (("handheld", 976, "tof"), ("handheld", 983, "structured_light"))
 
 
 def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str, float]]:
     """pose_node as a process against a 30 Hz stream publisher process: 1 and 5 objects per frame of a
     scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
     one view, tracked (``mode`` track, the default: a camera that does not jump between frames), with the
-    re-detections on the frame path and beside it (``background_detection``); and the same two for the full
-    tables of 8 and 12 instances (fixtures.table_view). ``gap``: the stamp interval
+    re-detections on the frame path and beside it (``background_detection``); the same two for the full
+    tables of 8 and 12 instances (fixtures.table_view); and, tracked on the frame path, two held-out hand-held
+    sequences of the tracking benchmark (5 objects, a camera that moves), played forth and back so that the
+    stream never jumps. The tables and the sequences are scored as a client of the topics got them
+    (``stream_scores``). ``gap``: the stamp interval
     between consecutive processed frames (how long a consumer waits for the next pose). ``--quick``: the one
     view tracked (frame path), 4 s.
 
@@ -54,29 +60,35 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
         track = stream(5, "bench_stream_5obj_view", 1, 956)
         frame_path = {"mode": "track", "background_detection": False}
         background = {"mode": "track", "background_detection": True}
+        frames = int(seconds * rate_hz)
+        # (objects, params, data, key suffix, pingpong: 0 = the frames in a loop, else forth and back that often)
         runs = [
-            (1, {"mode": "detect"}, stream(1, "bench_stream_1obj", 10, 901), ""),
-            (5, {"mode": "detect"}, stream(5, "bench_stream_5obj", 10, 905), ""),
-            (5, frame_path, track, "_track_frame_path"),
-            (5, background, track, "_track_background"),
+            (1, {"mode": "detect"}, stream(1, "bench_stream_1obj", 10, 901), "", 0),
+            (5, {"mode": "detect"}, stream(5, "bench_stream_5obj", 10, 905), "", 0),
+            (5, frame_path, track, "_track_frame_path", 0),
+            (5, background, track, "_track_background", 0),
         ]
         for n in (8, 12):  # the full tables: a static camera, fresh sensor noise per image (fixtures.table_view)
             table = lambda n=n: table_view(n)[0]  # noqa: E731
             runs += [
-                (n, frame_path, table, "_table_track_frame_path"),
-                (n, background, table, "_table_track_background"),
+                (n, frame_path, table, "_table_track_frame_path", 0),
+                (n, background, table, "_table_track_background", 0),
             ]
+        for traj, seed, depth_model in MOVING_SEQUENCES:  # 90 frames each: forth and back, no jump
+            seq = lambda a=(traj, seed, depth_model): tracking_sequence_dir(a[0], 90, a[1], a[2])  # noqa: E731
+            runs.append((5, frame_path, seq, f"_{traj}{seed}_track_frame_path", frames // 178 + 1))
         if quick:  # the default mode on the one view (detect mode's cost per frame: the tracking benchmark)
             runs = [runs[2]]
-        for n_obj, params, make_data, suffix in runs:
+        for n_obj, params, make_data, suffix, pingpong in runs:
             data = make_data()
             rec = run_stream(
                 data,
                 ckpt,
                 names,
                 rate_hz=rate_hz,
-                frames=int(seconds * rate_hz),
+                frames=frames,
                 params=params,  # torch_threads: the node's default
+                pingpong=pingpong,
             )
             lat = rec.latencies_ms().tolist()
             if not lat:
@@ -97,7 +109,7 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 gap_p95_ms=rec.gap_ms(95.0),
                 gap_max_ms=rec.gap_ms(),
             )
-            if suffix.startswith("_table"):  # a known static view: what a client of the topics got, scored
+            if suffix.startswith("_table") or pingpong:  # what a client of the topics got, scored
                 r.update(stream_scores(rec, data, objects, lambda obj_id: pipe.symmetry_of(rows[obj_id])))
             if params["mode"] == "track":
                 r["frames_tracked"] = _number(v.get("frames_tracked"))

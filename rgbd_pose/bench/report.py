@@ -23,11 +23,12 @@ def to_markdown(results: dict) -> str:
         lines += [
             "",
             "| Tracking case | split | frames (tracked) | tracks | tracks lost (re-detections deferred) "
-            "| frame p50 [ms] | jitter p50 [mm, deg] "
+            "| frame p50 [ms] | jitter p50 [mm, deg] (of the error: the camera's motion taken out) "
             "| flips | other turns > 30 deg | id changes | ADD(-S) right | mean ADD(-S) recall "
             "| instances steady (id changes) | tracked frame p50 [ms]: decode, region, ICP, checks, all tracks |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
+        nan = float("nan")
         for case, r in tracking.items():
             recall = r.get("add_s_recall_mean")
             st = r.get("tracked_stage_ms_p50") or {}
@@ -41,7 +42,9 @@ def to_markdown(results: dict) -> str:
             lines.append(
                 f"| {case} | {r.get('split', 'tuning')} | {r['frames']} ({r['frames_tracked']}) | "
                 f"{r.get('tracks_p50', 0):.0f} | {r['tracks_lost']} ({r.get('redetections_deferred', '-')}) | "
-                f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} | {r['flips']} | "
+                f"{r['frame_ms']['p50_ms']:.1f} | {r['jitter_mm_p50']:.2f}, {r['jitter_deg_p50']:.2f} "
+                f"({r.get('error_jitter_mm_p50', nan):.2f}, {r.get('error_jitter_deg_p50', nan):.2f}) | "
+                f"{r['flips']} | "
                 f"{r.get('pose_switches', '-')} | {r['id_changes']} | "
                 f"{100 * r['add_s_right_fraction']:.1f}% of {r['followed_poses']} | "
                 + (f"{100 * recall:.1f}% |" if recall is not None else "- |")
