@@ -52,7 +52,7 @@ class TrackConfig:
     model_points: int = 1000  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
     icp_iters: int = 5
     icp_mode: str = "plane"  # "plane" (point-to-plane) or "point" (Kabsch on nearest points)
-    hold: float = 10.0  # point-to-plane: the pull back towards the predicted start, in pairs' worth (refine.icp)
+    hold: float = 20.0  # point-to-plane: the pull back towards the predicted start, in pairs' worth (refine.icp)
     icp_gate: float = 0.005  # [m] ICP uses the observed points this near the posed model, and pairs this near
     trunc: float = 0.01  # [m] the checks' distances are clamped here; their inliers are within it (plus spacing)
     n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
