@@ -220,6 +220,7 @@ class FrameSequence:
         """Forget every track: the next frame is detected."""
         self.tracks, self.track_keys, self.detected_s, self.lost_tracks = [], [], None, []
         self.since_s = self.reference = None
+        self.unpublished = False
 
     def redetection_due(self, clock_s: float, stamp_s: float, depth_m, K, tracks: list, s: SequenceSettings) -> bool:
         """Whether a re-detection is due on this frame, ``clock_s`` the start of the period: redetect_period_s
