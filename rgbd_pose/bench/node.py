@@ -14,6 +14,7 @@ from .timing import summary
 
 # held-out hand-held sequences of the tracking benchmark (bench/tracking.py HELD_OUT_SEQUENCES), cross-process
 MOVING_SEQUENCES = (("handheld", 976, "tof"), ("handheld", 983, "structured_light"))
+SEQUENCE_FRAMES = 90
 
 
 def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str, float]]:
@@ -74,9 +75,10 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 (n, frame_path, table, "_table_track_frame_path", 0),
                 (n, background, table, "_table_track_background", 0),
             ]
-        for traj, seed, depth_model in MOVING_SEQUENCES:  # 90 frames each: forth and back, no jump
-            seq = lambda a=(traj, seed, depth_model): tracking_sequence_dir(a[0], 90, a[1], a[2])  # noqa: E731
-            runs.append((5, frame_path, seq, f"_{traj}{seed}_track_frame_path", frames // 178 + 1))
+        cycle = 2 * SEQUENCE_FRAMES - 2  # frames a sequence played forth and back gives
+        for traj, seed, depth_model in MOVING_SEQUENCES:
+            seq = lambda a=(traj, seed, depth_model): tracking_sequence_dir(a[0], SEQUENCE_FRAMES, a[1], a[2])  # noqa: E731
+            runs.append((5, frame_path, seq, f"_{traj}{seed}_track_frame_path", frames // cycle + 1))
         if quick:  # the default mode on the one view (detect mode's cost per frame: the tracking benchmark)
             runs = [runs[2]]
         for n_obj, params, make_data, suffix, pingpong in runs:
