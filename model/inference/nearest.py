@@ -27,21 +27,14 @@ CELL_M = 0.002
 CANDIDATES = 8
 
 
-def as_array(x) -> np.ndarray:
-    """A float64 numpy copy of an array or a tensor (on any device)."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=np.float64)
-
-
 class NearestGrid:
-    """One object's lookup grid: ``model`` (M x 3 [m], model frame; an array or a tensor), cells of ``cell``
+    """One object's lookup grid: ``model`` (M x 3 [m], model frame), cells of ``cell``
     m over its box grown by ``pad`` m, ``k`` candidate model points per cell."""
 
     def __init__(self, model, pad: float, cell: float = CELL_M, k: int = CANDIDATES):
         from scipy.spatial import cKDTree
 
-        pts = as_array(model)
+        pts = np.asarray(model, dtype=np.float64)
         k = min(int(k), len(pts))
         self.cell, self.pad, self.k = float(cell), float(pad), k
         lo = pts.min(0) - pad

@@ -44,7 +44,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter
 from scipy.spatial.transform import Rotation
 
-from .nearest import CELL_M, GridBatch, NearestGrid, as_array
+from .nearest import CELL_M, GridBatch, NearestGrid
 
 
 @dataclass(frozen=True)
@@ -142,12 +142,12 @@ def region_points(
     t: np.ndarray,
     cfg: TrackConfig,
     spacing: np.ndarray,
-    grids: list[NearestGrid] | None = None,
+    grids: GridBatch | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per track i (``model[i]``, n x M x 3, posed at R[i], t[i]): its observed points (P x 3 [m], camera
-    frame; module docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: each
-    track's object's nearest-point grid (nearest.py), queried for every track at once; else every distance
-    is computed."""
+    frame; module docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: the
+    tracks' nearest-point grids (nearest.py), queried for every track at once; else every distance is
+    computed."""
     posed = _posed(model, R, t)
     u, v, ok = _project(K, posed)
     z = posed[..., 2]
@@ -163,7 +163,7 @@ def region_points(
     ]
     if grids:
         points, _ = _padded(cands)
-        dists = list(GridBatch(grids).query(points, R, t)[0])
+        dists = list(grids.query(points, R, t)[0])
     else:
         dists = [_nearest(c[None], p[None])[0][0] for c, p in zip(cands, posed, strict=True)]
     out = []
@@ -361,25 +361,26 @@ def track_step(
     ``models[i]`` (M x 3 [m]) and ``normals[i]`` of track i's object, and its last pose ``poses[i]`` = (R 3 x 3,
     t (3,) [m]); ``spacing``: the models' ``point_spacing`` (n [m]), when the caller keeps it; ``grids``: each
     track's object's nearest-point lookup (``NearestGrid(model, pad=grid_pad(cfg))``, kept by the caller),
-    else every distance is computed. Arrays or tensors (on any device); the step runs in numpy.
+    else every distance is computed. numpy arrays.
     ``timings``, a dict when given, gets each stage's seconds: ``region``, ``icp``, ``checks``."""
     n = len(poses)
     if n == 0:
         return []
     t_start = time.perf_counter()
-    depth = depth.detach().cpu().numpy() if hasattr(depth, "detach") else np.asarray(depth)
-    K = as_array(K)
+    depth = np.asarray(depth)
+    K = np.asarray(K, dtype=np.float64)
     R0 = np.stack([np.asarray(p[0], dtype=np.float64) for p in poses])
     t0 = np.stack([np.asarray(p[1], dtype=np.float64) for p in poses])
-    model = np.stack([as_array(m) for m in models])
-    spacing = point_spacing(model) if spacing is None else as_array(spacing)
-    obs = region_points(depth, K, model, R0, t0, cfg, spacing, grids)
-    lookup = GridBatch(grids).query if grids else None
+    model = np.stack(models).astype(np.float64, copy=False)
+    spacing = point_spacing(model) if spacing is None else np.asarray(spacing, dtype=np.float64)
+    batch = GridBatch(grids) if grids else None  # one for the frame: the region's gate, ICP and the checks
+    obs = region_points(depth, K, model, R0, t0, cfg, spacing, batch)
+    lookup = batch.query if batch else None
     t_region = time.perf_counter()
     points, valid = _padded([o for o, _ in obs])
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
     near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs])
-    nrm = np.stack([as_array(x) for x in normals]) if normals is not None else None
+    nrm = np.stack(normals).astype(np.float64, copy=False) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
     R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup)
     t_icp = time.perf_counter()
