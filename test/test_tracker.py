@@ -122,6 +122,33 @@ def test_a_box_sliding_along_its_long_side_is_followed_where_a_wide_band_lets_it
     assert follow(replace(TrackConfig(), icp_gate=0.02))[0] > 10.0
 
 
+def test_the_turns_hold_steadies_a_still_pose_and_a_turning_object_is_still_followed():
+    """TrackConfig.hold_turn: against the turn held like the translation (hold), less rotation jitter under 2 mm
+    of noise; a box turning 1 degree a frame (30 deg/s at 30 Hz) with no common motion to predict it: followed
+    within 2 degrees on every frame."""
+    from dataclasses import replace
+
+    def jitter(cfg):
+        R, t, turns = R_TRUE, T_TRUE, []
+        for k in range(40):
+            r = _step(_depth(R_TRUE, T_TRUE, noise=0.002, seed=100 + k), R, t, cfg)
+            turns.append(_angle(R, r.R_m2c))
+            R, t = r.R_m2c, r.t_m2c
+        return float(np.median(turns[1:]))
+
+    cfg = TrackConfig()
+    assert cfg.hold_turn > cfg.hold
+    steadier, as_translation = jitter(cfg), jitter(replace(cfg, hold_turn=cfg.hold))
+    assert steadier < 0.85 * as_translation, (steadier, as_translation)
+    Rk, tk = R_TRUE, T_TRUE
+    for k in range(1, 31):
+        R = Rotation.from_euler("y", k, degrees=True).as_matrix() @ R_TRUE
+        r = _step(_depth(R, T_TRUE, noise=0.001, seed=k), Rk, tk)
+        assert r.lost is None, (k, r.lost)
+        Rk, tk = r.R_m2c, r.t_m2c
+        assert _angle(Rk, R) < 2.0, (k, _angle(Rk, R))
+
+
 HALF_TURN_X = np.diag([1.0, -1.0, -1.0, 1.0]).reshape(-1)
 QUARTER_Y = np.array([0, 0, 1, 0, 0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 0, 1.0])
 

@@ -53,6 +53,7 @@ class TrackConfig:
     icp_iters: int = 5
     icp_mode: str = "plane"  # "plane" (point-to-plane) or "point" (Kabsch on nearest points)
     hold: float = 20.0  # point-to-plane: the pull back towards the predicted start, in pairs' worth (refine.icp)
+    hold_turn: float = 40.0  # the same for the turn (the turn's directions that noise moves most)
     icp_gate: float = 0.005  # [m] ICP uses the observed points this near the posed model, and pairs this near
     trunc: float = 0.01  # [m] the checks' distances are clamped here; their inliers are within it (plus spacing)
     n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
@@ -230,10 +231,11 @@ def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray,
     return R, cd - (R @ cs[..., None])[..., 0]
 
 
-def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, nearest=None):
+def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, nearest=None, hold_turn=None):
     """ICP of n tracks, as refine.icp does it for the detection's hypotheses (its docstring): point-to-plane
     with ``normals`` (n x M x 3, model frame; a damped Gauss-Newton step an iteration, ``hold`` pairs' worth
-    of pull back towards the start), else point-to-point (weighted Kabsch). ``points`` n x N x 3 with
+    of pull back towards the start, ``hold_turn`` pairs' worth for the turn: ``hold`` when None), else
+    point-to-point (weighted Kabsch). ``points`` n x N x 3 with
     ``valid`` n x N; ``model`` n x M x 3; pairs within ``trunc`` [m]; ``nearest``: (points, R, t) ->
     (distance, index), by default every distance measured."""
     if nearest is None:
@@ -262,12 +264,13 @@ def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, neares
         # Marquardt damping, plus a floor for a direction no pair constrains (a cylinder's turn about its axis)
         diag = np.diagonal(A, axis1=1, axis2=2)
         lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdims=True) + 1e-12)
-        if hold > 0:  # a prior on the motion since the start: the deviation, weighed like ``hold`` pairs
+        turn = hold if hold_turn is None else hold_turn
+        if hold > 0 or turn > 0:  # a prior on the motion since the start: the deviation, weighed like ``hold`` pairs
             dR = R @ R0.transpose(0, 2, 1)
             d_rot = _rotvec(dR)
             d_tr = c - ((c - t)[:, None] @ dR)[:, 0] - t0  # the pairs' centroid now, minus where it started
             r2 = (np.einsum("bni,bni->bn", qc, qc) * w).sum(-1) / np.maximum(ws, 1)  # the pairs' spread, for the turn
-            mu = hold * np.concatenate([np.repeat(r2[:, None], 3, -1), np.ones_like(d_tr)], -1)
+            mu = np.concatenate([turn * np.repeat(r2[:, None], 3, -1), hold * np.ones_like(d_tr)], -1)
             lam = lam + mu
             b = b - mu * np.concatenate([d_rot, d_tr], -1)
         x = _solve(A + lam[:, :, None] * np.eye(6), b)
@@ -382,7 +385,7 @@ def track_step(
     near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs])
     nrm = np.stack(normals).astype(np.float64, copy=False) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
-    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup)
+    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup, cfg.hold_turn)
     t_icp = time.perf_counter()
     posed = _posed(model, R, t)
     dist, j = _nearest(points, posed) if lookup is None else lookup(points, R, t)  # n x N
