@@ -53,7 +53,7 @@ class TrackConfig:
     icp_iters: int = 5
     icp_mode: str = "plane"  # "plane" (point-to-plane) or "point" (Kabsch on nearest points)
     hold: float = 20.0  # point-to-plane: the pull back towards the predicted start, in pairs' worth (refine.icp)
-    hold_turn: float = 40.0  # the same for the turn (the turn's directions that noise moves most)
+    hold_turn: float = 40.0  # the same for the turn: its weakly held directions follow the noise most
     icp_gate: float = 0.005  # [m] ICP uses the observed points this near the posed model, and pairs this near
     trunc: float = 0.01  # [m] the checks' distances are clamped here; their inliers are within it (plus spacing)
     n_points: int = 400  # observed points per track, about (a grid of pixels; at most twice this)
@@ -265,7 +265,7 @@ def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, neares
         diag = np.diagonal(A, axis1=1, axis2=2)
         lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdims=True) + 1e-12)
         turn = hold if hold_turn is None else hold_turn
-        if hold > 0 or turn > 0:  # a prior on the motion since the start: the deviation, weighed like ``hold`` pairs
+        if hold > 0 or turn > 0:  # a prior on the motion since the start: the deviation, weighed like pairs
             dR = R @ R0.transpose(0, 2, 1)
             d_rot = _rotvec(dR)
             d_tr = c - ((c - t)[:, None] @ dR)[:, 0] - t0  # the pairs' centroid now, minus where it started
