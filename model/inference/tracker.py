@@ -143,12 +143,12 @@ def region_points(
     t: np.ndarray,
     cfg: TrackConfig,
     spacing: np.ndarray,
-    grids: GridBatch | None = None,
+    batch: GridBatch | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per track i (``model[i]``, n x M x 3, posed at R[i], t[i]): its observed points (P x 3 [m], camera
-    frame; module docstring, step 1) and each one's distance [m] to the posed model (P). ``grids``: the
-    tracks' nearest-point grids (nearest.py), queried for every track at once; else every distance is
-    computed."""
+    frame; module docstring, step 1) and each one's distance [m] to the posed model (P). ``batch``: the
+    tracks' nearest-point grids (nearest.GridBatch), queried for every track at once; else every distance
+    is computed."""
     posed = _posed(model, R, t)
     u, v, ok = _project(K, posed)
     z = posed[..., 2]
@@ -162,9 +162,9 @@ def region_points(
         else np.zeros((0, 3))
         for i, b in enumerate(bounds)
     ]
-    if grids:
+    if batch is not None:
         points, _ = _padded(cands)
-        dists = list(grids.query(points, R, t)[0])
+        dists = list(batch.query(points, R, t)[0])
     else:
         dists = [_nearest(c[None], p[None])[0][0] for c, p in zip(cands, posed, strict=True)]
     out = []
@@ -241,6 +241,7 @@ def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, neares
     if nearest is None:
         nearest = lambda p, R_, t_: _nearest(p, _posed(model, R_, t_))  # noqa: E731
     R0, t0 = R, t
+    turn = hold if hold_turn is None else hold_turn
     for _ in range(max(0, int(iters))):
         d, j = nearest(points, R, t)
         w = (valid & (d < trunc)).astype(np.float64)
@@ -264,7 +265,6 @@ def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, neares
         # Marquardt damping, plus a floor for a direction no pair constrains (a cylinder's turn about its axis)
         diag = np.diagonal(A, axis1=1, axis2=2)
         lam = 1e-3 * diag + (1e-9 * diag.mean(-1, keepdims=True) + 1e-12)
-        turn = hold if hold_turn is None else hold_turn
         if hold > 0 or turn > 0:  # a prior on the motion since the start: the deviation, weighed like pairs
             dR = R @ R0.transpose(0, 2, 1)
             d_rot = _rotvec(dR)
@@ -378,7 +378,7 @@ def track_step(
     spacing = point_spacing(model) if spacing is None else np.asarray(spacing, dtype=np.float64)
     batch = GridBatch(grids) if grids else None  # one for the frame: the region's gate, ICP and the checks
     obs = region_points(depth, K, model, R0, t0, cfg, spacing, batch)
-    lookup = batch.query if batch else None
+    lookup = batch.query if batch is not None else None
     t_region = time.perf_counter()
     points, valid = _padded([o for o, _ in obs])
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
