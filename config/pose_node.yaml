@@ -45,10 +45,10 @@
     max_sigma: 0.5
     # publish a pose only when the voting inlier ratio is at least this
     min_inlier_ratio: 0.2
-    # publish a pose only when its segmented region's score (the mean probability of its class over the mask) is at least this; external masks score 1 (docs/node.md)
-    min_seg_score: 0.6
-    # publish a pose only when its confidence (the probability that it is right, from how the posed model fits the depth and the mask: the checkpoint's confidence.json, model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0
-    min_confidence: 0.5
+    # publish a pose only when its segmented region's score (the mean probability of its class over the mask) is at least this; external masks score 1 (docs/node.md); -1: the checkpoint's choice (its publish.json), else 0.6
+    min_seg_score: -1.0
+    # publish a pose only when its confidence (the probability that it is right, from how the posed model fits the depth and the mask: the checkpoint's confidence.json, model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0; -1: the checkpoint's choice (its publish.json), else 0.5
+    min_confidence: -1.0
     # diagnostics: WARN for a published object whose sigma is above this
     warn_sigma: 0.15
     # diagnostics: WARN for a published object whose inlier ratio is below this

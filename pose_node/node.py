@@ -186,7 +186,8 @@ class PoseNode(LifecycleNode):
         )
         self._worker.start()
         self.get_logger().info(
-            f"configured: {self._proc.description}; objects {[o.name for o in self.published_objects]}"
+            f"configured: {self._proc.description}; objects {[o.name for o in self.published_objects]}; "
+            f"{self._proc.thresholds_note()}"
         )
         self.state = "inactive"
         return TransitionCallbackReturn.SUCCESS

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 from model.inference.config import COMPILE_MODES, ICP_MODES, PRECISIONS, InferenceOptions, PipelineConfig
-from model.inference.publish import PublishThresholds
+from model.inference.publish import FROM_CHECKPOINT, PUBLISH_FILE, PublishThresholds
 from model.inference.sequence import MODES, SequenceSettings
 from model.inference.tracker import TrackConfig
 
@@ -143,20 +143,24 @@ PARAMS: tuple[Param, ...] = (
         "publish a pose only when the voting inlier ratio is at least this",
         range=(0.0, 1.0),
     ),
-    _from(
-        "publish.min_seg_score",
+    Param(
         "min_seg_score",
+        FROM_CHECKPOINT,
         "publish a pose only when its segmented region's score (the mean probability "
-        "of its class over the mask) is at least this; external masks score 1 (docs/node.md)",
-        range=(0.0, 1.0),
+        "of its class over the mask) is at least this; external masks score 1 (docs/node.md); "
+        f"-1: the checkpoint's choice (its {PUBLISH_FILE}), else {PublishThresholds.min_seg_score}",
+        range=(-1.0, 1.0),
+        sets="publish.min_seg_score",
     ),
-    _from(
-        "publish.min_confidence",
+    Param(
         "min_confidence",
+        FROM_CHECKPOINT,
         "publish a pose only when its confidence (the probability that it is right, "
         "from how the posed model fits the depth and the mask: the checkpoint's confidence.json, "
-        "model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0",
-        range=(0.0, 1.0),
+        "model/inference/confidence.py) is at least this; 0 = off, and a checkpoint without confidence.json needs 0; "
+        f"-1: the checkpoint's choice (its {PUBLISH_FILE}), else {PublishThresholds.min_confidence}",
+        range=(-1.0, 1.0),
+        sets="publish.min_confidence",
     ),
     Param("warn_sigma", 0.15, "diagnostics: WARN for a published object whose sigma is above this", range=(0.0, 1.0)),
     Param(
@@ -520,6 +524,8 @@ def check_value(name: str, value) -> str | None:
         return f"{name}={value!r} is outside [{p.range[0]}, {p.range[1]}]"
     if p.choices is not None and value not in p.choices:
         return f"{name}={value!r} is not one of {', '.join(p.choices)}"
+    if p.default == FROM_CHECKPOINT and p.sets and value < 0 and value != FROM_CHECKPOINT:
+        return f"{name}={value!r}: give a value in [0, {p.range[1]}], or {FROM_CHECKPOINT} for the checkpoint's choice"
     if name == "tf_prefix" and not _FRAME_PREFIX.fullmatch(value):
         return f"tf_prefix={value!r}: a frame id prefix takes letters, digits, _ and /, and does not start with /"
     return None
@@ -607,16 +613,19 @@ def pipeline_config(get) -> PipelineConfig:
     return _dataclass_from("pipeline", get)
 
 
-def publish_thresholds(get) -> PublishThresholds:
-    return _dataclass_from("publish", get)
+def publish_thresholds(get, chosen: dict | None = None) -> PublishThresholds:
+    """The PublishThresholds of parameter getter ``get``, a ``FROM_CHECKPOINT`` (-1) one taken from
+    ``chosen`` (the checkpoint's ``read_chosen_thresholds``; none: the PublishThresholds default)."""
+    return _dataclass_from("publish", get).with_chosen(chosen or {})
 
 
 def inference_options(get) -> InferenceOptions:
     return _dataclass_from("inference", get)
 
 
-def sequence_settings(get) -> SequenceSettings:
-    """The SequenceSettings (model/inference/sequence.py) of parameter getter ``get``."""
+def sequence_settings(get, chosen: dict | None = None) -> SequenceSettings:
+    """The SequenceSettings (model/inference/sequence.py) of parameter getter ``get``; ``chosen``: as for
+    ``publish_thresholds``."""
     return SequenceSettings(
         mode=get("mode"),
         redetect_period_s=get("redetect_period_s"),
@@ -628,5 +637,5 @@ def sequence_settings(get) -> SequenceSettings:
         redetect_unpublished_period_s=get("redetect_unpublished_period_s"),
         track=track_config(get),
         pipeline=pipeline_config(get),
-        publish=publish_thresholds(get),
+        publish=publish_thresholds(get, chosen),
     )

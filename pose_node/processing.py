@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from model.inference.crops import working_frame
+from model.inference.publish import PUBLISH_FILE, read_chosen_thresholds
 from model.inference.sequence import FrameSequence, ObjectResult, detect
 from msg_adapters import (
     ImageSizeMismatchError,
@@ -39,7 +40,7 @@ from msg_adapters import (
 )
 
 from .background import BackgroundDetector, DetectorProcess, DetectorSpec, Job
-from .params import inference_options, pipeline_config, sequence_settings, track_config
+from .params import inference_options, pipeline_config, publish_thresholds, sequence_settings, track_config
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -116,9 +117,14 @@ class FrameProcessor:
                 f"{ckpt} has no seg.pt: set use_external_mask:=true and publish labels on "
                 f"{get('mask_topic')}, or use a checkpoint with a segmentation network"
             )
-        if self.pipeline.confidence is None and get("min_confidence") > 0:
+        try:
+            self.chosen = read_chosen_thresholds(ckpt)  # the checkpoint's min_seg_score / min_confidence, or {}
+        except ValueError as exc:
+            raise RuntimeError(f"{exc}: mend or remove it (the node's defaults then apply)") from exc
+        limits = publish_thresholds(get, self.chosen)
+        if self.pipeline.confidence is None and limits.min_confidence > 0:
             raise RuntimeError(
-                f"min_confidence is {get('min_confidence')} but {ckpt} has no {CONFIDENCE_FILE}: "
+                f"min_confidence is {limits.min_confidence} but {ckpt} has no {CONFIDENCE_FILE}: "
                 "fit one with rgbd-pose calibrate, or set min_confidence:=0"
             )
         objects = self.pipeline.objects
@@ -152,6 +158,19 @@ class FrameProcessor:
             f"pose net {n_params:.2f} M parameters, {pose.cfg.n_anchors} anchors, "
             f"{'seg net' if self.pipeline.seg_net is not None else 'external masks'})"
         )
+
+    def publish_limits(self):
+        """The PublishThresholds in force now (the parameters', a -1 one the checkpoint's publish.json)."""
+        return publish_thresholds(self.get, self.chosen)
+
+    def thresholds_note(self) -> str:
+        """The publish thresholds in force on min_seg_score and min_confidence, and where each comes from."""
+        limits = self.publish_limits()
+        parts = []
+        for name in ("min_seg_score", "min_confidence"):
+            source = "parameter" if self.get(name) >= 0 else (PUBLISH_FILE if name in self.chosen else "default")
+            parts.append(f"{name} {getattr(limits, name):g} ({source})")
+        return "publishes at " + ", ".join(parts)
 
     def reconfigure(self, get) -> None:
         """Pipeline settings from run-time parameters not yet visible through ``self.get`` (on-set callback)."""
@@ -247,7 +266,7 @@ class FrameProcessor:
         return self.sequence.tracks
 
     def _estimate(self, frame, work, external_mask: bool, instances, t0: float, t_decode: float, check) -> Outcome:
-        seq, s = self.sequence, sequence_settings(self.get)
+        seq, s = self.sequence, sequence_settings(self.get, self.chosen)
         stamp_s = stamp_to_ns(frame.header.stamp) / 1e9
         if self._reset_pending:
             self._reset_pending = False
@@ -321,7 +340,7 @@ class FrameProcessor:
     def _detect_job(self, job, check) -> tuple[list, list]:
         """The background detector's work: segmentation and poses of ``job``'s frame, its tracks as priors; in
         the child process with ``detector_process`` (the thread then only waits), else on the thread."""
-        request = self.sequence.request(job.rgb, job.depth_m, job.K, job.held, sequence_settings(self.get))
+        request = self.sequence.request(job.rgb, job.depth_m, job.K, job.held, sequence_settings(self.get, self.chosen))
         if self.get("detector_process"):
             return self._child().detect(request)
         self._close_detector_process()

@@ -10,11 +10,11 @@ Stages, each resumable, in a work folder beside the checkpoint (``CKPT.work`` by
    in chunks of ``chunk_steps`` steps saved after each one; from ``init`` (the shipped demo
    checkpoint) every tensor that does not depend on the object set;
 3. calibrate: the detection confidence and the covariance on the calibration split;
-4. report: end to end (every detection, and what pose_node publishes at its default thresholds, with
-   a warning when that is little) and true-mask figures on the validation split, ``fit_report.md`` /
-   ``.json``.
+4. report: end to end (every detection; the publish thresholds chosen on it, ``publish.json``:
+   ``choose_publish_thresholds``; what pose_node publishes at them, with a warning when that is
+   little) and true-mask figures on the validation split, ``fit_report.md`` / ``.json``.
 
-The budget (``--hours``) is wall-clock time on this machine, counted over every sitting, and spread
+The budget (``--hours``) is wall-clock time on this machine, counted over every run, and spread
 over the stages by ``FitConfig.shares``. Each trainer stops the last chunk that fits in its share;
 the pose net kept is the best chunk on the validation split (true masks). Running the command
 again goes on where it stopped; with a larger ``--hours`` the training goes on from its last
@@ -357,7 +357,13 @@ def fit(
     """Run (or go on with) every stage within ``hours`` in all; returns the report."""
     from model.inference.confidence import CONFIDENCE_FILE
     from model.inference.objects import load_object_set, resolved_object_set
-    from model.inference.publish import PublishThresholds
+    from model.inference.publish import (
+        CHOSEN,
+        FROM_CHECKPOINT,
+        PUBLISH_FILE,
+        PublishThresholds,
+        write_chosen_thresholds,
+    )
     from model.offline.evaluate import evaluate
 
     from .calibrate import calibrate
@@ -433,11 +439,15 @@ def fit(
         )
 
     rep = state.stage("report")
-    if rep.get("version") != version:
+    if rep.get("version") != version or "thresholds" not in rep:
         t0 = time.perf_counter()
-        figures = {}
-        # every detection, what pose_node publishes at its default thresholds, and the pose stage alone
-        for masks, publish in (("predicted", None), ("published", PublishThresholds()), ("true", None)):
+        figures, thresholds = {}, None
+        # every detection; the publish thresholds chosen on it (publish.json); what pose_node publishes at
+        # them; the pose stage alone
+        for masks in ("predicted", "published", "true"):
+            if masks == "published":
+                thresholds = None if cal.get("error") else choose_publish_thresholds(work / "val_predicted")
+                chosen = {k: thresholds[k] for k in CHOSEN} if thresholds else {}
             m = evaluate(
                 out,
                 data,
@@ -446,15 +456,30 @@ def fit(
                 gt_masks=masks == "true",
                 progress=False,
                 min_visib_fract=0.3,
-                publish=publish,
+                publish=PublishThresholds(min_seg_score=FROM_CHECKPOINT, min_confidence=FROM_CHECKPOINT).with_chosen(
+                    chosen
+                )
+                if masks == "published"
+                else None,
             )
             figures[masks] = {
                 "add_s_accuracy_0.1d": m["mean"]["add_s_accuracy_0.1d"],
                 "per_object": {v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
                 "instances": m["instances"],
             }
+        rep.update(thresholds=thresholds)
         rep.update(version=version, figures=figures)
         state.add("report", time.perf_counter() - t0)
+    if rep["thresholds"]:  # written on every run: ``out`` may be a new directory
+        write_chosen_thresholds(out, rep["thresholds"], {"split": "the fit's val", "rule": THRESHOLD_RULE})
+        t = rep["thresholds"]
+        _say(
+            f"publish thresholds (publish.json): min_seg_score {t['min_seg_score']:g}, min_confidence "
+            f"{t['min_confidence']:g}: {100 * t['right']:.1f}% right at {t['false_per_image']:.2f} false detections "
+            "per image on the validation split"
+        )
+    else:
+        (out / PUBLISH_FILE).unlink(missing_ok=True)
     if quiet_node(rep["figures"]):
         _say(QUIET_NODE)
     report = {
@@ -467,6 +492,7 @@ def fit(
         "seg": progress["seg"],
         "pose": progress["pose"],
         "calibration": cal,
+        "publish_thresholds": rep["thresholds"],
         "validation": rep["figures"],
         "checkpoint": str(out),
         "machine": _machine(device),
@@ -494,8 +520,32 @@ def _machine(device: str) -> str:
     return f"{cpu}, {os.cpu_count()} cores, trained on {dev}{gpu}"
 
 
+THRESHOLD_RULE = (
+    "min_seg_score x min_confidence on rgbd-pose robustness --sweep's grid: the most instances found with "
+    "a right pose (mean over the objects) at <= 0.2 false detections per image"
+)
+
+
+def choose_publish_thresholds(eval_dir: Path) -> dict | None:
+    """The (min_seg_score, min_confidence) pair of ``THRESHOLD_RULE`` on an evaluate output of every
+    detection (both thresholds 0), with its ``right`` and ``false_per_image`` there; None when no pair
+    keeps under the limit."""
+    from .robustness import CONFIDENCES, SEG_SCORES, choose_thresholds, sweep_scores
+
+    best = choose_thresholds({"val": sweep_scores([eval_dir], SEG_SCORES, CONFIDENCES)})
+    if best is None:
+        return None
+    row = best["per_split"]["val"]
+    return {
+        "min_seg_score": best["min_seg_score"],
+        "min_confidence": best["min_confidence"],
+        "right": row["mean_right"],
+        "false_per_image": row["false_per_image"],
+    }
+
+
 QUIET_NODE = (
-    "warning: at pose_node's default publish thresholds (min_seg_score, min_confidence, ...) few of this "
+    "warning: at pose_node's publish thresholds for it (min_seg_score, min_confidence, ...) few of this "
     "checkpoint's detections are published: run fit again with more hours, or give the node masks "
     "(use_external_mask)"
 )
@@ -527,10 +577,18 @@ def report_markdown(r: dict) -> str:
         else f"Confidence fitted on {r['calibration'].get('detections')} detections "
         f"({r['calibration'].get('right')} right); covariance "
         f"{'fitted' if r['calibration'].get('covariance') else 'not fitted'}.",
+        (
+            f"Publish thresholds (publish.json, chosen on the validation split: {THRESHOLD_RULE}): min_seg_score "
+            f"{(r['publish_thresholds'] or {}).get('min_seg_score', 0):g}, min_confidence "
+            f"{(r['publish_thresholds'] or {}).get('min_confidence', 0):g}."
+            if r.get("publish_thresholds")
+            else "No publish thresholds chosen (publish.json): pose_node's defaults apply."
+        ),
         "",
         "Validation split (the fit's generator, its own seed), mean ADD(-S) at 0.1 d, instances at least 30% visible:",
         "",
-        "| object | end to end, every detection | end to end, as pose_node publishes | true masks |",
+        "| object | end to end, every detection | end to end, as pose_node publishes (its publish thresholds) "
+        "| true masks |",
         "|---|---|---|---|",
     ]
     pub = v.get("published", {"per_object": {}, "add_s_accuracy_0.1d": float("nan")})

@@ -112,10 +112,13 @@ def run(
     """
     if masks not in MASKS:
         raise ValueError(f"masks must be one of {MASKS}, got {masks!r}")
+    from model.inference.publish import read_chosen_thresholds
     from model.offline.evaluate import evaluate
+    from pose_node.install import resolve_checkpoint
     from pose_node.params import default_params, pipeline_config, publish_thresholds
 
     get = default_params(params or {})
+    chosen = read_chosen_thresholds(resolve_checkpoint(checkpoint))  # the node's, for min_seg_score etc. at -1
     out = Path(out)
     rows = {}
     for s in splits:
@@ -130,7 +133,7 @@ def run(
                 progress=progress,
                 config=pipeline_config(get),
                 min_visib_fract=min_visib_fract,
-                publish=publish_thresholds(get),
+                publish=publish_thresholds(get, chosen),
             )
             fs = m["first_stage"]
             row.update(

@@ -121,6 +121,36 @@ def test_min_confidence_rejects_low_and_missing_confidence_and_says_so():
     assert "min_seg_score" in t.reason(_detection(seg_score=0.3, confidence=0.9))
 
 
+def test_a_checkpoint_s_chosen_thresholds_replace_those_left_to_it_and_a_bad_file_is_named(tmp_path):
+    from model.inference.publish import (
+        FROM_CHECKPOINT,
+        PUBLISH_FILE,
+        read_chosen_thresholds,
+        write_chosen_thresholds,
+    )
+
+    assert read_chosen_thresholds(tmp_path) == {}  # none: the defaults
+    left = PublishThresholds(min_seg_score=FROM_CHECKPOINT, min_confidence=FROM_CHECKPOINT)
+    assert left.with_chosen({}) == PublishThresholds()
+    with pytest.raises(ValueError, match="with_chosen"):  # never applied unresolved (no gate at all)
+        left.reason(_detection())
+    write_chosen_thresholds(tmp_path, {"min_seg_score": 0.0, "min_confidence": 0.6}, {"split": "val"})
+    chosen = read_chosen_thresholds(tmp_path)
+    assert chosen == {"min_seg_score": 0.0, "min_confidence": 0.6}
+    both = left.with_chosen(chosen)
+    assert (both.min_seg_score, both.min_confidence, both.max_sigma) == (0.0, 0.6, PublishThresholds().max_sigma)
+    assert both.accepts(_detection(seg_score=0.3, confidence=0.7)) and not both.accepts(_detection(confidence=0.5))
+    mine = PublishThresholds(min_seg_score=0.5, min_confidence=FROM_CHECKPOINT).with_chosen(chosen)
+    assert (mine.min_seg_score, mine.min_confidence) == (0.5, 0.6)  # a value given is kept
+    for bad in ({"min_seg_score": 1.5, "min_confidence": 0.5}, {"min_confidence": 0.5}, [0.5]):
+        (tmp_path / PUBLISH_FILE).write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=rf"{PUBLISH_FILE}: min_seg_score must be a number in \[0, 1\]"):
+            read_chosen_thresholds(tmp_path)
+    (tmp_path / PUBLISH_FILE).write_text("{")
+    with pytest.raises(ValueError, match="not JSON"):
+        read_chosen_thresholds(tmp_path)
+
+
 def test_the_pipeline_gives_each_detection_its_confidence():
     from model.inference.pipeline import PosePipeline
     from model.inference.posenet import build_pose_net

@@ -8,6 +8,7 @@ import torch
 from model import build_seg_net
 from model.inference.checkpoint import checkpoint_objects, load_seg_checkpoint
 from model.inference.pipeline import PosePipeline
+from model.inference.publish import CHOSEN, read_chosen_thresholds
 from model.offline.train import _init_weights
 from pose_node.install import resolve_checkpoint
 from rgbd_pose.cli import main
@@ -79,6 +80,11 @@ def test_fit_writes_a_checkpoint_the_node_loads_and_goes_on_where_it_stopped(tmp
     assert (pipe.confidence is not None) == (report["calibration"]["error"] is None)
     assert report["train_scenes"] == 2 and set(report["validation"]) == {"predicted", "published", "true"}
     assert "| duck |" in (out / "fit_report.md").read_text()
+    # publish.json: the thresholds chosen on the validation split, where a confidence was fitted
+    chosen = report["publish_thresholds"]
+    assert read_chosen_thresholds(out) == ({k: chosen[k] for k in CHOSEN} if chosen else {})
+    assert chosen is None or chosen["false_per_image"] <= 0.2
+    assert chosen is None or report["calibration"]["error"] is None
     render_spent = state.spent("render")
 
     # again, with more budget: no new rendering, both trainers go on from their last chunk, the report is redone

@@ -368,6 +368,33 @@ def test_configure_needs_a_confidence_model_when_min_confidence_is_set(tmp_path)
     assert FrameProcessor(default_params({"checkpoint": str(shipped), "device": "cpu"})).pipeline.confidence
 
 
+def test_the_node_publishes_at_the_checkpoint_s_chosen_thresholds_unless_a_parameter_gives_one(tmp_path):
+    from model.inference.publish import PUBLISH_FILE, write_chosen_thresholds
+    from pose_node.params import check_value, default_params
+
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
+    for f in ("pose.pt", "seg.pt", "confidence.json"):
+        (tmp_path / f).symlink_to(shipped / f)
+    plain = FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu"}))
+    limits = plain.publish_limits()
+    assert (limits.min_seg_score, limits.min_confidence) == (0.6, 0.5)
+    assert plain.thresholds_note() == "publishes at min_seg_score 0.6 (default), min_confidence 0.5 (default)"
+    write_chosen_thresholds(tmp_path, {"min_seg_score": 0.0, "min_confidence": 0.7}, {"split": "val"})
+    proc = FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu"}))
+    limits = proc.publish_limits()
+    assert (limits.min_seg_score, limits.min_confidence) == (0.0, 0.7)
+    assert (
+        proc.thresholds_note() == f"publishes at min_seg_score 0 ({PUBLISH_FILE}), min_confidence 0.7 ({PUBLISH_FILE})"
+    )
+    mine = FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu", "min_seg_score": 0.4}))
+    assert (mine.publish_limits().min_seg_score, mine.publish_limits().min_confidence) == (0.4, 0.7)
+    assert check_value("min_seg_score", -0.5) and "checkpoint" in check_value("min_confidence", -0.2)
+    assert check_value("min_seg_score", -1.0) is None and check_value("min_confidence", 0.0) is None
+    (tmp_path / PUBLISH_FILE).write_text('{"min_seg_score": 2}')
+    with pytest.raises(RuntimeError, match=rf"{PUBLISH_FILE}: min_seg_score must be a number"):
+        FrameProcessor(default_params({"checkpoint": str(tmp_path), "device": "cpu"}))
+
+
 def test_working_frame_keeps_every_point_where_the_scaled_intrinsics_project_it():
     import numpy as np
 

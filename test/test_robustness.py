@@ -447,6 +447,31 @@ def test_threshold_choice_keeps_every_split_under_the_false_detection_limit(tmp_
     assert choose_thresholds(per_split([a], (0.0,), (0.0, 0.5)), max_false_per_image=0.0) is None
 
 
+def test_the_fit_chooses_its_publish_thresholds_on_its_validation_split_by_the_sweep_s_rule(tmp_path):
+    from rgbd_pose.fit import choose_publish_thresholds
+
+    # 10 frames, 4 instances: at 0 / 0 three false detections (0.3 per image); confidence 0.5 leaves one
+    val = _eval_dir(
+        tmp_path / "val",
+        10,
+        4,
+        [
+            (0.9, 0.9, "true", 1),
+            (0.3, 0.8, "true", 1),
+            (0.4, 0.6, "false", 0),
+            (0.2, 0.3, "false", 0),
+            (0.95, 0.1, "false", 0),
+        ],
+    )
+    got = choose_publish_thresholds(val)
+    # the low-scored right one (seg 0.3) stays only at min_seg_score 0; confidence 0.7 drops the 0.6 false one,
+    # and 0.7 is the highest confidence that keeps both right ones
+    assert (got["min_seg_score"], got["min_confidence"]) == (0.0, 0.7)
+    assert got["right"] == pytest.approx(0.5) and got["false_per_image"] == 0.0
+    never = _eval_dir(tmp_path / "never", 1, 1, [(0.9, 0.9, "false", 0)] * 3)
+    assert choose_publish_thresholds(never) is None  # 3 false per image at every pair: none chosen
+
+
 def test_robustness_renders_scores_and_sweeps_a_suite(tmp_path):
     """A two-split suite of one small frame each: rendered, scored end to end and with true masks, the
     table written, the threshold sweep read back from the evaluation folders; and a calib split that

@@ -250,7 +250,9 @@ def add_evaluate(sub) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from model.inference.publish import read_chosen_thresholds
     from model.offline.evaluate import evaluate
+    from pose_node.install import resolve_checkpoint
     from pose_node.params import BY_NAME, default_params, pipeline_config, publish_thresholds, sequence_settings
 
     params = dict(args.param or [])
@@ -291,6 +293,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(mask_bands_table(b), end="")
         print(f"wrote {args.out}/mask_bands.json")
         return 0 if b["instances"] else 1
+    chosen = read_chosen_thresholds(resolve_checkpoint(args.checkpoint))  # the node's, for thresholds at -1
     m = evaluate(
         args.checkpoint,
         args.data,
@@ -301,8 +304,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         config=pipeline_config(get),
         min_visib_fract=args.min_visib_fract,
-        publish=publish_thresholds(get) if args.publish_thresholds else None,
-        sequence=sequence_settings(get) if get("mode") == "track" else None,
+        publish=publish_thresholds(get, chosen) if args.publish_thresholds else None,
+        sequence=sequence_settings(get, chosen) if get("mode") == "track" else None,
         frame_rate_hz=args.frame_rate,
     )
     print((Path(args.out) / "metrics.md").read_text(), end="")
