@@ -192,7 +192,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
             if best is None
             else f"\nbest (highest mean right with <= 0.2 false detections per image on every split): min_seg_score "
             f"{best['min_seg_score']}, min_confidence {best['min_confidence']}, mean right "
-            f"{100 * best['mean_right']:.1f}"
+            f"{100 * best['mean_right']:.1f}; pose_node takes a checkpoint's pair from its publish.json "
+            '(docs/node.md: {"min_seg_score": .., "min_confidence": ..})'
         )
     print(f"wrote {args.out}/robustness.md, robustness.json and one evaluation folder per split")
     return 0
