@@ -9,7 +9,8 @@ instance's object, overlaps its visible box by IoU >= 0.5 and has ADD(-S) < 0.1 
 (evaluate's detections.csv). The logistic fit goes to the checkpoint's ``confidence.json``.
 
 The covariance is fitted on the same runs, on the detections pose_node would publish (its default
-thresholds, with the confidence just fitted) that found an instance of their object: their error
+thresholds: the checkpoint's publish.json where it has one; with the confidence just fitted) that
+found an instance of their object: their error
 vectors against it, from evaluate's detections.csv. It goes to the checkpoint's ``covariance.json``;
 with fewer detections than the fit needs (``uncertainty.MIN_DETECTIONS``) it is not fitted, and an
 existing covariance.json is left as it is.
@@ -92,8 +93,9 @@ def calibrate(
     (``out``: a folder for confidence.json and covariance.json, default the checkpoint); ``work`` gets
     one evaluation folder per split. ``params``: pose_node parameters other than their defaults, for the
     pipeline the fit is for. The covariance is None when too few detections were published."""
+    from model.inference.publish import read_chosen_thresholds
     from model.offline.evaluate import evaluate
-    from pose_node.params import default_params, pipeline_config
+    from pose_node.params import default_params, pipeline_config, publish_thresholds
 
     if not splits:
         raise ValueError("calibrate: no calibration splits given")
@@ -120,11 +122,23 @@ def calibrate(
     out = Path(out) if out else Path(checkpoint)
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / CONFIDENCE_FILE)
-    parts = [covariance_examples(Path(work) / s.name, model) for s in splits]
+    publish = publish_thresholds(get, read_chosen_thresholds(checkpoint))  # what the node publishes
+    cov = covariance_on([Path(work) / s.name for s in splits], model, publish, out, fitted_on)
+    return model, cov
+
+
+def covariance_on(
+    eval_dirs: list[Path], confidence: ConfidenceModel, publish: PublishThresholds, out: str | Path, fitted_on: dict
+) -> CovarianceModel | None:
+    """Fit the covariance on the true detections of ``eval_dirs`` (evaluate outputs) that ``publish``
+    accepts, and save it as ``out``/covariance.json; None (an existing file left as it is) when fewer
+    than ``MIN_DETECTIONS`` are published."""
+    parts = [covariance_examples(d, confidence, publish) for d in eval_dirs]
     F = np.concatenate([p[0] for p in parts])
     samples = [x for p in parts for x in p[1]]
     if len(samples) < MIN_DETECTIONS:
-        return model, None
-    cov = fit_covariance(F, samples, fitted_on={**fitted_on, "detections": len(samples)})
-    cov.save(out / COVARIANCE_FILE)
-    return model, cov
+        return None
+    thresholds = {"min_seg_score": publish.min_seg_score, "min_confidence": publish.min_confidence}
+    cov = fit_covariance(F, samples, fitted_on={**fitted_on, "detections": len(samples), "published_at": thresholds})
+    cov.save(Path(out) / COVARIANCE_FILE)
+    return cov

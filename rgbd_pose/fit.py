@@ -355,7 +355,7 @@ def fit(
     workers: int | None = None,
 ) -> dict:
     """Run (or go on with) every stage within ``hours`` in all; returns the report."""
-    from model.inference.confidence import CONFIDENCE_FILE
+    from model.inference.confidence import CONFIDENCE_FILE, load_confidence
     from model.inference.objects import load_object_set, resolved_object_set
     from model.inference.publish import (
         CHOSEN,
@@ -366,7 +366,7 @@ def fit(
     )
     from model.offline.evaluate import evaluate
 
-    from .calibrate import calibrate
+    from .calibrate import calibrate, covariance_on
     from .robustness import SuiteSplit
 
     cfg = config or FitConfig()
@@ -448,6 +448,14 @@ def fit(
             if masks == "published":
                 thresholds = None if cal.get("error") else choose_publish_thresholds(work / "val_predicted")
                 chosen = {k: thresholds[k] for k in CHOSEN} if thresholds else {}
+                if chosen:  # the covariance again, on the calibration detections published at that pair
+                    covariance_on(
+                        [work / "calibrate" / "calib"],
+                        load_confidence(out),
+                        PublishThresholds(**chosen),
+                        out,
+                        {"splits": ["calib"]},
+                    )
             m = evaluate(
                 out,
                 data,
