@@ -187,3 +187,39 @@ def test_the_message_carries_the_covariance_or_says_it_is_unknown():
         covariance_msg(-np.eye(6))
     with pytest.raises(InvalidPoseError, match="finite 6x6"):
         covariance_msg(np.full((6, 6), np.nan))
+
+
+def test_the_covariance_is_fitted_on_the_detections_published_at_the_thresholds_given(tmp_path):
+    from model.inference.confidence import FEATURES as CONF_FEATURES
+    from model.inference.confidence import ConfidenceModel
+    from model.inference.publish import PublishThresholds
+    from model.inference.uncertainty import COVARIANCE_FILE, MIN_DETECTIONS, load_covariance
+    from model.offline.evaluate import DETECTION_COLUMNS
+    from rgbd_pose.calibrate import covariance_on
+
+    rng = np.random.default_rng(3)
+    n = 3 * MIN_DETECTIONS
+    lines = [",".join(DETECTION_COLUMNS)]
+    for k in range(n):  # true detections at 1 m; a third of them under seg score 0.6, and three times as wrong
+        low = k % 3 == 0
+        v = dict.fromkeys(DETECTION_COLUMNS, "0")
+        err = rng.normal(0, 0.012 if low else 0.004, 3)
+        v.update(obj_id="1", seg_score="0.3" if low else "0.9", sigma="0.1", inlier_ratio="0.9", t_z="1.0")
+        v.update(first_stage="true", pose_right="1", err_tx=str(err[0]), err_ty=str(err[1]), err_tz=str(err[2]))
+        v.update({f"err_r{a}": str(rng.normal(0, 0.02)) for a in "xyz"})
+        v.update({f"c_{f}": str(rng.normal()) for f in FEATURES})
+        lines.append(",".join(v[c] for c in DETECTION_COLUMNS))
+    ev = tmp_path / "calib"
+    ev.mkdir()
+    (ev / "detections.csv").write_text("\n".join(lines) + "\n")
+    sure = ConfidenceModel(CONF_FEATURES, (0.0,) * 8, (1.0,) * 8, (0.0,) * 8, 5.0)  # p(right) 0.99 for all
+    floor = covariance_on([ev], sure, PublishThresholds(min_seg_score=0.6), tmp_path, {"splits": ["calib"]})
+    assert floor.fitted_on["detections"] == n - n // 3 and floor.fitted_on["published_at"]["min_seg_score"] == 0.6
+    every = covariance_on([ev], sure, PublishThresholds(min_seg_score=0.0), tmp_path, {"splits": ["calib"]})
+    assert every.fitted_on["detections"] == n and load_covariance(tmp_path).fitted_on == every.fitted_on
+    assert (tmp_path / COVARIANCE_FILE).is_file()
+    # the low-scored ones widen the lateral sigma: fitted on what is published, not on the defaults' share
+    f = np.zeros(len(FEATURES))
+    assert every.stds(f)[0] > 1.3 * floor.stds(f)[0]
+    few = covariance_on([ev], sure, PublishThresholds(min_seg_score=0.95), tmp_path / "none", {"splits": []})
+    assert few is None and not (tmp_path / "none" / COVARIANCE_FILE).exists()
