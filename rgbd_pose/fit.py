@@ -445,17 +445,15 @@ def fit(
         # every detection; the publish thresholds chosen on it (publish.json); what pose_node publishes at
         # them; the pose stage alone
         for masks in ("predicted", "published", "true"):
+            publish = None  # every detection
             if masks == "published":
                 thresholds = None if cal.get("error") else choose_publish_thresholds(work / "val_predicted")
                 chosen = {k: thresholds[k] for k in CHOSEN} if thresholds else {}
+                publish = PublishThresholds(min_seg_score=FROM_CHECKPOINT, min_confidence=FROM_CHECKPOINT)
+                publish = publish.with_chosen(chosen)  # the node's, with this checkpoint's publish.json
                 if chosen:  # the covariance again, on the calibration detections published at that pair
-                    covariance_on(
-                        [work / "calibrate" / "calib"],
-                        load_confidence(out),
-                        PublishThresholds(**chosen),
-                        out,
-                        {"splits": ["calib"]},
-                    )
+                    calib = [work / "calibrate" / "calib"]
+                    covariance_on(calib, load_confidence(out), publish, out, {"splits": ["calib"]})
             m = evaluate(
                 out,
                 data,
@@ -464,19 +462,14 @@ def fit(
                 gt_masks=masks == "true",
                 progress=False,
                 min_visib_fract=0.3,
-                publish=PublishThresholds(min_seg_score=FROM_CHECKPOINT, min_confidence=FROM_CHECKPOINT).with_chosen(
-                    chosen
-                )
-                if masks == "published"
-                else None,
+                publish=publish,
             )
             figures[masks] = {
                 "add_s_accuracy_0.1d": m["mean"]["add_s_accuracy_0.1d"],
                 "per_object": {v["name"]: v["add_s_accuracy_0.1d"] for v in m["per_object"].values()},
                 "instances": m["instances"],
             }
-        rep.update(thresholds=thresholds)
-        rep.update(version=version, figures=figures)
+        rep.update(version=version, figures=figures, thresholds=thresholds)
         state.add("report", time.perf_counter() - t0)
     if rep["thresholds"]:  # written on every run: ``out`` may be a new directory
         write_chosen_thresholds(out, rep["thresholds"], {"split": "the fit's val", "rule": THRESHOLD_RULE})
