@@ -11,7 +11,7 @@ Stages, each resumable, in a work folder beside the checkpoint (``CKPT.work`` by
    checkpoint) every tensor that does not depend on the object set;
 3. calibrate: the detection confidence and the covariance on the calibration split;
 4. report: end to end (every detection; the publish thresholds chosen on it, ``publish.json``:
-   ``choose_publish_thresholds``; what pose_node publishes at them, with a warning when that is
+   robustness.choose_publish_thresholds; what pose_node publishes at them, with a warning when that is
    little) and true-mask figures on the validation split, ``fit_report.md`` / ``.json``.
 
 The budget (``--hours``) is wall-clock time on this machine, counted over every run, and spread
@@ -367,7 +367,7 @@ def fit(
     from model.offline.evaluate import evaluate
 
     from .calibrate import calibrate, covariance_on
-    from .robustness import SuiteSplit
+    from .robustness import THRESHOLD_RULE, SuiteSplit, choose_publish_thresholds
 
     cfg = config or FitConfig()
     out = Path(out)
@@ -521,30 +521,6 @@ def _machine(device: str) -> str:
     return f"{cpu}, {os.cpu_count()} cores, trained on {dev}{gpu}"
 
 
-THRESHOLD_RULE = (
-    "min_seg_score x min_confidence on rgbd-pose robustness --sweep's grid: the most instances found with "
-    "a right pose (mean over the objects) at <= 0.2 false detections per image"
-)
-
-
-def choose_publish_thresholds(eval_dir: Path) -> dict | None:
-    """The (min_seg_score, min_confidence) pair of ``THRESHOLD_RULE`` on an evaluate output of every
-    detection (both thresholds 0), with its ``right`` and ``false_per_image`` there; None when no pair
-    keeps under the limit."""
-    from .robustness import CONFIDENCES, SEG_SCORES, choose_thresholds, sweep_scores
-
-    best = choose_thresholds({"val": sweep_scores([eval_dir], SEG_SCORES, CONFIDENCES)})
-    if best is None:
-        return None
-    row = best["per_split"]["val"]
-    return {
-        "min_seg_score": best["min_seg_score"],
-        "min_confidence": best["min_confidence"],
-        "right": row["mean_right"],
-        "false_per_image": row["false_per_image"],
-    }
-
-
 QUIET_NODE = (
     "warning: at pose_node's publish thresholds for it (min_seg_score, min_confidence, ...) few of this "
     "checkpoint's detections are published: run fit again with more hours, or give the node masks "
@@ -561,6 +537,8 @@ def quiet_node(figures: dict) -> bool:
 
 
 def report_markdown(r: dict) -> str:
+    from .robustness import THRESHOLD_RULE
+
     v = r["validation"]
     lines = [
         f"# rgbd-pose fit: {r['objects']}",

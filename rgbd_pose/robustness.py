@@ -320,3 +320,25 @@ def choose_thresholds(per_split: dict[str, list[dict]], max_false_per_image: flo
                 },
             )
     return best[1] if best else None
+
+
+THRESHOLD_RULE = (
+    "min_seg_score x min_confidence on rgbd-pose robustness --sweep's grid: the most instances found with "
+    "a right pose (mean over the objects) at <= 0.2 false detections per image"
+)
+
+
+def choose_publish_thresholds(eval_dir: str | Path) -> dict | None:
+    """The (min_seg_score, min_confidence) pair of ``THRESHOLD_RULE`` on an evaluate output of every
+    detection (both thresholds 0), with its ``right`` and ``false_per_image`` there; None when no pair
+    keeps under the limit."""
+    best = choose_thresholds({"val": sweep_scores([eval_dir], SEG_SCORES, CONFIDENCES)})
+    if best is None:
+        return None
+    row = best["per_split"]["val"]
+    return {
+        "min_seg_score": best["min_seg_score"],
+        "min_confidence": best["min_confidence"],
+        "right": row["mean_right"],
+        "false_per_image": row["false_per_image"],
+    }

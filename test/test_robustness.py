@@ -448,7 +448,7 @@ def test_threshold_choice_keeps_every_split_under_the_false_detection_limit(tmp_
 
 
 def test_the_fit_chooses_its_publish_thresholds_on_its_validation_split_by_the_sweep_s_rule(tmp_path):
-    from rgbd_pose.fit import choose_publish_thresholds
+    from rgbd_pose.robustness import choose_publish_thresholds
 
     # 10 frames, 4 instances: at 0 / 0 three false detections (0.3 per image); confidence 0.5 leaves one
     val = _eval_dir(
