@@ -121,7 +121,7 @@ class FrameProcessor:
             self.chosen = read_chosen_thresholds(ckpt)  # the checkpoint's min_seg_score / min_confidence, or {}
         except ValueError as exc:
             raise RuntimeError(f"{exc}: mend or remove it (the node's defaults then apply)") from exc
-        limits = publish_thresholds(get, self.chosen)
+        limits = self.publish_limits()
         if self.pipeline.confidence is None and limits.min_confidence > 0:
             raise RuntimeError(
                 f"min_confidence is {limits.min_confidence} but {ckpt} has no {CONFIDENCE_FILE}: "

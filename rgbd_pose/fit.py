@@ -357,13 +357,7 @@ def fit(
     """Run (or go on with) every stage within ``hours`` in all; returns the report."""
     from model.inference.confidence import CONFIDENCE_FILE, load_confidence
     from model.inference.objects import load_object_set, resolved_object_set
-    from model.inference.publish import (
-        CHOSEN,
-        FROM_CHECKPOINT,
-        PUBLISH_FILE,
-        PublishThresholds,
-        write_chosen_thresholds,
-    )
+    from model.inference.publish import CHOSEN, PUBLISH_FILE, PublishThresholds, write_chosen_thresholds
     from model.offline.evaluate import evaluate
 
     from .calibrate import calibrate, covariance_on
@@ -449,8 +443,7 @@ def fit(
             if masks == "published":
                 thresholds = None if cal.get("error") else choose_publish_thresholds(work / "val_predicted")
                 chosen = {k: thresholds[k] for k in CHOSEN} if thresholds else {}
-                publish = PublishThresholds(min_seg_score=FROM_CHECKPOINT, min_confidence=FROM_CHECKPOINT)
-                publish = publish.with_chosen(chosen)  # the node's, with this checkpoint's publish.json
+                publish = PublishThresholds(**chosen)  # the node's at its defaults, with this publish.json
                 if chosen:  # the covariance again, on the calibration detections published at that pair
                     calib = [work / "calibrate" / "calib"]
                     covariance_on(calib, load_confidence(out), publish, out, {"splits": ["calib"]})

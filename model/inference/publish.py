@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .results import Detection
@@ -87,9 +87,4 @@ class PublishThresholds:
         """These thresholds with each ``CHOSEN`` one that is ``FROM_CHECKPOINT`` (any negative value)
         replaced by ``chosen``'s (a checkpoint's ``read_chosen_thresholds``), else by the default."""
         defaults = PublishThresholds()
-        return PublishThresholds(
-            **{
-                f: (chosen.get(f, getattr(defaults, f)) if f in CHOSEN and getattr(self, f) < 0 else getattr(self, f))
-                for f in ("max_sigma", "min_inlier_ratio", "min_seg_score", "min_confidence")
-            }
-        )
+        return replace(self, **{f: chosen.get(f, getattr(defaults, f)) for f in CHOSEN if getattr(self, f) < 0})
