@@ -369,11 +369,7 @@ def fit(
     work.mkdir(parents=True, exist_ok=True)
     state = FitState(work)
     objects_yaml = work / "objects.yaml"
-    if meshes is not None:
-        resolved_object_set(objects, meshes, objects_yaml)
-    else:
-        load_object_set(objects)
-        shutil.copy(objects, objects_yaml)
+    resolved_object_set(objects, meshes, objects_yaml)
     names = [o.name for o in load_object_set(objects_yaml)]
     budget_s = hours * 3600.0
     state.data.update(budget_s=budget_s, objects=str(objects), config=asdict(cfg))

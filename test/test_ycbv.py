@@ -134,6 +134,15 @@ def test_meshes_are_read_from_the_directory_passed(stand_ins, tmp_path):
     assert objs[0].continuous_axis is not None  # symmetries survive the rewrite
 
 
+def test_without_a_mesh_directory_relative_meshes_stay_next_to_their_yaml(tmp_path):
+    # the demo set names its cylinder relative to the YAML and the others by pybullet_data:
+    demo = Path(config_file("objects/demo.yaml")).resolve()
+    out = resolved_object_set(demo, None, tmp_path / "work" / "objects.yaml")
+    objs = {o.name: o for o in load_object_set(out)}
+    assert objs["cylinder"].mesh_path == demo.parent / "meshes" / "cylinder.obj"
+    assert "pybullet_data:duck.obj" in out.read_text()  # kept portable, not expanded
+
+
 @pytest.mark.parametrize(
     "entry, message",
     [

@@ -258,17 +258,17 @@ def load_object_set(
     return models
 
 
-def resolved_object_set(path: str | Path, mesh_dir: str | Path, out: str | Path) -> Path:
-    """Write ``out``: the object set ``path`` with every relative mesh path made absolute in ``mesh_dir``
-    (checked by loading it). Returns ``out``."""
-    path, out = Path(path), Path(out)
+def resolved_object_set(path: str | Path, mesh_dir: str | Path | None, out: str | Path) -> Path:
+    """Write ``out``: the object set ``path`` with every relative mesh path made absolute, in ``mesh_dir``
+    when one is given, else next to ``path`` (checked by loading it); ``pybullet_data:`` entries stay
+    as they are. Returns ``out``."""
+    path, out = Path(path).resolve(), Path(out)
+    where = Path(mesh_dir).resolve() if mesh_dir is not None else path.parent
     data = _read(path)
     for entry in data["objects"]:
-        if isinstance(entry, dict) and "mesh" in entry:
-            entry["mesh"] = str(resolve_mesh(str(entry["mesh"]), path.parent, Path(mesh_dir).resolve()))
+        if isinstance(entry, dict) and "mesh" in entry and not str(entry["mesh"]).startswith("pybullet_data:"):
+            entry["mesh"] = str(resolve_mesh(str(entry["mesh"]), path.parent, where))
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        f"# {path.name} with its meshes in {Path(mesh_dir).resolve()}\n" + yaml.safe_dump(data, sort_keys=False)
-    )
+    out.write_text(f"# {path.name} with its meshes in {where}\n" + yaml.safe_dump(data, sort_keys=False))
     load_object_set(out)
     return out
