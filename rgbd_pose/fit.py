@@ -16,7 +16,8 @@ Stages, each resumable, in a work folder beside the checkpoint (``CKPT.work`` by
 
 The budget (``--hours``) is wall-clock time on this machine, counted over every run, and spread
 over the stages by ``FitConfig.shares``. Each trainer stops the last chunk that fits in its share;
-the pose net kept is the best chunk on the validation split (true masks). Running the command
+each net kept is its best chunk on the validation split (the pose net with true masks, the SegNet
+alone: instances found and named). Running the command
 again goes on where it stopped; with a larger ``--hours`` the training goes on from its last
 chunk (at the full rate again until the last quarter of the new share), and the calibration
 and the report are redone for the new weights. Nothing is chosen
@@ -225,13 +226,26 @@ def render_stage(cfg, objects_yaml, data: Path, state: FitState, budget_s: float
     state.save()
 
 
+def _keep_best(prog: dict, value: float, out: Path, weights: str) -> None:
+    """After a chunk: its weights become ``best_<weights>`` when its validation figure is the best so far."""
+    if value > prog.get("best", -1):
+        prog["best"], prog["best_chunk"] = value, prog["chunks"] + 1
+        shutil.copy(out / weights, out / f"best_{weights}")
+
+
 def _trainer(kind: str, args: dict) -> None:
-    """One trainer's loop in its own process: chunk after chunk until its share is spent."""
+    """One trainer's loop in its own process: chunk after chunk until its share is spent; after each, the
+    chunk is scored on the validation split (the SegNet alone, the pose net with true masks) and the best
+    chunk's weights are kept beside the last."""
     import torch
 
+    from model.inference.checkpoint import load_seg_checkpoint
+    from model.inference.objects import load_object_set
+    from model.offline.mask_quality import segmentation_scores
     from model.offline.train import TrainPoseConfig, TrainSegConfig, load_config, train_pose, train_seg
 
     torch.set_num_threads(args["threads"])
+    obj_ids = [o.obj_id for o in load_object_set(args["objects"])]
     out = Path(args["out"])
     progress_file = out / "fit_progress.json"
     prog = json.loads(progress_file.read_text()) if progress_file.exists() else {"spent_s": 0.0, "chunks": 0}
@@ -269,7 +283,13 @@ def _trainer(kind: str, args: dict) -> None:
                 init=args["init"] if fresh else None,
                 init_partial=True,
             )
-            figure = f"loss {summary['history'][-1]['loss']:.3f}"
+            # the chunk's figure on the validation split: the SegNet alone, instances found and named
+            scores = segmentation_scores(load_seg_checkpoint(out / "seg.pt")[0], args["data"], "val", obj_ids)
+            figure = (
+                f"loss {summary['history'][-1]['loss']:.3f}, validation found and named "
+                f"{100 * scores['found_named']:.1f}% ({scores['false_per_image']:.1f} false / image)"
+            )
+            _keep_best(prog, scores["found_named"], out, "seg.pt")
         else:
             cfg = load_config(TrainPoseConfig, None, {"lr_schedule": "none", **overrides})
             summary = train_pose(
@@ -286,9 +306,7 @@ def _trainer(kind: str, args: dict) -> None:
             )
             val = summary["history"][-1]
             figure = f"validation ADD(-S) {100 * val.get('accuracy_0.1d', float('nan')):.1f}%"
-            if val.get("accuracy_0.1d", -1) > prog.get("best", -1):
-                prog["best"], prog["best_chunk"] = val["accuracy_0.1d"], prog["chunks"] + 1
-                shutil.copy(out / "pose.pt", out / "best_pose.pt")
+            _keep_best(prog, val.get("accuracy_0.1d", -1), out, "pose.pt")
         dt = time.perf_counter() - t0
         prog["chunks"] += 1
         prog["spent_s"] += dt
@@ -333,14 +351,15 @@ def train_stage(cfg, objects_yaml, data: Path, work: Path, budget_s: float, devi
 
 
 def _assemble(work: Path, out: Path, objects_yaml) -> dict:
-    """The checkpoint: the last SegNet and the best pose net, without optimizer state."""
+    """The checkpoint: the best SegNet and the best pose net on validation (the last chunk's where a work
+    folder has no best), without optimizer state."""
     from model.inference.checkpoint import export_checkpoint_dir
 
     tmp = work / "assembled"
     tmp.mkdir(parents=True, exist_ok=True)
-    shutil.copy(work / "seg" / "seg.pt", tmp / "seg.pt")
-    best = work / "pose" / "best_pose.pt"
-    shutil.copy(best if best.exists() else work / "pose" / "pose.pt", tmp / "pose.pt")
+    for kind in ("seg", "pose"):
+        best = work / kind / f"best_{kind}.pt"
+        shutil.copy(best if best.exists() else work / kind / f"{kind}.pt", tmp / f"{kind}.pt")
     return export_checkpoint_dir(tmp, out, objects_yaml)
 
 
@@ -383,7 +402,9 @@ def fit(
     t0 = time.perf_counter()
     progress = train_stage(cfg, objects_yaml, data, work, share["train"], device)
     state.add("train", time.perf_counter() - t0)
-    version = {k: progress[k]["chunks"] for k in progress} | {"best_pose_chunk": progress["pose"].get("best_chunk")}
+    version = {k: progress[k]["chunks"] for k in progress} | {
+        f"best_{k}_chunk": progress[k].get("best_chunk") for k in progress
+    }
 
     cal = state.stage("calibrate")
     if cal.get("version") != version:
@@ -537,8 +558,14 @@ def report_markdown(r: dict) -> str:
         + ", ".join(f"{k} {60 * h:.0f} min" for k, h in r["spent_h"].items())
         + ".",
         f"Training data: {r['train_scenes']} scenes x {r['images_per_scene']} images.",
-        f"SegNet: {r['seg']['chunks']} chunks; pose net: {r['pose']['chunks']} chunks, the best "
-        f"(chunk {r['pose'].get('best_chunk')}) kept.",
+        f"SegNet: {r['seg']['chunks']} chunks, "
+        + (
+            f"the best on validation (chunk {r['seg']['best_chunk']}: {100 * r['seg']['best']:.1f}% of the instances "
+            "found and named) kept"
+            if r["seg"].get("best_chunk")
+            else "the last kept"
+        )
+        + f"; pose net: {r['pose']['chunks']} chunks, the best (chunk {r['pose'].get('best_chunk')}) kept.",
         f"Confidence not fitted ({r['calibration']['error']}): pose_node refuses this checkpoint unless "
         "min_confidence:=0."
         if r["calibration"].get("error")

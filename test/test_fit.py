@@ -70,6 +70,11 @@ def test_fit_writes_a_checkpoint_the_node_loads_and_goes_on_where_it_stopped(tmp
     ]
     seg, _ = load_seg_checkpoint(out / "seg.pt")
     assert seg.cfg.n_classes == 3
+    # each trainer keeps its best chunk on validation, and the checkpoint carries both best ones
+    for k in ("seg", "pose"):
+        assert 1 <= first[k]["best_chunk"] <= first[k]["chunks"] and 0.0 <= first[k]["best"] <= 1.0
+    best_seg, _ = load_seg_checkpoint(work / "seg" / "best_seg.pt")
+    assert all(torch.equal(v, best_seg.state_dict()[n]) for n, v in seg.state_dict().items())
     pipe = PosePipeline.from_checkpoint(out, device="cpu")
     assert pipe.seg_net is not None
     report = json.loads((out / "fit_report.json").read_text())
@@ -96,6 +101,7 @@ def test_fit_writes_a_checkpoint_the_node_loads_and_goes_on_where_it_stopped(tmp
         again = json.loads((work / k / "fit_progress.json").read_text())
         assert again["chunks"] > first[k]["chunks"], k
     assert json.loads((out / "fit_report.json").read_text())["seg"]["chunks"] > first["seg"]["chunks"]
+    assert "SegNet: " in (md := (out / "fit_report.md").read_text()) and "found and named) kept" in md
 
 
 def test_init_from_another_object_set_takes_the_trunk_and_leaves_the_heads():

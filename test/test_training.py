@@ -374,6 +374,52 @@ def test_evaluate_mask_bands_poses_each_instance_from_its_true_mask_and_its_prop
     assert good and sum(r["proposal"] for r in good) >= 0.5 * len(good)
 
 
+class _LabelNet(torch.nn.Module):
+    """A stand-in SegNet whose logits on the k-th frame it is run on put each pixel in ``labels[k]``'s class."""
+
+    def __init__(self, labels: list, n_classes: int):
+        super().__init__()
+        self.cfg = build_seg_net("lite", n_classes, depth_input="none").cfg
+        self.labels, self.n_classes, self.calls = labels, n_classes, 0
+        self.unused = torch.nn.Parameter(torch.zeros(1))
+
+    def frame_scale(self, K, shape, max_pixels):
+        return 1.0
+
+    def forward(self, x, scale=None):
+        labels = torch.from_numpy(self.labels[self.calls])
+        self.calls += 1
+        return 10.0 * torch.nn.functional.one_hot(labels.long(), self.n_classes).permute(2, 0, 1)[None].float()
+
+
+def test_segmentation_scores_count_instances_found_and_named_and_false_proposals(tiny_data):
+    """The figure the fit keeps its best SegNet chunk by: the true labels find and name every instance with
+    no false proposal; the same regions under another object's class name none and are all false; the
+    shipped SegNet finds and names most instances of its own generator."""
+    from model.offline.bop import BopDataset
+    from model.offline.mask_quality import segmentation_scores
+    from pose_node.install import resolve_checkpoint
+
+    obj_ids = [o.obj_id for o in load_object_set(DEMO)]
+    ds = BopDataset(tiny_data, "train")
+    labels = []
+    for scene_id, im_id in ds.frames():
+        gts = ds.gt(scene_id, im_id)
+        lab = np.zeros(ds.mask(scene_id, im_id, 0).shape, np.int64)
+        for k, g in enumerate(gts):
+            lab[ds.mask(scene_id, im_id, k, visible=True)] = obj_ids.index(g.obj_id) + 1
+        labels.append(lab)
+    n = len(obj_ids) + 1
+    right = segmentation_scores(_LabelNet(labels, n), tiny_data, "train", obj_ids)
+    assert right["found_named"] == 1.0 and right["false_per_image"] == 0.0 and right["instances"] >= 4
+    shifted = [np.where(lab > 0, lab % (n - 1) + 1, 0) for lab in labels]  # every class to the next one
+    wrong = segmentation_scores(_LabelNet(shifted, n), tiny_data, "train", obj_ids)
+    assert wrong["found_named"] == 0.0 and wrong["false_per_image"] >= 2.0
+    assert wrong["masks"]["iou_at_least_0.5"] >= 0.9  # the regions are as good: only the naming is wrong
+    shipped, _ = load_seg_checkpoint(resolve_checkpoint(None) / "seg.pt")
+    assert segmentation_scores(shipped, tiny_data, "train", obj_ids)["found_named"] >= 0.6
+
+
 def test_evaluate_scores_a_sequence_in_track_mode(tmp_path):
     """--param mode=track: each scene streamed as pose_node's FrameSequence sees it (detected, then followed);
     the frames' spacing (``frame_rate_hz``) sets when redetect_period_s has passed."""

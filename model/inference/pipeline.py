@@ -228,8 +228,7 @@ class PosePipeline:
         cfg = self.cfg
         x = to_device(torch.from_numpy(seg_input(self.seg_net.cfg, rgb, depth_m, K))[None], self.device)
         # the focal length sets the scale (SegNetConfig.input_focal); max_working_pixels bounds what it costs
-        H, W = rgb.shape[:2]
-        scale = min(self.seg_net.input_scale_for(K), (cfg.max_working_pixels / float(H * W)) ** 0.5)
+        scale = self.seg_net.frame_scale(K, rgb.shape[:2], cfg.max_working_pixels)
         with self._autocast():
             logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=scale)
         out = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)

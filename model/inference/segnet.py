@@ -100,6 +100,11 @@ class SegNet(nn.Module):
             raise ValueError("this segmentation network scales its input by the focal length: pass K")
         return float(np.clip(self.cfg.input_focal / float(K[0][0]), 0.1, 2.0))
 
+    def frame_scale(self, K: np.ndarray | None, shape: tuple[int, int], max_pixels: int) -> float:
+        """The scale a frame of ``shape`` (H, W) runs at: ``input_scale_for(K)``, bounded so that the
+        network sees at most ``max_pixels`` (PipelineConfig.max_working_pixels)."""
+        return min(self.input_scale_for(K), (max_pixels / float(shape[0] * shape[1])) ** 0.5)
+
     def forward(self, x: torch.Tensor, scale: float | None = None) -> torch.Tensor:
         """``scale``: run at this fraction of the input size (default cfg.input_scale; the pipeline passes
         ``input_scale_for(K)``); the logits come back at the input size."""

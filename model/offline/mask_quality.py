@@ -1,5 +1,6 @@
 """The proposals' masks against the true visible masks (``score_masks``, ``summarise_masks``: evaluate's
-``mask_quality``), and ``mask_bands``: what a mask of each quality costs the pose stage."""
+``mask_quality``), ``segmentation_scores``: the SegNet alone on a split (the fit's choice of SegNet
+chunk), and ``mask_bands``: what a mask of each quality costs the pose stage."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..inference.config import PipelineConfig
 from ..inference.crops import mask_box
 from ..inference.pipeline import PosePipeline
-from ..inference.segnet import Instance
+from ..inference.segnet import Instance, extract_instances, seg_input
 from .bop import BopDataset
 from .scoring import pose_right, visib_fractions
 
@@ -74,6 +76,51 @@ def summarise_masks(records: list[dict], objects: dict) -> dict:
         if rs:
             per[str(obj_id)] = {"name": o.name, **summary(rs)}
     return {"per_object": per, "all": summary(records) if records else None}
+
+
+def _reaches(p: Instance, gts, true_masks, obj_ids) -> bool:
+    """Whether proposal ``p`` covers an instance of the object it names to mask IoU >= MASK_IOUS[0]."""
+    x0, y0, x1, y1 = p.box
+    for g, m in zip(gts, true_masks):
+        if 0 < p.class_id <= len(obj_ids) and g.obj_id == obj_ids[p.class_id - 1]:
+            inter = int(np.count_nonzero(m[y0:y1, x0:x1] & p.mask[y0:y1, x0:x1]))
+            if inter and inter / (int(m.sum()) + p.area - inter) >= MASK_IOUS[0]:
+                return True
+    return False
+
+
+@torch.no_grad()
+def segmentation_scores(
+    net, data, split: str, obj_ids: list[int], config: PipelineConfig | None = None, min_visib_fract: float = 0.3
+) -> dict:
+    """The SegNet ``net`` alone on a split, as the pipeline runs it (its scale, ``extract_instances`` at
+    ``config``'s min_area and seg_min_conf; no depth proposals): ``found_named``, the fraction of the
+    instances at least ``min_visib_fract`` visible whose best proposal by mask IoU reaches MASK_IOUS[0] and
+    names their object; ``false_per_image``, proposals that reach no instance of the object they name; and
+    summarise_masks's figures over every scored instance (``masks``)."""
+    cfg = config or PipelineConfig()
+    ds = BopDataset(data, split)
+    device = next(net.parameters()).device
+    net.eval()
+    records, false, frames = [], 0, ds.frames()
+    for scene_id, im_id in frames:
+        f = ds.frame(scene_id, im_id)
+        x = torch.from_numpy(seg_input(net.cfg, f.rgb, f.depth_m, f.K))[None].to(device)
+        logits = net(x, scale=net.frame_scale(f.K, f.rgb.shape[:2], cfg.max_working_pixels))
+        props = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)
+        gts = ds.gt(scene_id, im_id)
+        masks = [ds.mask(scene_id, im_id, k, visible=True) for k in range(len(gts))]
+        visib = visib_fractions(ds, scene_id, im_id)
+        records += score_masks(props, obj_ids, gts, masks, dict.fromkeys(obj_ids), visib, min_visib_fract)
+        false += sum(not _reaches(p, gts, masks, obj_ids) for p in props)
+    found = [r["iou"] >= MASK_IOUS[0] and r["class_right"] for r in records]
+    return {
+        "found_named": float(np.mean(found)) if found else 0.0,
+        "false_per_image": false / len(frames) if frames else float("nan"),
+        "instances": len(records),
+        "images": len(frames),
+        "masks": summarise_masks(records, {})["all"],
+    }
 
 
 MASK_BANDS = (0.0, 0.5, 0.7, 0.8, 0.9, 1.0)  # edges of the proposal-IoU bands of mask_bands
