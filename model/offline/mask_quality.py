@@ -81,7 +81,7 @@ def summarise_masks(records: list[dict], objects: dict) -> dict:
 def _reaches(p: Instance, gts, true_masks, obj_ids) -> bool:
     """Whether proposal ``p`` covers an instance of the object it names to mask IoU >= MASK_IOUS[0]."""
     x0, y0, x1, y1 = p.box
-    for g, m in zip(gts, true_masks):
+    for g, m in zip(gts, true_masks, strict=True):
         if 0 < p.class_id <= len(obj_ids) and g.obj_id == obj_ids[p.class_id - 1]:
             inter = int(np.count_nonzero(m[y0:y1, x0:x1] & p.mask[y0:y1, x0:x1]))
             if inter and inter / (int(m.sum()) + p.area - inter) >= MASK_IOUS[0]:
