@@ -106,7 +106,7 @@ class FixedSegmenter(torch.nn.Module):
         self.n_classes = n_classes
         self.cfg = SegNetConfig(n_classes=n_classes)  # an RGB-only network, as far as the pipeline can tell
 
-    def input_scale_for(self, K):
+    def frame_scale(self, K, shape, max_pixels):
         return 1.0
 
     def forward(self, x, scale=None):
