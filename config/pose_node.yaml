@@ -131,6 +131,10 @@
     depth_proposal_classes: 4
     # detection, with depth_proposal_classes > 1: pose such a region only when the segmentation thinks it at least this likely an object (1 - its mean background probability; a distractor or the floor costs no estimate); a pose under min_seg_score is not published anyway
     depth_proposal_min_objectness: 0.5
+    # detection: a segmentation instance scored under instance_classes_below is posed as the object it names and as its next most probable ones, this many in all (by mean probability over its mask, which scores each; a quick verification each), and the surest pose kept; 1: only the object it names
+    instance_classes: 1
+    # detection, with instance_classes > 1: only instances whose segmentation score is under this are posed as their other probable objects too (1: every instance)
+    instance_classes_below: 1.0
     # instance ids: a published instance continues the last frames' instance of its object whose centre is within this many object diameters; ~/<object>/pose follows one id while it is published
     id_gate: 0.5
     # instance ids: an instance missing from the processed frames for longer than this [s] is forgotten (it comes back with a new id); a gap between two processed frames does not count

@@ -420,6 +420,21 @@ PARAMS: tuple[Param, ...] = (
         "estimate); a pose under min_seg_score is not published anyway",
         range=(0.0, 1.0),
     ),
+    _from(
+        "pipeline.instance_classes",
+        "instance_classes",
+        "detection: a segmentation instance scored under instance_classes_below is posed as the object it names "
+        "and as its next most probable ones, this many in all (by mean probability over its mask, which scores "
+        "each; a quick verification each), and the surest pose kept; 1: only the object it names",
+        range=(1, 8),
+    ),
+    _from(
+        "pipeline.instance_classes_below",
+        "instance_classes_below",
+        "detection, with instance_classes > 1: only instances whose segmentation score is under this are posed as "
+        "their other probable objects too (1: every instance)",
+        range=(0.0, 1.0),
+    ),
     Param(
         "id_gate",
         0.5,

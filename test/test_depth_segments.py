@@ -10,6 +10,7 @@ from model.inference.depth_segments import (
     depth_segments,
     named_segments,
     one_per_object,
+    other_classes,
     surest_of_groups,
 )
 from model.inference.segnet import Instance
@@ -70,6 +71,26 @@ def test_a_segment_that_no_instance_covers_is_posed_as_its_top_classes_in_one_gr
     # top_k = 1: B's most probable class only when it reaches min_conf (0.15 does not)
     assert named_segments(segs, probs, 0.35, a_covered) == []
     assert [(n.class_id, n.group) for n in named_segments(segs, probs, 0.1, a_covered)] == [(3, -1)]
+
+
+def test_an_unsure_instance_is_posed_as_its_next_probable_classes_too():
+    probs = np.zeros((5, H, W), np.float32)
+    probs[0] = 1.0
+    probs[:, 40:80, 30:70] = np.array([0.1, 0.4, 0.05, 0.3, 0.15])[:, None, None]  # A: 1, then 3, then 4
+    probs[:, 40:80, 100:140] = np.array([0.05, 0.0, 0.9, 0.05, 0.0])[:, None, None]  # B: surely 2
+    a, b = _inst(1, 30, 70, score=0.4), _inst(2, 100, 140, score=0.9)
+    out = other_classes([a, b], probs, top_k=3, below=0.7, first_group=2)
+    # A (under 0.7): itself and classes 3 and 4, one group, each scored by its mean probability; B as it was
+    assert [(i.class_id, round(i.score, 2), i.group) for i in out] == [
+        (1, 0.4, 2),
+        (3, 0.3, 2),
+        (4, 0.15, 2),
+        (2, 0.9, -1),
+    ]
+    assert all(i.mask is a.mask and i.box == a.box for i in out[:3])
+    assert other_classes([a, b], probs, top_k=1) == [a, b]
+    # below = 1: every instance gets its alternatives
+    assert [i.class_id for i in other_classes([b], probs, top_k=2)] == [2, 3]
 
 
 def test_of_each_group_the_surest_detection_stays_and_the_ungrouped_all_stay():
@@ -184,3 +205,34 @@ def test_on_a_frame_the_segnet_covers_depth_proposals_add_nothing_and_keep_one_p
     diameters = dict(zip(pipe.obj_ids, pipe.diameters, strict=True))
     kept, _ = pipe.estimate(f.rgb, f.depth_m, f.K)
     assert len(kept) == len(off) and _close_pairs(kept, diameters) == 0
+
+
+def test_instances_posed_as_their_probable_classes_keep_the_objects_the_segnet_named_right():
+    """The benchmark frame in distribution (the SegNet names every object right): with instance_classes 3 each
+    SegNet instance is a group of three classes, and the pose stage keeps, of each, the object that is there,
+    where the plain pipeline poses it, one pose per object."""
+    from dataclasses import replace
+
+    from node_harness import demo_checkpoint
+
+    from model.inference.config import PipelineConfig
+    from model.inference.pipeline import PosePipeline
+    from rgbd_pose.bench import bench_frame
+
+    f, _ = bench_frame()
+    pipe = PosePipeline.from_checkpoint(demo_checkpoint(), PipelineConfig(), "cpu")
+    off = pipe.segment(f.rgb, f.depth_m, f.K)
+    plain, _ = pipe.estimate(f.rgb, f.depth_m, f.K)
+    pipe.cfg = replace(pipe.cfg, instance_classes=3)
+    on = pipe.segment(f.rgb, f.depth_m, f.K)
+    assert len(on) == 3 * len(off) and sorted({i.group for i in on}) == list(range(len(off)))
+    assert [(i.class_id, i.box) for i in on if i.class_id in {j.class_id for j in off if j.box == i.box}] == [
+        (i.class_id, i.box) for i in off
+    ]
+    kept, _ = pipe.estimate(f.rgb, f.depth_m, f.K)
+    assert sorted(d.obj_id for d in kept) == sorted(d.obj_id for d in plain)
+    diameters = dict(zip(pipe.obj_ids, pipe.diameters, strict=True))
+    for d in kept:
+        ref = next(p for p in plain if p.obj_id == d.obj_id)
+        assert np.linalg.norm(d.t_m2c - ref.t_m2c) < 0.1 * diameters[d.obj_id]
+    assert _close_pairs(kept, diameters) == 0 and "proposal_classes" in pipe.last_timings

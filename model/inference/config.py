@@ -63,6 +63,10 @@ class PipelineConfig:
     depth_proposal_classes: int = 4
     # ... only a region the segmentation thinks this likely an object (1 - its mean background probability)
     depth_proposal_min_objectness: float = 0.5
+    # a segmentation instance scored under instance_classes_below is also posed as its next most probable
+    # objects (instance_classes in all, by mean probability over its mask), and the surest pose kept
+    instance_classes: int = 1
+    instance_classes_below: float = 1.0
 
     @classmethod
     def paper(cls, **overrides) -> PipelineConfig:

@@ -149,6 +149,30 @@ def named_segments(
     return out
 
 
+def other_classes(instances: list[Instance], probs: np.ndarray, top_k: int, below: float = 1.0, first_group: int = 0):
+    """``instances`` (the segmentation's) with each one scored under ``below`` made a group: itself and its
+    ``top_k`` - 1 next most probable classes (mean probability over its mask of ``probs``, C x H x W softmax),
+    each scored by that mean, so that ``min_seg_score`` and the confidence see how sure the segmentation is of
+    that object. The pose stage keeps the member whose pose explains the region best
+    (``PosePipeline.estimate``): a region the segmentation found but named wrong. Groups are numbered from
+    ``first_group``."""
+    if top_k <= 1:
+        return list(instances)
+    out, group = [], first_group
+    for i in instances:
+        if i.score >= below:
+            out.append(i)
+            continue
+        x0, y0, x1, y1 = i.box
+        sub = i.mask[y0:y1, x0:x1]
+        mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
+        others = [int(c) + 1 for c in np.argsort(-mean) if int(c) + 1 != i.class_id][: top_k - 1]
+        out.append(i._replace(group=group))
+        out.extend(i._replace(class_id=c, score=float(mean[c - 1]), group=group) for c in others)
+        group += 1
+    return out
+
+
 def mask_iou(a: Instance, b: Instance) -> float:
     x0, y0 = max(a.box[0], b.box[0]), max(a.box[1], b.box[1])
     x1, y1 = min(a.box[2], b.box[2]), min(a.box[3], b.box[3])

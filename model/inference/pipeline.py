@@ -22,7 +22,7 @@ from .checkpoint import CheckpointObject, load_checkpoint_dir
 from .confidence import load_confidence
 from .config import COMPILE_MODES, ICP_MODES, PRECISIONS, InferenceOptions, PipelineConfig
 from .crops import crop, to_device
-from .depth_segments import depth_segments, named_segments, one_per_object, surest_of_groups
+from .depth_segments import depth_segments, named_segments, one_per_object, other_classes, surest_of_groups
 from .nearest import NearestGrid
 from .refine import Verified, model_normals, symmetry_tensors, verify
 from .results import Detection, Skipped, duplicate_score
@@ -232,17 +232,24 @@ class PosePipeline:
         with self._autocast():
             logits = self.seg_net(x.contiguous(memory_format=self._fmt), scale=scale)
         out = extract_instances(logits[0], min_area=cfg.min_area, min_conf=cfg.seg_min_conf)
-        if cfg.depth_proposals and depth_m is not None and K is not None:
+        depth = cfg.depth_proposals and depth_m is not None and K is not None
+        if depth or cfg.instance_classes > 1:
             probs = torch.softmax(logits[0].detach().float(), 0).cpu().numpy()
+        seg_instances = out
+        if cfg.instance_classes > 1:
+            out = other_classes(out, probs, cfg.instance_classes, cfg.instance_classes_below)
+        if depth:
             segments = depth_segments(depth_m, K, min_area=cfg.min_area, seed=cfg.seed)
-            out = out + named_segments(
+            proposals = named_segments(
                 segments,
                 probs,
                 cfg.seg_min_conf,
-                out,
+                seg_instances,
                 top_k=cfg.depth_proposal_classes,
                 min_objectness=cfg.depth_proposal_min_objectness,
             )
+            first = 1 + max((i.group for i in out), default=-1)
+            out = out + [p._replace(group=p.group + first) if p.group >= 0 else p for p in proposals]
         self._lap("segmentation", t0)
         return out
 
@@ -310,7 +317,7 @@ class PosePipeline:
             out = self.scorer(out, crops, verified, depth_m, K, cfg, self.pose_features)
         if self.confidence is not None or self.pose_features or cfg.hypotheses_per_detection > 1:
             self._lap("confidence", t0)
-        if cfg.depth_proposals and self.model_points is not None:
+        if (cfg.depth_proposals or cfg.instance_classes > 1) and self.model_points is not None:
             out = one_per_object(out, dict(zip(self.obj_ids, self.diameters, strict=True)), duplicate_score)
         return out
 
@@ -350,7 +357,14 @@ class PosePipeline:
     def _surest_classes(self, rgb, depth_m, K, instances: list[Instance], cfg: PipelineConfig, check) -> list:
         """``instances`` with each group cut to its member whose quick pose is the most confident."""
         grouped = [i for i in instances if i.group >= 0]
-        quick = replace(cfg, verify_top_k=min(cfg.verify_top_k, 3), twin_steps=0, polish_iters=0, depth_proposals=False)
+        quick = replace(
+            cfg,
+            verify_top_k=min(cfg.verify_top_k, 3),
+            twin_steps=0,
+            polish_iters=0,
+            depth_proposals=False,
+            instance_classes=1,
+        )
         # posed as plain instances (no group): the quick pass is one estimate, not another round of this
         dets, _ = self.estimate(rgb, depth_m, K, [i._replace(group=-1) for i in grouped], check, config=quick)
         group_of = {(i.box, i.class_id): i.group for i in grouped}
