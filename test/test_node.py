@@ -563,7 +563,10 @@ def test_thresholds_change_at_run_time_through_set_parameters(rig):
         time.sleep(0.3)
         assert stamp not in rig.client.poses
         assert offline(rig, frame), "the frame has detections: each is refused by max_sigma 0"
-        st = rig.client.status(None, lambda s: "not published" in s.message and "max_sigma" in s.message)
+        # the frame's own report: a later "no input" status repeats its message without the values
+        st = rig.client.status(
+            None, lambda s: s.message.startswith("not published") and "max_sigma" in s.message, since=rig.client.sent
+        )
         assert st.level == b"\x01"
         v = values(st)  # the per-object values, among them whether the pose is a twin's (docs/refine.md)
         assert {"sigma", "anchor", "fit_residual_mm"} <= set(v) and v["from_twin"] in ("true", "false")

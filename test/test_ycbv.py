@@ -8,6 +8,7 @@ neither exists. The rest run everywhere, on stand-in PLYs of the set's file name
 
 import os
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -190,14 +191,22 @@ def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(stand_ins,
     node = PoseNode("pose_node", context=ctx, parameter_overrides=params)
     try:
         assert node.trigger_configure().name == "SUCCESS", node.config_error
-        topics = {t for t, _ in node.get_publisher_names_and_types_by_node("pose_node", "/")}
+        suffixes = ("pose", "poses", "pose_with_covariance")
+        wanted = {f"/pose_node/{o.name}/{s}" for o in ordered for s in suffixes} | {"/pose_node/detections"}
+        deadline = time.monotonic() + 15.0  # the graph learns of the node's own writers through discovery
+        while not wanted <= (topics := _publishers(node)) and time.monotonic() < deadline:
+            time.sleep(0.1)
         for o in ordered:
-            for suffix in ("pose", "poses", "pose_with_covariance"):
+            for suffix in suffixes:
                 assert f"/pose_node/{o.name}/{suffix}" in topics, (o.name, suffix)
         assert "/pose_node/detections" in topics
     finally:
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def _publishers(node) -> set[str]:
+    return {t for t, _ in node.get_publisher_names_and_types_by_node("pose_node", "/")}
 
 
 def test_commands_take_the_mesh_directory(stand_ins, tmp_path, capsys):
