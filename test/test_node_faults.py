@@ -87,7 +87,8 @@ def test_a_silent_camera_is_reported_within_stale_after_s_and_objects_stop_sayin
         again = next_stamp()
         rig.client.send(*frame_messages(frame, again), node=rig.node)
         rig.client.arrays_at(again)
-        st = rig.client.status("node", lambda s: "no input" not in s.message)
+        # from the send on: the frame's detection takes part of the 1 s before the node is silent again
+        st = rig.client.status("node", lambda s: "no input" not in s.message, since=rig.client.sent)
         assert st.level == b"\x00", st.message
     finally:
         _params(rig, stale_after_s=2.0)
