@@ -245,7 +245,7 @@ def _trainer(kind: str, args: dict) -> None:
     from model.offline.train import TrainPoseConfig, TrainSegConfig, load_config, train_pose, train_seg
 
     torch.set_num_threads(args["threads"])
-    obj_ids = [o.obj_id for o in load_object_set(args["objects"])]
+    obj_ids = [o.obj_id for o in load_object_set(args["objects"])] if kind == "seg" else []
     out = Path(args["out"])
     progress_file = out / "fit_progress.json"
     prog = json.loads(progress_file.read_text()) if progress_file.exists() else {"spent_s": 0.0, "chunks": 0}

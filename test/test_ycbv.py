@@ -8,7 +8,6 @@ neither exists. The rest run everywhere, on stand-in PLYs of the set's file name
 
 import os
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -174,6 +173,7 @@ def test_a_checkpoint_carries_the_meshes_convex_hulls_not_the_meshes(objects):
 def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(stand_ins, tmp_path):
     """The node's interface with a YCB-Video checkpoint (untrained networks: the topics, not the accuracy)."""
     rclpy = pytest.importorskip("rclpy")
+    from node_harness import wait_for
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
@@ -193,9 +193,8 @@ def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(stand_ins,
         assert node.trigger_configure().name == "SUCCESS", node.config_error
         suffixes = ("pose", "poses", "pose_with_covariance")
         wanted = {f"/pose_node/{o.name}/{s}" for o in ordered for s in suffixes} | {"/pose_node/detections"}
-        deadline = time.monotonic() + 15.0  # the graph learns of the node's own writers through discovery
-        while not wanted <= (topics := _publishers(node)) and time.monotonic() < deadline:
-            time.sleep(0.1)
+        wait_for(lambda: wanted <= _publishers(node), 15.0)  # the graph learns of its own writers by discovery
+        topics = _publishers(node)
         for o in ordered:
             for suffix in suffixes:
                 assert f"/pose_node/{o.name}/{suffix}" in topics, (o.name, suffix)

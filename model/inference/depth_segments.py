@@ -96,6 +96,13 @@ def depth_segments(
     return out
 
 
+def class_means(probs: np.ndarray, mask: np.ndarray, box) -> np.ndarray:
+    """The mean probability of each object class (1..C-1 of ``probs``, C x H x W softmax) over ``mask``
+    (H x W bool, inside ``box``): entry k is class k + 1's."""
+    x0, y0, x1, y1 = box
+    return probs[1:, y0:y1, x0:x1][:, mask[y0:y1, x0:x1]].mean(1)
+
+
 def named_segments(
     segments,
     probs: np.ndarray,
@@ -135,7 +142,7 @@ def named_segments(
         sub = mask[y0:y1, x0:x1]
         if np.count_nonzero(sure[y0:y1, x0:x1] & sub) >= sure_cover * area:
             continue
-        mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
+        mean = class_means(probs, mask, box)
         if top_k > 1:
             objectness = 1.0 - float(probs[0, y0:y1, x0:x1][sub].mean())
             if objectness < min_objectness:
@@ -163,9 +170,7 @@ def other_classes(instances: list[Instance], probs: np.ndarray, top_k: int, belo
         if i.score >= below:
             out.append(i)
             continue
-        x0, y0, x1, y1 = i.box
-        sub = i.mask[y0:y1, x0:x1]
-        mean = probs[1:, y0:y1, x0:x1][:, sub].mean(1)
+        mean = class_means(probs, i.mask, i.box)
         others = [int(c) + 1 for c in np.argsort(-mean) if int(c) + 1 != i.class_id][: top_k - 1]
         out.append(i._replace(group=group))
         out.extend(i._replace(class_id=c, score=float(mean[c - 1]), group=group) for c in others)

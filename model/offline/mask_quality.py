@@ -21,6 +21,13 @@ from .scoring import pose_right, visib_fractions
 MASK_IOUS = (0.5, 0.8)  # the fractions of instances whose best proposal reaches these mask IoUs
 
 
+def _iou(p: Instance, m: np.ndarray, n_true: int) -> tuple[float, int]:
+    """Mask IoU of proposal ``p`` with the true mask ``m`` (``n_true`` pixels), and their intersection."""
+    x0, y0, x1, y1 = p.box
+    inter = int(np.count_nonzero(m[y0:y1, x0:x1] & p.mask[y0:y1, x0:x1]))
+    return (inter / (n_true + p.area - inter) if inter else 0.0), inter
+
+
 def score_masks(proposals, obj_ids, gts, true_masks, objects: dict, visib_fract=None, min_visib_fract=0.0) -> list:
     """One record per scored ground-truth instance of a known object: its best proposal by mask IoU (any class).
 
@@ -38,11 +45,7 @@ def score_masks(proposals, obj_ids, gts, true_masks, objects: dict, visib_fract=
             continue
         best = {"obj_id": g.obj_id, "iou": 0.0, "precision": 0.0, "recall": 0.0, "class_right": False}
         for p in proposals:
-            x0, y0, x1, y1 = p.box
-            inter = int(np.count_nonzero(m[y0:y1, x0:x1] & p.mask[y0:y1, x0:x1]))
-            if not inter:
-                continue
-            iou = inter / (n_true + p.area - inter)
+            iou, inter = _iou(p, m, n_true)
             if iou > best["iou"]:
                 right = 0 < p.class_id <= len(obj_ids) and obj_ids[p.class_id - 1] == g.obj_id
                 best.update(iou=iou, precision=inter / p.area, recall=inter / n_true, class_right=right)
@@ -80,13 +83,11 @@ def summarise_masks(records: list[dict], objects: dict) -> dict:
 
 def _reaches(p: Instance, gts, true_masks, obj_ids) -> bool:
     """Whether proposal ``p`` covers an instance of the object it names to mask IoU >= MASK_IOUS[0]."""
-    x0, y0, x1, y1 = p.box
-    for g, m in zip(gts, true_masks, strict=True):
-        if 0 < p.class_id <= len(obj_ids) and g.obj_id == obj_ids[p.class_id - 1]:
-            inter = int(np.count_nonzero(m[y0:y1, x0:x1] & p.mask[y0:y1, x0:x1]))
-            if inter and inter / (int(m.sum()) + p.area - inter) >= MASK_IOUS[0]:
-                return True
-    return False
+    named = 0 < p.class_id <= len(obj_ids)
+    return named and any(
+        g.obj_id == obj_ids[p.class_id - 1] and _iou(p, m, int(m.sum()))[0] >= MASK_IOUS[0]
+        for g, m in zip(gts, true_masks, strict=True)
+    )
 
 
 @torch.no_grad()
