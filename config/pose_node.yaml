@@ -107,8 +107,10 @@
     mode: "track"
     # mode track: detect again this long [s] after the last detection (by the frames' stamps, from the first frame after it, or after its result merged), to find objects that came into view and to correct the tracks
     redetect_period_s: 2.0
-    # mode track: when the last detection left an instance of a published object unpublished (below the thresholds: no track follows it), detect again this long [s] after it instead of redetect_period_s (the still gate applies as to redetect_period_s); redetect_period_s or more: every redetect_period_s
+    # mode track: when the last detection left an instance of a published object unpublished (below the thresholds: no track follows it), detect again this long [s] after it instead of redetect_period_s (the still gate applies as to redetect_period_s, but for redetect_unpublished_tries); redetect_period_s or more: every redetect_period_s
     redetect_unpublished_period_s: 0.5
+    # mode track: while detections leave an instance unpublished, this many of them in a row come after redetect_unpublished_period_s even on a still view (each image's noise differs, and a later one may pose it); after them the still gate applies (redetect_still_period_s); 0: to every one
+    redetect_unpublished_tries: 3
     # mode track: while nothing changed since the period began (every held track within 1 cm and 15 deg of where it was, the depth outside their boxes within 2 cm + 1 cm per metre), a re-detection waits this long [s] instead of redetect_period_s; redetect_period_s or less: every redetect_period_s (docs/tracking.md)
     redetect_still_period_s: 10.0
     # mode track: a re-detection poses only the instances that no held track explains (its object, boxes overlapping by IoU >= 0.5); the tracks it explains go on as they are. false: every instance posed again, each track kept or corrected by its detection (docs/tracking.md)
@@ -121,6 +123,8 @@
     track_icp_iters: 5
     # mode track: a track is lost when its depth points lie farther than this from the posed model's surface, on average [m]
     track_max_residual: 0.006
+    # mode track: ICP pairs an observed point with a model point only where the depth's surface normal there turns less than this from the model's [deg] (the floor beside a flat object does not pull it along the floor); 0: every pair within the gate
+    track_normal_gate_deg: 30.0
     # mode track: a track is lost when the posed model explains less than this fraction of the depth points around it
     track_min_inlier_fraction: 0.6
     # poses per instance in ~/detections: the kept one, then the next-best verified ones (other anchors and twins) that turn at least 20 degrees from each kept one and are no symmetry of it, each scored by its confidence; for a planner's second try when the first pose is ambiguous

@@ -341,8 +341,17 @@ PARAMS: tuple[Param, ...] = (
         0.5,
         "mode track: when the last detection left an instance of a published object unpublished (below the "
         "thresholds: no track follows it), detect again this long [s] after it instead of redetect_period_s (the "
-        "still gate applies as to redetect_period_s); redetect_period_s or more: every redetect_period_s",
+        "still gate applies as to redetect_period_s, but for redetect_unpublished_tries); redetect_period_s or "
+        "more: every redetect_period_s",
         range=(0.05, 3600.0),
+    ),
+    Param(
+        "redetect_unpublished_tries",
+        3,
+        "mode track: while detections leave an instance unpublished, this many of them in a row come after "
+        "redetect_unpublished_period_s even on a still view (each image's noise differs, and a later one may pose "
+        "it); after them the still gate applies (redetect_still_period_s); 0: to every one",
+        range=(0, 1000),
     ),
     Param(
         "redetect_still_period_s",
@@ -379,6 +388,14 @@ PARAMS: tuple[Param, ...] = (
         "mode track: a track is lost when its depth points lie farther than this from the posed model's surface, "
         "on average [m]",
         range=(0.0005, 0.1),
+    ),
+    _from(
+        "track.normal_gate_deg",
+        "track_normal_gate_deg",
+        "mode track: ICP pairs an observed point with a model point only where the depth's surface normal there "
+        "turns less than this from the model's [deg] (the floor beside a flat object does not pull it along the "
+        "floor); 0: every pair within the gate",
+        range=(0.0, 90.0),
     ),
     _from(
         "track.min_inlier_fraction",
@@ -650,6 +667,7 @@ def sequence_settings(get, chosen: dict | None = None) -> SequenceSettings:
         redetect_untracked_only=get("redetect_untracked_only"),
         redetect_still_period_s=get("redetect_still_period_s"),
         redetect_unpublished_period_s=get("redetect_unpublished_period_s"),
+        redetect_unpublished_tries=get("redetect_unpublished_tries"),
         track=track_config(get),
         pipeline=pipeline_config(get),
         publish=publish_thresholds(get, chosen),

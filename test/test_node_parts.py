@@ -640,7 +640,12 @@ def test_the_track_parameters_reach_the_tracker_and_are_validated():
 
     assert track_config(default_params()) == TrackConfig()
     track = [p for p in PARAMS if p.sets and p.sets.startswith("track.")]
-    assert {p.name for p in track} == {"track_icp_iters", "track_max_residual", "track_min_inlier_fraction"}
+    assert {p.name for p in track} == {
+        "track_icp_iters",
+        "track_max_residual",
+        "track_min_inlier_fraction",
+        "track_normal_gate_deg",
+    }
     for p in track:
         other = p.range[0] if p.default != p.range[0] else p.range[1]
         assert getattr(track_config(default_params({p.name: type(p.default)(other)})), p.sets.split(".")[1]) == other

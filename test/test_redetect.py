@@ -81,12 +81,13 @@ def test_a_detection_that_left_an_instance_unpublished_is_followed_by_one_sooner
         return [(("box", i), d) for i, d in enumerate(seq.tracks)]
 
     held = detected([good, weak], 0.0)
-    assert len(held) == 1 and seq.unpublished
+    assert len(held) == 1 and seq.unpublished and seq.unpublished_runs == 1
     assert seq.tracked_step(held, [], 0.1, s) is not None  # the period's first frame
     assert seq.tracked_step(held, [], 0.5, s) is not None
     assert seq.tracked_step(held, [], 0.65, s) is None  # 0.55 s after it: detect again
+    assert detected([good, weak], 0.65) and seq.unpublished_runs == 2  # in a row: counted
     held = detected([good], 1.0)
-    assert not seq.unpublished
+    assert not seq.unpublished and seq.unpublished_runs == 0
     assert seq.tracked_step(held, [], 1.1, s) is not None
     assert seq.tracked_step(held, [], 2.0, s) is not None  # the tracked frames' own thresholds do not count
     assert seq.tracked_step(held, [], 3.2, s) is None

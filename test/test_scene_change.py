@@ -108,3 +108,38 @@ def test_a_re_detection_waits_for_the_still_period_while_nothing_changes():
         seq.detected_s, seq.since_s = 0.0, None
         assert seq.tracked_step(held, [], 0.1, off, depth, K) is not None
         assert seq.tracked_step(held, [], 2.2, off, depth, K) is None
+
+
+def test_an_unpublished_instance_is_retried_a_few_times_before_the_still_gate_defers():
+    """A detection that left an instance unpublished is followed by one after redetect_unpublished_period_s
+    even on a still view, redetect_unpublished_tries times in a row (each image's noise differs); then the
+    still gate defers as for the period."""
+    rng = np.random.default_rng(3)
+    s = SequenceSettings(
+        redetect_period_s=2.0, redetect_unpublished_period_s=0.5, redetect_still_period_s=10.0,
+        redetect_unpublished_tries=2,
+    )  # fmt: skip
+    held = [(("a", 0), _det(0, [0.0, 0.0, 0.7]))]
+    seq = _sequence()
+
+    def detected(stamp: float) -> None:  # a detection that left an instance unpublished (FrameSequence.finish)
+        seq.unpublished, seq.unpublished_runs = True, seq.unpublished_runs + 1
+        seq.detected_s, seq.since_s, seq.reference = stamp, None, None
+
+    detected(0.0)
+    t = 0.0
+    for _ in range(2):  # the tries: the still view is detected again after 0.5 s
+        assert seq.tracked_step(held, [], t + 0.1, s, _table(rng), K) is not None
+        assert seq.tracked_step(held, [], t + 0.65, s, _table(rng), K) is None
+        t += 0.65
+        detected(t)
+    assert seq.unpublished_runs == 3
+    for stamp in np.arange(t + 0.1, t + 5.0, 0.1):  # then the still gate: nothing changed, nothing detected
+        assert seq.tracked_step(held, [], float(stamp), s, _table(rng), K) is not None, stamp
+    assert seq.deferred > 0
+    # redetect_unpublished_tries 0: the still gate from the first
+    seq = _sequence()
+    detected(0.0)
+    s0 = SequenceSettings(redetect_unpublished_period_s=0.5, redetect_unpublished_tries=0)
+    for stamp in np.arange(0.1, 3.0, 0.1):
+        assert seq.tracked_step(held, [], float(stamp), s0, _table(rng), K) is not None, stamp

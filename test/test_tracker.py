@@ -73,7 +73,7 @@ def test_a_track_follows_its_object_from_a_nearby_pose():
     R0 = Rotation.from_euler("xyz", [3, -2, 2], degrees=True).as_matrix() @ R_TRUE
     r = _step(depth, R0, T_TRUE + np.array([0.006, -0.004, 0.005]))  # 9 mm and 4 degrees off: held
     assert r.lost is None, r
-    for _ in range(5):  # and settled within a few frames
+    for _ in range(6):  # and settled within a few frames
         r = _step(depth, r.R_m2c, r.t_m2c)
     assert np.linalg.norm(r.t_m2c - T_TRUE) < 0.0015 and _angle(r.R_m2c, R_TRUE) < 1.0
     assert r.points >= 200 and r.residual < 0.001 and r.inlier_fraction > 0.9 and r.free_space < 0.05
@@ -119,7 +119,47 @@ def test_a_box_sliding_along_its_long_side_is_followed_where_a_wide_band_lets_it
 
     err_mm, err_deg = follow(TrackConfig())
     assert err_mm < 1.5 and err_deg < 1.0, (err_mm, err_deg)
-    assert follow(replace(TrackConfig(), icp_gate=0.02))[0] > 10.0
+    wide = replace(TrackConfig(), icp_gate=0.02)
+    assert follow(replace(wide, normal_gate_deg=0.0))[0] > 10.0
+    assert follow(wide)[0] < 6.0  # the normals' gate keeps most of the floor's pairs out even then
+
+
+def _on_floor(R, t, noise, seed):
+    """The box at (R, t) lying on a floor (the plane of its -z face), each pixel's ray cast exactly."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    o, d = -R.T @ t, rays @ R  # the camera centre and the rays in the box frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-HALF - o) / d, (HALF - o) / d
+        near, far = np.minimum(t1, t2).max(-1), np.maximum(t1, t2).min(-1)
+        floor = (-HALF[2] - o[2]) / d[..., 2]
+    depth = np.where((near <= far) & (near > 0), near, np.where(floor > 0, floor, 0.0))
+    return (depth + np.random.default_rng(seed).normal(0, noise, depth.shape)).astype(np.float32)
+
+
+def test_a_block_on_the_floor_stays_put_where_the_floor_at_its_foot_would_pull_it():
+    """A still box lying on a floor, 1.5 mm of fresh noise a frame, 90 frames, four views: the floor at the
+    box's foot lies within the ICP band of its sides' lowest points; paired with them it pulls the box along
+    the floor a little every frame (TrackConfig.normal_gate_deg 0). With the pairs gated by the depth's normals
+    (the default) the box stays within 2 mm."""
+    from dataclasses import replace
+
+    def drift(cfg, R, t):
+        Rk, tk = R, t
+        for k in range(90):
+            r = _step(_on_floor(R, t, 0.0015, k), Rk, tk, cfg)
+            assert r.lost is None, (k, r.lost)
+            Rk, tk = r.R_m2c, r.t_m2c
+        return 1000 * np.linalg.norm(tk - t)
+
+    gated, ungated = [], []
+    for tilt, yaw in itertools.product((40, 55), (10, 35)):
+        R = Rotation.from_euler("xz", [180 - tilt, yaw], degrees=True).as_matrix()  # looking down at it
+        t = np.array([0.0, 0.0, 0.55])
+        gated.append(drift(TrackConfig(), R, t))
+        ungated.append(drift(replace(TrackConfig(), normal_gate_deg=0.0), R, t))
+    assert max(gated) < 2.0, gated
+    assert np.mean(ungated) > 2 * np.mean(gated) and min(ungated) > 2.0, (ungated, gated)
 
 
 def test_the_turns_hold_steadies_a_still_pose_and_a_turning_object_is_still_followed():
@@ -246,7 +286,7 @@ def test_the_trackers_icp_steps_as_the_detections_icp(mode):
     depth = _depth(R_TRUE, T_TRUE, noise=0.001)
     R0 = Rotation.from_euler("xyz", [3, -2, 2], degrees=True).as_matrix() @ R_TRUE
     t0 = T_TRUE + np.array([0.006, -0.004, 0.005])
-    ((obs, _),) = tracker.region_points(depth, K, MODEL[None], R0[None], t0[None], TrackConfig(), np.array([0.004]))
+    ((obs, _, _),) = tracker.region_points(depth, K, MODEL[None], R0[None], t0[None], TrackConfig(), np.array([0.004]))
     pts, valid = obs[None], np.ones((1, len(obs)), dtype=bool)
     nrm = NORMALS[None] if mode == "plane" else None
     R_np, t_np = tracker.icp(pts, valid, MODEL[None], R0[None], t0[None], 5, 0.01, nrm, 10.0)

@@ -170,6 +170,7 @@ class SequenceSettings:
     redetect_untracked_only: bool = True
     redetect_still_period_s: float = 10.0
     redetect_unpublished_period_s: float = 0.5
+    redetect_unpublished_tries: int = 3
     track: TrackConfig = field(default_factory=TrackConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     publish: PublishThresholds = field(default_factory=PublishThresholds)
@@ -213,14 +214,16 @@ class FrameSequence:
         self.deferred = 0  # re-detections deferred so far: nothing had changed
         self.last_change: str | None = None  # what the last comparison with the reference found changed
         # the last detection left an instance of a published object below the thresholds: no track follows it,
-        # and the next re-detection is due after redetect_unpublished_period_s
+        # and the next re-detection is due after redetect_unpublished_period_s; unpublished_runs: how many
+        # detections in a row did (the first redetect_unpublished_tries of them are retried whatever the still gate)
         self.unpublished = False
+        self.unpublished_runs = 0
 
     def reset(self) -> None:
         """Forget every track: the next frame is detected."""
         self.tracks, self.track_keys, self.detected_s, self.lost_tracks = [], [], None, []
         self.since_s = self.reference = None
-        self.unpublished = False
+        self.unpublished, self.unpublished_runs = False, 0
 
     def redetection_due(self, clock_s: float, stamp_s: float, depth_m, K, tracks: list, s: SequenceSettings) -> bool:
         """Whether a re-detection is due on this frame, ``clock_s`` the start of the period: redetect_period_s
@@ -237,6 +240,8 @@ class FrameSequence:
             return False
         if not gate or stamp_s - clock_s >= s.redetect_still_period_s:
             return True
+        if self.unpublished and self.unpublished_runs <= s.redetect_unpublished_tries:
+            return True  # another image of a still view may pose it: its noise differs (retried a few times)
         if stamp_s - self.checked_s < period:
             return self.last_change is not None  # compared less than a period ago: as then
         K = np.asarray(K, dtype=np.float64)
@@ -305,6 +310,7 @@ class FrameSequence:
         track = s.mode == "track"
         if track and not tracked:
             self.unpublished = any(len(r.selected) < len(r.detections) for r in objects)
+            self.unpublished_runs = self.unpublished_runs + 1 if self.unpublished else 0
         self.tracks = [d for r in objects for d in r.selected] if track else []
         self.track_keys = [(r.name, i) for r in objects for i in r.ids] if track else []
         return objects

@@ -16,7 +16,10 @@ one's):
    pull it along the floor. Point-to-plane matters too: with a few millimetres of sensor noise,
    point-to-point pairs hold the model near where it started, and a block that slides along its long
    side in the image is followed only through its small end face, which point-to-point weighs too
-   little to move it (docs/tracking.md).
+   little to move it (docs/tracking.md). A pair also needs the depth's own surface normal at the point to
+   turn less than ``normal_gate_deg`` (30) from its partner's: the floor at a flat object's foot lies within
+   the band of its sides' lowest points, and, paired with them, pulls it a little along the floor on every
+   frame, which adds up on a still view (a jenga block slid 2 cm in 3 s).
 3. **Checks** on the region's points: the fit residual (their mean distance to the posed model's
    surface, in metres: the sensor's noise sets its floor, whatever the object's size), the fraction of
    them the posed model explains (``inlier_fraction``), the fraction of model points in front of the observed depth
@@ -64,6 +67,10 @@ class TrackConfig:
     min_inlier_fraction: float = 0.6  # lost when the posed model explains fewer of the observed points
     max_free_space: float = 0.25  # lost when more of the posed model lies in front of the observed depth
     free_space_tol: float = 0.01  # [m]
+    # point-to-plane pairs whose observed surface normal (from the depth image) turns more than this from the
+    # partner's model normal are not paired (0 = every pair): the floor beside a flat object against its sides
+    normal_gate_deg: float = 30.0
+    normal_px: int = 2  # the observed normal: central differences over this many pixels each way
 
 
 def grid_pad(cfg: TrackConfig) -> float:
@@ -100,12 +107,13 @@ def _project(K: np.ndarray, posed: np.ndarray):
 def region_candidates(
     depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, bounds: list, cfg: TrackConfig,
     spacing_px: float,
-) -> np.ndarray:  # fmt: skip
+) -> tuple[np.ndarray, np.ndarray | None]:  # fmt: skip
     """The depth points (P x 3 [m], camera frame) of one track's region (module docstring, step 1) before the
-    surface gate: the silhouette of the posed model (its points in front of the camera projected at ``u``,
-    ``v``), grown, within its depth range, on a fixed pixel grid. ``bounds``: (u min, v min, u max, v max) of
-    those points, and (z min, z max) of all; ``spacing_px``: the model points' spacing (refine.point_spacing)
-    in pixels at z min."""
+    surface gate, and their observed normals (P x 3, ``depth_normals``; None when ``cfg.normal_gate_deg`` is 0):
+    the silhouette of the posed model (its points in front of the camera projected at ``u``, ``v``), grown,
+    within its depth range, on a fixed pixel grid. ``bounds``: (u min, v min, u max, v max) of those points,
+    and (z min, z max) of all; ``spacing_px``: the model points' spacing (refine.point_spacing) in pixels at
+    z min."""
     H, W = depth.shape
     umin, vmin, umax, vmax, zmin, zmax = bounds
     grow = 4 * cfg.margin_px + 16  # room for the silhouette's growth
@@ -114,7 +122,7 @@ def region_candidates(
     u1 = min(W, int(umax) + grow + 1)
     v1 = min(H, int(vmax) + grow + 1)
     if u1 <= u0 or v1 <= v0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), (np.zeros((0, 3)) if cfg.normal_gate_deg > 0 else None)
     d = depth[v0:v1, u0:u1]
     # the silhouette: the projected points, each grown by about their spacing in pixels
     r = math.ceil(spacing_px) + cfg.margin_px
@@ -129,10 +137,39 @@ def region_candidates(
     gv, gu = (-v0) % s, (-u0) % s
     vv, uu = np.nonzero(near_z[gv::s, gu::s])
     vv, uu = vv * s + gv, uu * s + gu
+    pts = _back_project(d, vv, uu, u0, v0, K)
+    if cfg.normal_gate_deg <= 0:
+        return pts, None
+    return pts, depth_normals(d, vv, uu, u0, v0, K, cfg.normal_px, pts)
+
+
+def _back_project(d: np.ndarray, vv: np.ndarray, uu: np.ndarray, u0: int, v0: int, K: np.ndarray) -> np.ndarray:
+    """The points (P x 3 [m], camera frame) of the crop ``d``'s pixels (vv, uu), the crop at (u0, v0)."""
     zz = d[vv, uu].astype(np.float64)
     x = (uu + u0 - K[0, 2]) / K[0, 0] * zz
     y = (vv + v0 - K[1, 2]) / K[1, 1] * zz
     return np.stack([x, y, zz], -1)
+
+
+def depth_normals(d, vv, uu, u0, v0, K, h: int, pts: np.ndarray) -> np.ndarray:
+    """The observed surface normal (P x 3, unit, towards the camera) at the pixels (vv, uu) of the crop ``d``
+    (at (u0, v0) in the image), whose points are ``pts``: the cross product of the central differences over
+    ``h`` pixels in u and in v; NaN where a neighbour has no reading or lies off the surface (a depth edge:
+    a step of more than 4 h pixels' width at that depth)."""
+    H, W = d.shape
+    nb = []
+    for dv, du in ((0, h), (0, -h), (h, 0), (-h, 0)):
+        vi, ui = np.clip(vv + dv, 0, H - 1), np.clip(uu + du, 0, W - 1)
+        nb.append(_back_project(d, vi, ui, u0, v0, K))
+    n = np.cross(nb[0] - nb[1], nb[2] - nb[3])
+    z = pts[:, 2]
+    zn = np.stack([q[:, 2] for q in nb], -1)
+    bad = (np.abs(zn - z[:, None]).max(-1) > 4 * h * z / K[0, 0]) | (zn <= 0).any(-1)
+    norm = np.linalg.norm(n, axis=-1)
+    n = n / np.maximum(norm, 1e-12)[:, None]
+    n = np.where((np.einsum("pi,pi->p", n, pts) > 0)[:, None], -n, n)  # towards the camera
+    n[bad | (norm <= 0)] = np.nan
+    return n
 
 
 def region_points(
@@ -144,9 +181,10 @@ def region_points(
     cfg: TrackConfig,
     spacing: np.ndarray,
     batch: GridBatch | None = None,
-) -> list[tuple[np.ndarray, np.ndarray]]:
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
     """Per track i (``model[i]``, n x M x 3, posed at R[i], t[i]): its observed points (P x 3 [m], camera
-    frame; module docstring, step 1) and each one's distance [m] to the posed model (P). ``batch``: the
+    frame; module docstring, step 1), each one's distance [m] to the posed model (P), and their observed normals
+    (P x 3; None when ``cfg.normal_gate_deg`` is 0). ``batch``: the
     tracks' nearest-point grids (nearest.GridBatch), queried for every track at once; else every distance
     is computed."""
     posed = _posed(model, R, t)
@@ -159,19 +197,20 @@ def region_points(
     cands = [
         region_candidates(depth, K, u[i][ok[i]], v[i][ok[i]], b, cfg, fx * float(spacing[i]) / max(b[4], 1e-3))
         if ok[i].any()
-        else np.zeros((0, 3))
+        else (np.zeros((0, 3)), np.zeros((0, 3)) if cfg.normal_gate_deg > 0 else None)
         for i, b in enumerate(bounds)
     ]
     if batch is not None:
-        points, _ = _padded(cands)
+        points, _ = _padded([c for c, _ in cands])
         dists = list(batch.query(points, R, t)[0])
     else:
-        dists = [_nearest(c[None], p[None])[0][0] for c, p in zip(cands, posed, strict=True)]
+        dists = [_nearest(c[None], p[None])[0][0] for (c, _), p in zip(cands, posed, strict=True)]
     out = []
-    for c, d in zip(cands, dists, strict=True):
+    for (c, nrm), d in zip(cands, dists, strict=True):
         d = d[: len(c)]
         near = d <= cfg.surface_gate
-        out.append((c[near][: 2 * cfg.n_points], d[near][: 2 * cfg.n_points]))
+        idx = np.flatnonzero(near)[: 2 * cfg.n_points]
+        out.append((c[idx], d[idx], None if nrm is None else nrm[idx]))
     return out
 
 
@@ -231,13 +270,18 @@ def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray,
     return R, cd - (R @ cs[..., None])[..., 0]
 
 
-def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, nearest=None, hold_turn=None):
+def icp(
+    points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, nearest=None, hold_turn=None,
+    observed_normals=None, normal_cos=-1.0,
+):  # fmt: skip
     """ICP of n tracks, as refine.icp does it for the detection's hypotheses (its docstring): point-to-plane
     with ``normals`` (n x M x 3, model frame; a damped Gauss-Newton step an iteration, ``hold`` pairs' worth
     of pull back towards the start, ``hold_turn`` pairs' worth for the turn: ``hold`` when None), else
     point-to-point (weighted Kabsch). ``points`` n x N x 3 with
     ``valid`` n x N; ``model`` n x M x 3; pairs within ``trunc`` [m]; ``nearest``: (points, R, t) ->
-    (distance, index), by default every distance measured."""
+    (distance, index), by default every distance measured. ``observed_normals`` (n x N x 3, point-to-plane
+    only): a pair counts only where the observed normal and the partner's make |cos| > ``normal_cos`` (a NaN
+    normal, at a depth edge, keeps its pair)."""
     if nearest is None:
         nearest = lambda p, R_, t_: _nearest(p, _posed(model, R_, t_))  # noqa: E731
     R0, t0 = R, t
@@ -255,6 +299,12 @@ def icp(points, valid, model, R, t, iters, trunc, normals=None, hold=0.0, neares
         Rt = R.transpose(0, 2, 1)
         q = _rows(model, j) @ Rt + t[:, None]  # partner, camera frame
         n = _rows(normals, j) @ Rt
+        if observed_normals is not None:  # a pair across a crease (the floor against a side) is no pair
+            # the model's normals have no sign; a point without an observed normal (at a depth edge) keeps its pair
+            cos = np.abs(np.einsum("bni,bni->bn", n, observed_normals))
+            w = w * ((cos > normal_cos) | np.isnan(cos))
+            ws = w.sum(-1)
+            enough = ws >= 6
         c = (w[..., None] * q).sum(1) / np.maximum(ws, 1e-9)[:, None]  # rotate about the pairs' centroid
         qc = q - c[:, None]
         J = np.concatenate([np.cross(qc, n), n], -1)  # n x N x 6
@@ -380,12 +430,17 @@ def track_step(
     obs = region_points(depth, K, model, R0, t0, cfg, spacing, batch)
     lookup = batch.query if batch is not None else None
     t_region = time.perf_counter()
-    points, valid = _padded([o for o, _ in obs])
+    points, valid = _padded([o for o, _, _ in obs])
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
-    near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d in obs])
+    near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d, _ in obs])
+    obs_n = _padded([n[d <= cfg.icp_gate] for _, d, n in obs])[0] if cfg.normal_gate_deg > 0 else None
     nrm = np.stack(normals).astype(np.float64, copy=False) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
-    R, t = icp(near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup, cfg.hold_turn)
+    cos = math.cos(math.radians(cfg.normal_gate_deg))
+    R, t = icp(
+        near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup, cfg.hold_turn,
+        obs_n if plane is not None else None, cos,
+    )  # fmt: skip
     t_icp = time.perf_counter()
     posed = _posed(model, R, t)
     dist, j = _nearest(points, posed) if lookup is None else lookup(points, R, t)  # n x N
