@@ -116,6 +116,9 @@ def tracking_sequence_dir(trajectory: str, frames: int, seed: int = 960, depth_m
 # the full-table views (objects of the demo set, more instances of some of them, distractors): the first seed
 # from the base whose view shows every instance at least TABLE_MIN_VISIB visible (BOP visib_fract)
 TABLE_VIEWS = {8: dict(objects=(8, 8), extra=(0, 0), seed=1800), 12: dict(objects=(8, 8), extra=(4, 4), seed=1900)}
+# more views of the 8 demo objects, each with its own layout and sensor: held out of every choice of the tracker
+# (the views at seeds 2400-2900 were the tuning ones of the ICP's normal gate and the unpublished retries)
+HELD_OUT_TABLE_VIEWS = ((3100, "structured_light"), (3200, "gaussian"), (3300, "tof"), (3400, "structured_light"))
 TABLE_MIN_VISIB = 0.5
 TABLE_FRAMES = 30  # a static camera: the same view, each image with its own sensor noise
 
@@ -125,6 +128,15 @@ def table_view(n_instances: int, tries: int = 40):
     visible, with two distractors, seen TABLE_FRAMES times by a camera that does not move, each image with its
     own sensor noise; as (dataset directory (split ``train``), [(frame, ground truth)]) (rendered once, then
     cached)."""
+    view = TABLE_VIEWS[n_instances]
+    return table_view_at(view["objects"], view["extra"], view["seed"], "structured_light", tries)
+
+
+def table_view_at(objects: tuple, extra: tuple, seed: int, depth_model: str, tries: int = 40):
+    """table_view's static full table, from any ``seed`` on (the first whose every instance is at least
+    TABLE_MIN_VISIB visible), with ``objects`` and ``extra`` instances (SynthConfig's objects_per_scene and
+    extra_instances ranges) and ``depth_model``'s sensor noise (model/offline/sensor.py; structured_light: a
+    consumer RGB-D camera's noise, quantisation and shadows)."""
     from dataclasses import replace as _replace
 
     from model.offline.bop import BopDataset
@@ -133,25 +145,24 @@ def table_view(n_instances: int, tries: int = 40):
 
     from ..resources import config_file
 
-    view = TABLE_VIEWS[n_instances]
     cfg = _replace(
         SynthConfig(),
-        objects_per_scene=view["objects"],
-        extra_instances=view["extra"],
+        objects_per_scene=tuple(objects),
+        extra_instances=tuple(extra),
         distractors=(2, 2),
         drop_area=0.3,
         elevation_deg=(55.0, 75.0),
         distance=(0.6, 0.8),
         trajectory="orbit",
         orbit_deg_s=0.0,
-        depth_model="structured_light",  # a consumer RGB-D camera's noise, quantisation and shadows
+        depth_model=depth_model,
     )
-    for seed in range(view["seed"], view["seed"] + tries):
-        out = cache_dir() / f"bench_table_{n_instances}_{seed}_static{TABLE_FRAMES}"
+    n_instances = objects[0] + extra[0]
+    suffix = "" if depth_model == "structured_light" else f"_{depth_model}"
+    for s in range(seed, seed + tries):
+        out = cache_dir() / f"bench_table_{n_instances}_{s}_static{TABLE_FRAMES}{suffix}"
         if not (out / "synth_stats_train.json").exists():
-            generate(
-                config_file("objects/demo.yaml"), out, 1, TABLE_FRAMES, seed=seed, workers=1, cfg=cfg, progress=False
-            )
+            generate(config_file("objects/demo.yaml"), out, 1, TABLE_FRAMES, seed=s, workers=1, cfg=cfg, progress=False)
         ds = BopDataset(out, "train")
         frames = ds.frames()
         gts, visib = ds.gt(*frames[0]), visib_fractions(ds, *frames[0])

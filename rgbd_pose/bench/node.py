@@ -9,7 +9,7 @@ import numpy as np
 from model.offline.sequence_metrics import FollowedPose, SequenceScore
 
 from ..resources import cache_dir
-from .fixtures import table_view, tracking_sequence_dir
+from .fixtures import HELD_OUT_TABLE_VIEWS, table_view, table_view_at, tracking_sequence_dir
 from .timing import summary
 
 # held-out hand-held sequences of the tracking benchmark (bench/tracking.py HELD_OUT_SEQUENCES), cross-process
@@ -22,7 +22,8 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
     scene seen from 10 viewpoints in turn, detected on every frame (``mode`` detect); and 5 objects of
     one view, tracked (``mode`` track, the default: a camera that does not jump between frames), with the
     re-detections on the frame path and beside it (``background_detection``); the same two for the full
-    tables of 8 and 12 instances (fixtures.table_view); and, tracked on the frame path, two held-out hand-held
+    tables of 8 and 12 instances (fixtures.table_view), and on the frame path four more tables of 8
+    (fixtures.HELD_OUT_TABLE_VIEWS); and, tracked on the frame path, two held-out hand-held
     sequences of the tracking benchmark (5 objects, a camera that moves), played forth and back so that the
     stream never jumps. The tables and the sequences are scored as a client of the topics got them
     (``stream_scores``). ``gap``: the stamp interval
@@ -75,6 +76,9 @@ def bench_node(repeats: int = 200, rate_hz: float = 30.0) -> dict[str, dict[str,
                 (n, frame_path, table, "_table_track_frame_path", 0),
                 (n, background, table, "_table_track_background", 0),
             ]
+        for seed, depth_model in HELD_OUT_TABLE_VIEWS:  # other tables of 8, held out of the tracker's choices
+            table = lambda a=(seed, depth_model): table_view_at((8, 8), (0, 0), *a)[0]  # noqa: E731
+            runs.append((8, frame_path, table, f"_table{seed}_{depth_model}_track_frame_path", 0))
         cycle = 2 * SEQUENCE_FRAMES - 2  # frames a sequence played forth and back gives
         for traj, seed, depth_model in MOVING_SEQUENCES:
             seq = lambda a=(traj, seed, depth_model): tracking_sequence_dir(a[0], SEQUENCE_FRAMES, a[1], a[2])  # noqa: E731

@@ -10,7 +10,14 @@ import numpy as np
 from model.offline.sequence_metrics import FollowedPose, SequenceScore
 
 from ..resources import cache_dir
-from .fixtures import bench_frame_messages, noisy_frame, table_view, tracking_sequence
+from .fixtures import (
+    HELD_OUT_TABLE_VIEWS,
+    bench_frame_messages,
+    noisy_frame,
+    table_view,
+    table_view_at,
+    tracking_sequence,
+)
 from .timing import summary
 
 
@@ -112,7 +119,8 @@ def per_extra_track(fewer: dict, more: dict) -> float:
 def bench_tracking(repeats: int = 200) -> dict[str, dict]:
     """Tracking against detection, side by side in one run: a static scene of 5 objects with fresh sensor noise
     per frame, the full-table views of 8 and 12 instances (fixtures.table_view; also with
-    ``background_detection``, and the cost per extra track between the two), and moving-camera sequences
+    ``background_detection``, and the cost per extra track between the two), four more views of 8
+    (HELD_OUT_TABLE_VIEWS, the full run only), and moving-camera sequences
     (TUNING_SEQUENCES, then HELD_OUT_SEQUENCES; the quick run: the static views alone, 60 frames), the same
     frames in each mode. Per case: the frame path's cost per frame
     (FrameProcessor from messages: decode, then the whole pipeline or the tracks' ICP), jitter, flips, id
@@ -153,6 +161,12 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
                 r = tracking_run(ckpt, seq, objects, params, noise=False, pace_hz=30.0)
                 out[f"table{n_instances}_{mode}"] = {**r, "checkpoint": label}
         out["table12_track"]["ms_per_extra_track"] = per_extra_track(out["table8_track"], out["table12_track"])
+        for seed, depth_model in HELD_OUT_TABLE_VIEWS if full else ():  # other tables of 8, held out
+            _, view = table_view_at((8, 8), (0, 0), seed, depth_model)
+            for mode, n in (("detect", 20), ("track", frames)):
+                seq = [view[k % len(view)] for k in range(n)]
+                r = tracking_run(ckpt, seq, objects, {"mode": mode, **open_}, noise=False, pace_hz=30.0)
+                out[f"table8_{seed}_{depth_model}_{mode}"] = {**r, "checkpoint": label, "split": "held out"}
         sequences = [(s, "tuning") for s in TUNING_SEQUENCES] if full else []  # --quick: the static scene
         sequences += [(s, "held out") for s in HELD_OUT_SEQUENCES] if full else []
         for (trajectory, seed, depth_model), split in sequences:
