@@ -154,21 +154,25 @@ def _back_project(d: np.ndarray, vv: np.ndarray, uu: np.ndarray, u0: int, v0: in
 def depth_normals(d, vv, uu, u0, v0, K, h: int, pts: np.ndarray) -> np.ndarray:
     """The observed surface normal (P x 3, unit, towards the camera) at the pixels (vv, uu) of the crop ``d``
     (at (u0, v0) in the image), whose points are ``pts``: the cross product of the central differences over
-    ``h`` pixels in u and in v; NaN where a neighbour has no reading or lies off the surface (a depth edge:
-    a step of more than 4 h pixels' width at that depth)."""
+    ``h`` pixels in u and in v; NaN where a neighbour has no reading, lies off the crop or off the surface (a
+    depth edge: a step of more than 4 h pixels' width at that depth). ``pts`` have z > 0."""
     H, W = d.shape
-    nb = []
-    for dv, du in ((0, h), (0, -h), (h, 0), (-h, 0)):
-        vi, ui = np.clip(vv + dv, 0, H - 1), np.clip(uu + du, 0, W - 1)
-        nb.append(_back_project(d, vi, ui, u0, v0, K))
-    n = np.cross(nb[0] - nb[1], nb[2] - nb[3])
     z = pts[:, 2]
-    zn = np.stack([q[:, 2] for q in nb], -1)
-    bad = (np.abs(zn - z[:, None]).max(-1) > 4 * h * z / K[0, 0]) | (zn <= 0).any(-1)
+    zl, zr = d[vv, np.maximum(uu - h, 0)], d[vv, np.minimum(uu + h, W - 1)]
+    zu, zd = d[np.maximum(vv - h, 0), uu], d[np.minimum(vv + h, H - 1), uu]
+    x, y = pts[:, 0] / z, pts[:, 1] / z  # the ray's slopes: a point is z (x, y, 1)
+    hx, hy = h / K[0, 0], h / K[1, 1]
+    du, dv = zr - zl, zd - zu
+    a = np.stack([(x + hx) * zr - (x - hx) * zl, y * du, du], -1)  # along u: P(u + h) - P(u - h)
+    b = np.stack([x * dv, (y + hy) * zd - (y - hy) * zu, dv], -1)  # along v
+    n = np.cross(a, b)
     norm = np.linalg.norm(n, axis=-1)
-    n = n / np.maximum(norm, 1e-12)[:, None]
-    n = np.where((np.einsum("pi,pi->p", n, pts) > 0)[:, None], -n, n)  # towards the camera
-    n[bad | (norm <= 0)] = np.nan
+    near = np.stack([zl, zr, zu, zd], -1)
+    bad = (np.abs(near - z[:, None]).max(-1) > 4 * h * z / K[0, 0]) | (near <= 0).any(-1) | (norm <= 0)
+    bad |= (uu < h) | (uu >= W - h) | (vv < h) | (vv >= H - h)  # a neighbour off the crop: no normal
+    n = n / np.where(norm > 0, norm, 1.0)[:, None]
+    n *= -np.sign(np.einsum("pi,pi->p", n, pts))[:, None]  # towards the camera
+    n[bad] = np.nan
     return n
 
 
