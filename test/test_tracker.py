@@ -296,3 +296,30 @@ def test_the_trackers_icp_steps_as_the_detections_icp(mode):
     )
     assert _angle(R_np[0], R_t[0].numpy()) < 1e-4 and np.linalg.norm(t_np[0] - t_t[0].numpy()) < 1e-7
     assert _angle(R_np[0], R0) > 1.0  # and it moved
+
+
+def test_the_depth_normals_are_the_surfaces_and_none_at_a_depth_edge():
+    """tracker.depth_normals on a tilted plane: its normal (towards the camera), within 0.5 degrees without
+    noise and well inside the 30-degree gate at 1 mm of noise; none (NaN) next to a depth step, where a
+    neighbour has no reading, and at the crop's edge."""
+    from model.inference.tracker import _back_project, depth_normals
+
+    n_true = np.array([0.0, -np.sin(0.5), -np.cos(0.5)])  # a table seen from above, tilted by 0.5 rad
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    plane = -0.6 / (rays @ n_true)  # the plane n . p = 0.6, 0.6-0.8 m away
+    flat = (v > 5) & (v < 95) & (u > 5) & (u < 195) & ~((np.abs(v - 50) <= 2) & (np.abs(u - 50) <= 2))
+    for noise, limit in ((0.0, 0.5), (0.001, 15.0)):
+        depth = plane + np.random.default_rng(0).normal(0, noise, plane.shape)
+        depth[100:, 200:] -= 0.05  # a box's top: a step
+        depth[50, 50] = 0.0  # a hole
+        depth = depth.astype(np.float32)
+        vv, uu = np.nonzero(depth > 0)
+        n = np.full((H, W, 3), np.nan)
+        n[vv, uu] = depth_normals(depth, vv, uu, 0, 0, K, 2, _back_project(depth, vv, uu, 0, 0, K))
+        angle = np.degrees(np.arccos(np.clip(n[flat] @ n_true, -1, 1)))
+        assert np.isfinite(angle).all() and np.median(angle) < limit, (noise, np.median(angle))
+        edge = ((np.abs(v - 100) <= 1) & (u > 205)) | ((np.abs(u - 200) <= 1) & (v > 105))
+        assert np.isnan(n[edge]).all()
+        assert np.isnan(n[(v == 50) & (np.abs(u - 50) == 2)]).all()  # the hole is their neighbour
+        assert np.isnan(n[(u < 2) | (v >= H - 2)]).all()  # off the crop
