@@ -11,7 +11,9 @@ when the stamps go back, and when ``redetect_period_s`` has passed since the fra
 detection (``redetect_unpublished_period_s`` when that detection left an instance of a published
 object below the thresholds: nothing follows it, and a view a little later may pose it), unless
 nothing changed since that frame (scene_change.Reference: the held tracks and the depth outside
-them; ``redetection_due``): then it waits for ``redetect_still_period_s``. A re-detection
+them; ``redetection_due``): then it waits for ``redetect_still_period_s`` (but for the first
+``redetect_unpublished_tries`` detections in a row that leave an instance unpublished: another image's
+noise may pose it). A re-detection
 poses the instances that no track explains (``explained``; with ``redetect_untracked_only``, else every
 one) with the tracks' poses as priors in its verification; the tracks it explains go on as they are.
 ``instances.merge`` decides per detection: the track keeps its pose where its own fitted best or the two
