@@ -985,8 +985,9 @@ def test_track_mode_follows_a_static_scene_resets_and_redetects_a_lost_track(rig
 
     thresholds = {n: BY_NAME[n].default for n in ("max_sigma", "min_inlier_ratio", "min_seg_score", "min_confidence")}
     # the stamps are the wall clock's: on a loaded machine the first detection alone can outlast the default
-    # id_grace_s (1 s: new ids) and 8 frames redetect_period_s (2 s: a detection), so neither runs out here
-    thresholds.update(redetect_period_s=600.0, id_grace_s=600.0)
+    # id_grace_s (1 s: new ids) and 8 frames redetect_period_s (2 s: a detection; 0.5 s while an instance is
+    # unpublished, retried whatever the still gate: redetect_unpublished_tries), so none runs out here
+    thresholds.update(redetect_period_s=600.0, redetect_unpublished_period_s=600.0, id_grace_s=600.0)
     with second_node(rig, "pose_node_track", "/tr", *(Parameter(k, value=v) for k, v in thresholds.items())) as (
         node,
         client,

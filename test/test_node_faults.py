@@ -511,7 +511,10 @@ def test_malformed_messages_are_refused_in_their_callbacks_and_leave_the_pipelin
     # the waits below must not make the next frame a detection; the checkpoint's publish thresholds (-1), not the
     # rig's open ones: the tracks are the instances the node would publish, and a rough pose of a detection that no
     # threshold passes may be lost by the tracker (more of it in front of the depth than TrackConfig.max_free_space)
-    _params(rig, mode="track", redetect_period_s=3600.0, min_seg_score=-1.0, min_confidence=-1.0)
+    _params(
+        rig, mode="track", redetect_period_s=3600.0, redetect_unpublished_period_s=3600.0, min_seg_score=-1.0,
+        min_confidence=-1.0,
+    )  # fmt: skip
     try:
         frame = good_frame(rig)
         for _ in range(2):  # a detection, then a tracked frame: tracks to keep
@@ -559,4 +562,7 @@ def test_malformed_messages_are_refused_in_their_callbacks_and_leave_the_pipelin
         # followed, not detected again (counted after it is published)
         assert wait_for(lambda: node.health.counts()["frames_tracked"] == counts["frames_tracked"] + 1, 5)
     finally:
-        _params(rig, mode="detect", redetect_period_s=2.0, min_seg_score=0.0, min_confidence=0.0)
+        _params(
+            rig, mode="detect", redetect_period_s=2.0, redetect_unpublished_period_s=0.5, min_seg_score=0.0,
+            min_confidence=0.0,
+        )  # fmt: skip

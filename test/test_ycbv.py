@@ -188,24 +188,28 @@ def test_pose_node_publishes_each_of_the_21_objects_on_its_own_topics(stand_ins,
     ctx = Context()
     rclpy.init(context=ctx)
     params = [Parameter("checkpoint", value=str(tmp_path)), Parameter("min_confidence", value=0.0)]  # no calibration
-    node = PoseNode("pose_node", context=ctx, parameter_overrides=params)
+    # a name of its own: the graph's lookup by name must not find another test's pose_node in the same domain
+    node = PoseNode(NODE, context=ctx, parameter_overrides=params)
     try:
         assert node.trigger_configure().name == "SUCCESS", node.config_error
         suffixes = ("pose", "poses", "pose_with_covariance")
-        wanted = {f"/pose_node/{o.name}/{s}" for o in ordered for s in suffixes} | {"/pose_node/detections"}
+        wanted = {f"/{NODE}/{o.name}/{s}" for o in ordered for s in suffixes} | {f"/{NODE}/detections"}
         wait_for(lambda: wanted <= _publishers(node), 15.0)  # the graph learns of its own writers by discovery
         topics = _publishers(node)
         for o in ordered:
             for suffix in suffixes:
-                assert f"/pose_node/{o.name}/{suffix}" in topics, (o.name, suffix)
-        assert "/pose_node/detections" in topics
+                assert f"/{NODE}/{o.name}/{suffix}" in topics, (o.name, suffix)
+        assert f"/{NODE}/detections" in topics
     finally:
         node.destroy_node()
         rclpy.shutdown(context=ctx)
 
 
+NODE = "pose_node_ycbv"
+
+
 def _publishers(node) -> set[str]:
-    return {t for t, _ in node.get_publisher_names_and_types_by_node("pose_node", "/")}
+    return {t for t, _ in node.get_publisher_names_and_types_by_node(NODE, "/")}
 
 
 def test_commands_take_the_mesh_directory(stand_ins, tmp_path, capsys):
