@@ -92,5 +92,5 @@ def test_a_detection_that_left_an_instance_unpublished_is_followed_by_one_sooner
     assert seq.tracked_step(held, [], 2.0, s) is not None  # the tracked frames' own thresholds do not count
     assert seq.tracked_step(held, [], 3.2, s) is None
     # with redetect_unpublished_period_s at redetect_period_s or more: the period alone
-    seq.unpublished = True
+    seq.unpublished_runs = 1
     assert seq.period(replace(s, redetect_unpublished_period_s=5.0)) == 2.0

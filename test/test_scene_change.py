@@ -123,7 +123,7 @@ def test_an_unpublished_instance_is_retried_a_few_times_before_the_still_gate_de
     seq = _sequence()
 
     def detected(stamp: float) -> None:  # a detection that left an instance unpublished (FrameSequence.finish)
-        seq.unpublished, seq.unpublished_runs = True, seq.unpublished_runs + 1
+        seq.unpublished_runs += 1
         seq.detected_s, seq.since_s, seq.reference = stamp, None, None
 
     detected(0.0)

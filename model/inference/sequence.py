@@ -215,17 +215,21 @@ class FrameSequence:
         self.checked_s: float | None = None
         self.deferred = 0  # re-detections deferred so far: nothing had changed
         self.last_change: str | None = None  # what the last comparison with the reference found changed
-        # the last detection left an instance of a published object below the thresholds: no track follows it,
-        # and the next re-detection is due after redetect_unpublished_period_s; unpublished_runs: how many
-        # detections in a row did (the first redetect_unpublished_tries of them are retried whatever the still gate)
-        self.unpublished = False
+        # how many detections in a row left an instance of a published object below the thresholds (no track
+        # follows it: ``unpublished``); the first redetect_unpublished_tries are retried whatever the still gate
         self.unpublished_runs = 0
 
     def reset(self) -> None:
         """Forget every track: the next frame is detected."""
         self.tracks, self.track_keys, self.detected_s, self.lost_tracks = [], [], None, []
         self.since_s = self.reference = None
-        self.unpublished, self.unpublished_runs = False, 0
+        self.unpublished_runs = 0
+
+    @property
+    def unpublished(self) -> bool:
+        """The last detection left an instance of a published object below the thresholds: the next
+        re-detection is due after redetect_unpublished_period_s."""
+        return self.unpublished_runs > 0
 
     def redetection_due(self, clock_s: float, stamp_s: float, depth_m, K, tracks: list, s: SequenceSettings) -> bool:
         """Whether a re-detection is due on this frame, ``clock_s`` the start of the period: redetect_period_s
@@ -311,8 +315,8 @@ class FrameSequence:
             r.followed = self.ids.follow(r.name, r.ids)
         track = s.mode == "track"
         if track and not tracked:
-            self.unpublished = any(len(r.selected) < len(r.detections) for r in objects)
-            self.unpublished_runs = self.unpublished_runs + 1 if self.unpublished else 0
+            left = any(len(r.selected) < len(r.detections) for r in objects)
+            self.unpublished_runs = self.unpublished_runs + 1 if left else 0
         self.tracks = [d for r in objects for d in r.selected] if track else []
         self.track_keys = [(r.name, i) for r in objects for i in r.ids] if track else []
         return objects

@@ -72,6 +72,12 @@ class TrackConfig:
     normal_gate_deg: float = 30.0
     normal_px: int = 2  # the observed normal: central differences over this many pixels each way
 
+    @property
+    def gates_normals(self) -> bool:
+        """Whether ICP gates its pairs by the observed normals (point-to-plane with a gate), so the region
+        computes them."""
+        return self.normal_gate_deg > 0 and self.icp_mode == "plane"
+
 
 def grid_pad(cfg: TrackConfig) -> float:
     """How far beyond an object's box its nearest-point grid must reach: the widest distance a track tells
@@ -109,7 +115,7 @@ def region_candidates(
     spacing_px: float,
 ) -> tuple[np.ndarray, np.ndarray | None]:  # fmt: skip
     """The depth points (P x 3 [m], camera frame) of one track's region (module docstring, step 1) before the
-    surface gate, and their observed normals (P x 3, ``depth_normals``; None when ``cfg.normal_gate_deg`` is 0):
+    surface gate, and their observed normals (P x 3, ``depth_normals``; None unless ``cfg.gates_normals``):
     the silhouette of the posed model (its points in front of the camera projected at ``u``, ``v``), grown,
     within its depth range, on a fixed pixel grid. ``bounds``: (u min, v min, u max, v max) of those points,
     and (z min, z max) of all; ``spacing_px``: the model points' spacing (refine.point_spacing) in pixels at
@@ -122,7 +128,7 @@ def region_candidates(
     u1 = min(W, int(umax) + grow + 1)
     v1 = min(H, int(vmax) + grow + 1)
     if u1 <= u0 or v1 <= v0:
-        return np.zeros((0, 3)), (np.zeros((0, 3)) if cfg.normal_gate_deg > 0 else None)
+        return _no_points(cfg)
     d = depth[v0:v1, u0:u1]
     # the silhouette: the projected points, each grown by about their spacing in pixels
     r = math.ceil(spacing_px) + cfg.margin_px
@@ -138,9 +144,12 @@ def region_candidates(
     vv, uu = np.nonzero(near_z[gv::s, gu::s])
     vv, uu = vv * s + gv, uu * s + gu
     pts = _back_project(d, vv, uu, u0, v0, K)
-    if cfg.normal_gate_deg <= 0:
-        return pts, None
-    return pts, depth_normals(d, vv, uu, u0, v0, K, cfg.normal_px, pts)
+    return pts, (depth_normals(d, vv, uu, u0, v0, K, cfg.normal_px, pts) if cfg.gates_normals else None)
+
+
+def _no_points(cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray | None]:
+    """region_candidates' empty region."""
+    return np.zeros((0, 3)), (np.zeros((0, 3)) if cfg.gates_normals else None)
 
 
 def _back_project(d: np.ndarray, vv: np.ndarray, uu: np.ndarray, u0: int, v0: int, K: np.ndarray) -> np.ndarray:
@@ -188,7 +197,7 @@ def region_points(
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
     """Per track i (``model[i]``, n x M x 3, posed at R[i], t[i]): its observed points (P x 3 [m], camera
     frame; module docstring, step 1), each one's distance [m] to the posed model (P), and their observed normals
-    (P x 3; None when ``cfg.normal_gate_deg`` is 0). ``batch``: the
+    (P x 3; None unless ``cfg.gates_normals``). ``batch``: the
     tracks' nearest-point grids (nearest.GridBatch), queried for every track at once; else every distance
     is computed."""
     posed = _posed(model, R, t)
@@ -201,7 +210,7 @@ def region_points(
     cands = [
         region_candidates(depth, K, u[i][ok[i]], v[i][ok[i]], b, cfg, fx * float(spacing[i]) / max(b[4], 1e-3))
         if ok[i].any()
-        else (np.zeros((0, 3)), np.zeros((0, 3)) if cfg.normal_gate_deg > 0 else None)
+        else _no_points(cfg)
         for i, b in enumerate(bounds)
     ]
     if batch is not None:
@@ -293,6 +302,13 @@ def icp(
     for _ in range(max(0, int(iters))):
         d, j = nearest(points, R, t)
         w = (valid & (d < trunc)).astype(np.float64)
+        if normals is not None:
+            Rt = R.transpose(0, 2, 1)
+            n = _rows(normals, j) @ Rt  # the partners' normals, camera frame
+            if observed_normals is not None:  # a pair across a crease (the floor against a side) is no pair
+                # the model's normals have no sign; a point without an observed normal (a depth edge) keeps its pair
+                cos = np.abs(np.einsum("bni,bni->bn", n, observed_normals))
+                w = w * ((cos > normal_cos) | np.isnan(cos))
         ws = w.sum(-1)
         enough = ws >= 6  # on fewer pairs a step is unstable: keep that pose
         if normals is None:
@@ -300,15 +316,7 @@ def icp(
             R = np.where(enough[:, None, None], R_new, R)
             t = np.where(enough[:, None], t_new, t)
             continue
-        Rt = R.transpose(0, 2, 1)
         q = _rows(model, j) @ Rt + t[:, None]  # partner, camera frame
-        n = _rows(normals, j) @ Rt
-        if observed_normals is not None:  # a pair across a crease (the floor against a side) is no pair
-            # the model's normals have no sign; a point without an observed normal (at a depth edge) keeps its pair
-            cos = np.abs(np.einsum("bni,bni->bn", n, observed_normals))
-            w = w * ((cos > normal_cos) | np.isnan(cos))
-            ws = w.sum(-1)
-            enough = ws >= 6
         c = (w[..., None] * q).sum(1) / np.maximum(ws, 1e-9)[:, None]  # rotate about the pairs' centroid
         qc = q - c[:, None]
         J = np.concatenate([np.cross(qc, n), n], -1)  # n x N x 6
@@ -437,13 +445,13 @@ def track_step(
     points, valid = _padded([o for o, _, _ in obs])
     # ICP on the points near the posed surface only: a band of cfg.icp_gate, not the floor beside the object
     near, near_valid = _padded([o[d <= cfg.icp_gate] for o, d, _ in obs])
-    obs_n = _padded([n[d <= cfg.icp_gate] for _, d, n in obs])[0] if cfg.normal_gate_deg > 0 else None
+    obs_n = _padded([n[d <= cfg.icp_gate] for _, d, n in obs])[0] if cfg.gates_normals else None
     nrm = np.stack(normals).astype(np.float64, copy=False) if normals is not None else None
     plane = nrm if cfg.icp_mode == "plane" else None
     cos = math.cos(math.radians(cfg.normal_gate_deg))
     R, t = icp(
         near, near_valid, model, R0, t0, cfg.icp_iters, cfg.icp_gate, plane, cfg.hold, lookup, cfg.hold_turn,
-        obs_n if plane is not None else None, cos,
+        obs_n, cos,
     )  # fmt: skip
     t_icp = time.perf_counter()
     posed = _posed(model, R, t)

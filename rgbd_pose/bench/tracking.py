@@ -151,22 +151,22 @@ def bench_tracking(repeats: int = 200) -> dict[str, dict]:
         for mode, n in (("detect", max(10, frames // 15)), ("track", frames)):
             r = tracking_run(ckpt, [(f, gts)] * n, objects, {"mode": mode, **open_}, pace_hz=30.0)
             out[f"static_{mode}"] = {**r, "checkpoint": label}
-        for n_instances in (8, 12):  # the full tables (fixtures.TABLE_VIEWS)
-            _, view = table_view(n_instances)  # its own sensor noise per image: cycled, not noised again
+        # the full tables (fixtures.TABLE_VIEWS, also with background detection), then the held-out tables of 8
+        tables = [(f"table{n}", lambda n=n: table_view(n)[1], True, "tuning") for n in (8, 12)]
+        tables += [
+            (f"table8_{seed}_{dm}", lambda a=(seed, dm): table_view_at((8, 8), (0, 0), *a)[1], False, "held out")
+            for seed, dm in (HELD_OUT_TABLE_VIEWS if full else ())
+        ]
+        for name, view_of, background, split in tables:
+            view = view_of()  # its own sensor noise per image: cycled, not noised again
             modes = [("detect", {}, max(10, frames // 15)), ("track", {}, frames)]
-            modes += [("track_background", {"background_detection": True}, frames)] if full else []
+            modes += [("track_background", {"background_detection": True}, frames)] if full and background else []
             for mode, extra, n in modes:
                 params = {"mode": mode.split("_")[0], **extra, **open_}
                 seq = [view[k % len(view)] for k in range(n)]
                 r = tracking_run(ckpt, seq, objects, params, noise=False, pace_hz=30.0)
-                out[f"table{n_instances}_{mode}"] = {**r, "checkpoint": label}
+                out[f"{name}_{mode}"] = {**r, "checkpoint": label, "split": split}
         out["table12_track"]["ms_per_extra_track"] = per_extra_track(out["table8_track"], out["table12_track"])
-        for seed, depth_model in HELD_OUT_TABLE_VIEWS if full else ():  # other tables of 8, held out
-            _, view = table_view_at((8, 8), (0, 0), seed, depth_model)
-            for mode, n in (("detect", 20), ("track", frames)):
-                seq = [view[k % len(view)] for k in range(n)]
-                r = tracking_run(ckpt, seq, objects, {"mode": mode, **open_}, noise=False, pace_hz=30.0)
-                out[f"table8_{seed}_{depth_model}_{mode}"] = {**r, "checkpoint": label, "split": "held out"}
         sequences = [(s, "tuning") for s in TUNING_SEQUENCES] if full else []  # --quick: the static scene
         sequences += [(s, "held out") for s in HELD_OUT_SEQUENCES] if full else []
         for (trajectory, seed, depth_model), split in sequences:
