@@ -271,6 +271,20 @@ PARAMS: tuple[Param, ...] = (
         range=(0, 50),
     ),
     _from(
+        "pipeline.support_weight",
+        "support_weight",
+        "verification: add this x refine_trunc x the fraction of model points a hypothesis puts more than "
+        "support_tol under the support plane (the depth's dominant plane), for an instance standing on it: "
+        "nothing goes through the table (docs/refine.md); 0 = off",
+        range=(0.0, 100.0),
+    ),
+    _from(
+        "pipeline.support_tol",
+        "support_tol",
+        "support test: a model point counts when it lies more than this under the support plane [m]",
+        range=(0.0, 0.5),
+    ),
+    _from(
         "pipeline.refine_trunc",
         "refine_trunc",
         "ICP / fit: observed points farther than this from the model are ignored [m]",

@@ -11,6 +11,7 @@ from model.inference.depth_segments import (
     named_segments,
     one_per_object,
     other_classes,
+    support_plane,
     surest_of_groups,
 )
 from model.inference.segnet import Instance
@@ -33,6 +34,24 @@ def _table_scene():
 
 def _areas(segments):
     return sorted(a for _, _, a in segments)
+
+
+def test_the_support_plane_is_the_floor_facing_the_camera_and_none_where_no_plane_dominates():
+    depth = _table_scene()
+    normal, offset = support_plane(depth, K)
+    # the floor's points: z = 1.0 - 0.2 v / (H - 1), with v = fy y / z + cy; its normal is along (0, b, 1) up to
+    # scale, turned to the camera (n . 0 + offset > 0)
+    assert offset > 0 and normal[2] < 0 and abs(normal[0]) < 0.02
+    v, u = 100, 20  # a floor pixel
+    z = depth[v, u]
+    x = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+    assert abs(x @ normal + offset) < 0.002
+    box = np.array([(50 - K[0, 2]) / K[0, 0], (60 - K[1, 2]) / K[1, 1], 1.0]) * depth[60, 50]
+    assert box @ normal + offset == pytest.approx(0.05 * abs(normal[2]) / np.linalg.norm(normal), abs=0.01)
+    assert support_plane(np.zeros((H, W), np.float32), K) is None
+    rough = np.random.default_rng(0).uniform(0.5, 1.5, (H, W)).astype(np.float32)  # no surface: no plane
+    assert support_plane(rough, K) is None
+    assert support_plane(rough, K, min_inliers=0.0) is not None  # the best of the random planes, asked for
 
 
 def test_the_support_plane_goes_and_a_depth_jump_splits_touching_objects():

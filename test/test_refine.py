@@ -313,6 +313,29 @@ def test_verification_with_free_space_rejects_the_pose_that_invents_a_visible_pa
         verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, free_space_weight=1.0))
 
 
+def test_the_support_term_rejects_the_pose_through_the_table_for_an_instance_standing_on_it():
+    from model.inference.refine import below_support
+
+    model, _, _, obs, R_true, R_flip, t = _plate_scene()
+    # the plate lies on a table 5 mm behind it: the stalk must point towards the camera (hidden from the depth in
+    # this test: the observed points are the plate's, which both poses fit alike)
+    table = (torch.tensor([0.0, 0.0, -1.0]), torch.tensor(0.505))  # n . x + offset > 0 on the camera's side
+    posed = torch.stack([model @ R_true.T + t, model @ R_flip.T + t])
+    below = below_support(posed, table, tol=0.01)
+    n_under = int((posed[0, :, 2] > 0.515).sum())
+    assert n_under >= 5 and below[0].item() == pytest.approx(n_under / len(model)) and below[1].item() == 0.0
+    quats = matrix_to_quaternion(torch.stack([R_true, R_flip]))[None]
+    sigma = torch.tensor([[0.1, 0.2]])  # the pose through the table ranks first
+    args = (obs[None], torch.ones(1, 81, dtype=torch.bool), quats, sigma, t[None], model[None])
+    cfg = RefineConfig(top_k=2, icp_iters=0, trunc=0.02, support_weight=1.0)
+    assert verify_and_refine(*args, RefineConfig(top_k=2, icp_iters=0, trunc=0.02))[2].item() == 0  # depth: a tie
+    assert verify_and_refine(*args, cfg, support=table)[2].item() == 1
+    assert verify_and_refine(*args, cfg)[2].item() == 0  # no plane found: no term
+    # a plane 5 cm in front of the plate: the instance's own points lie under it, so it does not stand on it
+    # (an object beside a raised plane, or seen past its edge): no term
+    assert verify_and_refine(*args, cfg, support=(table[0], torch.tensor(0.45)))[2].item() == 0
+
+
 def test_polish_refines_the_kept_pose_and_reports_its_residual():
     model = asymmetric_model(400, seed=1)
     R = random_rotations(1, seed=7)[0]

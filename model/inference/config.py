@@ -36,6 +36,10 @@ class PipelineConfig:
     free_space_weight: float = 1.0
     free_space_tol: float = 0.01  # [m]
     free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (refine.py)
+    # verification: + weight x refine_trunc x the fraction of model points more than support_tol under the
+    # support plane (the depth's dominant plane), for an instance standing on it (refine.py; 0 = off)
+    support_weight: float = 0.0
+    support_tol: float = 0.01  # [m]
     polish_iters: int = 10  # more ICP steps for the kept hypothesis only
     # ICP: "plane" = point-to-plane on the model's normals; "point" = point-to-point (Kabsch) (refine.py)
     icp_mode: str = "plane"
@@ -79,6 +83,7 @@ class PipelineConfig:
             icp_iters=0,
             polish_iters=0,
             free_space_weight=0.0,
+            support_weight=0.0,
             icp_mode="point",
             twin_steps=0,
             twin_keep=0,
@@ -100,6 +105,8 @@ class PipelineConfig:
             free_space_weight=self.free_space_weight,
             free_space_tol=self.free_space_tol,
             free_space_margin_px=self.free_space_margin_px,
+            support_weight=self.support_weight,
+            support_tol=self.support_tol,
         )
 
     @property

@@ -50,6 +50,38 @@ def _support_plane(points: np.ndarray, rng: np.random.Generator, iters: int, tol
     return normal, offset
 
 
+def _sampled_points(depth_m: np.ndarray, K: np.ndarray, rng: np.random.Generator, sample: int) -> np.ndarray:
+    """``sample`` points (drawn with replacement) of the valid depth pixels, camera frame [m]: n x 3 float64."""
+    H, W = depth_m.shape
+    idx = np.flatnonzero(depth_m > 0)
+    idx = idx[rng.integers(0, len(idx), min(sample, len(idx)))]
+    r, c = np.divmod(idx, W)
+    z = depth_m.ravel()[idx].astype(np.float64)
+    return np.stack([(c - K[0, 2]) / K[0, 0] * z, (r - K[1, 2]) / K[1, 1] * z, z], -1)
+
+
+def support_plane(
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    plane_tol: float = 0.01,
+    plane_iters: int = 150,
+    sample: int = 3000,
+    seed: int = 0,
+    min_inliers: float = 0.2,
+) -> tuple[np.ndarray, float] | None:
+    """(unit normal towards the camera, offset [m]) of the dominant plane of the depth (the support surface:
+    RANSAC over ``sample`` points, as :func:`depth_segments` finds it), or None when fewer than ``min_inliers``
+    of the points lie within ``plane_tol`` of it (no surface dominates the view)."""
+    if np.count_nonzero(depth_m > 0) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    points = _sampled_points(depth_m, K, rng, sample)
+    plane = _support_plane(points, rng, plane_iters, plane_tol)
+    if plane is None or np.mean(np.abs(points @ plane[0] + plane[1]) < plane_tol) < min_inliers:
+        return None
+    return plane
+
+
 def depth_segments(
     depth_m: np.ndarray,
     K: np.ndarray,
@@ -70,12 +102,7 @@ def depth_segments(
     ray_u = ((np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0])[None, :]  # x / z of each column
     ray_v = ((np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1])[:, None]  # y / z of each row
     rng = np.random.default_rng(seed)
-    idx = np.flatnonzero(valid)
-    idx = idx[rng.integers(0, len(idx), min(sample, len(idx)))]
-    r, c = np.divmod(idx, W)
-    zs = z.ravel()[idx].astype(np.float64)
-    sampled = np.stack([ray_u[0, c] * zs, ray_v[r, 0] * zs, zs], -1)
-    plane = _support_plane(sampled, rng, plane_iters, plane_tol)
+    plane = _support_plane(_sampled_points(depth_m, K, rng, sample), rng, plane_iters, plane_tol)
     fg = valid.copy()
     if plane is not None:
         (nx, ny, nz), offset = plane

@@ -20,7 +20,11 @@ model's surface passes through the observed points. So, per instance:
    turned towards the camera over the table); the depth image can: that part would
    have hidden what lies behind it. Points behind the observed surface are occluded
    (by the object itself or by others), so they cost nothing;
-4. optionally twins (``twin_steps``): the kept pose turned about each of the model's
+4. optionally plus a support penalty (``support_weight``): the fraction of posed model points more than
+   ``support_tol`` under the support plane (the dominant plane of the depth, ``depth_segments.support_plane``),
+   for an instance whose observed points stand on or above it. Where free space cannot look (a handle turned
+   into the table, hidden behind the object's own body), the table can: nothing goes through it;
+5. optionally twins (``twin_steps``): the kept pose turned about each of the model's
    principal axes, refined and scored the same way; one that scores lower wins.
 
 A hypothesis near the truth converges onto it and a wrong one stalls, so refined fits
@@ -39,6 +43,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .depth_segments import support_plane
 from .rotations import matrix_to_rotvec, quaternion_to_matrix, rotvec_to_matrix
 
 _MAX_HYPOTHESES = 256  # per batched ICP call: 256 x 256 points x 256 model points = 64 MB of distances
@@ -149,6 +154,13 @@ def free_space_violation(
     h, w = near.shape
     d = near.reshape(-1)[(v - v0).clamp(0, h - 1) * w + (u - u0).clamp(0, w - 1)]
     return (inside & (d > 0) & (z < d - tol)).to(model_posed.dtype).mean(-1)
+
+
+def below_support(points: torch.Tensor, plane: tuple[torch.Tensor, torch.Tensor], tol: float) -> torch.Tensor:
+    """Fraction of ``points`` (... x N x 3, camera frame [m]) more than ``tol`` under ``plane`` (unit normal 3
+    towards the camera, offset: the camera's side is n . x + offset > 0) -> ..."""
+    n, offset = plane
+    return ((points @ n + offset) < -tol).to(points.dtype).mean(-1)
 
 
 def _window_min_at(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor, radius: int) -> torch.Tensor:
@@ -293,9 +305,13 @@ def _refine_and_score(
     free_space_weight,
     free_space_tol,
     free_space_margin_px,
+    support=None,
+    support_weight=0.0,
+    support_tol=0.01,
 ):
     """ICP from B*k starting poses (k per instance), then each one's verification score: B x k fit, B x k score.
-    ``spacing``: B, the models' ``point_spacing`` (with ``normals``)."""
+    ``spacing``: B, the models' ``point_spacing`` (with ``normals``). ``support``: (plane, B bool: the
+    instances that stand on it) or None."""
     B, N, M = points.shape[0], points.shape[1], model.shape[1]
     flat = lambda x, n: x[:, None].expand(B, k, *x.shape[1:]).reshape(B * k, n, *x.shape[2:])  # noqa: E731
     obs, ok, mdl = flat(points, N), flat(valid, N), flat(model, M)
@@ -320,6 +336,10 @@ def _refine_and_score(
         else:  # all at once on the whole frame: no host sync
             fs = free_space_violation(posed_b, depth, K, free_space_tol, free_space_margin_px, box=False)
         score = score + free_space_weight * trunc * fs
+    if support is not None and support_weight > 0:
+        plane, stands = support
+        below = below_support(posed, plane, support_tol).reshape(B, k)
+        score = score + support_weight * trunc * below * stands[:, None].to(below.dtype)
     return R, t, fit, score.nan_to_num(nan=float("inf"))  # a hypothesis that went numerically bad never wins
 
 
@@ -378,6 +398,12 @@ class RefineConfig:
     free_space_weight: float = 0.0  # + weight x trunc x the free-space violation (0 = fit alone)
     free_space_tol: float = 0.01  # [m]
     free_space_margin_px: int = 4
+    support_weight: float = 0.0  # + weight x trunc x the fraction of model points under the support plane (0 = off)
+    support_tol: float = 0.01  # [m] a point counts this far under the plane; an instance stands on it when
+    # fewer than SUPPORT_STANDS of its observed points are
+
+
+SUPPORT_STANDS = 0.1  # an instance with more of its observed points under the support plane is not on it
 
 
 @torch.no_grad()
@@ -395,6 +421,7 @@ def verify_and_refine(
     K: torch.Tensor | None = None,
     symmetry: tuple[torch.Tensor, torch.Tensor] | None = None,
     prior: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    support: tuple[torch.Tensor, torch.Tensor] | None = None,
     info: dict | None = None,
 ) -> tuple[torch.Tensor, ...]:
     """ICP from each of ``cfg.top_k`` lowest-sigma anchors, keep the best fit (``RefineConfig``'s fields below).
@@ -422,7 +449,11 @@ def verify_and_refine(
     (``PipelineConfig.hypotheses_per_detection``). ``prior`` (R B x 3 x 3, t B x 3, has B bool): a pose per
     instance known from elsewhere (a track's, followed from earlier frames), refined and scored like the
     anchors; where it scores lower than the best of them it is kept (before the twins), and
-    ``info["from_prior"]`` (B bool) says so.
+    ``info["from_prior"]`` (B bool) says so. ``support`` (unit normal 3 towards the camera, offset: the
+    support plane, ``depth_segments.support_plane``) with ``support_weight`` > 0 adds weight x trunc x the
+    fraction of a hypothesis's model points more than ``support_tol`` under the plane, for the instances with
+    fewer than ``SUPPORT_STANDS`` of their valid observed points that far under it (an object beside a raised
+    plane, or seen past its edge, is not on it: no term).
     A hypothesis near the truth converges onto it and fits best; a wrong one stalls
     with a larger residual, so the refined fit is a sharper test than the raw one.
     """
@@ -445,6 +476,7 @@ def verify_and_refine(
                 info=infos[n],
                 symmetry=None if symmetry is None else tuple(x[i : i + chunk] for x in symmetry),
                 prior=None if prior is None else tuple(x[i : i + chunk] for x in prior),
+                support=support,
             )
             for n, i in enumerate(range(0, B, chunk))
         ]
@@ -459,6 +491,10 @@ def verify_and_refine(
     R_k = quaternion_to_matrix(quats.gather(1, idx[..., None].expand(B, k, 4))).reshape(B * k, 3, 3)
     t_k = t[:, None].expand(B, k, 3).reshape(B * k, 3)
     score_args = (depth, K, cfg.free_space_weight, cfg.free_space_tol, cfg.free_space_margin_px)
+    if support is not None and cfg.support_weight > 0:
+        obs_below = (points @ support[0] + support[1] < -cfg.support_tol) & valid
+        stands = obs_below.sum(1) < SUPPORT_STANDS * valid.sum(1).clamp(min=1)
+        score_args += ((support, stands), cfg.support_weight, cfg.support_tol)
     geom = (points, valid, model, normals, None if normals is None else point_spacing(model))  # once per call
     R_k, t_k, fit, score = _refine_and_score(*geom, R_k, t_k, k, icp_iters, trunc, *score_args)
     best = score.argmin(dim=1)
@@ -542,6 +578,11 @@ def verify(points, pred, center, degenerate, model, normals, symmetry, prior, de
             depth=torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32)).to(points.device),
             K=torch.as_tensor(np.asarray(K, dtype=np.float32), device=points.device),
         )
+    support = None
+    if cfg.support_weight > 0:
+        plane = support_plane(depth_m, K, seed=cfg.seed)
+        if plane is not None:
+            support = tuple(torch.as_tensor(np.float32(x), device=points.device) for x in plane)
     R, t, anchor, residual = verify_and_refine(
         points.float(),
         torch.ones(points.shape[:2], dtype=torch.bool, device=points.device),
@@ -554,6 +595,7 @@ def verify(points, pred, center, degenerate, model, normals, symmetry, prior, de
         info=info,
         symmetry=symmetry,
         prior=prior,
+        support=support,
         **fs,
     )
     t = torch.where(degenerate[:, None], center, t)  # no centre, nothing to refine from
