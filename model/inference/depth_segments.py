@@ -52,7 +52,7 @@ def _support_plane(points: np.ndarray, rng: np.random.Generator, iters: int, tol
 
 def _sampled_points(depth_m: np.ndarray, K: np.ndarray, rng: np.random.Generator, sample: int) -> np.ndarray:
     """``sample`` points (drawn with replacement) of the valid depth pixels, camera frame [m]: n x 3 float64."""
-    H, W = depth_m.shape
+    W = depth_m.shape[1]
     idx = np.flatnonzero(depth_m > 0)
     idx = idx[rng.integers(0, len(idx), min(sample, len(idx)))]
     r, c = np.divmod(idx, W)
