@@ -90,7 +90,7 @@
     # free-space test: read the nearest depth within this many pixels (a right pose's rim, a few pixels off, does not see the background)
     free_space_margin_px: 4
     # verification: add this x refine_trunc x the fraction of model points a hypothesis puts more than support_tol under the support plane (the depth's dominant plane), for an instance standing on it: nothing goes through the table (docs/refine.md); 0 = off
-    support_weight: 0.0
+    support_weight: 1.0
     # support test: a model point counts when it lies more than this under the support plane [m]
     support_tol: 0.01
     # ICP / fit: observed points farther than this from the model are ignored [m]

@@ -38,7 +38,7 @@ class PipelineConfig:
     free_space_margin_px: int = 4  # the test reads the nearest depth within this many pixels (refine.py)
     # verification: + weight x refine_trunc x the fraction of model points more than support_tol under the
     # support plane (the depth's dominant plane), for an instance standing on it (refine.py; 0 = off)
-    support_weight: float = 0.0
+    support_weight: float = 1.0
     support_tol: float = 0.01  # [m]
     polish_iters: int = 10  # more ICP steps for the kept hypothesis only
     # ICP: "plane" = point-to-plane on the model's normals; "point" = point-to-point (Kabsch) (refine.py)

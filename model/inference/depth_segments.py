@@ -12,6 +12,9 @@ by the class with the highest mean SegNet probability over the region, or, with 
 (:func:`surest_of_groups`): where the segmentation cannot name a region, the fit of each candidate's model at
 its pose does.
 
+:func:`support_plane` gives that plane alone, for the verification's support term (refine.py): no pose
+puts its object through the table.
+
 A SegNet fragment and the region around it can still give two detections of one object;
 ``PosePipeline.estimate`` keeps the more confident of detections of one object whose centres are closer than
 ``DUPLICATE_DIAMETERS`` x its diameter (:func:`one_per_object`).
