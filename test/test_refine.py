@@ -336,6 +336,29 @@ def test_the_support_term_rejects_the_pose_through_the_table_for_an_instance_sta
     assert verify_and_refine(*args, cfg, support=(table[0], torch.tensor(0.45)))[2].item() == 0
 
 
+def test_the_verification_stage_finds_the_table_in_the_frame_and_keeps_the_pose_above_it():
+    """verify() with the pipeline's settings: the support plane comes from the frame's depth (the table around
+    the plate), and support_weight decides between the two poses the plate's points cannot."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from model.inference.config import PipelineConfig
+    from model.inference.posenet import Prediction
+    from model.inference.refine import verify
+
+    model, _, K, obs, R_true, R_flip, t = _plate_scene()
+    depth = np.full((100, 100), 0.505, np.float32)  # the plate lies on a table 5 mm behind it
+    depth[30:71, 30:71] = 0.5
+    quats = matrix_to_quaternion(torch.stack([R_true, R_flip]))[None]  # anchor 0 puts the stalk through the table
+    pred = Prediction(R_true[None], torch.tensor([0]), torch.tensor([[0.1, 0.2]]), torch.zeros(1, 81, 3), quats)
+    cfg = PipelineConfig(verify_top_k=2, icp_iters=0, polish_iters=0, twin_steps=0, free_space_weight=0.0)
+    args = (obs[None], pred, t[None], torch.tensor([False]), model[None], None, None, None, depth, K.numpy())
+    assert verify(*args, replace(cfg, support_weight=0.0)).anchor.item() == 0
+    kept = verify(*args, replace(cfg, support_weight=1.0))
+    assert kept.anchor.item() == 1 and geodesic_angle(kept.R, R_flip[None]).item() < 1e-3
+
+
 def test_polish_refines_the_kept_pose_and_reports_its_residual():
     model = asymmetric_model(400, seed=1)
     R = random_rotations(1, seed=7)[0]
