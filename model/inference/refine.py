@@ -20,10 +20,9 @@ model's surface passes through the observed points. So, per instance:
    turned towards the camera over the table); the depth image can: that part would
    have hidden what lies behind it. Points behind the observed surface are occluded
    (by the object itself or by others), so they cost nothing;
-4. optionally plus a support penalty (``support_weight``): the fraction of posed model points more than
-   ``support_tol`` under the support plane (the dominant plane of the depth, ``depth_segments.support_plane``),
-   for an instance whose observed points stand on or above it. Where free space cannot look (a handle turned
-   into the table, hidden behind the object's own body), the table can: nothing goes through it;
+4. optionally plus a support penalty (``support_weight``): the fraction of posed model points under the
+   depth's dominant plane (``depth_segments.support_plane``), for an instance standing on it. Where free space
+   cannot look (a handle turned into the table, behind the object's own body), the table can;
 5. optionally twins (``twin_steps``): the kept pose turned about each of the model's
    principal axes, refined and scored the same way; one that scores lower wins.
 
@@ -399,8 +398,7 @@ class RefineConfig:
     free_space_tol: float = 0.01  # [m]
     free_space_margin_px: int = 4
     support_weight: float = 0.0  # + weight x trunc x the fraction of model points under the support plane (0 = off)
-    support_tol: float = 0.01  # [m] a point counts this far under the plane; an instance stands on it when
-    # fewer than SUPPORT_STANDS of its observed points are
+    support_tol: float = 0.01  # [m] a point counts this far under the plane
 
 
 SUPPORT_STANDS = 0.1  # an instance with more of its observed points under the support plane is not on it
