@@ -104,8 +104,7 @@ def depth_segments(
     z = depth_m.astype(np.float32)
     ray_u = ((np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0])[None, :]  # x / z of each column
     ray_v = ((np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1])[:, None]  # y / z of each row
-    rng = np.random.default_rng(seed)
-    plane = _support_plane(_sampled_points(depth_m, K, rng, sample), rng, plane_iters, plane_tol)
+    plane = support_plane(depth_m, K, plane_tol, plane_iters, sample, seed, min_inliers=0.0)
     fg = valid.copy()
     if plane is not None:
         (nx, ny, nz), offset = plane
