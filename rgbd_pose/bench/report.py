@@ -102,6 +102,15 @@ def to_markdown(results: dict) -> str:
                 f"{fmt(r['node_inference_p50_ms'])} | {fmt(r['node_ros_overhead_p50_ms'])} | "
                 f"{r['checkpoint']} |"
             )
+        for case, r in node.items():
+            if r.get("runs", 1) > 1:
+                jumps, ids = r.get("flips_runs", "-"), r.get("instance_id_changes_runs", "-")
+                lines.append(
+                    f"\n{case}, {r['runs']} runs (the row above: the median one): processed rate "
+                    f"{', '.join(f'{x:.1f}' for x in r['processed_rate_hz_runs'])} Hz, {r['runs_at_target_hz']} of "
+                    f"{r['runs']} at >= {r['target_hz']:g} Hz; instances steady {r.get('instances_steady_runs', '-')}, "
+                    f"rotation jumps {jumps}, id changes {ids}"
+                )
     bad = results["results"].get("bad_input", {})
     if bad:
         lines += [
