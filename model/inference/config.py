@@ -30,7 +30,7 @@ class PipelineConfig:
     verify_top_k: int = 10
     icp_iters: int = 5
     refine_trunc: float = 0.02  # [m] correspondences farther than this are ignored
-    refine_model_points: int = 256
+    refine_model_points: int = 384  # ICP and the verification's score (docs/refine.md, "Model points")
     # verification: + weight x refine_trunc x the fraction of model points the pose puts in front of the
     # observed depth (more than free_space_tol) — surface where the camera saw through (0 = off)
     free_space_weight: float = 1.0
