@@ -27,6 +27,7 @@ from pathlib import Path
 import pytest
 from node_harness import demo_checkpoint
 
+from model.inference.publish import read_chosen_thresholds
 from model.offline.evaluate import evaluate
 from model.offline.synth import generate
 from pose_node.params import default_params, pipeline_config, publish_thresholds
@@ -119,7 +120,7 @@ def end_to_end(shifted, tmp_path_factory):
         progress=False,
         config=pipeline_config(get),
         min_visib_fract=MIN_VISIB,
-        publish=publish_thresholds(get),
+        publish=publish_thresholds(get, read_chosen_thresholds(checkpoint())),  # the checkpoint's pair, as the node
     )
     return m, out
 
