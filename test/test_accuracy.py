@@ -38,31 +38,28 @@ SEED = 5950  # no split of the suite and no training set uses it (nor 5951-5955,
 SCENES, IMAGES = 8, 3
 MIN_VISIB = 0.3  # the suite's rule
 # Measured with the shipped checkpoint and the node's defaults on this split's kind, seeds 5950-5955, 119-132
-# instances each (docs/robustness.md, "CI accuracy test"): ADD(-S) pooled over instances 0.50-0.56 end to end,
-# 0.87-0.95 with true masks, a gap of 0.36-0.44 between them; recall 0.49-0.59; 0.25-0.75 false detections per
-# image; 70-86 poses published, 73-87% of them right. With depth proposals (their own confidence and thresholds)
-# 0.49-0.58, 0.87-0.95, a gap of 0.32-0.44, 75-85 published and 77-96% right. Other CPU kernels (ATen's default
-# code, oneDNN's SSE4.1, MKL's compatible path, one thread) moved seed 5950's figures by at most 0.01 pooled, 0.08
-# false per image and 2 published poses. The floors sit about 0.1 (some 12 instances, over 2 standard errors)
-# under the lowest seed.
-FLOOR_END_TO_END = 0.40
+# instances each (docs/robustness.md, "CI accuracy test"): ADD(-S) pooled over instances 0.47-0.59 end to end,
+# 0.90-0.96 with true masks, a gap of 0.36-0.46 between them; recall 0.50-0.65; 0.08-0.62 false detections per
+# image; 65-90 poses published, 77-91% of them right. Other CPU kernels (ATen's default code, oneDNN's SSE4.1,
+# MKL's compatible path, one thread) moved seed 5950's figures by at most 0.01 pooled, 0.08 false per image and 2
+# published poses. The floors sit about 0.1 (some 12 instances, over 2 standard errors) under the lowest seed.
+FLOOR_END_TO_END = 0.37
 FLOOR_TRUE_MASKS = 0.80
 FLOOR_RECALL = 0.40
 CEILING_FALSE_PER_IMAGE = 1.2
 FLOOR_PUBLISHED = 55
 FLOOR_PUBLISHED_RIGHT = 0.65  # of the published poses, the fraction with ADD(-S) < 0.1 d
 # what the first stage costs: true-mask pooled ADD(-S) minus end-to-end pooled ADD(-S), on the same split
-CEILING_GAP_TO_TRUE_MASKS = 0.50
+CEILING_GAP_TO_TRUE_MASKS = 0.55
 # the covariance (checkpoint's covariance.json): the fraction of the true detections' errors within 1 sigma, per
-# axis. A Gaussian gives 68%. Measured over the six seeds (118-363 samples per axis), end to end: lateral
-# 0.42-0.54, depth 0.66-0.72, rotation 0.43-0.53; with true masks: 0.63-0.72, 0.55-0.65, 0.48-0.52. On seed 5950,
-# sigmas half as wide gave 0.30, 0.46, 0.26 and 0.43, 0.43, 0.30 (under every floor); twice as wide 0.75, 0.84,
-# 0.62 and 0.80, 0.68, 0.65 (over the ceilings of lateral end to end and of rotation with true masks). Depth
-# proposals with their own fit (not the default) give 0.32-0.56, 0.60-0.71, 0.42-0.50 and 0.59-0.70, 0.57-0.66,
-# 0.43-0.49: switching them on needs bands of their own.
+# axis. A Gaussian gives 68%. Measured over the six seeds, end to end: lateral 0.51-0.68, depth 0.61-0.73,
+# rotation 0.65-0.77; with true masks: 0.73-0.79, 0.49-0.66, 0.59-0.70. On seed 5950, sigmas half as wide gave
+# 0.32, 0.44, 0.45 and 0.54, 0.38, 0.47 (under every floor); twice as wide 0.85, 0.78, 0.79 and 0.89, 0.69, 0.81
+# (over the ceilings of lateral end to end and of lateral and rotation with true masks). Depth proposals need a
+# fit of their own and bands of their own (docs/robustness.md).
 COVERAGE_BANDS = {
-    "end to end": {"lateral": (0.35, 0.66), "depth": (0.55, 0.85), "rotation": (0.35, 0.62)},
-    "true masks": {"lateral": (0.55, 0.82), "depth": (0.47, 0.75), "rotation": (0.40, 0.60)},
+    "end to end": {"lateral": (0.42, 0.78), "depth": (0.54, 0.85), "rotation": (0.55, 0.87)},
+    "true masks": {"lateral": (0.63, 0.88), "depth": (0.40, 0.76), "rotation": (0.50, 0.78)},
 }
 
 
