@@ -19,7 +19,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
-from node_harness import frame_messages, wait_for
+from node_harness import demo_checkpoint, frame_messages, wait_for
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -29,6 +29,7 @@ from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 from test_node import _set, good_frame, next_stamp, stamp_of, values  # noqa: E402
 
 from model.inference.crops import scale_intrinsics  # noqa: E402
+from model.inference.publish import read_chosen_thresholds  # noqa: E402
 from msg_adapters import pose_to_matrix  # noqa: E402
 
 assets, rig = test_node.assets, test_node.rig  # test_node.py's fixtures: a node in this process, a client
@@ -427,11 +428,16 @@ def test_instance_ids_stay_put_over_a_static_scene_with_fresh_sensor_noise(rig):
     frame = good_frame(rig)
     rng = np.random.default_rng(7)
     seen: dict[str, set[str]] = {}
-    _params(rig, id_grace_s=30.0)  # frames here come seconds apart (each waits for its statuses), not at 30 Hz
+    # frames here come seconds apart (each waits for its statuses), not at 30 Hz; and the shipped checkpoint's
+    # publish thresholds, not the rig's 0: a detection at confidence ~0 (a bunny guessed on the teddy) lands
+    # somewhere else each frame, a false detection rather than an object whose id should hold
+    chosen = read_chosen_thresholds(demo_checkpoint())
+    _params(rig, id_grace_s=30.0, **chosen)
     try:
         _noisy_stream(rig, frame, rng, seen)
     finally:
-        _params(rig, id_grace_s=1.0)
+        _params(rig, id_grace_s=1.0, min_seg_score=0.0, min_confidence=0.0)
+    assert len(seen) >= 2, seen
     assert seen and all(len(ids) == 1 and "-1" not in ids for ids in seen.values()), seen
 
 
