@@ -436,7 +436,7 @@ def test_instance_ids_stay_put_over_a_static_scene_with_fresh_sensor_noise(rig):
     try:
         _noisy_stream(rig, frame, rng, seen)
     finally:
-        _params(rig, id_grace_s=1.0, min_seg_score=0.0, min_confidence=0.0)
+        _params(rig, id_grace_s=1.0, **{p.name: p.value for p in test_node.OPEN_THRESHOLDS if p.name in chosen})
     assert len(seen) >= 2, seen
     assert seen and all(len(ids) == 1 and "-1" not in ids for ids in seen.values()), seen
 
