@@ -251,8 +251,14 @@ class Recording:
         """Per processed frame: receive time of its last PoseArray minus its stamp."""
         return np.array([(max(t for t, _ in per.values()) * 1e9 - stamp) / 1e6 for stamp, per in self.arrays.items()])
 
-    def processed_rate_hz(self) -> float | None:
+    def processed_rate_hz(self, second_half: bool = False) -> float | None:
+        """Processed frames per second of stream time, between the first and the last processed frame's
+        stamps; ``second_half``: over the later half of that span only (the rate once the first detection
+        is done, as a stream of minutes sees it)."""
         stamps = sorted(self.arrays)
+        if second_half and len(stamps) >= 2:
+            mid = (stamps[0] + stamps[-1]) / 2
+            stamps = [s for s in stamps if s >= mid]
         if len(stamps) < 2:
             return None
         return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)

@@ -24,7 +24,8 @@ TARGET_HZ = 15.0
 def repeated(runs: list[dict]) -> dict:
     """One case's figures over its runs (each ``one_run``'s dict): the run of the median processed rate,
     plus each run's rate, steady instances, rotation jumps and id changes in run order, and how many runs
-    reached ``TARGET_HZ``; a single run as it is."""
+    reached ``TARGET_HZ``, over the whole run (the first detection included) and over its second half;
+    a single run as it is."""
     if not runs:
         raise ValueError("repeated: no runs")
     if len(runs) == 1:
@@ -34,6 +35,10 @@ def repeated(runs: list[dict]) -> dict:
     out["runs"] = len(runs)
     out["processed_rate_hz_runs"] = rates
     out["runs_at_target_hz"] = sum(x >= TARGET_HZ for x in rates)
+    if all(r.get("processed_rate_2nd_half_hz") is not None for r in runs):
+        late = [r["processed_rate_2nd_half_hz"] for r in runs]
+        out["processed_rate_2nd_half_hz_runs"] = late
+        out["runs_at_target_hz_2nd_half"] = sum(x >= TARGET_HZ for x in late)
     out["target_hz"] = TARGET_HZ
     for k in ("instances_steady", "flips", "instance_id_changes"):
         if all(k in r for r in runs):
@@ -144,6 +149,7 @@ def one_run(data, ckpt, names, rate_hz, frames, params, pingpong, n_obj, suffix,
         published_frames=len(rec.index),
         processed_frames=len(rec.arrays),
         processed_rate_hz=rec.processed_rate_hz(),
+        processed_rate_2nd_half_hz=rec.processed_rate_hz(second_half=True),
         checkpoint=label,
         poses_per_frame=float(np.mean([sum(len(m.poses) for _, m in per.values()) for per in rec.arrays.values()])),
         node_inference_p50_ms=_number(v.get("inference_p50_ms")),

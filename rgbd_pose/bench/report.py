@@ -3,6 +3,15 @@
 from __future__ import annotations
 
 
+def _second_half(r: dict) -> str:
+    """A repeated node case's rates over each run's second half (bench/node.py ``repeated``), when it has them."""
+    late = r.get("processed_rate_2nd_half_hz_runs")
+    if late is None:
+        return ""
+    rates = ", ".join(f"{x:.1f}" for x in late)
+    return f" (second half of each run: {rates} Hz, {r['runs_at_target_hz_2nd_half']} of {r['runs']})"
+
+
 def to_markdown(results: dict) -> str:
     m = results["machine"]
     lines = [
@@ -108,7 +117,8 @@ def to_markdown(results: dict) -> str:
                 lines.append(
                     f"\n{case}, {r['runs']} runs (the row above: the median one): processed rate "
                     f"{', '.join(f'{x:.1f}' for x in r['processed_rate_hz_runs'])} Hz, {r['runs_at_target_hz']} of "
-                    f"{r['runs']} at >= {r['target_hz']:g} Hz; instances steady {r.get('instances_steady_runs', '-')}, "
+                    f"{r['runs']} at >= {r['target_hz']:g} Hz{_second_half(r)}; instances steady "
+                    f"{r.get('instances_steady_runs', '-')}, "
                     f"rotation jumps {jumps}, id changes {ids}"
                 )
     bad = results["results"].get("bad_input", {})
