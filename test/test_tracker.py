@@ -323,3 +323,21 @@ def test_the_depth_normals_are_the_surfaces_and_none_at_a_depth_edge():
         assert np.isnan(n[edge]).all()
         assert np.isnan(n[(v == 50) & (np.abs(u - 50) == 2)]).all()  # the hole is their neighbour
         assert np.isnan(n[(u < 2) | (v >= H - 2)]).all()  # off the crop
+
+
+def test_the_log_map_is_scipys_at_every_angle():
+    """tracker._rotvec (the ICP's motion prior, the common motion's smoothing) against scipy's Rotation: random
+    angles, angles down to 1e-12 rad, and up to a half turn, where it hands over to scipy."""
+    from model.inference.tracker import _rotvec
+
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(3000, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate(
+        [rng.uniform(0, np.pi, 1000), 10 ** rng.uniform(-12, -2, 1000), np.pi - 10 ** rng.uniform(-9, -0.5, 1000)]
+    )
+    R = Rotation.from_rotvec(axes * angles[:, None]).as_matrix()
+    w = _rotvec(R)
+    assert np.abs(Rotation.from_rotvec(w).as_matrix() - R).max() < 1e-12
+    assert np.abs(np.linalg.norm(w, axis=1) - angles).max() < 1e-12
+    assert np.array_equal(_rotvec(np.eye(3)[None]), np.zeros((1, 3)))

@@ -372,8 +372,18 @@ def _rotmat(w: np.ndarray) -> np.ndarray:
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n x 3 x 3) -> rotation vectors (n x 3 [rad])."""
-    return Rotation.from_matrix(R).as_rotvec()
+    """Rotation matrices (n x 3 x 3) -> rotation vectors (n x 3 [rad]): the angle from the trace and the skew
+    part, a few numpy operations (scipy's ``Rotation`` validates and converts first: several times the cost for
+    a frame's few rotations); scipy's within 0.15 rad of a half turn, where the skew part vanishes."""
+    R = np.asarray(R, dtype=np.float64)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)  # 2 sin(a) axis
+    s = 0.5 * np.sqrt(np.einsum("ni,ni->n", v, v))
+    angle = np.arctan2(s, 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0))
+    w = v * np.where(s < 1e-8, 0.5 + angle * angle / 12.0, angle / np.maximum(2.0 * s, 1e-300))[:, None]
+    half_turn = angle > np.pi - 0.15
+    if half_turn.any():
+        w[half_turn] = Rotation.from_matrix(R[half_turn]).as_rotvec()
+    return w
 
 
 def surface_fit(points, valid, posed, normals_posed, trunc, spacing, nearest) -> np.ndarray:
@@ -545,5 +555,5 @@ class CommonMotion:
         if not all(keep) and sum(keep) >= 2:
             Rm, tm = _rigid(src, dst, keep)
         a = self.smoothing
-        w = a * Rotation.from_matrix(Rm).as_rotvec() + (1 - a) * Rotation.from_matrix(self.R).as_rotvec()
+        w = a * _rotvec(Rm[None])[0] + (1 - a) * _rotvec(self.R[None])[0]
         self.R, self.t = Rotation.from_rotvec(w).as_matrix(), a * tm + (1 - a) * self.t
