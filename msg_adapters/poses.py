@@ -91,6 +91,11 @@ def pose_array(R_m2c: Sequence[np.ndarray], t_m2c: Sequence[np.ndarray], header:
 
 UNKNOWN_COVARIANCE = np.concatenate([[-1.0], np.zeros(35)])
 
+# the covariances checked lately, by their bytes: a frame publishes each in two messages (pose_with_covariance
+# and detections), and the check's eigenvalues cost more than the rest of the message
+_COVARIANCES: set[bytes] = set()
+_COVARIANCES_MAX = 1024
+
 
 def covariance_msg(covariance: np.ndarray | None) -> np.ndarray:
     """A 6 x 6 covariance -> the message's 36 row-major float64 values; None -> ``UNKNOWN_COVARIANCE``.
@@ -100,12 +105,20 @@ def covariance_msg(covariance: np.ndarray | None) -> np.ndarray:
     """
     if covariance is None:
         return UNKNOWN_COVARIANCE.copy()
-    C = np.asarray(covariance, dtype=np.float64)
-    if C.shape != (6, 6) or not np.isfinite(C).all():
+    C = np.array(covariance, dtype=np.float64)  # a copy: the message's own values
+    if C.shape != (6, 6):
         raise InvalidPoseError(f"covariance must be a finite 6x6 matrix, got shape {C.shape}")
-    if not np.allclose(C, C.T, rtol=1e-9, atol=1e-12) or np.linalg.eigvalsh(C).min() < -1e-12:
-        raise InvalidPoseError("covariance must be symmetric positive semi-definite")
-    return C.reshape(36).copy()
+    key = C.tobytes()
+    if key not in _COVARIANCES:
+        if not np.isfinite(C).all():
+            raise InvalidPoseError(f"covariance must be a finite 6x6 matrix, got shape {C.shape}")
+        # symmetric to rounding (numpy.allclose's rule, rtol 1e-9, atol 1e-12), no eigenvalue below -1e-12
+        if not (np.abs(C - C.T) <= 1e-12 + 1e-9 * np.abs(C.T)).all() or np.linalg.eigvalsh(C).min() < -1e-12:
+            raise InvalidPoseError("covariance must be symmetric positive semi-definite")
+        if len(_COVARIANCES) >= _COVARIANCES_MAX:
+            _COVARIANCES.clear()
+        _COVARIANCES.add(key)
+    return C.reshape(36)
 
 
 def pose_with_covariance(R_m2c: np.ndarray, t_m2c: np.ndarray, covariance: np.ndarray | None) -> PoseWithCovariance:

@@ -187,6 +187,17 @@ def test_the_message_carries_the_covariance_or_says_it_is_unknown():
         covariance_msg(-np.eye(6))
     with pytest.raises(InvalidPoseError, match="finite 6x6"):
         covariance_msg(np.full((6, 6), np.nan))
+    # a covariance checked once is the message's own copy, and checked again after a refused one
+    values = covariance_msg(C)
+    assert np.array_equal(values, covariance_msg(C.copy())) and not np.shares_memory(values, C)
+    values[0] = -5.0
+    assert covariance_msg(C)[0] == C[0, 0]
+    skew = C.copy()
+    skew[0, 1] += 1e-3
+    with pytest.raises(InvalidPoseError, match="symmetric"):
+        covariance_msg(skew)
+    with pytest.raises(InvalidPoseError, match="symmetric"):
+        covariance_msg(skew)  # refused every time: only the ones that passed are kept
 
 
 def test_the_covariance_is_fitted_on_the_detections_published_at_the_thresholds_given(tmp_path):
