@@ -137,17 +137,23 @@ class Outputs:
         return vision_info(header, method, str(path), zlib.crc32(text.encode()))
 
     def publish(self, out: Outcome) -> None:
-        """Every message of one processed frame (module docstring), stamped with its image's header."""
+        """Every message of one processed frame (module docstring), stamped with its image's header. A topic
+        that no subscription has matched is skipped, its message not even built (``heard``): a tracked frame
+        of 8 objects has 26 messages, and building them is most of what publishing costs."""
         overlay, markers, detections = [], [], []
-        want_debug, want_markers = self.p("publish_debug"), self.p("publish_markers")
+        want_debug = self.p("publish_debug") and heard(self.debug)
+        want_markers = self.p("publish_markers") and heard(self.markers)
         header = out.frame.header
         for r in out.objects:
             o, ok = r.obj, r.selected
             pose_pub, poses_pub, cov_pub = self.per_object[o.name]
             if r.pose is not None:  # the instance it followed, while published (model/inference/instances.py)
-                pose_pub.publish(pose_stamped(r.pose.R_m2c, r.pose.t_m2c, header))
-                cov_pub.publish(pose_with_covariance_stamped(r.pose.R_m2c, r.pose.t_m2c, r.pose.covariance, header))
-            poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
+                if heard(pose_pub):
+                    pose_pub.publish(pose_stamped(r.pose.R_m2c, r.pose.t_m2c, header))
+                if heard(cov_pub):
+                    cov_pub.publish(pose_with_covariance_stamped(r.pose.R_m2c, r.pose.t_m2c, r.pose.covariance, header))
+            if heard(poses_pub):
+                poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
             for d, instance_id in zip(ok, r.ids, strict=True):
                 detections.append(
                     DetectionOut(
@@ -179,10 +185,17 @@ class Outputs:
                             marker_id=k,
                         )
                     )
-        self.detections.publish(detection_array(detections, header))
-        if self.tf is not None and detections:
+        if heard(self.detections):
+            self.detections.publish(detection_array(detections, header))
+        if self.tf is not None and detections and heard(self.tf):
             self.tf.publish(tf_message(detections, header, self.p("tf_prefix")))
         if want_markers:
             self.markers.publish(marker_array(markers))
         if want_debug:
             self.debug.publish(debug_image(out.frame.rgb, out.frame.camera.K, overlay, header))
+
+
+def heard(publisher) -> bool:
+    """Whether any subscription has matched ``publisher`` (the middleware delivers to matched ones only: a
+    message for none would reach nobody)."""
+    return publisher.get_subscription_count() > 0

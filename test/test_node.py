@@ -618,6 +618,36 @@ def test_markers_and_debug_image_when_enabled_at_run_time(rig):
             rig.client.node.destroy_subscription(sub)
 
 
+def test_a_topic_that_no_subscription_matched_gets_no_message_built(rig, monkeypatch):
+    """Outputs.publish skips a topic without a matched subscription (``heard``): the debug image, enabled, is
+    not drawn while nobody listens, and is once a subscription matches."""
+    import pose_node.outputs as outputs
+
+    drawn = []
+    draw = outputs.debug_image
+    monkeypatch.setattr(outputs, "debug_image", lambda *a, **k: drawn.append(1) or draw(*a, **k))
+    assert all(r.successful for r in _set(rig.client.node, rig.node.get_name(), {"publish_debug": True}))
+    sub = None
+    try:
+        debug = rig.node._outputs.debug
+        assert debug.get_subscription_count() == 0 and not outputs.heard(debug)
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(good_frame(rig), stamp), node=rig.node)
+        assert rig.client.arrays_at(stamp), "the frame was processed"
+        assert drawn == []
+        got = []
+        sub = rig.client.node.create_subscription(Image, "/pose_node/debug_image", got.append, 5)
+        assert wait_for(lambda: outputs.heard(debug), 10)
+        stamp = next_stamp()
+        rig.client.send(*frame_messages(good_frame(rig), stamp), node=rig.node)
+        assert wait_for(lambda: any(ns_of(m.header.stamp) == stamp for m in got), 10)
+        assert drawn == [1]
+    finally:
+        _set(rig.client.node, rig.node.get_name(), {"publish_debug": False})
+        if sub is not None:
+            rig.client.node.destroy_subscription(sub)
+
+
 # ---- external masks: empty, tiny, no depth under the mask, and the real thing ----
 
 
