@@ -555,5 +555,6 @@ class CommonMotion:
         if not all(keep) and sum(keep) >= 2:
             Rm, tm = _rigid(src, dst, keep)
         a = self.smoothing
-        w = a * _rotvec(Rm[None])[0] + (1 - a) * _rotvec(self.R[None])[0]
+        w_new, w_held = _rotvec(np.stack([Rm, self.R]))
+        w = a * w_new + (1 - a) * w_held
         self.R, self.t = Rotation.from_rotvec(w).as_matrix(), a * tm + (1 - a) * self.t
