@@ -143,6 +143,8 @@ class Outputs:
         overlay, markers, detections = [], [], []
         want_debug = self.p("publish_debug") and heard(self.debug)
         want_markers = self.p("publish_markers") and heard(self.markers)
+        want_detections = heard(self.detections)
+        want_tf = self.tf is not None and heard(self.tf)
         header = out.frame.header
         for r in out.objects:
             o, ok = r.obj, r.selected
@@ -154,7 +156,7 @@ class Outputs:
                     cov_pub.publish(pose_with_covariance_stamped(r.pose.R_m2c, r.pose.t_m2c, r.pose.covariance, header))
             if heard(poses_pub):
                 poses_pub.publish(pose_array([d.R_m2c for d in ok], [d.t_m2c for d in ok], header))
-            for d, instance_id in zip(ok, r.ids, strict=True):
+            for d, instance_id in zip(ok, r.ids, strict=True) if want_detections or want_tf else ():
                 detections.append(
                     DetectionOut(
                         name=o.name,
@@ -185,9 +187,9 @@ class Outputs:
                             marker_id=k,
                         )
                     )
-        if heard(self.detections):
+        if want_detections:
             self.detections.publish(detection_array(detections, header))
-        if self.tf is not None and detections and heard(self.tf):
+        if want_tf and detections:
             self.tf.publish(tf_message(detections, header, self.p("tf_prefix")))
         if want_markers:
             self.markers.publish(marker_array(markers))
