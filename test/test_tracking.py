@@ -113,6 +113,34 @@ def test_merge_keeps_a_track_that_won_or_agrees_and_takes_the_detections_scores(
     assert np.array_equal(b.R_m2c, track_now.R_m2c) and b.confidence == 0.8
 
 
+def test_a_detection_below_the_publish_thresholds_changes_no_track():
+    """A re-detection of a partly segmented instance scores low: the track it continues keeps its pose and its
+    scores (so it stays published and tracked), whether the detection agreed with it or would have moved it."""
+    from synthetic_pose import detection
+
+    from model.inference.instances import merge
+    from model.inference.publish import PublishThresholds
+
+    limits = PublishThresholds(min_seg_score=0.6, min_confidence=0.5)
+    track = detection(t_m2c=np.array([0.0, 0.0, 0.5]), seg_score=0.9, confidence=0.8)
+    keyed = [(("duck", 0), track)]
+    for low in (
+        detection(t_m2c=track.t_m2c, from_prior=True, seg_score=0.55, confidence=0.9),  # agrees, a partial mask
+        detection(R_m2c=_rot([0, 0, 1], 40), t_m2c=np.array([0.01, 0, 0.5]), confidence=0.1),  # would move it
+    ):
+        (kept,) = merge([low], keyed, keyed, DIAMETERS, _symmetry_of, 0.5, [], limits.accepts)
+        assert kept is track and limits.accepts(kept)
+        # without the thresholds the detection decides, as before: its scores, and the move
+        (taken,) = _merge([low], keyed, keyed)
+        assert not limits.accepts(taken)
+    # two detections near one track: the publishable one continues it, whatever their order; the other is no track
+    good = detection(R_m2c=_rot([0, 0, 1], 40), t_m2c=np.array([0.004, 0, 0.5]), confidence=0.9)
+    bad = detection(t_m2c=np.array([0.002, 0, 0.5]), confidence=0.2)
+    out = merge([bad, good], keyed, keyed, DIAMETERS, _symmetry_of, 0.5, [], limits.accepts)
+    assert [limits.accepts(d) for d in out] == [True, False]
+    np.testing.assert_allclose(out[0].R_m2c, good.R_m2c)  # 40 degrees off: the detection corrects the track
+
+
 def test_merge_corrects_a_track_that_drifted_by_the_detection_moved_with_the_track():
     from synthetic_pose import detection
 

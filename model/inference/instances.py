@@ -16,6 +16,7 @@ else the most confident one.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,7 +120,16 @@ def moved(d, then, now) -> tuple[np.ndarray, np.ndarray]:
     return M @ d.R_m2c, M @ (d.t_m2c - then.t_m2c) + now.t_m2c
 
 
-def merge(detections: list, then: list, now: list, diameters, symmetry_of, gate: float, lost: list = ()) -> list:
+def merge(
+    detections: list,
+    then: list,
+    now: list,
+    diameters,
+    symmetry_of,
+    gate: float,
+    lost: list = (),
+    publishable: Callable[[object], bool] | None = None,
+) -> list:
     """Detections of a frame as tracks on this one: ``then`` and ``now`` are (key, Detection) lists of the
     tracks held on the detection's frame and on this one (the same when this frame was detected itself);
     ``diameters[row]`` and ``symmetry_of(row)`` (discrete rotations, continuous axis) per object row,
@@ -132,13 +142,20 @@ def merge(detections: list, then: list, now: list, diameters, symmetry_of, gate:
     corrects it: its pose moved by the track's motion since, as the symmetric equivalent nearest the track's
     pose now. A detection that continues no held track is moved by the motion of the held track nearest it,
     as the equivalent nearest a track lost near it lately, else the canonical one (model/inference/symmetry.py).
-    Tracks that no detection continues are dropped: the detection decides what is there."""
+    Tracks that no detection continues are dropped: the detection decides what is there.
+
+    ``publishable`` (the publish thresholds' test, when given): a detection that would not be published
+    changes no track. The track it continues goes on as it is, its pose and its scores: the detection's
+    scores describe its instance's mask on this image (a partial one scores low), not the track's pose, which
+    is checked against the depth on every frame; dropping it for them lost right tracks (docs/tracking.md)."""
     from dataclasses import replace
 
     was, is_ = dict(then), dict(now)
     both = [k for k in was if k in is_]
     taken: set = set()
     out = []
+    if publishable is not None:  # a publishable detection continues its track before one that is not
+        detections = sorted(detections, key=lambda d: not publishable(d))
     for d in detections:
         row = d.class_idx
         gate_m = gate * diameters[row]
@@ -152,6 +169,9 @@ def merge(detections: list, then: list, now: list, diameters, symmetry_of, gate:
         if key is not None:
             taken.add(key)
             c = is_[key]
+            if publishable is not None and not publishable(d):
+                out.append(c)  # a detection below the thresholds: the track as it is
+                continue
             R, t = moved(d, was[key], c)
             R = nearest_equivalent(R, c.R_m2c, disc, axis)
             if d.from_prior or _agree(R, t, c, diameters[row]):

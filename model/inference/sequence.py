@@ -300,9 +300,9 @@ class FrameSequence:
         )  # fmt: skip
 
     def merge_detections(self, detections: list, then: list, now: list, s: SequenceSettings) -> list:
-        """instances.merge with this stream's objects, id_gate and lately lost tracks."""
+        """instances.merge with this stream's objects, id_gate, lately lost tracks and publish thresholds."""
         p = self.pipeline
-        return merge(detections, then, now, p.diameters, p.symmetry_of, s.id_gate, self.lost_tracks)
+        return merge(detections, then, now, p.diameters, p.symmetry_of, s.id_gate, self.lost_tracks, s.publish.accepts)
 
     def finish(self, detections, stamp_s: float, s: SequenceSettings, tracked: bool = False) -> list[ObjectResult]:
         """Thresholds, instance ids and (mode track) the tracks of the next frame; ``tracked``: ``detections`` are
