@@ -124,7 +124,7 @@
     # background_detection: the detector runs in a child process (its own interpreter, which holds no lock the tracks need, and a second copy of the networks in memory); false: on a thread of the node's process
     detector_process: true
     # mode track: ICP steps per tracked instance and frame
-    track_icp_iters: 5
+    track_icp_iters: 3
     # mode track: a track is lost when its depth points lie farther than this from the posed model's surface, on average [m]
     track_max_residual: 0.006
     # mode track: ICP pairs an observed point with a model point only where the depth's surface normal there turns less than this from the model's [deg] (the floor beside a flat object does not pull it along the floor); 0: every pair within the gate

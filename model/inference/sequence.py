@@ -18,8 +18,9 @@ poses the instances that no track explains (``explained``; with ``redetect_untra
 one) with the tracks' poses as priors in its verification; the tracks it explains go on as they are.
 ``instances.merge`` decides per detection: the track keeps its pose where its own fitted best or the two
 agree, is corrected where the detection fitted better, goes on as it was where the detection falls below the
-publish thresholds, and a new instance starts from the canonical symmetric equivalent (symmetry.py). A detector beside the frame path (pose_node/background.py) uses the same
-pieces: ``Request``/``detect``, ``merge_detections``, ``finish``.
+publish thresholds, and a new instance starts from the canonical symmetric equivalent (symmetry.py). A
+detector beside the frame path (pose_node/background.py) uses the same pieces: ``Request``/``detect``,
+``merge_detections``, ``finish``.
 """
 
 from __future__ import annotations

@@ -53,7 +53,7 @@ from .nearest import CELL_M, GridBatch, NearestGrid
 @dataclass(frozen=True)
 class TrackConfig:
     model_points: int = 1000  # model points per object (ICP on 256 leaves ~2 mm of bias on a small box)
-    icp_iters: int = 5
+    icp_iters: int = 3  # from the pose the common motion predicts, 3 steps do what 5 did (docs/tracking.md)
     icp_mode: str = "plane"  # "plane" (point-to-plane) or "point" (Kabsch on nearest points)
     hold: float = 20.0  # point-to-plane: the pull back towards the predicted start, in pairs' worth (refine.icp)
     hold_turn: float = 40.0  # the same for the turn: its weakly held directions follow the noise most
