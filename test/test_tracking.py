@@ -136,9 +136,23 @@ def test_a_detection_below_the_publish_thresholds_changes_no_track():
     # two detections near one track: the publishable one continues it, whatever their order; the other is no track
     good = detection(R_m2c=_rot([0, 0, 1], 40), t_m2c=np.array([0.004, 0, 0.5]), confidence=0.9)
     bad = detection(t_m2c=np.array([0.002, 0, 0.5]), confidence=0.2)
-    out = merge([bad, good], keyed, keyed, DIAMETERS, _symmetry_of, 0.5, [], limits.accepts)
-    assert [limits.accepts(d) for d in out] == [True, False]
-    np.testing.assert_allclose(out[0].R_m2c, good.R_m2c)  # 40 degrees off: the detection corrects the track
+    for order in ([bad, good], [good, bad]):
+        out = merge(order, keyed, keyed, DIAMETERS, _symmetry_of, 0.5, [], limits.accepts)
+        assert [limits.accepts(d) for d in out] == [True, False]
+        np.testing.assert_allclose(out[0].R_m2c, good.R_m2c)  # 40 degrees off: the detection corrects the track
+    # a stream's re-detection applies its own publish thresholds (FrameSequence.merge_detections)
+    from types import SimpleNamespace
+
+    from model.inference.sequence import FrameSequence, SequenceSettings
+
+    pipe = SimpleNamespace(objects=[], model_points=None, diameters=DIAMETERS, symmetry_of=_symmetry_of)
+    low = detection(t_m2c=track.t_m2c, from_prior=True, seg_score=0.55, confidence=0.9)
+    seq = FrameSequence(pipe, [])
+    (kept,) = seq.merge_detections([low], keyed, keyed, SequenceSettings(publish=limits))
+    assert kept is track
+    loose = SequenceSettings(publish=PublishThresholds(min_seg_score=0.5, min_confidence=0.5))
+    (taken,) = seq.merge_detections([low], keyed, keyed, loose)  # published at these: its scores go to the track
+    assert taken.seg_score == 0.55 and np.array_equal(taken.t_m2c, track.t_m2c)
 
 
 def test_merge_corrects_a_track_that_drifted_by_the_detection_moved_with_the_track():
